@@ -1,0 +1,50 @@
+# One entry point for humans and CI. Every target builds what it needs first.
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+HOST    ?= 127.0.0.1
+PORT    ?= 8000
+
+.PHONY: setup run test lint typecheck pytest services prepare train evaluate export bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip setuptools wheel
+	$(BIN)/python -m pip install --quiet -e '.[train,dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+run: setup
+	$(BIN)/vts serve --host $(HOST) --port $(PORT)
+
+lint: setup
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+typecheck: setup
+	$(BIN)/mypy
+
+services:
+	bash scripts/ensure_services.sh
+
+pytest: setup services
+	$(BIN)/pytest
+
+test: lint typecheck pytest
+
+prepare: setup
+	$(BIN)/vts prepare --source tracktable --out var/dataset
+
+train: setup
+	$(BIN)/vts train --data var/dataset --out var/run
+
+evaluate: setup
+	$(BIN)/vts evaluate --data var/dataset --run var/run
+
+export: setup
+	$(BIN)/vts export --run var/run --out models
+
+clean:
+	rm -rf $(VENV) var .mypy_cache .ruff_cache .pytest_cache

@@ -1,0 +1,54 @@
+"""Kinematic forecasts and the autoregressive rollout."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from service.features import FeatureConfig
+from service.geodesy import destination, haversine_km
+from service.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.resample import hourly_history, interp_track
+from service.rollout import rollout
+
+
+def _straight(n: int, lat0: float = 40.0, lon0: float = -70.0, km_h: float = 18.52):
+    lat, lon = destination(
+        lat0, lon0, 0.0, km_h * np.arange(n)
+    )  # a meridian: straight in every frame
+    return lat[None, :], lon[None, :]
+
+
+def test_constant_velocity_continues_a_straight_line() -> None:
+    lat, lon = _straight(15)
+    pla, plo = constant_velocity(lat[:, :11], lon[:, :11], 4)
+    assert np.all(haversine_km(pla, plo, lat[:, 11:], lon[:, 11:]) < 0.05)
+
+
+def test_zero_action_rollout_with_cv_prior_is_constant_velocity() -> None:
+    lat, lon = _straight(11)
+    cfg = FeatureConfig(prior="constant_velocity", frame="motion")
+    rla, rlo = rollout(lat, lon, lambda m: np.zeros((m.shape[0], 2)), cfg, 4)
+    cla, clo = constant_velocity(lat, lon, 4)
+    assert np.allclose(rla, cla) and np.allclose(rlo, clo)
+
+
+def test_stay_put_and_dead_reckoning() -> None:
+    sla, slo = stay_put([1.0], [2.0], 3)
+    assert sla.shape == (1, 3) and np.all(sla == 1.0) and np.all(slo == 2.0)
+    dla, dlo = dead_reckoning([0.0], [0.0], [10.0], [90.0], 2)
+    assert np.allclose(haversine_km(0.0, 0.0, dla, dlo), [[18.52, 37.04]], atol=1e-6)
+
+
+def test_interpolation_across_the_antimeridian() -> None:
+    lat, lon = interp_track([0, 100], [0.0, 1.0], [179.9, -179.9], [50.0])
+    assert np.isclose(lat[0], 0.5) and np.isclose(abs(lon[0]), 180.0)
+
+
+def test_hourly_history_anchors_at_the_latest_report_and_counts_continuous_hours() -> None:
+    t = np.array([0.0, 1800, 3600, 7200 + 3600 * 2, 7200 + 3600 * 3])  # 2 h gap after 3600
+    lat = np.arange(5, dtype=float)
+    hist = hourly_history(t, lat, np.zeros(5), steps=10)
+    assert hist.t_s[-1] == t[-1] and len(hist.t_s) == 11
+    assert hist.history_h == 1
+    full = hourly_history(np.arange(0, 36_001, 600.0), np.linspace(0, 1, 61), np.zeros(61))
+    assert full.history_h == 10 and np.isclose(full.lat_deg[0], 0.0)
