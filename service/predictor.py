@@ -1,0 +1,140 @@
+"""The exported CNN-PPO actor under ONNX Runtime, as a policy the rollout can call.
+
+``OnnxPolicy(path)`` reads the model's JSON sidecar (``models/x.onnx`` -> ``models/x.json``),
+refuses an ONNX file whose sha256 differs from the one the sidecar records, and checks that the
+graph's input and output names and shapes agree with the sidecar's feature configuration. Calling
+it maps states ``[B, C, N, N]`` float32 to deterministic actions ``[B, 2]`` float32 (km, in the
+window's frame), one ONNX Runtime call per batch. The service and ``vts evaluate`` both score the
+shipped model through this class, so the two can never disagree.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import onnxruntime as ort
+
+from service.errors import ModelError
+from service.features import FeatureConfig
+from service.model_card import ModelCard, sha256_file, sidecar_path
+
+#: The only execution provider the service uses (one worker per process, scaled by replicas).
+EXECUTION_PROVIDER = "CPUExecutionProvider"
+
+
+def _dim_matches(dim: Any, expected: int) -> bool:
+    """True when an ONNX dimension is symbolic (dynamic) or equals ``expected``."""
+    return not isinstance(dim, int) or dim == expected
+
+
+class OnnxPolicy:
+    """A deterministic policy backed by an ONNX Runtime session on the CPU.
+
+    Attributes:
+        card: the validated sidecar of the model.
+        feature_config: the feature configuration the states must be built with.
+        version: the model version served (``card.version``).
+        model_path: the ONNX file loaded.
+    """
+
+    card: ModelCard
+    feature_config: FeatureConfig
+    version: str
+    model_path: Path
+
+    def __init__(self, model_path: Path, *, threads: int = 1) -> None:
+        """Load ``model_path`` and its sidecar; ``threads`` is ONNX Runtime's intra-op threads.
+
+        Raises:
+            ModelError: the ONNX file or its sidecar is missing or unreadable, the file's sha256
+                differs from the sidecar's, or the graph's I/O disagree with the sidecar.
+        """
+        model_path = Path(model_path)
+        if threads < 1:
+            raise ModelError(f"threads must be at least 1, got {threads}")
+        if not model_path.is_file():
+            raise ModelError(f"model file not found: {model_path}")
+        card_path = sidecar_path(model_path)
+        if not card_path.is_file():
+            raise ModelError(f"model sidecar not found: {card_path}")
+        try:
+            card = ModelCard.load(card_path)
+            feature_config = card.feature_config
+        except (ValueError, AssertionError, TypeError) as exc:
+            raise ModelError(f"invalid model sidecar {card_path}: {exc}") from exc
+        digest = sha256_file(model_path)
+        if digest != card.onnx_sha256:
+            raise ModelError(
+                f"{model_path} has sha256 {digest} but its sidecar {card_path} records "
+                f"{card.onnx_sha256}: the model and its sidecar do not belong together"
+            )
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            session = ort.InferenceSession(
+                str(model_path), sess_options=options, providers=[EXECUTION_PROVIDER]
+            )
+        except Exception as exc:  # ONNX Runtime raises its own non-exported exception types
+            raise ModelError(f"ONNX Runtime cannot load {model_path}: {exc}") from exc
+        self._check_io(session, card, feature_config)
+        self._session = session
+        self._input_name = card.input_name
+        self._output_names = [card.output_name]
+        self._input_shape = (
+            feature_config.channels,
+            feature_config.grid_n,
+            feature_config.grid_n,
+        )
+        self.card = card
+        self.feature_config = feature_config
+        self.version = card.version
+        self.model_path = model_path
+
+    @staticmethod
+    def _check_io(session: ort.InferenceSession, card: ModelCard, config: FeatureConfig) -> None:
+        """Raise ModelError unless the graph's tensors match the sidecar's names and shapes."""
+        inputs = {i.name: i for i in session.get_inputs()}
+        outputs = {o.name: o for o in session.get_outputs()}
+        if card.input_name not in inputs:
+            raise ModelError(
+                f"model has inputs {sorted(inputs)}, sidecar expects {card.input_name!r}"
+            )
+        if card.output_name not in outputs:
+            raise ModelError(
+                f"model has outputs {sorted(outputs)}, sidecar expects {card.output_name!r}"
+            )
+        shape_in = list(inputs[card.input_name].shape)
+        want_in = [config.channels, config.grid_n, config.grid_n]
+        if len(shape_in) != 4 or not all(
+            _dim_matches(d, w) for d, w in zip(shape_in[1:], want_in, strict=True)
+        ):
+            raise ModelError(f"model input shape {shape_in} does not match [B, {want_in}]")
+        shape_out = list(outputs[card.output_name].shape)
+        if len(shape_out) != 2 or not _dim_matches(shape_out[1], 2):
+            raise ModelError(f"model output shape {shape_out} is not [B, 2]")
+
+    @property
+    def history_steps(self) -> int:
+        """Hourly displacements one state holds (the model needs this many hours of track)."""
+        return self.feature_config.history_steps
+
+    def __call__(self, maps: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Deterministic actions ``[B, 2]`` (km, window frame) for states ``[B, C, N, N]``."""
+        x = np.ascontiguousarray(maps, dtype=np.float32)
+        if x.ndim != 4 or x.shape[1:] != self._input_shape:
+            raise ValueError(
+                f"states must be [B, {', '.join(map(str, self._input_shape))}], got {x.shape}"
+            )
+        if x.shape[0] == 0:
+            return np.zeros((0, 2), dtype=np.float32)
+        (out,) = self._session.run(self._output_names, {self._input_name: x})
+        return np.asarray(out, dtype=np.float32)
+
+    def __repr__(self) -> str:
+        return f"OnnxPolicy({str(self.model_path)!r}, version={self.version!r})"
