@@ -12,6 +12,8 @@ import importlib
 import sys
 from collections.abc import Sequence
 
+from service import keys_cli
+
 TRAINING_COMMANDS = ("prepare", "train", "evaluate", "export")
 
 
@@ -43,6 +45,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
     serve.set_defaults(func=_serve)
+    keys_cli.add_arguments(sub.add_parser("keys", help="manage API keys: create | list | revoke"))
     for name in TRAINING_COMMANDS:
         sub.add_parser(name, help=f"offline: {name} (needs the 'train' extra)", add_help=False)
     return parser

@@ -25,3 +25,7 @@ class DataFormatError(VtsError, ValueError):
 
 class SchemaError(VtsError):
     """The database schema is not one this version knows."""
+
+
+class DatabaseUnavailableError(VtsError):
+    """The database (model registry, forecast log, API keys) cannot be reached; retry later."""

@@ -1,0 +1,209 @@
+"""The repository layer: plain keyword-only functions over a session; callers own the transaction.
+
+Every function takes the :class:`~sqlalchemy.orm.Session` of a ``Database.session()`` block and
+flushes what it writes, so the caller's block commits it (or rolls it back) as one unit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import delete, func, insert, select
+from sqlalchemy.orm import Session
+
+from service.db.models import SCOPES, ApiKey, ForecastLogEntry, ModelRecord
+from service.errors import ModelError
+from service.model_card import ModelCard, sha256_file
+
+# --- model registry -------------------------------------------------------------------------
+
+
+def verify_model_file(*, onnx_path: Path, card: ModelCard) -> str:
+    """Hex sha256 of ``onnx_path``; ModelError when it differs from the sidecar's hash."""
+    if not onnx_path.is_file():
+        raise ModelError(f"model file {onnx_path} does not exist")
+    digest = sha256_file(onnx_path)
+    if digest != card.onnx_sha256:
+        raise ModelError(
+            f"model file {onnx_path} has sha256 {digest} but its sidecar says "
+            f"{card.onnx_sha256}: the file and its sidecar do not belong together; re-export"
+        )
+    return digest
+
+
+def record_model_load(
+    session: Session, *, onnx_path: Path, card: ModelCard, now: datetime
+) -> ModelRecord:
+    """Verify the file against its sidecar and record the load; returns the registry row.
+
+    The same file loaded again (same sha256) updates ``last_loaded_at`` and ``load_count``.
+    """
+    digest = verify_model_file(onnx_path=onnx_path, card=card)
+    record = session.scalars(select(ModelRecord).where(ModelRecord.onnx_sha256 == digest)).first()
+    card_json: dict[str, Any] = card.model_dump(mode="json")
+    if record is None:
+        record = ModelRecord(
+            name=card.name,
+            version=card.version,
+            onnx_sha256=digest,
+            card=card_json,
+            metrics=card_json.get("metrics", {}),
+            first_loaded_at=now,
+            last_loaded_at=now,
+            load_count=1,
+        )
+        session.add(record)
+    else:
+        record.last_loaded_at = now
+        record.load_count += 1
+        record.card = card_json
+        record.metrics = card_json.get("metrics", {})
+    session.flush()
+    return record
+
+
+def list_models(session: Session) -> list[ModelRecord]:
+    """Every recorded model, most recently loaded first."""
+    return list(session.scalars(select(ModelRecord).order_by(ModelRecord.last_loaded_at.desc())))
+
+
+# --- forecast log ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ForecastRecord:
+    """A served forecast, as the log stores it (plain data, built on the request path)."""
+
+    mmsi: int
+    origin_time: datetime
+    origin_lat: float
+    """Degrees."""
+    origin_lon: float
+    """Degrees."""
+    points: tuple[dict[str, Any], ...]
+    """``{"horizon_h", "timestamp" (RFC 3339), "lat", "lon"}`` per hour, as served."""
+    method: str
+    model_version: str | None
+    history_h: float
+    """Hours of continuous history behind it."""
+    issued_at: datetime
+    """Server clock when it was computed."""
+    model_id: int | None = None
+
+
+def insert_forecasts(session: Session, *, records: Sequence[ForecastRecord]) -> int:
+    """Insert a batch with one multi-row statement; returns the number written."""
+    if not records:
+        return 0
+    rows = [
+        {
+            "mmsi": r.mmsi,
+            "origin_time": r.origin_time,
+            "origin_lat": r.origin_lat,
+            "origin_lon": r.origin_lon,
+            "horizon_h": len(r.points),
+            "points": list(r.points),
+            "method": r.method,
+            "model_version": r.model_version,
+            "model_id": r.model_id,
+            "history_h": r.history_h,
+            "issued_at": r.issued_at,
+        }
+        for r in records
+    ]
+    session.execute(insert(ForecastLogEntry), rows)
+    return len(rows)
+
+
+def forecasts_for_vessel(
+    session: Session,
+    *,
+    mmsi: int,
+    since: datetime,
+    until: datetime | None = None,
+    limit: int = 100,
+) -> list[ForecastLogEntry]:
+    """Logged forecasts of one vessel with origin time in ``[since, until)``, oldest first.
+
+    Uses the (mmsi, origin_time) index; ties on origin time come in the order they were issued.
+    """
+    query = select(ForecastLogEntry).where(
+        ForecastLogEntry.mmsi == mmsi, ForecastLogEntry.origin_time >= since
+    )
+    if until is not None:
+        query = query.where(ForecastLogEntry.origin_time < until)
+    query = query.order_by(ForecastLogEntry.origin_time, ForecastLogEntry.id).limit(limit)
+    return list(session.scalars(query))
+
+
+def count_forecasts(session: Session) -> int:
+    """Rows in the forecast log."""
+    return int(session.scalar(select(func.count()).select_from(ForecastLogEntry)) or 0)
+
+
+def delete_forecasts_before(session: Session, *, cutoff: datetime) -> int:
+    """Retention: delete every entry issued before ``cutoff``; returns how many went."""
+    result = session.execute(delete(ForecastLogEntry).where(ForecastLogEntry.issued_at < cutoff))
+    return int(getattr(result, "rowcount", 0) or 0)
+
+
+# --- API keys -------------------------------------------------------------------------------
+
+
+def normalise_scopes(scopes: Iterable[str]) -> str:
+    """Validate and store scopes canonically (``"ingest,read"``)."""
+    wanted = {s.strip() for s in scopes if s.strip()}
+    unknown = wanted - set(SCOPES)
+    if unknown or not wanted:
+        raise ValueError(
+            f"scopes must be a non-empty subset of {', '.join(SCOPES)}; got {sorted(wanted)}"
+        )
+    return ",".join(s for s in SCOPES if s in wanted)
+
+
+def create_api_key(
+    session: Session,
+    *,
+    key_id: str,
+    key_sha256: str,
+    name: str,
+    scopes: Iterable[str],
+    now: datetime,
+) -> ApiKey:
+    """Store a new key by its public id and the sha256 of its token (never the token)."""
+    key = ApiKey(
+        key_id=key_id,
+        key_sha256=key_sha256,
+        name=name,
+        scopes=normalise_scopes(scopes),
+        created_at=now,
+        revoked_at=None,
+    )
+    session.add(key)
+    session.flush()
+    return key
+
+
+def list_api_keys(session: Session) -> list[ApiKey]:
+    """Every key, revoked ones included, oldest first."""
+    return list(session.scalars(select(ApiKey).order_by(ApiKey.created_at, ApiKey.id)))
+
+
+def get_api_key(session: Session, *, key_id: str) -> ApiKey | None:
+    """The key with this public id, if any."""
+    return session.scalars(select(ApiKey).where(ApiKey.key_id == key_id)).first()
+
+
+def revoke_api_key(session: Session, *, key_id: str, now: datetime) -> bool:
+    """Revoke a key; False when no such key exists. Revoking twice keeps the first time."""
+    key = get_api_key(session, key_id=key_id)
+    if key is None:
+        return False
+    if key.revoked_at is None:
+        key.revoked_at = now
+        session.flush()
+    return True
