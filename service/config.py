@@ -29,6 +29,8 @@ class Settings(BaseSettings):
     """The ONNX actor; its JSON sidecar sits beside it."""
     window_s: int = 36_000
     """Reports kept per vessel, measured back from its latest report (10 h)."""
+    window_resolution_s: int = Field(default=300, ge=1)
+    """The window keeps the latest fix of each slot this long (bounds memory per vessel)."""
     vessel_ttl_s: int = 86_400
     """A vessel silent this long (server clock) is forgotten."""
     max_future_s: int = 300

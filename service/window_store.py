@@ -1,0 +1,583 @@
+"""Per-MMSI rolling windows of accepted fixes: the store protocol, an in-process and a Redis store.
+
+Both stores behave the same (one contract test suite runs against both):
+
+- The window of a vessel holds its fixes from the last ``window_s`` seconds, measured back from its
+  **latest report time** (not the server clock), so recorded traffic replays correctly.
+- Memory per vessel is bounded: the window keeps the latest fix of each ``resolution_s`` slot of
+  time (``floor(t / resolution_s)``), so the vessel's latest fix is always kept exactly and at most
+  ``window_s / resolution_s + 1`` fixes are held. The result does not depend on arrival order.
+- Fixes are applied in the order given. Per fix, in this order:
+  ``too_old`` (before the window of the latest report), ``duplicate`` (same second, same position:
+  several receivers heard one message; harmless), ``conflict`` (same second, another position),
+  ``jump`` (implies more than 30 kn to the stored fix just before or just after it in time),
+  ``superseded`` (a later fix of the same slot is already kept), else ``stored``.
+- A vessel not heard for ``ttl_s`` seconds of server time is forgotten.
+
+The Redis store keeps one sorted set per vessel (score = report second, member = the packed
+21-byte record, so members are unique per report) under a key hash-tagged with the MMSI
+(``{prefix}:{<mmsi>}:w``), which puts all of a vessel's keys in one Redis Cluster slot. An ingest
+batch is one pipeline (one round trip): one ``EVALSHA`` of the registered window script per vessel
+plus one ``ZADD`` to the vessel index. With the default 300 s slots a 10 h window holds at most 121
+members, below Redis's ``zset-max-listpack-entries`` (128), so it stays in the compact listpack
+encoding (a few KiB per vessel).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import bisect
+import math
+import struct
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any, Final, Protocol, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+import redis.asyncio as aioredis
+from redis.asyncio.retry import Retry
+from redis.backoff import NoBackoff
+from redis.exceptions import ConnectionError as RedisConnectionError
+from redis.exceptions import NoScriptError, RedisError
+from redis.exceptions import TimeoutError as RedisTimeoutError
+
+from service.ais import MAX_SOG_KN, METERS_PER_NM
+from service.errors import StoreUnavailableError
+from service.geodesy import EARTH_RADIUS_KM, FloatArray
+from service.report_validation import DEG_SCALE, TENTHS, Fix, implied_speed_message
+
+#: Packed record of one fix (little-endian, 21 bytes): t_s u32, lat e7 i32, lon e7 i32,
+#: sog 0.1 kn u16, cog 0.1 deg u16, heading deg u16, vessel_type u16, nav_status u8.
+RECORD_FORMAT: Final = "<IiiHHHHB"
+RECORD_SIZE: Final = struct.calcsize(RECORD_FORMAT)
+RECORD_DTYPE: Final = np.dtype(
+    [
+        ("t_s", "<u4"),
+        ("lat_e7", "<i4"),
+        ("lon_e7", "<i4"),
+        ("sog_d", "<u2"),
+        ("cog_d", "<u2"),
+        ("heading", "<u2"),
+        ("vessel_type", "<u2"),
+        ("nav_status", "u1"),
+    ]
+)
+_NA16: Final = 0xFFFF
+_NA8: Final = 0xFF
+assert RECORD_DTYPE.itemsize == RECORD_SIZE, "record dtype and struct format disagree"
+
+
+class IngestResult(StrEnum):
+    """What a store did with one fix (also the ``result`` label of the ingest counter)."""
+
+    STORED = "stored"
+    DUPLICATE = "duplicate"
+    SUPERSEDED = "superseded"
+    TOO_OLD = "too_old"
+    CONFLICT = "conflict"
+    JUMP = "jump"
+
+    @property
+    def accepted(self) -> bool:
+        """True when the fix is part of the vessel's window (or already was)."""
+        return self in (IngestResult.STORED, IngestResult.DUPLICATE, IngestResult.SUPERSEDED)
+
+
+@dataclass(frozen=True, slots=True)
+class IngestOutcome:
+    """The result for one fix, with the reason when it was rejected."""
+
+    result: IngestResult
+    reason: str | None = None
+
+
+def encode_fix(fix: Fix) -> bytes:
+    """The packed record of a fix (the Redis sorted-set member)."""
+    return struct.pack(
+        RECORD_FORMAT,
+        fix.t_s,
+        round(fix.lat_deg * DEG_SCALE),
+        round(fix.lon_deg * DEG_SCALE),
+        _NA16 if fix.sog_kn is None else round(fix.sog_kn * TENTHS),
+        _NA16 if fix.cog_deg is None else round(fix.cog_deg * TENTHS),
+        _NA16 if fix.heading_deg is None else fix.heading_deg,
+        _NA16 if fix.vessel_type is None else fix.vessel_type,
+        _NA8 if fix.nav_status is None else fix.nav_status,
+    )
+
+
+@dataclass(frozen=True)
+class Track:
+    """The stored window of one vessel, oldest first (NaN where a value is not available)."""
+
+    mmsi: int
+    t_s: FloatArray
+    """Epoch seconds of each fix."""
+    lat_deg: FloatArray
+    lon_deg: FloatArray
+    sog_kn: FloatArray
+    cog_deg: FloatArray
+    heading_deg: FloatArray
+    vessel_type: int | None
+    """Ship-and-cargo type of the latest fix that reported one."""
+    nav_status: int | None
+    """Navigational status of the latest fix that reported one."""
+
+    def __len__(self) -> int:
+        return int(self.t_s.shape[0])
+
+    @classmethod
+    def from_records(cls, mmsi: int, records: npt.NDArray[np.void]) -> Track:
+        """Decode packed records (sorted by time) into arrays."""
+
+        def na(values: npt.NDArray[Any], missing: int, scale: float) -> FloatArray:
+            out = values.astype(np.float64) / scale
+            out[values == missing] = np.nan
+            return out
+
+        def last(values: npt.NDArray[Any], missing: int) -> int | None:
+            present = values[values != missing]
+            return int(present[-1]) if present.size else None
+
+        return cls(
+            mmsi=mmsi,
+            t_s=records["t_s"].astype(np.float64),
+            lat_deg=records["lat_e7"].astype(np.float64) / DEG_SCALE,
+            lon_deg=records["lon_e7"].astype(np.float64) / DEG_SCALE,
+            sog_kn=na(records["sog_d"], _NA16, TENTHS),
+            cog_deg=na(records["cog_d"], _NA16, TENTHS),
+            heading_deg=na(records["heading"], _NA16, 1.0),
+            vessel_type=last(records["vessel_type"], _NA16),
+            nav_status=last(records["nav_status"], _NA8),
+        )
+
+    @classmethod
+    def from_members(cls, mmsi: int, members: Iterable[bytes]) -> Track:
+        """Decode packed records given as separate byte strings (oldest first)."""
+        return cls.from_records(mmsi, np.frombuffer(b"".join(members), dtype=RECORD_DTYPE))
+
+
+@runtime_checkable
+class WindowStore(Protocol):
+    """Where the per-vessel windows live. Every method may raise StoreUnavailableError."""
+
+    async def ingest(self, fixes: Sequence[Fix], *, now_s: float) -> list[IngestOutcome]:
+        """Apply fixes in order; one outcome per fix. ``now_s`` is the server clock (epoch s)."""
+        ...
+
+    async def window(self, mmsi: int) -> Track | None:
+        """The stored window of one vessel, or None when it is unknown."""
+        ...
+
+    async def windows(self, mmsis: Sequence[int]) -> dict[int, Track]:
+        """Stored windows of several vessels (one round trip); unknown ones are left out."""
+        ...
+
+    async def vessel_count(self, *, now_s: float) -> int:
+        """Vessels heard within the expiry time."""
+        ...
+
+    async def ping(self) -> None:
+        """Return when the store answers; raise StoreUnavailableError when it does not."""
+        ...
+
+    async def aclose(self) -> None:
+        """Release connections."""
+        ...
+
+
+@dataclass(frozen=True)
+class WindowPolicy:
+    """The rules both stores apply (from the service settings)."""
+
+    window_s: int = 36_000
+    """Seconds kept behind the vessel's latest report."""
+    resolution_s: int = 300
+    """One fix (the latest) is kept per slot of this many seconds."""
+    ttl_s: int = 86_400
+    """Server-clock seconds after which a silent vessel is forgotten."""
+    max_speed_kn: float = MAX_SOG_KN
+    """Implied speed above which a fix is a position jump."""
+
+    def __post_init__(self) -> None:
+        assert self.window_s > 0, f"window_s must be positive, got {self.window_s}"
+        assert 0 < self.resolution_s <= self.window_s, (
+            f"resolution_s must be in 1..window_s, got {self.resolution_s}"
+        )
+        assert self.ttl_s > 0, f"ttl_s must be positive, got {self.ttl_s}"
+
+
+def _speed_kn(t1: int, m1: bytes, t2: int, m2: bytes) -> float:
+    """Implied speed (kn) between two packed fixes: geodesy.implied_speed_kn for scalars.
+
+    Written with ``math`` (the same haversine, R = 6371.004 km) because it runs once or twice per
+    ingested report; the Redis script computes the same expression.
+    """
+    _, la1, lo1 = struct.unpack_from("<Iii", m1)
+    _, la2, lo2 = struct.unpack_from("<Iii", m2)
+    p1, p2 = math.radians(la1 / DEG_SCALE), math.radians(la2 / DEG_SCALE)
+    dl = math.radians(lo2 / DEG_SCALE - lo1 / DEG_SCALE)
+    a = math.sin((p2 - p1) / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    dist_km = 2.0 * EARTH_RADIUS_KM * math.asin(math.sqrt(min(1.0, max(0.0, a))))
+    if dist_km == 0.0:
+        return 0.0
+    if t1 == t2:
+        return math.inf
+    return dist_km / (METERS_PER_NM / 1000.0) / (abs(t2 - t1) / 3600.0)
+
+
+@dataclass
+class _Vessel:
+    times: list[int] = field(default_factory=list)
+    members: list[bytes] = field(default_factory=list)
+    seen_s: float = 0.0
+
+
+class InProcessWindowStore:
+    """Windows in this process's memory: one process only, same behaviour as the Redis store."""
+
+    def __init__(self, policy: WindowPolicy | None = None) -> None:
+        self.policy = policy or WindowPolicy()
+        self._vessels: dict[int, _Vessel] = {}
+        self._lock = asyncio.Lock()
+        self._next_sweep_s = 0.0
+
+    def _sweep(self, now_s: float) -> None:
+        if now_s < self._next_sweep_s:
+            return
+        self._next_sweep_s = now_s + min(60.0, self.policy.ttl_s / 10)
+        cutoff = now_s - self.policy.ttl_s
+        for mmsi in [m for m, v in self._vessels.items() if v.seen_s <= cutoff]:
+            del self._vessels[mmsi]
+
+    def _alive(self, mmsi: int, now_s: float) -> _Vessel | None:
+        vessel = self._vessels.get(mmsi)
+        if vessel is not None and vessel.seen_s <= now_s - self.policy.ttl_s:
+            del self._vessels[mmsi]
+            return None
+        return vessel
+
+    def _apply(self, vessel: _Vessel, fix: Fix) -> IngestOutcome:
+        p = self.policy
+        member = encode_fix(fix)
+        t = fix.t_s
+        times, members = vessel.times, vessel.members
+        if times and t < times[-1] - p.window_s:
+            return IngestOutcome(
+                IngestResult.TOO_OLD, _too_old_message(t, times[-1], window_s=p.window_s)
+            )
+        i = bisect.bisect_left(times, t)
+        if i < len(times) and times[i] == t:
+            if members[i][4:12] == member[4:12]:
+                return IngestOutcome(IngestResult.DUPLICATE)
+            return IngestOutcome(IngestResult.CONFLICT, _CONFLICT_MESSAGE)
+        for j in (i - 1, i):
+            if 0 <= j < len(times):
+                speed = _speed_kn(times[j], members[j], t, member)
+                if speed > p.max_speed_kn:
+                    message = implied_speed_message(speed, times[j], max_speed_kn=p.max_speed_kn)
+                    return IngestOutcome(IngestResult.JUMP, message)
+        slot = t // p.resolution_s
+        lo = bisect.bisect_left(times, slot * p.resolution_s)
+        hi = bisect.bisect_left(times, (slot + 1) * p.resolution_s)
+        if any(times[k] > t for k in range(lo, hi)):
+            return IngestOutcome(IngestResult.SUPERSEDED)
+        del times[lo:hi], members[lo:hi]
+        i = bisect.bisect_left(times, t)
+        times.insert(i, t)
+        members.insert(i, member)
+        if i == len(times) - 1:
+            cut = bisect.bisect_left(times, t - p.window_s)
+            del times[:cut], members[:cut]
+        return IngestOutcome(IngestResult.STORED)
+
+    async def ingest(self, fixes: Sequence[Fix], *, now_s: float) -> list[IngestOutcome]:
+        """Apply fixes in order (see the module docstring for the rules)."""
+        async with self._lock:
+            self._sweep(now_s)
+            out: list[IngestOutcome] = []
+            for fix in fixes:
+                vessel = self._alive(fix.mmsi, now_s)
+                if vessel is None:
+                    vessel = self._vessels[fix.mmsi] = _Vessel()
+                vessel.seen_s = now_s
+                out.append(self._apply(vessel, fix))
+            return out
+
+    async def window(self, mmsi: int) -> Track | None:
+        """The stored window of one vessel, or None when it is unknown or expired."""
+        vessel = self._alive(mmsi, time.time())
+        if vessel is None or not vessel.members:
+            return None
+        return Track.from_members(mmsi, vessel.members)
+
+    async def windows(self, mmsis: Sequence[int]) -> dict[int, Track]:
+        """Stored windows of several vessels; unknown ones are left out."""
+        now_s = time.time()
+        out: dict[int, Track] = {}
+        for mmsi in dict.fromkeys(mmsis):
+            vessel = self._alive(mmsi, now_s)
+            if vessel is not None and vessel.members:
+                out[mmsi] = Track.from_members(mmsi, vessel.members)
+        return out
+
+    async def vessel_count(self, *, now_s: float) -> int:
+        """Vessels heard within the expiry time."""
+        cutoff = now_s - self.policy.ttl_s
+        return sum(1 for v in self._vessels.values() if v.seen_s > cutoff)
+
+    async def ping(self) -> None:
+        """Always answers."""
+
+    async def aclose(self) -> None:
+        """Nothing to release."""
+
+
+_CONFLICT_MESSAGE: Final = (
+    "conflicting report: a different position is already stored for this vessel at this second"
+)
+
+
+def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
+    return (
+        f"report is {latest_s - t_s} s older than the vessel's latest report "
+        f"(the window keeps {window_s} s)"
+    )
+
+
+#: The window rules of InProcessWindowStore._apply, run inside Redis for one vessel.
+#: KEYS[1] window sorted set. ARGV: window_s, resolution_s, ttl_s, max_speed_kn, member...
+#: Returns three integers per member: result code, floor(10 x implied speed kn), neighbour t_s.
+WINDOW_SCRIPT: Final = """
+local key = KEYS[1]
+local window_s = tonumber(ARGV[1])
+local res = tonumber(ARGV[2])
+local ttl = tonumber(ARGV[3])
+local vmax = tonumber(ARGV[4])
+local R = 6371.004
+local function pos(m)
+  local t, la, lo = struct.unpack('<I4i4i4', m)
+  return t, la / 1e7, lo / 1e7
+end
+local function speed(t1, la1, lo1, t2, la2, lo2)
+  local p1, p2 = math.rad(la1), math.rad(la2)
+  local dl = math.rad(lo2 - lo1)
+  local a = math.sin((p2 - p1) / 2) ^ 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ^ 2
+  if a > 1 then a = 1 end
+  if a < 0 then a = 0 end
+  local d = 2 * R * math.asin(math.sqrt(a))
+  if d == 0 then return 0 end
+  local dt = math.abs(t2 - t1) / 3600
+  if dt == 0 then return 1e9 end
+  return d / 1.852 / dt
+end
+local top = redis.call('ZREVRANGE', key, 0, 0)[1]
+local latest = nil
+if top then latest = pos(top) end
+local out = {}
+for i = 5, #ARGV do
+  local m = ARGV[i]
+  local t, la, lo = pos(m)
+  local code, info, nt = 0, 0, 0
+  if latest and t < latest - window_s then
+    code, nt = 3, latest
+  else
+    local same = redis.call('ZRANGEBYSCORE', key, t, t)[1]
+    if same then
+      if string.sub(same, 5, 12) == string.sub(m, 5, 12) then code = 1 else code = 4 end
+    else
+      local nb = {
+        redis.call('ZREVRANGEBYSCORE', key, '(' .. t, '-inf', 'LIMIT', 0, 1)[1],
+        redis.call('ZRANGEBYSCORE', key, '(' .. t, '+inf', 'LIMIT', 0, 1)[1],
+      }
+      for j = 1, 2 do
+        if code == 0 and nb[j] then
+          local t2, la2, lo2 = pos(nb[j])
+          local v = speed(t2, la2, lo2, t, la, lo)
+          if v > vmax then code, info, nt = 5, math.floor(v * 10), t2 end
+        end
+      end
+      if code == 0 then
+        local s0 = math.floor(t / res) * res
+        local inslot = redis.call('ZRANGEBYSCORE', key, s0, '(' .. (s0 + res))
+        for _, e in ipairs(inslot) do
+          if pos(e) > t then code = 2 end
+        end
+        if code == 0 then
+          if #inslot > 0 then redis.call('ZREM', key, unpack(inslot)) end
+          redis.call('ZADD', key, t, m)
+          if (not latest) or t > latest then
+            latest = t
+            redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. (t - window_s))
+          end
+        end
+      end
+    end
+  end
+  out[#out + 1] = code
+  out[#out + 1] = info
+  out[#out + 1] = nt
+end
+if latest then redis.call('EXPIRE', key, ttl) end
+return out
+"""
+
+_CODES: Final = (
+    IngestResult.STORED,
+    IngestResult.DUPLICATE,
+    IngestResult.SUPERSEDED,
+    IngestResult.TOO_OLD,
+    IngestResult.CONFLICT,
+    IngestResult.JUMP,
+)
+#: Failures of the connection itself: the store is down, the request may be retried.
+_UNAVAILABLE: Final = (RedisConnectionError, RedisTimeoutError, OSError)
+
+
+class RedisWindowStore:
+    """Windows in Redis, shared by every API replica (see the module docstring for the layout)."""
+
+    def __init__(
+        self,
+        client: aioredis.Redis,
+        *,
+        prefix: str = "vts",
+        policy: WindowPolicy | None = None,
+    ) -> None:
+        """Use ``client`` (owned by the caller's lifespan); every key starts with ``prefix``."""
+        self.client = client
+        self.prefix = prefix
+        self.policy = policy or WindowPolicy()
+        self._sha: str | None = None
+        self._index_key = f"{prefix}:vessels"
+
+    @classmethod
+    def from_url(
+        cls,
+        url: str,
+        *,
+        prefix: str = "vts",
+        policy: WindowPolicy | None = None,
+        timeout_s: float = 2.0,
+    ) -> RedisWindowStore:
+        """A store with its own client: hiredis parser, short timeouts, one quick retry."""
+        client = aioredis.Redis.from_url(
+            url,
+            socket_timeout=timeout_s,
+            socket_connect_timeout=timeout_s,
+            retry=Retry(NoBackoff(), 1),
+            retry_on_error=[RedisConnectionError, RedisTimeoutError],
+            health_check_interval=30,
+        )
+        return cls(client, prefix=prefix, policy=policy)
+
+    def window_key(self, mmsi: int) -> str:
+        """The key of a vessel's window, hash-tagged with its MMSI for Redis Cluster."""
+        return f"{self.prefix}:{{{mmsi}}}:w"
+
+    async def _load_script(self) -> str:
+        sha = await self.client.script_load(WINDOW_SCRIPT)
+        self._sha = str(sha)
+        return self._sha
+
+    async def ingest(self, fixes: Sequence[Fix], *, now_s: float) -> list[IngestOutcome]:
+        """Apply fixes in order: one pipeline, one script call per vessel, one round trip."""
+        if not fixes:
+            return []
+        by_vessel: dict[int, list[int]] = {}
+        for i, fix in enumerate(fixes):
+            by_vessel.setdefault(fix.mmsi, []).append(i)
+        p = self.policy
+        head = (p.window_s, p.resolution_s, p.ttl_s, repr(float(p.max_speed_kn)))
+        try:
+            sha = self._sha or await self._load_script()
+            for attempt in range(2):
+                pipe = self.client.pipeline(transaction=False)
+                for mmsi, idx in by_vessel.items():
+                    members = [encode_fix(fixes[i]) for i in idx]
+                    pipe.evalsha(sha, 1, self.window_key(mmsi), *head, *members)
+                mapping: dict[str, float] = {str(m): now_s for m in by_vessel}
+                pipe.zadd(self._index_key, mapping)
+                replies = await pipe.execute(raise_on_error=False)
+                if attempt == 0 and any(isinstance(r, NoScriptError) for r in replies):
+                    sha = await self._load_script()  # Redis restarted and lost its script cache
+                    continue
+                break
+        except _UNAVAILABLE as exc:
+            raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
+        for reply in replies:
+            if isinstance(reply, _UNAVAILABLE):
+                raise StoreUnavailableError(f"Redis is unavailable: {reply}")
+            if isinstance(reply, BaseException):
+                raise StoreUnavailableError(f"Redis rejected the window update: {reply}")
+        out: list[IngestOutcome | None] = [None] * len(fixes)
+        for (_mmsi, idx), reply in zip(by_vessel.items(), replies, strict=False):
+            for k, i in enumerate(idx):
+                code, speed_tenths, neighbour_t = (int(x) for x in reply[3 * k : 3 * k + 3])
+                out[i] = self._outcome(code, speed_tenths, neighbour_t, fixes[i])
+        return [o for o in out if o is not None]
+
+    def _outcome(self, code: int, speed_tenths: int, neighbour_t: int, fix: Fix) -> IngestOutcome:
+        result = _CODES[code]
+        if result is IngestResult.TOO_OLD:
+            return IngestOutcome(
+                result, _too_old_message(fix.t_s, neighbour_t, window_s=self.policy.window_s)
+            )
+        if result is IngestResult.CONFLICT:
+            return IngestOutcome(result, _CONFLICT_MESSAGE)
+        if result is IngestResult.JUMP:
+            speed = math.inf if speed_tenths >= 10 * 1e8 else speed_tenths / TENTHS
+            message = implied_speed_message(
+                speed, neighbour_t, max_speed_kn=self.policy.max_speed_kn
+            )
+            return IngestOutcome(result, message)
+        return IngestOutcome(result)
+
+    async def window(self, mmsi: int) -> Track | None:
+        """The stored window of one vessel, or None when it is unknown or expired."""
+        return (await self.windows([mmsi])).get(mmsi)
+
+    async def windows(self, mmsis: Sequence[int]) -> dict[int, Track]:
+        """Stored windows of several vessels in one pipeline; unknown ones are left out."""
+        wanted = list(dict.fromkeys(mmsis))
+        if not wanted:
+            return {}
+        try:
+            pipe = self.client.pipeline(transaction=False)
+            for mmsi in wanted:
+                pipe.zrange(self.window_key(mmsi), 0, -1)
+            replies = await pipe.execute()
+        except _UNAVAILABLE as exc:
+            raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
+        except RedisError as exc:
+            raise StoreUnavailableError(f"Redis failed to read windows: {exc}") from exc
+        return {
+            mmsi: Track.from_members(mmsi, members)
+            for mmsi, members in zip(wanted, replies, strict=True)
+            if members
+        }
+
+    async def vessel_count(self, *, now_s: float) -> int:
+        """Vessels heard within the expiry time (the index is pruned as a side effect)."""
+        try:
+            pipe = self.client.pipeline(transaction=False)
+            pipe.zremrangebyscore(self._index_key, "-inf", now_s - self.policy.ttl_s)
+            pipe.zcard(self._index_key)
+            _, count = await pipe.execute()
+        except (*_UNAVAILABLE, RedisError) as exc:
+            raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
+        return int(count)
+
+    async def ping(self) -> None:
+        """Raise StoreUnavailableError unless Redis answers PING."""
+        try:
+            await self.client.ping()
+        except (*_UNAVAILABLE, RedisError) as exc:
+            raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
+
+    async def aclose(self) -> None:
+        """Close the client's connection pool."""
+        await self.client.aclose()

@@ -1,0 +1,218 @@
+"""One contract suite for both window stores: the in-process store and the real Redis store."""
+
+from __future__ import annotations
+
+import asyncio
+import random
+import time
+from collections.abc import AsyncIterator
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from service.geodesy import destination
+from service.report_validation import Fix
+from service.window_store import (
+    IngestResult,
+    InProcessWindowStore,
+    RedisWindowStore,
+    WindowPolicy,
+    WindowStore,
+)
+from tests.service.stores import REDIS_URL, delete_prefix, redis_store, test_prefix
+
+pytestmark = pytest.mark.anyio
+T0 = 1_593_475_200  # 2020-06-30T00:00:00Z: recorded data, far behind the server clock
+MMSI = 367_000_001
+POLICY = WindowPolicy(window_s=36_000, resolution_s=300, ttl_s=86_400)
+
+
+@pytest.fixture()
+def anyio_backend() -> str:
+    return "asyncio"
+
+
+@pytest.fixture(params=["inprocess", pytest.param("redis", marks=pytest.mark.redis)])
+async def store(request: pytest.FixtureRequest) -> AsyncIterator[WindowStore]:
+    if request.param == "inprocess":
+        yield InProcessWindowStore(POLICY)
+        return
+    async for s in redis_store(POLICY):
+        yield s
+
+
+def track(n: int, *, dt_s: int = 10, speed_kn: float = 12.0, mmsi: int = MMSI, t0: int = T0):
+    """A straight track heading 45 deg at ``speed_kn``: n fixes every ``dt_s`` seconds."""
+    dist = speed_kn * 1.852 * np.arange(n) * dt_s / 3600.0
+    lat, lon = destination(40.0, -73.0, 45.0, dist)
+    return [
+        Fix(
+            mmsi=mmsi,
+            t_s=t0 + i * dt_s,
+            lat_deg=round(float(lat[i]), 7),
+            lon_deg=round(float(lon[i]), 7),
+            sog_kn=speed_kn,
+            cog_deg=45.0,
+            heading_deg=44,
+            vessel_type=70,
+            nav_status=0,
+        )
+        for i in range(n)
+    ]
+
+
+def now() -> float:
+    return time.time()
+
+
+async def test_unknown_vessel_has_no_window(store: WindowStore) -> None:
+    assert await store.window(MMSI) is None
+    assert await store.windows([MMSI, MMSI + 1]) == {}
+    assert await store.ingest([], now_s=now()) == []
+
+
+async def test_keeps_latest_fix_per_slot_and_the_latest_exactly(store: WindowStore) -> None:
+    fixes = track(100, dt_s=10)  # 990 s: slots of 300 s starting at T0
+    out = await store.ingest(fixes, now_s=now())
+    assert all(o.result is IngestResult.STORED for o in out)
+    win = await store.window(MMSI)
+    assert win is not None
+    # Slots [0,300) [300,600) [600,900) [900,990]: the last fix of each is kept.
+    assert win.t_s.tolist() == [T0 + 290, T0 + 590, T0 + 890, T0 + 990]
+    last = fixes[-1]
+    assert win.lat_deg[-1] == last.lat_deg and win.lon_deg[-1] == last.lon_deg
+    assert win.sog_kn[-1] == 12.0 and win.cog_deg[-1] == 45.0 and win.heading_deg[-1] == 44
+    assert win.vessel_type == 70 and win.nav_status == 0
+
+
+async def test_window_is_anchored_at_the_latest_report_not_the_clock(store: WindowStore) -> None:
+    fixes = track(12 * 12 + 1, dt_s=300)  # 12 h of fixes, 5 min apart, in 2020
+    await store.ingest(fixes, now_s=now())
+    win = await store.window(MMSI)
+    assert win is not None
+    latest = fixes[-1].t_s
+    assert win.t_s[-1] == latest
+    assert win.t_s[0] == latest - POLICY.window_s  # exactly 10 h back, nothing older
+    assert len(win) == POLICY.window_s // 300 + 1
+
+
+async def test_out_of_order_arrival_gives_the_same_window(store: WindowStore) -> None:
+    fixes = track(400, dt_s=37)
+    shuffled = fixes[:]
+    random.Random(4).shuffle(shuffled)
+    out = await store.ingest(shuffled, now_s=now())
+    assert all(o.result.accepted for o in out), {o.result for o in out}
+    reference = InProcessWindowStore(POLICY)
+    await reference.ingest(fixes, now_s=now())
+    got, want = await store.window(MMSI), await reference.window(MMSI)
+    assert got is not None and want is not None
+    np.testing.assert_array_equal(got.t_s, want.t_s)
+    np.testing.assert_array_equal(got.lat_deg, want.lat_deg)
+    assert np.all(np.diff(got.t_s) > 0)
+    assert {o.result for o in out} >= {IngestResult.STORED, IngestResult.SUPERSEDED}
+
+
+async def test_reports_older_than_the_window_are_rejected_with_a_reason(
+    store: WindowStore,
+) -> None:
+    fixes = track(2, dt_s=40_000, speed_kn=0.5)
+    await store.ingest([fixes[1]], now_s=now())
+    (out,) = await store.ingest([fixes[0]], now_s=now())
+    assert out.result is IngestResult.TOO_OLD
+    assert out.reason is not None and "40000 s older" in out.reason
+
+
+async def test_duplicates_are_idempotent_and_conflicts_rejected(store: WindowStore) -> None:
+    fixes = track(3, dt_s=400)
+    await store.ingest(fixes, now_s=now())
+    again = await store.ingest([fixes[1], replace(fixes[1], sog_kn=3.0)], now_s=now())
+    assert [o.result for o in again] == [IngestResult.DUPLICATE, IngestResult.DUPLICATE]
+    moved = replace(fixes[1], lat_deg=fixes[1].lat_deg + 0.001)
+    (conflict,) = await store.ingest([moved], now_s=now())
+    assert conflict.result is IngestResult.CONFLICT and "different position" in str(conflict.reason)
+    win = await store.window(MMSI)
+    assert win is not None and len(win) == 3 and win.sog_kn[1] == 12.0
+
+
+async def test_position_jumps_are_rejected_against_both_neighbours(store: WindowStore) -> None:
+    a, b = track(2, dt_s=1200)
+    await store.ingest([a, b], now_s=now())
+    # 0.5 deg north of a, 60 s later: ~1,800 kn from a.
+    jump = replace(a, t_s=a.t_s + 600, lat_deg=a.lat_deg + 0.5)
+    (out,) = await store.ingest([jump], now_s=now())
+    assert out.result is IngestResult.JUMP
+    assert out.reason is not None and "position jump" in out.reason and "limit 30 kn" in out.reason
+    # 5.6 km south of a 10 min later (18 kn) but 12 km from b 10 min before it (39 kn): a jump
+    # against the next fix.
+    near_a = replace(a, t_s=a.t_s + 600, lat_deg=a.lat_deg - 0.05)
+    (out2,) = await store.ingest([near_a], now_s=now())
+    assert out2.result is IngestResult.JUMP and "2020-06-30T00:20:00Z" in str(out2.reason)
+    # A fix on the line between them is accepted.
+    mid = replace(
+        a, t_s=a.t_s + 600, lat_deg=(a.lat_deg + b.lat_deg) / 2, lon_deg=(a.lon_deg + b.lon_deg) / 2
+    )
+    (out3,) = await store.ingest([mid], now_s=now())
+    assert out3.result is IngestResult.STORED
+    win = await store.window(MMSI)
+    assert win is not None and win.t_s.tolist() == [a.t_s, a.t_s + 600, b.t_s]
+
+
+async def test_jump_reasons_agree_between_stores(store: WindowStore) -> None:
+    a = track(1)[0]
+    jump = replace(a, t_s=a.t_s + 3600, lat_deg=a.lat_deg + 1.0)
+    out = await store.ingest([a, jump], now_s=now())
+    reference = await InProcessWindowStore(POLICY).ingest([a, jump], now_s=now())
+    assert out == reference
+    assert "implies 60.0 kn" in str(out[1].reason)
+
+
+async def test_several_vessels_in_one_batch_and_counting(store: WindowStore) -> None:
+    batch = [f for k in range(5) for f in track(20, dt_s=60, mmsi=MMSI + k)]
+    random.Random(0).shuffle(batch)
+    out = await store.ingest(batch, now_s=now())
+    assert len(out) == len(batch) and all(o.result.accepted for o in out)
+    wins = await store.windows([MMSI + 4, MMSI, MMSI + 99, MMSI])
+    assert sorted(wins) == [MMSI, MMSI + 4]
+    assert all(w.t_s[-1] == T0 + 19 * 60 for w in wins.values())
+    assert await store.vessel_count(now_s=now()) == 5
+
+
+async def test_silent_vessels_expire() -> None:
+    policy = replace(POLICY, ttl_s=1)
+    for s in (InProcessWindowStore(policy),):
+        await s.ingest(track(3), now_s=now())
+        assert await s.vessel_count(now_s=now()) == 1
+        assert await s.vessel_count(now_s=now() + 2) == 0
+
+
+@pytest.mark.redis
+async def test_redis_keys_are_hash_tagged_and_expire() -> None:
+    policy = replace(POLICY, ttl_s=1)
+    async for s in redis_store(policy):
+        assert isinstance(s, RedisWindowStore)
+        await s.ingest(track(3), now_s=now())
+        key = s.window_key(MMSI)
+        assert key == f"{s.prefix}:{{{MMSI}}}:w"
+        assert 0 < await s.client.ttl(key) <= 1
+        assert await s.client.object("encoding", key) == b"listpack"
+        await asyncio.sleep(1.2)
+        assert await s.window(MMSI) is None
+        assert await s.vessel_count(now_s=now()) == 0
+
+
+@pytest.mark.redis
+async def test_redis_recovers_its_script_after_a_flush() -> None:
+    prefix = test_prefix()
+    s = RedisWindowStore.from_url(REDIS_URL, prefix=prefix, policy=POLICY)
+    try:
+        fixes = track(4, dt_s=400)
+        await s.ingest(fixes[:2], now_s=now())
+        await s.client.script_flush()
+        out = await s.ingest(fixes[2:], now_s=now())
+        assert [o.result for o in out] == [IngestResult.STORED] * 2
+        win = await s.window(MMSI)
+        assert win is not None and len(win) == 4
+    finally:
+        await s.aclose()
+        await delete_prefix(REDIS_URL, prefix)
