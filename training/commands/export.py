@@ -1,0 +1,83 @@
+"""``vts export``: the trained CNN-PPO actor to ONNX with its JSON sidecar.
+
+    vts export --run var/run --out models
+
+Reads ``RUN/actor.pt`` and ``RUN/train_log.json`` (see :mod:`training.commands.train`), writes
+``OUT/cnn_ppo_actor.onnx`` and ``OUT/cnn_ppo_actor.json`` (a :class:`service.model_card.ModelCard`:
+feature configuration, action units and scale, delta, opset, dataset manifest hash, validation
+metrics, code revision, training summary), after checking the graph with ``onnx.checker`` and
+ONNX Runtime against PyTorch (max abs difference <= 1e-5 km).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from service.features import FeatureConfig
+from service.model_card import sidecar_path
+from training.export import export_actor
+from training.networks import load_actor
+
+MODEL_FILE = "cnn_ppo_actor.onnx"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``vts export``."""
+    parser.add_argument("--run", type=Path, default=Path("var/run"), help="run folder of vts train")
+    parser.add_argument("--out", type=Path, default=Path("models"), help="folder for the model")
+    parser.add_argument(
+        "--checkpoint", default="actor.pt", help="actor checkpoint in the run folder"
+    )
+
+
+def training_summary(log: dict[str, Any]) -> dict[str, Any]:
+    """The part of a training log that travels in the sidecar."""
+    ppo = log.get("ppo", {})
+    return {
+        "preset": log.get("preset"),
+        "created_at": log.get("created_at"),
+        "code_revision": log.get("code_revision"),
+        "threads": log.get("threads"),
+        "dataset": log.get("dataset"),
+        "network_config": log.get("network_config"),
+        "network_params": log.get("network_params"),
+        "ppo_config": log.get("ppo_config"),
+        "supervised_config": log.get("supervised_config"),
+        "env": log.get("env"),
+        "best_update": ppo.get("best_update"),
+        "env_steps": ppo.get("env_steps"),
+        "training_time_s": log.get("training_time_s"),
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``vts export``."""
+    actor, extra = load_actor(args.run / args.checkpoint)
+    log = json.loads((args.run / "train_log.json").read_text())
+    feature_config = FeatureConfig.from_dict(extra.get("feature_config", log["feature_config"]))
+    metrics = {
+        "validation": log.get("validation", {}),
+        "test": log.get("test", {}),
+        "note": "autoregressive haversine errors per horizon 1..4 h (km) from vts train; "
+        "reports/evaluation.json holds the evaluation of record",
+    }
+    onnx_path = args.out / MODEL_FILE
+    card = export_actor(
+        actor,
+        onnx_path,
+        feature_config=feature_config,
+        delta_km=log.get("delta_km"),
+        dataset_manifest_hash=log.get("dataset", {}).get("manifest_sha256"),
+        training=training_summary(log),
+        metrics=metrics,
+    )
+    size_mb = onnx_path.stat().st_size / 1e6
+    print(
+        f"wrote {onnx_path} ({size_mb:.2f} MB, sha256 {card.onnx_sha256[:12]}, opset {card.opset}) "
+        f"and {sidecar_path(onnx_path)}; ONNX Runtime vs PyTorch max abs diff "
+        f"{card.metrics['onnx_vs_torch_max_abs_km']:.2e} km"
+    )
+    return 0

@@ -1,0 +1,598 @@
+"""``vts train``: the supervised CNN (delta, warm start), CNN-PPO, and the ablations.
+
+    vts train --data var/dataset --out var/run [--preset smoke|full] [--threads 2]
+
+Stages, each with a progress line (samples/s, loss or mean reward, time left):
+1. training windows from the train split, sampled at the preset's start offsets within the hour
+   (augmentation); held-out validation voyages (``val_fraction`` of the train voyages) for early
+   stopping;
+2. the supervised CNN (:mod:`training.supervised`); ``delta_km`` = its mean 1 h error on the
+   training windows;
+3. CNN-PPO (:mod:`training.ppo`) warm-started from it, over the MDP of
+   :mod:`training.environment`; the actor with the best validation score is kept;
+4. the conv-kernel ablation (paper Fig. 9, on the supervised stage = the warm start) and the
+   go-past-the-paper ablations (shorter PPO runs of equal budget per arm).
+
+Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.networks.save_actor`),
+``supervised_cnn.pt`` (the supervised CNN), ``train_log.json``.
+
+``train_log.json`` keys (read by ``vts export`` and ``vts evaluate``):
+- ``preset``, ``created_at``, ``code_revision``, ``threads``;
+- ``dataset``: ``root``, ``manifest_sha256`` (sha256 of manifest.json), ``offsets_min``,
+  ``n_fit_windows``, ``n_val_windows``, ``n_fit_voyages``, ``n_val_voyages``;
+- ``feature_config``, ``network_config``, ``supervised_config``, ``ppo_config``, ``env``
+  (num_envs, reward, own_predictions, augment, max_steps): the hyper-parameters;
+- ``delta_km``: the supervised CNN's mean 1 h haversine error on the fit windows, km;
+- ``supervised``: ``train_time_s``, ``best_epoch``, ``val_1h_mean_km``, ``curve`` (per epoch);
+- ``ppo``: ``train_time_s``, ``env_steps``, ``best_update``, ``best_val_score_km``,
+  ``reward_curve`` (paper Fig. 6: per update ``update``, ``env_steps``, ``wall_s``,
+  ``mean_reward``, ``mean_error_km``, losses, ``log_std``), ``validation`` (per evaluation
+  ``update``, ``score_km``);
+- ``training_time_s``: ``supervised_cnn``, ``cnn_ppo`` (PPO stage only), ``cnn_ppo_total``
+  (warm start + PPO), ``kernel_ablation``, ``ablations``, ``total`` (the whole command), seconds;
+- ``validation`` and ``test``: per model (``cnn_ppo``, ``supervised_cnn``, ``constant_velocity``,
+  ``stay_put``) the autoregressive per-horizon ``rmse_km``, ``mean_km``, ``median_km``, ``n``
+  (lists over 1..4 h) on the validation voyages and on the test split (test is reported, never used
+  for any choice);
+- ``kernel_ablation``: list of ``c1_kernel``, ``c2_kernel``, ``params``, ``train_time_s``,
+  ``val_1h_mean_km``, ``val`` and ``test`` summaries (paper Fig. 9);
+- ``ablations``: ``warm_start``, ``reward``, ``augmentation``, ``own_predictions``, each a dict of
+  arms (``{"arm name": {"config": ..., "val": summary, "test": summary, "score_km",
+  "train_time_s", "final_mean_reward"}}``) with ``budget_updates`` and the arm the main run uses;
+- ``checkpoints``: file names of the actors in the run folder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as dt
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from service.ais import HISTORY_STEPS, MAX_HORIZON_H
+from service.features import FeatureConfig
+from service.geodesy import haversine_km
+from service.kinematics import constant_velocity
+from service.model_card import sha256_file
+from training.environment import RewardKind, VoyageEnv
+from training.export import code_revision
+from training.networks import Actor, ActorCritic, NetworkConfig, count_parameters, save_actor
+from training.ppo import PPOConfig, PPOResult, train_ppo
+from training.scoring import (
+    TorchPolicy,
+    horizon_errors_km,
+    rollout_score_km,
+    split_validation,
+    summarise_errors,
+)
+from training.supervised import SupervisedConfig, SupervisedResult, train_supervised_cnn
+
+if TYPE_CHECKING:
+    from training.dataset import Dataset, Windows
+
+ORIGIN = HISTORY_STEPS
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Everything one ``vts train`` run does."""
+
+    name: str
+    feature: FeatureConfig
+    network: dict[str, Any]
+    supervised: SupervisedConfig
+    ppo: PPOConfig
+    num_envs: int
+    reward: RewardKind
+    own_predictions: bool
+    augment: bool
+    offsets_min: tuple[int, ...]
+    val_fraction: float
+    max_val_windows: int
+    """Validation windows scored for early stopping (a fixed random subset)."""
+    max_fit_windows: int | None
+    """Cap on training windows (smoke runs only)."""
+    kernels: tuple[tuple[int, int], ...]
+    kernel_supervised: SupervisedConfig
+    ablation_updates: int
+    ablation_supervised: SupervisedConfig
+    seed: int = 1
+    notes: dict[str, str] = field(default_factory=dict)
+
+
+def make_preset(name: str) -> Preset:
+    """The ``smoke`` (seconds, CI) or ``full`` (<= 20 min on 2 cores) preset."""
+    feature = FeatureConfig(
+        grid_n=32, encoding="bilinear", frame="motion", prior="constant_velocity"
+    )
+    if name == "smoke":
+        sup = SupervisedConfig(epochs=2, max_steps_per_epoch=3, batch_size=64, patience=2)
+        return Preset(
+            name="smoke",
+            feature=FeatureConfig(
+                grid_n=16, encoding="bilinear", frame="motion", prior="constant_velocity"
+            ),
+            network={"c1_channels": 4, "c2_channels": 8, "hidden": 16},
+            supervised=sup,
+            ppo=PPOConfig(
+                total_updates=2, num_steps=4, num_minibatches=2, update_epochs=1, eval_every=1
+            ),
+            num_envs=16,
+            reward="distance",
+            own_predictions=True,
+            augment=True,
+            offsets_min=(0, 30),
+            val_fraction=0.2,
+            max_val_windows=200,
+            max_fit_windows=2000,
+            kernels=((3, 2), (5, 3)),
+            kernel_supervised=SupervisedConfig(epochs=1, max_steps_per_epoch=2, batch_size=64),
+            ablation_updates=1,
+            ablation_supervised=sup,
+        )
+    if name == "full":
+        sup = SupervisedConfig(epochs=25, patience=4, batch_size=256, learning_rate=1e-3)
+        return Preset(
+            name="full",
+            feature=feature,
+            network={},
+            supervised=sup,
+            ppo=PPOConfig(
+                total_updates=240,
+                num_steps=8,
+                num_minibatches=8,
+                update_epochs=4,
+                learning_rate=1e-4,
+                eval_every=10,
+            ),
+            num_envs=256,
+            reward="distance",
+            own_predictions=True,
+            augment=True,
+            offsets_min=(0, 20, 40),
+            val_fraction=0.15,
+            max_val_windows=3000,
+            max_fit_windows=None,
+            kernels=((2, 2), (3, 2), (3, 3), (5, 3)),
+            kernel_supervised=SupervisedConfig(epochs=6, patience=2, batch_size=256),
+            ablation_updates=40,
+            ablation_supervised=sup,
+        )
+    raise ValueError(f"unknown preset {name!r}; use 'smoke' or 'full'")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``vts train``."""
+    parser.add_argument("--data", type=Path, default=Path("var/dataset"), help="prepared dataset")
+    parser.add_argument("--out", type=Path, default=Path("var/run"), help="run folder to write")
+    parser.add_argument("--preset", choices=("smoke", "full"), default="full")
+    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    parser.add_argument(
+        "--skip-ablations", action="store_true", help="train the main model only (development)"
+    )
+
+
+def _log(message: str) -> None:
+    stamp = dt.datetime.now(dt.UTC).strftime("%H:%M:%S")
+    print(f"[{stamp}] {message}", flush=True)
+
+
+def _baseline_summaries(windows: Windows) -> dict[str, Any]:
+    """Stay-put and constant-velocity summaries on ``windows`` (reference numbers)."""
+    h = ORIGIN + 1
+    true_lat = windows.lat[:, h:]
+    true_lon = windows.lon[:, h:]
+    cv_lat, cv_lon = constant_velocity(windows.lat[:, :h], windows.lon[:, :h], MAX_HORIZON_H)
+    sp_lat = np.repeat(windows.lat[:, ORIGIN : ORIGIN + 1], MAX_HORIZON_H, axis=1)
+    sp_lon = np.repeat(windows.lon[:, ORIGIN : ORIGIN + 1], MAX_HORIZON_H, axis=1)
+    return {
+        "constant_velocity": summarise_errors(haversine_km(cv_lat, cv_lon, true_lat, true_lon)),
+        "stay_put": summarise_errors(haversine_km(sp_lat, sp_lon, true_lat, true_lon)),
+    }
+
+
+@dataclass
+class Context:
+    """Data shared by the stages of one run."""
+
+    preset: Preset
+    fit: Windows
+    fit_plain: Windows
+    val: Windows
+    test: Windows
+    network: NetworkConfig
+
+
+def _network(preset: Preset, **overrides: Any) -> NetworkConfig:
+    kw = {**preset.network, **overrides}
+    return NetworkConfig(in_channels=preset.feature.channels, grid_n=preset.feature.grid_n, **kw)
+
+
+def _score(actor: Actor, windows: Windows, config: FeatureConfig) -> dict[str, Any]:
+    return summarise_errors(horizon_errors_km(TorchPolicy(actor), windows, config))
+
+
+def _run_ppo(
+    ctx: Context,
+    warm: Actor | None,
+    delta_km: float,
+    *,
+    updates: int,
+    reward: RewardKind,
+    own_predictions: bool,
+    augment: bool,
+    fit: Windows | None = None,
+    label: str,
+) -> PPOResult:
+    preset = ctx.preset
+    agent = ActorCritic(ctx.network)
+    if warm is not None:
+        agent.warm_start(warm)
+    env = VoyageEnv(
+        fit if fit is not None else ctx.fit,
+        preset.feature,
+        delta_km,
+        num_envs=preset.num_envs,
+        reward=reward,
+        own_predictions=own_predictions,
+        augment=augment,
+        seed=preset.seed,
+    )
+    cfg = dataclasses.replace(preset.ppo, total_updates=updates, seed=preset.seed)
+
+    def score(actor: Actor) -> float:
+        return rollout_score_km(horizon_errors_km(TorchPolicy(actor), ctx.val, preset.feature))
+
+    return train_ppo(agent, env, cfg, score_fn=score, log=lambda m: _log(f"[{label}] {m}"))
+
+
+def _arm(ctx: Context, result: PPOResult, config: dict[str, Any]) -> dict[str, Any]:
+    val = _score(result.best_actor, ctx.val, ctx.preset.feature)
+    test = _score(result.best_actor, ctx.test, ctx.preset.feature)
+    return {
+        "config": config,
+        "val": val,
+        "test": test,
+        "score_km": result.best_score_km,
+        "best_update": result.best_update,
+        "train_time_s": result.train_time_s,
+        "final_mean_reward": result.curve[-1]["mean_reward"] if result.curve else None,
+        "reward_curve": [
+            {"update": r["update"], "mean_reward": r["mean_reward"]} for r in result.curve
+        ],
+    }
+
+
+def _load_windows(ds: Dataset, preset: Preset) -> tuple[Windows, Windows, Windows, Windows]:
+    """``(fit, fit without offsets, val, test)`` windows."""
+    import polars as pl
+
+    from training.augment import offset_windows
+
+    train_points = ds.points.filter(pl.col("split") == "train")
+    offsets = preset.offsets_min if preset.augment else (0,)
+    train = offset_windows(train_points, offsets) if len(offsets) > 1 else ds.train
+    fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed)
+    fit = train.subset(fit_mask)
+    # Validation: offset-0 windows of the held-out voyages only (no near-duplicates).
+    held = np.unique(train.voyage_idx[val_mask])
+    val = ds.train.subset(np.isin(ds.train.voyage_idx, held))
+    fit_plain = ds.train.subset(~np.isin(ds.train.voyage_idx, held))
+    rng = np.random.default_rng(preset.seed)
+    if len(val) > preset.max_val_windows:
+        val = val.subset(np.sort(rng.choice(len(val), preset.max_val_windows, replace=False)))
+    if preset.max_fit_windows is not None and len(fit) > preset.max_fit_windows:
+        fit = fit.subset(np.sort(rng.choice(len(fit), preset.max_fit_windows, replace=False)))
+        fit_plain = fit_plain.subset(
+            np.sort(
+                rng.choice(
+                    len(fit_plain), min(len(fit_plain), preset.max_fit_windows), replace=False
+                )
+            )
+        )
+    return fit, fit_plain, val, ds.test
+
+
+def run_training(
+    data: Path, out: Path, preset: Preset, *, threads: int, skip_ablations: bool = False
+) -> dict[str, Any]:
+    """Run every stage of ``vts train``; returns (and writes) the training log."""
+    from training.dataset import load_dataset
+
+    t_start = time.perf_counter()
+    torch.set_num_threads(threads)
+    torch.manual_seed(preset.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = load_dataset(data)
+    fit, fit_plain, val, test = _load_windows(ds, preset)
+    network = _network(preset)
+    ctx = Context(preset=preset, fit=fit, fit_plain=fit_plain, val=val, test=test, network=network)
+    _log(
+        f"windows: fit {len(fit)} (offsets {preset.offsets_min if preset.augment else (0,)}), "
+        f"val {len(val)}, test {len(test)}; network {count_parameters(Actor(network)):,} params"
+    )
+    log: dict[str, Any] = {
+        "preset": preset.name,
+        "created_at": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
+        "code_revision": code_revision(),
+        "threads": threads,
+        "dataset": {
+            "root": str(data),
+            "manifest_sha256": sha256_file(data / "manifest.json"),
+            "offsets_min": list(preset.offsets_min if preset.augment else (0,)),
+            "n_fit_windows": len(fit),
+            "n_val_windows": len(val),
+            "n_test_windows": len(test),
+            "n_fit_voyages": int(np.unique(fit.voyage_idx).size),
+            "n_val_voyages": int(np.unique(val.voyage_idx).size),
+        },
+        "feature_config": preset.feature.to_dict(),
+        "network_config": network.to_dict(),
+        "network_params": count_parameters(Actor(network)),
+        "supervised_config": preset.supervised.to_dict(),
+        "ppo_config": preset.ppo.to_dict(),
+        "env": {
+            "num_envs": preset.num_envs,
+            "reward": preset.reward,
+            "own_predictions": preset.own_predictions,
+            "augment": preset.augment,
+            "max_steps": MAX_HORIZON_H,
+        },
+        "checkpoints": {"actor": "actor.pt", "supervised": "supervised_cnn.pt"},
+    }
+
+    # ---- supervised CNN: delta and warm start
+    sup: SupervisedResult = train_supervised_cnn(
+        fit,
+        preset.supervised,
+        feature_config=preset.feature,
+        network_config=network,
+        val_windows=val,
+        log=_log,
+    )
+    delta = sup.delta_km
+    _log(
+        f"supervised CNN: delta = {delta:.3f} km (mean 1 h error on the fit windows), "
+        f"{sup.train_time_s:.0f} s"
+    )
+    log["delta_km"] = delta
+    log["supervised"] = {
+        "train_time_s": sup.train_time_s,
+        "best_epoch": sup.best_epoch,
+        "val_1h_mean_km": sup.val_error_km,
+        "curve": sup.curve,
+    }
+    save_actor(
+        out / "supervised_cnn.pt",
+        sup.actor,
+        {"feature_config": preset.feature.to_dict(), "delta_km": delta},
+    )
+
+    # ---- CNN-PPO
+    ppo = _run_ppo(
+        ctx,
+        sup.actor,
+        delta,
+        updates=preset.ppo.total_updates,
+        reward=preset.reward,
+        own_predictions=preset.own_predictions,
+        augment=preset.augment,
+        label="cnn-ppo",
+    )
+    _log(
+        f"CNN-PPO: best validation {ppo.best_score_km:.3f} km at update {ppo.best_update}, "
+        f"{ppo.train_time_s:.0f} s"
+    )
+    log["ppo"] = {
+        "train_time_s": ppo.train_time_s,
+        "env_steps": ppo.env_steps,
+        "best_update": ppo.best_update,
+        "best_val_score_km": ppo.best_score_km,
+        "reward_curve": ppo.curve,
+        "validation": ppo.validation,
+    }
+    save_actor(
+        out / "actor.pt",
+        ppo.best_actor,
+        {"feature_config": preset.feature.to_dict(), "delta_km": delta},
+    )
+    log["training_time_s"] = {
+        "supervised_cnn": sup.train_time_s,
+        "cnn_ppo": ppo.train_time_s,
+        "cnn_ppo_total": sup.train_time_s + ppo.train_time_s,
+    }
+    log["validation"] = {
+        "cnn_ppo": _score(ppo.best_actor, val, preset.feature),
+        "supervised_cnn": _score(sup.actor, val, preset.feature),
+        **_baseline_summaries(val),
+    }
+    log["test"] = {
+        "cnn_ppo": _score(ppo.best_actor, test, preset.feature),
+        "supervised_cnn": _score(sup.actor, test, preset.feature),
+        **_baseline_summaries(test),
+    }
+    for split in ("validation", "test"):
+        rows = {m: [round(x, 2) for x in s["rmse_km"]] for m, s in log[split].items()}
+        _log(f"{split} RMSE km 1..4 h: {rows}")
+    _write(out, log, t_start)
+
+    if skip_ablations:
+        return log
+
+    # ---- conv-kernel ablation (paper Fig. 9) on the supervised stage
+    t0 = time.perf_counter()
+    kernels = []
+    for c1, c2 in preset.kernels:
+        net = _network(preset, c1_kernel=c1, c2_kernel=c2)
+        res = train_supervised_cnn(
+            fit,
+            preset.kernel_supervised,
+            feature_config=preset.feature,
+            network_config=net,
+            val_windows=val,
+        )
+        row = {
+            "c1_kernel": c1,
+            "c2_kernel": c2,
+            "params": count_parameters(res.actor),
+            "train_time_s": res.train_time_s,
+            "val_1h_mean_km": res.val_error_km,
+            "val": _score(res.actor, val, preset.feature),
+            "test": _score(res.actor, test, preset.feature),
+        }
+        kernels.append(row)
+        _log(
+            f"kernel C1 {c1}x{c1} C2 {c2}x{c2}: val 1 h {res.val_error_km:.3f} km, "
+            f"{res.train_time_s:.0f} s"
+        )
+    log["kernel_ablation"] = kernels
+    log["training_time_s"]["kernel_ablation"] = time.perf_counter() - t0
+    _write(out, log, t_start)
+
+    # ---- go-past-the-paper ablations, equal PPO budget per arm
+    t0 = time.perf_counter()
+    n_up = preset.ablation_updates
+    base_cfg = {
+        "reward": preset.reward,
+        "own_predictions": preset.own_predictions,
+        "augment": preset.augment,
+        "warm_start": True,
+    }
+    base = _arm(
+        ctx,
+        _run_ppo(
+            ctx,
+            sup.actor,
+            delta,
+            updates=n_up,
+            reward=preset.reward,
+            own_predictions=preset.own_predictions,
+            augment=preset.augment,
+            label="ablation main",
+        ),
+        base_cfg,
+    )
+    other_reward: RewardKind = "binary" if preset.reward == "distance" else "distance"
+    scratch = _arm(
+        ctx,
+        _run_ppo(
+            ctx,
+            None,
+            delta,
+            updates=n_up,
+            reward=preset.reward,
+            own_predictions=preset.own_predictions,
+            augment=preset.augment,
+            label="ablation scratch",
+        ),
+        {**base_cfg, "warm_start": False},
+    )
+    rew = _arm(
+        ctx,
+        _run_ppo(
+            ctx,
+            sup.actor,
+            delta,
+            updates=n_up,
+            reward=other_reward,
+            own_predictions=preset.own_predictions,
+            augment=preset.augment,
+            label=f"ablation {other_reward}",
+        ),
+        {**base_cfg, "reward": other_reward},
+    )
+    teacher = _arm(
+        ctx,
+        _run_ppo(
+            ctx,
+            sup.actor,
+            delta,
+            updates=n_up,
+            reward=preset.reward,
+            own_predictions=not preset.own_predictions,
+            augment=preset.augment,
+            label="ablation teacher",
+        ),
+        {**base_cfg, "own_predictions": not preset.own_predictions},
+    )
+    # Augmentation off: no reflections, no start offsets, for the CNN and for PPO.
+    sup_plain = train_supervised_cnn(
+        fit_plain,
+        dataclasses.replace(preset.ablation_supervised, augment=False),
+        feature_config=preset.feature,
+        network_config=network,
+        val_windows=val,
+    )
+    plain = _arm(
+        ctx,
+        _run_ppo(
+            ctx,
+            sup_plain.actor,
+            delta,
+            updates=n_up,
+            reward=preset.reward,
+            own_predictions=preset.own_predictions,
+            augment=False,
+            fit=fit_plain,
+            label="ablation no-augment",
+        ),
+        {**base_cfg, "augment": False},
+    )
+    plain["supervised_val"] = _score(sup_plain.actor, val, preset.feature)
+    plain["supervised_test"] = _score(sup_plain.actor, test, preset.feature)
+    base_aug = dict(base)
+    base_aug["supervised_val"] = log["validation"]["supervised_cnn"]
+    base_aug["supervised_test"] = log["test"]["supervised_cnn"]
+    own_name = "own_predictions" if preset.own_predictions else "teacher_forcing"
+    other_name = "teacher_forcing" if preset.own_predictions else "own_predictions"
+    log["ablations"] = {
+        "budget_updates": n_up,
+        "warm_start": {"main": "warm", "arms": {"warm": base, "scratch": scratch}},
+        "reward": {"main": preset.reward, "arms": {preset.reward: base, other_reward: rew}},
+        "augmentation": {
+            "main": "on" if preset.augment else "off",
+            "arms": {"on": base_aug, "off": plain},
+        },
+        "own_predictions": {"main": own_name, "arms": {own_name: base, other_name: teacher}},
+    }
+    for name, ab in log["ablations"].items():
+        if isinstance(ab, dict):
+            scores = {arm: round(a["score_km"], 3) for arm, a in ab["arms"].items()}
+            _log(f"ablation {name}: validation score (km, mean RMSE 1-4 h) {scores}")
+    log["training_time_s"]["ablations"] = time.perf_counter() - t0
+    _write(out, log, t_start)
+    return log
+
+
+def json_ready(value: Any) -> Any:
+    """``value`` with NaN and infinities replaced by None (strict JSON)."""
+    if isinstance(value, dict):
+        return {k: json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def _write(out: Path, log: dict[str, Any], t_start: float) -> None:
+    log.setdefault("training_time_s", {})["total"] = time.perf_counter() - t_start
+    text = json.dumps(json_ready(log), indent=1, allow_nan=False)
+    (out / "train_log.json").write_text(text + "\n")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Entry point of ``vts train``."""
+    preset = make_preset(args.preset)
+    log = run_training(
+        args.data, args.out, preset, threads=args.threads, skip_ablations=args.skip_ablations
+    )
+    _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
+    return 0
