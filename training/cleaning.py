@@ -1,0 +1,411 @@
+"""Cleaning raw AIS reports (the paper's rules plus the ITU-R M.1371 sentinels), counted by reason.
+
+Every report that is dropped is counted under exactly one reason, the first in
+:data:`DROP_REASONS` that applies, in this order:
+
+1. ``time_missing``: the timestamp could not be parsed;
+2. ``position_missing``: latitude or longitude empty;
+3. ``position_not_available``: lat 91 deg or lon 181 deg (the standard's "not available");
+4. ``position_out_of_range``: |lat| > 90 deg or |lon| > 180 deg;
+5. ``mmsi_invalid``: not nine digits (100000000..999999999);
+6. ``vessel_type``: the vessel's type is not in the configured set (only when the source has types);
+7. ``outside_bbox``: outside the optional bounding box;
+8. ``duplicate_timestamp``: a second report of one vessel at the same second (the first is kept);
+9. ``sog_over_max``: reported SOG above 30 kn (the paper);
+10. ``course_flip``: COG more than 90 deg away from the previous kept fix's within 10 s (the paper);
+11. ``implied_speed``: the move from the previous kept fix implies more than 30 kn (GPS jumps).
+
+The last two are sequential ("previous *kept* fix"): a jump is compared with the last good fix, not
+with the jump before it. They run vectorised over consecutive pairs and fall back to a scalar loop
+only from each violation until the track recovers, so the cost is that of numpy plus
+O(violations + drops) Python steps. After a pause longer than ``reset_after_gap_s`` (1 h: where a
+voyage would split anyway) the next fix starts afresh and is not compared with the one before.
+
+Field values the standard marks as "not available" (SOG 102.3 kn, COG 360 deg, heading 511) and
+values out of their range become NaN without dropping the report; they are counted in
+:attr:`CleanResult.nulled`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+import numpy.typing as npt
+import polars as pl
+
+from service.ais import (
+    COG_NOT_AVAILABLE_DEG,
+    COURSE_FLIP_WINDOW_S,
+    HEADING_NOT_AVAILABLE_DEG,
+    LAT_NOT_AVAILABLE_DEG,
+    LON_NOT_AVAILABLE_DEG,
+    MAX_COURSE_CHANGE_DEG,
+    MAX_SOG_KN,
+    METERS_PER_NM,
+    MMSI_MAX,
+    MMSI_MIN,
+    SOG_NOT_AVAILABLE_KN,
+    VOYAGE_GAP_S,
+)
+from service.geodesy import EARTH_RADIUS_KM, haversine_km
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+DROP_REASONS: Final = (
+    "time_missing",
+    "position_missing",
+    "position_not_available",
+    "position_out_of_range",
+    "mmsi_invalid",
+    "vessel_type",
+    "outside_bbox",
+    "duplicate_timestamp",
+    "sog_over_max",
+    "course_flip",
+    "implied_speed",
+)
+NULLED_FIELDS: Final = (
+    "sog_not_available",
+    "sog_out_of_range",
+    "cog_not_available",
+    "cog_out_of_range",
+    "heading_not_available",
+    "heading_out_of_range",
+)
+
+
+@dataclass(frozen=True)
+class BBox:
+    """A longitude/latitude box in degrees; ``lon_min > lon_max`` means it crosses 180 deg."""
+
+    lon_min: float
+    lat_min: float
+    lon_max: float
+    lat_max: float
+
+    def __post_init__(self) -> None:
+        assert -90.0 <= self.lat_min <= self.lat_max <= 90.0, (
+            f"bbox latitudes must satisfy -90 <= lat_min <= lat_max <= 90, got {self}"
+        )
+        assert -180.0 <= self.lon_min <= 180.0 and -180.0 <= self.lon_max <= 180.0, (
+            f"bbox longitudes must be within [-180, 180], got {self}"
+        )
+
+    def contains(self, lat_deg: FloatArray, lon_deg: FloatArray) -> BoolArray:
+        """Which points lie inside (edges included)."""
+        in_lat = (lat_deg >= self.lat_min) & (lat_deg <= self.lat_max)
+        if self.lon_min <= self.lon_max:
+            in_lon = (lon_deg >= self.lon_min) & (lon_deg <= self.lon_max)
+        else:
+            in_lon = (lon_deg >= self.lon_min) | (lon_deg <= self.lon_max)
+        return np.asarray(in_lat & in_lon, np.bool_)
+
+
+@dataclass(frozen=True)
+class CleaningConfig:
+    """Thresholds of the cleaning stage; the defaults are the paper's and ITU-R M.1371's."""
+
+    max_sog_kn: float = MAX_SOG_KN
+    """Reports with a larger SOG are dropped (the paper: 30 kn)."""
+    max_implied_speed_kn: float = MAX_SOG_KN
+    """A fix whose move from the previous kept fix implies more is dropped."""
+    max_course_change_deg: float = MAX_COURSE_CHANGE_DEG
+    """A COG change larger than this ..."""
+    course_flip_window_s: float = COURSE_FLIP_WINDOW_S
+    """... within this many seconds of the previous kept fix is a fix error (the paper: 10 s)."""
+    reset_after_gap_s: float = VOYAGE_GAP_S
+    """After a pause longer than this the implied-speed check starts afresh."""
+    vessel_types: tuple[int, ...] | None = tuple(range(70, 80))
+    """Ship-and-cargo types kept when the source has types (the paper: cargo, 70-79); None: all."""
+    bbox: BBox | None = None
+    """Keep only reports inside this box; None: everywhere."""
+
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready form for the dataset manifest."""
+        return {
+            "max_sog_kn": self.max_sog_kn,
+            "max_implied_speed_kn": self.max_implied_speed_kn,
+            "max_course_change_deg": self.max_course_change_deg,
+            "course_flip_window_s": self.course_flip_window_s,
+            "reset_after_gap_s": self.reset_after_gap_s,
+            "vessel_types": None if self.vessel_types is None else list(self.vessel_types),
+            "bbox": None if self.bbox is None else list(self.bbox.__dict__.values()),
+        }
+
+
+@dataclass
+class Fixes:
+    """Reports of one or more vessels as numpy columns (NaN for a missing float, -1 for a code)."""
+
+    mmsi: IntArray
+    t_s: IntArray
+    lat: FloatArray
+    lon: FloatArray
+    sog_kn: FloatArray
+    cog_deg: FloatArray
+    heading_deg: FloatArray
+    vessel_type: npt.NDArray[np.int16]
+    nav_status: npt.NDArray[np.int16]
+
+    def __len__(self) -> int:
+        return int(self.t_s.size)
+
+    def take(self, index: BoolArray | IntArray) -> Fixes:
+        """The rows selected by a boolean mask or an index array, in that order."""
+        return Fixes(**{name: value[index] for name, value in self.__dict__.items()})
+
+    @classmethod
+    def from_frame(cls, frame: pl.DataFrame) -> Fixes:
+        """From the raw-report layout of :mod:`training.readers` (absent columns become unknown)."""
+        n = frame.height
+
+        def floats(name: str) -> FloatArray:
+            if name not in frame.columns:
+                return np.full(n, np.nan)
+            return frame.get_column(name).cast(pl.Float64).fill_null(np.nan).to_numpy()
+
+        def codes(name: str) -> npt.NDArray[np.int16]:
+            if name not in frame.columns:
+                return np.full(n, -1, np.int16)
+            return frame.get_column(name).cast(pl.Int16).fill_null(-1).to_numpy().astype(np.int16)
+
+        def ints(name: str, missing: int) -> IntArray:
+            return frame.get_column(name).cast(pl.Int64).fill_null(missing).to_numpy()
+
+        return cls(
+            mmsi=ints("mmsi", -1),
+            t_s=ints("t_s", np.iinfo(np.int64).min),
+            lat=floats("lat"),
+            lon=floats("lon"),
+            sog_kn=floats("sog_kn"),
+            cog_deg=floats("cog_deg"),
+            heading_deg=floats("heading_deg"),
+            vessel_type=codes("vessel_type"),
+            nav_status=codes("nav_status"),
+        )
+
+
+@dataclass
+class CleanResult:
+    """Kept fixes sorted by (mmsi, t_s), and what was dropped or blanked, by reason."""
+
+    fixes: Fixes
+    drops: Counter[str] = field(default_factory=Counter)
+    nulled: Counter[str] = field(default_factory=Counter)
+    rows_in: int = 0
+
+
+def sequential_filter(
+    group_start: BoolArray,
+    pair_bad: BoolArray,
+    violates: Callable[[int, int], bool],
+    restart: Callable[[int, int], bool],
+) -> BoolArray:
+    """Keep mask of a chain rule "row j is dropped if ``violates(last kept row, j)``".
+
+    ``group_start[j]`` marks the first row of each vessel (always kept). ``pair_bad[j]`` must equal
+    ``violates(j - 1, j)`` for rows that are not group starts, computed vectorised; it is exact
+    wherever row ``j - 1`` is kept, which covers every row up to the first drop of a run. From each
+    such violation the loop compares later rows with the last kept one until one passes (or
+    ``restart(anchor, j)`` says the chain starts afresh), then resumes with the vectorised pairs.
+    """
+    n = pair_bad.size
+    keep = np.ones(n, np.bool_)
+    candidates = np.flatnonzero(pair_bad & ~group_start)
+    resume = 0
+    for k in candidates.tolist():
+        if k < resume:
+            continue
+        anchor = k - 1
+        j = k
+        while j < n and not group_start[j]:
+            if restart(anchor, j) or not violates(anchor, j):
+                break
+            keep[j] = False
+            j += 1
+        resume = j + 1
+    return keep
+
+
+def _implied_speed_rule(
+    fixes: Fixes, max_kn: float, reset_s: float
+) -> tuple[BoolArray, Callable[[int, int], bool], Callable[[int, int], bool]]:
+    t = fixes.t_s.astype(np.float64)
+    lat, lon = fixes.lat, fixes.lon
+    dist_km = haversine_km(lat[:-1], lon[:-1], lat[1:], lon[1:])
+    dt_s = np.diff(t)
+    max_km_per_s = max_kn * METERS_PER_NM / 1000.0 / 3600.0
+    bad = np.zeros(t.size, np.bool_)
+    bad[1:] = (dist_km > max_km_per_s * dt_s) & (dt_s <= reset_s)
+    lat_r = np.radians(lat).tolist()
+    lon_r = np.radians(lon).tolist()
+    t_list = t.tolist()
+
+    def violates(a: int, j: int) -> bool:
+        dlat = lat_r[j] - lat_r[a]
+        dlon = lon_r[j] - lon_r[a]
+        h = (
+            math.sin(dlat / 2) ** 2
+            + math.cos(lat_r[a]) * math.cos(lat_r[j]) * math.sin(dlon / 2) ** 2
+        )
+        d_km = 2.0 * EARTH_RADIUS_KM * math.asin(math.sqrt(min(1.0, max(0.0, h))))
+        return bool(d_km > max_km_per_s * (t_list[j] - t_list[a]))
+
+    def restart(a: int, j: int) -> bool:
+        return bool(t_list[j] - t_list[a] > reset_s)
+
+    return bad, violates, restart
+
+
+def _course_change_deg(a: FloatArray, b: FloatArray) -> FloatArray:
+    diff = np.abs((b - a + 180.0) % 360.0 - 180.0)
+    return np.asarray(np.where(np.isnan(diff), 0.0, diff), np.float64)
+
+
+def _course_flip_rule(
+    fixes: Fixes, max_change_deg: float, window_s: float
+) -> tuple[BoolArray, Callable[[int, int], bool], Callable[[int, int], bool]]:
+    t = fixes.t_s
+    cog = fixes.cog_deg
+    bad = np.zeros(t.size, np.bool_)
+    bad[1:] = (np.diff(t) <= window_s) & (_course_change_deg(cog[:-1], cog[1:]) > max_change_deg)
+    t_list = t.tolist()
+    cog_list = cog.tolist()
+
+    def violates(a: int, j: int) -> bool:
+        if t_list[j] - t_list[a] > window_s:
+            return False
+        change = abs((cog_list[j] - cog_list[a] + 180.0) % 360.0 - 180.0)
+        return bool(change > max_change_deg)  # NaN compares False: unknown COG never flips
+
+    def restart(a: int, j: int) -> bool:
+        return bool(t_list[j] - t_list[a] > window_s)
+
+    return bad, violates, restart
+
+
+def _group_start(mmsi: IntArray) -> BoolArray:
+    start = np.ones(mmsi.size, np.bool_)
+    start[1:] = mmsi[1:] != mmsi[:-1]
+    return start
+
+
+def _vessel_type_keep(fixes: Fixes, types: tuple[int, ...]) -> BoolArray:
+    """Rows of vessels whose most frequent reported type is in ``types``."""
+    frame = pl.DataFrame({"mmsi": fixes.mmsi, "vessel_type": fixes.vessel_type})
+    typed = frame.filter(pl.col("vessel_type") >= 0)
+    mode = (
+        typed.group_by("mmsi", "vessel_type")
+        .len()
+        .sort(["mmsi", "len", "vessel_type"], descending=[False, True, False])
+        .unique("mmsi", keep="first")
+    )
+    kept = mode.filter(pl.col("vessel_type").is_in(list(types))).get_column("mmsi").to_numpy()
+    return np.isin(fixes.mmsi, kept)
+
+
+def _null_fields(fixes: Fixes, nulled: Counter[str]) -> None:
+    sog = fixes.sog_kn
+    na = np.isclose(sog, SOG_NOT_AVAILABLE_KN, atol=1e-6)
+    bad = ~na & ((sog < 0.0) | (sog > SOG_NOT_AVAILABLE_KN))
+    nulled["sog_not_available"] += int(na.sum())
+    nulled["sog_out_of_range"] += int(bad.sum())
+    sog[na | bad] = np.nan
+    cog = fixes.cog_deg
+    na = np.isclose(cog, COG_NOT_AVAILABLE_DEG, atol=1e-6)
+    bad = ~na & ((cog < 0.0) | (cog > COG_NOT_AVAILABLE_DEG))
+    nulled["cog_not_available"] += int(na.sum())
+    nulled["cog_out_of_range"] += int(bad.sum())
+    cog[na | bad] = np.nan
+    hdg = fixes.heading_deg
+    na = np.isclose(hdg, HEADING_NOT_AVAILABLE_DEG, atol=1e-6)
+    bad = ~na & ((hdg < 0.0) | (hdg >= 360.0))
+    nulled["heading_not_available"] += int(na.sum())
+    nulled["heading_out_of_range"] += int(bad.sum())
+    hdg[na | bad] = np.nan
+
+
+def clean(
+    frame: pl.DataFrame | Fixes,
+    config: CleaningConfig | None = None,
+    *,
+    has_vessel_types: bool | None = None,
+) -> CleanResult:
+    """Drop every report the rules in this module reject; the rest sorted by (mmsi, t_s).
+
+    ``has_vessel_types`` says whether the source carries ship types (default: whether ``frame``
+    has a ``vessel_type`` column); without types the vessel-type filter does not apply.
+    """
+    config = config or CleaningConfig()
+    if isinstance(frame, pl.DataFrame):
+        if has_vessel_types is None:
+            has_vessel_types = "vessel_type" in frame.columns
+        fixes = Fixes.from_frame(frame)
+    else:
+        fixes = frame
+        if has_vessel_types is None:
+            has_vessel_types = bool((fixes.vessel_type >= 0).any())
+    drops: Counter[str] = Counter({reason: 0 for reason in DROP_REASONS})
+    nulled: Counter[str] = Counter({name: 0 for name in NULLED_FIELDS})
+    rows_in = len(fixes)
+    alive = np.ones(rows_in, np.bool_)
+
+    def drop(reason: str, bad: BoolArray) -> None:
+        hit = alive & bad
+        drops[reason] += int(hit.sum())
+        alive[hit] = False
+
+    lat, lon = fixes.lat, fixes.lon
+    drop("time_missing", fixes.t_s == np.iinfo(np.int64).min)
+    drop("position_missing", np.isnan(lat) | np.isnan(lon))
+    with np.errstate(invalid="ignore"):
+        drop(
+            "position_not_available",
+            np.isclose(lat, LAT_NOT_AVAILABLE_DEG) | np.isclose(lon, LON_NOT_AVAILABLE_DEG),
+        )
+        drop("position_out_of_range", (np.abs(lat) > 90.0) | (np.abs(lon) > 180.0))
+    drop("mmsi_invalid", (fixes.mmsi < MMSI_MIN) | (fixes.mmsi > MMSI_MAX))
+    fixes = fixes.take(alive)
+    alive = np.ones(len(fixes), np.bool_)
+    if has_vessel_types and config.vessel_types is not None:
+        drop("vessel_type", ~_vessel_type_keep(fixes, config.vessel_types))
+    if config.bbox is not None:
+        drop("outside_bbox", ~config.bbox.contains(fixes.lat, fixes.lon))
+    fixes = fixes.take(alive)
+    _null_fields(fixes, nulled)
+
+    # Sort by vessel, then time; a stable sort keeps the first of duplicate timestamps first.
+    if len(fixes) > 1:
+        order = np.lexsort((fixes.t_s, fixes.mmsi))
+        if not np.array_equal(order, np.arange(order.size)):
+            fixes = fixes.take(order)
+    alive = np.ones(len(fixes), np.bool_)
+    dup = np.zeros(len(fixes), np.bool_)
+    dup[1:] = (fixes.mmsi[1:] == fixes.mmsi[:-1]) & (fixes.t_s[1:] == fixes.t_s[:-1])
+    drop("duplicate_timestamp", dup)
+    with np.errstate(invalid="ignore"):
+        drop("sog_over_max", fixes.sog_kn > config.max_sog_kn)
+    fixes = fixes.take(alive)
+
+    if len(fixes) > 1 and not np.isnan(fixes.cog_deg).all():
+        bad, violates, restart = _course_flip_rule(
+            fixes, config.max_course_change_deg, config.course_flip_window_s
+        )
+        keep = sequential_filter(_group_start(fixes.mmsi), bad, violates, restart)
+        drops["course_flip"] += int((~keep).sum())
+        fixes = fixes.take(keep)
+    if len(fixes) > 1:
+        bad, violates, restart = _implied_speed_rule(
+            fixes, config.max_implied_speed_kn, config.reset_after_gap_s
+        )
+        keep = sequential_filter(_group_start(fixes.mmsi), bad, violates, restart)
+        drops["implied_speed"] += int((~keep).sum())
+        fixes = fixes.take(keep)
+    return CleanResult(fixes=fixes, drops=drops, nulled=nulled, rows_in=rows_in)

@@ -1,0 +1,408 @@
+"""``vts prepare`` as a library: raw AIS files -> a dataset directory (see :mod:`training.dataset`).
+
+Files are processed one at a time (read, clean, filter, segment, resample, window), each file's
+points written to a part file on disk, so memory is bounded by the largest input file, not by their
+number. Voyages therefore never join across input files; a file is one source (its stem). Once all
+files are done, the voyage-level split is drawn, the part files are streamed into
+``points.parquet`` and the directory is published atomically: it is written under a temporary name
+next to ``out`` and ``out`` is then switched to it in one rename (``out`` is a symbolic link to the
+latest release directory ``.<name>-<stamp>``), so a reader never sees a half-written dataset.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Final
+
+import numpy as np
+import polars as pl
+import pyarrow.parquet as pq  # type: ignore[import-untyped]
+
+from service.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.model_card import sha256_file
+from training.cleaning import DROP_REASONS, CleaningConfig, clean
+from training.dataset import (
+    MANIFEST,
+    POINTS,
+    VOYAGES,
+    WINDOWS_TEST,
+    WINDOWS_TRAIN,
+    Windows,
+    make_windows,
+)
+from training.readers import ColumnMap, SourceKind, read_file
+from training.resampling import MINUTE_S, resample
+from training.voyages import long_voyages, segment_voyages
+
+FORMAT: Final = "vts-dataset/1"
+DEFAULT_SEED: Final = 20_240_601
+POINT_COLUMNS: Final = (
+    "voyage_idx",
+    "voyage_id",
+    "mmsi",
+    "source",
+    "t_s",
+    "lat",
+    "lon",
+    "sog_kn",
+    "cog_deg",
+    "vessel_type",
+    "nav_status",
+)
+
+
+@dataclass(frozen=True)
+class PrepareConfig:
+    """Everything that decides the content of a prepared dataset."""
+
+    source: SourceKind
+    inputs: tuple[Path, ...]
+    cleaning: CleaningConfig = field(default_factory=CleaningConfig)
+    max_gap_s: float = VOYAGE_GAP_S
+    """Reports further apart split a voyage (the paper: 1 h)."""
+    min_voyage_h: float = 12.0
+    """Voyages shorter than this (first to last fix) are dropped (the paper: 12 h)."""
+    test_fraction: float = 0.2
+    """Share of voyages in the test split (the paper: 8:2)."""
+    seed: int = DEFAULT_SEED
+    """Seed of the voyage-level split."""
+    column_map: ColumnMap | None = None
+    """Columns of a generic CSV source."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form for the manifest."""
+        return {
+            "source": self.source,
+            "cleaning": self.cleaning.to_dict(),
+            "max_gap_s": self.max_gap_s,
+            "min_voyage_h": self.min_voyage_h,
+            "test_fraction": self.test_fraction,
+            "seed": self.seed,
+            "grid_s": MINUTE_S,
+            "window": {
+                "history_steps": HISTORY_STEPS,
+                "max_horizon_h": MAX_HORIZON_H,
+                "step_s": STEP_S,
+                "offset_min": 0,
+            },
+            "column_map": None if self.column_map is None else self.column_map.__dict__,
+        }
+
+
+@dataclass
+class FileStats:
+    """What one input file contributed."""
+
+    path: Path
+    rows: int
+    rows_kept: int
+    voyages: int
+    voyages_kept: int
+    points: int
+    read_s: float
+    process_s: float
+
+
+def _git_revision() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=Path(__file__).resolve().parent,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def split_voyages(voyage_ids: list[str], test_fraction: float, seed: int) -> np.ndarray:
+    """Boolean "is test" per voyage: a seeded permutation of the sorted ids, the first share test.
+
+    The draw depends only on the set of ids and the seed, never on the order files were read in.
+    """
+    assert 0.0 <= test_fraction < 1.0, f"test_fraction must be in [0, 1), got {test_fraction}"
+    n = len(voyage_ids)
+    order = np.argsort(np.asarray(voyage_ids, dtype=object), kind="stable")
+    perm = np.random.default_rng(seed).permutation(n)
+    n_test = round(test_fraction * n)
+    is_test = np.zeros(n, np.bool_)
+    is_test[order[perm[:n_test]]] = True
+    return is_test
+
+
+def _publish(release: Path, out: Path) -> None:
+    """Make ``out`` point at ``release`` in one atomic rename; keep one previous release."""
+    link_tmp = out.parent / f".{out.name}.link-{os.getpid()}"
+    if link_tmp.is_symlink() or link_tmp.exists():
+        link_tmp.unlink()
+    os.symlink(release.name, link_tmp)
+    previous: Path | None = None
+    if out.is_symlink():
+        previous = out.parent / os.readlink(out)
+    elif out.exists():
+        # A plain directory from elsewhere: move it aside (the only non-atomic moment).
+        previous = out.parent / f".{out.name}-replaced-{time.strftime('%Y%m%dT%H%M%S')}"
+        out.rename(previous)
+    os.replace(link_tmp, out)
+    keep = {release.name, previous.name if previous else ""}
+    for old in out.parent.glob(f".{out.name}-*"):
+        if old.name not in keep and old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def prepare(
+    config: PrepareConfig, out: Path, progress: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """Build the dataset of ``config`` into ``out``; returns the manifest written there."""
+    say = progress or (lambda line: print(line, file=sys.stderr, flush=True))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + f"-{os.getpid()}"
+    release = out.parent / f".{out.name}-{stamp}"
+    parts_dir = release / "_parts"
+    parts_dir.mkdir(parents=True)
+    try:
+        manifest = _build(config, release, parts_dir, say)
+        shutil.rmtree(parts_dir)
+        _publish(release, out)
+    except BaseException:
+        shutil.rmtree(release, ignore_errors=True)
+        raise
+    return manifest
+
+
+def _build(
+    config: PrepareConfig, release: Path, parts_dir: Path, say: Callable[[str], None]
+) -> dict[str, Any]:
+    drops: Counter[str] = Counter({reason: 0 for reason in DROP_REASONS})
+    nulled: Counter[str] = Counter()
+    voyage_rows: list[pl.DataFrame] = []
+    windows_parts: list[Windows] = []
+    part_paths: list[Path] = []
+    stats: list[FileStats] = []
+    inputs_meta: list[dict[str, Any]] = []
+    n_files = len(config.inputs)
+    next_idx = 0
+    voyages_segmented = 0
+    t_start = time.perf_counter()
+    rows_total = 0
+    for i, path in enumerate(config.inputs, start=1):
+        path = Path(path)
+        source = path.name.split(".")[0]
+        t0 = time.perf_counter()
+        raw = read_file(config.source, path, config.column_map)
+        t1 = time.perf_counter()
+        result = clean(raw, config.cleaning)
+        del raw
+        voyages = segment_voyages(result.fixes, config.max_gap_s)
+        kept = voyages.take(long_voyages(voyages, config.min_voyage_h))
+        grid = resample(result.fixes, kept)
+        t2 = time.perf_counter()
+        drops.update(result.drops)
+        nulled.update(result.nulled)
+        voyages_segmented += len(voyages)
+        ids = kept.ids(source)
+        idx = np.arange(next_idx, next_idx + len(kept), dtype=np.int32)
+        next_idx += len(kept)
+        part = pl.DataFrame(
+            {
+                "voyage_idx": idx[grid.voyage],
+                "voyage_id": pl.Series(ids, dtype=pl.Utf8).gather(grid.voyage),
+                "mmsi": kept.mmsi[grid.voyage],
+                "source": pl.Series([source] * len(grid), dtype=pl.Utf8),
+                "t_s": grid.t_s,
+                "lat": grid.lat,
+                "lon": grid.lon,
+                "sog_kn": grid.sog_kn,
+                "cog_deg": grid.cog_deg,
+                "vessel_type": grid.vessel_type,
+                "nav_status": grid.nav_status,
+            }
+        )
+        part_path = parts_dir / f"part-{i:05d}.parquet"
+        part.write_parquet(part_path)
+        part_paths.append(part_path)
+        windows_parts.append(make_windows(part))
+        first_pt: np.ndarray | list[int] = (
+            grid.t_s[np.concatenate(([0], np.cumsum(grid.n_points)[:-1]))] if len(kept) else []
+        )
+        voyage_rows.append(
+            pl.DataFrame(
+                {
+                    "voyage_idx": idx,
+                    "voyage_id": pl.Series(ids, dtype=pl.Utf8),
+                    "mmsi": kept.mmsi,
+                    "source": pl.Series([source] * len(kept), dtype=pl.Utf8),
+                    "start_s": np.asarray(first_pt, np.int64),
+                    "end_s": np.asarray(first_pt, np.int64) + (grid.n_points - 1) * MINUTE_S,
+                    "n_points": grid.n_points,
+                    "n_fixes": kept.n_fixes,
+                    "first_fix_s": kept.start_s,
+                    "last_fix_s": kept.end_s,
+                },
+                schema_overrides={"voyage_idx": pl.Int32},
+            )
+        )
+        rows_total += result.rows_in
+        stats.append(
+            FileStats(
+                path=path,
+                rows=result.rows_in,
+                rows_kept=len(result.fixes),
+                voyages=len(voyages),
+                voyages_kept=len(kept),
+                points=len(grid),
+                read_s=t1 - t0,
+                process_s=t2 - t1,
+            )
+        )
+        inputs_meta.append(
+            {
+                "name": path.name,
+                "source": source,
+                "bytes": path.stat().st_size,
+                "sha256": sha256_file(path),
+                "rows": result.rows_in,
+                "rows_kept": len(result.fixes),
+                "voyages": len(voyages),
+                "voyages_kept": len(kept),
+                "points": len(grid),
+            }
+        )
+        elapsed = time.perf_counter() - t_start
+        say(
+            f"prepare: file {i}/{n_files} {path.name}: {result.rows_in:,} rows (read "
+            f"{result.rows_in / max(t1 - t0, 1e-9):,.0f} rows/s, clean+segment+resample "
+            f"{result.rows_in / max(t2 - t1, 1e-9):,.0f} rows/s); kept "
+            f"{len(result.fixes):,} fixes, {len(kept)}/{len(voyages)} voyages >= "
+            f"{config.min_voyage_h:g} h, {len(grid):,} points; total {rows_total:,} rows in "
+            f"{elapsed:.1f} s ({rows_total / max(elapsed, 1e-9):,.0f} rows/s)"
+        )
+
+    voyages_df = (
+        pl.concat(voyage_rows)
+        if voyage_rows
+        else pl.DataFrame(schema={"voyage_idx": pl.Int32, "voyage_id": pl.Utf8})
+    )
+    is_test = split_voyages(
+        voyages_df.get_column("voyage_id").to_list(), config.test_fraction, config.seed
+    )
+    split = np.where(is_test, "test", "train")
+    voyages_df = voyages_df.with_columns(pl.Series("split", split, dtype=pl.Utf8)).select(
+        "voyage_idx",
+        "voyage_id",
+        "mmsi",
+        "source",
+        "split",
+        "start_s",
+        "end_s",
+        "n_points",
+        "n_fixes",
+        "first_fix_s",
+        "last_fix_s",
+    )
+    voyages_df.write_parquet(release / VOYAGES)
+
+    digest = hashlib.sha256()
+    writer: pq.ParquetWriter | None = None
+    n_points = 0
+    try:
+        for part_path in part_paths:
+            part = pl.read_parquet(part_path)
+            part = part.with_columns(
+                pl.Series("split", split[part.get_column("voyage_idx").to_numpy()], dtype=pl.Utf8)
+            ).select(*POINT_COLUMNS[:9], "split", *POINT_COLUMNS[9:])
+            for name in ("voyage_idx", "mmsi", "t_s", "lat", "lon", "sog_kn", "cog_deg"):
+                digest.update(np.ascontiguousarray(part.get_column(name).to_numpy()).tobytes())
+            table = part.to_arrow()
+            if writer is None:
+                writer = pq.ParquetWriter(release / POINTS, table.schema, compression="zstd")
+            writer.write_table(table)
+            n_points += part.height
+    finally:
+        if writer is not None:
+            writer.close()
+    if writer is None:
+        empty = pl.DataFrame(
+            schema={
+                "voyage_idx": pl.Int32,
+                "voyage_id": pl.Utf8,
+                "mmsi": pl.Int64,
+                "source": pl.Utf8,
+                "t_s": pl.Int64,
+                "lat": pl.Float64,
+                "lon": pl.Float64,
+                "sog_kn": pl.Float64,
+                "cog_deg": pl.Float64,
+                "split": pl.Utf8,
+                "vessel_type": pl.Int16,
+                "nav_status": pl.Int16,
+            }
+        )
+        pq.write_table(empty.to_arrow(), release / POINTS)
+    digest.update("\n".join(voyages_df.get_column("voyage_id").to_list()).encode())
+    digest.update("\n".join(split.tolist()).encode())
+
+    windows = Windows.concat(windows_parts)
+    test_mask = is_test[windows.voyage_idx] if len(windows) else np.zeros(0, np.bool_)
+    train_w, test_w = windows.subset(~test_mask), windows.subset(test_mask)
+    train_w.save(release / WINDOWS_TRAIN)
+    test_w.save(release / WINDOWS_TEST)
+    for w in (train_w, test_w):
+        for arr in (w.lat, w.lon, w.t_s, w.voyage_idx):
+            digest.update(np.ascontiguousarray(arr).tobytes())
+
+    mmsi_kept = voyages_df.get_column("mmsi").unique() if voyages_df.height else pl.Series([])
+    manifest: dict[str, Any] = {
+        "format": FORMAT,
+        "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "code_revision": _git_revision(),
+        "vessels": int(mmsi_kept.len()),
+        "voyages": int(voyages_df.height),
+        "points": int(n_points),
+        "train_voyages": int((~is_test).sum()),
+        "test_voyages": int(is_test.sum()),
+        "train_samples": len(train_w),
+        "test_samples": len(test_w),
+        "rows_read": int(sum(s.rows for s in stats)),
+        "rows_kept": int(sum(s.rows_kept for s in stats)),
+        "voyages_segmented": int(voyages_segmented),
+        "voyages_too_short": int(voyages_segmented - voyages_df.height),
+        "fixes_in_kept_voyages": int(voyages_df.get_column("n_fixes").sum())
+        if voyages_df.height
+        else 0,
+        "drops": {reason: int(drops[reason]) for reason in DROP_REASONS},
+        "nulled": {name: int(count) for name, count in sorted(nulled.items())},
+        "configuration": config.to_dict(),
+        "inputs": inputs_meta,
+        "content_hash": "sha256:" + digest.hexdigest(),
+        "files": {
+            name: sha256_file(release / name)
+            for name in (POINTS, VOYAGES, WINDOWS_TRAIN, WINDOWS_TEST)
+        },
+        "timing_s": {
+            "read": round(sum(s.read_s for s in stats), 3),
+            "clean_segment_resample": round(sum(s.process_s for s in stats), 3),
+            "total": round(time.perf_counter() - t_start, 3),
+        },
+    }
+    (release / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+    say(
+        f"prepare: {manifest['vessels']} vessels, {manifest['voyages']} voyages "
+        f"({manifest['train_voyages']} train / {manifest['test_voyages']} test), "
+        f"{manifest['points']:,} points, {manifest['train_samples']:,} train / "
+        f"{manifest['test_samples']:,} test windows; content {manifest['content_hash'][:19]}..."
+    )
+    return manifest
