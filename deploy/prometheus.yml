@@ -1,0 +1,17 @@
+# Prometheus for docker-compose.yml: scrapes every API replica's /metrics.
+global:
+  scrape_interval: 15s
+  evaluation_interval: 15s
+
+scrape_configs:
+  - job_name: vts-forecast
+    metrics_path: /metrics
+    scrape_interval: 10s
+    scrape_timeout: 5s
+    static_configs:
+      - targets: ["api:8000"]
+        labels:
+          service: vts-forecast
+  - job_name: prometheus
+    static_configs:
+      - targets: ["localhost:9090"]

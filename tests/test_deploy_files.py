@@ -1,0 +1,198 @@
+"""Structure of Dockerfile, .dockerignore, docker-compose.yml and deploy/prometheus.yml.
+
+No container engine runs here, so these tests parse the files and check what a reviewer would:
+multi-stage slim Python 3.11 without torch, non-root, exec-form commands, a /healthz healthcheck,
+the model inside, no secrets; compose services with healthchecks, ordered start-up and required
+secrets from the environment; Prometheus scraping the API.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import re
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+SECRET_WORDS = re.compile(r"PASSWORD|SECRET|TOKEN|API_KEY|PRIVATE", re.IGNORECASE)
+
+
+def dockerfile_instructions(text: str) -> list[tuple[str, str]]:
+    """(INSTRUCTION, arguments) per instruction, continuation lines joined, comments dropped."""
+    out: list[tuple[str, str]] = []
+    buf = ""
+    for raw in text.splitlines():
+        line = raw.strip()
+        if not buf and (not line or line.startswith("#")):
+            continue
+        if line.endswith("\\"):
+            buf += line[:-1] + " "
+            continue
+        buf += line
+        word, _, rest = buf.partition(" ")
+        out.append((word.upper(), rest.strip()))
+        buf = ""
+    return out
+
+
+@pytest.fixture(scope="module")
+def dockerfile() -> list[tuple[str, str]]:
+    return dockerfile_instructions((ROOT / "Dockerfile").read_text())
+
+
+@pytest.fixture(scope="module")
+def compose() -> dict[str, Any]:
+    data: dict[str, Any] = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+    return data
+
+
+def _args(instructions: list[tuple[str, str]]) -> dict[str, str]:
+    return {
+        a.split("=", 1)[0]: a.split("=", 1)[1] for i, a in instructions if i == "ARG" and "=" in a
+    }
+
+
+def test_dockerfile_parser_on_a_known_case() -> None:
+    got = dockerfile_instructions('# c\nFROM a AS b\nRUN x \\\n && y\n\nCMD ["p"]\n')
+    assert got == [("FROM", "a AS b"), ("RUN", "x  && y"), ("CMD", '["p"]')]
+
+
+def test_multi_stage_slim_python_311(dockerfile: list[tuple[str, str]]) -> None:
+    args = _args(dockerfile)
+    froms = [a for i, a in dockerfile if i == "FROM"]
+    assert len(froms) >= 2, "multi-stage: a build stage and a runtime stage"
+    images = [a.split()[0].replace("${PYTHON_IMAGE}", args.get("PYTHON_IMAGE", "")) for a in froms]
+    assert all(re.fullmatch(r"python:3\.11-slim(-\w+)?", image) for image in images), images
+    assert any(i == "COPY" and a.startswith("--from=build") for i, a in dockerfile)
+
+
+def test_no_torch_and_base_dependencies_only(dockerfile: list[tuple[str, str]]) -> None:
+    runs = " ".join(a for i, a in dockerfile if i == "RUN")
+    assert "torch" not in runs.replace("find_spec('torch') is not None", "")
+    assert "['project']['dependencies']" in runs, "installs pyproject's base dependencies"
+    assert ".[" not in runs, "no extras (train/dev) in the image"
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert not [d for d in deps if d.lower().startswith("torch")]
+    assert any(d.startswith("onnxruntime") for d in deps)
+
+
+def test_runtime_is_non_root_with_exec_form_cmd_and_healthcheck(
+    dockerfile: list[tuple[str, str]],
+) -> None:
+    last_from = max(n for n, (i, _) in enumerate(dockerfile) if i == "FROM")
+    runtime = dockerfile[last_from:]
+    users = [a for i, a in runtime if i == "USER"]
+    assert users and users[-1].split(":")[0] not in ("root", "0")
+    names = [i for i, _ in runtime]
+    assert names.index("USER") < names.index("CMD")
+    (cmd,) = [json.loads(a) for i, a in runtime if i == "CMD"]
+    assert cmd[:4] == ["python", "-m", "service.cli", "serve"] and "0.0.0.0" in cmd
+    (health,) = [a for i, a in runtime if i == "HEALTHCHECK"]
+    exec_form = json.loads(health[health.index("CMD") + 3 :].strip())
+    assert isinstance(exec_form, list) and "/healthz" in " ".join(exec_form)
+    assert any(i == "EXPOSE" and a == "8000" for i, a in runtime)
+
+
+def test_image_contents_exist_and_are_not_ignored(dockerfile: list[tuple[str, str]]) -> None:
+    patterns = [
+        line.strip()
+        for line in (ROOT / ".dockerignore").read_text().splitlines()
+        if line.strip() and not line.startswith("#")
+    ]
+    assert patterns[0] == "*", ".dockerignore is an allow-list"
+
+    def included(rel: str) -> bool:
+        keep = False
+        for p in patterns:
+            neg = p.startswith("!")
+            pat = p[1:].rstrip("/") if neg else p.rstrip("/")
+            if fnmatch.fnmatch(rel, pat) or rel.startswith(pat + "/"):
+                keep = neg
+        return keep
+
+    sources = [a.split()[0] for i, a in dockerfile if i == "COPY" and not a.startswith("--from")]
+    assert {"service/", "alembic/", "alembic.ini", "models/"} <= set(sources)
+    for src in sources:
+        assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
+        assert included(src.rstrip("/")), f"COPY {src} is excluded by .dockerignore"
+    assert (ROOT / "alembic" / "env.py").is_file()
+    for secret_like in (".venv", "var", ".git", "tests", "training", ".env"):
+        assert not included(secret_like), f"{secret_like} must stay out of the build context"
+
+
+def test_no_secret_baked_in(dockerfile: list[tuple[str, str]]) -> None:
+    for instr, args in dockerfile:
+        if instr in ("ENV", "ARG", "LABEL"):
+            assert not SECRET_WORDS.search(args), f"{instr} {args}"
+
+
+def test_compose_services_and_start_order(compose: dict[str, Any]) -> None:
+    services = compose["services"]
+    assert {"api", "redis", "postgres", "prometheus"} <= set(services)
+    for name, svc in services.items():
+        assert "healthcheck" in svc and svc["healthcheck"]["test"], f"{name} has no healthcheck"
+    api = services["api"]
+    assert api["build"]["dockerfile"] == "Dockerfile"
+    assert api["depends_on"] == {
+        "redis": {"condition": "service_healthy"},
+        "postgres": {"condition": "service_healthy"},
+    }
+    assert services["prometheus"]["depends_on"]["api"]["condition"] == "service_healthy"
+    assert "/healthz" in " ".join(api["healthcheck"]["test"])
+    env = api["environment"]
+    assert env["VTS_REDIS_URL"].startswith("redis://") and "@redis:6379" in env["VTS_REDIS_URL"]
+    assert env["VTS_DATABASE_URL"].startswith("postgresql+psycopg://")
+    assert "@postgres:5432/" in env["VTS_DATABASE_URL"]
+    for port in api["ports"] + services["prometheus"]["ports"]:
+        assert str(port).startswith("127.0.0.1:"), "publish on loopback only"
+
+
+def test_redis_is_append_only_with_a_volume(compose: dict[str, Any]) -> None:
+    redis = compose["services"]["redis"]
+    command = " ".join(redis["command"])
+    assert "--appendonly yes" in command
+    assert any(v.endswith(":/data") for v in redis["volumes"])
+    assert "redis-data" in compose["volumes"]
+    assert any(
+        v.endswith(":/var/lib/postgresql/data") for v in compose["services"]["postgres"]["volumes"]
+    )
+
+
+def test_secrets_come_from_the_environment(compose: dict[str, Any]) -> None:
+    text = (ROOT / "docker-compose.yml").read_text()
+    required = set(re.findall(r"\$\{(\w+):\?", text))
+    assert {"POSTGRES_PASSWORD", "REDIS_PASSWORD"} <= required
+
+    def walk(node: Any, path: str) -> None:
+        if isinstance(node, dict):
+            for k, v in node.items():
+                if SECRET_WORDS.search(str(k)) and isinstance(v, str):
+                    assert re.fullmatch(r"\$\{\w+:\?[^}]*\}", v), f"{path}.{k} is not ${{VAR:?}}"
+                walk(v, f"{path}.{k}")
+        elif isinstance(node, list):
+            for n, v in enumerate(node):
+                walk(v, f"{path}[{n}]")
+        elif isinstance(node, str):
+            for user_pass in re.findall(r"://[^:/@\s]*:([^@\s]+)@", node):
+                assert user_pass.startswith("${") and ":?" in user_pass, f"{path}: literal password"
+
+    walk(compose, "compose")
+
+
+def test_prometheus_scrapes_the_api(compose: dict[str, Any]) -> None:
+    prom = compose["services"]["prometheus"]
+    mounts = [v for v in prom["volumes"] if "prometheus.yml" in v]
+    assert mounts and mounts[0].startswith("./deploy/prometheus.yml:")
+    config = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())
+    jobs = {job["job_name"]: job for job in config["scrape_configs"]}
+    api_jobs = [
+        j
+        for j in jobs.values()
+        if any("api:8000" in t for sc in j["static_configs"] for t in sc["targets"])
+    ]
+    assert api_jobs and api_jobs[0].get("metrics_path", "/metrics") == "/metrics"
