@@ -21,9 +21,11 @@ from typing import Final
 
 from service.ais import (
     COG_NOT_AVAILABLE_DEG,
+    COURSE_FLIP_WINDOW_S,
     HEADING_NOT_AVAILABLE_DEG,
     LAT_NOT_AVAILABLE_DEG,
     LON_NOT_AVAILABLE_DEG,
+    MAX_COURSE_CHANGE_DEG,
     MAX_SOG_KN,
     MMSI_MAX,
     MMSI_MIN,
@@ -222,4 +224,15 @@ def implied_speed_message(
     return (
         f"position jump: implies {shown} to the stored fix at {format_timestamp(neighbour_t_s)} "
         f"(limit {max_speed_kn:.0f} kn)"
+    )
+
+
+def course_flip_message(
+    change_deg: float, neighbour_t_s: float, *, max_change_deg: float = MAX_COURSE_CHANGE_DEG
+) -> str:
+    """The rejection reason for a COG flip within seconds of a stored fix (the paper's rule)."""
+    return (
+        f"course flip: COG differs by {change_deg:.1f} deg from the stored fix at "
+        f"{format_timestamp(neighbour_t_s)} (limit {max_change_deg:.0f} deg within "
+        f"{COURSE_FLIP_WINDOW_S:.0f} s)"
     )

@@ -44,10 +44,22 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import NoScriptError, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
-from service.ais import MAX_SOG_KN, METERS_PER_NM
+from service.ais import (
+    COURSE_FLIP_WINDOW_S,
+    MAX_COURSE_CHANGE_DEG,
+    MAX_SOG_KN,
+    METERS_PER_NM,
+    VOYAGE_GAP_S,
+)
 from service.errors import StoreUnavailableError
 from service.geodesy import EARTH_RADIUS_KM, FloatArray
-from service.report_validation import DEG_SCALE, TENTHS, Fix, implied_speed_message
+from service.report_validation import (
+    DEG_SCALE,
+    TENTHS,
+    Fix,
+    course_flip_message,
+    implied_speed_message,
+)
 
 #: Packed record of one fix (little-endian, 21 bytes): t_s u32, lat e7 i32, lon e7 i32,
 #: sog 0.1 kn u16, cog 0.1 deg u16, heading deg u16, vessel_type u16, nav_status u8.
@@ -79,6 +91,7 @@ class IngestResult(StrEnum):
     TOO_OLD = "too_old"
     CONFLICT = "conflict"
     JUMP = "jump"
+    COURSE_FLIP = "course_flip"
 
     @property
     def accepted(self) -> bool:
@@ -201,6 +214,11 @@ class WindowPolicy:
     """Server-clock seconds after which a silent vessel is forgotten."""
     max_speed_kn: float = MAX_SOG_KN
     """Implied speed above which a fix is a position jump."""
+    reset_after_gap_s: int = int(VOYAGE_GAP_S)
+    """Neighbours further away in time are not compared (a new voyage starts afresh)."""
+    max_course_change_deg: float = MAX_COURSE_CHANGE_DEG
+    """A COG change above this within ``course_flip_window_s`` of a neighbour is a fix error."""
+    course_flip_window_s: int = int(COURSE_FLIP_WINDOW_S)
 
     def __post_init__(self) -> None:
         assert self.window_s > 0, f"window_s must be positive, got {self.window_s}"
@@ -227,6 +245,15 @@ def _speed_kn(t1: int, m1: bytes, t2: int, m2: bytes) -> float:
     if t1 == t2:
         return math.inf
     return dist_km / (METERS_PER_NM / 1000.0) / (abs(t2 - t1) / 3600.0)
+
+
+def _course_change_deg(m1: bytes, m2: bytes) -> float:
+    """Absolute COG change (deg, 0-180) between two packed fixes; 0 when either has no COG."""
+    (c1,) = struct.unpack_from("<H", m1, 14)
+    (c2,) = struct.unpack_from("<H", m2, 14)
+    if _NA16 in (c1, c2):
+        return 0.0
+    return float(abs((int(c2) - int(c1) + 1800) % 3600 - 1800) / TENTHS)
 
 
 @dataclass
@@ -275,11 +302,18 @@ class InProcessWindowStore:
                 return IngestOutcome(IngestResult.DUPLICATE)
             return IngestOutcome(IngestResult.CONFLICT, _CONFLICT_MESSAGE)
         for j in (i - 1, i):
-            if 0 <= j < len(times):
-                speed = _speed_kn(times[j], members[j], t, member)
-                if speed > p.max_speed_kn:
-                    message = implied_speed_message(speed, times[j], max_speed_kn=p.max_speed_kn)
-                    return IngestOutcome(IngestResult.JUMP, message)
+            if not 0 <= j < len(times) or abs(times[j] - t) > p.reset_after_gap_s:
+                continue
+            speed = _speed_kn(times[j], members[j], t, member)
+            if speed > p.max_speed_kn:
+                message = implied_speed_message(speed, times[j], max_speed_kn=p.max_speed_kn)
+                return IngestOutcome(IngestResult.JUMP, message)
+            change = _course_change_deg(members[j], member)
+            if abs(times[j] - t) <= p.course_flip_window_s and change > p.max_course_change_deg:
+                message = course_flip_message(
+                    change, times[j], max_change_deg=p.max_course_change_deg
+                )
+                return IngestOutcome(IngestResult.COURSE_FLIP, message)
         slot = t // p.resolution_s
         lo = bisect.bisect_left(times, slot * p.resolution_s)
         hi = bisect.bisect_left(times, (slot + 1) * p.resolution_s)
@@ -349,14 +383,18 @@ def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
 
 
 #: The window rules of InProcessWindowStore._apply, run inside Redis for one vessel.
-#: KEYS[1] window sorted set. ARGV: window_s, resolution_s, ttl_s, max_speed_kn, member...
-#: Returns three integers per member: result code, floor(10 x implied speed kn), neighbour t_s.
+#: KEYS[1] window sorted set. ARGV: window_s, resolution_s, ttl_s, max_speed_kn, reset_after_gap_s,
+#: max_course_change_deg, course_flip_window_s, member... Returns three integers per member: the
+#: result code, floor(10 x implied speed kn or course change deg), the neighbour's t_s.
 WINDOW_SCRIPT: Final = """
 local key = KEYS[1]
 local window_s = tonumber(ARGV[1])
 local res = tonumber(ARGV[2])
 local ttl = tonumber(ARGV[3])
 local vmax = tonumber(ARGV[4])
+local gap = tonumber(ARGV[5])
+local maxturn = tonumber(ARGV[6])
+local flip_s = tonumber(ARGV[7])
 local R = 6371.004
 local function pos(m)
   local t, la, lo = struct.unpack('<I4i4i4', m)
@@ -378,7 +416,16 @@ local top = redis.call('ZREVRANGE', key, 0, 0)[1]
 local latest = nil
 if top then latest = pos(top) end
 local out = {}
-for i = 5, #ARGV do
+local function cog(m)
+  local c = struct.unpack('<I2', string.sub(m, 15, 16))
+  return c
+end
+local function turn(m1, m2)
+  local c1, c2 = cog(m1), cog(m2)
+  if c1 == 65535 or c2 == 65535 then return 0 end
+  return math.abs((c2 - c1 + 1800) % 3600 - 1800) / 10
+end
+for i = 8, #ARGV do
   local m = ARGV[i]
   local t, la, lo = pos(m)
   local code, info, nt = 0, 0, 0
@@ -396,8 +443,17 @@ for i = 5, #ARGV do
       for j = 1, 2 do
         if code == 0 and nb[j] then
           local t2, la2, lo2 = pos(nb[j])
-          local v = speed(t2, la2, lo2, t, la, lo)
-          if v > vmax then code, info, nt = 5, math.floor(v * 10), t2 end
+          if math.abs(t2 - t) <= gap then
+            local v = speed(t2, la2, lo2, t, la, lo)
+            if v > vmax then
+              code, info, nt = 5, math.floor(v * 10), t2
+            else
+              local c = turn(nb[j], m)
+              if math.abs(t2 - t) <= flip_s and c > maxturn then
+                code, info, nt = 6, math.floor(c * 10 + 0.5), t2
+              end
+            end
+          end
         end
       end
       if code == 0 then
@@ -432,6 +488,7 @@ _CODES: Final = (
     IngestResult.TOO_OLD,
     IngestResult.CONFLICT,
     IngestResult.JUMP,
+    IngestResult.COURSE_FLIP,
 )
 #: Failures of the connection itself: the store is down, the request may be retried.
 _UNAVAILABLE: Final = (RedisConnectionError, RedisTimeoutError, OSError)
@@ -491,7 +548,15 @@ class RedisWindowStore:
         for i, fix in enumerate(fixes):
             by_vessel.setdefault(fix.mmsi, []).append(i)
         p = self.policy
-        head = (p.window_s, p.resolution_s, p.ttl_s, repr(float(p.max_speed_kn)))
+        head = (
+            p.window_s,
+            p.resolution_s,
+            p.ttl_s,
+            repr(float(p.max_speed_kn)),
+            p.reset_after_gap_s,
+            repr(float(p.max_course_change_deg)),
+            p.course_flip_window_s,
+        )
         try:
             sha = self._sha or await self._load_script()
             for attempt in range(2):
@@ -532,6 +597,11 @@ class RedisWindowStore:
             speed = math.inf if speed_tenths >= 10 * 1e8 else speed_tenths / TENTHS
             message = implied_speed_message(
                 speed, neighbour_t, max_speed_kn=self.policy.max_speed_kn
+            )
+            return IngestOutcome(result, message)
+        if result is IngestResult.COURSE_FLIP:
+            message = course_flip_message(
+                speed_tenths / TENTHS, neighbour_t, max_change_deg=self.policy.max_course_change_deg
             )
             return IngestOutcome(result, message)
         return IngestOutcome(result)

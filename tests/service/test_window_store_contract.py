@@ -216,3 +216,24 @@ async def test_redis_recovers_its_script_after_a_flush() -> None:
     finally:
         await s.aclose()
         await delete_prefix(REDIS_URL, prefix)
+
+
+async def test_course_flips_within_seconds_are_rejected(store: WindowStore) -> None:
+    a = track(1)[0]
+    flip = replace(a, t_s=a.t_s + 5, cog_deg=180.5)  # 135.5 deg from 45 deg within 5 s
+    later = replace(a, t_s=a.t_s + 60, cog_deg=180.5)  # the same turn a minute later is fine
+    out = await store.ingest([a, flip, later], now_s=now())
+    assert [o.result for o in out] == [
+        IngestResult.STORED,
+        IngestResult.COURSE_FLIP,
+        IngestResult.STORED,
+    ]
+    assert "course flip: COG differs by 135.5 deg" in str(out[1].reason)
+
+
+async def test_neighbours_beyond_an_hour_are_not_compared(store: WindowStore) -> None:
+    a = track(1)[0]
+    # 1.5 deg away after 2 h: 45 kn, but after a gap that splits a voyage the track starts afresh.
+    far = replace(a, t_s=a.t_s + 7200, lat_deg=a.lat_deg + 1.5)
+    out = await store.ingest([a, far], now_s=now())
+    assert [o.result for o in out] == [IngestResult.STORED, IngestResult.STORED]
