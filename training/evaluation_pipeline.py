@@ -1,0 +1,388 @@
+"""``vts evaluate`` end to end: every method on identical samples, the judged replay, the
+cross-region rotation, the training log's curves, then the JSON, Markdown and figures.
+
+Sample sets (each identical for every method):
+
+- ``test``: test windows with all four future hours (the 1-4 h tables, paper Fig. 7);
+- ``test_1h``: every test window with its next hour (paper Table 1, 1 h only);
+- ``replay``: the DESIGN's judged protocol on the raw reports of the test voyages
+  (:mod:`training.evaluation_replay`);
+- ``cross:<source>``: windows of one tracktable file, every method fitted on the other two.
+
+Baselines are fitted on the training windows the CNN-PPO run used (the train split, at the
+run's start offsets within the hour), never on test windows.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import subprocess
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from service.features import FeatureConfig
+from service.model_card import sha256_file
+from service.predictor import OnnxPolicy
+from training.baselines import (
+    NeuralTrainConfig,
+    classical_baselines,
+    neural_baselines,
+)
+from training.baselines.supervised_cnn import SupervisedCNN
+from training.dataset import Dataset, Windows, load_dataset, make_windows
+from training.evaluation import (
+    PAPER_KM,
+    PUBLISHED_DEAD_RECKONING_KM_1H,
+    ForecastCache,
+    MethodRun,
+    MethodSpec,
+    PolicyForecaster,
+    SampleSet,
+    code_fingerprint,
+    comparisons,
+    run_method,
+    table,
+)
+from training.evaluation_replay import replay_samples
+from training.readers import tracktable_paths
+from training.supervised import SupervisedConfig
+
+MODEL_NAME = "CNN-PPO"
+#: What CNN-PPO must beat (DESIGN, issue 3), in the order the verdict lists them.
+MUST_BEAT = ("stay-put", "constant velocity", "dead reckoning", "Kalman CV", "CNN (supervised)")
+TRAINING_DIR = Path(__file__).resolve().parent
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """What one ``vts evaluate`` run does."""
+
+    data: Path
+    """Prepared dataset (``vts prepare``)."""
+    model: Path
+    """The exported ONNX actor (its sidecar beside it)."""
+    run: Path | None
+    """Training run folder (``train_log.json``, ``supervised_cnn.pt``); None: none."""
+    out: Path
+    """Report folder: ``evaluation.md``, ``evaluation.json``, ``figures/``."""
+    cache: Path | None = Path("var/eval-cache")
+    """Cache of fitted baselines' forecasts; None: fit everything afresh."""
+    neural_budget_s: float = 150.0
+    """Wall-clock budget of each neural baseline's fit (s)."""
+    cross_region: bool = True
+    """Run the train-on-two-files, test-on-the-third rotation."""
+    cross_budget_s: float = 60.0
+    """Budget of each neural fit in the cross-region rotation (s)."""
+    replay: bool = True
+    """Run the judged replay protocol on the raw test-voyage reports."""
+    max_train_windows: int | None = None
+    """Cap on training windows (smoke runs only; None in a real evaluation)."""
+    max_epochs: int = 40
+    """Epoch cap of the neural baselines (smoke runs lower it)."""
+    supervised_epochs: int = 25
+    """Epoch cap of a supervised CNN fitted here (cross-region, or without a run checkpoint)."""
+    seed: int = 0
+    command: str = ""
+    """The command line, quoted in the report."""
+
+
+def _log(message: str) -> None:
+    stamp = dt.datetime.now(dt.UTC).strftime("%H:%M:%S")
+    print(f"[{stamp}] {message}", flush=True)
+
+
+def load_train_log(run: Path | None, out: Path) -> tuple[dict[str, Any], Path | None]:
+    """The run's ``train_log.json``, else ``<out>/train-log.json``; ``({}, None)`` if neither."""
+    for path in ([run / "train_log.json"] if run is not None else []) + [out / "train-log.json"]:
+        if path.is_file():
+            return json.loads(path.read_text()), path
+    return {}, None
+
+
+def training_windows(dataset: Dataset, offsets_min: Sequence[int], cap: int | None) -> Windows:
+    """Train-split windows at each start offset (the run's augmentation), optionally capped."""
+    points = dataset.points.filter(pl.col("split") == "train")
+    parts = [make_windows(points, offset_min=int(o)) for o in offsets_min if int(o) != 0]
+    windows = Windows.concat([dataset.train, *parts])
+    if cap is not None and len(windows) > cap:
+        keep = np.sort(np.random.default_rng(0).choice(len(windows), cap, replace=False))
+        windows = windows.subset(keep)
+    return windows
+
+
+def _specs(
+    feature_config: FeatureConfig,
+    cfg: EvaluationConfig,
+    budget_s: float,
+    supervised: SupervisedCNN | None,
+) -> list[MethodSpec]:
+    """Every baseline; the supervised CNN from ``supervised`` or fitted afresh."""
+    specs: list[MethodSpec] = []
+    for method in classical_baselines():
+        cls = type(method)
+        specs.append(MethodSpec(method.name, cls, signature=cls.__name__))
+    train_cfg = NeuralTrainConfig(max_seconds=budget_s, max_epochs=cfg.max_epochs, seed=cfg.seed)
+    for index, method in enumerate(neural_baselines(feature_config, train_cfg)):
+
+        def make(i: int = index) -> Any:
+            return neural_baselines(feature_config, train_cfg)[i]
+
+        specs.append(
+            MethodSpec(
+                method.name,
+                make,
+                signature=json.dumps([feature_config.to_dict(), asdict(train_cfg)]),
+            )
+        )
+    if supervised is not None:
+        specs.append(
+            MethodSpec(
+                supervised.name, lambda: supervised, "checkpoint", fit=False, cacheable=False
+            )
+        )
+    else:
+        sup_cfg = SupervisedConfig(epochs=cfg.supervised_epochs, patience=4, seed=cfg.seed)
+        specs.append(
+            MethodSpec(
+                SupervisedCNN.name,
+                lambda: SupervisedCNN(feature_config, sup_cfg),
+                signature=json.dumps([feature_config.to_dict(), sup_cfg.to_dict()]),
+            )
+        )
+    return specs
+
+
+def _code_hash() -> str:
+    paths = sorted((TRAINING_DIR / "baselines").glob("*.py"))
+    paths += [TRAINING_DIR / name for name in ("supervised.py", "networks.py", "augment.py")]
+    paths += [TRAINING_DIR.parent / "service" / n for n in ("features.py", "rollout.py")]
+    return code_fingerprint([p for p in paths if p.is_file()])
+
+
+def _revision() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=True,
+            cwd=TRAINING_DIR.parent,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return out.stdout.strip() or None
+
+
+def _source_files() -> dict[str, Path]:
+    return {p.stem: p for p in tracktable_paths()}
+
+
+def cross_region(
+    dataset: Dataset,
+    feature_config: FeatureConfig,
+    cfg: EvaluationConfig,
+    offsets_min: Sequence[int],
+    cache: ForecastCache,
+    code_hash: str,
+) -> dict[str, Any]:
+    """Train on two source files, test on the third, for each file in turn."""
+    sources = sorted(dataset.points.get_column("source").unique().to_list())
+    out: dict[str, Any] = {"sources": sources, "rotations": []}
+    if len(sources) < 2:
+        out["skipped"] = f"only {len(sources)} source in the dataset"
+        return out
+    for held_out in sources:
+        train_pts = dataset.points.filter(pl.col("source") != held_out)
+        test_pts = dataset.points.filter(pl.col("source") == held_out)
+        train = Windows.concat([make_windows(train_pts, offset_min=int(o)) for o in offsets_min])
+        if cfg.max_train_windows is not None and len(train) > cfg.max_train_windows:
+            keep = np.random.default_rng(0).choice(len(train), cfg.max_train_windows, False)
+            train = train.subset(np.sort(keep))
+        samples = SampleSet.from_windows(f"cross:{held_out}", make_windows(test_pts), 4)
+        _log(f"cross-region: test {held_out} ({len(samples)} samples), train {len(train)} windows")
+        if len(samples) == 0 or len(train) == 0:
+            out["rotations"].append({"test_source": held_out, "skipped": "no windows"})
+            continue
+        runs = [
+            run_method(spec, train, [samples], cache=cache, code_hash=code_hash, log=_log)
+            for spec in _specs(feature_config, cfg, cfg.cross_budget_s, None)
+        ]
+        out["rotations"].append(
+            {
+                "test_source": held_out,
+                "train_sources": [s for s in sources if s != held_out],
+                "n_train_windows": len(train),
+                "n_test_samples": len(samples),
+                "n_test_voyages": len(np.unique(samples.groups)),
+                "table": table(runs, samples),
+                "fit_seconds": {r.name: r.fit_seconds for r in runs},
+            }
+        )
+    out["cnn_ppo"] = (
+        "not rotated: the training command has no fast cross-region entry point, and the shipped "
+        "CNN-PPO saw every region's training voyages, so it has no cross-region score; the "
+        "supervised CNN (the same network fitted by regression) and every baseline are rotated."
+    )
+    return out
+
+
+def _train_log_summary(train_log: dict[str, Any], path: Path | None) -> dict[str, Any]:
+    if not train_log:
+        return {"path": None}
+    ppo = train_log.get("ppo", {})
+    return {
+        "path": str(path),
+        "preset": train_log.get("preset"),
+        "delta_km": train_log.get("delta_km"),
+        "training_time_s": train_log.get("training_time_s", {}),
+        "reward_curve": ppo.get("reward_curve", []),
+        "validation_curve": ppo.get("validation", []),
+        "kernel_ablation": train_log.get("kernel_ablation", []),
+        "ablations": train_log.get("ablations", {}),
+        "feature_config": train_log.get("feature_config"),
+        "dataset": train_log.get("dataset", {}),
+        "run_test_scores": train_log.get("test", {}),
+    }
+
+
+def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
+    """Run the whole evaluation and write the report; returns the JSON document."""
+    from training.evaluation_figures import write_figures
+    from training.evaluation_report import write_markdown
+
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    dataset = load_dataset(cfg.data)
+    policy = OnnxPolicy(cfg.model, threads=1)
+    feature_config = policy.feature_config
+    train_log, train_log_path = load_train_log(cfg.run, cfg.out)
+    offsets = train_log.get("dataset", {}).get("offsets_min") or [0]
+    train = training_windows(dataset, offsets, cfg.max_train_windows)
+    cache = ForecastCache(cfg.cache)
+    code_hash = _code_hash()
+    _log(
+        f"model {cfg.model} ({policy.version}); train windows {len(train)} (offsets {offsets}); "
+        f"test windows {len(dataset.test)}"
+    )
+
+    sets = [
+        SampleSet.from_windows("test", dataset.test, 4),
+        SampleSet.from_windows("test_1h", dataset.test, 1),
+    ]
+    replay_stats: dict[str, Any] = {}
+    if cfg.replay:
+        replay, stats, _ = replay_samples(dataset.voyages, _source_files())
+        replay_stats = stats.to_dict()
+        _log(f"replay: {len(replay)} samples from {stats.voyages_with_samples} voyages")
+        sets.append(replay)
+    sets = [s for s in sets if len(s) > 0]
+    by_set = {s.name: s for s in sets}
+
+    supervised = None
+    checkpoint = cfg.run / "supervised_cnn.pt" if cfg.run is not None else None
+    if checkpoint is not None and checkpoint.is_file():
+        supervised = SupervisedCNN.from_checkpoint(checkpoint, feature_config)
+        supervised.fit_seconds = float(
+            train_log.get("training_time_s", {}).get("supervised_cnn", float("nan"))
+        )
+    specs = _specs(feature_config, cfg, cfg.neural_budget_s, supervised)
+    specs.append(
+        MethodSpec(
+            MODEL_NAME,
+            lambda: PolicyForecaster(MODEL_NAME, policy, feature_config),
+            signature="onnx",
+            fit=False,
+            cacheable=False,
+        )
+    )
+    runs: list[MethodRun] = []
+    for spec in specs:
+        runs.append(run_method(spec, train, sets, cache=cache, code_hash=code_hash, log=_log))
+    times = train_log.get("training_time_s", {})
+    for run in runs:
+        if run.name == MODEL_NAME:
+            run.fit_seconds = float(times.get("cnn_ppo_total", times.get("cnn_ppo", float("nan"))))
+        if run.name == SupervisedCNN.name and supervised is not None:
+            run.fit_seconds = supervised.fit_seconds
+
+    doc: dict[str, Any] = {
+        "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": cfg.command,
+        "code_revision": _revision(),
+        "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
+        "model": {
+            "path": str(cfg.model),
+            "onnx_sha256": sha256_file(cfg.model),
+            "sidecar_sha256": policy.card.onnx_sha256,
+            "version": policy.version,
+            "feature_config": feature_config.to_dict(),
+            "delta_km": policy.card.delta_km,
+            "dataset_manifest_hash": policy.card.dataset_manifest_hash,
+        },
+        "dataset": {
+            "root": str(cfg.data),
+            "manifest_sha256": sha256_file(cfg.data / "manifest.json"),
+            "train_windows": len(train),
+            "train_offsets_min": offsets,
+            "test_windows": len(dataset.test),
+            "test_voyages": len(np.unique(dataset.test.voyage_idx)),
+            "has_sog_cog": bool(np.isfinite(dataset.test.sog_kn).any()),
+        },
+        "sample_sets": {
+            s.name: {"n": len(s), "voyages": len(np.unique(s.groups)), "steps": s.steps}
+            for s in sets
+        },
+        "paper_km": {k: {str(h): v for h, v in d.items()} for k, d in PAPER_KM.items()},
+        "published_dead_reckoning_km_1h": PUBLISHED_DEAD_RECKONING_KM_1H,
+        "methods": {
+            r.name: {
+                "family": r.family,
+                "fit_seconds": r.fit_seconds,
+                "latency_ms": r.latency_ms,
+                "cached": r.cached,
+                "info": r.info,
+                "applies_to": sorted(r.forecasts),
+            }
+            for r in runs
+        },
+        "tables": {s.name: table(runs, s) for s in sets},
+        "comparisons": {
+            s.name: comparisons(runs, s, MODEL_NAME, MUST_BEAT) for s in sets if s.steps > 1
+        },
+        "replay_stats": replay_stats,
+        "train_log": _train_log_summary(train_log, train_log_path),
+    }
+    if cfg.cross_region:
+        doc["cross_region"] = cross_region(dataset, feature_config, cfg, offsets, cache, code_hash)
+    figures = write_figures(doc, runs, by_set, cfg.out / "figures")
+    doc["figures"] = [str(p.relative_to(cfg.out)) for p in figures]
+    doc = json_ready(doc)
+    (cfg.out / "evaluation.json").write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+    write_markdown(doc, cfg.out / "evaluation.md")
+    _log(
+        f"wrote {cfg.out / 'evaluation.md'}, {cfg.out / 'evaluation.json'}, {len(figures)} figures"
+    )
+    return doc
+
+
+def json_ready(value: Any) -> Any:
+    """``value`` with numpy scalars and arrays as Python values, paths as text and every
+    non-finite float as None (strict JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {str(k): json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_ready(value.tolist())
+    if isinstance(value, np.generic):
+        return json_ready(value.item())
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    return value

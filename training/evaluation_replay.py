@@ -1,0 +1,188 @@
+"""The DESIGN's "How forecasts are judged" protocol, run offline on the raw tracktable reports.
+
+For every test voyage of a prepared dataset, its raw reports (straight from the tracktable file,
+not the resampled points) are replayed in time order into the service's own
+:class:`service.window_store.InProcessWindowStore`, which applies the API's ingest rules (position
+jumps over 30 kn rejected, one fix kept per 300 s slot). On the hourly UTC grid, each vessel
+gets a forecast when its cleaned track (:func:`training.cleaning.clean`: no fix implying over
+30 kn) is continuous (no gap over 1 h) over the previous 10 h and the next 4 h: the history is
+:func:`service.resample.hourly_history` of the stored window, anchored at the vessel's latest
+report (the forecast's origin), and the truth is the cleaned track interpolated at origin + k h.
+
+One deliberate difference from the live service: the store keeps ``window_s + 1 h`` behind the
+latest report instead of exactly 10 h, so that a window always reaches back the full 10 h (with
+exactly 10 h kept, the oldest fix usually lies a few seconds short of origin - 10 h and
+:func:`~service.resample.hourly_history` then counts only 9 whole hours).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from service.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.report_validation import Fix
+from service.resample import hourly_history, interp_track
+from service.window_store import InProcessWindowStore, WindowPolicy
+from training.cleaning import clean
+from training.evaluation import SampleSet
+from training.readers import read_traj
+
+#: Margin the replay store keeps beyond the 10 h history (see the module docstring).
+WINDOW_MARGIN_S = STEP_S
+
+
+@dataclass
+class ReplayStats:
+    """Counts of what the replay saw, for the report."""
+
+    voyages: int = 0
+    """Test voyages replayed."""
+    voyages_with_samples: int = 0
+    """Voyages that produced at least one forecast."""
+    raw_reports: int = 0
+    """Raw reports replayed."""
+    stored: int = 0
+    """Reports the window store accepted."""
+    rejected: dict[str, int] = field(default_factory=dict)
+    """Reports the store refused, by reason."""
+    grid_hours: int = 0
+    """Hourly grid points visited."""
+    samples: int = 0
+    """Forecasts made (grid hours with 10 h behind and 4 h ahead of continuous track)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return dict(self.__dict__)
+
+
+def _continuous(t_s: np.ndarray, lo_s: float, hi_s: float) -> bool:
+    """Whether sorted times ``t_s`` cover ``[lo_s, hi_s]`` with no gap over 1 h."""
+    i0 = int(np.searchsorted(t_s, lo_s, side="right")) - 1
+    i1 = int(np.searchsorted(t_s, hi_s, side="left"))
+    if i0 < 0 or i1 >= len(t_s):
+        return False
+    return bool(np.all(np.diff(t_s[i0 : i1 + 1]) <= VOYAGE_GAP_S))
+
+
+async def _replay_voyage(
+    mmsi: int,
+    raw: pl.DataFrame,
+    clean_t: np.ndarray,
+    clean_lat: np.ndarray,
+    clean_lon: np.ndarray,
+    stats: ReplayStats,
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]]:
+    """Forecast samples ``(hist_lat, hist_lon, true_lat, true_lon, origin_t_s)`` of one voyage."""
+    policy = WindowPolicy(window_s=HISTORY_STEPS * STEP_S + WINDOW_MARGIN_S)
+    store = InProcessWindowStore(policy)
+    t = raw.get_column("t_s").to_numpy()
+    lat = raw.get_column("lat").to_numpy()
+    lon = raw.get_column("lon").to_numpy()
+    samples = []
+    if len(t) == 0 or len(clean_t) == 0:
+        return samples
+    first_grid = int(np.ceil(t[0] / STEP_S)) * STEP_S
+    cursor = 0
+    last_origin = None
+    for g in range(first_grid, int(t[-1]) + 1, STEP_S):
+        stats.grid_hours += 1
+        upto = int(np.searchsorted(t, g, side="right"))
+        fixes = [
+            Fix(mmsi=mmsi, t_s=int(t[i]), lat_deg=float(lat[i]), lon_deg=float(lon[i]))
+            for i in range(cursor, upto)
+        ]
+        cursor = upto
+        if fixes:
+            for outcome in await store.ingest(fixes, now_s=time.time()):
+                if outcome.result.accepted:
+                    stats.stored += 1
+                else:
+                    key = str(outcome.result.value)
+                    stats.rejected[key] = stats.rejected.get(key, 0) + 1
+        track = await store.window(mmsi)
+        if track is None or len(track) < 2:
+            continue
+        origin = float(track.t_s[-1])
+        if origin == last_origin:
+            continue
+        if not _continuous(
+            clean_t, origin - HISTORY_STEPS * STEP_S, origin + MAX_HORIZON_H * STEP_S
+        ):
+            continue
+        hist = hourly_history(track.t_s, track.lat_deg, track.lon_deg, steps=HISTORY_STEPS)
+        if hist.history_h < HISTORY_STEPS:
+            continue
+        tq = origin + STEP_S * np.arange(1, MAX_HORIZON_H + 1, dtype=np.float64)
+        true_lat, true_lon = interp_track(clean_t, clean_lat, clean_lon, tq)
+        samples.append((hist.lat_deg, hist.lon_deg, true_lat, true_lon, origin))
+        last_origin = origin
+    return samples
+
+
+def replay_samples(
+    voyages: pl.DataFrame, files: dict[str, Path], *, split: str = "test"
+) -> tuple[SampleSet, ReplayStats, np.ndarray]:
+    """The judged protocol's samples for the voyages of ``split``.
+
+    ``voyages`` is the dataset's ``voyages.parquet`` (source, mmsi, start_s, end_s, split);
+    ``files`` maps a source (file stem) to its tracktable file. Returns the sample set (name
+    ``"replay"``; groups = voyage_idx), the counts, and the ``[R]`` origin times (epoch s).
+    """
+    stats = ReplayStats()
+    rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]] = []
+    groups: list[int] = []
+    chosen = voyages.filter(pl.col("split") == split).sort("voyage_idx")
+    for source in chosen.get_column("source").unique().sort().to_list():
+        if source not in files:
+            continue
+        raw_all = read_traj(files[source])
+        raw_all = raw_all.filter(
+            pl.col("lat").is_not_null() & pl.col("lon").is_not_null() & pl.col("t_s").is_not_null()
+        ).sort(["mmsi", "t_s"])
+        fixes = clean(raw_all).fixes
+        for voy in chosen.filter(pl.col("source") == source).iter_rows(named=True):
+            stats.voyages += 1
+            mmsi, lo, hi = int(voy["mmsi"]), int(voy["start_s"]), int(voy["end_s"])
+            raw = raw_all.filter(
+                (pl.col("mmsi") == mmsi) & (pl.col("t_s") >= lo - 60) & (pl.col("t_s") <= hi + 60)
+            )
+            stats.raw_reports += raw.height
+            keep = (fixes.mmsi == mmsi) & (fixes.t_s >= lo - 60) & (fixes.t_s <= hi + 60)
+            got = asyncio.run(
+                _replay_voyage(
+                    mmsi,
+                    raw,
+                    fixes.t_s[keep].astype(np.float64),
+                    fixes.lat[keep],
+                    fixes.lon[keep],
+                    stats,
+                )
+            )
+            if got:
+                stats.voyages_with_samples += 1
+            rows.extend(got)
+            groups.extend([int(voy["voyage_idx"])] * len(got))
+    stats.samples = len(rows)
+    n = len(rows)
+
+    def stack(i: int, width: int) -> np.ndarray:
+        return np.array([r[i] for r in rows]).reshape(n, width)
+
+    samples = SampleSet(
+        name="replay",
+        hist_lat=stack(0, HISTORY_STEPS + 1),
+        hist_lon=stack(1, HISTORY_STEPS + 1),
+        sog_kn=np.full(n, np.nan),
+        cog_deg=np.full(n, np.nan),
+        true_lat=stack(2, MAX_HORIZON_H),
+        true_lon=stack(3, MAX_HORIZON_H),
+        groups=np.asarray(groups, np.int64),
+    )
+    return samples, stats, np.array([r[4] for r in rows], np.float64)
