@@ -1,0 +1,1 @@
+"""The HTTP API (v1): thin routers per resource, schemas and dependencies."""

@@ -1,0 +1,54 @@
+"""Request dependencies as ``Annotated`` aliases (tests swap them via ``dependency_overrides``)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Request
+
+from service.config import Settings
+from service.metrics import Metrics
+from service.predictor import OnnxPolicy
+from service.resources import ForecastSink, Resources
+from service.window_store import WindowStore
+
+
+def get_resources(request: Request) -> Resources:
+    """The resources the lifespan opened (``app.state.resources``)."""
+    resources: Resources = request.app.state.resources
+    return resources
+
+
+ResourcesDep = Annotated[Resources, Depends(get_resources)]
+
+
+def get_settings_dep(resources: ResourcesDep) -> Settings:
+    """The settings the app was built with."""
+    return resources.settings
+
+
+def get_store(resources: ResourcesDep) -> WindowStore:
+    """The window store."""
+    return resources.store
+
+
+def get_predictor(resources: ResourcesDep) -> OnnxPolicy | None:
+    """The loaded ONNX policy, or None when serving fallbacks only."""
+    return resources.policy
+
+
+def get_metrics(resources: ResourcesDep) -> Metrics:
+    """The process's metrics."""
+    return resources.metrics
+
+
+def get_forecast_sink(resources: ResourcesDep) -> ForecastSink:
+    """Where served forecasts go (no-op unless an extension installs one)."""
+    return resources.forecast_sink
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+StoreDep = Annotated[WindowStore, Depends(get_store)]
+PredictorDep = Annotated[OnnxPolicy | None, Depends(get_predictor)]
+MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+ForecastSinkDep = Annotated[ForecastSink, Depends(get_forecast_sink)]

@@ -1,0 +1,101 @@
+"""Prometheus metrics of one service process (base units, bounded labels, never an MMSI).
+
+Each app owns its own :class:`prometheus_client.CollectorRegistry`, so several apps (tests) never
+collide and ``/metrics`` shows exactly this process's series.
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+from prometheus_client import (
+    CONTENT_TYPE_LATEST,
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    generate_latest,
+)
+
+#: Buckets (s) for latencies expected in milliseconds: 0.25 ms .. 2.5 s.
+MS_BUCKETS_S: Final = (
+    0.00025,
+    0.0005,
+    0.001,
+    0.0025,
+    0.005,
+    0.0075,
+    0.01,
+    0.025,
+    0.05,
+    0.1,
+    0.25,
+    0.5,
+    1.0,
+    2.5,
+)
+#: The Content-Type of the exposition format.
+CONTENT_TYPE: Final = CONTENT_TYPE_LATEST
+
+
+class Metrics:
+    """The service's counters, histograms and gauges on a registry of their own."""
+
+    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+        self.registry = registry or CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.reports_ingested = Counter(
+            "vts_reports_ingested",
+            "Position reports received, by result (stored, duplicate, superseded, invalid, "
+            "too_old, conflict, jump, course_flip, store_unavailable).",
+            ["result"],
+            registry=r,
+        )
+        self.forecast_duration = Histogram(
+            "vts_forecast_duration_seconds",
+            "Time to compute forecasts (store read, features, rollout), by request kind.",
+            ["kind"],
+            buckets=MS_BUCKETS_S,
+            registry=r,
+        )
+        self.inference_duration = Histogram(
+            "vts_inference_duration_seconds",
+            "Time of one batched ONNX Runtime call (one forecast step for all vessels).",
+            buckets=MS_BUCKETS_S,
+            registry=r,
+        )
+        self.forecasts = Counter(
+            "vts_forecasts", "Vessel forecasts served, by method.", ["method"], registry=r
+        )
+        self.vessels_tracked = Gauge(
+            "vts_vessels_tracked",
+            "Vessels with a window in the store (heard within the TTL).",
+            registry=r,
+        )
+        self.model_loaded = Gauge(
+            "vts_model_loaded",
+            "1 when the ONNX model is loaded, 0 when serving fallbacks only.",
+            registry=r,
+        )
+        self.store_unavailable = Counter(
+            "vts_store_unavailable",
+            "Requests answered 503 because the store was down.",
+            registry=r,
+        )
+        self.request_duration = Histogram(
+            "vts_http_request_duration_seconds",
+            "HTTP request latency by route template and method.",
+            ["route", "method"],
+            buckets=MS_BUCKETS_S,
+            registry=r,
+        )
+        self.requests = Counter(
+            "vts_http_requests",
+            "HTTP requests by route template, method and status code.",
+            ["route", "method", "status"],
+            registry=r,
+        )
+
+    def render(self) -> bytes:
+        """The exposition text of every metric on this registry."""
+        return bytes(generate_latest(self.registry))

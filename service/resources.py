@@ -1,0 +1,160 @@
+"""Everything one service process holds open, built and closed by the app's lifespan.
+
+:func:`open_resources` is the one place resources come to life: the window store (Redis when
+``VTS_REDIS_URL`` is set, else in-process), the ONNX policy (or the reason it is not loaded), the
+metrics registry and a background task that keeps the tracked-vessel gauge fresh. Everything that
+needs closing is registered on ``resources.stack`` (an :class:`contextlib.AsyncExitStack`), so an
+extension adds its own resource with ``await resources.stack.enter_async_context(...)`` and it is
+closed in reverse order on shutdown.
+
+Hooks for extensions (persistence, API keys):
+
+- ``forecast_sink``: every served forecast batch is handed to ``forecast_sink.submit(forecasts)``
+  (a list of :class:`service.api.schemas.ForecastOut`); the default drops them. A sink must not
+  block or raise.
+- ``readiness_checks``: async callables returning ``(name, ok)``; ``/readyz`` runs them all.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from contextlib import AsyncExitStack, asynccontextmanager
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from service.config import Settings
+from service.errors import ModelError, StoreUnavailableError
+from service.metrics import Metrics
+from service.predictor import OnnxPolicy
+from service.window_store import (
+    InProcessWindowStore,
+    RedisWindowStore,
+    WindowPolicy,
+    WindowStore,
+)
+
+log = logging.getLogger("vts.resources")
+
+#: A readiness check: an async callable answering ``(name, ok)``; it should not raise.
+ReadinessCheck = Callable[[], Awaitable[tuple[str, bool]]]
+#: Seconds between refreshes of the ``vts_vessels_tracked`` gauge.
+GAUGE_REFRESH_S = 5.0
+
+
+class ForecastSink(Protocol):
+    """Receives every served forecast (e.g. the forecast log)."""
+
+    def submit(self, forecasts: Sequence[Any]) -> None:
+        """Take the forecasts of one request; must neither block nor raise."""
+        ...
+
+
+class NullForecastSink:
+    """The default sink: forecasts are not recorded."""
+
+    def submit(self, forecasts: Sequence[Any]) -> None:
+        """Drop the forecasts."""
+
+
+@dataclass
+class Resources:
+    """The process's resources (``app.state.resources``)."""
+
+    settings: Settings
+    store: WindowStore
+    metrics: Metrics
+    policy: OnnxPolicy | None
+    """The loaded model, or None: forecasts then come from the named fallbacks."""
+    model_error: str | None
+    """Why the model is not loaded (None when it is)."""
+    stack: AsyncExitStack
+    forecast_sink: ForecastSink = field(default_factory=NullForecastSink)
+    readiness_checks: list[ReadinessCheck] = field(default_factory=list)
+    started_s: float = field(default_factory=time.time)
+
+
+def window_policy(settings: Settings) -> WindowPolicy:
+    """The window rules from the settings."""
+    return WindowPolicy(
+        window_s=settings.window_s,
+        resolution_s=settings.window_resolution_s,
+        ttl_s=settings.vessel_ttl_s,
+    )
+
+
+def build_store(settings: Settings) -> WindowStore:
+    """Redis when ``redis_url`` is set, else the in-process store."""
+    policy = window_policy(settings)
+    if settings.redis_url:
+        return RedisWindowStore.from_url(
+            settings.redis_url, prefix=settings.redis_key_prefix, policy=policy
+        )
+    return InProcessWindowStore(policy)
+
+
+def load_policy(settings: Settings) -> tuple[OnnxPolicy | None, str | None]:
+    """The ONNX policy, or None and the reason (a missing or corrupt model is not fatal)."""
+    try:
+        policy = OnnxPolicy(settings.model_path, threads=settings.onnx_threads)
+    except ModelError as exc:
+        log.warning("model not loaded, serving fallbacks only: %s", exc)
+        return None, str(exc)
+    log.info("model %s loaded from %s", policy.version, settings.model_path)
+    return policy, None
+
+
+async def refresh_vessel_gauge(resources: Resources) -> None:
+    """Set ``vts_vessels_tracked`` from the store (a store outage leaves the last value)."""
+    with contextlib.suppress(StoreUnavailableError):
+        count = await resources.store.vessel_count(now_s=time.time())
+        resources.metrics.vessels_tracked.set(count)
+
+
+async def _gauge_loop(resources: Resources) -> None:
+    while True:
+        await refresh_vessel_gauge(resources)
+        await asyncio.sleep(GAUGE_REFRESH_S)
+
+
+@asynccontextmanager
+async def open_resources(settings: Settings) -> AsyncIterator[Resources]:
+    """Build every resource; close them all (in reverse order) when the block ends."""
+    async with AsyncExitStack() as stack:
+        store = build_store(settings)
+        stack.push_async_callback(store.aclose)
+        policy, model_error = load_policy(settings)
+        metrics = Metrics()
+        metrics.model_loaded.set(1 if policy is not None else 0)
+        resources = Resources(
+            settings=settings,
+            store=store,
+            metrics=metrics,
+            policy=policy,
+            model_error=model_error,
+            stack=stack,
+        )
+
+        async def store_ready() -> tuple[str, bool]:
+            try:
+                await store.ping()
+            except StoreUnavailableError:
+                return "store", False
+            return "store", True
+
+        async def model_ready() -> tuple[str, bool]:
+            return "model", resources.policy is not None
+
+        resources.readiness_checks.extend([store_ready, model_ready])
+        task = asyncio.create_task(_gauge_loop(resources), name="vts-vessel-gauge")
+
+        async def stop_task() -> None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+        stack.push_async_callback(stop_task)
+        yield resources
