@@ -59,7 +59,32 @@ def _rfc3339(value: Any) -> str:
 def record_from_forecast(
     forecast: Any, *, issued_at: datetime, model_id: int | None
 ) -> ForecastRecord:
-    """Build the log row of one served forecast (the API's forecast object, or its dict)."""
+    """Build the log row of one served forecast.
+
+    Takes the service's internal forecast (``service.forecasting.Forecast``: epoch-second and
+    ``*_deg`` fields), the API's forecast model, or its JSON dict.
+    """
+    if hasattr(forecast, "origin_t_s"):
+        return ForecastRecord(
+            mmsi=int(forecast.mmsi),
+            origin_time=datetime.fromtimestamp(float(forecast.origin_t_s), UTC),
+            origin_lat=float(forecast.origin_lat_deg),
+            origin_lon=float(forecast.origin_lon_deg),
+            points=tuple(
+                {
+                    "horizon_h": int(p.horizon_h),
+                    "timestamp": _rfc3339(datetime.fromtimestamp(float(p.t_s), UTC)),
+                    "lat": float(p.lat_deg),
+                    "lon": float(p.lon_deg),
+                }
+                for p in forecast.points
+            ),
+            method=str(forecast.method),
+            model_version=None if forecast.model_version is None else str(forecast.model_version),
+            history_h=float(forecast.history_h),
+            issued_at=issued_at,
+            model_id=model_id,
+        )
     data = _as_dict(forecast)
     origin = data["origin"]
     points = tuple(

@@ -190,3 +190,31 @@ def test_stop_while_down_counts_the_unwritten(
     assert _wait(lambda: writer.write_failures_total >= 1)
     writer.stop(timeout_s=2)
     assert writer.written_total == 0 and writer.dropped_total == 40 and writer.pending == 0
+
+
+def test_record_from_the_internal_forecast() -> None:
+    from service.forecasting import Forecast, ForecastPoint, Method
+
+    origin_s = T0.timestamp()
+    internal = Forecast(
+        mmsi=366_000_001,
+        method=next(iter(Method)),
+        model_version=None,
+        origin_t_s=origin_s,
+        origin_lat_deg=40.5,
+        origin_lon_deg=-74.0,
+        points=tuple(
+            ForecastPoint(horizon_h=k, t_s=origin_s + 3600 * k, lat_deg=40.5 + k, lon_deg=-74.0)
+            for k in (1, 2)
+        ),
+        history_h=3,
+    )
+    rec = record_from_forecast(internal, issued_at=T0, model_id=None)
+    assert rec.origin_time == T0 and rec.method == str(next(iter(Method)))
+    assert rec.points[1] == {
+        "horizon_h": 2,
+        "timestamp": "2020-06-30T04:07:55Z",
+        "lat": 42.5,
+        "lon": -74.0,
+    }
+    assert rec.history_h == 3.0 and rec.model_version is None
