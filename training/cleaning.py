@@ -12,7 +12,8 @@ Every report that is dropped is counted under exactly one reason, the first in
 7. ``outside_bbox``: outside the optional bounding box;
 8. ``duplicate_timestamp``: a second report of one vessel at the same second (the first is kept);
 9. ``sog_over_max``: reported SOG above 30 kn (the paper);
-10. ``course_flip``: COG more than 90 deg away from the previous kept fix's within 10 s (the paper);
+10. ``course_flip``: COG more than 90 deg away from that of the previous kept fix with a COG,
+    within 10 s (the paper);
 11. ``implied_speed``: the move from the previous kept fix implies more than 30 kn (GPS jumps).
 
 The last two are sequential ("previous *kept* fix"): a jump is compared with the last good fix, not
@@ -394,11 +395,16 @@ def clean(
         drop("sog_over_max", fixes.sog_kn > config.max_sog_kn)
     fixes = fixes.take(alive)
 
-    if len(fixes) > 1 and not np.isnan(fixes.cog_deg).all():
+    has_cog = ~np.isnan(fixes.cog_deg)
+    if int(has_cog.sum()) > 1:
+        # Reports without a COG can neither flip nor anchor a flip: the rule runs on the others.
+        with_cog = fixes.take(has_cog)
         bad, violates, restart = _course_flip_rule(
-            fixes, config.max_course_change_deg, config.course_flip_window_s
+            with_cog, config.max_course_change_deg, config.course_flip_window_s
         )
-        keep = sequential_filter(_group_start(fixes.mmsi), bad, violates, restart)
+        keep_sub = sequential_filter(_group_start(with_cog.mmsi), bad, violates, restart)
+        keep = np.ones(len(fixes), np.bool_)
+        keep[np.flatnonzero(has_cog)[~keep_sub]] = False
         drops["course_flip"] += int((~keep).sum())
         fixes = fixes.take(keep)
     if len(fixes) > 1:

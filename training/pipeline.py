@@ -17,6 +17,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -169,10 +170,11 @@ def prepare(
     say = progress or (lambda line: print(line, file=sys.stderr, flush=True))
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime()) + f"-{os.getpid()}"
-    release = out.parent / f".{out.name}-{stamp}"
+    stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime())
+    release = Path(tempfile.mkdtemp(prefix=f".{out.name}-{stamp}-", dir=out.parent))
+    release.chmod(0o755)
     parts_dir = release / "_parts"
-    parts_dir.mkdir(parents=True)
+    parts_dir.mkdir()
     try:
         manifest = _build(config, release, parts_dir, say)
         shutil.rmtree(parts_dir)
