@@ -28,6 +28,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service.api.routers import forecasts, health, positions, vessels
 from service.config import Settings, get_settings
 from service.errors import StoreUnavailableError
+from service.operations import Operations
 from service.resources import Resources, open_resources
 
 request_log = logging.getLogger("vts.request")
@@ -144,10 +145,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """The service app for ``settings`` (default: the ``VTS_*`` environment)."""
     settings = settings or get_settings()
     configure_logging(settings.log_level)
+    operations = Operations(settings)  # database, model registry, forecast log, API keys
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         async with open_resources(settings) as resources:
+            await operations.start(resources)
             app.state.resources = resources
             try:
                 yield
@@ -176,6 +179,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     for router in (positions.router, vessels.router, forecasts.router, health.router):
         app.include_router(router)
+    operations.install(app)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     if settings.cors_origins:
         app.add_middleware(

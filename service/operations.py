@@ -1,8 +1,8 @@
-"""What operations adds to the app: database, model registry, forecast log, API keys, CORS.
+"""What operations adds to the app: database, model registry, forecast log, API keys.
 
 ``create_app`` builds one :class:`Operations` and calls :meth:`Operations.install` (middleware and
-routes must exist before the app starts); the lifespan calls :meth:`Operations.start` after the
-model is loaded and :meth:`Operations.stop` at shutdown.
+routes must exist before the app starts); the lifespan calls :meth:`Operations.start` once the
+resources are open, which registers :meth:`Operations.stop` on their exit stack.
 
 Start-up: the database is migrated to Alembic head (or the service refuses to start with a
 ``SchemaError``); the loaded model is recorded in the registry after its ONNX file's hash is
@@ -21,18 +21,18 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import FastAPI, Request
-from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
-from prometheus_client import REGISTRY, CollectorRegistry
+from prometheus_client import CollectorRegistry
 
 from service.auth import ApiKeyMiddleware, KeyGuard, KeySnapshot, load_snapshot
 from service.config import Settings
 from service.db.engine import Database
 from service.db.forecast_log import ForecastLogCollector, ForecastLogWriter
 from service.db.migrate import open_database
-from service.db.repository import record_model_load
-from service.errors import DatabaseUnavailableError
-from service.model_card import ModelCard
+from service.db.repository import record_model_load, verify_model_file
+from service.errors import DatabaseUnavailableError, ModelError
+from service.model_card import ModelCard, sidecar_path
+from service.resources import Resources
 
 log = logging.getLogger(__name__)
 
@@ -43,9 +43,9 @@ READINESS_TIMEOUT_S = 2.0
 class Operations:
     """Owns the database, the forecast-log writer and the key guard of one app."""
 
-    def __init__(self, settings: Settings, *, registry: CollectorRegistry | None = None) -> None:
+    def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.registry = registry if registry is not None else REGISTRY
+        self.registry: CollectorRegistry | None = None
         self.database: Database | None = None
         self.writer: ForecastLogWriter | None = None
         self.model_id: int | None = None
@@ -55,20 +55,13 @@ class Operations:
     # -- wiring (create_app) -----------------------------------------------------------------
 
     def install(self, app: FastAPI) -> None:
-        """Add the key middleware, CORS (only if origins are configured), the forecast-log
-        route and a last-resort error handler that never shows a stack trace."""
+        """Add the key middleware, the forecast-log route and a last-resort error handler that
+        never shows a stack trace. Call it before the app's outer middleware (request log,
+        CORS) is added, so that those also see the answers to unauthorised requests."""
         from service.api import forecast_log
 
         app.state.operations = self
         app.include_router(forecast_log.router)
-        if self.settings.cors_origins:
-            app.add_middleware(
-                CORSMiddleware,
-                allow_origins=self.settings.cors_origins,
-                allow_methods=["GET", "POST"],
-                allow_headers=["Content-Type", "X-API-Key"],
-                max_age=600,
-            )
         app.add_middleware(
             ApiKeyMiddleware,
             guard=self.guard,
@@ -78,20 +71,46 @@ class Operations:
 
     # -- lifespan ----------------------------------------------------------------------------
 
-    async def start(self, *, model_path: Path | None, card: ModelCard | None) -> None:
-        """Migrate, record the model, start the log writer, read the keys (see module doc)."""
+    async def start(self, resources: Resources) -> None:
+        """Migrate, record the model, start the log writer, read the keys (see module doc);
+        hook into ``resources`` (sink, readiness, metrics) and register :meth:`stop` on its
+        exit stack. Raises SchemaError, DatabaseUnavailableError, or ModelError for a model
+        file whose hash differs from its sidecar."""
+        card = await asyncio.to_thread(self._model_card, resources)
         self.database = await asyncio.to_thread(open_database, self.settings.database_url)
-        if model_path is not None and card is not None:
-            self.model_id = await asyncio.to_thread(self._record_model, model_path, card)
+        resources.stack.push_async_callback(self.stop)
+        if card is not None:
+            self.model_id = await asyncio.to_thread(
+                self._record_model, self.settings.model_path, card
+            )
         self.writer = ForecastLogWriter(
             self.database,
             retention_s=self.settings.forecast_log_retention_s,
             model_id=self.model_id,
         )
         self.writer.start()
+        self.registry = resources.metrics.registry
         self._collector = ForecastLogCollector(self.writer)
         self.registry.register(self._collector)
         await asyncio.to_thread(self.guard.prime)
+        resources.forecast_sink = self
+        resources.readiness_checks.append(self.database_ready)
+
+    def _model_card(self, resources: Resources) -> ModelCard | None:
+        """The sidecar of the model to record; ModelError when the model file is present but
+        does not match its sidecar (the service refuses to start rather than serve it)."""
+        if resources.policy is not None:
+            return resources.policy.card
+        model_path = Path(self.settings.model_path)
+        card_path = sidecar_path(model_path)
+        if not (model_path.is_file() and card_path.is_file()):
+            return None  # no model shipped: the named fallbacks serve, readiness says so
+        try:
+            card = ModelCard.load(card_path)
+        except ValueError as exc:
+            raise ModelError(f"model sidecar {card_path} is unreadable: {exc}") from exc
+        verify_model_file(onnx_path=model_path, card=card)
+        return card
 
     def _record_model(self, model_path: Path, card: ModelCard) -> int:
         assert self.database is not None
@@ -113,11 +132,13 @@ class Operations:
         """Flush the log (bounded wait), unregister its metrics, close the database."""
         if self.writer is not None:
             await asyncio.to_thread(self.writer.stop, timeout_s=5.0)
-        if self._collector is not None:
+            self.writer = None
+        if self._collector is not None and self.registry is not None:
             self.registry.unregister(self._collector)
             self._collector = None
         if self.database is not None:
             self.database.dispose()
+            self.database = None
 
     # -- hooks -------------------------------------------------------------------------------
 
