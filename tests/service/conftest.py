@@ -1,0 +1,62 @@
+"""Fixtures of the service tests: a real ONNX actor, settings and a client of the ASGI app."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.config import DEFAULT_MODEL_PATH, Settings
+from service.features import FeatureConfig
+from tests.service.actor_factory import build_actor
+
+#: The small test actor: the exported model's I/O on a 16 x 16 raster.
+TEST_FEATURES = FeatureConfig(grid_n=16)
+
+
+@pytest.fixture()
+def anyio_backend() -> str:
+    return "asyncio"
+
+
+@pytest.fixture(scope="session")
+def actor_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real (small) ONNX actor with its sidecar, built for the session."""
+    path = tmp_path_factory.mktemp("model") / "cnn_ppo_actor.onnx"
+    build_actor(path, TEST_FEATURES)
+    return path
+
+
+@pytest.fixture(scope="session")
+def serving_model_path(actor_path: Path) -> Path:
+    """The committed model once it exists, else the test actor."""
+    return DEFAULT_MODEL_PATH if DEFAULT_MODEL_PATH.is_file() else actor_path
+
+
+@pytest.fixture()
+def make_client(actor_path: Path) -> Iterator[Callable[..., TestClient]]:
+    """Build a started app (lifespan run) from settings overrides; closed after the test."""
+    clients: list[TestClient] = []
+
+    def make(**overrides: Any) -> TestClient:
+        overrides.setdefault("model_path", actor_path)
+        overrides.setdefault("redis_url", None)
+        settings = Settings(**overrides)
+        client = TestClient(create_app(settings), raise_server_exceptions=True)
+        client.__enter__()
+        clients.append(client)
+        return client
+
+    yield make
+    for client in clients:
+        client.__exit__(None, None, None)
+
+
+@pytest.fixture()
+def client(make_client: Callable[..., TestClient]) -> TestClient:
+    """An app with the in-process store and the test actor."""
+    return make_client()
