@@ -1,0 +1,200 @@
+"""Evaluation metrics on hand-built cases, and a seconds-long ``vts evaluate`` smoke run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.features import FeatureConfig
+from service.geodesy import destination, from_local_km
+from service.model_card import sha256_file
+from tests.service.actor_factory import build_actor
+from training.dataset import WINDOW_POINTS, Windows
+from training.evaluation import (
+    ForecastCache,
+    MethodRun,
+    SampleSet,
+    bootstrap_rmse_difference,
+    complete_windows,
+    horizon_errors,
+    rmse,
+    summarise,
+    verdict_words,
+)
+from training.pipeline import PrepareConfig, prepare
+from training.readers import tracktable_paths
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def test_rmse_of_a_hand_built_case() -> None:
+    assert np.isclose(rmse([3.0, 4.0])[()], np.sqrt(12.5))
+    assert np.allclose(rmse([[1.0, 0.0], [1.0, 2.0]]), [1.0, np.sqrt(2.0)])
+
+
+def test_longitude_errors_are_taken_the_short_way_round_the_antimeridian() -> None:
+    err = horizon_errors(
+        np.array([[10.0]]), np.array([[179.9]]), np.array([[10.0]]), np.array([[-179.9]])
+    )
+    assert np.isclose(err.dlon_deg[0, 0], -0.2)
+    assert err.dist_km[0, 0] < 25.0
+
+
+def test_per_horizon_summary_keeps_horizons_apart() -> None:
+    # Forecast k hours ahead lies exactly k km north of the truth (k = 1..4), for every sample.
+    s = 5
+    true_lat = np.tile(np.linspace(40.0, 41.0, 4), (s, 1))
+    true_lon = np.full((s, 4), -70.0)
+    pred_lat, pred_lon = from_local_km(true_lat, true_lon, 0.0, np.arange(1.0, 5.0)[None, :])
+    rows = summarise(horizon_errors(pred_lat, pred_lon, true_lat, true_lon))
+    assert [r["horizon_h"] for r in rows] == [1, 2, 3, 4]
+    for k, row in enumerate(rows, start=1):
+        assert np.isclose(row["rmse_km"], k, rtol=1e-3)
+        assert np.isclose(row["mean_km"], k, rtol=1e-3)
+        assert np.isclose(row["median_km"], k, rtol=1e-3)
+        assert np.isclose(row["rmse_lat_deg"], pred_lat[0, k - 1] - true_lat[0, k - 1])
+        assert row["rmse_lon_deg"] < 1e-12 and row["n"] == s
+
+
+def test_summary_refuses_samples_that_are_not_identical() -> None:
+    lat = np.array([[1.0, np.nan]])
+    with pytest.raises(AssertionError, match="identical"):
+        summarise(horizon_errors(lat, lat, lat, lat))
+
+
+def _windows(n_future: list[int]) -> Windows:
+    s = len(n_future)
+    lat, lon = destination(40.0, -70.0, 0.0, 10.0 * np.arange(WINDOW_POINTS)[None, :])
+    lat, lon = np.repeat(lat, s, 0), np.repeat(lon, s, 0)
+    for i, nf in enumerate(n_future):
+        lat[i, 11 + nf :] = np.nan
+        lon[i, 11 + nf :] = np.nan
+    return Windows(
+        t_s=np.tile(np.arange(WINDOW_POINTS) * 3600.0, (s, 1)),
+        lat=lat,
+        lon=lon,
+        sog_kn=np.full(s, np.nan),
+        cog_deg=np.full(s, np.nan),
+        voyage_idx=np.arange(s, dtype=np.int64),
+        mmsi=np.arange(s, dtype=np.int64),
+        n_future=np.array(n_future, np.int64),
+    )
+
+
+def test_identical_samples_need_every_future_hour_and_align_with_the_truth() -> None:
+    w = _windows([4, 2, 4, 1])
+    assert complete_windows(w, 4).tolist() == [0, 2]
+    assert complete_windows(w, 1).tolist() == [0, 1, 2, 3]
+    samples = SampleSet.from_windows("test", w, 4)
+    assert len(samples) == 2 and samples.steps == 4 and not samples.has_course
+    assert np.array_equal(samples.true_lat, w.lat[[0, 2], 11:15])
+    assert np.array_equal(samples.hist_lon, w.lon[[0, 2], :11])
+    assert samples.groups.tolist() == [0, 2]
+
+
+def test_bootstrap_difference_of_identical_methods_is_zero_and_of_a_better_one_negative() -> None:
+    rng = np.random.default_rng(0)
+    errors = rng.uniform(0, 10, (60, 4))
+    groups = np.arange(60) // 3
+    diff, low, high = bootstrap_rmse_difference(errors, errors, groups, n_boot=200)
+    assert np.allclose(diff, 0) and np.allclose(low, 0) and np.allclose(high, 0)
+    diff, low, high = bootstrap_rmse_difference(0.5 * errors, errors, groups, n_boot=200)
+    assert np.all(diff < 0) and np.all(high < 0) and np.all(low <= diff) and np.all(diff <= high)
+    assert np.allclose(diff, -0.5 * rmse(errors))
+
+
+def test_verdict_words_say_when_the_model_does_not_win() -> None:
+    assert verdict_words(-1.0, -1.5, -0.5, "stay-put").startswith("beats stay-put by 1.00 km")
+    assert verdict_words(1.0, 0.5, 1.5, "stay-put").startswith("does NOT beat stay-put")
+    assert "within noise" in verdict_words(-0.2, -0.6, 0.3, "Kalman CV")
+
+
+def test_forecast_cache_round_trip(tmp_path: Path) -> None:
+    cache = ForecastCache(tmp_path)
+    lat = np.arange(8.0).reshape(2, 4)
+    run = MethodRun("m", "neural", {"test": (lat, lat + 1)}, 1.5, 0.2, {"q": 1.0})
+    cache.save("k", run)
+    back = cache.load("k")
+    assert back is not None and back.cached and back.info == {"q": 1.0}
+    assert np.array_equal(back.forecasts["test"][1], lat + 1) and back.fit_seconds == 1.5
+    assert cache.load("other") is None
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The three bundled tracktable files through ``vts prepare`` (about 2 s)."""
+    out = tmp_path_factory.mktemp("eval") / "dataset"
+    prepare(
+        PrepareConfig(source="tracktable", inputs=tuple(tracktable_paths())),
+        out,
+        progress=lambda _line: None,
+    )
+    return out
+
+
+def test_vts_evaluate_smoke_writes_the_report(tiny_dataset: Path, tmp_path: Path) -> None:
+    model = tmp_path / "models" / "actor.onnx"
+    build_actor(model, FeatureConfig(grid_n=8), scale_km=2.0)
+    out = tmp_path / "reports"
+    cmd = [
+        sys.executable,
+        "-c",
+        "from service.cli import main; raise SystemExit(main())",
+        "evaluate",
+        "--data",
+        str(tiny_dataset),
+        "--model",
+        str(model),
+        "--run",
+        str(tmp_path / "no-run"),
+        "--out",
+        str(out),
+        "--cache",
+        str(tmp_path / "cache"),
+        "--threads",
+        "1",
+        "--max-train-windows",
+        "300",
+        "--max-epochs",
+        "1",
+        "--supervised-epochs",
+        "1",
+        "--neural-budget-s",
+        "1",
+        "--cross-budget-s",
+        "1",
+    ]
+    proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-3000:]
+    doc = json.loads((out / "evaluation.json").read_text())
+    assert doc["model"]["onnx_sha256"] == sha256_file(model)
+    test = doc["tables"]["test"]
+    expected = {
+        "CNN-PPO",
+        "CNN (supervised)",
+        "BP",
+        "LSTM",
+        "GCN",
+        "Transformer",
+        "Kalman CV",
+        "polynomial",
+        "grey GM(1,1)",
+        "stay-put",
+        "constant velocity",
+    }
+    assert set(test) == expected, "dead reckoning needs SOG/COG, which tracktable lacks"
+    n = doc["sample_sets"]["test"]["n"]
+    assert n > 0 and all(len(rows) == 4 and rows[0]["n"] == n for rows in test.values())
+    assert all(len(rows) == 1 for rows in doc["tables"]["test_1h"].values())
+    assert doc["sample_sets"]["replay"]["n"] > 0 and set(doc["tables"]["replay"]) == expected
+    assert len(doc["cross_region"]["rotations"]) == 3
+    assert {c["horizon_h"] for c in doc["comparisons"]["test"]} == {1, 2, 3, 4}
+    md = (out / "evaluation.md").read_text()
+    assert "## Verdict" in md and doc["model"]["onnx_sha256"] in md
+    for fig in ("fig7_horizon_errors", "fig8_training_time_latency", "fig10_trajectories"):
+        assert (out / "figures" / f"{fig}.png").stat().st_size > 1000
