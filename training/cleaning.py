@@ -33,7 +33,7 @@ import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Final
+from typing import Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -53,7 +53,7 @@ from service.ais import (
     SOG_NOT_AVAILABLE_KN,
     VOYAGE_GAP_S,
 )
-from service.geodesy import EARTH_RADIUS_KM, haversine_km
+from service.geodesy import EARTH_RADIUS_KM
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -236,32 +236,47 @@ def sequential_filter(
 
 
 def _implied_speed_rule(
-    fixes: Fixes, max_kn: float, reset_s: float
+    t_s: IntArray, lat_deg: FloatArray, lon_deg: FloatArray, max_kn: float, reset_s: float
 ) -> tuple[BoolArray, Callable[[int, int], bool], Callable[[int, int], bool]]:
-    t = fixes.t_s.astype(np.float64)
-    lat, lon = fixes.lat, fixes.lon
-    dist_km = haversine_km(lat[:-1], lon[:-1], lat[1:], lon[1:])
-    dt_s = np.diff(t)
-    max_km_per_s = max_kn * METERS_PER_NM / 1000.0 / 3600.0
-    bad = np.zeros(t.size, np.bool_)
-    bad[1:] = (dist_km > max_km_per_s * dt_s) & (dt_s <= reset_s)
-    lat_r = np.radians(lat).tolist()
-    lon_r = np.radians(lon).tolist()
-    t_list = t.tolist()
+    """Pair test "the move implies more than ``max_kn``", vectorised and scalar.
 
-    def violates(a: int, j: int) -> bool:
-        dlat = lat_r[j] - lat_r[a]
-        dlon = lon_r[j] - lon_r[a]
+    The vectorised haversine compares ``a = hav(d / R)`` with ``sin^2(v dt / 2R)`` through the
+    cheaper lower bound ``x^2 (1 - x^2 / 3)`` and confirms the few candidates exactly.
+    """
+    t = t_s.astype(np.float64)
+    lat = np.radians(lat_deg)
+    lon = np.radians(lon_deg)
+    dlat = np.diff(lat)
+    dlon = np.diff(lon)
+    wrap = np.abs(dlon) > np.pi
+    if wrap.any():
+        dlon[wrap] = (dlon[wrap] + np.pi) % (2.0 * np.pi) - np.pi
+    cos_lat = np.cos(lat)
+    a = np.sin(dlat * 0.5) ** 2 + cos_lat[:-1] * cos_lat[1:] * np.sin(dlon * 0.5) ** 2
+    dt_s = np.diff(t)
+    km_per_s = max_kn * METERS_PER_NM / 1000.0 / 3600.0
+    x = dt_s * (km_per_s / (2.0 * EARTH_RADIUS_KM))
+    x2 = x * x
+    maybe = (a > x2 * (1.0 - x2 / 3.0)) & (dt_s <= reset_s)
+    bad = np.zeros(t.size, np.bool_)
+    cand = np.flatnonzero(maybe)
+
+    def violates(i: int, j: int) -> bool:
+        la, lb = float(lat[i]), float(lat[j])
         h = (
-            math.sin(dlat / 2) ** 2
-            + math.cos(lat_r[a]) * math.cos(lat_r[j]) * math.sin(dlon / 2) ** 2
+            math.sin((lb - la) / 2) ** 2
+            + math.cos(la) * math.cos(lb) * math.sin((float(lon[j]) - float(lon[i])) / 2) ** 2
         )
         d_km = 2.0 * EARTH_RADIUS_KM * math.asin(math.sqrt(min(1.0, max(0.0, h))))
-        return bool(d_km > max_km_per_s * (t_list[j] - t_list[a]))
+        return bool(d_km > km_per_s * (float(t[j]) - float(t[i])))
 
-    def restart(a: int, j: int) -> bool:
-        return bool(t_list[j] - t_list[a] > reset_s)
+    def restart(i: int, j: int) -> bool:
+        return bool(float(t[j]) - float(t[i]) > reset_s)
 
+    if cand.size:
+        h = np.clip(a[cand], 0.0, 1.0)
+        d_km = 2.0 * EARTH_RADIUS_KM * np.arcsin(np.sqrt(h))
+        bad[cand + 1] = d_km > km_per_s * dt_s[cand]
     return bad, violates, restart
 
 
@@ -271,23 +286,23 @@ def _course_change_deg(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def _course_flip_rule(
-    fixes: Fixes, max_change_deg: float, window_s: float
+    t_s: IntArray, cog_deg: FloatArray, max_change_deg: float, window_s: float
 ) -> tuple[BoolArray, Callable[[int, int], bool], Callable[[int, int], bool]]:
-    t = fixes.t_s
-    cog = fixes.cog_deg
-    bad = np.zeros(t.size, np.bool_)
-    bad[1:] = (np.diff(t) <= window_s) & (_course_change_deg(cog[:-1], cog[1:]) > max_change_deg)
-    t_list = t.tolist()
-    cog_list = cog.tolist()
+    """Pair test "COG turned more than ``max_change_deg`` within ``window_s``"."""
+    bad = np.zeros(t_s.size, np.bool_)
+    close = np.flatnonzero(np.diff(t_s) <= window_s)
+    if close.size:
+        change = _course_change_deg(cog_deg[close], cog_deg[close + 1])
+        bad[close[change > max_change_deg] + 1] = True
 
-    def violates(a: int, j: int) -> bool:
-        if t_list[j] - t_list[a] > window_s:
+    def violates(i: int, j: int) -> bool:
+        if int(t_s[j]) - int(t_s[i]) > window_s:
             return False
-        change = abs((cog_list[j] - cog_list[a] + 180.0) % 360.0 - 180.0)
-        return bool(change > max_change_deg)  # NaN compares False: unknown COG never flips
+        change = abs((float(cog_deg[j]) - float(cog_deg[i]) + 180.0) % 360.0 - 180.0)
+        return bool(change > max_change_deg)
 
-    def restart(a: int, j: int) -> bool:
-        return bool(t_list[j] - t_list[a] > window_s)
+    def restart(i: int, j: int) -> bool:
+        return bool(int(t_s[j]) - int(t_s[i]) > window_s)
 
     return bad, violates, restart
 
@@ -298,9 +313,11 @@ def _group_start(mmsi: IntArray) -> BoolArray:
     return start
 
 
-def _vessel_type_keep(fixes: Fixes, types: tuple[int, ...]) -> BoolArray:
+def _vessel_type_keep(
+    mmsi: IntArray, vessel_type: npt.NDArray[np.int16], types: tuple[int, ...]
+) -> BoolArray:
     """Rows of vessels whose most frequent reported type is in ``types``."""
-    frame = pl.DataFrame({"mmsi": fixes.mmsi, "vessel_type": fixes.vessel_type})
+    frame = pl.DataFrame({"mmsi": mmsi, "vessel_type": vessel_type})
     typed = frame.filter(pl.col("vessel_type") >= 0)
     mode = (
         typed.group_by("mmsi", "vessel_type")
@@ -309,28 +326,44 @@ def _vessel_type_keep(fixes: Fixes, types: tuple[int, ...]) -> BoolArray:
         .unique("mmsi", keep="first")
     )
     kept = mode.filter(pl.col("vessel_type").is_in(list(types))).get_column("mmsi").to_numpy()
-    return np.isin(fixes.mmsi, kept)
+    return np.isin(mmsi, kept)
 
 
-def _null_fields(fixes: Fixes, nulled: Counter[str]) -> None:
-    sog = fixes.sog_kn
-    na = np.isclose(sog, SOG_NOT_AVAILABLE_KN, atol=1e-6)
-    bad = ~na & ((sog < 0.0) | (sog > SOG_NOT_AVAILABLE_KN))
-    nulled["sog_not_available"] += int(na.sum())
-    nulled["sog_out_of_range"] += int(bad.sum())
-    sog[na | bad] = np.nan
-    cog = fixes.cog_deg
-    na = np.isclose(cog, COG_NOT_AVAILABLE_DEG, atol=1e-6)
-    bad = ~na & ((cog < 0.0) | (cog > COG_NOT_AVAILABLE_DEG))
-    nulled["cog_not_available"] += int(na.sum())
-    nulled["cog_out_of_range"] += int(bad.sum())
-    cog[na | bad] = np.nan
-    hdg = fixes.heading_deg
-    na = np.isclose(hdg, HEADING_NOT_AVAILABLE_DEG, atol=1e-6)
-    bad = ~na & ((hdg < 0.0) | (hdg >= 360.0))
-    nulled["heading_not_available"] += int(na.sum())
-    nulled["heading_out_of_range"] += int(bad.sum())
-    hdg[na | bad] = np.nan
+def _null_invalid(
+    values: FloatArray, sentinel: float, upper: float, name: str, nulled: Counter[str]
+) -> None:
+    """Set the standard's "not available" value and values outside [0, upper] to NaN, in place."""
+    na = np.abs(values - sentinel) < 1e-6
+    with np.errstate(invalid="ignore"):
+        bad = ~na & ((values < 0.0) | (values > upper))
+    nulled[f"{name}_not_available"] += int(na.sum())
+    nulled[f"{name}_out_of_range"] += int(bad.sum())
+    values[na | bad] = np.nan
+
+
+def _columns(frame: pl.DataFrame) -> dict[str, npt.NDArray[Any] | None]:
+    """numpy columns of a raw-report frame; ``None`` for a column the source does not have."""
+    out: dict[str, npt.NDArray[Any] | None] = {}
+    for name in ("lat", "lon", "sog_kn", "cog_deg", "heading_deg"):
+        if name in frame.columns:
+            series = frame.get_column(name).cast(pl.Float64)
+            if series.null_count():
+                series = series.fill_null(np.nan)
+            out[name] = series.to_numpy()
+        else:
+            out[name] = None
+    for name in ("vessel_type", "nav_status"):
+        out[name] = (
+            frame.get_column(name).cast(pl.Int16).fill_null(-1).to_numpy().astype(np.int16)
+            if name in frame.columns
+            else None
+        )
+    out["mmsi"] = frame.get_column("mmsi").cast(pl.Int64).fill_null(-1).to_numpy()
+    out["t_s"] = frame.get_column("t_s").cast(pl.Int64).fill_null(_NO_TIME).to_numpy()
+    return out
+
+
+_NO_TIME: Final = int(np.iinfo(np.int64).min)
 
 
 def clean(
@@ -342,20 +375,28 @@ def clean(
     """Drop every report the rules in this module reject; the rest sorted by (mmsi, t_s).
 
     ``has_vessel_types`` says whether the source carries ship types (default: whether ``frame``
-    has a ``vessel_type`` column); without types the vessel-type filter does not apply.
+    has a ``vessel_type`` column, or for :class:`Fixes` any known type); without types the
+    vessel-type filter does not apply. Field values are blanked (see :attr:`CleanResult.nulled`)
+    on the reports that pass the position, vessel and box checks.
+
+    The work is done on an index of surviving rows; each column is gathered once at the end.
     """
     config = config or CleaningConfig()
     if isinstance(frame, pl.DataFrame):
+        cols = _columns(frame)
         if has_vessel_types is None:
-            has_vessel_types = "vessel_type" in frame.columns
-        fixes = Fixes.from_frame(frame)
+            has_vessel_types = cols["vessel_type"] is not None
     else:
-        fixes = frame
+        cols = {name: value for name, value in frame.__dict__.items()}
         if has_vessel_types is None:
-            has_vessel_types = bool((fixes.vessel_type >= 0).any())
+            has_vessel_types = bool((frame.vessel_type >= 0).any())
+    mmsi = cols["mmsi"]
+    t = cols["t_s"]
+    lat, lon = cols["lat"], cols["lon"]
+    assert mmsi is not None and t is not None and lat is not None and lon is not None
+    rows_in = int(t.size)
     drops: Counter[str] = Counter({reason: 0 for reason in DROP_REASONS})
     nulled: Counter[str] = Counter({name: 0 for name in NULLED_FIELDS})
-    rows_in = len(fixes)
     alive = np.ones(rows_in, np.bool_)
 
     def drop(reason: str, bad: BoolArray) -> None:
@@ -363,55 +404,118 @@ def clean(
         drops[reason] += int(hit.sum())
         alive[hit] = False
 
-    lat, lon = fixes.lat, fixes.lon
-    drop("time_missing", fixes.t_s == np.iinfo(np.int64).min)
-    drop("position_missing", np.isnan(lat) | np.isnan(lon))
+    drop("time_missing", t == _NO_TIME)
     with np.errstate(invalid="ignore"):
+        drop("position_missing", np.isnan(lat) | np.isnan(lon))
         drop(
             "position_not_available",
-            np.isclose(lat, LAT_NOT_AVAILABLE_DEG) | np.isclose(lon, LON_NOT_AVAILABLE_DEG),
+            (np.abs(lat - LAT_NOT_AVAILABLE_DEG) < 1e-9)
+            | (np.abs(lon - LON_NOT_AVAILABLE_DEG) < 1e-9),
         )
         drop("position_out_of_range", (np.abs(lat) > 90.0) | (np.abs(lon) > 180.0))
-    drop("mmsi_invalid", (fixes.mmsi < MMSI_MIN) | (fixes.mmsi > MMSI_MAX))
-    fixes = fixes.take(alive)
-    alive = np.ones(len(fixes), np.bool_)
-    if has_vessel_types and config.vessel_types is not None:
-        drop("vessel_type", ~_vessel_type_keep(fixes, config.vessel_types))
+    drop("mmsi_invalid", (mmsi < MMSI_MIN) | (mmsi > MMSI_MAX))
+    idx = np.flatnonzero(alive)
+
+    def keep_where(reason: str, keep: BoolArray) -> None:
+        nonlocal idx
+        drops[reason] += int(keep.size - keep.sum())
+        idx = idx[keep]
+
+    vessel_type = cols["vessel_type"]
+    if has_vessel_types and config.vessel_types is not None and vessel_type is not None:
+        keep_where(
+            "vessel_type", _vessel_type_keep(mmsi[idx], vessel_type[idx], config.vessel_types)
+        )
     if config.bbox is not None:
-        drop("outside_bbox", ~config.bbox.contains(fixes.lat, fixes.lon))
-    fixes = fixes.take(alive)
-    _null_fields(fixes, nulled)
+        keep_where("outside_bbox", config.bbox.contains(lat[idx], lon[idx]))
 
-    # Sort by vessel, then time; a stable sort keeps the first of duplicate timestamps first.
-    if len(fixes) > 1:
-        order = np.lexsort((fixes.t_s, fixes.mmsi))
-        if not np.array_equal(order, np.arange(order.size)):
-            fixes = fixes.take(order)
-    alive = np.ones(len(fixes), np.bool_)
-    dup = np.zeros(len(fixes), np.bool_)
-    dup[1:] = (fixes.mmsi[1:] == fixes.mmsi[:-1]) & (fixes.t_s[1:] == fixes.t_s[:-1])
-    drop("duplicate_timestamp", dup)
-    with np.errstate(invalid="ignore"):
-        drop("sog_over_max", fixes.sog_kn > config.max_sog_kn)
-    fixes = fixes.take(alive)
+    # Sort by vessel, then time (stable: the first of duplicate timestamps stays first).
+    m, tt = mmsi[idx], t[idx]
+    t_min = int(tt.min()) if tt.size else 0
+    if tt.size and int(tt.max()) - t_min < (1 << 33):
+        key = (m << 33) | (tt - t_min)
+        if not bool(np.all(key[1:] >= key[:-1])):
+            order = np.argsort(key, kind="stable")
+            idx, key = idx[order], key[order]
+        first = np.ones(idx.size, np.bool_)
+        first[1:] = key[1:] != key[:-1]
+    else:
+        order = np.lexsort((tt, m))
+        idx = idx[order]
+        m, tt = m[order], tt[order]
+        first = np.ones(idx.size, np.bool_)
+        first[1:] = (m[1:] != m[:-1]) | (tt[1:] != tt[:-1])
+    keep_where("duplicate_timestamp", first)
 
-    has_cog = ~np.isnan(fixes.cog_deg)
-    if int(has_cog.sum()) > 1:
-        # Reports without a COG can neither flip nor anchor a flip: the rule runs on the others.
-        with_cog = fixes.take(has_cog)
-        bad, violates, restart = _course_flip_rule(
-            with_cog, config.max_course_change_deg, config.course_flip_window_s
-        )
-        keep_sub = sequential_filter(_group_start(with_cog.mmsi), bad, violates, restart)
-        keep = np.ones(len(fixes), np.bool_)
-        keep[np.flatnonzero(has_cog)[~keep_sub]] = False
-        drops["course_flip"] += int((~keep).sum())
-        fixes = fixes.take(keep)
-    if len(fixes) > 1:
+    # Blank the standard's "not available" field values (gathered copies, edited in place).
+    fields_k: dict[str, FloatArray | None] = {}
+    for name, sentinel, upper, label in (
+        ("sog_kn", SOG_NOT_AVAILABLE_KN, SOG_NOT_AVAILABLE_KN, "sog"),
+        ("cog_deg", COG_NOT_AVAILABLE_DEG, COG_NOT_AVAILABLE_DEG, "cog"),
+        ("heading_deg", float(HEADING_NOT_AVAILABLE_DEG), 359.999999, "heading"),
+    ):
+        column = cols[name]
+        if column is None:
+            fields_k[name] = None
+            continue
+        values = column[idx]
+        _null_invalid(values, sentinel, upper, label, nulled)
+        fields_k[name] = values
+
+    def keep_fields(reason: str, keep: BoolArray) -> None:
+        keep_where(reason, keep)
+        for name, values in fields_k.items():
+            if values is not None:
+                fields_k[name] = values[keep]
+
+    sog = fields_k["sog_kn"]
+    if sog is not None:
+        with np.errstate(invalid="ignore"):
+            keep_fields("sog_over_max", ~(sog > config.max_sog_kn))
+
+    cog = fields_k["cog_deg"]
+    if cog is not None:
+        has_cog = np.flatnonzero(~np.isnan(cog))
+        if has_cog.size > 1:
+            # Reports without a COG can neither flip nor anchor a flip: the rule skips them.
+            sub = idx[has_cog]
+            bad, violates, restart = _course_flip_rule(
+                t[sub], cog[has_cog], config.max_course_change_deg, config.course_flip_window_s
+            )
+            keep_sub = sequential_filter(_group_start(mmsi[sub]), bad, violates, restart)
+            keep = np.ones(idx.size, np.bool_)
+            keep[has_cog[~keep_sub]] = False
+            keep_fields("course_flip", keep)
+
+    if idx.size > 1:
         bad, violates, restart = _implied_speed_rule(
-            fixes, config.max_implied_speed_kn, config.reset_after_gap_s
+            t[idx], lat[idx], lon[idx], config.max_implied_speed_kn, config.reset_after_gap_s
         )
-        keep = sequential_filter(_group_start(fixes.mmsi), bad, violates, restart)
-        drops["implied_speed"] += int((~keep).sum())
-        fixes = fixes.take(keep)
+        keep = sequential_filter(_group_start(mmsi[idx]), bad, violates, restart)
+        keep_fields("implied_speed", keep)
+
+    n = idx.size
+
+    def float_out(name: str) -> FloatArray:
+        values = fields_k.get(name)
+        if values is None:
+            column = cols[name]
+            return np.full(n, np.nan) if column is None else column[idx]
+        return values
+
+    def code_out(name: str) -> npt.NDArray[np.int16]:
+        column = cols[name]
+        return np.full(n, -1, np.int16) if column is None else column[idx]
+
+    fixes = Fixes(
+        mmsi=mmsi[idx],
+        t_s=t[idx],
+        lat=lat[idx],
+        lon=lon[idx],
+        sog_kn=float_out("sog_kn"),
+        cog_deg=float_out("cog_deg"),
+        heading_deg=float_out("heading_deg"),
+        vessel_type=code_out("vessel_type"),
+        nav_status=code_out("nav_status"),
+    )
     return CleanResult(fixes=fixes, drops=drops, nulled=nulled, rows_in=rows_in)

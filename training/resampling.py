@@ -64,6 +64,52 @@ def _ranges(start: IntArray, stop: IntArray) -> IntArray:
     return np.asarray(np.arange(total, dtype=np.int64) + offsets, np.int64)
 
 
+@dataclass(frozen=True)
+class _Brackets:
+    """For each query: the rows ``i <= j`` around it, the weight of ``j``, and whether any."""
+
+    i: IntArray
+    j: IntArray
+    w: FloatArray
+    has: npt.NDArray[np.bool_]
+
+
+def _brackets(
+    key: IntArray,
+    t_local: IntArray,
+    voyage_of_row: IntArray,
+    n_voyages: int,
+    qkey: IntArray,
+    q_local: IntArray,
+    q_voyage: IntArray,
+) -> _Brackets:
+    bounds = np.searchsorted(voyage_of_row, np.arange(n_voyages + 1))
+    first = bounds[q_voyage]
+    last = np.maximum(bounds[q_voyage + 1] - 1, first)
+    has = bounds[q_voyage + 1] > first
+    i = np.clip(np.searchsorted(key, qkey, side="right") - 1, first, last)
+    j = np.minimum(i + 1, last)
+    if not has.all():
+        i, j = np.where(has, i, 0), np.where(has, j, 0)
+    span = (t_local[j] - t_local[i]).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(span > 0, (q_local - t_local[i]) / span, 0.0)
+    np.clip(w, 0.0, 1.0, out=w)
+    return _Brackets(i=i, j=j, w=w, has=has)
+
+
+def _apply(b: _Brackets, values: FloatArray, angle_period: float | None) -> FloatArray:
+    v0 = values[b.i]
+    step = values[b.j] - v0
+    if angle_period is not None:
+        half = angle_period / 2.0
+        step = (step + half) % angle_period - half
+    out = v0 + b.w * step
+    if not b.has.all():
+        out[~b.has] = np.nan
+    return out
+
+
 def _interp_linear(
     key: IntArray,
     t_local: IntArray,
@@ -75,44 +121,29 @@ def _interp_linear(
     q_voyage: IntArray,
     *,
     angle_period: float | None,
+    full: _Brackets,
 ) -> FloatArray:
-    """Values at query keys, linear between the bracketing valid rows of the same voyage."""
+    """Values at query keys, linear between the bracketing valid rows of the same voyage.
+
+    ``full`` are the brackets over all rows, used as they are when every value is known.
+    """
     valid = ~np.isnan(values)
-    if not valid.all():
-        key, t_local, values, voyage_of_row = (
-            key[valid],
-            t_local[valid],
-            values[valid],
-            voyage_of_row[valid],
-        )
-    out = np.full(qkey.size, np.nan)
-    if key.size == 0 or qkey.size == 0:
-        return out
-    bounds = np.searchsorted(voyage_of_row, np.arange(n_voyages + 1))
-    first = bounds[q_voyage]
-    last = bounds[q_voyage + 1] - 1
-    has = last >= first
-    i = np.clip(np.searchsorted(key, qkey, side="right") - 1, first, np.maximum(last, first))
-    j = np.minimum(i + 1, np.maximum(last, first))
-    i, j = np.where(has, i, 0), np.where(has, j, 0)
-    span = (t_local[j] - t_local[i]).astype(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where(span > 0, (q_local - t_local[i]) / span, 0.0)
-    w = np.clip(w, 0.0, 1.0)
-    v0, v1 = values[i], values[j]
-    if angle_period is None:
-        step = v1 - v0
-    else:
-        half = angle_period / 2.0
-        step = (v1 - v0 + half) % angle_period - half
-    out[has] = (v0 + w * step)[has]
-    return out
+    if valid.all():
+        return _apply(full, values, angle_period)
+    if not valid.any() or qkey.size == 0:
+        return np.full(qkey.size, np.nan)
+    sub = _brackets(
+        key[valid], t_local[valid], voyage_of_row[valid], n_voyages, qkey, q_local, q_voyage
+    )
+    return _apply(sub, values[valid], angle_period)
 
 
 def _forward_fill_codes(
     key: IntArray, codes: CodeArray, row_first: IntArray, qkey: IntArray, q_row_first: IntArray
 ) -> CodeArray:
     """The last known (>= 0) code at or before each query key within its voyage, else -1."""
+    if not (codes >= 0).any():
+        return np.full(qkey.size, -1, np.int16)
     rows = np.arange(codes.size)
     last_known = np.maximum.accumulate(np.where(codes >= 0, rows, -1))
     i = np.searchsorted(key, qkey, side="right") - 1
@@ -147,6 +178,8 @@ def resample(
     q_local = q_t - t0[q_voyage]
     qkey = q_voyage * span + q_local
 
+    full = _brackets(key, t_local, voyage_of_row, n_voy, qkey, q_local, q_voyage)
+
     def lin(values: FloatArray, period: float | None) -> FloatArray:
         return _interp_linear(
             key,
@@ -158,6 +191,7 @@ def resample(
             q_local,
             q_voyage,
             angle_period=period,
+            full=full,
         )
 
     lat = lin(fixes.lat, None)

@@ -290,7 +290,7 @@ def test_fast_chain_filter_equals_the_reference_loop(
     )
     from training.cleaning import _group_start, _implied_speed_rule
 
-    bad, violates, restart = _implied_speed_rule(fixes, 30.0, 600.0)
+    bad, violates, restart = _implied_speed_rule(fixes.t_s, fixes.lat, fixes.lon, 30.0, 600.0)
     start = _group_start(fixes.mmsi)
     fast = sequential_filter(start, bad, violates, restart)
     slow = _reference_chain(start, violates, restart)
