@@ -3,14 +3,16 @@
 Both stores behave the same (one contract test suite runs against both):
 
 - The window of a vessel holds its fixes from the last ``window_s`` seconds, measured back from its
-  **latest report time** (not the server clock), so recorded traffic replays correctly.
+  **latest report time** (not the server clock), so recorded traffic replays correctly, plus the
+  last fix before that (so the position at exactly ``latest - window_s`` can be interpolated and a
+  vessel tracked for the whole window has its full history).
 - Memory per vessel is bounded: the window keeps the latest fix of each ``resolution_s`` slot of
   time (``floor(t / resolution_s)``), so the vessel's latest fix is always kept exactly and at most
-  ``window_s / resolution_s + 1`` fixes are held. The result does not depend on arrival order.
+  ``window_s / resolution_s + 2`` fixes are held. The result does not depend on arrival order.
 - Fixes are applied in the order given. Per fix, in this order:
-  ``too_old`` (before the window of the latest report), ``duplicate`` (same second, same position:
-  several receivers heard one message; harmless), ``conflict`` (same second, another position),
-  ``jump`` (implies more than 30 kn to the stored fix just before or just after it in time),
+  ``too_old`` (before the window and not needed for its start), ``duplicate`` (same second,
+  same position: several receivers heard one message; harmless), ``conflict`` (same second,
+  another position), ``jump`` (implies more than 30 kn to the stored fix just before or just after it in time),
   ``superseded`` (a later fix of the same slot is already kept), else ``stored``.
 - A vessel not heard for ``ttl_s`` seconds of server time is forgotten.
 
@@ -18,7 +20,7 @@ The Redis store keeps one sorted set per vessel (score = report second, member =
 21-byte record, so members are unique per report) under a key hash-tagged with the MMSI
 (``{prefix}:{<mmsi>}:w``), which puts all of a vessel's keys in one Redis Cluster slot. An ingest
 batch is one pipeline (one round trip): one ``EVALSHA`` of the registered window script per vessel
-plus one ``ZADD`` to the vessel index. With the default 300 s slots a 10 h window holds at most 121
+plus one ``ZADD`` to the vessel index. With the default 300 s slots a 10 h window holds at most 122
 members, below Redis's ``zset-max-listpack-entries`` (128), so it stays in the compact listpack
 encoding (a few KiB per vessel).
 """
@@ -293,9 +295,14 @@ class InProcessWindowStore:
         t = fix.t_s
         times, members = vessel.times, vessel.members
         if times and t < times[-1] - p.window_s:
-            return IngestOutcome(
-                IngestResult.TOO_OLD, _too_old_message(t, times[-1], window_s=p.window_s)
-            )
+            start = times[-1] - p.window_s
+            # Older than the window: only useful as the fix the window's start is interpolated
+            # from, i.e. when no stored fix lies between it and the start.
+            k = bisect.bisect_left(times, t)
+            if k < len(times) and times[k] <= start:
+                return IngestOutcome(
+                    IngestResult.TOO_OLD, _too_old_message(t, times[-1], window_s=p.window_s)
+                )
         i = bisect.bisect_left(times, t)
         if i < len(times) and times[i] == t:
             if members[i][4:12] == member[4:12]:
@@ -323,8 +330,10 @@ class InProcessWindowStore:
         i = bisect.bisect_left(times, t)
         times.insert(i, t)
         members.insert(i, member)
-        if i == len(times) - 1:
-            cut = bisect.bisect_left(times, t - p.window_s)
+        # Keep every fix from latest - window_s on, and the last one before (the window's start
+        # is interpolated between the two).
+        cut = bisect.bisect_right(times, times[-1] - p.window_s) - 1
+        if cut > 0:
             del times[:cut], members[:cut]
         return IngestOutcome(IngestResult.STORED)
 
@@ -429,7 +438,8 @@ for i = 8, #ARGV do
   local m = ARGV[i]
   local t, la, lo = pos(m)
   local code, info, nt = 0, 0, 0
-  if latest and t < latest - window_s then
+  if latest and t < latest - window_s and
+     redis.call('ZRANGEBYSCORE', key, t, latest - window_s, 'LIMIT', 0, 1)[1] then
     code, nt = 3, latest
   else
     local same = redis.call('ZRANGEBYSCORE', key, t, t)[1]
@@ -465,10 +475,10 @@ for i = 8, #ARGV do
         if code == 0 then
           if #inslot > 0 then redis.call('ZREM', key, unpack(inslot)) end
           redis.call('ZADD', key, t, m)
-          if (not latest) or t > latest then
-            latest = t
-            redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. (t - window_s))
-          end
+          if (not latest) or t > latest then latest = t end
+          local first = redis.call('ZREVRANGEBYSCORE', key, latest - window_s, '-inf',
+                                   'LIMIT', 0, 1, 'WITHSCORES')[2]
+          if first then redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. first) end
         end
       end
     end

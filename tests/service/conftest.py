@@ -38,13 +38,17 @@ def serving_model_path(actor_path: Path) -> Path:
 
 
 @pytest.fixture()
-def make_client(actor_path: Path) -> Iterator[Callable[..., TestClient]]:
-    """Build a started app (lifespan run) from settings overrides; closed after the test."""
+def make_client(actor_path: Path, tmp_path: Path) -> Iterator[Callable[..., TestClient]]:
+    """Build a started app (lifespan run) from settings overrides; closed after the test.
+
+    Defaults: the test actor, the in-process store and a SQLite database of the test's own.
+    """
     clients: list[TestClient] = []
 
     def make(**overrides: Any) -> TestClient:
         overrides.setdefault("model_path", actor_path)
         overrides.setdefault("redis_url", None)
+        overrides.setdefault("database_url", f"sqlite:///{tmp_path / f'vts{len(clients)}.sqlite3'}")
         settings = Settings(**overrides)
         client = TestClient(create_app(settings), raise_server_exceptions=True)
         client.__enter__()

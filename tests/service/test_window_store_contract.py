@@ -116,11 +116,18 @@ async def test_out_of_order_arrival_gives_the_same_window(store: WindowStore) ->
 async def test_reports_older_than_the_window_are_rejected_with_a_reason(
     store: WindowStore,
 ) -> None:
-    fixes = track(2, dt_s=40_000, speed_kn=0.5)
-    await store.ingest([fixes[1]], now_s=now())
-    (out,) = await store.ingest([fixes[0]], now_s=now())
-    assert out.result is IngestResult.TOO_OLD
-    assert out.reason is not None and "40000 s older" in out.reason
+    base = track(1, speed_kn=0.1)[0]
+    start, older, oldest, latest = (replace(base, t_s=T0 + dt) for dt in (-200, -300, -400, 36_000))
+    await store.ingest([latest, older], now_s=now())
+    # 40,300 s before the latest: kept, the window's start (36,000 s back) is interpolated from it.
+    (kept,) = await store.ingest([start], now_s=now())
+    assert kept.result is IngestResult.STORED
+    win = await store.window(MMSI)
+    assert win is not None and win.t_s.tolist() == [start.t_s, latest.t_s]
+    for fix in (older, oldest):
+        (out,) = await store.ingest([fix], now_s=now())
+        assert out.result is IngestResult.TOO_OLD
+        assert out.reason is not None and f"{latest.t_s - fix.t_s} s older" in out.reason
 
 
 async def test_duplicates_are_idempotent_and_conflicts_rejected(store: WindowStore) -> None:
