@@ -9,11 +9,12 @@ Both stores behave the same (one contract test suite runs against both):
 - Memory per vessel is bounded: the window keeps the latest fix of each ``resolution_s`` slot of
   time (``floor(t / resolution_s)``), so the vessel's latest fix is always kept exactly and at most
   ``window_s / resolution_s + 2`` fixes are held. The result does not depend on arrival order.
-- Fixes are applied in the order given. Per fix, in this order:
-  ``too_old`` (before the window and not needed for its start), ``duplicate`` (same second,
-  same position: several receivers heard one message; harmless), ``conflict`` (same second,
-  another position), ``jump`` (implies more than 30 kn to the stored fix just before or just after it in time),
-  ``superseded`` (a later fix of the same slot is already kept), else ``stored``.
+- Fixes are applied in the order given. Per fix, in this order: ``too_old`` (before the window
+  and not needed for its start), ``duplicate`` (same second, same position: several receivers
+  heard one message; harmless), ``conflict`` (same second, another position), ``jump`` (implies
+  more than 30 kn to the stored fix just before or just after it in time, within 1 h),
+  ``course_flip`` (COG turns over 90 deg within 10 s of a neighbour), ``superseded`` (a later
+  fix of the same slot is already kept), else ``stored``.
 - A vessel not heard for ``ttl_s`` seconds of server time is forgotten.
 
 The Redis store keeps one sorted set per vessel (score = report second, member = the packed
