@@ -11,15 +11,15 @@ The numbers of ``reports/evaluation.{md,json}`` come from here:
 - the shipped model is scored through :func:`service.rollout.rollout` with
   :class:`service.predictor.OnnxPolicy`, the code path of the API.
 
-Fitted baselines' forecasts are cached under ``var/`` keyed by the training data, the samples,
-the method's configuration and the source of the modules that produce them, so a re-run after a
-new model is exported only scores the model.
+Fitted baselines are cached under ``var/`` keyed by the training data, the method's settings and
+the source of the modules that decide it, so a re-run after a new model is exported refits
+nothing; forecasts and latencies are always computed afresh.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
+import importlib.util
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+import torch
 
 from service.ais import MAX_HORIZON_H
 from service.features import FeatureConfig
@@ -338,77 +339,50 @@ class MethodSpec:
     name: str
     make: Callable[[], Forecaster]
     signature: str
-    """Everything that changes the method's forecasts besides data and code (its settings)."""
+    """Everything that changes the fitted method besides data and code (its settings)."""
+    modules: tuple[str, ...] = ()
+    """Modules whose source decides the fitted method (their hash is part of the cache key)."""
     fit: bool = True
     """Whether :meth:`Forecaster.fit` is called on the training windows."""
     cacheable: bool = True
 
 
-class ForecastCache:
-    """Forecasts of fitted methods on disk: one ``.npz`` plus a ``.json`` per key."""
+class FitCache:
+    """Fitted methods on disk (pickled with :func:`torch.save`), keyed by :func:`fit_key`.
+
+    Only fitted methods are cached, never forecasts: every run forecasts every sample set and
+    measures every latency afresh, so a changed sample set never reuses stale numbers.
+    """
 
     def __init__(self, root: Path | None) -> None:
         self.root = root
         if root is not None:
             root.mkdir(parents=True, exist_ok=True)
 
-    def load(self, key: str) -> MethodRun | None:
-        """The cached run under ``key``, or None."""
-        if self.root is None:
+    def load(self, key: str) -> tuple[Forecaster, float] | None:
+        """``(fitted method, fit seconds)`` under ``key``, or None."""
+        if self.root is None or not (self.root / f"{key}.pt").is_file():
             return None
-        meta_path, arr_path = self.root / f"{key}.json", self.root / f"{key}.npz"
-        if not (meta_path.is_file() and arr_path.is_file()):
-            return None
-        meta = json.loads(meta_path.read_text())
-        with np.load(arr_path) as arrays:
-            forecasts = {
-                name: (arrays[f"{name}__lat"], arrays[f"{name}__lon"]) for name in meta["sets"]
-            }
-        return MethodRun(
-            name=meta["name"],
-            family=meta["family"],
-            forecasts=forecasts,
-            fit_seconds=meta["fit_seconds"],
-            latency_ms=meta["latency_ms"],
-            info=meta["info"],
-            cached=True,
-        )
+        blob = torch.load(self.root / f"{key}.pt", map_location="cpu", weights_only=False)
+        return blob["method"], float(blob["fit_seconds"])
 
-    def save(self, key: str, run: MethodRun) -> None:
-        """Store ``run`` under ``key``."""
+    def save(self, key: str, method: Forecaster, fit_seconds: float) -> None:
+        """Store a fitted method under ``key``."""
         if self.root is None:
             return
-        arrays = {}
-        for name, (lat, lon) in run.forecasts.items():
-            arrays[f"{name}__lat"], arrays[f"{name}__lon"] = lat, lon
-        np.savez(self.root / f"{key}.npz", **arrays)
-        meta = {
-            "name": run.name,
-            "family": run.family,
-            "sets": sorted(run.forecasts),
-            "fit_seconds": run.fit_seconds,
-            "latency_ms": run.latency_ms,
-            "info": run.info,
-        }
-        (self.root / f"{key}.json").write_text(json.dumps(meta, indent=1, default=_json_default))
+        tmp = self.root / f"{key}.pt.tmp"
+        torch.save({"method": method, "fit_seconds": fit_seconds}, tmp)
+        tmp.replace(self.root / f"{key}.pt")
 
 
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
-
-
-def code_fingerprint(paths: Sequence[Path]) -> str:
-    """Hash of the source files whose code produces a method's forecasts."""
+def module_fingerprint(modules: Sequence[str]) -> str:
+    """Hash of the source files of ``modules`` (dotted names)."""
     h = hashlib.sha256()
-    for path in sorted(paths):
-        h.update(path.name.encode())
-        h.update(path.read_bytes())
+    for name in sorted(modules):
+        spec = importlib.util.find_spec(name)
+        assert spec is not None and spec.origin is not None, f"module {name} not found"
+        h.update(name.encode())
+        h.update(Path(spec.origin).read_bytes())
     return h.hexdigest()
 
 
@@ -420,47 +394,52 @@ def windows_fingerprint(windows: Windows) -> str:
     return h.hexdigest()
 
 
+def fit_key(spec: MethodSpec, train: Windows) -> str:
+    """Cache key of ``spec`` fitted on ``train``: settings, code and data."""
+    parts = [
+        spec.name,
+        spec.signature,
+        module_fingerprint(spec.modules),
+        windows_fingerprint(train),
+    ]
+    return hashlib.sha256("|".join(parts).encode()).hexdigest()[:32]
+
+
 def run_method(
     spec: MethodSpec,
     train: Windows,
     sample_sets: Sequence[SampleSet],
     *,
-    cache: ForecastCache,
-    code_hash: str,
+    cache: FitCache,
     log: Callable[[str], None] = print,
 ) -> MethodRun:
-    """Fit ``spec``'s method on ``train`` (or take it from the cache) and forecast every set.
+    """Fit ``spec``'s method on ``train`` (or take the fitted method from the cache), forecast
+    every sample set and time one single-vessel forecast (one torch thread).
 
-    A set whose samples lack SOG/COG gets no dead-reckoning forecast (NaN rows are dropped from
-    the run instead of being scored).
+    A set whose samples lack SOG/COG gets no dead-reckoning forecast (it is not scored there).
     """
-    key = hashlib.sha256(
-        "|".join(
-            [
-                spec.name,
-                spec.signature,
-                code_hash,
-                windows_fingerprint(train),
-                *(s.fingerprint() for s in sample_sets),
-            ]
-        ).encode()
-    ).hexdigest()[:32]
-    if spec.cacheable:
-        hit = cache.load(key)
-        if hit is not None:
-            log(f"  {spec.name}: forecasts from the cache ({key})")
-            return hit
-    method = spec.make()
-    start = time.perf_counter()
-    if spec.fit:
-        log(f"  {spec.name}: fitting on {len(train)} windows")
-        method.fit(train)
-    measured = time.perf_counter() - start
+    key = fit_key(spec, train) if spec.fit and spec.cacheable else ""
+    hit = cache.load(key) if key else None
+    if hit is not None:
+        method, fit_seconds = hit
+        log(f"  {spec.name}: fitted method from the cache ({key})")
+    else:
+        method = spec.make()
+        start = time.perf_counter()
+        if spec.fit:
+            log(f"  {spec.name}: fitting on {len(train)} windows")
+            method.fit(train)
+        fit_seconds = (
+            fit_seconds_of(method, time.perf_counter() - start) if spec.fit else float("nan")
+        )
+        if key:
+            cache.save(key, method, fit_seconds)
     run = MethodRun(
         name=method.name,
         family=method.family,
-        fit_seconds=fit_seconds_of(method, measured) if spec.fit else float("nan"),
+        fit_seconds=fit_seconds,
         info=method_info(method),
+        cached=hit is not None,
     )
     for samples in sample_sets:
         if len(samples) == 0:
@@ -472,14 +451,18 @@ def run_method(
             run.forecasts[samples.name] = (lat, lon)
         elif np.any(np.isfinite(lat)):
             run.info.setdefault("partial_sets", []).append(samples.name)
-    if sample_sets and len(sample_sets[0]) > 0 and sample_sets[0].name in run.forecasts:
-        run.latency_ms = single_forecast_latency_ms(method, sample_sets[0])
+    first = next((s for s in sample_sets if s.name in run.forecasts), None)
+    if first is not None:
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            run.latency_ms = single_forecast_latency_ms(method, first)
+        finally:
+            torch.set_num_threads(threads)
     log(
         f"  {spec.name}: fit {run.fit_seconds:.1f} s, one forecast {run.latency_ms:.2f} ms, "
         f"sets {sorted(run.forecasts)}"
     )
-    if spec.cacheable:
-        cache.save(key, run)
     return run
 
 

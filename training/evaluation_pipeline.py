@@ -39,12 +39,11 @@ from training.dataset import Dataset, Windows, load_dataset, make_windows
 from training.evaluation import (
     PAPER_KM,
     PUBLISHED_DEAD_RECKONING_KM_1H,
-    ForecastCache,
+    FitCache,
     MethodRun,
     MethodSpec,
     PolicyForecaster,
     SampleSet,
-    code_fingerprint,
     comparisons,
     run_method,
     table,
@@ -72,7 +71,7 @@ class EvaluationConfig:
     out: Path
     """Report folder: ``evaluation.md``, ``evaluation.json``, ``figures/``."""
     cache: Path | None = Path("var/eval-cache")
-    """Cache of fitted baselines' forecasts; None: fit everything afresh."""
+    """Cache of fitted baselines; None: fit everything afresh."""
     neural_budget_s: float = 150.0
     """Wall-clock budget of each neural baseline's fit (s)."""
     cross_region: bool = True
@@ -116,6 +115,23 @@ def training_windows(dataset: Dataset, offsets_min: Sequence[int], cap: int | No
     return windows
 
 
+#: Modules every baseline's fit and forecast goes through.
+COMMON_MODULES = (
+    "service.features",
+    "service.geodesy",
+    "service.rollout",
+    "training.baselines.base",
+    "training.baselines.tuning",
+)
+SUPERVISED_MODULES = (
+    "training.baselines.supervised_cnn",
+    "training.supervised",
+    "training.networks",
+    "training.augment",
+    "training.scoring",
+)
+
+
 def _specs(
     feature_config: FeatureConfig,
     cfg: EvaluationConfig,
@@ -126,7 +142,14 @@ def _specs(
     specs: list[MethodSpec] = []
     for method in classical_baselines():
         cls = type(method)
-        specs.append(MethodSpec(method.name, cls, signature=cls.__name__))
+        specs.append(
+            MethodSpec(
+                method.name,
+                cls,
+                signature=cls.__name__,
+                modules=(*COMMON_MODULES, "service.kinematics", cls.__module__),
+            )
+        )
     train_cfg = NeuralTrainConfig(max_seconds=budget_s, max_epochs=cfg.max_epochs, seed=cfg.seed)
     for index, method in enumerate(neural_baselines(feature_config, train_cfg)):
 
@@ -138,6 +161,11 @@ def _specs(
                 method.name,
                 make,
                 signature=json.dumps([feature_config.to_dict(), asdict(train_cfg)]),
+                modules=(
+                    *COMMON_MODULES,
+                    "training.baselines.neural",
+                    type(method.module).__module__,
+                ),
             )
         )
     if supervised is not None:
@@ -153,16 +181,10 @@ def _specs(
                 SupervisedCNN.name,
                 lambda: SupervisedCNN(feature_config, sup_cfg),
                 signature=json.dumps([feature_config.to_dict(), sup_cfg.to_dict()]),
+                modules=(*COMMON_MODULES, *SUPERVISED_MODULES),
             )
         )
     return specs
-
-
-def _code_hash() -> str:
-    paths = sorted((TRAINING_DIR / "baselines").glob("*.py"))
-    paths += [TRAINING_DIR / name for name in ("supervised.py", "networks.py", "augment.py")]
-    paths += [TRAINING_DIR.parent / "service" / n for n in ("features.py", "rollout.py")]
-    return code_fingerprint([p for p in paths if p.is_file()])
 
 
 def _revision() -> str | None:
@@ -188,8 +210,7 @@ def cross_region(
     feature_config: FeatureConfig,
     cfg: EvaluationConfig,
     offsets_min: Sequence[int],
-    cache: ForecastCache,
-    code_hash: str,
+    cache: FitCache,
 ) -> dict[str, Any]:
     """Train on two source files, test on the third, for each file in turn."""
     sources = sorted(dataset.points.get_column("source").unique().to_list())
@@ -210,7 +231,7 @@ def cross_region(
             out["rotations"].append({"test_source": held_out, "skipped": "no windows"})
             continue
         runs = [
-            run_method(spec, train, [samples], cache=cache, code_hash=code_hash, log=_log)
+            run_method(spec, train, [samples], cache=cache, log=_log)
             for spec in _specs(feature_config, cfg, cfg.cross_budget_s, None)
         ]
         out["rotations"].append(
@@ -263,8 +284,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     train_log, train_log_path = load_train_log(cfg.run, cfg.out)
     offsets = train_log.get("dataset", {}).get("offsets_min") or [0]
     train = training_windows(dataset, offsets, cfg.max_train_windows)
-    cache = ForecastCache(cfg.cache)
-    code_hash = _code_hash()
+    cache = FitCache(cfg.cache)
     _log(
         f"model {cfg.model} ({policy.version}); train windows {len(train)} (offsets {offsets}); "
         f"test windows {len(dataset.test)}"
@@ -302,7 +322,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     )
     runs: list[MethodRun] = []
     for spec in specs:
-        runs.append(run_method(spec, train, sets, cache=cache, code_hash=code_hash, log=_log))
+        runs.append(run_method(spec, train, sets, cache=cache, log=_log))
     times = train_log.get("training_time_s", {})
     for run in runs:
         if run.name == MODEL_NAME:
@@ -358,7 +378,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
         "train_log": _train_log_summary(train_log, train_log_path),
     }
     if cfg.cross_region:
-        doc["cross_region"] = cross_region(dataset, feature_config, cfg, offsets, cache, code_hash)
+        doc["cross_region"] = cross_region(dataset, feature_config, cfg, offsets, cache)
     figures = write_figures(doc, runs, by_set, cfg.out / "figures")
     doc["figures"] = [str(p.relative_to(cfg.out)) for p in figures]
     doc = json_ready(doc)

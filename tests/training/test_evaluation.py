@@ -14,15 +14,18 @@ from service.features import FeatureConfig
 from service.geodesy import destination, from_local_km
 from service.model_card import sha256_file
 from tests.service.actor_factory import build_actor
+from training.baselines import KalmanCV
 from training.dataset import WINDOW_POINTS, Windows
 from training.evaluation import (
-    ForecastCache,
-    MethodRun,
+    FitCache,
+    MethodSpec,
     SampleSet,
     bootstrap_rmse_difference,
     complete_windows,
+    fit_key,
     horizon_errors,
     rmse,
+    run_method,
     summarise,
     verdict_words,
 )
@@ -114,15 +117,20 @@ def test_verdict_words_say_when_the_model_does_not_win() -> None:
     assert "within noise" in verdict_words(-0.2, -0.6, 0.3, "Kalman CV")
 
 
-def test_forecast_cache_round_trip(tmp_path: Path) -> None:
-    cache = ForecastCache(tmp_path)
-    lat = np.arange(8.0).reshape(2, 4)
-    run = MethodRun("m", "neural", {"test": (lat, lat + 1)}, 1.5, 0.2, {"q": 1.0})
-    cache.save("k", run)
-    back = cache.load("k")
-    assert back is not None and back.cached and back.info == {"q": 1.0}
-    assert np.array_equal(back.forecasts["test"][1], lat + 1) and back.fit_seconds == 1.5
+def test_fit_cache_returns_the_fitted_method_for_the_same_key_only(tmp_path: Path) -> None:
+    cache = FitCache(tmp_path)
+    w = _windows([4, 4, 4, 4])
+    spec = MethodSpec("Kalman CV", KalmanCV, "KalmanCV", modules=("training.baselines.kalman",))
+    fitted = KalmanCV(q=0.125)
+    key = fit_key(spec, w)
+    cache.save(key, fitted, 1.5)
+    back = cache.load(key)
+    assert back is not None and isinstance(back[0], KalmanCV)
+    assert back[0].q == 0.125 and back[1] == 1.5
+    assert fit_key(spec, _windows([4, 4, 4])) != key, "other training data, other key"
     assert cache.load("other") is None
+    run = run_method(spec, w, [SampleSet.from_windows("test", w, 4)], cache=cache, log=str)
+    assert run.cached and run.info["q"] == 0.125 and run.forecasts["test"][0].shape == (4, 4)
 
 
 @pytest.fixture(scope="module")
