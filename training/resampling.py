@@ -64,92 +64,54 @@ def _ranges(start: IntArray, stop: IntArray) -> IntArray:
     return np.asarray(np.arange(total, dtype=np.int64) + offsets, np.int64)
 
 
-@dataclass(frozen=True)
-class _Brackets:
-    """For each query: the rows ``i <= j`` around it, the weight of ``j``, and whether any."""
-
-    i: IntArray
-    j: IntArray
-    w: FloatArray
-    has: npt.NDArray[np.bool_]
-
-
-def _brackets(
-    key: IntArray,
+def _fill_unknown(
+    values: FloatArray,
     t_local: IntArray,
-    voyage_of_row: IntArray,
-    n_voyages: int,
-    qkey: IntArray,
-    q_local: IntArray,
-    q_voyage: IntArray,
-) -> _Brackets:
-    bounds = np.searchsorted(voyage_of_row, np.arange(n_voyages + 1))
-    first = bounds[q_voyage]
-    last = np.maximum(bounds[q_voyage + 1] - 1, first)
-    has = bounds[q_voyage + 1] > first
-    i = np.clip(np.searchsorted(key, qkey, side="right") - 1, first, last)
-    j = np.minimum(i + 1, last)
-    if not has.all():
-        i, j = np.where(has, i, 0), np.where(has, j, 0)
-    span = (t_local[j] - t_local[i]).astype(np.float64)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where(span > 0, (q_local - t_local[i]) / span, 0.0)
-    np.clip(w, 0.0, 1.0, out=w)
-    return _Brackets(i=i, j=j, w=w, has=has)
+    first_row: IntArray,
+    last_row: IntArray,
+    angle_period: float | None,
+) -> FloatArray:
+    """NaN values of fix rows replaced by the linear interpolation (in time) of the nearest
+    known values of the same voyage, or the nearest one at a voyage's ends; NaN if none.
 
-
-def _apply(b: _Brackets, values: FloatArray, angle_period: float | None) -> FloatArray:
-    v0 = values[b.i]
-    step = values[b.j] - v0
+    Interpolating the filled rows then gives exactly the line between the known values around a
+    grid time, so every grid time sees the nearest fixes that have a value.
+    """
+    valid = ~np.isnan(values)
+    if valid.all() or not valid.any():
+        return values
+    n = values.size
+    rows = np.arange(n)
+    prev = np.maximum.accumulate(np.where(valid, rows, -1))
+    nxt = np.minimum.accumulate(np.where(valid, rows, n)[::-1])[::-1]
+    miss = np.flatnonzero(~valid)
+    p, q = prev[miss], nxt[miss]
+    has_p = p >= first_row[miss]
+    has_q = q <= last_row[miss]
+    p_c, q_c = np.clip(p, 0, n - 1), np.clip(q, 0, n - 1)
+    vp, vq = values[p_c], values[q_c]
+    step = vq - vp
     if angle_period is not None:
         half = angle_period / 2.0
         step = (step + half) % angle_period - half
-    out = v0 + b.w * step
-    if not b.has.all():
-        out[~b.has] = np.nan
+    span = (t_local[q_c] - t_local[p_c]).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(span > 0, (t_local[miss] - t_local[p_c]) / span, 0.0)
+    both = vp + w * step
+    filled = np.where(has_p & has_q, both, np.where(has_p, vp, np.where(has_q, vq, np.nan)))
+    out = values.copy()
+    out[miss] = filled
     return out
 
 
-def _interp_linear(
-    key: IntArray,
-    t_local: IntArray,
-    values: FloatArray,
-    voyage_of_row: IntArray,
-    n_voyages: int,
-    qkey: IntArray,
-    q_local: IntArray,
-    q_voyage: IntArray,
-    *,
-    angle_period: float | None,
-    full: _Brackets,
-) -> FloatArray:
-    """Values at query keys, linear between the bracketing valid rows of the same voyage.
-
-    ``full`` are the brackets over all rows, used as they are when every value is known.
-    """
-    valid = ~np.isnan(values)
-    if valid.all():
-        return _apply(full, values, angle_period)
-    if not valid.any() or qkey.size == 0:
-        return np.full(qkey.size, np.nan)
-    sub = _brackets(
-        key[valid], t_local[valid], voyage_of_row[valid], n_voyages, qkey, q_local, q_voyage
-    )
-    return _apply(sub, values[valid], angle_period)
-
-
-def _forward_fill_codes(
-    key: IntArray, codes: CodeArray, row_first: IntArray, qkey: IntArray, q_row_first: IntArray
-) -> CodeArray:
-    """The last known (>= 0) code at or before each query key within its voyage, else -1."""
+def _forward_fill_codes(codes: CodeArray, i: IntArray, q_first_row: IntArray) -> CodeArray:
+    """The last known (>= 0) code at or before fix row ``i`` within its voyage, else -1."""
     if not (codes >= 0).any():
-        return np.full(qkey.size, -1, np.int16)
+        return np.full(i.size, -1, np.int16)
     rows = np.arange(codes.size)
     last_known = np.maximum.accumulate(np.where(codes >= 0, rows, -1))
-    i = np.searchsorted(key, qkey, side="right") - 1
-    src = last_known[np.clip(i, 0, None)]
-    ok = (i >= 0) & (src >= q_row_first)
-    return np.where(ok, codes[np.clip(src, 0, None)], -1).astype(np.int16)
+    src = last_known[i]
+    return np.where(src >= q_first_row, codes[np.clip(src, 0, None)], -1).astype(np.int16)
 
 
 def resample(
@@ -178,31 +140,41 @@ def resample(
     q_local = q_t - t0[q_voyage]
     qkey = q_voyage * span + q_local
 
-    full = _brackets(key, t_local, voyage_of_row, n_voy, qkey, q_local, q_voyage)
+    # Every grid time lies between fix rows i and j = min(i + 1, the voyage's last row): grid
+    # times never precede a voyage's first fix nor follow its last.
+    first_row = np.concatenate(([0], np.cumsum(voyages.n_fixes)[:-1])).astype(np.int64)
+    last_row = first_row + voyages.n_fixes - 1
+    i = np.searchsorted(key, qkey, side="right") - 1
+    q_first_row = first_row[q_voyage]
+    i = np.maximum(i, q_first_row)
+    j = np.minimum(i + 1, last_row[q_voyage])
+    t_i = t_local[i]
+    dt = (t_local[j] - t_i).astype(np.float64)
+    w = np.zeros(qkey.size)
+    moving = dt > 0
+    w[moving] = (q_local[moving] - t_i[moving]) / dt[moving]
+    row_first = first_row[voyage_of_row]
+    row_last = last_row[voyage_of_row]
 
     def lin(values: FloatArray, period: float | None) -> FloatArray:
-        return _interp_linear(
-            key,
-            t_local,
-            values[rows],
-            voyage_of_row,
-            n_voy,
-            qkey,
-            q_local,
-            q_voyage,
-            angle_period=period,
-            full=full,
-        )
+        v = values[rows]
+        if np.isnan(v).all():
+            return np.full(qkey.size, np.nan)
+        v = _fill_unknown(v, t_local, row_first, row_last, period)
+        v0 = v[i]
+        step = v[j] - v0
+        if period is not None:
+            half = period / 2.0
+            step = (step + half) % period - half
+        return np.asarray(v0 + w * step, np.float64)
 
     lat = lin(fixes.lat, None)
     lon = lin(fixes.lon, 360.0)
     lon = (lon + 180.0) % 360.0 - 180.0
     sog = lin(fixes.sog_kn, None)
     cog = lin(fixes.cog_deg, 360.0) % 360.0
-    first_row_local = np.concatenate(([0], np.cumsum(voyages.n_fixes)[:-1])).astype(np.int64)
-    row_first = first_row_local[q_voyage]
-    vtype = _forward_fill_codes(key, fixes.vessel_type[rows], first_row_local, qkey, row_first)
-    status = _forward_fill_codes(key, fixes.nav_status[rows], first_row_local, qkey, row_first)
+    vtype = _forward_fill_codes(fixes.vessel_type[rows], i, q_first_row)
+    status = _forward_fill_codes(fixes.nav_status[rows], i, q_first_row)
     return Resampled(
         voyage=q_voyage,
         t_s=q_t.astype(np.int64),

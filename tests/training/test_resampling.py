@@ -134,3 +134,40 @@ def test_resampled_points_lie_on_the_original_segments(
     # And at the position the time says.
     frac = (grid.t_s - t[i]) / (t[i + 1] - t[i])
     np.testing.assert_allclose(grid.lat, lat_a + frac * dlat_ab, atol=1e-9, rtol=0)
+
+
+def test_unknown_cog_between_known_ones_is_bridged_as_an_angle() -> None:
+    fixes = make_fixes([0, 60, 120], [0.0] * 3, [0.0] * 3, cog_deg=[350.0, np.nan, 10.0])
+    np.testing.assert_allclose(one_voyage(fixes).cog_deg, [350.0, 0.0, 10.0], atol=1e-9)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 1),
+            st.integers(1, 400),
+            st.one_of(st.just(float("nan")), st.floats(0.0, 25.0)),
+        ),
+        min_size=1,
+        max_size=40,
+    )
+)
+def test_sog_with_gaps_equals_interpolating_the_known_values_of_each_voyage(
+    steps: list[tuple[int, int, float]],
+) -> None:
+    vessel = np.sort(np.array([s[0] for s in steps]))
+    t = np.cumsum([s[1] for s in steps]).astype(np.int64)
+    sog = np.array([s[2] for s in steps])
+    fixes = make_fixes(t, np.zeros(t.size), np.zeros(t.size), mmsi=vessel + 100_000_000, sog_kn=sog)
+    voyages = segment_voyages(fixes)
+    grid = resample(fixes, voyages)
+    for v in range(len(voyages)):
+        a, b = voyages.start[v], voyages.stop[v]
+        at = grid.voyage == v
+        known = ~np.isnan(sog[a:b])
+        if not known.any():
+            assert np.isnan(grid.sog_kn[at]).all()
+            continue
+        expected = np.interp(grid.t_s[at], t[a:b][known], sog[a:b][known])
+        np.testing.assert_allclose(grid.sog_kn[at], expected, atol=1e-9, rtol=0)
