@@ -138,6 +138,10 @@ class KeyGuard:
         self._snapshot = snapshot
         self._loaded_at = self.clock()
 
+    async def refresh(self) -> None:
+        """Re-read the key table now (a failure keeps the last table)."""
+        await self._refresh()
+
     async def snapshot(self) -> KeySnapshot | None:
         """The cached table; refreshed in the background when stale (waits only on first load)."""
         if self.clock() - self._loaded_at >= self.refresh_s and (

@@ -152,12 +152,12 @@ def test_keys_stay_known_while_the_database_is_down() -> None:
     async def run() -> None:
         assert await guard.decide(new.token, "read") == 200  # first load waits
         for _ in range(3):
-            await asyncio.sleep(0)
-            assert await guard.decide(new.token, "read") == 200  # refreshes fail: last copy kept
+            await guard.refresh()  # fails: the database is down
+            assert await guard.decide(new.token, "read") == 200  # the last copy is kept
             assert await guard.decide(None, "read") == 401
 
     asyncio.run(run())
-    assert calls["n"] >= 2
+    assert calls["n"] >= 4
 
 
 def test_unknown_key_table_fails_closed() -> None:
