@@ -435,8 +435,16 @@ def clean(
     if tt.size and int(tt.max()) - t_min < (1 << 33):
         key = (m << 33) | (tt - t_min)
         if not bool(np.all(key[1:] >= key[:-1])):
-            order = np.argsort(key, kind="stable")
-            idx, key = idx[order], key[order]
+            # An unstable sort is 3x faster; among equal keys the earliest row is chosen below,
+            # which is what a stable sort would have put first.
+            order = np.argsort(key, kind="quicksort")
+            key = key[order]
+            start = np.ones(key.size, np.bool_)
+            start[1:] = key[1:] != key[:-1]
+            starts = np.flatnonzero(start)
+            if starts.size < key.size:
+                order[start] = np.minimum.reduceat(order, starts)
+            idx = idx[order]
         first = np.ones(idx.size, np.bool_)
         first[1:] = key[1:] != key[:-1]
     else:

@@ -302,3 +302,29 @@ def test_fast_chain_filter_equals_the_reference_loop(
     speed = implied_speed_kn(kt[:-1], klat[:-1], klon[:-1], kt[1:], klat[1:], klon[1:])
     assert np.all(speed[same & short] <= 30.0 + 1e-9)
     assert not math.isnan(float(speed.sum())) or speed.size == 0
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 3), st.integers(0, 8)), min_size=1, max_size=80))
+def test_of_duplicate_timestamps_the_first_report_in_file_order_is_kept(
+    rows: list[tuple[int, int]],
+) -> None:
+    df = pl.DataFrame(
+        {
+            "mmsi": [MMSI + v for v, _ in rows],
+            "t_s": [t * 3600 for _, t in rows],  # hours apart: no speed or course rule applies
+            "lat": [40.0] * len(rows),
+            "lon": [-70.0 + k * 1e-6 for k in range(len(rows))],  # the row number, recoverable
+        }
+    )
+    result = clean(df)
+    seen: dict[tuple[int, int], int] = {}
+    for k, (v, t) in enumerate(rows):
+        seen.setdefault((MMSI + v, t * 3600), k)
+    expected = sorted(seen.items())
+    assert list(zip(result.fixes.mmsi.tolist(), result.fixes.t_s.tolist(), strict=True)) == [
+        key for key, _ in expected
+    ]
+    rows_kept = np.round((result.fixes.lon + 70.0) / 1e-6).astype(int).tolist()
+    assert rows_kept == [k for _, k in expected]
+    assert result.drops["duplicate_timestamp"] == len(rows) - len(seen)
