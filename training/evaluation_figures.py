@@ -20,13 +20,7 @@ from service.geodesy import haversine_km, to_local_km
 from training.evaluation import MethodRun, SampleSet
 
 #: Methods drawn in the trajectory panels (when they have forecasts), with their colours.
-TRAJECTORY_METHODS = {
-    "CNN-PPO": "tab:red",
-    "CNN (supervised)": "tab:purple",
-    "constant velocity": "tab:blue",
-    "Kalman CV": "tab:green",
-    "stay-put": "tab:gray",
-}
+TRAJECTORY_METHODS = ("CNN-PPO", "CNN (supervised)", "constant velocity", "Kalman CV", "stay-put")
 #: Error quantiles of CNN-PPO's 4 h forecast at which the trajectory samples are taken.
 TRAJECTORY_QUANTILES = (0.25, 0.5, 0.75, 0.9)
 
@@ -39,10 +33,29 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
+#: One colour per method across every figure (CNN-PPO alone in red).
+COLOURS = {
+    "CNN-PPO": "tab:red",
+    "CNN (supervised)": "tab:purple",
+    "BP": "tab:brown",
+    "LSTM": "tab:pink",
+    "GCN": "tab:olive",
+    "Transformer": "tab:cyan",
+    "Kalman CV": "tab:green",
+    "polynomial": "gold",
+    "grey GM(1,1)": "darkkhaki",
+    "stay-put": "tab:gray",
+    "constant velocity": "tab:blue",
+    "dead reckoning": "black",
+}
+
+
 def _style(name: str) -> dict[str, Any]:
+    colour = COLOURS.get(name, "lightgray")
     if name == "CNN-PPO":
-        return {"color": "tab:red", "linewidth": 2.5, "marker": "o", "zorder": 5}
-    return {"linewidth": 1.2, "marker": "."}
+        return {"color": colour, "linewidth": 2.5, "marker": "o", "zorder": 5}
+    dashed = name in ("stay-put", "constant velocity", "Kalman CV", "dead reckoning")
+    return {"color": colour, "linewidth": 1.3, "marker": ".", "linestyle": "--" if dashed else "-"}
 
 
 def horizon_figure(
@@ -149,13 +162,13 @@ def trajectory_figure(runs: Sequence[MethodRun], samples: SampleSet, path: Path)
         ax.plot(hx, hy, "-", color="k", alpha=0.35, label="history (10 h)")
         tx, ty = local(np.r_[la0, samples.true_lat[i]], np.r_[lo0, samples.true_lon[i]])
         ax.plot(tx, ty, "-o", color="k", label="truth 1-4 h")
-        for name, colour in TRAJECTORY_METHODS.items():
+        for name in TRAJECTORY_METHODS:
             run = by_name.get(name)
             if run is None or samples.name not in run.forecasts:
                 continue
             pla, plo = run.forecasts[samples.name]
             px, py = local(np.r_[la0, pla[i]], np.r_[lo0, plo[i]])
-            ax.plot(px, py, "--.", color=colour, label=name)
+            ax.plot(px, py, "--.", color=COLOURS[name], label=name)
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("east (km)")
         ax.set_ylabel("north (km)")

@@ -30,6 +30,7 @@ from service.features import FeatureConfig
 from service.model_card import sha256_file
 from service.predictor import OnnxPolicy
 from training.baselines import (
+    NeuralForecaster,
     NeuralTrainConfig,
     classical_baselines,
     neural_baselines,
@@ -132,6 +133,16 @@ SUPERVISED_MODULES = (
 )
 
 
+def _relevant(config: FeatureConfig, method: NeuralForecaster) -> dict[str, Any]:
+    """The feature settings a neural baseline's fit depends on: a sequence model never sees the
+    raster, so its grid size and cell encoding do not change it."""
+    out = config.to_dict()
+    if method.input_kind == "sequence":
+        out.pop("grid_n")
+        out.pop("encoding")
+    return out
+
+
 def _specs(
     feature_config: FeatureConfig,
     cfg: EvaluationConfig,
@@ -160,7 +171,7 @@ def _specs(
             MethodSpec(
                 method.name,
                 make,
-                signature=json.dumps([feature_config.to_dict(), asdict(train_cfg)]),
+                signature=json.dumps([_relevant(feature_config, method), asdict(train_cfg)]),
                 modules=(
                     *COMMON_MODULES,
                     "training.baselines.neural",

@@ -295,17 +295,41 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             )
             lines += ["![kernels](figures/fig9_kernel_ablation.png)", ""]
         abl = log.get("ablations", {})
-        if abl:
-            lines += ["Ablations of the run (validation score, km, lower is better):", ""]
-            rows = []
-            for group, arms in abl.items():
-                if not isinstance(arms, dict):
-                    continue
-                for arm, res in arms.items():
-                    if isinstance(res, dict) and "score_km" in res:
-                        rows.append([group, arm, _f(res.get("score_km"))])
-            if rows:
-                lines += _table(["ablation", "arm", "validation score (km)"], rows)
+        rows = []
+        for group, spec in abl.items():
+            if not isinstance(spec, dict) or not isinstance(spec.get("arms"), dict):
+                continue
+            for arm, res in spec["arms"].items():
+                test = (res.get("test") or {}).get("rmse_km") or [None] * 4
+                rows.append(
+                    [
+                        group,
+                        f"**{arm}** (kept)" if arm == spec.get("main") else arm,
+                        _f(res.get("score_km")),
+                        _f(test[0]),
+                        _f(test[-1]),
+                        _f(res.get("train_time_s"), 0),
+                    ]
+                )
+        if rows:
+            lines += [
+                "Ablations of the run, equal PPO budget per arm "
+                f"({abl.get('budget_updates')} updates); the validation score chose, the test "
+                "columns (the run's own test scoring, all windows per horizon) are for reading "
+                "only:",
+                "",
+            ]
+            lines += _table(
+                [
+                    "ablation",
+                    "arm",
+                    "validation score (km)",
+                    "test RMSE 1 h (km)",
+                    "test RMSE 4 h (km)",
+                    "training (s)",
+                ],
+                rows,
+            )
 
     lines += [
         "## Trajectories (paper Fig. 10)",
