@@ -68,6 +68,7 @@ class Operations:
             metrics_require_key=self.settings.metrics_require_key,
         )
         app.add_exception_handler(Exception, _internal_error)
+        _document_api_keys(app)
 
     # -- lifespan ----------------------------------------------------------------------------
 
@@ -163,6 +164,36 @@ class Operations:
         if self.database is None:
             raise DatabaseUnavailableError("the database is not open yet")
         return load_snapshot(self.database)
+
+
+def _document_api_keys(app: FastAPI) -> None:
+    """Declare the ``X-API-Key`` scheme and the 401/403 answers on every ``/v1`` operation of
+    the OpenAPI document (the middleware enforces them; routers stay unaware of keys)."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build()
+        schemes = schema.setdefault("components", {}).setdefault("securitySchemes", {})
+        schemes["ApiKey"] = {
+            "type": "apiKey",
+            "in": "header",
+            "name": "X-API-Key",
+            "description": "Required once any key exists (`vts keys create`).",
+        }
+        for path, operations in schema.get("paths", {}).items():
+            if not path.startswith("/v1/"):
+                continue
+            for operation in operations.values():
+                operation["security"] = [{"ApiKey": []}]
+                responses = operation.setdefault("responses", {})
+                responses.setdefault("401", {"description": "Missing, unknown or revoked key."})
+                responses.setdefault("403", {"description": "The key lacks the needed scope."})
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 async def _internal_error(request: Request, exc: Exception) -> JSONResponse:

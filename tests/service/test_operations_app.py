@@ -191,3 +191,14 @@ def test_forecast_log_query_answers_503_while_the_database_is_gone(client: TestC
         assert r.status_code == 503 and "retry-after" in r.headers
     finally:
         ops.database = saved
+
+
+def test_openapi_declares_the_key_scheme(client: TestClient) -> None:
+    doc = client.get("/openapi.json").json()
+    assert doc["components"]["securitySchemes"]["ApiKey"]["name"] == "X-API-Key"
+    for path, operations in doc["paths"].items():
+        for operation in operations.values():
+            has_key = operation.get("security") == [{"ApiKey": []}]
+            assert has_key == path.startswith("/v1/"), path
+            if has_key:
+                assert {"401", "403"} <= set(operation["responses"])
