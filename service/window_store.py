@@ -492,6 +492,9 @@ if latest then redis.call('EXPIRE', key, ttl) end
 return out
 """
 
+#: One vessel's window as a single string: its packed members, oldest first, concatenated.
+READ_SCRIPT: Final = "return table.concat(redis.call('ZRANGE', KEYS[1], 0, -1))"
+
 _CODES: Final = (
     IngestResult.STORED,
     IngestResult.DUPLICATE,
@@ -520,6 +523,7 @@ class RedisWindowStore:
         self.prefix = prefix
         self.policy = policy or WindowPolicy()
         self._sha: str | None = None
+        self._read_sha: str | None = None
         self._index_key = f"{prefix}:vessels"
 
     @classmethod
@@ -550,6 +554,11 @@ class RedisWindowStore:
         sha = await self.client.script_load(WINDOW_SCRIPT)
         self._sha = str(sha)
         return self._sha
+
+    async def _load_read_script(self) -> str:
+        sha = await self.client.script_load(READ_SCRIPT)
+        self._read_sha = str(sha)
+        return self._read_sha
 
     async def ingest(self, fixes: Sequence[Fix], *, now_s: float) -> list[IngestOutcome]:
         """Apply fixes in order: one pipeline, one script call per vessel, one round trip."""
@@ -622,24 +631,36 @@ class RedisWindowStore:
         return (await self.windows([mmsi])).get(mmsi)
 
     async def windows(self, mmsis: Sequence[int]) -> dict[int, Track]:
-        """Stored windows of several vessels in one pipeline; unknown ones are left out."""
+        """Stored windows of several vessels in one pipeline; unknown ones are left out.
+
+        Each window comes back as one string (its members concatenated by a script), so the
+        client parses one reply per vessel instead of one per fix.
+        """
         wanted = list(dict.fromkeys(mmsis))
         if not wanted:
             return {}
         try:
-            pipe = self.client.pipeline(transaction=False)
-            for mmsi in wanted:
-                pipe.zrange(self.window_key(mmsi), 0, -1)
-            replies = await pipe.execute()
+            sha = self._read_sha or await self._load_read_script()
+            for attempt in range(2):
+                pipe = self.client.pipeline(transaction=False)
+                for mmsi in wanted:
+                    pipe.evalsha(sha, 1, self.window_key(mmsi))
+                replies = await pipe.execute(raise_on_error=False)
+                if attempt == 0 and any(isinstance(r, NoScriptError) for r in replies):
+                    sha = await self._load_read_script()
+                    continue
+                break
         except _UNAVAILABLE as exc:
             raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
         except RedisError as exc:
             raise StoreUnavailableError(f"Redis failed to read windows: {exc}") from exc
-        return {
-            mmsi: Track.from_members(mmsi, members)
-            for mmsi, members in zip(wanted, replies, strict=True)
-            if members
-        }
+        out: dict[int, Track] = {}
+        for mmsi, blob in zip(wanted, replies, strict=True):
+            if isinstance(blob, BaseException):
+                raise StoreUnavailableError(f"Redis failed to read windows: {blob}")
+            if blob:
+                out[mmsi] = Track.from_records(mmsi, np.frombuffer(blob, dtype=RECORD_DTYPE))
+        return out
 
     async def vessel_count(self, *, now_s: float) -> int:
         """Vessels heard within the expiry time (the index is pruned as a side effect)."""

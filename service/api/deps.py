@@ -1,4 +1,8 @@
-"""Request dependencies as ``Annotated`` aliases (tests swap them via ``dependency_overrides``)."""
+"""Request dependencies as ``Annotated`` aliases (tests swap them via ``dependency_overrides``).
+
+They are ``async`` on purpose: FastAPI runs a plain ``def`` dependency on a worker thread, which
+would cost a thread hop per dependency per request.
+"""
 
 from __future__ import annotations
 
@@ -13,7 +17,7 @@ from service.resources import ForecastSink, Resources
 from service.window_store import WindowStore
 
 
-def get_resources(request: Request) -> Resources:
+async def get_resources(request: Request) -> Resources:
     """The resources the lifespan opened (``app.state.resources``)."""
     resources: Resources = request.app.state.resources
     return resources
@@ -22,27 +26,27 @@ def get_resources(request: Request) -> Resources:
 ResourcesDep = Annotated[Resources, Depends(get_resources)]
 
 
-def get_settings_dep(resources: ResourcesDep) -> Settings:
+async def get_settings_dep(resources: ResourcesDep) -> Settings:
     """The settings the app was built with."""
     return resources.settings
 
 
-def get_store(resources: ResourcesDep) -> WindowStore:
+async def get_store(resources: ResourcesDep) -> WindowStore:
     """The window store."""
     return resources.store
 
 
-def get_predictor(resources: ResourcesDep) -> OnnxPolicy | None:
+async def get_predictor(resources: ResourcesDep) -> OnnxPolicy | None:
     """The loaded ONNX policy, or None when serving fallbacks only."""
     return resources.policy
 
 
-def get_metrics(resources: ResourcesDep) -> Metrics:
+async def get_metrics(resources: ResourcesDep) -> Metrics:
     """The process's metrics."""
     return resources.metrics
 
 
-def get_forecast_sink(resources: ResourcesDep) -> ForecastSink:
+async def get_forecast_sink(resources: ResourcesDep) -> ForecastSink:
     """Where served forecasts go (no-op unless an extension installs one)."""
     return resources.forecast_sink
 
