@@ -37,6 +37,8 @@ def delta_lon_deg(lon_from_deg: ArrayLike, lon_to_deg: ArrayLike) -> FloatArray:
 def unwrap_lon_deg(lon_deg: ArrayLike, axis: int = -1) -> FloatArray:
     """Longitudes made continuous along ``axis`` (no 360 deg jumps), for interpolation."""
     lon = np.asarray(lon_deg, dtype=np.float64)
+    if np.all(np.abs(np.diff(lon, axis=axis)) < 180.0):
+        return lon.copy()  # what np.unwrap returns then, without its cost (hot in the service)
     return np.asarray(np.unwrap(lon, period=360.0, axis=axis), dtype=np.float64)
 
 
