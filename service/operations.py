@@ -23,6 +23,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry
+from sqlalchemy.exc import IntegrityError
 
 from service.auth import ApiKeyMiddleware, KeyGuard, KeySnapshot, load_snapshot
 from service.config import Settings
@@ -114,20 +115,28 @@ class Operations:
         return card
 
     def _record_model(self, model_path: Path, card: ModelCard) -> int:
+        """Registry id of the loaded model. Two replicas starting together may both insert
+        the same new file: the loser's unique-key error is retried once as an update."""
         assert self.database is not None
-        with self.database.session() as session:
-            record = record_model_load(
-                session, onnx_path=model_path, card=card, now=datetime.now(UTC)
-            )
-            log.info(
-                "model registry: %s %s sha256=%s (id %d, load %d)",
-                record.name,
-                record.version,
-                record.onnx_sha256[:12],
-                record.id,
-                record.load_count,
-            )
-            return record.id
+        for attempt in range(2):
+            try:
+                with self.database.session() as session:
+                    record = record_model_load(
+                        session, onnx_path=model_path, card=card, now=datetime.now(UTC)
+                    )
+                    log.info(
+                        "model registry: %s %s sha256=%s (id %d, load %d)",
+                        record.name,
+                        record.version,
+                        record.onnx_sha256[:12],
+                        record.id,
+                        record.load_count,
+                    )
+                    return record.id
+            except IntegrityError:
+                if attempt == 1:
+                    raise
+        raise AssertionError("unreachable")
 
     async def stop(self) -> None:
         """Flush the log (bounded wait), unregister its metrics, close the database."""
