@@ -118,7 +118,11 @@ def test_image_contents_exist_and_are_not_ignored(dockerfile: list[tuple[str, st
     sources = [a.split()[0] for i, a in dockerfile if i == "COPY" and not a.startswith("--from")]
     assert {"service/", "alembic/", "alembic.ini", "models/"} <= set(sources)
     for src in sources:
-        assert (ROOT / src).exists(), f"COPY {src}: not in the repository"
+        assert (ROOT / src).exists(), f"COPY {src}: not in the repository" + (
+            " (the image ships the committed model: vts export, then commit models/)"
+            if src.startswith("models")
+            else ""
+        )
         assert included(src.rstrip("/")), f"COPY {src} is excluded by .dockerignore"
     assert (ROOT / "alembic" / "env.py").is_file()
     for secret_like in (".venv", "var", ".git", "tests", "training", ".env"):
