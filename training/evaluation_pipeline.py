@@ -388,6 +388,12 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
         "replay_stats": replay_stats,
         "train_log": _train_log_summary(train_log, train_log_path),
     }
+    log_delta, card_delta = train_log.get("delta_km"), policy.card.delta_km
+    doc["train_log"]["matches_model"] = (
+        None
+        if log_delta is None or card_delta is None
+        else bool(np.isclose(float(log_delta), float(card_delta), rtol=1e-9))
+    )
     if cfg.cross_region:
         doc["cross_region"] = cross_region(dataset, feature_config, cfg, offsets, cache)
     figures = write_figures(doc, runs, by_set, cfg.out / "figures")

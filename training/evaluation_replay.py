@@ -71,7 +71,7 @@ def _continuous(t_s: np.ndarray, lo_s: float, hi_s: float) -> bool:
     return bool(np.all(np.diff(t_s[i0 : i1 + 1]) <= VOYAGE_GAP_S))
 
 
-async def _replay_voyage(
+async def replay_track(
     mmsi: int,
     raw: pl.DataFrame,
     clean_t: np.ndarray,
@@ -79,7 +79,12 @@ async def _replay_voyage(
     clean_lon: np.ndarray,
     stats: ReplayStats,
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]]:
-    """Forecast samples ``(hist_lat, hist_lon, true_lat, true_lon, origin_t_s)`` of one voyage."""
+    """Replay one vessel's raw reports ``raw`` (mmsi, t_s, lat, lon, sorted by time) hour by hour
+    into a fresh window store; the cleaned track ``clean_*`` gives continuity and truth.
+
+    Returns one ``(hist_lat [11], hist_lon [11], true_lat [4], true_lon [4], origin_t_s)`` per
+    forecast; counts go into ``stats``.
+    """
     policy = WindowPolicy(window_s=HISTORY_STEPS * STEP_S + WINDOW_MARGIN_S)
     store = InProcessWindowStore(policy)
     t = raw.get_column("t_s").to_numpy()
@@ -156,7 +161,7 @@ def replay_samples(
             stats.raw_reports += raw.height
             keep = (fixes.mmsi == mmsi) & (fixes.t_s >= lo - 60) & (fixes.t_s <= hi + 60)
             got = asyncio.run(
-                _replay_voyage(
+                replay_track(
                     mmsi,
                     raw,
                     fixes.t_s[keep].astype(np.float64),

@@ -266,6 +266,12 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             "reward threshold).",
             "",
         ]
+        if log.get("matches_model") is False:
+            lines += [
+                "**Warning: this train log's delta differs from the model sidecar's: the curves "
+                "below may come from another run than the scored model.**",
+                "",
+            ]
         curve = log.get("reward_curve", [])
         if curve:
             lines += [

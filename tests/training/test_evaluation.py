@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import pytest
 
 from service.features import FeatureConfig
@@ -15,6 +17,7 @@ from service.geodesy import destination, from_local_km
 from service.model_card import sha256_file
 from tests.service.actor_factory import build_actor
 from training.baselines import KalmanCV
+from training.cleaning import clean
 from training.dataset import WINDOW_POINTS, Windows
 from training.evaluation import (
     FitCache,
@@ -29,6 +32,7 @@ from training.evaluation import (
     summarise,
     verdict_words,
 )
+from training.evaluation_replay import ReplayStats, replay_track
 from training.pipeline import PrepareConfig, prepare
 from training.readers import tracktable_paths
 
@@ -206,3 +210,32 @@ def test_vts_evaluate_smoke_writes_the_report(tiny_dataset: Path, tmp_path: Path
     assert "## Verdict" in md and doc["model"]["onnx_sha256"] in md
     for fig in ("fig7_horizon_errors", "fig8_training_time_latency", "fig10_trajectories"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000
+
+
+def test_replay_forecasts_only_where_the_cleaned_track_is_continuous_and_drops_jumps() -> None:
+    # A vessel steaming north at 10 km/h, one report every 5 min from t = 0 to 20 h, with one
+    # GPS jump at 12 h 02 min and no reports from 16 h to 18 h.
+    t = np.arange(0, 20 * 3600 + 1, 300, dtype=np.int64)
+    t = t[(t < 16 * 3600) | (t >= 18 * 3600)]
+    lat, lon = destination(40.0, -70.0, 0.0, 10.0 * t / 3600.0)
+    jump = int(np.searchsorted(t, 12 * 3600 + 120))
+    t = np.insert(t, jump, 12 * 3600 + 120)
+    lat = np.insert(lat, jump, float(lat[jump]) + 0.5)
+    lon = np.insert(lon, jump, float(lon[jump]))
+    raw = pl.DataFrame({"mmsi": [366_000_001] * len(t), "t_s": t, "lat": lat, "lon": lon})
+    fixes = clean(raw).fixes
+    assert len(fixes) == len(t) - 1, "the cleaning stage drops the jump"
+    stats = ReplayStats()
+    rows = asyncio.run(
+        replay_track(366_000_001, raw, fixes.t_s.astype(float), fixes.lat, fixes.lon, stats)
+    )
+    # 10 h behind and 4 h ahead before the gap (the last report before it is at 15 h 55): origins
+    # at 10 and 11 h only; after the gap the track never again holds 10 h.
+    assert [r[4] / 3600 for r in rows] == [10.0, 11.0]
+    assert stats.rejected == {"jump": 1}
+    for hist_lat, _hist_lon, true_lat, _true_lon, origin in rows:
+        hours = origin / 3600 - np.arange(10, -1, -1)
+        expect_lat, _ = destination(40.0, -70.0, 0.0, 10.0 * hours)
+        assert np.allclose(hist_lat, expect_lat, atol=1e-7)
+        ahead, _ = destination(40.0, -70.0, 0.0, 10.0 * (origin / 3600 + np.arange(1, 5)))
+        assert np.allclose(true_lat, ahead, atol=1e-7)
