@@ -27,7 +27,6 @@ from typing import Any, Final
 
 import numpy as np
 import polars as pl
-import pyarrow.parquet as pq  # type: ignore[import-untyped]
 
 from service.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
 from service.model_card import sha256_file
@@ -41,7 +40,7 @@ from training.dataset import (
     Windows,
     make_windows,
 )
-from training.readers import ColumnMap, SourceKind, read_file
+from training.readers import ColumnMap, SourceKind, read_file, read_nmea_with_counts
 from training.resampling import MINUTE_S, resample
 from training.voyages import long_voyages, segment_voyages
 
@@ -200,11 +199,18 @@ def _build(
     voyages_segmented = 0
     t_start = time.perf_counter()
     rows_total = 0
+    n_points = 0
+    digest = hashlib.sha256()
     for i, path in enumerate(config.inputs, start=1):
         path = Path(path)
         source = path.name.split(".")[0]
         t0 = time.perf_counter()
-        raw = read_file(config.source, path, config.column_map)
+        reader_counts: dict[str, int] | None = None
+        if config.source == "nmea":
+            raw, nmea_counts = read_nmea_with_counts(path)
+            reader_counts = nmea_counts.to_dict()
+        else:
+            raw = read_file(config.source, path, config.column_map)
         t1 = time.perf_counter()
         result = clean(raw, config.cleaning)
         del raw
@@ -233,6 +239,9 @@ def _build(
                 "nav_status": grid.nav_status,
             }
         )
+        for name in ("voyage_idx", "mmsi", "t_s", "lat", "lon", "sog_kn", "cog_deg"):
+            digest.update(np.ascontiguousarray(part.get_column(name).to_numpy()).tobytes())
+        n_points += part.height
         part_path = parts_dir / f"part-{i:05d}.parquet"
         part.write_parquet(part_path)
         part_paths.append(part_path)
@@ -281,6 +290,7 @@ def _build(
                 "voyages": len(voyages),
                 "voyages_kept": len(kept),
                 "points": len(grid),
+                **({"reader": reader_counts} if reader_counts is not None else {}),
             }
         )
         elapsed = time.perf_counter() - t_start
@@ -292,6 +302,8 @@ def _build(
             f"{config.min_voyage_h:g} h, {len(grid):,} points; total {rows_total:,} rows in "
             f"{elapsed:.1f} s ({rows_total / max(elapsed, 1e-9):,.0f} rows/s)"
         )
+        # Free this file's arrays before the next file is read, so that at most one is held.
+        del result, voyages, kept, grid, part
 
     voyages_df = (
         pl.concat(voyage_rows)
@@ -317,27 +329,24 @@ def _build(
     )
     voyages_df.write_parquet(release / VOYAGES)
 
-    digest = hashlib.sha256()
-    writer: pq.ParquetWriter | None = None
-    n_points = 0
-    try:
-        for part_path in part_paths:
-            part = pl.read_parquet(part_path)
-            part = part.with_columns(
-                pl.Series("split", split[part.get_column("voyage_idx").to_numpy()], dtype=pl.Utf8)
-            ).select(*POINT_COLUMNS[:9], "split", *POINT_COLUMNS[9:])
-            for name in ("voyage_idx", "mmsi", "t_s", "lat", "lon", "sog_kn", "cog_deg"):
-                digest.update(np.ascontiguousarray(part.get_column(name).to_numpy()).tobytes())
-            table = part.to_arrow()
-            if writer is None:
-                writer = pq.ParquetWriter(release / POINTS, table.schema, compression="zstd")
-            writer.write_table(table)
-            n_points += part.height
-    finally:
-        if writer is not None:
-            writer.close()
-    if writer is None:
-        empty = pl.DataFrame(
+    # Stream the parts into one file, adding the split; polars' streaming engine keeps the
+    # memory to a few row groups whatever the number of parts.
+    points_out = release / POINTS
+    if part_paths:
+        (
+            pl.scan_parquet(part_paths)
+            .with_columns(
+                pl.col("voyage_idx")
+                .replace_strict(
+                    np.arange(split.size).tolist(), split.tolist(), return_dtype=pl.Utf8
+                )
+                .alias("split")
+            )
+            .select(*POINT_COLUMNS[:9], "split", *POINT_COLUMNS[9:])
+            .sink_parquet(points_out, compression="zstd")
+        )
+    else:
+        pl.DataFrame(
             schema={
                 "voyage_idx": pl.Int32,
                 "voyage_id": pl.Utf8,
@@ -352,8 +361,7 @@ def _build(
                 "vessel_type": pl.Int16,
                 "nav_status": pl.Int16,
             }
-        )
-        pq.write_table(empty.to_arrow(), release / POINTS)
+        ).write_parquet(points_out)
     digest.update("\n".join(voyages_df.get_column("voyage_id").to_list()).encode())
     digest.update("\n".join(split.tolist()).encode())
 

@@ -110,3 +110,49 @@ def test_prepare_refuses_missing_inputs(tmp_path: Path) -> None:
     )
     assert proc.returncode == 2 and "not found" in proc.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_prepare_generic_csv_and_nmea_sources(shared_data: Path, tmp_path: Path) -> None:
+    src = shared_data / "noaa" / "marinecadastre_2024-12-31_sample20k.csv"
+    out = tmp_path / "csv"
+    proc = vts(
+        "prepare",
+        "--source",
+        "csv",
+        "--input",
+        str(src),
+        "--out",
+        str(out),
+        "--columns",
+        "mmsi=MMSI,timestamp=BaseDateTime,lat=LAT,lon=LON,sog=SOG,cog=COG",
+        "--min-voyage-h",
+        "1",
+    )
+    assert proc.returncode == 0, proc.stderr
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["rows_read"] == 20_000
+    assert manifest["drops"]["vessel_type"] == 0  # no type column mapped: no type filter
+    assert manifest["configuration"]["column_map"]["timestamp"] == "BaseDateTime"
+    log = shared_data / "nmea" / "dma_ais_sample_2013-11-12.txt.gz"
+    out = tmp_path / "nmea"
+    proc = vts(
+        "prepare",
+        "--source",
+        "nmea",
+        "--input",
+        str(log),
+        "--out",
+        str(out),
+        "--min-voyage-h",
+        "0.05",
+        "--vessel-types",
+        "all",
+    )
+    assert proc.returncode == 0, proc.stderr
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["inputs"][0]["reader"]["sentences"] == 26_146
+    assert manifest["rows_read"] == manifest["inputs"][0]["reader"]["position_reports"]
+    assert manifest["voyages"] > 0
+    assert load_dataset(out).points.height == manifest["points"]
+    proc = vts("prepare", "--source", "csv", "--input", str(src), "--out", str(out))
+    assert proc.returncode == 2 and "--columns" in proc.stderr

@@ -1,4 +1,4 @@
-"""``vts prepare``: build the training dataset from raw AIS (tracktable, NOAA CSV, generic CSV).
+"""``vts prepare``: build the training dataset from raw AIS (tracktable, NOAA CSV, CSV, NMEA).
 
 Examples::
 
@@ -7,6 +7,7 @@ Examples::
         --vessel-types 70-79 --bbox -98 18 -80 31
     vts prepare --source csv --input tracks.csv --out var/csv \\
         --columns mmsi=ship_id,timestamp=time,lat=y,lon=x,sog=speed
+    vts prepare --source nmea --input dma_ais_sample_2013-11-12.txt.gz --out var/nmea
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``vts prepare``."""
     parser.add_argument(
         "--source",
-        choices=("tracktable", "noaa", "csv"),
+        choices=("tracktable", "noaa", "csv", "nmea"),
         required=True,
         help="input kind; tracktable without --input uses the bundled files",
     )
@@ -54,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=None,
         metavar="PATH",
-        help="input files (.traj; .csv/.csv.gz/.zip)",
+        help="input files (.traj; .csv, .csv.gz, .zip; NMEA logs, plain or .gz)",
     )
     parser.add_argument(
         "--vessel-types",

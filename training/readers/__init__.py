@@ -30,10 +30,11 @@ from typing import Final, Literal
 import polars as pl
 
 from training.readers.generic_csv import ColumnMap, read_generic_csv
+from training.readers.nmea import NmeaCounts, read_nmea, read_nmea_with_counts
 from training.readers.noaa import read_noaa
 from training.readers.tracktable import read_traj
 
-SourceKind = Literal["tracktable", "noaa", "csv"]
+SourceKind = Literal["tracktable", "noaa", "csv", "nmea"]
 
 REQUIRED_COLUMNS: Final = ("mmsi", "t_s", "lat", "lon")
 OPTIONAL_COLUMNS: Final = ("sog_kn", "cog_deg", "heading_deg", "vessel_type", "nav_status")
@@ -71,7 +72,9 @@ def read_file(kind: SourceKind, path: Path, column_map: ColumnMap | None = None)
         return read_noaa(path)
     if kind == "csv":
         return read_generic_csv(path, column_map or ColumnMap())
-    raise ValueError(f"unknown source kind {kind!r}; expected tracktable, noaa or csv")
+    if kind == "nmea":
+        return read_nmea(path)
+    raise ValueError(f"unknown source kind {kind!r}; expected tracktable, noaa, csv or nmea")
 
 
 def iter_files(
@@ -88,10 +91,13 @@ __all__ = [
     "REQUIRED_COLUMNS",
     "TRACKTABLE_FILES",
     "ColumnMap",
+    "NmeaCounts",
     "SourceKind",
     "iter_files",
     "read_file",
     "read_generic_csv",
+    "read_nmea",
+    "read_nmea_with_counts",
     "read_noaa",
     "read_traj",
     "tracktable_paths",
