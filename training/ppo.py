@@ -63,6 +63,11 @@ class PPOConfig:
     """Rewards are multiplied by this for learning (+-100 -> +-1); logs keep the raw reward."""
     target_kl: float | None = None
     """Stop an update's epochs early when the approximate KL exceeds this (None: never)."""
+    critic_warmup_updates: int = 0
+    """First updates that fit only the value head (the warm-started actor is left as it is)."""
+    max_wall_s: float | None = None
+    """Safety cap on the run's wall time in seconds (None: none); the log records when it ends
+    a run early, which makes that run depend on the machine's load."""
     eval_every: int = 10
     """Updates between validation scores (early stopping)."""
     seed: int = 1
@@ -266,8 +271,11 @@ def train_ppo(
                     entropy,
                     config,
                 )
+                loss = parts.loss
+                if update <= config.critic_warmup_updates:
+                    loss = config.vf_coef * parts.value_loss
                 optimizer.zero_grad()
-                parts.loss.backward()
+                loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), config.max_grad_norm)
                 optimizer.step()
             if config.target_kl is not None and float(parts.approx_kl) > config.target_kl:  # type: ignore[union-attr]
@@ -281,11 +289,11 @@ def train_ppo(
             "wall_s": wall,
             "mean_reward": float(np.mean(raw_rewards)),
             "mean_error_km": float(np.mean(errors)),
-            "policy_loss": float(parts.policy_loss),
-            "value_loss": float(parts.value_loss),
+            "policy_loss": float(parts.policy_loss.detach()),
+            "value_loss": float(parts.value_loss.detach()),
             "approx_kl": float(parts.approx_kl),
             "clip_fraction": float(parts.clip_fraction),
-            "log_std": float(agent.actor.log_std.mean()),
+            "log_std": float(agent.actor.log_std.detach().mean()),
         }
         curve.append(record)
 
@@ -301,7 +309,16 @@ def train_ppo(
             best_actor, best_update = agent.actor, update
 
         now = time.perf_counter()
-        if log is not None and (now - last_log >= log_every_s or update == config.total_updates):
+        stop = config.max_wall_s is not None and now - start >= config.max_wall_s
+        if stop and score_fn is not None and validation[-1]["update"] != update:
+            score = score_fn(agent.actor)
+            validation.append({"update": float(update), "score_km": score})
+            if score < best_score:
+                best_score, best_update = score, update
+                best_actor = copy.deepcopy(agent.actor)
+        if log is not None and (
+            now - last_log >= log_every_s or update == config.total_updates or stop
+        ):
             last_log = now
             rate = env_steps / wall
             left = (config.total_updates - update) * wall / update
@@ -311,6 +328,10 @@ def train_ppo(
                 f"{record['mean_error_km']:.2f} km  best val {best_score:.3f} km "
                 f"(update {best_update})  {left:.0f} s left"
             )
+        if stop:
+            if log is not None:
+                log(f"ppo: wall-time cap {config.max_wall_s} s reached after update {update}")
+            break
 
     return PPOResult(
         best_actor=copy.deepcopy(best_actor),

@@ -109,8 +109,10 @@ class Preset:
 
 def make_preset(name: str) -> Preset:
     """The ``smoke`` (seconds, CI) or ``full`` (<= 20 min on 2 cores) preset."""
+    # Chosen by reports/feature-study.md (validation voyages): N = 16 is as accurate as 32 and
+    # about three times cheaper per ONNX call.
     feature = FeatureConfig(
-        grid_n=32, encoding="bilinear", frame="motion", prior="constant_velocity"
+        grid_n=16, encoding="bilinear", frame="motion", prior="constant_velocity"
     )
     if name == "smoke":
         sup = SupervisedConfig(epochs=2, max_steps_per_epoch=3, batch_size=64, patience=2)
@@ -145,19 +147,20 @@ def make_preset(name: str) -> Preset:
             network={},
             supervised=sup,
             ppo=PPOConfig(
-                total_updates=240,
+                total_updates=300,
                 num_steps=8,
-                num_minibatches=8,
-                update_epochs=4,
-                learning_rate=1e-4,
+                num_minibatches=4,
+                update_epochs=2,
+                learning_rate=3e-4,
+                critic_warmup_updates=5,
                 eval_every=10,
             ),
-            num_envs=256,
+            num_envs=128,
             reward="distance",
             own_predictions=True,
             augment=True,
             offsets_min=(0, 20, 40),
-            val_fraction=0.15,
+            val_fraction=0.2,
             max_val_windows=3000,
             max_fit_windows=None,
             kernels=((2, 2), (3, 2), (3, 3), (5, 3)),
@@ -281,9 +284,9 @@ def _load_windows(ds: Dataset, preset: Preset) -> tuple[Windows, Windows, Window
     train = offset_windows(train_points, offsets) if len(offsets) > 1 else ds.train
     fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed)
     fit = train.subset(fit_mask)
-    # Validation: offset-0 windows of the held-out voyages only (no near-duplicates).
+    # Validation: every window (all start offsets) of the held-out voyages.
     held = np.unique(train.voyage_idx[val_mask])
-    val = ds.train.subset(np.isin(ds.train.voyage_idx, held))
+    val = train.subset(val_mask)
     fit_plain = ds.train.subset(~np.isin(ds.train.voyage_idx, held))
     rng = np.random.default_rng(preset.seed)
     if len(val) > preset.max_val_windows:

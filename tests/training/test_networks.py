@@ -1,0 +1,107 @@
+"""The CNN actor-critic: sizes by dry forward pass, bounded actions, Gaussian head, checkpoints."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from training.networks import (
+    Actor,
+    ActorCritic,
+    Backbone,
+    NetworkConfig,
+    count_parameters,
+    load_actor,
+    save_actor,
+)
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("grid_n", [16, 32, 64])
+@pytest.mark.parametrize("kernels", [(2, 2), (3, 2), (3, 3), (5, 3)])
+def test_every_ablation_kernel_builds_and_maps_to_two_km(
+    grid_n: int, kernels: tuple[int, int]
+) -> None:
+    cfg = NetworkConfig(grid_n=grid_n, c1_kernel=kernels[0], c2_kernel=kernels[1])
+    agent = ActorCritic(cfg)
+    x = torch.rand(5, 10, grid_n, grid_n)
+    action, logprob, entropy, value = agent.get_action_and_value(x)
+    assert action.shape == (5, 2) and logprob.shape == (5,) and value.shape == (5,)
+    assert entropy.shape == (5,)
+    # C1 (stride 2, same padding) and C2 (stride 2) reduce N to about N / 4 per side.
+    side = ((grid_n + 2 * (kernels[0] // 2) - kernels[0]) // 2 + 1 - kernels[1]) // 2 + 1
+    assert agent.actor.backbone.n_flat == cfg.c2_channels * side * side
+
+
+def test_mean_is_tanh_bounded_by_scale_km() -> None:
+    cfg = NetworkConfig(grid_n=16, scale_km=7.5)
+    actor = Actor(cfg)
+    x = torch.rand(64, 10, 16, 16) * 10
+    with torch.no_grad():
+        actor.mean_head.weight.mul_(1e4)  # huge pre-activations of either sign
+        out = actor(x)
+        assert torch.all(out.abs() <= 7.5 + 1e-6)
+        assert float(out.abs().max()) > 7.0
+        actor.mean_head.weight.zero_()
+        actor.mean_head.bias.fill_(50.0)
+        torch.testing.assert_close(actor(x), torch.full((64, 2), 7.5))
+
+
+def test_untrained_actor_trusts_the_prior() -> None:
+    """The last layer starts near zero: the correction to the constant-velocity prior is small."""
+    actor = Actor(NetworkConfig(grid_n=32))
+    x = torch.zeros(8, 10, 32, 32)
+    x[:, :, 20, 16] = 1.0
+    with torch.no_grad():
+        out = actor(x)
+    assert float(out.abs().max()) < 0.05 * actor.config.scale_km
+
+
+def test_gaussian_log_std_is_state_independent_and_log_prob_matches_formula() -> None:
+    actor = Actor(NetworkConfig(grid_n=16, init_log_std=math.log(2.0)))
+    x = torch.rand(3, 10, 16, 16)
+    dist = actor.distribution(x)
+    assert torch.allclose(dist.stddev, torch.full((3, 2), 2.0))
+    a = torch.tensor([[1.0, -1.0], [0.0, 0.0], [3.0, 2.0]])
+    mu = actor.mean(x).detach()
+    expected = (-((a - mu) ** 2) / (2 * 4.0) - math.log(2.0) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    torch.testing.assert_close(dist.log_prob(a).sum(-1).detach(), expected)
+
+
+def test_input_scale_is_inside_the_network() -> None:
+    base = NetworkConfig(grid_n=16)
+    a1 = Backbone(base)
+    a2 = Backbone(NetworkConfig(grid_n=16, input_scale=2.0))
+    a2.load_state_dict(a1.state_dict() | {"input_scale": torch.tensor(2.0)})
+    x = torch.rand(4, 10, 16, 16)
+    torch.testing.assert_close(a2(x), a1(2.0 * x))
+
+
+def test_warm_start_copies_actor_and_critic_backbone() -> None:
+    cfg = NetworkConfig(grid_n=16)
+    sup = Actor(cfg)
+    with torch.no_grad():
+        sup.mean_head.weight.normal_()
+    agent = ActorCritic(cfg)
+    agent.warm_start(sup)
+    x = torch.rand(4, 10, 16, 16)
+    torch.testing.assert_close(agent.actor(x), sup(x))
+    for p, q in zip(agent.critic.backbone.parameters(), sup.backbone.parameters(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_checkpoint_round_trip(tmp_path: Path) -> None:
+    actor = Actor(NetworkConfig(grid_n=16, c1_kernel=5, c2_kernel=3, hidden=32))
+    with torch.no_grad():
+        actor.mean_head.weight.normal_()
+    save_actor(tmp_path / "a.pt", actor, {"delta_km": 3.5})
+    loaded, extra = load_actor(tmp_path / "a.pt")
+    assert extra == {"delta_km": 3.5}
+    assert loaded.config == actor.config
+    x = torch.rand(2, 10, 16, 16)
+    torch.testing.assert_close(loaded(x), actor.eval()(x))
+    assert count_parameters(loaded) == count_parameters(actor)
