@@ -12,8 +12,11 @@ answer when the store is down, and one structured log line plus latency metrics 
 
 from __future__ import annotations
 
+import atexit
 import json
 import logging
+import logging.handlers
+import queue
 import sys
 import time
 from collections.abc import AsyncIterator
@@ -131,14 +134,22 @@ class RequestLogMiddleware:
 
 
 def configure_logging(level: str) -> None:
-    """Plain one-line records on stderr for the ``vts`` loggers (uvicorn's log config is off)."""
+    """One-line records on stderr for the ``vts`` loggers (uvicorn's log config is off).
+
+    Records go through a queue to a writer thread, so a slow stderr never stalls the event loop.
+    """
     logger = logging.getLogger("vts")
     logger.setLevel(level.upper())
-    if not logger.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
-        logger.addHandler(handler)
-        logger.propagate = False
+    if logger.handlers:
+        return
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s %(message)s"))
+    records: queue.SimpleQueue[logging.LogRecord] = queue.SimpleQueue()
+    listener = logging.handlers.QueueListener(records, handler)
+    listener.start()
+    atexit.register(listener.stop)
+    logger.addHandler(logging.handlers.QueueHandler(records))
+    logger.propagate = False
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -15,6 +15,7 @@ Two stages, each with a reason a client can act on:
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Final
@@ -77,6 +78,8 @@ class Fix:
 
 def format_timestamp(t_s: float) -> str:
     """Epoch seconds as RFC 3339 UTC with a ``Z`` (``2020-06-30T02:07:55Z``)."""
+    if float(t_s).is_integer():
+        return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_s))
     moment = datetime.fromtimestamp(t_s, tz=UTC)
     if moment.microsecond:
         return moment.isoformat().replace("+00:00", "Z")

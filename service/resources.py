@@ -10,7 +10,8 @@ closed in reverse order on shutdown.
 Hooks for extensions (persistence, API keys):
 
 - ``forecast_sink``: every served forecast batch is handed to ``forecast_sink.submit(forecasts)``
-  (a list of :class:`service.api.schemas.ForecastOut`); the default drops them. A sink must not
+  (a list of the API's forecast objects as dicts, see :class:`service.api.schemas.ForecastOut`);
+  the default drops them. A sink must not
   block or raise.
 - ``readiness_checks``: async callables returning ``(name, ok)``; ``/readyz`` runs them all.
 """

@@ -8,7 +8,7 @@ that one report and a batch of them get the same reasons.
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Annotated
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -115,27 +115,36 @@ class ForecastOut(BaseModel):
 
     @classmethod
     def of(cls, forecast: Forecast) -> ForecastOut:
-        """The API form of a computed forecast."""
-        return cls(
-            mmsi=forecast.mmsi,
-            method=forecast.method.value,
-            model_version=forecast.model_version,
-            origin=Origin(
-                timestamp=format_timestamp(forecast.origin_t_s),
-                lat=forecast.origin_lat_deg,
-                lon=forecast.origin_lon_deg,
-            ),
-            points=[
-                ForecastPointOut(
-                    horizon_h=p.horizon_h,
-                    timestamp=format_timestamp(p.t_s),
-                    lat=p.lat_deg,
-                    lon=p.lon_deg,
-                )
-                for p in forecast.points
-            ],
-            history_h=forecast.history_h,
-        )
+        """The API form of a computed forecast (validated; see :func:`forecast_body`)."""
+        return cls.model_validate(forecast_body(forecast))
+
+
+def forecast_body(forecast: Forecast) -> dict[str, Any]:
+    """The JSON object of :class:`ForecastOut` for a computed forecast, built directly.
+
+    The hot paths answer with these dicts (one json.dumps per response) instead of building and
+    re-validating pydantic models; ``tests/service`` checks they validate as ForecastOut.
+    """
+    return {
+        "mmsi": forecast.mmsi,
+        "method": forecast.method.value,
+        "model_version": forecast.model_version,
+        "origin": {
+            "timestamp": format_timestamp(forecast.origin_t_s),
+            "lat": forecast.origin_lat_deg,
+            "lon": forecast.origin_lon_deg,
+        },
+        "points": [
+            {
+                "horizon_h": p.horizon_h,
+                "timestamp": format_timestamp(p.t_s),
+                "lat": p.lat_deg,
+                "lon": p.lon_deg,
+            }
+            for p in forecast.points
+        ],
+        "history_h": forecast.history_h,
+    }
 
 
 Horizon = Annotated[int, Field(ge=1, le=MAX_HORIZON_H, description="Hours ahead, 1-4.")]

@@ -11,6 +11,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.api.deps import get_predictor
+from service.api.schemas import ForecastBatch, ForecastOut
 from service.kinematics import constant_velocity, dead_reckoning, stay_put
 from service.predictor import OnnxPolicy
 from service.report_validation import format_timestamp
@@ -73,6 +74,7 @@ def test_model_forecast_equals_the_rollout_of_the_stored_history(
     r = client.get(f"/v1/vessels/{MMSI}/forecast")
     assert r.status_code == 200, r.text
     body = r.json()
+    assert ForecastOut.model_validate(body).method == "cnn-ppo"
     assert body["method"] == "cnn-ppo" and body["model_version"] == "test-actor-1"
     assert body["history_h"] == 10
     assert body["origin"] == {
@@ -144,7 +146,7 @@ def test_batch_forecasts_use_one_onnx_call_per_step(client: TestClient, actor_pa
     r = client.post("/v1/forecasts", json={"mmsis": [*vessels, 999_999_999], "horizon_h": 3})
     assert r.status_code == 200, r.text
     body = r.json()
-    assert body["missing"] == [999_999_999]
+    assert ForecastBatch.model_validate(body).missing == [999_999_999]
     assert [f["mmsi"] for f in body["forecasts"]] == vessels
     methods = [f["method"] for f in body["forecasts"]]
     assert methods.count("cnn-ppo") == 30 and methods.count("stay-put") == 10
@@ -207,5 +209,6 @@ def test_forecast_sink_receives_served_forecasts(client: TestClient) -> None:
     ingest(client, reports(MMSI, 30))
     client.get(f"/v1/vessels/{MMSI}/forecast")
     client.post("/v1/forecasts", json={"mmsis": [MMSI, MMSI + 5]})
-    assert [f.mmsi for f in got] == [MMSI, MMSI]
-    assert got[0].model_dump(mode="json")["method"] == "stay-put"
+    assert [f["mmsi"] for f in got] == [MMSI, MMSI]
+    assert got[0]["method"] == "stay-put"
+    assert ForecastOut.model_validate(got[1]).origin.timestamp == format_timestamp(T0 + 30 * 60)

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import time
+from collections import Counter
 from typing import Final
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import ForecastSinkDep, MetricsDep, PredictorDep, StoreDep
-from service.api.schemas import ForecastBatch, ForecastOut, ForecastRequest
+from service.api.schemas import ForecastBatch, ForecastRequest, forecast_body
 from service.forecasting import forecast_tracks
 
 router = APIRouter(prefix="/v1/forecasts", tags=["forecasts"])
@@ -25,7 +27,7 @@ async def post_forecasts(
     policy: PredictorDep,
     metrics: MetricsDep,
     sink: ForecastSinkDep,
-) -> ForecastBatch:
+) -> Response:
     """Forecasts for every known vessel of ``mmsis``; unknown ones are listed in ``missing``.
 
     All vessels with the model's history are rolled out together: one ONNX call per step.
@@ -50,10 +52,11 @@ async def post_forecasts(
             horizon_h=body.horizon_h,
             observe_inference_s=metrics.inference_duration.observe,
         )
-    out = [ForecastOut.of(f) for f in forecasts]
-    for f in forecasts:
-        metrics.forecasts.labels(f.method.value).inc()
+    out = [forecast_body(f) for f in forecasts]
+    content = json.dumps({"forecasts": out, "missing": missing}).encode()
+    for method, n in Counter(f.method.value for f in forecasts).items():
+        metrics.forecasts.labels(method).inc(n)
     metrics.forecast_duration.labels("batch").observe(time.perf_counter() - start)
     if out:
         sink.submit(out)
-    return ForecastBatch(forecasts=out, missing=missing)
+    return Response(content, media_type="application/json")

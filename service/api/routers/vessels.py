@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Query, status
+from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from service.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
 from service.api.deps import ForecastSinkDep, MetricsDep, PredictorDep, StoreDep
-from service.api.schemas import ForecastOut, TrackOut, TrackPoint
+from service.api.schemas import ForecastOut, TrackOut, TrackPoint, forecast_body
 from service.forecasting import forecast_tracks
 from service.report_validation import format_timestamp
 
@@ -35,7 +36,7 @@ async def get_forecast(
     metrics: MetricsDep,
     sink: ForecastSinkDep,
     horizon_h: Annotated[int, Query(ge=1, le=MAX_HORIZON_H, description="Hours ahead.")] = 4,
-) -> ForecastOut:
+) -> Response:
     """Where the vessel will be 1..horizon_h hours after its latest fix."""
     start = time.perf_counter()
     track = await store.window(mmsi)
@@ -47,11 +48,12 @@ async def get_forecast(
         horizon_h=horizon_h,
         observe_inference_s=metrics.inference_duration.observe,
     )
-    out = ForecastOut.of(forecast)
+    out = forecast_body(forecast)
+    content = json.dumps(out).encode()
     metrics.forecasts.labels(forecast.method.value).inc()
     metrics.forecast_duration.labels("single").observe(time.perf_counter() - start)
     sink.submit([out])
-    return out
+    return Response(content, media_type="application/json")
 
 
 def _opt(value: float) -> float | None:
