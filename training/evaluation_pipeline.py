@@ -363,6 +363,9 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
             "test_windows": len(dataset.test),
             "test_voyages": len(np.unique(dataset.test.voyage_idx)),
             "has_sog_cog": bool(np.isfinite(dataset.test.sog_kn).any()),
+            "matches_model": None
+            if policy.card.dataset_manifest_hash is None
+            else policy.card.dataset_manifest_hash == sha256_file(cfg.data / "manifest.json"),
         },
         "sample_sets": {
             s.name: {"n": len(s), "voyages": len(np.unique(s.groups)), "steps": s.steps}

@@ -113,6 +113,9 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         f"windows from {doc['dataset']['test_voyages']} test voyages; baselines fitted on "
         f"{doc['dataset']['train_windows']} training windows (train split, start offsets "
         f"{doc['dataset']['train_offsets_min']} min, the CNN-PPO run's)",
+        "- The model was trained on this dataset: "
+        + {True: "yes", False: "**NO**", None: "unknown"}[doc["dataset"].get("matches_model")]
+        + " (the sidecar's dataset manifest hash against this dataset's manifest.json)",
         f"- Command: `{doc['command']}`; code revision `{doc['code_revision']}`; "
         f"written {doc['created_at']}",
         "",
