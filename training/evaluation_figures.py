@@ -136,7 +136,7 @@ def kernel_figure(rows: Sequence[Mapping[str, Any]], path: Path) -> Path | None:
         ax.bar(xs + 0.2, test, 0.4, label="test, 1 h RMSE")
     ax.set_xticks(xs, labels)
     ax.set_ylabel("km")
-    ax.legend()
+    ax.legend(loc="lower right")
     ax.grid(axis="y", alpha=0.3)
     ax.set_title("Conv-kernel ablation (supervised stage)")
     return _save(fig, path)

@@ -54,6 +54,9 @@ from training.readers import tracktable_paths
 from training.supervised import SupervisedConfig
 
 MODEL_NAME = "CNN-PPO"
+#: The replay's row for what the API itself answers (CNN-PPO or its fallback) under the
+#: deployed window rules.
+API_NAME = "service API (deployed)"
 #: What CNN-PPO must beat (DESIGN, issue 3), in the order the verdict lists them.
 MUST_BEAT = ("stay-put", "constant velocity", "dead reckoning", "Kalman CV", "CNN (supervised)")
 TRAINING_DIR = Path(__file__).resolve().parent
@@ -306,11 +309,15 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
         SampleSet.from_windows("test_1h", dataset.test, 1),
     ]
     replay_stats: dict[str, Any] = {}
+    replay = None
     if cfg.replay:
-        replay, stats, _ = replay_samples(dataset.voyages, _source_files())
-        replay_stats = stats.to_dict()
-        _log(f"replay: {len(replay)} samples from {stats.voyages_with_samples} voyages")
-        sets.append(replay)
+        replay = replay_samples(dataset.voyages, _source_files(), api_policy=policy)
+        replay_stats = replay.stats.to_dict()
+        _log(
+            f"replay: {len(replay.samples)} samples from {replay.stats.voyages_with_samples} "
+            f"voyages; the API answered with {replay.stats.api_methods}"
+        )
+        sets.append(replay.samples)
     sets = [s for s in sets if len(s) > 0]
     by_set = {s.name: s for s in sets}
 
@@ -334,6 +341,18 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     runs: list[MethodRun] = []
     for spec in specs:
         runs.append(run_method(spec, train, sets, cache=cache, log=_log))
+    if replay is not None and replay.api_lat is not None and len(replay.samples) > 0:
+        runs.append(
+            MethodRun(
+                name=API_NAME,
+                family="service",
+                forecasts={"replay": (replay.api_lat, replay.api_lon)},
+                info={
+                    "methods": replay.stats.api_methods,
+                    "history_h": replay.stats.api_history_h,
+                },
+            )
+        )
     times = train_log.get("training_time_s", {})
     for run in runs:
         if run.name == MODEL_NAME:

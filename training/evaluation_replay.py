@@ -27,8 +27,11 @@ import numpy as np
 import polars as pl
 
 from service.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.config import Settings
+from service.forecasting import ServingPolicy, forecast_tracks
 from service.report_validation import Fix
 from service.resample import hourly_history, interp_track
+from service.resources import window_policy
 from service.window_store import InProcessWindowStore, WindowPolicy
 from training.cleaning import clean
 from training.evaluation import SampleSet
@@ -56,10 +59,36 @@ class ReplayStats:
     """Hourly grid points visited."""
     samples: int = 0
     """Forecasts made (grid hours with 10 h behind and 4 h ahead of continuous track)."""
+    api_origin_mismatch: int = 0
+    """Samples dropped because the deployed-rules store's latest fix differed."""
+    api_methods: dict[str, int] = field(default_factory=dict)
+    """What the API answered with (``cnn-ppo`` or a fallback), by method."""
+    api_history_h: dict[str, int] = field(default_factory=dict)
+    """The API's ``history_h`` of those answers, by value."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
         return dict(self.__dict__)
+
+
+@dataclass
+class ReplaySample:
+    """One judged forecast: the hourly history, the truth, and the API's own answer."""
+
+    hist_lat: np.ndarray
+    """``[11]`` hourly history (deg) from the replay store's window."""
+    hist_lon: np.ndarray
+    true_lat: np.ndarray
+    """``[4]`` cleaned track at origin + 1..4 h (deg)."""
+    true_lon: np.ndarray
+    origin_t_s: float
+    """The vessel's latest report time (epoch s)."""
+    api_method: str | None = None
+    """What :func:`service.forecasting.forecast_tracks` answered with under the deployed rules."""
+    api_history_h: int | None = None
+    api_lat: np.ndarray | None = None
+    """``[4]`` the API's forecast (deg)."""
+    api_lon: np.ndarray | None = None
 
 
 def _continuous(t_s: np.ndarray, lo_s: float, hi_s: float) -> bool:
@@ -78,15 +107,21 @@ async def replay_track(
     clean_lat: np.ndarray,
     clean_lon: np.ndarray,
     stats: ReplayStats,
-) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]]:
+    *,
+    api_policy: ServingPolicy | None = None,
+    api_window: WindowPolicy | None = None,
+) -> list[ReplaySample]:
     """Replay one vessel's raw reports ``raw`` (mmsi, t_s, lat, lon, sorted by time) hour by hour
     into a fresh window store; the cleaned track ``clean_*`` gives continuity and truth.
 
-    Returns one ``(hist_lat [11], hist_lon [11], true_lat [4], true_lon [4], origin_t_s)`` per
-    forecast; counts go into ``stats``.
+    With ``api_policy``, a second store with the deployed window rules ``api_window`` (default:
+    the service settings') receives the same reports, and each sample also records what
+    :func:`service.forecasting.forecast_tracks` (the API's forecast) answers from it. Counts go
+    into ``stats``.
     """
     policy = WindowPolicy(window_s=HISTORY_STEPS * STEP_S + WINDOW_MARGIN_S)
     store = InProcessWindowStore(policy)
+    api_store = InProcessWindowStore(api_window or window_policy(Settings()))
     t = raw.get_column("t_s").to_numpy()
     lat = raw.get_column("lat").to_numpy()
     lon = raw.get_column("lon").to_numpy()
@@ -111,6 +146,8 @@ async def replay_track(
                 else:
                     key = str(outcome.result.value)
                     stats.rejected[key] = stats.rejected.get(key, 0) + 1
+            if api_policy is not None:
+                await api_store.ingest(fixes, now_s=time.time())
         track = await store.window(mmsi)
         if track is None or len(track) < 2:
             continue
@@ -126,22 +163,54 @@ async def replay_track(
             continue
         tq = origin + STEP_S * np.arange(1, MAX_HORIZON_H + 1, dtype=np.float64)
         true_lat, true_lon = interp_track(clean_t, clean_lat, clean_lon, tq)
-        samples.append((hist.lat_deg, hist.lon_deg, true_lat, true_lon, origin))
+        sample = ReplaySample(hist.lat_deg, hist.lon_deg, true_lat, true_lon, origin)
+        if api_policy is not None:
+            api_track = await api_store.window(mmsi)
+            assert api_track is not None, "the service store lost a vessel the replay store has"
+            (answer,) = forecast_tracks(tracks=[api_track], policy=api_policy)
+            if answer.origin_t_s != origin:
+                stats.api_origin_mismatch += 1
+                continue
+            sample.api_method = str(answer.method)
+            sample.api_history_h = answer.history_h
+            sample.api_lat = np.array([p.lat_deg for p in answer.points])
+            sample.api_lon = np.array([p.lon_deg for p in answer.points])
+        samples.append(sample)
         last_origin = origin
     return samples
 
 
+@dataclass(frozen=True)
+class Replay:
+    """What :func:`replay_samples` returns."""
+
+    samples: SampleSet
+    """Name ``"replay"``; groups = voyage_idx."""
+    stats: ReplayStats
+    origin_t_s: np.ndarray
+    """``[R]`` origin times (epoch s)."""
+    api_lat: np.ndarray | None
+    """``[R, 4]`` the API's answers (deg), None without an ``api_policy``."""
+    api_lon: np.ndarray | None
+    api_methods: list[str] | None
+    """``[R]`` what produced each API answer."""
+
+
 def replay_samples(
-    voyages: pl.DataFrame, files: dict[str, Path], *, split: str = "test"
-) -> tuple[SampleSet, ReplayStats, np.ndarray]:
+    voyages: pl.DataFrame,
+    files: dict[str, Path],
+    *,
+    split: str = "test",
+    api_policy: ServingPolicy | None = None,
+) -> Replay:
     """The judged protocol's samples for the voyages of ``split``.
 
     ``voyages`` is the dataset's ``voyages.parquet`` (source, mmsi, start_s, end_s, split);
-    ``files`` maps a source (file stem) to its tracktable file. Returns the sample set (name
-    ``"replay"``; groups = voyage_idx), the counts, and the ``[R]`` origin times (epoch s).
+    ``files`` maps a source (file stem) to its tracktable file; with ``api_policy`` every sample
+    also carries the answer of the API's forecasting under the deployed window rules.
     """
     stats = ReplayStats()
-    rows: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]] = []
+    rows: list[ReplaySample] = []
     groups: list[int] = []
     chosen = voyages.filter(pl.col("split") == split).sort("voyage_idx")
     for source in chosen.get_column("source").unique().sort().to_list():
@@ -168,6 +237,7 @@ def replay_samples(
                     fixes.lat[keep],
                     fixes.lon[keep],
                     stats,
+                    api_policy=api_policy,
                 )
             )
             if got:
@@ -177,17 +247,34 @@ def replay_samples(
     stats.samples = len(rows)
     n = len(rows)
 
-    def stack(i: int, width: int) -> np.ndarray:
-        return np.array([r[i] for r in rows]).reshape(n, width)
+    def stack(values: list[np.ndarray], width: int) -> np.ndarray:
+        return np.array(values, np.float64).reshape(n, width)
 
     samples = SampleSet(
         name="replay",
-        hist_lat=stack(0, HISTORY_STEPS + 1),
-        hist_lon=stack(1, HISTORY_STEPS + 1),
+        hist_lat=stack([r.hist_lat for r in rows], HISTORY_STEPS + 1),
+        hist_lon=stack([r.hist_lon for r in rows], HISTORY_STEPS + 1),
         sog_kn=np.full(n, np.nan),
         cog_deg=np.full(n, np.nan),
-        true_lat=stack(2, MAX_HORIZON_H),
-        true_lon=stack(3, MAX_HORIZON_H),
+        true_lat=stack([r.true_lat for r in rows], MAX_HORIZON_H),
+        true_lon=stack([r.true_lon for r in rows], MAX_HORIZON_H),
         groups=np.asarray(groups, np.int64),
     )
-    return samples, stats, np.array([r[4] for r in rows], np.float64)
+    api_lat = api_lon = None
+    methods = None
+    if api_policy is not None:
+        api_lat = stack([r.api_lat for r in rows], MAX_HORIZON_H)  # type: ignore[misc]
+        api_lon = stack([r.api_lon for r in rows], MAX_HORIZON_H)  # type: ignore[misc]
+        methods = [str(r.api_method) for r in rows]
+        for r in rows:
+            stats.api_methods[str(r.api_method)] = stats.api_methods.get(str(r.api_method), 0) + 1
+            key = str(r.api_history_h)
+            stats.api_history_h[key] = stats.api_history_h.get(key, 0) + 1
+    return Replay(
+        samples=samples,
+        stats=stats,
+        origin_t_s=np.array([r.origin_t_s for r in rows], np.float64),
+        api_lat=api_lat,
+        api_lon=api_lon,
+        api_methods=methods,
+    )

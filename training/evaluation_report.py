@@ -224,6 +224,16 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             ["method", "1 h", "2 h", "3 h", "4 h"],
             _horizon_rows(doc["tables"]["replay"], methods),
         )
+        api = methods.get("service API (deployed)", {}).get("info", {})
+        if api:
+            lines += [
+                "The row `service API (deployed)` is what `service.forecasting.forecast_tracks` "
+                "(the API's forecast) answers for the same vessels at the same moments when the "
+                "window store uses the deployed settings (10 h window): it answered with "
+                f"{api.get('methods')} (its `history_h`: {api.get('history_h')}). The other rows "
+                "are each method given the full 10 h history.",
+                "",
+            ]
         lines += ["![replay](figures/replay_horizon_errors.png)", ""]
 
     # Cost.

@@ -14,6 +14,7 @@ import pytest
 
 from service.features import FeatureConfig
 from service.geodesy import destination, from_local_km
+from service.kinematics import constant_velocity
 from service.model_card import sha256_file
 from tests.service.actor_factory import build_actor
 from training.baselines import KalmanCV
@@ -203,7 +204,10 @@ def test_vts_evaluate_smoke_writes_the_report(tiny_dataset: Path, tmp_path: Path
     n = doc["sample_sets"]["test"]["n"]
     assert n > 0 and all(len(rows) == 4 and rows[0]["n"] == n for rows in test.values())
     assert all(len(rows) == 1 for rows in doc["tables"]["test_1h"].values())
-    assert doc["sample_sets"]["replay"]["n"] > 0 and set(doc["tables"]["replay"]) == expected
+    assert doc["sample_sets"]["replay"]["n"] > 0
+    assert set(doc["tables"]["replay"]) == expected | {"service API (deployed)"}
+    api = doc["methods"]["service API (deployed)"]["info"]["methods"]
+    assert sum(api.values()) == doc["sample_sets"]["replay"]["n"]
     assert len(doc["cross_region"]["rotations"]) == 3
     assert {c["horizon_h"] for c in doc["comparisons"]["test"]} == {1, 2, 3, 4}
     md = (out / "evaluation.md").read_text()
@@ -231,11 +235,48 @@ def test_replay_forecasts_only_where_the_cleaned_track_is_continuous_and_drops_j
     )
     # 10 h behind and 4 h ahead before the gap (the last report before it is at 15 h 55): origins
     # at 10 and 11 h only; after the gap the track never again holds 10 h.
-    assert [r[4] / 3600 for r in rows] == [10.0, 11.0]
+    assert [r.origin_t_s / 3600 for r in rows] == [10.0, 11.0]
     assert stats.rejected == {"jump": 1}
-    for hist_lat, _hist_lon, true_lat, _true_lon, origin in rows:
-        hours = origin / 3600 - np.arange(10, -1, -1)
+    for r in rows:
+        hours = r.origin_t_s / 3600 - np.arange(10, -1, -1)
         expect_lat, _ = destination(40.0, -70.0, 0.0, 10.0 * hours)
-        assert np.allclose(hist_lat, expect_lat, atol=1e-7)
-        ahead, _ = destination(40.0, -70.0, 0.0, 10.0 * (origin / 3600 + np.arange(1, 5)))
-        assert np.allclose(true_lat, ahead, atol=1e-7)
+        assert np.allclose(r.hist_lat, expect_lat, atol=1e-7)
+        ahead, _ = destination(40.0, -70.0, 0.0, 10.0 * (r.origin_t_s / 3600 + np.arange(1, 5)))
+        assert np.allclose(r.true_lat, ahead, atol=1e-7)
+        assert r.api_method is None
+
+
+class _ZeroPolicy:
+    """A serving policy whose correction is always zero: forecasts are constant velocity."""
+
+    feature_config = FeatureConfig(grid_n=8)
+    version = "zero"
+
+    def __call__(self, maps: np.ndarray) -> np.ndarray:
+        return np.zeros((maps.shape[0], 2), np.float32)
+
+
+def test_replay_records_the_api_answer_under_the_deployed_window_rules() -> None:
+    # Reports every 5 min on whole multiples of 300 s: the deployed 10 h window then holds a fix
+    # exactly 10 h before the origin, so the API can use the model.
+    t = np.arange(0, 16 * 3600 + 1, 300, dtype=np.int64)
+    lat, lon = destination(40.0, -70.0, 45.0, 12.0 * t / 3600.0)
+    raw = pl.DataFrame({"mmsi": [366_000_002] * len(t), "t_s": t, "lat": lat, "lon": lon})
+    fixes = clean(raw).fixes
+    rows = asyncio.run(
+        replay_track(
+            366_000_002,
+            raw,
+            fixes.t_s.astype(float),
+            fixes.lat,
+            fixes.lon,
+            ReplayStats(),
+            api_policy=_ZeroPolicy(),
+        )
+    )
+    assert [r.origin_t_s / 3600 for r in rows] == [10.0, 11.0, 12.0]
+    for r in rows:
+        assert r.api_method == "cnn-ppo" and r.api_history_h == 10
+        cv_lat, cv_lon = constant_velocity(r.hist_lat[None, :], r.hist_lon[None, :], 4)
+        assert r.api_lat is not None and r.api_lon is not None
+        assert np.allclose(r.api_lat, cv_lat[0]) and np.allclose(r.api_lon, cv_lon[0])
