@@ -47,6 +47,7 @@ COLOURS = {
     "stay-put": "tab:gray",
     "constant velocity": "tab:blue",
     "dead reckoning": "black",
+    "service API (deployed)": "tab:orange",
 }
 
 

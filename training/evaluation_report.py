@@ -251,19 +251,36 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
     rows = []
     for name in _order(methods, methods):
         m = methods[name]
-        params = (m.get("info", {}).get("fit_log") or {}).get("parameters")
+        if m["family"] == "service":
+            continue
+        fit_log = m.get("info", {}).get("fit_log") or {}
+        params = fit_log.get("parameters")
+        epochs = (
+            f"{fit_log.get('epochs')} ({fit_log.get('best_epoch')})"
+            if fit_log.get("epochs")
+            else ""
+        )
         rows.append(
             [
                 name,
                 m["family"],
                 _f(m["fit_seconds"], 1),
+                epochs,
                 _f(m["latency_ms"], 3),
                 params if params is not None else "",
                 "cache" if m.get("cached") else "this run",
             ]
         )
     lines += _table(
-        ["method", "family", "training (s)", "one 4 h forecast (ms)", "parameters", "forecasts"],
+        [
+            "method",
+            "family",
+            "training (s)",
+            "epochs (best)",
+            "one 4 h forecast (ms)",
+            "parameters",
+            "fitted",
+        ],
         rows,
     )
     lines += ["![cost](figures/fig8_training_time_latency.png)", ""]
