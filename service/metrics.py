@@ -64,6 +64,12 @@ class Metrics:
             buckets=MS_BUCKETS_S,
             registry=r,
         )
+        self.forecast_batch_size = Histogram(
+            "vts_forecast_batch_size",
+            "Vessels per batched rollout of concurrent single-vessel forecast requests.",
+            buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
+            registry=r,
+        )
         self.forecasts = Counter(
             "vts_forecasts", "Vessel forecasts served, by method.", ["method"], registry=r
         )

@@ -29,6 +29,7 @@ from typing import Any, Protocol
 
 from service.config import Settings
 from service.errors import ModelError, StoreUnavailableError
+from service.forecast_batcher import ForecastBatcher
 from service.metrics import Metrics
 from service.predictor import OnnxPolicy
 from service.window_store import (
@@ -73,6 +74,8 @@ class Resources:
     model_error: str | None
     """Why the model is not loaded (None when it is)."""
     stack: AsyncExitStack
+    forecast_batcher: ForecastBatcher = field(default_factory=ForecastBatcher)
+    """Coalesces concurrent single-vessel forecasts into one rollout."""
     forecast_sink: ForecastSink = field(default_factory=NullForecastSink)
     readiness_checks: list[ReadinessCheck] = field(default_factory=list)
     started_s: float = field(default_factory=time.time)
@@ -137,6 +140,9 @@ async def open_resources(settings: Settings) -> AsyncIterator[Resources]:
             policy=policy,
             model_error=model_error,
             stack=stack,
+            forecast_batcher=ForecastBatcher(
+                observe_batch_size=metrics.forecast_batch_size.observe
+            ),
         )
 
         async def store_ready() -> tuple[str, bool]:

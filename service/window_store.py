@@ -148,6 +148,18 @@ class Track:
     @classmethod
     def from_records(cls, mmsi: int, records: npt.NDArray[np.void]) -> Track:
         """Decode packed records (sorted by time) into arrays."""
+        (track,) = cls.many_from_records([mmsi], records, [len(records)])
+        return track
+
+    @classmethod
+    def many_from_records(
+        cls, mmsis: Sequence[int], records: npt.NDArray[np.void], counts: Sequence[int]
+    ) -> list[Track]:
+        """Decode the records of several vessels, concatenated in ``mmsis`` order, at once.
+
+        ``counts[i]`` records belong to ``mmsis[i]``. Columns are decoded once for all vessels
+        and each track holds views of them (one numpy pass per column, not per vessel).
+        """
 
         def na(values: npt.NDArray[Any], missing: int, scale: float) -> FloatArray:
             out = values.astype(np.float64) / scale
@@ -158,17 +170,33 @@ class Track:
             present = values[values != missing]
             return int(present[-1]) if present.size else None
 
-        return cls(
-            mmsi=mmsi,
-            t_s=records["t_s"].astype(np.float64),
-            lat_deg=records["lat_e7"].astype(np.float64) / DEG_SCALE,
-            lon_deg=records["lon_e7"].astype(np.float64) / DEG_SCALE,
-            sog_kn=na(records["sog_d"], _NA16, TENTHS),
-            cog_deg=na(records["cog_d"], _NA16, TENTHS),
-            heading_deg=na(records["heading"], _NA16, 1.0),
-            vessel_type=last(records["vessel_type"], _NA16),
-            nav_status=last(records["nav_status"], _NA8),
-        )
+        t_s = records["t_s"].astype(np.float64)
+        lat = records["lat_e7"].astype(np.float64) / DEG_SCALE
+        lon = records["lon_e7"].astype(np.float64) / DEG_SCALE
+        sog = na(records["sog_d"], _NA16, TENTHS)
+        cog = na(records["cog_d"], _NA16, TENTHS)
+        heading = na(records["heading"], _NA16, 1.0)
+        vessel_type = records["vessel_type"]
+        nav_status = records["nav_status"]
+        out: list[Track] = []
+        lo = 0
+        for mmsi, n in zip(mmsis, counts, strict=True):
+            sl = slice(lo, lo + n)
+            lo += n
+            out.append(
+                cls(
+                    mmsi=mmsi,
+                    t_s=t_s[sl],
+                    lat_deg=lat[sl],
+                    lon_deg=lon[sl],
+                    sog_kn=sog[sl],
+                    cog_deg=cog[sl],
+                    heading_deg=heading[sl],
+                    vessel_type=last(vessel_type[sl], _NA16),
+                    nav_status=last(nav_status[sl], _NA8),
+                )
+            )
+        return out
 
     @classmethod
     def from_members(cls, mmsi: int, members: Iterable[bytes]) -> Track:
@@ -654,13 +682,15 @@ class RedisWindowStore:
             raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
         except RedisError as exc:
             raise StoreUnavailableError(f"Redis failed to read windows: {exc}") from exc
-        out: dict[int, Track] = {}
-        for mmsi, blob in zip(wanted, replies, strict=True):
+        for blob in replies:
             if isinstance(blob, BaseException):
                 raise StoreUnavailableError(f"Redis failed to read windows: {blob}")
-            if blob:
-                out[mmsi] = Track.from_records(mmsi, np.frombuffer(blob, dtype=RECORD_DTYPE))
-        return out
+        known = [(m, b) for m, b in zip(wanted, replies, strict=True) if b]
+        records = np.frombuffer(b"".join(b for _, b in known), dtype=RECORD_DTYPE)
+        tracks = Track.many_from_records(
+            [m for m, _ in known], records, [len(b) // RECORD_SIZE for _, b in known]
+        )
+        return {t.mmsi: t for t in tracks}
 
     async def vessel_count(self, *, now_s: float) -> int:
         """Vessels heard within the expiry time (the index is pruned as a side effect)."""

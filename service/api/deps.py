@@ -11,6 +11,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 
 from service.config import Settings
+from service.forecast_batcher import ForecastBatcher
 from service.metrics import Metrics
 from service.predictor import OnnxPolicy
 from service.resources import ForecastSink, Resources
@@ -51,8 +52,14 @@ async def get_forecast_sink(resources: ResourcesDep) -> ForecastSink:
     return resources.forecast_sink
 
 
+async def get_forecast_batcher(resources: ResourcesDep) -> ForecastBatcher:
+    """The coalescer of concurrent single-vessel forecasts."""
+    return resources.forecast_batcher
+
+
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 StoreDep = Annotated[WindowStore, Depends(get_store)]
 PredictorDep = Annotated[OnnxPolicy | None, Depends(get_predictor)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 ForecastSinkDep = Annotated[ForecastSink, Depends(get_forecast_sink)]
+ForecastBatcherDep = Annotated[ForecastBatcher, Depends(get_forecast_batcher)]

@@ -10,9 +10,14 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from service.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
-from service.api.deps import ForecastSinkDep, MetricsDep, PredictorDep, StoreDep
+from service.api.deps import (
+    ForecastBatcherDep,
+    ForecastSinkDep,
+    MetricsDep,
+    PredictorDep,
+    StoreDep,
+)
 from service.api.schemas import ForecastOut, TrackOut, TrackPoint, forecast_body
-from service.forecasting import forecast_tracks
 from service.report_validation import format_timestamp
 
 router = APIRouter(prefix="/v1/vessels", tags=["vessels"])
@@ -35,6 +40,7 @@ async def get_forecast(
     policy: PredictorDep,
     metrics: MetricsDep,
     sink: ForecastSinkDep,
+    batcher: ForecastBatcherDep,
     horizon_h: Annotated[int, Query(ge=1, le=MAX_HORIZON_H, description="Hours ahead.")] = 4,
 ) -> Response:
     """Where the vessel will be 1..horizon_h hours after its latest fix."""
@@ -42,8 +48,8 @@ async def get_forecast(
     track = await store.window(mmsi)
     if track is None:
         raise _unknown(mmsi)
-    (forecast,) = forecast_tracks(
-        tracks=[track],
+    forecast = await batcher.forecast(
+        track,
         policy=policy,
         horizon_h=horizon_h,
         observe_inference_s=metrics.inference_duration.observe,
