@@ -57,25 +57,33 @@ NOAA = REPO.parent / "shared" / "data" / "noaa"
 TARGET_ROWS_PER_S = 1_000_000
 
 
-def timed(fn: Callable[[], Any], repeats: int) -> tuple[list[float], Any]:
-    """Wall seconds of each of ``repeats`` calls, and the last result."""
-    times: list[float] = []
+def timed(fn: Callable[[], Any], repeats: int) -> tuple[list[tuple[float, float]], Any]:
+    """(wall s, CPU s of this process) of each of ``repeats`` calls, and the last result.
+
+    On a shared machine the wall time includes waiting for a core; the process CPU time (this
+    process is pinned to one core and polars to one thread) is the time the work itself took.
+    """
+    times: list[tuple[float, float]] = []
     result: Any = None
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.process_time()
         result = fn()
-        times.append(time.perf_counter() - t0)
+        times.append((time.perf_counter() - w0, time.process_time() - c0))
     return times, result
 
 
-def rate(rows: int, times: list[float]) -> dict[str, float]:
-    """Rows/s at the best and the median time."""
+def rate(rows: int, times: list[tuple[float, float]]) -> dict[str, float]:
+    """Rows/s at the best and the median wall time, and at the best CPU time."""
+    wall = [w for w, _ in times]
+    cpu = [c for _, c in times]
     return {
         "rows": rows,
-        "best_s": round(min(times), 4),
-        "median_s": round(statistics.median(times), 4),
-        "rows_per_s_best": round(rows / min(times)),
-        "rows_per_s_median": round(rows / statistics.median(times)),
+        "best_s": round(min(wall), 4),
+        "median_s": round(statistics.median(wall), 4),
+        "best_cpu_s": round(min(cpu), 4),
+        "rows_per_s_best": round(rows / min(wall)),
+        "rows_per_s_median": round(rows / statistics.median(wall)),
+        "rows_per_cpu_s_best": round(rows / max(min(cpu), 1e-9)),
     }
 
 
@@ -225,18 +233,20 @@ def write_reports(result: dict[str, Any], out: Path) -> None:
         f"{result['machine']['pinned_to_cores']}, POLARS_MAX_THREADS="
         f"{result['machine']['POLARS_MAX_THREADS']}; load average at start "
         f"{result['machine']['load_average']}, at end {result['load_average_end']} "
-        "(the machine is shared: best-of-repeats is the figure for the code, median shows the "
-        "noise).",
+        "(the machine is shared by five engineers: wall times include waiting for the core, so "
+        "rows per CPU second of the pinned, single-threaded process is the one-core figure; "
+        "best and median wall show the noise).",
         "",
         "## Reading (raw rows/s)",
         "",
-        "| reader and file | rows | best s | rows/s (best) | rows/s (median) |",
-        "| --- | ---: | ---: | ---: | ---: |",
+        "| reader and file | rows | best wall s | rows/s (best wall) | rows/s (median wall) | "
+        "rows per CPU s |",
+        "| --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for name, r in result["reading"].items():
         lines.append(
             f"| {name} | {r['rows']:,} | {r['best_s']:.3f} | {r['rows_per_s_best']:,} | "
-            f"{r['rows_per_s_median']:,} |"
+            f"{r['rows_per_s_median']:,} | {r['rows_per_cpu_s_best']:,} |"
         )
     for key, title in (
         ("tracktable", "tracktable files"),
@@ -252,21 +262,25 @@ def write_reports(result: dict[str, Any], out: Path) -> None:
             f"{s['voyages_resampled']:,} resampled ({s['fixes_resampled']:,} fixes) into "
             f"{s['minute_points']:,} minute points.",
             "",
-            "| stage | best s | raw rows/s (best) | raw rows/s (median) |",
-            "| --- | ---: | ---: | ---: |",
+            "| stage | best wall s | raw rows/s (best wall) | raw rows/s (median wall) | "
+            "raw rows per CPU s |",
+            "| --- | ---: | ---: | ---: | ---: |",
         ]
         for stage in ("clean", "segment", "resample", "clean_segment_resample"):
             r = s[stage]
             lines.append(
                 f"| {stage.replace('_', ' + ')} | {r['best_s']:.3f} | {r['rows_per_s_best']:,} | "
-                f"{r['rows_per_s_median']:,} |"
+                f"{r['rows_per_s_median']:,} | {r['rows_per_cpu_s_best']:,} |"
             )
-        best = s["clean_segment_resample"]["rows_per_s_best"]
-        verdict = "met" if best >= TARGET_ROWS_PER_S else "NOT met"
+        r = s["clean_segment_resample"]
+        verdict_wall = "met" if r["rows_per_s_best"] >= TARGET_ROWS_PER_S else "not met"
+        verdict_cpu = "met" if r["rows_per_cpu_s_best"] >= TARGET_ROWS_PER_S else "not met"
         lines.append("")
         lines.append(
-            f"Target >= {TARGET_ROWS_PER_S:,} raw rows/s for clean + segment + resample: "
-            f"**{verdict}** (best {best:,})."
+            f"Target >= {TARGET_ROWS_PER_S:,} raw rows/s on one core for clean + segment + "
+            f"resample: **{verdict_cpu}** by CPU time ({r['rows_per_cpu_s_best']:,} rows per "
+            f"CPU second), {verdict_wall} by wall time on this shared machine "
+            f"({r['rows_per_s_best']:,} rows/s)."
         )
     lines += [
         "",
@@ -333,7 +347,8 @@ def main() -> int:
                 r = s[stage]
                 print(
                     f"  {key} {stage}: {r['rows_per_s_best']:,} raw rows/s (best of "
-                    f"{args.repeats}; median {r['rows_per_s_median']:,})",
+                    f"{args.repeats}; median {r['rows_per_s_median']:,}; "
+                    f"{r['rows_per_cpu_s_best']:,} per CPU s)",
                     flush=True,
                 )
         print("memory ...", flush=True)

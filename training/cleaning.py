@@ -201,6 +201,8 @@ class CleanResult:
     drops: Counter[str] = field(default_factory=Counter)
     nulled: Counter[str] = field(default_factory=Counter)
     rows_in: int = 0
+    rows: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """Input row of each kept fix (``fixes`` row k is input row ``rows[k]``)."""
 
 
 def sequential_filter(
@@ -526,4 +528,4 @@ def clean(
         vessel_type=code_out("vessel_type"),
         nav_status=code_out("nav_status"),
     )
-    return CleanResult(fixes=fixes, drops=drops, nulled=nulled, rows_in=rows_in)
+    return CleanResult(fixes=fixes, drops=drops, nulled=nulled, rows_in=rows_in, rows=idx)

@@ -2,8 +2,10 @@
 
 Files are processed one at a time (read, clean, filter, segment, resample, window), each file's
 points written to a part file on disk, so memory is bounded by the largest input file, not by their
-number. Voyages therefore never join across input files; a file is one source (its stem). Once all
-files are done, the voyage-level split is drawn, the part files are streamed into
+number. A file is one source (its stem). By default voyages end with their file; with
+``join_files`` (``--join-files``, for consecutive daily files) each vessel's voyage still open at a
+file's end is carried, already cleaned, into the next file, so a voyage can cross midnight. Once
+all files are done, the voyage-level split is drawn, the part files are streamed into
 ``points.parquet`` and the directory is published atomically: it is written under a temporary name
 next to ``out`` and ``out`` is then switched to it in one rename (``out`` is a symbolic link to the
 latest release directory ``.<name>-<stamp>``), so a reader never sees a half-written dataset.
@@ -30,7 +32,7 @@ import polars as pl
 
 from service.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
 from service.model_card import sha256_file
-from training.cleaning import DROP_REASONS, CleaningConfig, clean
+from training.cleaning import DROP_REASONS, CleaningConfig, Fixes, clean
 from training.dataset import (
     MANIFEST,
     POINTS,
@@ -41,7 +43,7 @@ from training.dataset import (
     make_windows,
 )
 from training.readers import ColumnMap, SourceKind, read_file, read_nmea_with_counts
-from training.resampling import MINUTE_S, resample
+from training.resampling import MINUTE_S, concat_ranges, resample
 from training.voyages import long_voyages, segment_voyages
 
 FORMAT: Final = "vts-dataset/1"
@@ -78,6 +80,10 @@ class PrepareConfig:
     """Seed of the voyage-level split."""
     column_map: ColumnMap | None = None
     """Columns of a generic CSV source."""
+    join_files: bool = False
+    """Let voyages run on from one input file into the next (consecutive daily NOAA files):
+    each vessel's voyage still open at the end of a file is carried, cleaned, into the next one
+    (memory: the open voyages). A voyage's source is then the file of its first fix."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form for the manifest."""
@@ -96,6 +102,7 @@ class PrepareConfig:
                 "offset_min": 0,
             },
             "column_map": None if self.column_map is None else self.column_map.__dict__,
+            "join_files": self.join_files,
         }
 
 
@@ -111,6 +118,22 @@ class FileStats:
     points: int
     read_s: float
     process_s: float
+
+
+def _raw_frame(fixes: Fixes, columns: list[str]) -> pl.DataFrame:
+    """Cleaned fixes back in the raw-report layout, with the columns the source had."""
+    data: dict[str, Any] = {
+        "mmsi": fixes.mmsi,
+        "t_s": fixes.t_s,
+        "lat": fixes.lat,
+        "lon": fixes.lon,
+        "sog_kn": fixes.sog_kn,
+        "cog_deg": fixes.cog_deg,
+        "heading_deg": fixes.heading_deg,
+        "vessel_type": fixes.vessel_type,
+        "nav_status": fixes.nav_status,
+    }
+    return pl.DataFrame({name: value for name, value in data.items() if name in columns})
 
 
 def _git_revision() -> str | None:
@@ -201,9 +224,12 @@ def _build(
     rows_total = 0
     n_points = 0
     digest = hashlib.sha256()
+    sources = [Path(p).name.split(".")[0] for p in config.inputs]
+    carry: pl.DataFrame | None = None
+    carry_source = np.zeros(0, np.int32)
     for i, path in enumerate(config.inputs, start=1):
         path = Path(path)
-        source = path.name.split(".")[0]
+        source = sources[i - 1]
         t0 = time.perf_counter()
         reader_counts: dict[str, int] | None = None
         if config.source == "nmea":
@@ -212,16 +238,33 @@ def _build(
         else:
             raw = read_file(config.source, path, config.column_map)
         t1 = time.perf_counter()
+        n_new = raw.height
+        source_of_row = np.full(n_new, i - 1, np.int32)
+        if carry is not None:
+            raw = pl.concat([carry, raw], how="diagonal_relaxed")
+            source_of_row = np.concatenate([carry_source, source_of_row])
         result = clean(raw, config.cleaning)
+        columns = raw.columns
         del raw
-        voyages = segment_voyages(result.fixes, config.max_gap_s)
+        fixes = result.fixes
+        fixes_source = source_of_row[result.rows]
+        voyages = segment_voyages(fixes, config.max_gap_s)
+        carry = None
+        if config.join_files and i < n_files and len(fixes):
+            still_open = voyages.open_at_end(int(fixes.t_s.max()), config.max_gap_s)
+            open_rows = concat_ranges(voyages.start[still_open], voyages.stop[still_open])
+            carry = _raw_frame(fixes.take(open_rows), columns)
+            carry_source = fixes_source[open_rows]
+            voyages = voyages.take(~still_open)
         kept = voyages.take(long_voyages(voyages, config.min_voyage_h))
-        grid = resample(result.fixes, kept)
+        grid = resample(fixes, kept)
         t2 = time.perf_counter()
         drops.update(result.drops)
         nulled.update(result.nulled)
+        dropped_here = sum(result.drops.values())
         voyages_segmented += len(voyages)
-        ids = kept.ids(source)
+        voyage_source = [sources[k] for k in fixes_source[kept.start].tolist()]
+        ids = kept.ids(voyage_source)
         idx = np.arange(next_idx, next_idx + len(kept), dtype=np.int32)
         next_idx += len(kept)
         part = pl.DataFrame(
@@ -229,7 +272,7 @@ def _build(
                 "voyage_idx": idx[grid.voyage],
                 "voyage_id": pl.Series(ids, dtype=pl.Utf8).gather(grid.voyage),
                 "mmsi": kept.mmsi[grid.voyage],
-                "source": pl.Series([source] * len(grid), dtype=pl.Utf8),
+                "source": pl.Series(voyage_source, dtype=pl.Utf8).gather(grid.voyage),
                 "t_s": grid.t_s,
                 "lat": grid.lat,
                 "lon": grid.lon,
@@ -255,7 +298,7 @@ def _build(
                     "voyage_idx": idx,
                     "voyage_id": pl.Series(ids, dtype=pl.Utf8),
                     "mmsi": kept.mmsi,
-                    "source": pl.Series([source] * len(kept), dtype=pl.Utf8),
+                    "source": pl.Series(voyage_source, dtype=pl.Utf8),
                     "start_s": np.asarray(first_pt, np.int64),
                     "end_s": np.asarray(first_pt, np.int64) + (grid.n_points - 1) * MINUTE_S,
                     "n_points": grid.n_points,
@@ -266,12 +309,12 @@ def _build(
                 schema_overrides={"voyage_idx": pl.Int32},
             )
         )
-        rows_total += result.rows_in
+        rows_total += n_new
         stats.append(
             FileStats(
                 path=path,
-                rows=result.rows_in,
-                rows_kept=len(result.fixes),
+                rows=n_new,
+                rows_kept=n_new - dropped_here,
                 voyages=len(voyages),
                 voyages_kept=len(kept),
                 points=len(grid),
@@ -285,8 +328,8 @@ def _build(
                 "source": source,
                 "bytes": path.stat().st_size,
                 "sha256": sha256_file(path),
-                "rows": result.rows_in,
-                "rows_kept": len(result.fixes),
+                "rows": n_new,
+                "rows_kept": n_new - dropped_here,
                 "voyages": len(voyages),
                 "voyages_kept": len(kept),
                 "points": len(grid),
@@ -295,15 +338,15 @@ def _build(
         )
         elapsed = time.perf_counter() - t_start
         say(
-            f"prepare: file {i}/{n_files} {path.name}: {result.rows_in:,} rows (read "
-            f"{result.rows_in / max(t1 - t0, 1e-9):,.0f} rows/s, clean+segment+resample "
-            f"{result.rows_in / max(t2 - t1, 1e-9):,.0f} rows/s); kept "
-            f"{len(result.fixes):,} fixes, {len(kept)}/{len(voyages)} voyages >= "
+            f"prepare: file {i}/{n_files} {path.name}: {n_new:,} rows (read "
+            f"{n_new / max(t1 - t0, 1e-9):,.0f} rows/s, clean+segment+resample "
+            f"{n_new / max(t2 - t1, 1e-9):,.0f} rows/s); kept "
+            f"{n_new - dropped_here:,} fixes, {len(kept)}/{len(voyages)} voyages >= "
             f"{config.min_voyage_h:g} h, {len(grid):,} points; total {rows_total:,} rows in "
             f"{elapsed:.1f} s ({rows_total / max(elapsed, 1e-9):,.0f} rows/s)"
         )
         # Free this file's arrays before the next file is read, so that at most one is held.
-        del result, voyages, kept, grid, part
+        del result, fixes, voyages, kept, grid, part
 
     voyages_df = (
         pl.concat(voyage_rows)
@@ -387,7 +430,7 @@ def _build(
         "train_samples": len(train_w),
         "test_samples": len(test_w),
         "rows_read": int(sum(s.rows for s in stats)),
-        "rows_kept": int(sum(s.rows_kept for s in stats)),
+        "rows_kept": int(sum(s.rows for s in stats) - sum(drops.values())),
         "voyages_segmented": int(voyages_segmented),
         "voyages_too_short": int(voyages_segmented - voyages_df.height),
         "fixes_in_kept_voyages": int(voyages_df.get_column("n_fixes").sum())

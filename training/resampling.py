@@ -54,7 +54,7 @@ class Resampled:
         return int(self.t_s.size)
 
 
-def _ranges(start: IntArray, stop: IntArray) -> IntArray:
+def concat_ranges(start: IntArray, stop: IntArray) -> IntArray:
     """Concatenation of ``arange(start[i], stop[i])`` for all i, vectorised."""
     lengths = stop - start
     total = int(lengths.sum())
@@ -123,7 +123,7 @@ def resample(
     minutes. ``fixes`` must be sorted by (mmsi, t_s) and ``voyages`` must index into it.
     """
     n_voy = len(voyages)
-    rows = _ranges(voyages.start, voyages.stop)
+    rows = concat_ranges(voyages.start, voyages.stop)
     voyage_of_row = np.repeat(np.arange(n_voy, dtype=np.int64), voyages.n_fixes)
     t0 = voyages.start_s
     span = int((voyages.end_s - t0).max()) + 2 * step_s + 1 if n_voy else 1

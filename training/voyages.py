@@ -8,6 +8,7 @@ whatever order files are read in and whichever other voyages are kept.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,13 +58,26 @@ class Voyages:
             end_s=self.end_s[index],
         )
 
-    def ids(self, source: str) -> list[str]:
-        """Stable voyage ids ``<source>/<mmsi>/<YYYYmmddTHHMMSSZ of the first fix>``."""
+    def ids(self, source: str | Sequence[str]) -> list[str]:
+        """Stable voyage ids ``<source>/<mmsi>/<YYYYmmddTHHMMSSZ of the first fix>``.
+
+        ``source`` is one name for all voyages or one per voyage.
+        """
         stamps = np.datetime_as_string(self.start_s.astype("datetime64[s]"), unit="s")
+        sources = [source] * len(self) if isinstance(source, str) else list(source)
         return [
-            f"{source}/{m}/{s.replace('-', '').replace(':', '')}Z"
-            for m, s in zip(self.mmsi.tolist(), stamps.tolist(), strict=True)
+            f"{src}/{m}/{s.replace('-', '').replace(':', '')}Z"
+            for src, m, s in zip(sources, self.mmsi.tolist(), stamps.tolist(), strict=True)
         ]
+
+    def open_at_end(self, t_end_s: int, max_gap_s: float) -> BoolArray:
+        """Voyages that may go on after ``t_end_s``: each vessel's last, if it ended within
+        ``max_gap_s`` of that time (a report just after it would extend the voyage)."""
+        if len(self) == 0:
+            return np.zeros(0, np.bool_)
+        last = np.ones(len(self), np.bool_)
+        last[:-1] = self.mmsi[1:] != self.mmsi[:-1]
+        return np.asarray(last & (self.end_s >= t_end_s - max_gap_s), np.bool_)
 
 
 def segment_voyages(fixes: Fixes, max_gap_s: float = VOYAGE_GAP_S) -> Voyages:

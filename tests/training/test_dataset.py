@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import polars as pl
+import polars.testing
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -191,3 +192,39 @@ def test_prepare_writes_a_consistent_dataset_with_a_disjoint_split(tmp_path: Pat
 def test_load_dataset_names_what_is_missing(tmp_path: Path) -> None:
     with pytest.raises(DataFormatError, match=r"manifest\.json"):
         load_dataset(tmp_path)
+
+
+def test_join_files_lets_voyages_cross_file_boundaries(tmp_path: Path) -> None:
+    whole = tmp_path / "whole.csv"
+    write_tracks_csv(whole, 6)
+    frame = pl.read_csv(whole)
+    cut = int(frame.get_column("time").min()) + 23 * 3600  # 7 h into the second pair
+    (tmp_path / "a").mkdir()
+    first, second = tmp_path / "a" / "day1.csv", tmp_path / "a" / "day2.csv"
+    frame.filter(pl.col("time") < cut).write_csv(first)
+    frame.filter(pl.col("time") >= cut).write_csv(second)
+    mapping = ColumnMap.parse("mmsi=ship,timestamp=time,lat=y,lon=x,sog=speed")
+
+    def run(inputs: tuple[Path, ...], name: str, join: bool) -> Path:
+        config = PrepareConfig(source="csv", inputs=inputs, column_map=mapping, join_files=join)
+        prepare(config, tmp_path / name, progress=lambda line: None)
+        return tmp_path / name
+
+    one = load_dataset(run((whole,), "one", False))
+    joined = load_dataset(run((first, second), "joined", True))
+    split = load_dataset(run((first, second), "split", False))
+    assert joined.manifest["voyages"] == one.manifest["voyages"] == 6
+    assert split.manifest["voyages"] < 6  # voyages cut at the file boundary fall under 12 h
+    cols = ["mmsi", "t_s", "lat", "lon", "sog_kn"]
+    assert_frame_equal = pl.testing.assert_frame_equal
+    assert_frame_equal(
+        joined.points.select(cols).sort("mmsi", "t_s"), one.points.select(cols).sort("mmsi", "t_s")
+    )
+    assert joined.manifest["rows_read"] == one.manifest["rows_read"]
+    assert joined.manifest["rows_kept"] == one.manifest["rows_kept"]
+    # A voyage's source is the file of its first fix.
+    crossing = joined.voyages.filter(pl.col("last_fix_s") >= cut).filter(
+        pl.col("first_fix_s") < cut
+    )
+    assert crossing.height > 0
+    assert set(crossing.get_column("source")) == {"day1"}

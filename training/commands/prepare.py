@@ -111,6 +111,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="generic CSV timestamp format (chrono, e.g. %%Y-%%m-%%d %%H:%%M:%%S)",
     )
     parser.add_argument("--separator", default=",", help="generic CSV field separator")
+    parser.add_argument(
+        "--join-files",
+        action="store_true",
+        help="let voyages run on from one input file into the next (consecutive daily files)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -156,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         test_fraction=args.test_fraction,
         seed=args.seed,
         column_map=column_map,
+        join_files=args.join_files,
     )
     progress = (lambda line: None) if args.quiet else None
     try:
