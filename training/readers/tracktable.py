@@ -12,7 +12,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Final
 
-import numpy as np
 import polars as pl
 
 from service.errors import DataFormatError
@@ -78,16 +77,18 @@ def read_traj(path: Path) -> pl.DataFrame:
         )
     ((width, bodies),) = blocks.items()
     flat = [value for body in bodies for value in body]
-    arr = np.asarray(flat, dtype=object).reshape(-1, width)
+
+    def text(k: int) -> pl.Series:
+        return pl.Series(flat[k::width], dtype=pl.Utf8)
+
     columns: dict[str, pl.Series] = {
-        "mmsi": pl.Series("mmsi", arr[:, 0].astype(str)).cast(pl.Int64, strict=False),
-        "t_s": epoch_s_from_text(pl.Series("t", arr[:, 1].astype(str)), "%Y-%m-%d %H:%M:%S"),
-        "lat": pl.Series("lat", arr[:, 3].astype(str)).cast(pl.Float64, strict=False),
-        "lon": pl.Series("lon", arr[:, 2].astype(str)).cast(pl.Float64, strict=False),
+        "mmsi": text(0).cast(pl.Int64, strict=False),
+        "t_s": epoch_s_from_text(text(1), "%Y-%m-%d %H:%M:%S"),
+        "lat": text(3).cast(pl.Float64, strict=False),
+        "lon": text(2).cast(pl.Float64, strict=False),
     }
     for k, name in enumerate(props_of_width[width]):
         column = _PROPERTY_COLUMNS.get(name)
         if column is not None and column not in columns:
-            values = pl.Series(column, arr[:, 4 + k].astype(str))
-            columns[column] = values.cast(pl.Float64, strict=False)
+            columns[column] = text(4 + k).cast(pl.Float64, strict=False)
     return pl.DataFrame([series.alias(name) for name, series in columns.items()])
