@@ -315,6 +315,7 @@ def summarise(raw: dict[str, Any], args: argparse.Namespace, store: str) -> dict
             "python": platform.python_version(),
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
+            "loadavg_1m_at_end": round(os.getloadavg()[0], 2),
         },
         "setup": {
             "duration_s": round(raw["elapsed_s"], 1),
@@ -360,7 +361,9 @@ def write_report(result: dict[str, Any], out: Path) -> None:
         "# Soak benchmark",
         "",
         f"Command: `{result['command']}` ({result['when']}, Python {result['machine']['python']}, "
-        f"{result['machine']['cpus']} CPUs). Written by `benchmarks/bench_soak.py`.",
+        f"{result['machine']['cpus']} CPUs, load average {result['machine']['loadavg_1m_at_end']} "
+        "at the end: the load generator shares the CPUs with the server and with whatever else "
+        "runs). Written by `benchmarks/bench_soak.py`.",
         "",
         f"{s['duration_s']} s of mixed load against one uvicorn worker on 127.0.0.1 "
         f"(store: {s['store']}; database: {s['database']}; model: {s['model']}; API key on "
