@@ -10,7 +10,7 @@ from typing import Any, Final
 from fastapi import APIRouter, HTTPException, Request, status
 from pydantic import TypeAdapter, ValidationError
 
-from service.api.deps import MetricsDep, SettingsDep, StoreDep
+from service.api.deps import MetricsDep, ResourcesDep, SettingsDep, StoreDep
 from service.api.schemas import BatchResult, PositionAccepted, PositionReport, RejectedReport
 from service.errors import InvalidReportError, StoreUnavailableError
 from service.metrics import Metrics
@@ -130,10 +130,9 @@ def _parse_batch(body: bytes, max_reports: int) -> list[Any]:
         503: {"description": "The store is down; nothing was stored. Retry after Retry-After."},
     },
 )
-async def post_batch(
-    request: Request, store: StoreDep, settings: SettingsDep, metrics: MetricsDep
-) -> BatchResult:
+async def post_batch(request: Request, resources: ResourcesDep) -> BatchResult:
     """Accept a batch of reports; each valid one is stored, each invalid one says why."""
+    store, settings, metrics = resources.store, resources.settings, resources.metrics
     raw = _parse_batch(await request.body(), settings.max_batch_reports)
     now_s = time.time()
     rejected: list[RejectedReport] = []

@@ -10,13 +10,7 @@ from typing import Annotated
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from service.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
-from service.api.deps import (
-    ForecastBatcherDep,
-    ForecastSinkDep,
-    MetricsDep,
-    PredictorDep,
-    StoreDep,
-)
+from service.api.deps import PredictorDep, ResourcesDep, StoreDep
 from service.api.schemas import ForecastOut, TrackOut, TrackPoint, forecast_body
 from service.report_validation import format_timestamp
 
@@ -36,19 +30,21 @@ def _unknown(mmsi: int) -> HTTPException:
 )
 async def get_forecast(
     mmsi: Mmsi,
-    store: StoreDep,
+    resources: ResourcesDep,
     policy: PredictorDep,
-    metrics: MetricsDep,
-    sink: ForecastSinkDep,
-    batcher: ForecastBatcherDep,
     horizon_h: Annotated[int, Query(ge=1, le=MAX_HORIZON_H, description="Hours ahead.")] = 4,
 ) -> Response:
-    """Where the vessel will be 1..horizon_h hours after its latest fix."""
+    """Where the vessel will be 1..horizon_h hours after its latest fix.
+
+    Concurrent requests are rolled out together (``resources.forecast_batcher``). The hot path
+    takes the resources whole rather than one dependency each (each costs a resolution step).
+    """
     start = time.perf_counter()
-    track = await store.window(mmsi)
+    metrics = resources.metrics
+    track = await resources.store.window(mmsi)
     if track is None:
         raise _unknown(mmsi)
-    forecast = await batcher.forecast(
+    forecast = await resources.forecast_batcher.forecast(
         track,
         policy=policy,
         horizon_h=horizon_h,
@@ -58,7 +54,7 @@ async def get_forecast(
     content = json.dumps(out).encode()
     metrics.forecasts.labels(forecast.method.value).inc()
     metrics.forecast_duration.labels("single").observe(time.perf_counter() - start)
-    sink.submit([out])
+    resources.forecast_sink.submit([out])
     return Response(content, media_type="application/json")
 
 
