@@ -4,6 +4,8 @@ crashes; the service recovers by itself and a client that retried has lost nothi
 from __future__ import annotations
 
 import secrets
+import threading
+import time
 from collections.abc import Iterator
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -19,8 +21,8 @@ from tests.service.actor_factory import build_actor
 T0 = datetime(2020, 6, 30, 0, 0, tzinfo=UTC)
 VESSELS = [366_000_100 + k for k in range(20)]
 STEPS = 60  # one report per vessel every 10 min: 10 h, each in its own 300 s slot
-KILL_AT = 20  # batch index at which Redis is killed
-BATCH_TIMEOUT_S = 30.0
+KILL_AT = 20  # Redis is killed once the feeder reaches this batch
+BATCH_TIMEOUT_S = 30.0  # longest a batch may be retried
 
 
 def _batch(step: int) -> list[dict[str, object]]:
@@ -53,44 +55,64 @@ def test_redis_killed_during_ingest_and_restarted(
         model_path=model,
         retry_after_s=1,
     )
-    unavailable = 0
+    unavailable: list[str] = []
+    failures: list[str] = []
+    passed_kill_point = threading.Event()
+    done = threading.Event()
     with TestClient(create_app(settings)) as client:
-        for step in range(STEPS):
-            if step == KILL_AT:
-                redis_server.kill()
-            attempts = 0
-            while True:
-                attempts += 1
-                r = client.post("/v1/positions/batch", json={"reports": _batch(step)})
-                if r.status_code == 200:
-                    body = r.json()
-                    assert body["accepted"] == len(VESSELS) and body["rejected"] == [], body
-                    break
-                assert r.status_code == 503, r.text
-                assert r.headers["retry-after"] == "1"
-                assert "Traceback" not in r.text
-                unavailable += 1
-                if attempts == 3:  # the outage is visible everywhere it should be
-                    ready = client.get("/readyz")
-                    assert ready.status_code == 503 and ready.json()["checks"]["store"] is False
-                    assert client.get("/healthz").status_code == 200
-                    one = client.get(f"/v1/vessels/{VESSELS[0]}/forecast")
-                    assert one.status_code == 503 and "retry-after" in one.headers
-                    redis_server.start()  # same port, same append-only file
-                assert attempts < 50, "the service did not recover after Redis came back"
-        assert unavailable >= 3
+
+        def ingest() -> None:
+            """A console's feeder: send each batch until it is accepted, honour 503s."""
+            try:
+                for step in range(STEPS):
+                    if step == KILL_AT:
+                        passed_kill_point.set()
+                    deadline = time.monotonic() + BATCH_TIMEOUT_S
+                    while True:
+                        r = client.post("/v1/positions/batch", json={"reports": _batch(step)})
+                        if r.status_code == 200:
+                            body = r.json()
+                            # a retried batch may have been stored before the failure: duplicates
+                            assert not body["rejected"] or all(
+                                "duplicate" in x["error"] for x in body["rejected"]
+                            ), body
+                            break
+                        assert r.status_code == 503, r.text
+                        assert r.headers["retry-after"] == "1"
+                        assert "Traceback" not in r.text
+                        unavailable.append(r.text)
+                        assert time.monotonic() < deadline, "no recovery after Redis returned"
+                        time.sleep(0.05)  # Retry-After scaled down for the test
+                    time.sleep(0.01)
+            except BaseException as exc:
+                failures.append(repr(exc))
+            finally:
+                done.set()
+
+        feeder = threading.Thread(target=ingest, daemon=True)
+        feeder.start()
+        assert passed_kill_point.wait(30)
+        redis_server.kill()  # while the feeder is sending
+        deadline = time.monotonic() + 20
+        while len(unavailable) < 3 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert len(unavailable) >= 3, "ingest did not notice Redis was gone"
         ready = client.get("/readyz")
-        assert ready.json()["checks"]["store"] is True
+        assert ready.status_code == 503 and ready.json()["checks"]["store"] is False
+        assert "retry-after" in ready.headers
+        assert client.get("/healthz").status_code == 200
+        one = client.get(f"/v1/vessels/{VESSELS[0]}/forecast")
+        assert one.status_code == 503 and "retry-after" in one.headers
+        redis_server.start()  # same port, same append-only file
+        assert done.wait(60) and not failures, failures
+        assert client.get("/readyz").json()["checks"]["store"] is True
+        want = [
+            (T0 + timedelta(minutes=10 * s)).strftime("%Y-%m-%dT%H:%M:%SZ") for s in range(STEPS)
+        ]
         for mmsi in VESSELS:
             track = client.get(f"/v1/vessels/{mmsi}/track")
             assert track.status_code == 200
             stamps = [p["timestamp"] for p in track.json()["points"]]
-            want = [
-                (T0 + timedelta(minutes=10 * s)).strftime("%Y-%m-%dT%H:%M:%SZ")
-                for s in range(STEPS)
-            ]
             assert stamps == want, f"vessel {mmsi} lost reports"
-        forecast = client.get(f"/v1/vessels/{VESSELS[0]}/forecast")
-        assert forecast.status_code == 200
-        metrics = client.get("/metrics").text
-        assert "vts_store_unavailable_total" in metrics
+        assert client.get(f"/v1/vessels/{VESSELS[0]}/forecast").status_code == 200
+        assert "vts_store_unavailable_total" in client.get("/metrics").text
