@@ -14,6 +14,9 @@ up to 4 h of truth after it) and steps hour by hour along the voyage.
   ``delta_km`` and ``-100`` otherwise, or the distance-shaped variant the paper names as future
   work, ``100 * (1 - error / delta_km)`` clipped below at ``floor`` = -300 (equal to the binary
   reward's +-100 at 0 and 2 delta, but every kilometre counts).
+- Horizon-scaled threshold (go past the paper): the paper's delta is a 1 h error, and errors grow
+  with the horizon, so the k-th hour of an episode is judged against ``k * delta_km``; otherwise
+  nearly every 3-4 h step would earn -100 (binary) or the floor (distance) and carry no signal.
 - Termination: after ``n_future`` (<= 4) steps, when the voyage's truth runs out; the environment
   then resets that slot to a fresh random window (gymnasium's vector auto-reset), and the returned
   observation is the new episode's first state.
@@ -42,7 +45,7 @@ RewardKind = Literal["binary", "distance"]
 
 
 def reward_from_error(
-    error_km: FloatArray, delta_km: float, kind: RewardKind, floor: float = -300.0
+    error_km: FloatArray, delta_km: float | FloatArray, kind: RewardKind, floor: float = -300.0
 ) -> FloatArray:
     """Reward per step for haversine errors ``error_km``; see the module docstring."""
     if kind == "binary":
@@ -80,6 +83,8 @@ class VoyageEnv:
         own_predictions: feed the agent's predictions back into its window (else teacher forcing).
         augment: reflect (and in the north frame rotate) windows at reset.
         max_steps: longest episode in hours (<= 4).
+        scale_delta_by_horizon: compare the error of the k-th hour with ``k * delta_km`` (True)
+            rather than ``delta_km`` at every hour.
         seed: seed of the environment's generator (window choice, augmentation).
     """
 
@@ -94,6 +99,7 @@ class VoyageEnv:
         own_predictions: bool = True,
         augment: bool = True,
         max_steps: int = MAX_HORIZON_H,
+        scale_delta_by_horizon: bool = True,
         seed: int = 0,
     ) -> None:
         assert len(windows) > 0, "the environment needs at least one training window"
@@ -110,6 +116,7 @@ class VoyageEnv:
         self.own_predictions = own_predictions
         self.augment = augment
         self.max_steps = max_steps
+        self.scale_delta_by_horizon = scale_delta_by_horizon
         self.rng = np.random.default_rng(seed)
         h = HISTORY_STEPS + 1
         self._win_lat = np.zeros((num_envs, h))
@@ -160,7 +167,8 @@ class VoyageEnv:
         true_lat = self._fut_lat[rows, self._k]
         true_lon = self._fut_lon[rows, self._k]
         error = haversine_km(pred_lat, pred_lon, true_lat, true_lon)
-        reward = reward_from_error(error, self.delta_km, self.reward_kind)
+        horizon_delta = self.delta_km * (self._k + 1 if self.scale_delta_by_horizon else 1)
+        reward = reward_from_error(error, horizon_delta, self.reward_kind)
         horizon = self._k + 1
         next_lat = pred_lat if self.own_predictions else true_lat
         next_lon = pred_lon if self.own_predictions else true_lon

@@ -63,6 +63,10 @@ class PPOConfig:
     """Rewards are multiplied by this for learning (+-100 -> +-1); logs keep the raw reward."""
     target_kl: float | None = None
     """Stop an update's epochs early when the approximate KL exceeds this (None: never)."""
+    anchor_coef: float = 0.0
+    """Weight of the KL divergence to the warm-start policy, KL(pi || pi_ref) =
+    ||mu - mu_ref||^2 / (2 sigma^2) summed over the two components (KL-regularised RL): the
+    fine-tuned actor may leave the supervised CNN only where the advantages keep paying for it."""
     critic_warmup_updates: int = 0
     """First updates that fit only the value head (the warm-started actor is left as it is)."""
     max_wall_s: float | None = None
@@ -178,10 +182,18 @@ def train_ppo(
     config: PPOConfig,
     *,
     score_fn: Callable[[Actor], float] | None = None,
+    reference: Actor | None = None,
     log: Callable[[str], None] | None = None,
     log_every_s: float = 10.0,
 ) -> PPOResult:
-    """Train ``agent`` on ``env`` with PPO; see the module docstring for early stopping."""
+    """Train ``agent`` on ``env`` with PPO; see the module docstring for early stopping.
+
+    ``reference`` is the policy of the ``anchor_coef`` KL term (the warm start); it is required
+    when ``anchor_coef > 0``.
+    """
+    assert config.anchor_coef == 0.0 or reference is not None, (
+        "anchor_coef > 0 needs the reference (warm-start) actor"
+    )
     torch.manual_seed(config.seed)
     optimizer = torch.optim.Adam(agent.parameters(), lr=config.learning_rate, eps=1e-5)
     n_envs, n_steps = env.num_envs, config.num_steps
@@ -200,6 +212,9 @@ def train_ppo(
     rewards = torch.zeros((n_steps, n_envs))
     dones = torch.zeros((n_steps, n_envs))
     values = torch.zeros((n_steps, n_envs))
+    ref_means = torch.zeros((n_steps, n_envs, 2))
+    if reference is not None:
+        reference = copy.deepcopy(reference).eval()
 
     start = time.perf_counter()
     best_actor = copy.deepcopy(agent.actor)
@@ -228,6 +243,9 @@ def train_ppo(
             with torch.no_grad():
                 action, logprob, _, value = agent.get_action_and_value(next_obs)
             values[step] = value
+            if reference is not None and config.anchor_coef > 0:
+                with torch.no_grad():
+                    ref_means[step] = reference.mean(next_obs)
             actions[step] = action
             logprobs[step] = logprob
             result = env.step(action.numpy())
@@ -253,6 +271,7 @@ def train_ppo(
         b_advantages = advantages.reshape(-1)
         b_returns = returns.reshape(-1)
         b_values = values.reshape(-1)
+        b_ref = ref_means.reshape(-1, 2)
         parts: LossParts | None = None
         for _epoch in range(config.update_epochs):
             order = torch.randperm(batch_size)
@@ -272,6 +291,11 @@ def train_ppo(
                     config,
                 )
                 loss = parts.loss
+                if config.anchor_coef > 0:
+                    mu = agent.actor.mean(b_obs[mb])
+                    var = (2.0 * agent.actor.log_std).exp()
+                    kl_ref = (((mu - b_ref[mb]) ** 2) / (2.0 * var)).sum(-1).mean()
+                    loss = loss + config.anchor_coef * kl_ref
                 if update <= config.critic_warmup_updates:
                     loss = config.vf_coef * parts.value_loss
                 optimizer.zero_grad()

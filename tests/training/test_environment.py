@@ -61,6 +61,20 @@ def test_perfect_actions_earn_full_reward_every_step(windows: Windows, own: bool
         assert np.all(res.reward == 100.0)
 
 
+def test_the_threshold_grows_with_the_horizon(windows: Windows) -> None:
+    """Hour k of an episode is judged against k * delta (an error of 1.5 delta passes at 2 h)."""
+    for scaled, expected in ((True, [-100.0, 100.0]), (False, [-100.0, -100.0])):
+        env = VoyageEnv(windows, CFG, 1.0, num_envs=8, augment=False, scale_delta_by_horizon=scaled)
+        env.reset()
+        rewards = []
+        for _ in range(2):
+            action = _true_actions(env) + np.array([1.5, 0.0])  # 1.5 km to the side
+            res = env.step(action)
+            assert np.allclose(res.error_km, 1.5, atol=0.01)
+            rewards.append(float(res.reward.mean()))
+        assert rewards == expected
+
+
 def test_episodes_last_the_available_future_hours(dataset: Dataset) -> None:
     w = dataset.train
     env = VoyageEnv(w, CFG, delta_km=3.0, num_envs=64, seed=5)

@@ -21,7 +21,8 @@ Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.networks.sa
 - ``dataset``: ``root``, ``manifest_sha256`` (sha256 of manifest.json), ``offsets_min``,
   ``n_fit_windows``, ``n_val_windows``, ``n_fit_voyages``, ``n_val_voyages``;
 - ``feature_config``, ``network_config``, ``supervised_config``, ``ppo_config``, ``env``
-  (num_envs, reward, own_predictions, augment, max_steps): the hyper-parameters;
+  (num_envs, reward, own_predictions, augment, max_steps, scale_delta_by_horizon,
+  distance_reward_floor): the hyper-parameters;
 - ``delta_km``: the supervised CNN's mean 1 h haversine error on the fit windows, km;
 - ``supervised``: ``train_time_s``, ``best_epoch``, ``val_1h_mean_km``, ``curve`` (per epoch);
 - ``ppo``: ``train_time_s``, ``env_steps``, ``best_update``, ``best_val_score_km``,
@@ -104,6 +105,8 @@ class Preset:
     ablation_updates: int
     ablation_supervised: SupervisedConfig
     seed: int = 1
+    repeat_seeds: tuple[int, ...] = ()
+    """Extra PPO seeds of the main configuration (reported beside the shipped one, never picked)."""
     notes: dict[str, str] = field(default_factory=dict)
 
 
@@ -137,6 +140,7 @@ def make_preset(name: str) -> Preset:
             kernels=((3, 2), (5, 3)),
             kernel_supervised=SupervisedConfig(epochs=1, max_steps_per_epoch=2, batch_size=64),
             ablation_updates=1,
+            repeat_seeds=(2,),
             ablation_supervised=sup,
         )
     if name == "full":
@@ -147,13 +151,14 @@ def make_preset(name: str) -> Preset:
             network={},
             supervised=sup,
             ppo=PPOConfig(
-                total_updates=300,
+                total_updates=100,
                 num_steps=8,
                 num_minibatches=4,
                 update_epochs=2,
                 learning_rate=3e-4,
+                anchor_coef=0.5,
                 critic_warmup_updates=5,
-                eval_every=10,
+                eval_every=5,
             ),
             num_envs=128,
             reward="distance",
@@ -165,8 +170,9 @@ def make_preset(name: str) -> Preset:
             max_fit_windows=None,
             kernels=((2, 2), (3, 2), (3, 3), (5, 3)),
             kernel_supervised=SupervisedConfig(epochs=6, patience=2, batch_size=256),
-            ablation_updates=40,
+            ablation_updates=50,
             ablation_supervised=sup,
+            repeat_seeds=(2, 3),
         )
     raise ValueError(f"unknown preset {name!r}; use 'smoke' or 'full'")
 
@@ -233,6 +239,8 @@ def _run_ppo(
     augment: bool,
     fit: Windows | None = None,
     label: str,
+    seed: int | None = None,
+    anchor_coef: float | None = None,
 ) -> PPOResult:
     preset = ctx.preset
     agent = ActorCritic(ctx.network)
@@ -246,14 +254,29 @@ def _run_ppo(
         reward=reward,
         own_predictions=own_predictions,
         augment=augment,
-        seed=preset.seed,
+        seed=preset.seed if seed is None else seed,
     )
-    cfg = dataclasses.replace(preset.ppo, total_updates=updates, seed=preset.seed)
+    cfg = dataclasses.replace(
+        preset.ppo,
+        total_updates=updates,
+        seed=preset.seed if seed is None else seed,
+        # No warm start, no reference policy to stay near.
+        anchor_coef=(preset.ppo.anchor_coef if anchor_coef is None else anchor_coef)
+        if warm is not None
+        else 0.0,
+    )
 
     def score(actor: Actor) -> float:
         return rollout_score_km(horizon_errors_km(TorchPolicy(actor), ctx.val, preset.feature))
 
-    return train_ppo(agent, env, cfg, score_fn=score, log=lambda m: _log(f"[{label}] {m}"))
+    return train_ppo(
+        agent,
+        env,
+        cfg,
+        score_fn=score,
+        reference=warm if cfg.anchor_coef > 0 else None,
+        log=lambda m: _log(f"[{label}] {m}"),
+    )
 
 
 def _arm(ctx: Context, result: PPOResult, config: dict[str, Any]) -> dict[str, Any]:
@@ -347,6 +370,8 @@ def run_training(
             "own_predictions": preset.own_predictions,
             "augment": preset.augment,
             "max_steps": MAX_HORIZON_H,
+            "scale_delta_by_horizon": True,
+            "distance_reward_floor": -300.0,
         },
         "checkpoints": {"actor": "actor.pt", "supervised": "supervised_cnn.pt"},
     }
@@ -553,6 +578,21 @@ def run_training(
     base_aug = dict(base)
     base_aug["supervised_val"] = log["validation"]["supervised_cnn"]
     base_aug["supervised_test"] = log["test"]["supervised_cnn"]
+    anchor = _arm(
+        ctx,
+        _run_ppo(
+            ctx,
+            sup.actor,
+            delta,
+            updates=n_up,
+            reward=preset.reward,
+            own_predictions=preset.own_predictions,
+            augment=preset.augment,
+            label="ablation no-anchor",
+            anchor_coef=0.0,
+        ),
+        {**base_cfg, "anchor_coef": 0.0},
+    )
     own_name = "own_predictions" if preset.own_predictions else "teacher_forcing"
     other_name = "teacher_forcing" if preset.own_predictions else "own_predictions"
     log["ablations"] = {
@@ -564,6 +604,10 @@ def run_training(
             "arms": {"on": base_aug, "off": plain},
         },
         "own_predictions": {"main": own_name, "arms": {own_name: base, other_name: teacher}},
+        "kl_anchor": {
+            "main": f"anchor {preset.ppo.anchor_coef}",
+            "arms": {f"anchor {preset.ppo.anchor_coef}": base, "anchor 0": anchor},
+        },
     }
     for name, ab in log["ablations"].items():
         if isinstance(ab, dict):
@@ -571,6 +615,31 @@ def run_training(
             _log(f"ablation {name}: validation score (km, mean RMSE 1-4 h) {scores}")
     log["training_time_s"]["ablations"] = time.perf_counter() - t0
     _write(out, log, t_start)
+
+    # ---- the main configuration with other PPO seeds (same warm start): run-to-run spread
+    t0 = time.perf_counter()
+    repeats = {}
+    for seed in preset.repeat_seeds:
+        res = _run_ppo(
+            ctx,
+            sup.actor,
+            delta,
+            updates=preset.ppo.total_updates,
+            reward=preset.reward,
+            own_predictions=preset.own_predictions,
+            augment=preset.augment,
+            label=f"seed {seed}",
+            seed=seed,
+        )
+        repeats[str(seed)] = _arm(ctx, res, {"seed": seed})
+    if repeats:
+        log["seed_repeats"] = {
+            "shipped_seed": preset.seed,
+            "note": "same supervised warm start; the environment and PPO seeds differ",
+            "runs": repeats,
+        }
+        log["training_time_s"]["seed_repeats"] = time.perf_counter() - t0
+        _write(out, log, t_start)
     return log
 
 
