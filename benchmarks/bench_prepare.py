@@ -9,7 +9,7 @@ Prints and writes ``reports/bench-prepare.{json,md}``:
   MarineCadastre day file replicated the same way;
 * memory: peak RSS (``VmHWM`` of /proc/self/status; ``ru_maxrss`` would carry the parent's
   over exec) of a full ``prepare`` run, each in a fresh process, over 1, 2, 4, 8 input files:
-  it must not grow with the number of files.
+  it must not grow with the number of files; and over one NOAA file of growing size.
 
 Usage: ``.venv/bin/python benchmarks/bench_prepare.py [--replicas 10] [--repeats 3]``.
 """
@@ -159,9 +159,9 @@ CHILD = """
 import json, sys, time
 from pathlib import Path
 from training.pipeline import PrepareConfig, prepare
-paths = tuple(Path(p) for p in sys.argv[2:])
+paths = tuple(Path(p) for p in sys.argv[3:])
 t0 = time.perf_counter()
-m = prepare(PrepareConfig(source="tracktable", inputs=paths), Path(sys.argv[1]),
+m = prepare(PrepareConfig(source=sys.argv[2], inputs=paths), Path(sys.argv[1]),
             progress=lambda line: None)
 hwm = [l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith("VmHWM")]
 print(json.dumps({"peak_rss_mib": int(hwm[0].split()[1]) / 1024,
@@ -181,16 +181,7 @@ def bench_memory(counts: list[int], tmp: Path) -> list[dict[str, Any]]:
         links.append(link)
     out = []
     for n in counts:
-        env = {**os.environ, "PYTHONPATH": str(REPO)}
-        proc = subprocess.run(
-            [sys.executable, "-c", CHILD, str(tmp / f"ds{n}"), *map(str, links[:n])],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=REPO,
-            env=env,
-        )
-        row = json.loads(proc.stdout.strip().splitlines()[-1])
+        row = _child_prepare(tmp / f"ds{n}", "tracktable", links[:n])
         row["files"] = n
         out.append(row)
         print(
@@ -198,6 +189,54 @@ def bench_memory(counts: list[int], tmp: Path) -> list[dict[str, Any]]:
             f"{row['rows']:,} rows in {row['seconds']:.1f} s",
             flush=True,
         )
+    return out
+
+
+def _child_prepare(out: Path, source: str, inputs: list[Path]) -> dict[str, Any]:
+    """Run ``prepare`` in a fresh interpreter; its peak RSS, time and counts."""
+    proc = subprocess.run(
+        [sys.executable, "-c", CHILD, str(out), source, *map(str, inputs)],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=REPO,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
+    row: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
+    return row
+
+
+def bench_file_size(copies: list[int], tmp: Path) -> list[dict[str, Any]]:
+    """Peak RSS of ``prepare`` on one MarineCadastre file of growing size (the real day file's
+    rows written ``k`` times with fresh MMSIs): what bounds memory is the largest file."""
+    day = read_noaa(NOAA / "marinecadastre_2022-01-03_first100k.csv")
+    out = []
+    for k in copies:
+        path = tmp / f"AIS_x{k}.csv"
+        big = replicate(day, k).with_columns(
+            pl.from_epoch("t_s", time_unit="s").dt.strftime("%Y-%m-%dT%H:%M:%S").alias("t")
+        )
+        big.select(
+            pl.col("mmsi").alias("MMSI"),
+            pl.col("t").alias("BaseDateTime"),
+            pl.col("lat").alias("LAT"),
+            pl.col("lon").alias("LON"),
+            pl.col("sog_kn").alias("SOG"),
+            pl.col("cog_deg").alias("COG"),
+            pl.col("heading_deg").alias("Heading"),
+            pl.col("vessel_type").alias("VesselType"),
+            pl.col("nav_status").alias("Status"),
+        ).write_csv(path)
+        del big
+        row = _child_prepare(tmp / f"size{k}", "noaa", [path])
+        row["file_mib"] = round(path.stat().st_size / 2**20, 1)
+        out.append(row)
+        print(
+            f"  file size: {row['rows']:,} rows ({row['file_mib']} MiB CSV): peak RSS "
+            f"{row['peak_rss_mib']:.0f} MiB",
+            flush=True,
+        )
+        path.unlink()
     return out
 
 
@@ -302,7 +341,18 @@ def write_reports(result: dict[str, Any], out: Path) -> None:
         f"rows grow {result['memory'][-1]['rows'] / result['memory'][0]['rows']:.0f}x: files are "
         "processed one at a time and their points streamed to disk.",
         "",
+        "## Memory: one MarineCadastre file of growing size",
+        "",
+        "What bounds memory is the largest single file (it is parsed whole):",
+        "",
+        "| raw rows | CSV MiB | seconds | peak RSS MiB |",
+        "| ---: | ---: | ---: | ---: |",
     ]
+    for r in result["memory_by_file_size"]:
+        lines.append(
+            f"| {r['rows']:,} | {r['file_mib']} | {r['seconds']:.1f} | {r['peak_rss_mib']:.0f} |"
+        )
+    lines.append("")
     out.with_suffix(".md").write_text("\n".join(lines), encoding="utf-8")
 
 
@@ -353,6 +403,8 @@ def main() -> int:
                 )
         print("memory ...", flush=True)
         result["memory"] = bench_memory([int(x) for x in args.files.split(",")], tmp)
+        print("memory by file size ...", flush=True)
+        result["memory_by_file_size"] = bench_file_size([1, 4, 10], tmp)
     result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
     write_reports(result, args.out)
     print(f"wrote {args.out.with_suffix('.md')} and {args.out.with_suffix('.json')}")

@@ -37,8 +37,9 @@ COLUMN_ALIASES: Final[dict[str, tuple[str, ...]]] = {
 REQUIRED: Final = ("mmsi", "t_s", "lat", "lon")
 
 
-def _open_csv_bytes(path: Path) -> list[tuple[str, bytes]]:
-    """The CSV payloads of a file: itself, its gunzipped content, or each ``.csv`` in a zip."""
+def _open_csv_sources(path: Path) -> list[tuple[str, Path | bytes]]:
+    """The CSV payloads of a file: the plain file itself (read by polars in place), its
+    gunzipped bytes, or the bytes of each ``.csv`` in a zip."""
     name = path.name.lower()
     if name.endswith(".zip"):
         with zipfile.ZipFile(path) as archive:
@@ -49,12 +50,16 @@ def _open_csv_bytes(path: Path) -> list[tuple[str, bytes]]:
     if name.endswith(".gz"):
         with gzip.open(path, "rb") as handle:
             return [(path.name, handle.read())]
-    return [(path.name, path.read_bytes())]
+    return [(path.name, path)]
 
 
-def _header(payload: bytes) -> list[str]:
-    first = payload[: payload.find(b"\n") if b"\n" in payload else len(payload)]
-    return [c.strip().strip('"') for c in first.decode("utf-8-sig").rstrip("\r").split(",")]
+def _header(source: Path | bytes) -> list[str]:
+    if isinstance(source, Path):
+        with source.open("rb") as handle:
+            first = handle.readline()
+    else:
+        first = source[: source.find(b"\n") if b"\n" in source else len(source)]
+    return [c.strip().strip('"') for c in first.decode("utf-8-sig").rstrip("\r\n").split(",")]
 
 
 def resolve_columns(header: list[str], origin: str) -> dict[str, str]:
@@ -90,21 +95,48 @@ def _status_codes(text: pl.Series) -> pl.Series:
     return numeric.cast(pl.Int16, strict=False)
 
 
-def _frame_from_payload(payload: bytes, origin: str) -> pl.DataFrame:
-    found = resolve_columns(_header(payload), origin)
-    raw = pl.read_csv(
-        io.BytesIO(payload),
-        columns=list(found.values()),
-        schema_overrides={name: pl.Utf8 for name in found.values()},
-        infer_schema=False,
-    )
+#: Types read directly by the CSV parser; text layouts that defeat them fall back to strings.
+_TYPED: Final[dict[str, pl.DataType]] = {
+    "mmsi": pl.Int64(),
+    "t_s": pl.Utf8(),
+    "lat": pl.Float64(),
+    "lon": pl.Float64(),
+    "sog_kn": pl.Float64(),
+    "cog_deg": pl.Float64(),
+    "heading_deg": pl.Float64(),
+    "vessel_type": pl.Float64(),
+    "nav_status": pl.Float64(),
+}
+
+
+def _frame_from_source(source: Path | bytes, origin: str) -> pl.DataFrame:
+    found = resolve_columns(_header(source), origin)
+
+    def read(types: dict[str, pl.DataType]) -> pl.DataFrame:
+        return pl.read_csv(
+            source if isinstance(source, Path) else io.BytesIO(source),
+            columns=list(found.values()),
+            schema_overrides={name: types[column] for column, name in found.items()},
+            infer_schema=False,
+        )
+
+    try:
+        raw = read(_TYPED)
+    except pl.exceptions.PolarsError:
+        # A value the typed parser rejects (text status labels, "1.0e8" MMSIs): read as text
+        # and convert leniently, column by column.
+        raw = read({column: pl.Utf8() for column in _TYPED})
     out: dict[str, pl.Series] = {}
     for column, name in found.items():
         text = raw.get_column(name)
         if column == "t_s":
             out[column] = epoch_s_from_text(text)
         elif column == "mmsi":
-            out[column] = text.cast(pl.Float64, strict=False).cast(pl.Int64, strict=False)
+            out[column] = (
+                text
+                if text.dtype == pl.Int64
+                else text.cast(pl.Float64, strict=False).cast(pl.Int64, strict=False)
+            )
         elif column == "vessel_type":
             out[column] = text.cast(pl.Float64, strict=False).cast(pl.Int16, strict=False)
         elif column == "nav_status":
@@ -123,7 +155,6 @@ def read_noaa(path: Path) -> pl.DataFrame:
     """All rows of a MarineCadastre CSV (``.csv``, ``.csv.gz`` or ``.zip``) as raw reports."""
     path = Path(path)
     frames = [
-        _frame_from_payload(payload, f"{path}:{member}")
-        for member, payload in _open_csv_bytes(path)
+        _frame_from_source(source, f"{path}:{member}") for member, source in _open_csv_sources(path)
     ]
     return frames[0] if len(frames) == 1 else pl.concat(frames, how="diagonal_relaxed")
