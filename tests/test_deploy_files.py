@@ -200,3 +200,33 @@ def test_prometheus_scrapes_the_api(compose: dict[str, Any]) -> None:
         if any("api:8000" in t for sc in j["static_configs"] for t in sc["targets"])
     ]
     assert api_jobs and api_jobs[0].get("metrics_path", "/metrics") == "/metrics"
+
+
+def test_alert_rules_are_mounted_and_name_metrics_the_app_exposes(
+    compose: dict[str, Any], tmp_path: Path
+) -> None:
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.config import Settings
+
+    config = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())
+    (rule_file,) = config["rule_files"]
+    mounts = {
+        v.split(":")[1]: v.split(":")[0] for v in compose["services"]["prometheus"]["volumes"]
+    }
+    assert mounts[rule_file] == "./deploy/alerts.yml"
+    rules = yaml.safe_load((ROOT / "deploy" / "alerts.yml").read_text())
+    exprs = [r["expr"] for g in rules["groups"] for r in g["rules"]]
+    assert all(
+        r["alert"] and r["annotations"]["summary"] for g in rules["groups"] for r in g["rules"]
+    )
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'vts.sqlite3'}")
+    with TestClient(create_app(settings)) as client:
+        exposed = client.get("/metrics").text
+    names = {n for e in exprs for n in re.findall(r"\b(vts_[a-z_]+)", e)}
+    assert names, "the rules watch the service's own metrics"
+    for name in names:
+        assert re.search(rf"^# TYPE {name.removesuffix('_bucket')}", exposed, re.M) or re.search(
+            rf"^{name}\b", exposed, re.M
+        ), f"alert uses {name}, which /metrics does not expose"
