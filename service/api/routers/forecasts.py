@@ -10,7 +10,7 @@ from typing import Final
 from fastapi import APIRouter, Response
 from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import PredictorDep, ResourcesDep
+from service.api.deps import PredictorDep, ResourcesDep, StoreDep
 from service.api.schemas import ForecastBatch, ForecastRequest, forecast_body
 from service.forecasting import forecast_tracks
 
@@ -22,14 +22,14 @@ THREAD_MIN_VESSELS: Final = 32
 
 @router.post("", response_model=ForecastBatch)
 async def post_forecasts(
-    body: ForecastRequest, resources: ResourcesDep, policy: PredictorDep
+    body: ForecastRequest, store: StoreDep, policy: PredictorDep, resources: ResourcesDep
 ) -> Response:
     """Forecasts for every known vessel of ``mmsis``; unknown ones are listed in ``missing``.
 
     All vessels with the model's history are rolled out together: one ONNX call per step.
     """
     start = time.perf_counter()
-    store, metrics, sink = resources.store, resources.metrics, resources.forecast_sink
+    metrics, sink = resources.metrics, resources.forecast_sink
     wanted = list(dict.fromkeys(body.mmsis))
     windows = await store.windows(wanted)
     tracks = [windows[m] for m in wanted if m in windows]

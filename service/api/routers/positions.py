@@ -130,9 +130,9 @@ def _parse_batch(body: bytes, max_reports: int) -> list[Any]:
         503: {"description": "The store is down; nothing was stored. Retry after Retry-After."},
     },
 )
-async def post_batch(request: Request, resources: ResourcesDep) -> BatchResult:
+async def post_batch(request: Request, store: StoreDep, resources: ResourcesDep) -> BatchResult:
     """Accept a batch of reports; each valid one is stored, each invalid one says why."""
-    store, settings, metrics = resources.store, resources.settings, resources.metrics
+    settings, metrics = resources.settings, resources.metrics
     raw = _parse_batch(await request.body(), settings.max_batch_reports)
     now_s = time.time()
     rejected: list[RejectedReport] = []

@@ -30,8 +30,9 @@ def _unknown(mmsi: int) -> HTTPException:
 )
 async def get_forecast(
     mmsi: Mmsi,
-    resources: ResourcesDep,
+    store: StoreDep,
     policy: PredictorDep,
+    resources: ResourcesDep,
     horizon_h: Annotated[int, Query(ge=1, le=MAX_HORIZON_H, description="Hours ahead.")] = 4,
 ) -> Response:
     """Where the vessel will be 1..horizon_h hours after its latest fix.
@@ -41,7 +42,7 @@ async def get_forecast(
     """
     start = time.perf_counter()
     metrics = resources.metrics
-    track = await resources.store.window(mmsi)
+    track = await store.window(mmsi)
     if track is None:
         raise _unknown(mmsi)
     forecast = await resources.forecast_batcher.forecast(
