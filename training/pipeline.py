@@ -80,6 +80,8 @@ class PrepareConfig:
     """Seed of the voyage-level split."""
     column_map: ColumnMap | None = None
     """Columns of a generic CSV source."""
+    group_rows: int = 2_000_000
+    """A file with more raw rows is processed in groups of vessels of about this many rows."""
     join_files: bool = False
     """Let voyages run on from one input file into the next (consecutive daily NOAA files):
     each vessel's voyage still open at the end of a file is carried, cleaned, into the next one
@@ -103,6 +105,7 @@ class PrepareConfig:
             },
             "column_map": None if self.column_map is None else self.column_map.__dict__,
             "join_files": self.join_files,
+            "group_rows": self.group_rows,
         }
 
 
@@ -118,6 +121,12 @@ class FileStats:
     points: int
     read_s: float
     process_s: float
+
+
+def t_file_end_s(raw: pl.DataFrame) -> int:
+    """Latest report time of a raw frame (epoch s), where the next file takes over."""
+    latest = raw.get_column("t_s").max()
+    return int(latest) if isinstance(latest, int) else 0
 
 
 def _raw_frame(fixes: Fixes, columns: list[str]) -> pl.DataFrame:
@@ -243,81 +252,108 @@ def _build(
         if carry is not None:
             raw = pl.concat([carry, raw], how="diagonal_relaxed")
             source_of_row = np.concatenate([carry_source, source_of_row])
-        result = clean(raw, config.cleaning)
         columns = raw.columns
-        del raw
-        fixes = result.fixes
-        fixes_source = source_of_row[result.rows]
-        voyages = segment_voyages(fixes, config.max_gap_s)
-        carry = None
-        if config.join_files and i < n_files and len(fixes):
-            still_open = voyages.open_at_end(int(fixes.t_s.max()), config.max_gap_s)
-            open_rows = concat_ranges(voyages.start[still_open], voyages.stop[still_open])
-            carry = _raw_frame(fixes.take(open_rows), columns)
-            carry_source = fixes_source[open_rows]
-            voyages = voyages.take(~still_open)
-        kept = voyages.take(long_voyages(voyages, config.min_voyage_h))
-        grid = resample(fixes, kept)
-        t2 = time.perf_counter()
-        drops.update(result.drops)
-        nulled.update(result.nulled)
-        dropped_here = sum(result.drops.values())
-        voyages_segmented += len(voyages)
-        voyage_source = [sources[k] for k in fixes_source[kept.start].tolist()]
-        ids = kept.ids(voyage_source)
-        idx = np.arange(next_idx, next_idx + len(kept), dtype=np.int32)
-        next_idx += len(kept)
-        part = pl.DataFrame(
-            {
-                "voyage_idx": idx[grid.voyage],
-                "voyage_id": pl.Series(ids, dtype=pl.Utf8).gather(grid.voyage),
-                "mmsi": kept.mmsi[grid.voyage],
-                "source": pl.Series(voyage_source, dtype=pl.Utf8).gather(grid.voyage),
-                "t_s": grid.t_s,
-                "lat": grid.lat,
-                "lon": grid.lon,
-                "sog_kn": grid.sog_kn,
-                "cog_deg": grid.cog_deg,
-                "vessel_type": grid.vessel_type,
-                "nav_status": grid.nav_status,
-            }
-        )
-        for name in ("voyage_idx", "mmsi", "t_s", "lat", "lon", "sog_kn", "cog_deg"):
-            digest.update(np.ascontiguousarray(part.get_column(name).to_numpy()).tobytes())
-        n_points += part.height
-        part_path = parts_dir / f"part-{i:05d}.parquet"
-        part.write_parquet(part_path)
-        part_paths.append(part_path)
-        windows_parts.append(make_windows(part))
-        first_pt: np.ndarray | list[int] = (
-            grid.t_s[np.concatenate(([0], np.cumsum(grid.n_points)[:-1]))] if len(kept) else []
-        )
-        voyage_rows.append(
-            pl.DataFrame(
+        # A large file is processed in groups of vessels (MMSI modulo the group count): every
+        # rule works per vessel, so the result is the same, and the working memory is that of
+        # one group.
+        n_groups = max(1, -(-raw.height // config.group_rows))
+        t_end_s = t_file_end_s(raw)
+        carries: list[pl.DataFrame] = []
+        carry_sources: list[np.ndarray] = []
+        file_drops: Counter[str] = Counter()
+        file_voyages = file_kept = file_points = 0
+        for g in range(n_groups):
+            if n_groups == 1:
+                raw_g, source_g = raw, source_of_row
+            else:
+                in_group = (
+                    (raw.get_column("mmsi").fill_null(0).abs() % n_groups == g)
+                    .to_numpy()
+                    .astype(np.bool_)
+                )
+                raw_g, source_g = raw.filter(pl.Series(in_group)), source_of_row[in_group]
+            result = clean(raw_g, config.cleaning)
+            del raw_g
+            fixes = result.fixes
+            fixes_source = source_g[result.rows]
+            voyages = segment_voyages(fixes, config.max_gap_s)
+            if config.join_files and i < n_files and len(fixes):
+                still_open = voyages.open_at_end(t_end_s, config.max_gap_s)
+                open_rows = concat_ranges(voyages.start[still_open], voyages.stop[still_open])
+                carries.append(_raw_frame(fixes.take(open_rows), columns))
+                carry_sources.append(fixes_source[open_rows])
+                voyages = voyages.take(~still_open)
+            kept = voyages.take(long_voyages(voyages, config.min_voyage_h))
+            grid = resample(fixes, kept)
+            file_drops.update(result.drops)
+            nulled.update(result.nulled)
+            file_voyages += len(voyages)
+            file_kept += len(kept)
+            file_points += len(grid)
+            voyage_source = [sources[k] for k in fixes_source[kept.start].tolist()]
+            ids = kept.ids(voyage_source)
+            idx = np.arange(next_idx, next_idx + len(kept), dtype=np.int32)
+            next_idx += len(kept)
+            part = pl.DataFrame(
                 {
-                    "voyage_idx": idx,
-                    "voyage_id": pl.Series(ids, dtype=pl.Utf8),
-                    "mmsi": kept.mmsi,
-                    "source": pl.Series(voyage_source, dtype=pl.Utf8),
-                    "start_s": np.asarray(first_pt, np.int64),
-                    "end_s": np.asarray(first_pt, np.int64) + (grid.n_points - 1) * MINUTE_S,
-                    "n_points": grid.n_points,
-                    "n_fixes": kept.n_fixes,
-                    "first_fix_s": kept.start_s,
-                    "last_fix_s": kept.end_s,
-                },
-                schema_overrides={"voyage_idx": pl.Int32},
+                    "voyage_idx": idx[grid.voyage],
+                    "voyage_id": pl.Series(ids, dtype=pl.Utf8).gather(grid.voyage),
+                    "mmsi": kept.mmsi[grid.voyage],
+                    "source": pl.Series(voyage_source, dtype=pl.Utf8).gather(grid.voyage),
+                    "t_s": grid.t_s,
+                    "lat": grid.lat,
+                    "lon": grid.lon,
+                    "sog_kn": grid.sog_kn,
+                    "cog_deg": grid.cog_deg,
+                    "vessel_type": grid.vessel_type,
+                    "nav_status": grid.nav_status,
+                }
             )
-        )
+            for name in ("voyage_idx", "mmsi", "t_s", "lat", "lon", "sog_kn", "cog_deg"):
+                digest.update(np.ascontiguousarray(part.get_column(name).to_numpy()).tobytes())
+            n_points += part.height
+            part_path = parts_dir / f"part-{i:05d}-{g:04d}.parquet"
+            part.write_parquet(part_path)
+            part_paths.append(part_path)
+            windows_parts.append(make_windows(part))
+            first_pt: np.ndarray | list[int] = (
+                grid.t_s[np.concatenate(([0], np.cumsum(grid.n_points)[:-1]))] if len(kept) else []
+            )
+            voyage_rows.append(
+                pl.DataFrame(
+                    {
+                        "voyage_idx": idx,
+                        "voyage_id": pl.Series(ids, dtype=pl.Utf8),
+                        "mmsi": kept.mmsi,
+                        "source": pl.Series(voyage_source, dtype=pl.Utf8),
+                        "start_s": np.asarray(first_pt, np.int64),
+                        "end_s": np.asarray(first_pt, np.int64) + (grid.n_points - 1) * MINUTE_S,
+                        "n_points": grid.n_points,
+                        "n_fixes": kept.n_fixes,
+                        "first_fix_s": kept.start_s,
+                        "last_fix_s": kept.end_s,
+                    },
+                    schema_overrides={"voyage_idx": pl.Int32},
+                )
+            )
+            # Free this group's arrays before the next is cut, so that one is held at a time.
+            del result, fixes, voyages, kept, grid, part
+        del raw
+        carry = pl.concat(carries, how="diagonal_relaxed") if carries else None
+        carry_source = np.concatenate(carry_sources) if carry_sources else carry_source[:0]
+        t2 = time.perf_counter()
+        drops.update(file_drops)
+        dropped_here = sum(file_drops.values())
+        voyages_segmented += file_voyages
         rows_total += n_new
         stats.append(
             FileStats(
                 path=path,
                 rows=n_new,
                 rows_kept=n_new - dropped_here,
-                voyages=len(voyages),
-                voyages_kept=len(kept),
-                points=len(grid),
+                voyages=file_voyages,
+                voyages_kept=file_kept,
+                points=file_points,
                 read_s=t1 - t0,
                 process_s=t2 - t1,
             )
@@ -330,9 +366,10 @@ def _build(
                 "sha256": sha256_file(path),
                 "rows": n_new,
                 "rows_kept": n_new - dropped_here,
-                "voyages": len(voyages),
-                "voyages_kept": len(kept),
-                "points": len(grid),
+                "voyages": file_voyages,
+                "voyages_kept": file_kept,
+                "points": file_points,
+                "vessel_groups": n_groups,
                 **({"reader": reader_counts} if reader_counts is not None else {}),
             }
         )
@@ -341,12 +378,10 @@ def _build(
             f"prepare: file {i}/{n_files} {path.name}: {n_new:,} rows (read "
             f"{n_new / max(t1 - t0, 1e-9):,.0f} rows/s, clean+segment+resample "
             f"{n_new / max(t2 - t1, 1e-9):,.0f} rows/s); kept "
-            f"{n_new - dropped_here:,} fixes, {len(kept)}/{len(voyages)} voyages >= "
-            f"{config.min_voyage_h:g} h, {len(grid):,} points; total {rows_total:,} rows in "
+            f"{n_new - dropped_here:,} fixes, {file_kept}/{file_voyages} voyages >= "
+            f"{config.min_voyage_h:g} h, {file_points:,} points; total {rows_total:,} rows in "
             f"{elapsed:.1f} s ({rows_total / max(elapsed, 1e-9):,.0f} rows/s)"
         )
-        # Free this file's arrays before the next file is read, so that at most one is held.
-        del result, fixes, voyages, kept, grid, part
 
     voyages_df = (
         pl.concat(voyage_rows)

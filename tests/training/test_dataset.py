@@ -12,6 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.errors import DataFormatError
+from training.cleaning import CleaningConfig
 from training.dataset import ORIGIN, WINDOW_POINTS, Windows, load_dataset, make_windows
 from training.pipeline import PrepareConfig, prepare, split_voyages
 from training.readers import ColumnMap
@@ -228,3 +229,29 @@ def test_join_files_lets_voyages_cross_file_boundaries(tmp_path: Path) -> None:
     )
     assert crossing.height > 0
     assert set(crossing.get_column("source")) == {"day1"}
+
+
+def test_vessel_groups_give_the_same_dataset_as_one_pass(shared_data: Path, tmp_path: Path) -> None:
+    src = shared_data / "noaa" / "marinecadastre_2022-01-03_first100k.csv"
+
+    def run(group_rows: int, name: str) -> Path:
+        config = PrepareConfig(
+            source="noaa",
+            inputs=(src,),
+            cleaning=CleaningConfig(vessel_types=None),
+            min_voyage_h=0.2,
+            group_rows=group_rows,
+        )
+        prepare(config, tmp_path / name, progress=lambda line: None)
+        return tmp_path / name
+
+    whole = load_dataset(run(10_000_000, "whole"))
+    grouped = load_dataset(run(30_000, "grouped"))
+    assert grouped.manifest["inputs"][0]["vessel_groups"] == 4
+    for key in ("voyages", "points", "rows_kept", "drops", "train_samples", "test_samples"):
+        assert grouped.manifest[key] == whole.manifest[key], key
+    cols = ["voyage_id", "mmsi", "t_s", "lat", "lon", "sog_kn", "cog_deg", "split"]
+    polars.testing.assert_frame_equal(
+        grouped.points.select(cols).sort("voyage_id", "t_s"),
+        whole.points.select(cols).sort("voyage_id", "t_s"),
+    )

@@ -116,6 +116,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="let voyages run on from one input file into the next (consecutive daily files)",
     )
+    parser.add_argument(
+        "--group-rows",
+        type=int,
+        default=2_000_000,
+        help="process files with more raw rows in groups of vessels of about this many rows "
+        "(bounds memory; same result)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -162,6 +169,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         column_map=column_map,
         join_files=args.join_files,
+        group_rows=args.group_rows,
     )
     progress = (lambda line: None) if args.quiet else None
     try:
