@@ -159,10 +159,10 @@ CHILD = """
 import json, sys, time
 from pathlib import Path
 from training.pipeline import PrepareConfig, prepare
-paths = tuple(Path(p) for p in sys.argv[3:])
+paths = tuple(Path(p) for p in sys.argv[4:])
 t0 = time.perf_counter()
-m = prepare(PrepareConfig(source=sys.argv[2], inputs=paths), Path(sys.argv[1]),
-            progress=lambda line: None)
+config = PrepareConfig(source=sys.argv[2], inputs=paths, group_rows=int(sys.argv[3]))
+m = prepare(config, Path(sys.argv[1]), progress=lambda line: None)
 hwm = [l for l in Path("/proc/self/status").read_text().splitlines() if l.startswith("VmHWM")]
 print(json.dumps({"peak_rss_mib": int(hwm[0].split()[1]) / 1024,
                   "seconds": time.perf_counter() - t0, "rows": m["rows_read"],
@@ -192,10 +192,12 @@ def bench_memory(counts: list[int], tmp: Path) -> list[dict[str, Any]]:
     return out
 
 
-def _child_prepare(out: Path, source: str, inputs: list[Path]) -> dict[str, Any]:
+def _child_prepare(
+    out: Path, source: str, inputs: list[Path], group_rows: int = 2_000_000
+) -> dict[str, Any]:
     """Run ``prepare`` in a fresh interpreter; its peak RSS, time and counts."""
     proc = subprocess.run(
-        [sys.executable, "-c", CHILD, str(out), source, *map(str, inputs)],
+        [sys.executable, "-c", CHILD, str(out), source, str(group_rows), *map(str, inputs)],
         capture_output=True,
         text=True,
         check=True,
@@ -228,14 +230,16 @@ def bench_file_size(copies: list[int], tmp: Path) -> list[dict[str, Any]]:
             pl.col("nav_status").alias("Status"),
         ).write_csv(path)
         del big
-        row = _child_prepare(tmp / f"size{k}", "noaa", [path])
-        row["file_mib"] = round(path.stat().st_size / 2**20, 1)
-        out.append(row)
-        print(
-            f"  file size: {row['rows']:,} rows ({row['file_mib']} MiB CSV): peak RSS "
-            f"{row['peak_rss_mib']:.0f} MiB",
-            flush=True,
-        )
+        for group_rows in (2_000_000, 250_000) if k == max(copies) else (2_000_000,):
+            row = _child_prepare(tmp / f"size{k}-{group_rows}", "noaa", [path], group_rows)
+            row["file_mib"] = round(path.stat().st_size / 2**20, 1)
+            row["group_rows"] = group_rows
+            out.append(row)
+            print(
+                f"  file size: {row['rows']:,} rows ({row['file_mib']} MiB CSV), groups of "
+                f"{group_rows:,} rows: peak RSS {row['peak_rss_mib']:.0f} MiB",
+                flush=True,
+            )
         path.unlink()
     return out
 
@@ -343,14 +347,17 @@ def write_reports(result: dict[str, Any], out: Path) -> None:
         "",
         "## Memory: one MarineCadastre file of growing size",
         "",
-        "What bounds memory is the largest single file (it is parsed whole):",
+        "What bounds memory is the largest single file: it is parsed whole, then processed in "
+        "groups of vessels of at most `--group-rows` raw rows (default 2,000,000; the last row "
+        "shows a smaller group size on the largest file):",
         "",
-        "| raw rows | CSV MiB | seconds | peak RSS MiB |",
-        "| ---: | ---: | ---: | ---: |",
+        "| raw rows | CSV MiB | group rows | seconds | peak RSS MiB |",
+        "| ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in result["memory_by_file_size"]:
         lines.append(
-            f"| {r['rows']:,} | {r['file_mib']} | {r['seconds']:.1f} | {r['peak_rss_mib']:.0f} |"
+            f"| {r['rows']:,} | {r['file_mib']} | {r['group_rows']:,} | {r['seconds']:.1f} | "
+            f"{r['peak_rss_mib']:.0f} |"
         )
     lines.append("")
     out.with_suffix(".md").write_text("\n".join(lines), encoding="utf-8")
