@@ -9,7 +9,8 @@ On disk (``vts prepare --out DIR``):
   whole minutes), lat, lon, sog_kn, cog_deg float64 (NaN where the source has none), split
   ("train"|"test"), plus the forward-filled codes vessel_type and nav_status int16 (-1 unknown);
 * ``voyages.parquet``: voyage_idx, voyage_id, mmsi, source, split, start_s, end_s, n_points
-  (start_s/end_s: first and last per-minute point), n_fixes (cleaned reports);
+  (start_s/end_s: first and last per-minute point), n_fixes (cleaned reports), first_fix_s and
+  last_fix_s (the first and last cleaned report);
 * ``windows_train.npz`` / ``windows_test.npz``: the arrays of :class:`Windows`.
 
 A window is 15 hourly points of one voyage: 11 of history (10 displacements, column ``ORIGIN`` = 10
