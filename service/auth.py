@@ -32,7 +32,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from service.db.engine import Database
 from service.db.repository import list_api_keys
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("vts.auth")
 
 HEADER = "x-api-key"
 TOKEN_RE = re.compile(r"^vts_([0-9a-f]{12})_[A-Za-z0-9_-]{20,}$")

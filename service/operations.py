@@ -35,7 +35,7 @@ from service.errors import DatabaseUnavailableError, ModelError
 from service.model_card import ModelCard, sidecar_path
 from service.resources import Resources
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("vts.operations")
 
 #: Seconds a readiness probe waits for the database before calling it down.
 READINESS_TIMEOUT_S = 2.0

@@ -25,7 +25,7 @@ from prometheus_client.registry import Collector
 from service.db.engine import Database
 from service.db.repository import ForecastRecord, delete_forecasts_before, insert_forecasts
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("vts.forecast_log")
 
 
 def utc_now() -> datetime:
