@@ -230,3 +230,31 @@ def test_alert_rules_are_mounted_and_name_metrics_the_app_exposes(
         assert re.search(rf"^# TYPE {name.removesuffix('_bucket')}", exposed, re.M) or re.search(
             rf"^{name}\b", exposed, re.M
         ), f"alert uses {name}, which /metrics does not expose"
+
+
+def test_service_runs_on_the_base_dependencies_only(tmp_path: Path) -> None:
+    """What the image holds: the service starts (lifespan, migrations, key table) and its CLI
+    parses with every train/dev-only package made unimportable."""
+    import subprocess
+    import sys
+
+    blocked = ["torch", "polars", "pyarrow", "matplotlib", "scipy", "onnx", "training"]
+    code = f"""
+import asyncio, sys
+for name in {blocked!r}:
+    sys.modules[name] = None
+from service.app import create_app
+from service.cli import build_parser
+from service.config import Settings
+app = create_app(Settings(database_url="sqlite:///{tmp_path}/vts.sqlite3"))
+async def main():
+    async with app.router.lifespan_context(app):
+        assert app.state.operations.database is not None
+asyncio.run(main())
+build_parser().parse_args(["keys", "list"])
+print("ok")
+"""
+    run = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
+    )
+    assert run.returncode == 0 and run.stdout.strip().endswith("ok"), run.stderr[-2000:]
