@@ -110,7 +110,7 @@ def resolve_model(workdir: Path) -> tuple[Path, bool]:
 
 
 @contextmanager
-def redis_server(workdir: Path) -> Iterator[int]:
+def redis_server(workdir: Path) -> Iterator[tuple[int, int]]:
     """A private redis-server on a spare loopback port (no persistence)."""
     import redis
 
@@ -131,14 +131,14 @@ def redis_server(workdir: Path) -> Iterator[int]:
                 break
             except redis.ConnectionError:
                 time.sleep(0.05)
-        yield port
+        yield port, proc.pid
     finally:
         proc.terminate()
         proc.wait(timeout=10)
 
 
 @contextmanager
-def service(redis_port: int, model: Path, workdir: Path) -> Iterator[int]:
+def service(redis_port: int, model: Path, workdir: Path) -> Iterator[tuple[int, int]]:
     """uvicorn with the service on a spare loopback port; its log goes to a file."""
     port = free_port()
     env = {
@@ -166,7 +166,7 @@ def service(redis_port: int, model: Path, workdir: Path) -> Iterator[int]:
                 time.sleep(0.1)
         else:
             raise RuntimeError(f"the service did not start; see {workdir / 'server.log'}")
-        yield port
+        yield port, proc.pid
     finally:
         proc.terminate()
         proc.wait(timeout=20)
@@ -209,6 +209,17 @@ class Http:
         if self.writer is not None:
             self.writer.close()
             await self.writer.wait_closed()
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used (from /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def load_average() -> float:
+    """The 1-minute load average (the machine is shared: other jobs inflate latencies)."""
+    return os.getloadavg()[0]
 
 
 def pct(values: list[float], q: float) -> float:
@@ -347,6 +358,21 @@ def onnx_floor(model: Path, lat_hist: np.ndarray, lon_hist: np.ndarray) -> dict[
         "rollout_p99_ms": pct(roll_ms, 99),
         "grid_n": cfg.grid_n,
     }
+
+
+def scrape_batch_sizes(port: int) -> dict[str, float]:
+    """How many single forecasts the server coalesced per rollout (from /metrics)."""
+    import urllib.request
+
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
+    values = {}
+    for line in text.splitlines():
+        for name in ("vts_forecast_batch_size_sum", "vts_forecast_batch_size_count"):
+            if line.startswith(name + " "):
+                values[name] = float(line.split()[1])
+    count = values.get("vts_forecast_batch_size_count", 0.0)
+    mean = values.get("vts_forecast_batch_size_sum", 0.0) / count if count else 0.0
+    return {"single_rollouts": count, "vessels_per_single_rollout_mean": mean}
 
 
 def continuous_tracks(
@@ -496,8 +522,17 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         f"slot), encoding {mem['encodings']}; MEMORY USAGE max "
         f"{mem['memory_usage_window_key_bytes_max']:,} B, index "
         f"{mem['index_bytes_per_vessel']:.0f} B per vessel.",
-        f"- Client and server share the machine's {os.cpu_count()} cores (the load generator's "
-        "own CPU is inside these numbers).",
+        f"- CPU used by the server process: {ing['server_cpu_us_per_report']:.1f} us per "
+        f"ingested report (Redis {ing['redis_cpu_s']:.1f} s for the whole ingest); "
+        f"{bat['server_cpu_ms_per_batch']:.0f} ms per 1,000-vessel batch forecast; "
+        f"{1e3 * sin['server_cpu_s'] / max(sin['requests'], 1):.2f} ms per single forecast "
+        "including the concurrent ingest. Single forecasts were coalesced "
+        f"{result['server_metrics']['vessels_per_single_rollout_mean']:.1f} vessels per rollout "
+        "on average.",
+        f"- The machine is shared: client, server and Redis run on its {os.cpu_count()} cores "
+        "with the other engineers' jobs; 1-minute load average "
+        f"{result['load_average_start']:.1f} at the start, {result['load_average_end']:.1f} at "
+        "the end. Latencies scale with that contention; the CPU figures above do not.",
     ]
     if result.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
@@ -517,19 +552,44 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     bodies = encode_batches(head, 10_000)
     feed = encode_batches(tail, args.feed_batch)
     result: dict[str, Any] = {"notes": []}
-    with redis_server(workdir) as redis_port, service(redis_port, model, workdir) as port:
+    result["load_average_start"] = load_average()
+    with (
+        redis_server(workdir) as (redis_port, redis_pid),
+        service(redis_port, model, workdir) as (port, pid),
+    ):
         result["redis_version"] = redis.Redis(port=redis_port).info()["redis_version"]
+
+        def cpu() -> tuple[float, float]:
+            return cpu_s(pid), cpu_s(redis_pid)
+
+        def cpu_used(before: tuple[float, float]) -> dict[str, float]:
+            after = cpu()
+            return {"server_cpu_s": after[0] - before[0], "redis_cpu_s": after[1] - before[1]}
+
+        c0 = cpu()
         result["ingest"] = await bench_ingest(port, bodies, len(head))
+        result["ingest"].update(cpu_used(c0))
+        result["ingest"]["server_cpu_us_per_report"] = (
+            1e6 * result["ingest"]["server_cpu_s"] / len(head)
+        )
         print("ingest", result["ingest"], flush=True)
         all_mmsis = sorted({m for m, *_ in head})
         full = full_history_vessels(head, steps)
         batch_mmsis = (full + [m for m in all_mmsis if m not in set(full)])[:1000]
+        c0 = cpu()
         result["batch_forecast"] = await bench_batch(port, batch_mmsis, args.repeats)
+        result["batch_forecast"].update(cpu_used(c0))
+        result["batch_forecast"]["server_cpu_ms_per_batch"] = (
+            1e3 * result["batch_forecast"]["server_cpu_s"] / (args.repeats + 1)
+        )
         print("batch", result["batch_forecast"], flush=True)
+        c0 = cpu()
         result["single_forecast"] = await bench_single_under_load(
             port, full, feed, args.feed_batch, args.feed_rate
         )
+        result["single_forecast"].update(cpu_used(c0))
         print("single", result["single_forecast"], flush=True)
+        result["server_metrics"] = scrape_batch_sizes(port)
         tracks = continuous_tracks(rows, 10.0)
         result["memory"] = await bench_memory(redis_port, tracks, args.memory_vessels)
         print("memory", result["memory"], flush=True)
@@ -539,6 +599,7 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     arr = np.array(by[full[0]], dtype=np.float64)
     hist = hourly_history(arr[:, 0], arr[:, 1], arr[:, 2], steps=steps)
     result["floor"] = onnx_floor(model, hist.lat_deg, hist.lon_deg)
+    result["load_average_end"] = load_average()
     print("floor", result["floor"], flush=True)
     result["model"] = {
         "path": str(model.relative_to(ROOT) if model.is_relative_to(ROOT) else model.name),

@@ -20,14 +20,14 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Protocol
+from typing import Final, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
-from service.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S
+from service.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
 from service.features import FeatureConfig
-from service.geodesy import FloatArray
+from service.geodesy import FloatArray, unwrap_lon_deg, wrap_lon_deg
 from service.kinematics import constant_velocity, dead_reckoning, stay_put
 from service.resample import HourlyHistory, hourly_history
 from service.rollout import rollout
@@ -99,9 +99,97 @@ def history_of(track: Track, *, history_steps: int = HISTORY_STEPS) -> HourlyHis
     return hourly_history(track.t_s, track.lat_deg, track.lon_deg, steps=history_steps)
 
 
-def fallback_method(track: Track, history: HourlyHistory) -> Method:
-    """The kinematic fallback a vessel gets when the model cannot be used."""
-    if history.history_h >= 1:
+#: Composite search keys ``vessel * 2**33 + t_s`` are exact in float64 for whole-second times
+#: below 2**32 and up to 2**20 vessels.
+_KEY_STRIDE: Final = float(2**33)
+
+
+@dataclass(frozen=True)
+class HourlyHistories:
+    """:class:`service.resample.HourlyHistory` of many vessels as arrays ``[B, S + 1]``."""
+
+    t_s: FloatArray
+    lat_deg: FloatArray
+    lon_deg: FloatArray
+    history_h: npt.NDArray[np.int64]
+    """``[B]`` whole hours of continuous track behind each origin."""
+
+
+def hourly_histories(
+    tracks: Sequence[Track], *, steps: int = HISTORY_STEPS, max_gap_s: float = VOYAGE_GAP_S
+) -> HourlyHistories:
+    """:func:`service.resample.hourly_history` of every track, in one vectorised pass.
+
+    The same arithmetic as the per-track function (continuity from the last gap above
+    ``max_gap_s``, clamped linear interpolation with ``np.interp``'s formula, longitude unwrapped
+    where a step reaches 180 deg), so the results are bit-for-bit identical (a test pins that);
+    only the per-call overhead of a thousand small numpy calls is gone. Tracks whose times are
+    not whole seconds in ``[0, 2**32)`` take the per-track function.
+    """
+    b = len(tracks)
+    offsets = np.arange(steps, -1, -1, dtype=np.float64)
+    if b == 0:
+        empty = np.empty((0, steps + 1))
+        return HourlyHistories(empty, empty, empty, np.empty(0, np.int64))
+    t = np.concatenate([tr.t_s for tr in tracks])
+    whole = bool(np.all(t >= 0) and np.all(t < 2**32) and np.all(t == np.floor(t)))
+    if b >= 2**20 or not whole:
+        per = [history_of(tr, history_steps=steps) for tr in tracks]
+        return HourlyHistories(
+            np.stack([h.t_s for h in per]),
+            np.stack([h.lat_deg for h in per]),
+            np.stack([h.lon_deg for h in per]),
+            np.array([h.history_h for h in per], np.int64),
+        )
+    lat = np.concatenate([tr.lat_deg for tr in tracks])
+    lon = np.concatenate([tr.lon_deg for tr in tracks])
+    counts = np.array([len(tr) for tr in tracks], np.int64)
+    ends = np.cumsum(counts)
+    starts = ends - counts
+    vessel = np.repeat(np.arange(b), counts)
+    # Continuous since the first fix after the last gap (service.resample.continuous_since_s).
+    after_gap = np.full(t.size, -1, np.int64)
+    gap = np.flatnonzero(np.diff(t) > max_gap_s) + 1
+    gap = gap[np.isin(gap, starts, invert=True)]
+    after_gap[gap] = gap
+    since_idx = np.maximum(np.maximum.reduceat(after_gap, starts), starts)
+    since = t[since_idx]
+    t_last = t[ends - 1]
+    history_h = np.minimum(steps, np.floor((t_last - since) / STEP_S + 1e-9)).astype(np.int64)
+    tq = t_last[:, None] - STEP_S * offsets[None, :]
+    keep = np.arange(t.size) >= since_idx[vessel]
+    tk, latk, lonk, vk = t[keep], lat[keep], lon[keep], vessel[keep]
+    kept = np.bincount(vk, minlength=b)
+    k_end = np.cumsum(kept)
+    k_start = k_end - kept
+    # Unwrap longitudes only for the vessels with a step of 180 deg or more.
+    step = np.abs(np.diff(lonk)) >= 180.0
+    step &= vk[1:] == vk[:-1]
+    for v in np.unique(vk[1:][step]):
+        seg = slice(int(k_start[v]), int(k_end[v]))
+        lonk[seg] = unwrap_lon_deg(lonk[seg])
+    keys = vk * _KEY_STRIDE + tk
+    query = np.arange(b)[:, None] * _KEY_STRIDE + tq
+    j = np.searchsorted(keys, query.ravel(), side="right").reshape(b, steps + 1) - 1
+    below = j < k_start[:, None]
+    above = j >= k_end[:, None] - 1
+    inside = ~(below | above)
+    jm = np.where(inside, j, k_start[:, None])
+    jn = np.where(inside, j + 1, k_start[:, None])
+
+    def interp(values: FloatArray) -> FloatArray:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            slope = (values[jn] - values[jm]) / (tk[jn] - tk[jm])
+            out = slope * (tq - tk[jm]) + values[jm]
+        out = np.where(below, values[k_start][:, None], out)
+        return np.asarray(np.where(above, values[k_end - 1][:, None], out), np.float64)
+
+    return HourlyHistories(tq, interp(latk), wrap_lon_deg(interp(lonk)), history_h)
+
+
+def fallback_method(track: Track, history_h: int) -> Method:
+    """The kinematic fallback for a vessel with ``history_h`` hours of continuous track."""
+    if history_h >= 1:
         return Method.CONSTANT_VELOCITY
     if np.isfinite(track.sog_kn[-1]) and np.isfinite(track.cog_deg[-1]):
         return Method.DEAD_RECKONING
@@ -140,10 +228,10 @@ def forecast_tracks(
     """
     validate_horizon(horizon_h)
     steps = policy.feature_config.history_steps if policy is not None else HISTORY_STEPS
-    histories = [history_of(t, history_steps=steps) for t in tracks]
+    hist = hourly_histories(tracks, steps=steps)
     methods = [
-        Method.CNN_PPO if policy is not None and h.history_h >= steps else fallback_method(track, h)
-        for track, h in zip(tracks, histories, strict=True)
+        Method.CNN_PPO if policy is not None and h >= steps else fallback_method(track, h)
+        for track, h in zip(tracks, hist.history_h.tolist(), strict=True)
     ]
     lat_out = np.empty((len(tracks), horizon_h))
     lon_out = np.empty((len(tracks), horizon_h))
@@ -151,8 +239,7 @@ def forecast_tracks(
         idx = [i for i, m in enumerate(methods) if m is method]
         if not idx:
             continue
-        lat_h = np.stack([histories[i].lat_deg for i in idx])
-        lon_h = np.stack([histories[i].lon_deg for i in idx])
+        lat_h, lon_h = hist.lat_deg[idx], hist.lon_deg[idx]
         lat_k: FloatArray
         lon_k: FloatArray
         if method is Method.CNN_PPO:
@@ -190,7 +277,7 @@ def forecast_tracks(
                     )
                     for k in range(horizon_h)
                 ),
-                history_h=histories[i].history_h,
+                history_h=int(hist.history_h[i]),
             )
         )
     return out
