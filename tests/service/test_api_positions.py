@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -200,3 +201,29 @@ def test_ingest_counts_by_result(client: TestClient) -> None:
     assert 'vts_reports_ingested_total{result="invalid"} 1.0' in text
     assert "vts_vessels_tracked 1.0" in text
     assert str(MMSI) not in text
+
+
+def test_request_logs_are_structured_and_carry_no_payload(client: TestClient) -> None:
+    records: list[logging.LogRecord] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record)
+
+    handler = Keep()
+    logger = logging.getLogger("vts.request")
+    logger.addHandler(handler)
+    try:
+        client.post("/v1/positions", json=report(lat=40.123456))
+        client.get(f"/v1/vessels/{MMSI}/forecast?horizon_h=9")
+    finally:
+        logger.removeHandler(handler)
+    lines = [json.loads(r.getMessage()) for r in records]
+    assert [(x["method"], x["route"], x["status"]) for x in lines] == [
+        ("POST", "/v1/positions", 202),
+        ("GET", "/v1/vessels/{mmsi}/forecast", 422),
+    ]
+    assert all(set(x) == {"event", "method", "route", "status", "duration_ms"} for x in lines)
+    assert all(x["duration_ms"] > 0 for x in lines)
+    text = " ".join(r.getMessage() for r in records)
+    assert "40.123456" not in text and str(MMSI) not in text
