@@ -338,12 +338,14 @@ def write_reports(result: dict[str, Any], out: Path) -> None:
             f"{r['seconds']:.1f} | {r['peak_rss_mib']:.0f} |"
         )
     mem = [r["peak_rss_mib"] for r in result["memory"]]
+    rows_growth = result["memory"][-1]["rows"] / result["memory"][0]["rows"]
     lines += [
         "",
-        f"Peak RSS from {result['memory'][0]['files']} to {result['memory'][-1]['files']} files: "
-        f"{mem[0]:.0f} -> {mem[-1]:.0f} MiB ({(mem[-1] / mem[0] - 1) * 100:+.0f} %), while the "
-        f"rows grow {result['memory'][-1]['rows'] / result['memory'][0]['rows']:.0f}x: files are "
-        "processed one at a time and their points streamed to disk.",
+        f"Peak RSS over {result['memory'][0]['files']} to {result['memory'][-1]['files']} files: "
+        f"{min(mem):.0f} to {max(mem):.0f} MiB (from {result['memory'][1]['files']} files on: "
+        f"{min(mem[1:]):.0f} to {max(mem[1:]):.0f} MiB) while the rows grow {rows_growth:.0f}x: "
+        "files are processed one at a time, each file's arrays freed before the next is read, "
+        "and the points streamed to disk.",
         "",
         "## Memory: one MarineCadastre file of growing size",
         "",
@@ -370,7 +372,13 @@ def main() -> int:
     parser.add_argument("--files", default="1,2,4,8")
     parser.add_argument("--core", type=int, default=None, help="CPU core to pin to")
     parser.add_argument("--out", type=Path, default=REPO / "reports" / "bench-prepare")
+    parser.add_argument(
+        "--render-only", action="store_true", help="rewrite the .md from the existing .json"
+    )
     args = parser.parse_args()
+    if args.render_only:
+        write_reports(json.loads(args.out.with_suffix(".json").read_text()), args.out)
+        return 0
     cores = sorted(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {args.core if args.core is not None else cores[-1]})
     result: dict[str, Any] = {
