@@ -255,3 +255,44 @@ def test_vessel_groups_give_the_same_dataset_as_one_pass(shared_data: Path, tmp_
         grouped.points.select(cols).sort("voyage_id", "t_s"),
         whole.points.select(cols).sort("voyage_id", "t_s"),
     )
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 1), st.sampled_from([60, 300, 900, 1800, 3600, 3601, 7200])),
+        min_size=2,
+        max_size=160,
+    )
+)
+def test_windows_from_raw_fixes_never_span_a_report_gap_over_one_hour(
+    steps: list[tuple[int, int]],
+) -> None:
+    from tests.training.helpers import make_fixes
+    from training.resampling import resample
+    from training.voyages import segment_voyages
+
+    vessel = np.sort(np.array([s[0] for s in steps]))
+    t = 1_600_000_000 + np.cumsum([s[1] for s in steps]).astype(np.int64)
+    lat = 40.0 + np.arange(t.size) * 1e-3
+    fixes = make_fixes(t, lat, np.full(t.size, -70.0), mmsi=vessel + 200_000_000)
+    voyages = segment_voyages(fixes)
+    grid = resample(fixes, voyages)
+    points = pl.DataFrame(
+        {
+            "voyage_idx": grid.voyage.astype(np.int32),
+            "mmsi": voyages.mmsi[grid.voyage],
+            "t_s": grid.t_s,
+            "lat": grid.lat,
+            "lon": grid.lon,
+        }
+    )
+    w = make_windows(points)
+    gaps = np.flatnonzero((np.diff(t) > 3600) & (vessel[1:] == vessel[:-1]))
+    for k in range(len(w)):
+        valid = ~np.isnan(w.lat[k])
+        t_first, t_last = w.t_s[k, 0], w.t_s[k, valid][-1]
+        mine = vessel + 200_000_000 == w.mmsi[k]
+        for g in gaps:
+            if mine[g]:
+                assert not (t[g] < t_last and t[g + 1] > t_first), "window spans a gap"
