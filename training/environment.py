@@ -132,6 +132,11 @@ class VoyageEnv:
         """``(C, N, N)`` of one state."""
         return (self.config.channels, self.config.grid_n, self.config.grid_n)
 
+    @property
+    def step_index(self) -> npt.NDArray[np.int64]:
+        """``[E]`` hours already predicted in each slot's episode (0: a fresh, true history)."""
+        return self._k.copy()
+
     def _reset_slots(self, slots: npt.NDArray[np.int64]) -> None:
         """Start fresh episodes in ``slots`` from random (augmented) training windows."""
         if slots.size == 0:

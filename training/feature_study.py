@@ -12,7 +12,7 @@ CNN (the same network, optimiser and seed for every row), then measures
   the feature building for 1000 windows, and the whole 4-step forecast of one vessel
   (:func:`service.rollout.rollout`, features included), p50 and p99 over repeated calls.
 
-Writes ``OUT.json`` and ``OUT.md``.
+Writes ``OUT.json`` and ``OUT.md``. ``--model models/cnn_ppo_actor.onnx`` only times that model.
 """
 
 from __future__ import annotations
@@ -213,7 +213,22 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("reports/feature-study"))
     parser.add_argument("--epochs", type=int, default=12)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="only time this exported model (ONNX + sidecar) on the test windows and print JSON",
+    )
     args = parser.parse_args()
+    if args.model is not None:
+        from service.model_card import ModelCard, sidecar_path
+        from training.dataset import load_dataset
+
+        card = ModelCard.load(sidecar_path(args.model))
+        test = load_dataset(args.data).test
+        timings = measure_latency(args.model, card.feature_config, test)
+        print(json.dumps({"model": str(args.model), "version": card.version, **timings}, indent=1))
+        return
     study = run_study(args.data, args.epochs, args.threads)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(json_ready(study), indent=1) + "\n")

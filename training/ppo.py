@@ -67,6 +67,10 @@ class PPOConfig:
     """Weight of the KL divergence to the warm-start policy, KL(pi || pi_ref) =
     ||mu - mu_ref||^2 / (2 sigma^2) summed over the two components (KL-regularised RL): the
     fine-tuned actor may leave the supervised CNN only where the advantages keep paying for it."""
+    anchor_first_coef: float | None = None
+    """Anchor weight on the first state of each episode (a true 10 h history, where the supervised
+    CNN is the 1 h regression optimum); None: ``anchor_coef`` there too. Later states hold the
+    agent's own predictions, and there PPO has the most to add."""
     critic_warmup_updates: int = 0
     """First updates that fit only the value head (the warm-started actor is left as it is)."""
     max_wall_s: float | None = None
@@ -213,6 +217,7 @@ def train_ppo(
     dones = torch.zeros((n_steps, n_envs))
     values = torch.zeros((n_steps, n_envs))
     ref_means = torch.zeros((n_steps, n_envs, 2))
+    anchor_w = torch.zeros((n_steps, n_envs))
     if reference is not None:
         reference = copy.deepcopy(reference).eval()
 
@@ -246,6 +251,13 @@ def train_ppo(
             if reference is not None and config.anchor_coef > 0:
                 with torch.no_grad():
                     ref_means[step] = reference.mean(next_obs)
+                first = torch.from_numpy(env.step_index == 0)
+                first_coef = (
+                    config.anchor_coef
+                    if config.anchor_first_coef is None
+                    else config.anchor_first_coef
+                )
+                anchor_w[step] = torch.where(first, first_coef, config.anchor_coef)
             actions[step] = action
             logprobs[step] = logprob
             result = env.step(action.numpy())
@@ -272,6 +284,7 @@ def train_ppo(
         b_returns = returns.reshape(-1)
         b_values = values.reshape(-1)
         b_ref = ref_means.reshape(-1, 2)
+        b_anchor_w = anchor_w.reshape(-1)
         parts: LossParts | None = None
         for _epoch in range(config.update_epochs):
             order = torch.randperm(batch_size)
@@ -294,8 +307,8 @@ def train_ppo(
                 if config.anchor_coef > 0:
                     mu = agent.actor.mean(b_obs[mb])
                     var = (2.0 * agent.actor.log_std).exp()
-                    kl_ref = (((mu - b_ref[mb]) ** 2) / (2.0 * var)).sum(-1).mean()
-                    loss = loss + config.anchor_coef * kl_ref
+                    kl_ref = (((mu - b_ref[mb]) ** 2) / (2.0 * var)).sum(-1)
+                    loss = loss + (b_anchor_w[mb] * kl_ref).mean()
                 if update <= config.critic_warmup_updates:
                     loss = config.vf_coef * parts.value_loss
                 optimizer.zero_grad()
