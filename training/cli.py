@@ -12,7 +12,7 @@ import importlib
 from collections.abc import Sequence
 
 COMMANDS = {
-    "prepare": "build the training dataset from raw AIS (tracktable, NOAA CSV, generic CSV)",
+    "prepare": "build the training dataset from raw AIS (tracktable, NOAA CSV, generic CSV, NMEA)",
     "train": "train the supervised CNN and CNN-PPO on a prepared dataset",
     "evaluate": "score CNN-PPO and every baseline; write reports/evaluation.{md,json}",
     "export": "export the trained actor to ONNX with its JSON sidecar",
