@@ -27,6 +27,7 @@ import numpy as np
 import polars as pl
 
 from service.features import FeatureConfig
+from service.geodesy import haversine_km
 from service.model_card import sha256_file
 from service.predictor import OnnxPolicy
 from training.baselines import (
@@ -342,6 +343,16 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     for spec in specs:
         runs.append(run_method(spec, train, sets, cache=cache, log=_log))
     if replay is not None and replay.api_lat is not None and len(replay.samples) > 0:
+        model_run = next(r for r in runs if r.name == MODEL_NAME)
+        used = np.array([m == "cnn-ppo" for m in replay.api_methods or []], np.bool_)
+        gap_km = float("nan")
+        if used.any() and "replay" in model_run.forecasts:
+            m_lat, m_lon = model_run.forecasts["replay"]
+            gap_km = float(
+                haversine_km(
+                    replay.api_lat[used], replay.api_lon[used], m_lat[used], m_lon[used]
+                ).max()
+            )
         runs.append(
             MethodRun(
                 name=API_NAME,
@@ -349,7 +360,8 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
                 forecasts={"replay": (replay.api_lat, replay.api_lon)},
                 info={
                     "methods": replay.stats.api_methods,
-                    "history_h": replay.stats.api_history_h,
+                    "history_h": replay.stats.history_h,
+                    "max_km_from_cnn_ppo_row": gap_km,
                 },
             )
         )

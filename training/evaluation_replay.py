@@ -2,17 +2,15 @@
 
 For every test voyage of a prepared dataset, its raw reports (straight from the tracktable file,
 not the resampled points) are replayed in time order into the service's own
-:class:`service.window_store.InProcessWindowStore`, which applies the API's ingest rules (position
-jumps over 30 kn rejected, one fix kept per 300 s slot). On the hourly UTC grid, each vessel
-gets a forecast when its cleaned track (:func:`training.cleaning.clean`: no fix implying over
-30 kn) is continuous (no gap over 1 h) over the previous 10 h and the next 4 h: the history is
-:func:`service.resample.hourly_history` of the stored window, anchored at the vessel's latest
-report (the forecast's origin), and the truth is the cleaned track interpolated at origin + k h.
-
-One deliberate difference from the live service: the store keeps ``window_s + 1 h`` behind the
-latest report instead of exactly 10 h, so that a window always reaches back the full 10 h (with
-exactly 10 h kept, the oldest fix usually lies a few seconds short of origin - 10 h and
-:func:`~service.resample.hourly_history` then counts only 9 whole hours).
+:class:`service.window_store.InProcessWindowStore` with the deployed window rules
+(:func:`service.resources.window_policy` of the default settings: 10 h window, position jumps over
+30 kn and course flips rejected, one fix kept per 300 s slot). On the hourly UTC grid, each
+vessel gets a forecast when its cleaned track (:func:`training.cleaning.clean`: no fix implying
+over 30 kn) is continuous (no gap over 1 h) over the previous 10 h and the next 4 h. Every method
+forecasts from :func:`service.resample.hourly_history` of the stored window, anchored at the
+vessel's latest report (the forecast's origin); the API's own answer
+(:func:`service.forecasting.forecast_tracks`: CNN-PPO, or a named fallback when the window holds
+less than 10 h) is recorded beside them. The truth is the cleaned track at origin + k h.
 """
 
 from __future__ import annotations
@@ -37,9 +35,6 @@ from training.cleaning import clean
 from training.evaluation import SampleSet
 from training.readers import read_traj
 
-#: Margin the replay store keeps beyond the 10 h history (see the module docstring).
-WINDOW_MARGIN_S = STEP_S
-
 
 @dataclass
 class ReplayStats:
@@ -59,12 +54,11 @@ class ReplayStats:
     """Hourly grid points visited."""
     samples: int = 0
     """Forecasts made (grid hours with 10 h behind and 4 h ahead of continuous track)."""
-    api_origin_mismatch: int = 0
-    """Samples dropped because the deployed-rules store's latest fix differed."""
+    history_h: dict[str, int] = field(default_factory=dict)
+    """Whole hours of continuous stored window behind each sample's origin, by value (the model
+    needs 10)."""
     api_methods: dict[str, int] = field(default_factory=dict)
     """What the API answered with (``cnn-ppo`` or a fallback), by method."""
-    api_history_h: dict[str, int] = field(default_factory=dict)
-    """The API's ``history_h`` of those answers, by value."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -76,7 +70,7 @@ class ReplaySample:
     """One judged forecast: the hourly history, the truth, and the API's own answer."""
 
     hist_lat: np.ndarray
-    """``[11]`` hourly history (deg) from the replay store's window."""
+    """``[11]`` hourly history (deg) of the stored window."""
     hist_lon: np.ndarray
     true_lat: np.ndarray
     """``[4]`` cleaned track at origin + 1..4 h (deg)."""
@@ -109,19 +103,16 @@ async def replay_track(
     stats: ReplayStats,
     *,
     api_policy: ServingPolicy | None = None,
-    api_window: WindowPolicy | None = None,
+    window: WindowPolicy | None = None,
 ) -> list[ReplaySample]:
     """Replay one vessel's raw reports ``raw`` (mmsi, t_s, lat, lon, sorted by time) hour by hour
     into a fresh window store; the cleaned track ``clean_*`` gives continuity and truth.
 
-    With ``api_policy``, a second store with the deployed window rules ``api_window`` (default:
-    the service settings') receives the same reports, and each sample also records what
-    :func:`service.forecasting.forecast_tracks` (the API's forecast) answers from it. Counts go
-    into ``stats``.
+    The store applies ``window`` (default: the deployed settings'). With ``api_policy`` each
+    sample also records what :func:`service.forecasting.forecast_tracks` (the API's forecast)
+    answers from the same stored window. Counts go into ``stats``.
     """
-    policy = WindowPolicy(window_s=HISTORY_STEPS * STEP_S + WINDOW_MARGIN_S)
-    store = InProcessWindowStore(policy)
-    api_store = InProcessWindowStore(api_window or window_policy(Settings()))
+    store = InProcessWindowStore(window or window_policy(Settings()))
     t = raw.get_column("t_s").to_numpy()
     lat = raw.get_column("lat").to_numpy()
     lon = raw.get_column("lon").to_numpy()
@@ -146,8 +137,6 @@ async def replay_track(
                 else:
                     key = str(outcome.result.value)
                     stats.rejected[key] = stats.rejected.get(key, 0) + 1
-            if api_policy is not None:
-                await api_store.ingest(fixes, now_s=time.time())
         track = await store.window(mmsi)
         if track is None or len(track) < 2:
             continue
@@ -159,18 +148,14 @@ async def replay_track(
         ):
             continue
         hist = hourly_history(track.t_s, track.lat_deg, track.lon_deg, steps=HISTORY_STEPS)
-        if hist.history_h < HISTORY_STEPS:
-            continue
+        key = str(hist.history_h)
+        stats.history_h[key] = stats.history_h.get(key, 0) + 1
         tq = origin + STEP_S * np.arange(1, MAX_HORIZON_H + 1, dtype=np.float64)
         true_lat, true_lon = interp_track(clean_t, clean_lat, clean_lon, tq)
         sample = ReplaySample(hist.lat_deg, hist.lon_deg, true_lat, true_lon, origin)
         if api_policy is not None:
-            api_track = await api_store.window(mmsi)
-            assert api_track is not None, "the service store lost a vessel the replay store has"
-            (answer,) = forecast_tracks(tracks=[api_track], policy=api_policy)
-            if answer.origin_t_s != origin:
-                stats.api_origin_mismatch += 1
-                continue
+            (answer,) = forecast_tracks(tracks=[track], policy=api_policy)
+            assert answer.origin_t_s == origin, "the API's origin is the latest stored fix"
             sample.api_method = str(answer.method)
             sample.api_history_h = answer.history_h
             sample.api_lat = np.array([p.lat_deg for p in answer.points])
@@ -268,8 +253,6 @@ def replay_samples(
         methods = [str(r.api_method) for r in rows]
         for r in rows:
             stats.api_methods[str(r.api_method)] = stats.api_methods.get(str(r.api_method), 0) + 1
-            key = str(r.api_history_h)
-            stats.api_history_h[key] = stats.api_history_h.get(key, 0) + 1
     return Replay(
         samples=samples,
         stats=stats,

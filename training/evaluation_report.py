@@ -208,16 +208,14 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             "",
             f"The raw reports of the {st.get('voyages')} test voyages, straight from the "
             "tracktable files (not the resampled points), replayed in time order into the "
-            f"service's in-process window store ({st.get('raw_reports')} reports, "
-            f"{st.get('stored')} accepted, rejected by reason {st.get('rejected')}); on the "
-            "hourly UTC grid, a forecast for every vessel whose cleaned track (no fix implying "
-            "over 30 kn) is continuous over the previous 10 h and the next 4 h, from the stored "
-            "window's hourly history anchored at the latest report; truth = the cleaned track "
-            f"interpolated at origin + k h. {rp['n']} forecasts from "
-            f"{st.get('voyages_with_samples')} voyages. One difference from the live service: "
-            "the replay store keeps 11 h behind the latest report, not 10 h (with exactly 10 h "
-            "the oldest kept fix usually lies seconds short of origin - 10 h, and "
-            "`hourly_history` then counts 9 whole hours).",
+            "service's own in-process window store with the deployed rules (10 h window, "
+            f"jumps rejected; {st.get('raw_reports')} reports, {st.get('stored')} accepted, "
+            f"rejected by reason {st.get('rejected')}); on the hourly UTC grid, a forecast for "
+            "every vessel whose cleaned track (no fix implying over 30 kn) is continuous over "
+            "the previous 10 h and the next 4 h, from the stored window's hourly history "
+            "anchored at the latest report; truth = the cleaned track interpolated at origin + "
+            f"k h. {rp['n']} forecasts from {st.get('voyages_with_samples')} voyages; whole "
+            f"hours of stored window behind the origin: {st.get('history_h')}.",
             "",
         ]
         lines += _table(
@@ -228,10 +226,9 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         if api:
             lines += [
                 "The row `service API (deployed)` is what `service.forecasting.forecast_tracks` "
-                "(the API's forecast) answers for the same vessels at the same moments when the "
-                "window store uses the deployed settings (10 h window): it answered with "
-                f"{api.get('methods')} (its `history_h`: {api.get('history_h')}). The other rows "
-                "are each method given the full 10 h history.",
+                "(the API's forecast) answers from the same stored windows: it answered with "
+                f"{api.get('methods')}; where it used the model, its forecasts differ from the "
+                f"CNN-PPO row's by at most {_f(api.get('max_km_from_cnn_ppo_row'), 6)} km.",
                 "",
             ]
         lines += ["![replay](figures/replay_horizon_errors.png)", ""]
