@@ -227,21 +227,27 @@ def pct(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q))
 
 
-async def bench_ingest(port: int, bodies: list[bytes], n_reports: int) -> dict[str, Any]:
-    """All bodies one after the other on one connection."""
-    http = Http(port)
+async def bench_ingest(port: int, streams: list[list[bytes]], n_reports: int) -> dict[str, Any]:
+    """Each stream's bodies in order on its own connection, the streams concurrently."""
     accepted = 0
+
+    async def send(bodies: list[bytes]) -> None:
+        nonlocal accepted
+        http = Http(port)
+        for body in bodies:
+            status, data = await http.request("POST", "/v1/positions/batch", body)
+            assert status == 200, data[:300]
+            accepted += json.loads(data)["accepted"]
+        await http.close()
+
     start = time.perf_counter()
-    for body in bodies:
-        status, data = await http.request("POST", "/v1/positions/batch", body)
-        assert status == 200, data[:300]
-        accepted += json.loads(data)["accepted"]
+    await asyncio.gather(*(send(bodies) for bodies in streams))
     elapsed = time.perf_counter() - start
-    await http.close()
     return {
+        "clients": len(streams),
         "reports": n_reports,
         "accepted": accepted,
-        "batches": len(bodies),
+        "batches": sum(len(b) for b in streams),
         "seconds": elapsed,
         "reports_per_s": n_reports / elapsed,
     }
@@ -468,8 +474,16 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
     """reports/bench-service.json and .md."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "bench-service.json").write_text(json.dumps(result, indent=2) + "\n")
-    ing, bat, sin, flo, mem = (
-        result[k] for k in ("ingest", "batch_forecast", "single_forecast", "floor", "memory")
+    ing, bat, sin, flo, mem, one = (
+        result[k]
+        for k in (
+            "ingest",
+            "batch_forecast",
+            "single_forecast",
+            "floor",
+            "memory",
+            "ingest_one_client",
+        )
     )
     goal = result["goals"]
     met = result["met"]
@@ -491,7 +505,8 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         "",
         "| goal | measured | target | |",
         "| --- | --- | --- | --- |",
-        f"| ingest through `POST /v1/positions/batch` | {ing['reports_per_s']:,.0f} reports/s | "
+        f"| ingest through `POST /v1/positions/batch`, 2 clients | {ing['reports_per_s']:,.0f} "
+        f"reports/s (1 client: {one['reports_per_s']:,.0f}) | "
         f">= {goal['ingest_reports_per_s']:,.0f} | {mark('ingest')} |",
         f"| 1,000-vessel 4 h batch forecast (p50 / p95) | {bat['p50_ms']:.0f} / "
         f"{bat['p95_ms']:.0f} ms | <= {goal['batch_1000_p50_ms']:.0f} ms | {mark('batch')} |",
@@ -507,9 +522,11 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         "",
         "## Details",
         "",
-        f"- Ingest: {ing['reports']:,} reports in {ing['batches']} batches in "
-        f"{ing['seconds']:.1f} s, {ing['accepted']:,} accepted (the rest are GPS jumps and "
-        "course flips the cleaning rejects).",
+        f"- Ingest: the first {one['reports']:,} reports from one client in {one['seconds']:.1f} "
+        f"s, then {ing['reports']:,} from two (vessels split by MMSI parity, each vessel in time "
+        f"order) in {ing['seconds']:.1f} s, 10,000-report batches; "
+        f"{one['accepted'] + ing['accepted']:,} accepted (the rest are GPS jumps and course "
+        "flips the cleaning rejects).",
         f"- Batch forecast: {bat['vessels']} vessels, methods {bat['methods']}, "
         f"{bat['repeats']} repeats, max {bat['max_ms']:.0f} ms.",
         f"- Single forecast: {sin['requests']:,} requests in {sin['seconds']:.1f} s "
@@ -523,7 +540,7 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         f"{mem['memory_usage_window_key_bytes_max']:,} B, index "
         f"{mem['index_bytes_per_vessel']:.0f} B per vessel.",
         f"- CPU used by the server process: {ing['server_cpu_us_per_report']:.1f} us per "
-        f"ingested report (Redis {ing['redis_cpu_s']:.1f} s for the whole ingest); "
+        f"ingested report (Redis {ing['redis_cpu_us_per_report']:.1f} us); "
         f"{bat['server_cpu_ms_per_batch']:.0f} ms per 1,000-vessel batch forecast; "
         f"{1e3 * sin['server_cpu_s'] / max(sin['requests'], 1):.2f} ms per single forecast "
         "including the concurrent ingest. Single forecasts were coalesced "
@@ -549,7 +566,12 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     model, committed = resolve_model(workdir)
     policy = OnnxPolicy(model)
     steps = policy.feature_config.history_steps
-    bodies = encode_batches(head, 10_000)
+    # Ingest: the first third of the replay from one client; the rest from two clients, vessels
+    # split by MMSI parity, so each vessel's reports still arrive in time order.
+    third = len(head) // 3
+    one = [encode_batches(head[:third], 10_000)]
+    rest = head[third:]
+    two = [encode_batches([r for r in rest if r[0] % 2 == k], 10_000) for k in (0, 1)]
     feed = encode_batches(tail, args.feed_batch)
     result: dict[str, Any] = {"notes": []}
     result["load_average_start"] = load_average()
@@ -567,12 +589,17 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
             return {"server_cpu_s": after[0] - before[0], "redis_cpu_s": after[1] - before[1]}
 
         c0 = cpu()
-        result["ingest"] = await bench_ingest(port, bodies, len(head))
+        result["ingest_one_client"] = await bench_ingest(port, one, third)
+        result["ingest_one_client"].update(cpu_used(c0))
+        print("ingest, one client", result["ingest_one_client"], flush=True)
+        c0 = cpu()
+        result["ingest"] = await bench_ingest(port, two, len(rest))
         result["ingest"].update(cpu_used(c0))
-        result["ingest"]["server_cpu_us_per_report"] = (
-            1e6 * result["ingest"]["server_cpu_s"] / len(head)
-        )
-        print("ingest", result["ingest"], flush=True)
+        for key in ("ingest", "ingest_one_client"):
+            part = result[key]
+            part["server_cpu_us_per_report"] = 1e6 * part["server_cpu_s"] / part["reports"]
+            part["redis_cpu_us_per_report"] = 1e6 * part["redis_cpu_s"] / part["reports"]
+        print("ingest, two clients", result["ingest"], flush=True)
         all_mmsis = sorted({m for m, *_ in head})
         full = full_history_vessels(head, steps)
         batch_mmsis = (full + [m for m in all_mmsis if m not in set(full)])[:1000]

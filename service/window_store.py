@@ -422,8 +422,9 @@ def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
 
 #: The window rules of InProcessWindowStore._apply, run inside Redis for one vessel.
 #: KEYS[1] window sorted set. ARGV: window_s, resolution_s, ttl_s, max_speed_kn, reset_after_gap_s,
-#: max_course_change_deg, course_flip_window_s, member... Returns three integers per member: the
-#: result code, floor(10 x implied speed kn or course change deg), the neighbour's t_s.
+#: max_course_change_deg, course_flip_window_s, the fixes' packed records concatenated. Returns one
+#: string of 13-byte results per fix (RESULT_DTYPE): the result code, floor(10 x implied speed kn
+#: or course change deg), the neighbour's t_s.
 WINDOW_SCRIPT: Final = """
 local key = KEYS[1]
 local window_s = tonumber(ARGV[1])
@@ -463,8 +464,9 @@ local function turn(m1, m2)
   if c1 == 65535 or c2 == 65535 then return 0 end
   return math.abs((c2 - c1 + 1800) % 3600 - 1800) / 10
 end
-for i = 8, #ARGV do
-  local m = ARGV[i]
+local batch = ARGV[8]
+for off = 1, #batch, 21 do
+  local m = string.sub(batch, off, off + 20)
   local t, la, lo = pos(m)
   local code, info, nt = 0, 0, 0
   if latest and t < latest - window_s and
@@ -512,16 +514,18 @@ for i = 8, #ARGV do
       end
     end
   end
-  out[#out + 1] = code
-  out[#out + 1] = info
-  out[#out + 1] = nt
+  out[#out + 1] = struct.pack('<BdI4', code, info, nt)
 end
 if latest then redis.call('EXPIRE', key, ttl) end
-return out
+return table.concat(out)
 """
 
 #: One vessel's window as a single string: its packed members, oldest first, concatenated.
 READ_SCRIPT: Final = "return table.concat(redis.call('ZRANGE', KEYS[1], 0, -1))"
+
+#: Layout of one fix's result in the window script's reply.
+RESULT_DTYPE: Final = np.dtype([("code", "u1"), ("info", "<f8"), ("t_s", "<u4")])
+_STORED: Final = IngestOutcome(IngestResult.STORED)
 
 _CODES: Final = (
     IngestResult.STORED,
@@ -610,8 +614,8 @@ class RedisWindowStore:
             for attempt in range(2):
                 pipe = self.client.pipeline(transaction=False)
                 for mmsi, idx in by_vessel.items():
-                    members = [encode_fix(fixes[i]) for i in idx]
-                    pipe.evalsha(sha, 1, self.window_key(mmsi), *head, *members)
+                    batch = b"".join([encode_fix(fixes[i]) for i in idx])
+                    pipe.evalsha(sha, 1, self.window_key(mmsi), *head, batch)
                 mapping: dict[str, float] = {str(m): now_s for m in by_vessel}
                 pipe.zadd(self._index_key, mapping)
                 replies = await pipe.execute(raise_on_error=False)
@@ -626,12 +630,14 @@ class RedisWindowStore:
                 raise StoreUnavailableError(f"Redis is unavailable: {reply}")
             if isinstance(reply, BaseException):
                 raise StoreUnavailableError(f"Redis rejected the window update: {reply}")
-        out: list[IngestOutcome | None] = [None] * len(fixes)
+        out: list[IngestOutcome] = [_STORED] * len(fixes)
         for (_mmsi, idx), reply in zip(by_vessel.items(), replies, strict=False):
-            for k, i in enumerate(idx):
-                code, speed_tenths, neighbour_t = (int(x) for x in reply[3 * k : 3 * k + 3])
-                out[i] = self._outcome(code, speed_tenths, neighbour_t, fixes[i])
-        return [o for o in out if o is not None]
+            results = np.frombuffer(reply, dtype=RESULT_DTYPE)
+            assert len(results) == len(idx), "window script answered for the wrong fixes"
+            for k in np.flatnonzero(results["code"]).tolist():
+                code, info, neighbour_t = results[k].tolist()
+                out[idx[k]] = self._outcome(code, int(info), neighbour_t, fixes[idx[k]])
+        return out
 
     def _outcome(self, code: int, speed_tenths: int, neighbour_t: int, fix: Fix) -> IngestOutcome:
         result = _CODES[code]
