@@ -77,7 +77,7 @@ class EvaluationConfig:
     """Report folder: ``evaluation.md``, ``evaluation.json``, ``figures/``."""
     cache: Path | None = Path("var/eval-cache")
     """Cache of fitted baselines; None: fit everything afresh."""
-    neural_budget_s: float = 150.0
+    neural_budget_s: float = 240.0
     """Wall-clock budget of each neural baseline's fit (s)."""
     cross_region: bool = True
     """Run the train-on-two-files, test-on-the-third rotation."""
@@ -87,8 +87,10 @@ class EvaluationConfig:
     """Run the judged replay protocol on the raw test-voyage reports."""
     max_train_windows: int | None = None
     """Cap on training windows (smoke runs only; None in a real evaluation)."""
-    max_epochs: int = 40
+    max_epochs: int = 100
     """Epoch cap of the neural baselines (smoke runs lower it)."""
+    cross_max_epochs: int = 40
+    """Epoch cap of the neural baselines in the cross-region rotation."""
     supervised_epochs: int = 25
     """Epoch cap of a supervised CNN fitted here (cross-region, or without a run checkpoint)."""
     seed: int = 0
@@ -151,6 +153,7 @@ def _specs(
     feature_config: FeatureConfig,
     cfg: EvaluationConfig,
     budget_s: float,
+    max_epochs: int,
     supervised: SupervisedCNN | None,
 ) -> list[MethodSpec]:
     """Every baseline; the supervised CNN from ``supervised`` or fitted afresh."""
@@ -165,7 +168,7 @@ def _specs(
                 modules=(*COMMON_MODULES, "service.kinematics", cls.__module__),
             )
         )
-    train_cfg = NeuralTrainConfig(max_seconds=budget_s, max_epochs=cfg.max_epochs, seed=cfg.seed)
+    train_cfg = NeuralTrainConfig(max_seconds=budget_s, max_epochs=max_epochs, seed=cfg.seed)
     for index, method in enumerate(neural_baselines(feature_config, train_cfg)):
 
         def make(i: int = index) -> Any:
@@ -247,7 +250,13 @@ def cross_region(
             continue
         runs = [
             run_method(spec, train, [samples], cache=cache, log=_log)
-            for spec in _specs(feature_config, cfg, cfg.cross_budget_s, None)
+            for spec in _specs(
+                feature_config,
+                cfg,
+                cfg.cross_budget_s,
+                min(cfg.max_epochs, cfg.cross_max_epochs),
+                None,
+            )
         ]
         out["rotations"].append(
             {
@@ -329,7 +338,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
         supervised.fit_seconds = float(
             train_log.get("training_time_s", {}).get("supervised_cnn", float("nan"))
         )
-    specs = _specs(feature_config, cfg, cfg.neural_budget_s, supervised)
+    specs = _specs(feature_config, cfg, cfg.neural_budget_s, cfg.max_epochs, supervised)
     specs.append(
         MethodSpec(
             MODEL_NAME,

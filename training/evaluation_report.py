@@ -59,6 +59,28 @@ def _best_kinematic(rows_by_method: Mapping[str, Any], k: int) -> tuple[str, flo
     return min(cands, key=lambda c: c[1]) if cands else None
 
 
+def _provenance(name: str, method: Mapping[str, Any]) -> str:
+    if name == MODEL:
+        return "exported ONNX"
+    if method.get("info", {}).get("checkpoint"):
+        return "run checkpoint"
+    return "cache (earlier run)" if method.get("cached") else "this run"
+
+
+def _versus_kinematic(rows_by_method: Mapping[str, Any], name: str) -> str:
+    """``name``'s RMSE relative to the best kinematic baseline, per horizon, in words."""
+    if name not in rows_by_method:
+        return ""
+    parts = []
+    for k, row in enumerate(rows_by_method[name]):
+        best = _best_kinematic(rows_by_method, k)
+        if best is None or not best[1]:
+            return ""
+        pct = 100.0 * (row["rmse_km"] - best[1]) / best[1]
+        parts.append(f"{k + 1} h {pct:+.0f} % vs {best[0]}")
+    return f"{name} against the best kinematic baseline (RMSE): " + ", ".join(parts) + "."
+
+
 def _verdict(doc: Mapping[str, Any], set_name: str) -> list[str]:
     comps = doc.get("comparisons", {}).get(set_name, [])
     tables = doc["tables"].get(set_name, {})
@@ -199,7 +221,12 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             + ".",
             "",
         ]
-    lines += ["![errors by horizon](figures/fig7_horizon_errors.png)", ""]
+    lines += [
+        _versus_kinematic(t4, MODEL),
+        "",
+        "![errors by horizon](figures/fig7_horizon_errors.png)",
+        "",
+    ]
 
     if "replay" in doc["tables"]:
         st = doc.get("replay_stats", {})
@@ -222,6 +249,7 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             ["method", "1 h", "2 h", "3 h", "4 h"],
             _horizon_rows(doc["tables"]["replay"], methods),
         )
+        lines += [_versus_kinematic(doc["tables"]["replay"], MODEL), ""]
         api = methods.get("service API (deployed)", {}).get("info", {})
         if api:
             lines += [
@@ -265,7 +293,7 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
                 epochs,
                 _f(m["latency_ms"], 3),
                 params if params is not None else "",
-                "cache" if m.get("cached") else "this run",
+                _provenance(name, m),
             ]
         )
     lines += _table(
@@ -397,6 +425,7 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             lines += _table(
                 ["method", "1 h", "2 h", "3 h", "4 h"], _horizon_rows(rot["table"], methods)
             )
+            lines += [_versus_kinematic(rot["table"], "CNN (supervised)"), ""]
         lines += ["![cross-region](figures/cross_region.png)", ""]
 
     lines += [

@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-cache", action="store_true", help="fit every baseline afresh")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument(
-        "--neural-budget-s", type=float, default=150.0, help="wall-clock budget per neural fit"
+        "--neural-budget-s", type=float, default=240.0, help="wall-clock budget per neural fit"
     )
     parser.add_argument(
         "--cross-budget-s",
@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="cap on training windows (smoke runs only)",
     )
     parser.add_argument(
-        "--max-epochs", type=int, default=40, help="epoch cap of the neural baselines"
+        "--max-epochs", type=int, default=100, help="epoch cap of the neural baselines"
     )
     parser.add_argument(
         "--supervised-epochs",
