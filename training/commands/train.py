@@ -17,7 +17,8 @@ Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.networks.sa
 ``supervised_cnn.pt`` (the supervised CNN), ``train_log.json``.
 
 ``train_log.json`` keys (read by ``vts export`` and ``vts evaluate``):
-- ``preset``, ``created_at``, ``code_revision``, ``threads``;
+- ``preset``, ``created_at``, ``code_revision``, ``threads``, ``holdout_source`` (None, or the
+  source file held out as the cross-region test set by ``--holdout-source``);
 - ``dataset``: ``root``, ``manifest_sha256`` (sha256 of manifest.json), ``offsets_min``,
   ``n_fit_windows``, ``n_val_windows``, ``n_fit_voyages``, ``n_val_voyages``;
 - ``feature_config``, ``network_config``, ``supervised_config``, ``ppo_config``, ``env``
@@ -186,6 +187,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--skip-ablations", action="store_true", help="train the main model only (development)"
     )
+    parser.add_argument(
+        "--holdout-source",
+        default=None,
+        help="cross-region: train on the other source files, test on every voyage of this one",
+    )
 
 
 def _log(message: str) -> None:
@@ -296,21 +302,36 @@ def _arm(ctx: Context, result: PPOResult, config: dict[str, Any]) -> dict[str, A
     }
 
 
-def _load_windows(ds: Dataset, preset: Preset) -> tuple[Windows, Windows, Windows, Windows]:
-    """``(fit, fit without offsets, val, test)`` windows."""
+def _load_windows(
+    ds: Dataset, preset: Preset, holdout_source: str | None = None
+) -> tuple[Windows, Windows, Windows, Windows]:
+    """``(fit, fit without offsets, val, test)`` windows.
+
+    With ``holdout_source`` (cross-region): every voyage of the other source files trains (both
+    splits), and every voyage of that file is the test set.
+    """
     import polars as pl
 
     from training.augment import offset_windows
+    from training.dataset import make_windows
 
-    train_points = ds.points.filter(pl.col("split") == "train")
+    if holdout_source is None:
+        train_points = ds.points.filter(pl.col("split") == "train")
+        plain, test = ds.train, ds.test
+    else:
+        sources = set(ds.points.get_column("source").unique().to_list())
+        assert holdout_source in sources, f"unknown source {holdout_source!r}; have {sources}"
+        train_points = ds.points.filter(pl.col("source") != holdout_source)
+        plain = make_windows(train_points)
+        test = make_windows(ds.points.filter(pl.col("source") == holdout_source))
     offsets = preset.offsets_min if preset.augment else (0,)
-    train = offset_windows(train_points, offsets) if len(offsets) > 1 else ds.train
+    train = offset_windows(train_points, offsets) if len(offsets) > 1 else plain
     fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed)
     fit = train.subset(fit_mask)
     # Validation: every window (all start offsets) of the held-out voyages.
     held = np.unique(train.voyage_idx[val_mask])
     val = train.subset(val_mask)
-    fit_plain = ds.train.subset(~np.isin(ds.train.voyage_idx, held))
+    fit_plain = plain.subset(~np.isin(plain.voyage_idx, held))
     rng = np.random.default_rng(preset.seed)
     if len(val) > preset.max_val_windows:
         val = val.subset(np.sort(rng.choice(len(val), preset.max_val_windows, replace=False)))
@@ -323,11 +344,17 @@ def _load_windows(ds: Dataset, preset: Preset) -> tuple[Windows, Windows, Window
                 )
             )
         )
-    return fit, fit_plain, val, ds.test
+    return fit, fit_plain, val, test
 
 
 def run_training(
-    data: Path, out: Path, preset: Preset, *, threads: int, skip_ablations: bool = False
+    data: Path,
+    out: Path,
+    preset: Preset,
+    *,
+    threads: int,
+    skip_ablations: bool = False,
+    holdout_source: str | None = None,
 ) -> dict[str, Any]:
     """Run every stage of ``vts train``; returns (and writes) the training log."""
     from training.dataset import load_dataset
@@ -337,7 +364,7 @@ def run_training(
     torch.manual_seed(preset.seed)
     out.mkdir(parents=True, exist_ok=True)
     ds = load_dataset(data)
-    fit, fit_plain, val, test = _load_windows(ds, preset)
+    fit, fit_plain, val, test = _load_windows(ds, preset, holdout_source)
     network = _network(preset)
     ctx = Context(preset=preset, fit=fit, fit_plain=fit_plain, val=val, test=test, network=network)
     _log(
@@ -349,6 +376,7 @@ def run_training(
         "created_at": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
         "code_revision": code_revision(),
         "threads": threads,
+        "holdout_source": holdout_source,
         "dataset": {
             "root": str(data),
             "manifest_sha256": sha256_file(data / "manifest.json"),
@@ -664,7 +692,12 @@ def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts train``."""
     preset = make_preset(args.preset)
     log = run_training(
-        args.data, args.out, preset, threads=args.threads, skip_ablations=args.skip_ablations
+        args.data,
+        args.out,
+        preset,
+        threads=args.threads,
+        skip_ablations=args.skip_ablations,
+        holdout_source=args.holdout_source,
     )
     _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
     return 0
