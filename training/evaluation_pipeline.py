@@ -51,7 +51,9 @@ from training.evaluation import (
     table,
 )
 from training.evaluation_replay import replay_samples
+from training.networks import load_actor
 from training.readers import tracktable_paths
+from training.scoring import TorchPolicy
 from training.supervised import SupervisedConfig
 
 MODEL_NAME = "CNN-PPO"
@@ -248,33 +250,63 @@ def cross_region(
         if len(samples) == 0 or len(train) == 0:
             out["rotations"].append({"test_source": held_out, "skipped": "no windows"})
             continue
-        runs = [
-            run_method(spec, train, [samples], cache=cache, log=_log)
-            for spec in _specs(
-                feature_config,
-                cfg,
-                cfg.cross_budget_s,
-                min(cfg.max_epochs, cfg.cross_max_epochs),
-                None,
-            )
-        ]
-        out["rotations"].append(
-            {
-                "test_source": held_out,
-                "train_sources": [s for s in sources if s != held_out],
-                "n_train_windows": len(train),
-                "n_test_samples": len(samples),
-                "n_test_voyages": len(np.unique(samples.groups)),
-                "table": table(runs, samples),
-                "fit_seconds": {r.name: r.fit_seconds for r in runs},
-            }
+        specs = _specs(
+            feature_config,
+            cfg,
+            cfg.cross_budget_s,
+            min(cfg.max_epochs, cfg.cross_max_epochs),
+            None,
         )
+        cross_run = _cross_run(cfg, held_out)
+        if cross_run is not None:
+            specs.append(cross_run[0])
+        runs = [run_method(spec, train, [samples], cache=cache, log=_log) for spec in specs]
+        rotation: dict[str, Any] = {
+            "test_source": held_out,
+            "train_sources": [s for s in sources if s != held_out],
+            "n_train_windows": len(train),
+            "n_test_samples": len(samples),
+            "n_test_voyages": len(np.unique(samples.groups)),
+            "table": table(runs, samples),
+            "fit_seconds": {r.name: r.fit_seconds for r in runs},
+            "cnn_ppo_run": None if cross_run is None else cross_run[1],
+        }
+        if cross_run is not None:
+            rotation["comparisons"] = comparisons(runs, samples, MODEL_NAME, MUST_BEAT)
+        out["rotations"].append(rotation)
+    rotated = [r["test_source"] for r in out["rotations"] if r.get("cnn_ppo_run")]
     out["cnn_ppo"] = (
-        "not rotated: the training command has no fast cross-region entry point, and the shipped "
-        "CNN-PPO saw every region's training voyages, so it has no cross-region score; the "
-        "supervised CNN (the same network fitted by regression) and every baseline are rotated."
+        f"CNN-PPO rotated for {', '.join(rotated) or 'no held-out file'}: the actor of "
+        "`vts train --preset full --holdout-source FILE` (run folder `<run>-cross-FILE`, trained "
+        "on both splits of the other two files like every baseline here), scored through "
+        "`service.rollout.rollout` with its PyTorch actor. The shipped CNN-PPO saw every "
+        "region's training voyages, so it has no cross-region score of its own."
     )
     return out
+
+
+def _cross_run(cfg: EvaluationConfig, held_out: str) -> tuple[MethodSpec, str] | None:
+    """CNN-PPO trained with ``--holdout-source held_out`` next to the main run, if there is one:
+    ``(spec, run folder)``."""
+    if cfg.run is None:
+        return None
+    folder = cfg.run.parent / f"{cfg.run.name}-cross-{held_out}"
+    log_path, actor_path = folder / "train_log.json", folder / "actor.pt"
+    if not (log_path.is_file() and actor_path.is_file()):
+        return None
+    log = json.loads(log_path.read_text())
+    if log.get("holdout_source") != held_out:
+        return None
+    actor, _ = load_actor(actor_path)
+    config = FeatureConfig.from_dict(log["feature_config"])
+    spec = MethodSpec(
+        MODEL_NAME,
+        lambda: PolicyForecaster(MODEL_NAME, TorchPolicy(actor), config),
+        signature="cross-run",
+        fit=False,
+        cacheable=False,
+    )
+    return spec, str(folder)
 
 
 def _train_log_summary(train_log: dict[str, Any], path: Path | None) -> dict[str, Any]:

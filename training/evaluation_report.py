@@ -409,7 +409,8 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             "",
             cross.get("cnn_ppo", ""),
             "Each held-out file's windows with all 4 future hours (both splits); every baseline "
-            "fitted on both splits of the other two files (neural fits with a "
+            "fitted on both splits of the other two files, at the run's start offsets (neural "
+            "fits with a "
             f"{_f(doc['config'].get('cross_budget_s'), 0)} s budget each).",
             "",
         ]
@@ -425,6 +426,16 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             lines += _table(
                 ["method", "1 h", "2 h", "3 h", "4 h"], _horizon_rows(rot["table"], methods)
             )
+            if rot.get("cnn_ppo_run"):
+                lines += [
+                    f"CNN-PPO from `{rot['cnn_ppo_run']}`. "
+                    + _versus_kinematic(rot["table"], MODEL),
+                    "",
+                ]
+                by_h: dict[int, list[str]] = {}
+                for c in rot.get("comparisons", []):
+                    by_h.setdefault(c["horizon_h"], []).append(c["words"])
+                lines += [f"- {h} h: " + "; ".join(w) for h, w in sorted(by_h.items())] + [""]
             lines += [_versus_kinematic(rot["table"], "CNN (supervised)"), ""]
         lines += ["![cross-region](figures/cross_region.png)", ""]
 
