@@ -325,6 +325,7 @@ def _train_log_summary(train_log: dict[str, Any], path: Path | None) -> dict[str
         "feature_config": train_log.get("feature_config"),
         "dataset": train_log.get("dataset", {}),
         "run_test_scores": train_log.get("test", {}),
+        "seed_repeats": train_log.get("seed_repeats", {}),
     }
 
 

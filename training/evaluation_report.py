@@ -355,6 +355,27 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
                 rows,
             )
             lines += ["![kernels](figures/fig9_kernel_ablation.png)", ""]
+        seeds = log.get("seed_repeats") or {}
+        if seeds.get("runs"):
+            rows = [
+                [
+                    seed,
+                    _f(res.get("score_km")),
+                    _f(((res.get("test") or {}).get("rmse_km") or [None])[0]),
+                    _f(((res.get("test") or {}).get("rmse_km") or [None])[-1]),
+                ]
+                for seed, res in seeds["runs"].items()
+            ]
+            lines += [
+                f"PPO seed repeats of the run ({seeds.get('note', '')}; shipped seed "
+                f"{seeds.get('shipped_seed')}): the spread is the noise floor of any PPO "
+                "comparison.",
+                "",
+            ]
+            lines += _table(
+                ["seed", "validation score (km)", "test RMSE 1 h (km)", "test RMSE 4 h (km)"],
+                rows,
+            )
         abl = log.get("ablations", {})
         rows = []
         for group, spec in abl.items():
