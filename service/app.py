@@ -13,6 +13,7 @@ answer when the store is down, and one structured log line plus latency metrics 
 from __future__ import annotations
 
 import atexit
+import gc
 import json
 import logging
 import logging.handlers
@@ -163,6 +164,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         async with open_resources(settings) as resources:
             await operations.start(resources)
             app.state.resources = resources
+            gc.freeze()  # start-up objects leave the collector's scans (shorter GC pauses)
             try:
                 yield
             finally:

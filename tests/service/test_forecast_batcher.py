@@ -1,17 +1,19 @@
-"""Concurrent single-vessel forecasts are computed together, with the same answers."""
+"""Concurrent single-vessel forecasts share one store read and one rollout, same answers."""
 
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from service.errors import StoreUnavailableError
 from service.forecast_batcher import ForecastBatcher
 from service.forecasting import forecast_tracks
 from service.predictor import OnnxPolicy
-from service.window_store import Track
+from service.window_store import InProcessWindowStore, Track
 
 pytestmark = pytest.mark.anyio
 
@@ -33,29 +35,57 @@ def track(mmsi: int, hours: float, turn: float) -> Track:
     )
 
 
-async def test_concurrent_requests_share_one_rollout(actor_path: Path) -> None:
+class CountingStore(InProcessWindowStore):
+    """Serves fixed windows and records every read."""
+
+    def __init__(self, tracks: Sequence[Track]) -> None:
+        super().__init__()
+        self.tracks = {t.mmsi: t for t in tracks}
+        self.reads: list[list[int]] = []
+
+    async def windows(self, mmsis: Sequence[int]) -> dict[int, Track]:
+        self.reads.append(list(mmsis))
+        return {m: self.tracks[m] for m in mmsis if m in self.tracks}
+
+
+async def test_concurrent_requests_share_one_read_and_one_rollout(actor_path: Path) -> None:
     policy = OnnxPolicy(actor_path)
     sizes: list[int] = []
     batcher = ForecastBatcher(observe_batch_size=sizes.append)
     tracks = [track(367_000_000 + i, 11 if i % 3 else 0.5, 1e-5 * i) for i in range(7)]
+    store = CountingStore(tracks)
     got = await asyncio.gather(
-        *(batcher.forecast(t, policy=policy, horizon_h=3) for t in tracks),
-        batcher.forecast(tracks[0], policy=policy, horizon_h=2),
+        *(batcher.forecast(t.mmsi, store=store, policy=policy, horizon_h=3) for t in tracks),
+        batcher.forecast(tracks[0].mmsi, store=store, policy=policy, horizon_h=2),
+        batcher.forecast(999_999_999, store=store, policy=policy, horizon_h=3),
     )
-    assert sorted(sizes) == [1, 7]  # one batch per horizon
+    assert len(store.reads) == 1  # one store round trip for all nine requests
+    assert sorted(sizes) == [1, 7]  # one rollout per horizon
     alone = forecast_tracks(tracks=tracks, policy=policy, horizon_h=3)
     assert list(got[:7]) == alone
-    assert [f.method.value for f in got[:3]] == ["stay-put", "cnn-ppo", "cnn-ppo"]
-    assert got[7].points == alone[0].points[:2]
+    assert [f.method.value for f in alone[:3]] == ["stay-put", "cnn-ppo", "cnn-ppo"]
+    assert got[7] is not None and got[7].points == alone[0].points[:2]
+    assert got[8] is None  # unknown vessel
     # A lone request is answered without waiting for company.
-    single = await asyncio.wait_for(batcher.forecast(tracks[1], policy=policy, horizon_h=3), 1)
+    single = await asyncio.wait_for(
+        batcher.forecast(tracks[1].mmsi, store=store, policy=policy, horizon_h=3), 1
+    )
     assert single == alone[1] and sizes[-1] == 1
 
 
 async def test_errors_reach_every_waiting_request() -> None:
+    class Down(CountingStore):
+        async def windows(self, mmsis: Sequence[int]) -> dict[int, Track]:
+            raise StoreUnavailableError("down")
+
     batcher = ForecastBatcher()
-    bad = track(367_000_001, 1, 0.0)
+    down = Down([])
+    with pytest.raises(StoreUnavailableError):
+        await asyncio.gather(
+            *(batcher.forecast(m, store=down, policy=None, horizon_h=1) for m in (1, 2))
+        )
+    store = CountingStore([track(367_000_001, 1, 0.0)])
     with pytest.raises(ValueError, match="horizon_h"):
-        await asyncio.gather(batcher.forecast(bad, policy=None, horizon_h=9))
-    ok = await batcher.forecast(bad, policy=None, horizon_h=1)
-    assert ok.method.value == "constant-velocity"
+        await batcher.forecast(367_000_001, store=store, policy=None, horizon_h=9)
+    ok = await batcher.forecast(367_000_001, store=store, policy=None, horizon_h=1)
+    assert ok is not None and ok.method.value == "constant-velocity"

@@ -37,20 +37,20 @@ async def get_forecast(
 ) -> Response:
     """Where the vessel will be 1..horizon_h hours after its latest fix.
 
-    Concurrent requests are rolled out together (``resources.forecast_batcher``). The hot path
-    takes the resources whole rather than one dependency each (each costs a resolution step).
+    Concurrent requests share one store read and one rollout (``resources.forecast_batcher``);
+    metrics and the sink come from the resources (one dependency instead of three more).
     """
     start = time.perf_counter()
     metrics = resources.metrics
-    track = await store.window(mmsi)
-    if track is None:
-        raise _unknown(mmsi)
     forecast = await resources.forecast_batcher.forecast(
-        track,
+        mmsi,
+        store=store,
         policy=policy,
         horizon_h=horizon_h,
         observe_inference_s=metrics.inference_duration.observe,
     )
+    if forecast is None:
+        raise _unknown(mmsi)
     out = forecast_body(forecast)
     content = json.dumps(out).encode()
     metrics.forecasts.labels(forecast.method.value).inc()
