@@ -282,9 +282,18 @@ async def bench_batch(port: int, mmsis: list[int], repeats: int) -> dict[str, An
 
 
 async def bench_single_under_load(
-    port: int, mmsis: list[int], feed: list[bytes], feed_batch: int, rate_per_s: float
+    port: int,
+    mmsis: list[int],
+    feed: list[bytes],
+    feed_batch: int,
+    rate_per_s: float,
+    interval_s: float = 0.0,
 ) -> dict[str, Any]:
-    """8 closed-loop forecast clients while ``feed`` is ingested at ``rate_per_s`` reports/s."""
+    """8 forecast clients while ``feed`` is ingested at ``rate_per_s`` reports/s.
+
+    ``interval_s`` 0: closed loop (the next request leaves when the answer arrives); else each
+    client starts a request every ``interval_s`` (or as soon as the previous answer arrives).
+    """
     stop = asyncio.Event()
     lat_ms: list[float] = []
     errors = 0
@@ -294,8 +303,12 @@ async def bench_single_under_load(
         nonlocal errors
         http = Http(port)
         i = k
+        due = time.perf_counter() + interval_s * k / 8
         while not stop.is_set():
             path = f"/v1/vessels/{mmsis[i % len(mmsis)]}/forecast?horizon_h=4"
+            if interval_s:
+                await asyncio.sleep(max(0.0, due - time.perf_counter()))
+                due += interval_s
             start = time.perf_counter()
             status, _ = await http.request("GET", path)
             lat_ms.append((time.perf_counter() - start) * 1000)
@@ -325,6 +338,7 @@ async def bench_single_under_load(
     await asyncio.gather(*clients)
     return {
         "clients": 8,
+        "interval_s": interval_s,
         "requests": len(lat_ms),
         "errors": errors,
         "seconds": feed_s,
@@ -335,6 +349,59 @@ async def bench_single_under_load(
         "p99_ms": pct(lat_ms, 99),
         "max_ms": max(lat_ms),
     }
+
+
+async def bench_single_alone(port: int, mmsis: list[int], seconds: float) -> dict[str, Any]:
+    """One closed-loop client and nothing else: the service path's own latency."""
+    http = Http(port)
+    lat_ms: list[float] = []
+    end = time.perf_counter() + seconds
+    i = 0
+    while time.perf_counter() < end:
+        start = time.perf_counter()
+        status, data = await http.request("GET", f"/v1/vessels/{mmsis[i % len(mmsis)]}/forecast")
+        lat_ms.append((time.perf_counter() - start) * 1000)
+        assert status == 200, data[:300]
+        i += 1
+    await http.close()
+    return {"requests": len(lat_ms), "p50_ms": pct(lat_ms, 50), "p99_ms": pct(lat_ms, 99)}
+
+
+def model_batch_floor(
+    model: Path, rows: list[tuple[int, int, float, float]], mmsis: list[int], vessels: int
+) -> dict[str, Any]:
+    """In-process cost of a batch where every vessel takes the model path.
+
+    The real windows of the vessels with 10 h of history (stored by the service's own store
+    code) are repeated up to ``vessels``; timed: vectorised hourly histories + batched rollout
+    (one ONNX call per step) + the JSON answer.
+    """
+    from service.api.schemas import forecast_body
+    from service.forecasting import forecast_tracks
+    from service.window_store import InProcessWindowStore
+
+    wanted = set(mmsis)
+    store = InProcessWindowStore(WindowPolicy())
+    fixes = [
+        Fix(mmsi=m, t_s=t, lat_deg=round(la, 7), lon_deg=round(lo, 7))
+        for m, t, la, lo in rows
+        if m in wanted
+    ]
+    asyncio.run(store.ingest(fixes, now_s=time.time()))
+    windows = asyncio.run(store.windows(mmsis))
+    tracks = [windows[m] for m in mmsis if m in windows]
+    tracks = (tracks * (vessels // len(tracks) + 1))[:vessels]
+    policy = OnnxPolicy(model, threads=1)
+    times = []
+    methods: dict[str, int] = {}
+    for _ in range(6):
+        start = time.perf_counter()
+        out = forecast_tracks(tracks=tracks, policy=policy, horizon_h=4)
+        json.dumps({"forecasts": [forecast_body(f) for f in out], "missing": []})
+        times.append((time.perf_counter() - start) * 1000)
+    for f in out:
+        methods[f.method.value] = methods.get(f.method.value, 0) + 1
+    return {"vessels": len(tracks), "methods": methods, "p50_ms": pct(times[1:], 50)}
 
 
 def onnx_floor(model: Path, lat_hist: np.ndarray, lon_hist: np.ndarray) -> dict[str, Any]:
@@ -474,6 +541,8 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
     """reports/bench-service.json and .md."""
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "bench-service.json").write_text(json.dumps(result, indent=2) + "\n")
+    pac = result["single_forecast_paced"]
+    alo = result["single_forecast_alone"]
     ing, bat, sin, flo, mem, one = (
         result[k]
         for k in (
@@ -513,9 +582,16 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         f"| single 4 h forecast p99, 8 clients + {sin['ingest_reports_per_s']:,.0f} reports/s "
         f"ingest | {sin['p99_ms']:.1f} ms (p50 {sin['p50_ms']:.1f}) | <= "
         f"{goal['single_p99_ms']:.0f} ms | {mark('single')} |",
+        f"| the same, paced: each client one request per {pac['interval_s'] * 1000:.0f} ms "
+        f"({pac['requests_per_s']:,.0f}/s in all) | {pac['p99_ms']:.1f} ms (p50 "
+        f"{pac['p50_ms']:.1f}) | (context) | |",
+        f"| the same, one closed-loop client, no ingest | {alo['p99_ms']:.1f} ms (p50 "
+        f"{alo['p50_ms']:.1f}) | (context) | |",
         f"| bare floor of that forecast, in process | rollout {flo['rollout_p50_ms']:.2f} ms "
         f"(p99 {flo['rollout_p99_ms']:.2f}); 4 ONNX calls {flo['onnx_4_calls_p50_ms']:.2f} ms | "
         "| |",
+        f"| 1,000 vessels all on the model path, in process (histories, rollout, JSON) | "
+        f"{result['model_batch_floor']['p50_ms']:.0f} ms | (context) | |",
         f"| Redis memory per vessel, 10 h of reports every 10 s | "
         f"{mem['used_memory_growth_bytes_per_vessel']:,.0f} B (used_memory growth); window key "
         f"{mem['memory_usage_window_key_bytes_mean']:,.0f} B | <= 16,384 B | {mark('memory')} |",
@@ -551,6 +627,24 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         f"{result['load_average_start']:.1f} at the start, {result['load_average_end']:.1f} at "
         "the end. Latencies scale with that contention; the CPU figures above do not.",
     ]
+    lines += [
+        "",
+        "## Reading the single-forecast numbers",
+        "",
+        "- With 8 closed-loop clients the single server process is busy all the time: latency "
+        "is the queue of the other clients' requests plus the ingest batches, so p99 follows the "
+        "server's CPU per request (above) and whatever else runs on the 2 shared cores. One "
+        "client alone shows the path itself. Concurrent requests are coalesced into one store "
+        "read and one rollout.",
+        "- Paced clients find the server idle between requests; on this shared machine a woken "
+        "process waits for a core, so paced latencies are not lower than closed-loop ones here.",
+        "- What was tried: async dependencies (no thread hop per dependency), JSON built without "
+        "a pydantic round trip, one packed argument and reply per vessel in the Redis script, "
+        "windows read as one string per vessel, a vectorised hourly history (bit-identical), "
+        "uvloop + httptools, request logs through a queue, coalesced single forecasts, "
+        "gc.freeze. The rest is FastAPI/uvicorn per-request overhead, the forecast log "
+        "(operations) and the feature build of `service/features.py` (about 0.15 ms per step).",
+    ]
     if result.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
     (out_dir / "bench-service.md").write_text("\n".join(lines) + "\n")
@@ -573,6 +667,7 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     rest = head[third:]
     two = [encode_batches([r for r in rest if r[0] % 2 == k], 10_000) for k in (0, 1)]
     feed = encode_batches(tail, args.feed_batch)
+    half = len(feed) // 2
     result: dict[str, Any] = {"notes": []}
     result["load_average_start"] = load_average()
     with (
@@ -610,12 +705,20 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
             1e3 * result["batch_forecast"]["server_cpu_s"] / (args.repeats + 1)
         )
         print("batch", result["batch_forecast"], flush=True)
+        result["single_forecast_alone"] = await bench_single_alone(port, full, 4.0)
+        print("single, one client, no ingest", result["single_forecast_alone"], flush=True)
         c0 = cpu()
         result["single_forecast"] = await bench_single_under_load(
-            port, full, feed, args.feed_batch, args.feed_rate
+            port, full, feed[:half], args.feed_batch, args.feed_rate
         )
         result["single_forecast"].update(cpu_used(c0))
-        print("single", result["single_forecast"], flush=True)
+        print("single, closed loop", result["single_forecast"], flush=True)
+        c0 = cpu()
+        result["single_forecast_paced"] = await bench_single_under_load(
+            port, full, feed[half:], args.feed_batch, args.feed_rate, interval_s=args.paced_s
+        )
+        result["single_forecast_paced"].update(cpu_used(c0))
+        print("single, paced", result["single_forecast_paced"], flush=True)
         result["server_metrics"] = scrape_batch_sizes(port)
         tracks = continuous_tracks(rows, 10.0)
         result["memory"] = await bench_memory(redis_port, tracks, args.memory_vessels)
@@ -626,6 +729,8 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     arr = np.array(by[full[0]], dtype=np.float64)
     hist = hourly_history(arr[:, 0], arr[:, 1], arr[:, 2], steps=steps)
     result["floor"] = onnx_floor(model, hist.lat_deg, hist.lon_deg)
+    result["model_batch_floor"] = model_batch_floor(model, head, full, 1000)
+    print("1,000 model vessels in process", result["model_batch_floor"], flush=True)
     result["load_average_end"] = load_average()
     print("floor", result["floor"], flush=True)
     result["model"] = {
@@ -651,6 +756,9 @@ def main() -> int:
     parser.add_argument("--feed-rate", type=float, default=2000.0, help="reports/s during (3)")
     parser.add_argument("--feed-batch", type=int, default=200, help="reports per feed request")
     parser.add_argument("--memory-vessels", type=int, default=200)
+    parser.add_argument(
+        "--paced-s", type=float, default=0.04, help="request interval per client, paced run"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "reports")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="vts-bench-") as tmp:
@@ -667,7 +775,7 @@ def main() -> int:
     result["machine"] = (
         f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
     )
-    result["command"] = "python benchmarks/bench_service.py " + " ".join(sys.argv[1:])
+    result["command"] = " ".join(["python benchmarks/bench_service.py", *sys.argv[1:]])
     write_report(result, args.out)
     print(json.dumps(result["met"]))
     return 0
