@@ -63,6 +63,12 @@ class NetworkConfig:
     """Initial log of the Gaussian's standard deviation in km (0: 1 km)."""
     input_scale: float = 1.0
     """Factor applied to the maps inside the network (and so inside the exported graph)."""
+    prior_gate: bool = False
+    """Add a learnt gate g in [0, 1] that blends the feature prior (constant velocity) towards
+    stay-put: action = tanh(.) * scale_km - g * last move, the last move read back from the
+    newest map (its centroid). g = 0 trusts the prior, g = 1 stops the vessel."""
+    span_km: float = MAX_STEP_KM
+    """Half-width of the raster (the feature configuration's span_km), for the centroid."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form for checkpoints and the training log."""
@@ -115,11 +121,36 @@ class Actor(nn.Module):
         nn.init.zeros_(self.mean_head.bias)
         self.log_std = nn.Parameter(torch.full((2,), float(config.init_log_std)))
         self.register_buffer("scale_km", torch.tensor(float(config.scale_km)))
+        self.gate_head: nn.Linear | None = None
+        if config.prior_gate:
+            self.gate_head = nn.Linear(self.backbone.out_dim, 1)
+            nn.init.orthogonal_(self.gate_head.weight, gain=0.01)
+            nn.init.constant_(self.gate_head.bias, -4.0)  # g ~ 0.02: start on the prior
+            cell = 2.0 * config.span_km / config.grid_n
+            centres = (torch.arange(config.grid_n, dtype=torch.float32) + 0.5) * cell
+            self.register_buffer("cell_centres_km", centres - config.span_km)
+
+    def last_move_km(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B, 2]`` (right, forward) km of the newest map's centroid (its hourly move).
+
+        Exact for bilinear maps of moves inside the raster (the prior of the feature code)."""
+        newest = maps[:, -1]
+        centres: torch.Tensor = self.cell_centres_km  # type: ignore[assignment]
+        mass = newest.sum(dim=(1, 2)).clamp_min(1e-6)
+        right = (newest.sum(dim=1) * centres).sum(-1) / mass
+        forward = (newest.sum(dim=2) * centres).sum(-1) / mass
+        return torch.stack([right, forward], dim=-1)
 
     def mean(self, maps: torch.Tensor) -> torch.Tensor:
-        """``[B, 2]`` deterministic action in km: ``tanh(W h + b) * scale_km``."""
+        """``[B, 2]`` deterministic action in km: ``tanh(W h + b) * scale_km`` (minus the gated
+        last move with ``prior_gate``)."""
         scale: torch.Tensor = self.scale_km  # type: ignore[assignment]
-        return torch.tanh(self.mean_head(self.backbone(maps))) * scale
+        h = self.backbone(maps)
+        out = torch.tanh(self.mean_head(h)) * scale
+        if self.gate_head is not None:
+            gate = torch.sigmoid(self.gate_head(h))
+            out = out - gate * self.last_move_km(maps)
+        return out
 
     def distribution(self, maps: torch.Tensor) -> Normal:
         """The policy's diagonal Gaussian over actions for each state."""

@@ -32,20 +32,26 @@ torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _trained_looking_actor(config: FeatureConfig, seed: int = 0) -> Actor:
+def _trained_looking_actor(config: FeatureConfig, seed: int = 0, gate: bool = False) -> Actor:
     """An actor whose outputs are far from zero (random weights with a larger last layer)."""
     torch.manual_seed(seed)
-    actor = Actor(NetworkConfig(grid_n=config.grid_n, input_scale=1.7, scale_km=20.0))
+    actor = Actor(
+        NetworkConfig(grid_n=config.grid_n, input_scale=1.7, scale_km=20.0, prior_gate=gate)
+    )
     with torch.no_grad():
         actor.mean_head.weight.normal_(0.0, 0.5)
         actor.mean_head.bias.normal_(0.0, 0.5)
+        if actor.gate_head is not None:
+            actor.gate_head.bias.fill_(0.0)  # g around 0.5
     return actor.eval()
 
 
-@pytest.mark.parametrize("grid_n", [16, 32])
-def test_onnx_runtime_matches_pytorch_on_random_valid_states(tmp_path: Path, grid_n: int) -> None:
+@pytest.mark.parametrize(("grid_n", "gate"), [(16, True), (16, False), (32, False)])
+def test_onnx_runtime_matches_pytorch_on_random_valid_states(
+    tmp_path: Path, grid_n: int, gate: bool
+) -> None:
     cfg = FeatureConfig(grid_n=grid_n)
-    actor = _trained_looking_actor(cfg)
+    actor = _trained_looking_actor(cfg, gate=gate)
     path = tmp_path / "actor.onnx"
     card = export_actor(
         actor,

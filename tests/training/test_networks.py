@@ -105,3 +105,37 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
     x = torch.rand(2, 10, 16, 16)
     torch.testing.assert_close(loaded(x), actor.eval()(x))
     assert count_parameters(loaded) == count_parameters(actor)
+
+
+def test_prior_gate_blends_constant_velocity_into_stay_put() -> None:
+    """With g = 1 and no correction the decoded move is zero (stay-put); with g = 0 it is the
+    prior (constant velocity); the gate reads the last move back from the newest map exactly."""
+    import numpy as np
+
+    from service.features import FeatureConfig, build_features, decode_action
+    from service.geodesy import from_local_km
+
+    cfg = FeatureConfig(grid_n=16)
+    rng = np.random.default_rng(4)
+    moves = rng.uniform(-20, 20, (6, 10, 2))
+    lat = np.zeros((6, 11))
+    lon = np.zeros((6, 11))
+    lat[:, 0], lon[:, 0] = 50.0, 3.0
+    for k in range(10):
+        lat[:, k + 1], lon[:, k + 1] = from_local_km(
+            lat[:, k], lon[:, k], moves[:, k, 0], moves[:, k, 1]
+        )
+    batch = build_features(lat, lon, cfg)
+    actor = Actor(NetworkConfig(grid_n=16, prior_gate=True, span_km=cfg.span_km))
+    maps = torch.from_numpy(batch.maps)
+    np.testing.assert_allclose(actor.last_move_km(maps).numpy(), batch.prior_km, atol=1e-4)
+    assert actor.gate_head is not None
+    with torch.no_grad():
+        actor.mean_head.weight.zero_()
+        actor.gate_head.weight.zero_()
+        actor.gate_head.bias.fill_(50.0)  # g = 1
+        stop = decode_action(batch, actor(maps).numpy(), cfg)
+        actor.gate_head.bias.fill_(-50.0)  # g = 0
+        go = decode_action(batch, actor(maps).numpy(), cfg)
+    np.testing.assert_allclose(stop, 0.0, atol=1e-4)
+    np.testing.assert_allclose(go, moves[:, -1], atol=1e-3)

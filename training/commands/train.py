@@ -149,7 +149,7 @@ def make_preset(name: str) -> Preset:
         return Preset(
             name="full",
             feature=feature,
-            network={},
+            network={"prior_gate": True},
             supervised=sup,
             ppo=PPOConfig(
                 total_updates=100,
@@ -186,6 +186,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument(
         "--skip-ablations", action="store_true", help="train the main model only (development)"
+    )
+    parser.add_argument(
+        "--prior-gate",
+        action="store_true",
+        help="actor with the learnt constant-velocity / stay-put gate (NetworkConfig.prior_gate)",
     )
     parser.add_argument(
         "--holdout-source",
@@ -227,7 +232,12 @@ class Context:
 
 def _network(preset: Preset, **overrides: Any) -> NetworkConfig:
     kw = {**preset.network, **overrides}
-    return NetworkConfig(in_channels=preset.feature.channels, grid_n=preset.feature.grid_n, **kw)
+    return NetworkConfig(
+        in_channels=preset.feature.channels,
+        grid_n=preset.feature.grid_n,
+        span_km=preset.feature.span_km,
+        **kw,
+    )
 
 
 def _score(actor: Actor, windows: Windows, config: FeatureConfig) -> dict[str, Any]:
@@ -691,6 +701,8 @@ def _write(out: Path, log: dict[str, Any], t_start: float) -> None:
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts train``."""
     preset = make_preset(args.preset)
+    if args.prior_gate:
+        preset = dataclasses.replace(preset, network={**preset.network, "prior_gate": True})
     log = run_training(
         args.data,
         args.out,

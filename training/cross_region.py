@@ -1,0 +1,121 @@
+"""Cross-region score of CNN-PPO: train on two tracktable files, test on every voyage of the third.
+
+    python -m training.cross_region --data var/dataset --runs var --out reports/cnn-ppo-cross-region
+        [--train] [--threads 1]
+
+With ``--train`` it first runs ``vts train --preset full --skip-ablations --holdout-source S``
+into ``RUNS/run-cross-S`` for each source file S; it then reads those runs' ``train_log.json``
+and writes the per-horizon test RMSE / mean of CNN-PPO, the supervised CNN, constant velocity and
+stay-put, with CNN-PPO's margin over the best kinematic baseline, to ``OUT.json`` and ``OUT.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from training.commands.train import json_ready, make_preset, run_training
+
+METHODS = ("cnn_ppo", "supervised_cnn", "constant_velocity", "stay_put")
+
+
+def summarise(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Per held-out source: test summaries and CNN-PPO's RMSE relative to the best kinematic."""
+    out: dict[str, Any] = {}
+    for source, log in runs.items():
+        test = log["test"]
+        best_kin = [
+            min(test["constant_velocity"]["rmse_km"][k], test["stay_put"]["rmse_km"][k])
+            for k in range(4)
+        ]
+        out[source] = {
+            "n_fit_windows": log["dataset"]["n_fit_windows"],
+            "n_test_windows": log["dataset"]["n_test_windows"],
+            "delta_km": log["delta_km"],
+            "ppo_best_update": log["ppo"]["best_update"],
+            "test": {m: test[m] for m in METHODS},
+            "cnn_ppo_vs_best_kinematic_rmse": [
+                test["cnn_ppo"]["rmse_km"][k] / best_kin[k] - 1.0 for k in range(4)
+            ],
+        }
+    return out
+
+
+def write_markdown(doc: dict[str, Any], path: Path) -> None:
+    """The cross-region table as Markdown."""
+    lines = [
+        "# CNN-PPO cross-region: train on two tracktable files, test on the third",
+        "",
+        f"Command: `{doc['command']}`. Each rotation trains the supervised CNN and CNN-PPO of the "
+        "full preset (no ablations) on every voyage of the other two files and tests on every "
+        "voyage of the held-out file. Autoregressive haversine RMSE at 1 / 2 / 3 / 4 h, km; "
+        "the last column is CNN-PPO's RMSE relative to the better of constant velocity and "
+        "stay-put at each horizon (negative: CNN-PPO is better).",
+        "",
+        "| held-out file | test windows | CNN-PPO | supervised CNN | constant velocity | "
+        "stay-put | CNN-PPO vs best kinematic |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for source, row in doc["rotations"].items():
+        t = row["test"]
+
+        def fmt(m: str, t: dict[str, Any] = t) -> str:
+            return " / ".join(f"{x:.2f}" for x in t[m]["rmse_km"])
+
+        rel = " / ".join(f"{100 * x:+.0f} %" for x in row["cnn_ppo_vs_best_kinematic_rmse"])
+        lines.append(
+            f"| {source} | {row['n_test_windows']} | {fmt('cnn_ppo')} | {fmt('supervised_cnn')} "
+            f"| {fmt('constant_velocity')} | {fmt('stay_put')} | {rel} |"
+        )
+    lines += ["", doc.get("conclusion", ""), ""]
+    path.write_text("\n".join(lines))
+
+
+def main() -> None:
+    """Command line (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("var/dataset"))
+    parser.add_argument("--runs", type=Path, default=Path("var"))
+    parser.add_argument("--out", type=Path, default=Path("reports/cnn-ppo-cross-region"))
+    parser.add_argument("--train", action="store_true")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--conclusion", default="")
+    args = parser.parse_args()
+    import polars as pl
+
+    sources = sorted(
+        pl.read_parquet(args.data / "points.parquet", columns=["source"])
+        .get_column("source")
+        .unique()
+        .to_list()
+    )
+    if args.train:
+        for source in sources:
+            run_training(
+                args.data,
+                args.runs / f"run-cross-{source}",
+                make_preset("full"),
+                threads=args.threads,
+                skip_ablations=True,
+                holdout_source=source,
+            )
+    runs = {
+        s: json.loads((args.runs / f"run-cross-{s}" / "train_log.json").read_text())
+        for s in sources
+    }
+    doc = {
+        "command": "python -m training.cross_region --data var/dataset --runs var --train",
+        "code_revision": {s: log.get("code_revision") for s, log in runs.items()},
+        "rotations": summarise(runs),
+        "conclusion": args.conclusion,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(json_ready(doc), indent=1) + "\n")
+    write_markdown(doc, args.out.with_suffix(".md"))
+    print(args.out.with_suffix(".md").read_text())
+
+
+if __name__ == "__main__":
+    main()
