@@ -89,9 +89,10 @@ class EvaluationConfig:
     """Run the judged replay protocol on the raw test-voyage reports."""
     max_train_windows: int | None = None
     """Cap on training windows (smoke runs only; None in a real evaluation)."""
-    max_epochs: int = 100
-    """Epoch cap of the neural baselines (smoke runs lower it)."""
-    cross_max_epochs: int = 40
+    max_epochs: int = 300
+    """Epoch cap of the neural baselines (smoke runs lower it); early stopping and the budget
+    end the fits before it except for slow learners (the GCN was still improving at 100)."""
+    cross_max_epochs: int = 300
     """Epoch cap of the neural baselines in the cross-region rotation."""
     supervised_epochs: int = 25
     """Epoch cap of a supervised CNN fitted here (cross-region, or without a run checkpoint)."""

@@ -90,19 +90,47 @@ def _verdict(doc: Mapping[str, Any], set_name: str) -> list[str]:
     horizons = sorted({c["horizon_h"] for c in comps})
     for h in horizons:
         rmse = tables[MODEL][h - 1]["rmse_km"]
-        parts = [c["words"] for c in comps if c["horizon_h"] == h]
-        beaten = [c["other"] for c in comps if c["horizon_h"] == h and c["beats"]]
-        lost = [c["other"] for c in comps if c["horizon_h"] == h and not c["beats"]]
-        head = (
-            f"beats all of {', '.join(beaten)}"
-            if not lost
-            else f"does NOT beat {', '.join(lost)}"
-            + (f"; beats {', '.join(beaten)}" if beaten else "")
-        )
-        lines.append(f"- **{h} h** (CNN-PPO RMSE {_f(rmse)} km): {head}.")
-        lines.extend(f"    - {p}" for p in parts)
+        at_h = [c for c in comps if c["horizon_h"] == h]
+        beaten = [c["other"] for c in at_h if c["beats"]]
+        tied = [c["other"] for c in at_h if not c["beats"] and c["ci95_low_km"] <= 0]
+        lost = [c["other"] for c in at_h if c["ci95_low_km"] > 0]
+        head = []
+        if beaten:
+            head.append(f"beats {', '.join(beaten)}")
+        if tied:
+            head.append(f"does NOT clearly beat {', '.join(tied)} (within noise)")
+        if lost:
+            head.append(f"LOSES to {', '.join(lost)}")
+        lines.append(f"- **{h} h** (CNN-PPO RMSE {_f(rmse)} km): {'; '.join(head)}.")
+        lines.extend(f"    - {c['words']}" for c in at_h)
     lines.append("")
     return lines
+
+
+def _goal(doc: Mapping[str, Any]) -> list[str]:
+    """The issue's goal on the test voyages, met or not, from the comparisons."""
+    comps = doc.get("comparisons", {}).get("test", [])
+    if not comps:
+        return []
+    missed = [c for c in comps if not c["beats"]]
+    if not missed:
+        return [
+            "**Goal met** on the test voyages: CNN-PPO beats "
+            + ", ".join(sorted({c["other"] for c in comps}))
+            + " at every horizon (95 % intervals below zero).",
+            "",
+        ]
+    by_other: dict[str, list[int]] = {}
+    for c in missed:
+        by_other.setdefault(c["other"], []).append(c["horizon_h"])
+    return [
+        "**Goal NOT met** on the test voyages (issue 3: beat stay-put, constant velocity and "
+        "Kalman at every horizon, and the supervised CNN): no significant win over "
+        + "; ".join(f"{o} at {', '.join(f'{h} h' for h in hs)}" for o, hs in by_other.items())
+        + ". Where the RMSE is lower but the interval straddles zero, the test split (few "
+        "voyages) cannot tell the methods apart.",
+        "",
+    ]
 
 
 def _horizon_rows(tables: Mapping[str, Any], methods: Mapping[str, Any]) -> list[list[Any]]:
@@ -149,6 +177,7 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         "",
         "## Verdict",
         "",
+        *_goal(doc),
     ]
     test_n = sets.get("test", {})
     lines += [

@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="cap on training windows (smoke runs only)",
     )
     parser.add_argument(
-        "--max-epochs", type=int, default=100, help="epoch cap of the neural baselines"
+        "--max-epochs", type=int, default=300, help="epoch cap of the neural baselines"
     )
     parser.add_argument(
         "--supervised-epochs",
