@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import time
 from collections import Counter
 from typing import Final
 
+import orjson
 from fastapi import APIRouter, Response
 from starlette.concurrency import run_in_threadpool
 
@@ -50,7 +50,7 @@ async def post_forecasts(
             observe_inference_s=metrics.inference_duration.observe,
         )
     out = [forecast_body(f) for f in forecasts]
-    content = json.dumps({"forecasts": out, "missing": missing}).encode()
+    content = orjson.dumps({"forecasts": out, "missing": missing})
     for method, n in Counter(f.method.value for f in forecasts).items():
         metrics.forecasts.labels(method).inc(n)
     metrics.forecast_duration.labels("batch").observe(time.perf_counter() - start)

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from typing import Annotated
 
+import orjson
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from service.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
@@ -52,7 +52,7 @@ async def get_forecast(
     if forecast is None:
         raise _unknown(mmsi)
     out = forecast_body(forecast)
-    content = json.dumps(out).encode()
+    content = orjson.dumps(out)
     metrics.forecasts.labels(forecast.method.value).inc()
     metrics.forecast_duration.labels("single").observe(time.perf_counter() - start)
     resources.forecast_sink.submit([out])
