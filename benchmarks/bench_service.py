@@ -367,7 +367,7 @@ async def bench_single_alone(port: int, mmsis: list[int], seconds: float) -> dic
     return {"requests": len(lat_ms), "p50_ms": pct(lat_ms, 50), "p99_ms": pct(lat_ms, 99)}
 
 
-def model_batch_floor(
+async def model_batch_floor(
     model: Path, rows: list[tuple[int, int, float, float]], mmsis: list[int], vessels: int
 ) -> dict[str, Any]:
     """In-process cost of a batch where every vessel takes the model path.
@@ -387,8 +387,8 @@ def model_batch_floor(
         for m, t, la, lo in rows
         if m in wanted
     ]
-    asyncio.run(store.ingest(fixes, now_s=time.time()))
-    windows = asyncio.run(store.windows(mmsis))
+    await store.ingest(fixes, now_s=time.time())
+    windows = await store.windows(mmsis)
     tracks = [windows[m] for m in mmsis if m in windows]
     tracks = (tracks * (vessels // len(tracks) + 1))[:vessels]
     policy = OnnxPolicy(model, threads=1)
@@ -729,7 +729,7 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     arr = np.array(by[full[0]], dtype=np.float64)
     hist = hourly_history(arr[:, 0], arr[:, 1], arr[:, 2], steps=steps)
     result["floor"] = onnx_floor(model, hist.lat_deg, hist.lon_deg)
-    result["model_batch_floor"] = model_batch_floor(model, head, full, 1000)
+    result["model_batch_floor"] = await model_batch_floor(model, head, full, 1000)
     print("1,000 model vessels in process", result["model_batch_floor"], flush=True)
     result["load_average_end"] = load_average()
     print("floor", result["floor"], flush=True)
