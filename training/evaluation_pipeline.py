@@ -232,6 +232,7 @@ def cross_region(
     cfg: EvaluationConfig,
     offsets_min: Sequence[int],
     cache: FitCache,
+    shipped_revision: str | None = None,
 ) -> dict[str, Any]:
     """Train on two source files, test on the third, for each file in turn."""
     sources = sorted(dataset.points.get_column("source").unique().to_list())
@@ -281,7 +282,9 @@ def cross_region(
         "`vts train --preset full --holdout-source FILE` (run folder `<run>-cross-FILE`, trained "
         "on both splits of the other two files like every baseline here), scored through "
         "`service.rollout.rollout` with its PyTorch actor. The shipped CNN-PPO saw every "
-        "region's training voyages, so it has no cross-region score of its own."
+        "region's training voyages, so it has no cross-region score of its own. The shipped "
+        f"model's training code revision: {shipped_revision}; a rotated run from another "
+        "revision scores that revision's CNN-PPO, not the shipped one's."
     )
     return out
 
@@ -299,6 +302,7 @@ def _cross_run(cfg: EvaluationConfig, held_out: str) -> tuple[MethodSpec, str] |
     if log.get("holdout_source") != held_out:
         return None
     actor, _ = load_actor(actor_path)
+    revision = f"{folder} (code revision {log.get('code_revision')}, {log.get('created_at')})"
     config = FeatureConfig.from_dict(log["feature_config"])
     spec = MethodSpec(
         MODEL_NAME,
@@ -307,7 +311,7 @@ def _cross_run(cfg: EvaluationConfig, held_out: str) -> tuple[MethodSpec, str] |
         fit=False,
         cacheable=False,
     )
-    return spec, str(folder)
+    return spec, revision
 
 
 def _train_log_summary(train_log: dict[str, Any], path: Path | None) -> dict[str, Any]:
@@ -337,6 +341,8 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     dataset = load_dataset(cfg.data)
+    # OnnxPolicy checks the file's sha256 against its sidecar when it loads: the digest recorded
+    # below is that of the bytes actually scored, even if the file is replaced meanwhile.
     policy = OnnxPolicy(cfg.model, threads=1)
     feature_config = policy.feature_config
     train_log, train_log_path = load_train_log(cfg.run, cfg.out)
@@ -422,7 +428,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
         "model": {
             "path": str(cfg.model),
-            "onnx_sha256": sha256_file(cfg.model),
+            "onnx_sha256": policy.card.onnx_sha256,
             "sidecar_sha256": policy.card.onnx_sha256,
             "version": policy.version,
             "feature_config": feature_config.to_dict(),
@@ -472,7 +478,14 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
         else bool(np.isclose(float(log_delta), float(card_delta), rtol=1e-9))
     )
     if cfg.cross_region:
-        doc["cross_region"] = cross_region(dataset, feature_config, cfg, offsets, cache)
+        doc["cross_region"] = cross_region(
+            dataset,
+            feature_config,
+            cfg,
+            offsets,
+            cache,
+            shipped_revision=(policy.card.training or {}).get("code_revision"),
+        )
     figures = write_figures(doc, runs, by_set, cfg.out / "figures")
     doc["figures"] = [str(p.relative_to(cfg.out)) for p in figures]
     doc = json_ready(doc)
