@@ -89,7 +89,7 @@ def cost_figure(methods: Mapping[str, Mapping[str, Any]], path: Path) -> Path | 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
     colours = ["tab:red" if n == "CNN-PPO" else "tab:blue" for n in names]
     axes[0].bar(names, fit, color=colours)
-    axes[0].set_ylabel("training time (s, 2 CPU threads, log scale)")
+    axes[0].set_ylabel("training time (s, log scale)")
     if np.all(fit > 0):
         axes[0].set_yscale("log")
     axes[1].bar(names, lat, color=colours)

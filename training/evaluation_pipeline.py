@@ -321,6 +321,7 @@ def _train_log_summary(train_log: dict[str, Any], path: Path | None) -> dict[str
     return {
         "path": str(path),
         "preset": train_log.get("preset"),
+        "threads": train_log.get("threads"),
         "delta_km": train_log.get("delta_km"),
         "training_time_s": train_log.get("training_time_s", {}),
         "reward_curve": ppo.get("reward_curve", []),

@@ -294,10 +294,11 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
     lines += [
         "## Training time and single-forecast latency (paper Fig. 8)",
         "",
-        "Training: wall time of the fit on this machine's 2 shared CPU cores (CNN-PPO: the "
-        "run's warm start plus PPO, from its train log; the supervised CNN: from the run's log "
-        "when it comes from the run). Latency: median wall time of one vessel's 4 h forecast "
-        "(four autoregressive steps, feature building included), one thread; CNN-PPO through "
+        "Training: wall time of the fit on this machine's 2 shared CPU cores, the baselines "
+        "with 2 torch threads (CNN-PPO: the run's warm start plus PPO, and the supervised CNN, "
+        f"from the run's log, {doc.get('train_log', {}).get('threads')} thread(s)). Latency: "
+        "median wall time of one vessel's 4 h forecast (four autoregressive steps, feature "
+        "building included), one thread; CNN-PPO through "
         "ONNX Runtime, the other neural models through PyTorch eager. The machine is shared by "
         "five engineers, so timings carry load noise.",
         "",
