@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.ais import MAX_HORIZON_H
+from service.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
 from service.forecasting import Forecast
 from service.report_validation import format_timestamp
 
@@ -155,7 +155,9 @@ class ForecastRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    mmsis: list[int] = Field(max_length=10_000, description="Vessels to forecast (at most 10,000).")
+    mmsis: list[Annotated[int, Field(ge=MMSI_MIN, le=MMSI_MAX)]] = Field(
+        max_length=10_000, description="Nine-digit MMSIs to forecast (at most 10,000)."
+    )
     horizon_h: Horizon = MAX_HORIZON_H
 
 
