@@ -226,8 +226,19 @@ def main() -> None:
 
         card = ModelCard.load(sidecar_path(args.model))
         test = load_dataset(args.data).test
+        import os
+
+        load_before = os.getloadavg()[0]
         timings = measure_latency(args.model, card.feature_config, test)
-        print(json.dumps({"model": str(args.model), "version": card.version, **timings}, indent=1))
+        doc = {
+            "model": str(args.model),
+            "version": card.version,
+            "command": f"python -m training.feature_study --data {args.data} --model {args.model}",
+            "load_average_1min": [load_before, os.getloadavg()[0]],
+            "cpu_count": os.cpu_count(),
+            **timings,
+        }
+        print(json.dumps(doc, indent=1))
         return
     study = run_study(args.data, args.epochs, args.threads)
     args.out.parent.mkdir(parents=True, exist_ok=True)
