@@ -31,16 +31,21 @@ Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.networks.sa
   ``mean_reward``, ``mean_error_km``, losses, ``log_std``), ``validation`` (per evaluation
   ``update``, ``score_km``);
 - ``training_time_s``: ``supervised_cnn``, ``cnn_ppo`` (PPO stage only), ``cnn_ppo_total``
-  (warm start + PPO), ``kernel_ablation``, ``ablations``, ``total`` (the whole command), seconds;
+  (warm start + PPO), ``kernel_ablation``, ``ablations``, ``seed_repeats``, ``total`` (the whole
+  command), seconds;
 - ``validation`` and ``test``: per model (``cnn_ppo``, ``supervised_cnn``, ``constant_velocity``,
   ``stay_put``) the autoregressive per-horizon ``rmse_km``, ``mean_km``, ``median_km``, ``n``
   (lists over 1..4 h) on the validation voyages and on the test split (test is reported, never used
   for any choice);
 - ``kernel_ablation``: list of ``c1_kernel``, ``c2_kernel``, ``params``, ``train_time_s``,
   ``val_1h_mean_km``, ``val`` and ``test`` summaries (paper Fig. 9);
-- ``ablations``: ``warm_start``, ``reward``, ``augmentation``, ``own_predictions``, each a dict of
-  arms (``{"arm name": {"config": ..., "val": summary, "test": summary, "score_km",
-  "train_time_s", "final_mean_reward"}}``) with ``budget_updates`` and the arm the main run uses;
+- ``ablations``: ``budget_updates`` (PPO updates per arm) and ``warm_start``, ``reward``,
+  ``augmentation``, ``own_predictions``, ``kl_anchor``, each ``{"main": arm of the main run,
+  "arms": {"arm name": {"config", "val", "test" (summaries), "score_km", "best_update",
+  "train_time_s", "final_mean_reward", "reward_curve"}}}``; the augmentation arms also hold
+  ``supervised_val`` and ``supervised_test`` (the CNN with and without augmentation);
+- ``seed_repeats``: ``shipped_seed`` and ``runs`` (per extra PPO seed an arm as above): the
+  run-to-run spread of the main configuration;
 - ``checkpoints``: file names of the actors in the run folder.
 """
 
