@@ -107,13 +107,18 @@ def reward_figure(curve: Sequence[Mapping[str, Any]], path: Path) -> Path | None
     x_key = "env_steps" if "env_steps" in curve[0] else "update"
     x = [c.get(x_key) for c in curve]
     fig, ax = plt.subplots(figsize=(8, 4.2))
-    ax.plot(x, [c.get("mean_reward") for c in curve], color="tab:red", label="mean reward")
+    reward = np.array([c.get("mean_reward") for c in curve], np.float64)
+    ax.plot(x, reward, color="tab:red", alpha=0.35, label="mean reward per update")
+    window = min(10, len(reward))
+    smooth = np.convolve(reward, np.ones(window) / window, mode="valid")
+    ax.plot(x[window - 1 :], smooth, color="tab:red", label=f"{window}-update moving mean")
     ax.set_xlabel(x_key.replace("_", " "))
     ax.set_ylabel("mean reward per step")
+    ax.legend(loc="lower right", fontsize=8)
     if "mean_error_km" in curve[0]:
         ax2 = ax.twinx()
-        ax2.plot(x, [c.get("mean_error_km") for c in curve], color="tab:blue", alpha=0.6)
-        ax2.set_ylabel("mean 1 h error of the sampled actions (km)", color="tab:blue")
+        ax2.plot(x, [c.get("mean_error_km") for c in curve], color="tab:blue", alpha=0.3)
+        ax2.set_ylabel("mean error of the sampled actions (km)", color="tab:blue")
     ax.grid(alpha=0.3)
     ax.set_title("CNN-PPO training: reward curve")
     return _save(fig, path)

@@ -359,9 +359,14 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             ]
         curve = log.get("reward_curve", [])
         if curve:
+            k = min(10, len(curve))
+            first = sum(float(c.get("mean_reward") or 0.0) for c in curve[:k]) / k
+            last = sum(float(c.get("mean_reward") or 0.0) for c in curve[-k:]) / k
             lines += [
-                f"PPO reward curve (paper Fig. 6): {len(curve)} updates, mean reward "
-                f"{_f(curve[0].get('mean_reward'))} -> {_f(curve[-1].get('mean_reward'))}.",
+                f"PPO reward curve (paper Fig. 6): {len(curve)} updates; mean reward per step "
+                f"{_f(first)} over the first {k} updates, {_f(last)} over the last {k} (PPO "
+                "starts from the supervised warm start, so most of the learning happened before "
+                "the curve begins).",
                 "",
                 "![reward](figures/fig6_reward_curve.png)",
                 "",
