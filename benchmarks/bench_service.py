@@ -636,10 +636,13 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         "server's CPU per request (above) and whatever else runs on the 2 shared cores. One "
         "client alone shows the path itself. Concurrent requests are coalesced into one store "
         "read and one rollout.",
-        "- Paced clients find the server idle between requests; on this shared machine a woken "
-        "process waits for a core, so paced latencies are not lower than closed-loop ones here.",
+        f"- Paced clients ({pac['p50_ms']:.1f} ms p50, {pac['p99_ms']:.1f} ms p99 here) find "
+        "the server idle between requests; on a shared machine a woken process may wait for a "
+        "core, so pacing alone does not remove the tail (at load average 4-5 earlier runs gave "
+        "a paced p50 near 20 ms).",
         "- What was tried: async dependencies (no thread hop per dependency), JSON built without "
-        "a pydantic round trip, one packed argument and reply per vessel in the Redis script, "
+        "a pydantic round trip (serialised with orjson), one packed argument and reply per "
+        "vessel in the Redis script, "
         "windows read as one string per vessel, a vectorised hourly history (bit-identical), "
         "uvloop + httptools, request logs through a queue, coalesced single forecasts, "
         "gc.freeze. The rest is FastAPI/uvicorn per-request overhead, the forecast log "
