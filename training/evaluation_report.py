@@ -365,8 +365,7 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             lines += [
                 f"PPO reward curve (paper Fig. 6): {len(curve)} updates; mean reward per step "
                 f"{_f(first)} over the first {k} updates, {_f(last)} over the last {k} (PPO "
-                "starts from the supervised warm start, so most of the learning happened before "
-                "the curve begins).",
+                "starts from the supervised CNN's weights; see the warm-start ablation below).",
                 "",
                 "![reward](figures/fig6_reward_curve.png)",
                 "",
