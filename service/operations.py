@@ -59,7 +59,7 @@ class Operations:
         """Add the key middleware, the forecast-log route and a last-resort error handler that
         never shows a stack trace. Call it before the app's outer middleware (request log,
         CORS) is added, so that those also see the answers to unauthorised requests."""
-        from service.api import forecast_log
+        from service.api.routers import forecast_log
 
         app.state.operations = self
         app.include_router(forecast_log.router)
