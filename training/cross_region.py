@@ -16,7 +16,13 @@ import json
 from pathlib import Path
 from typing import Any
 
-from training.commands.train import json_ready, make_preset, run_training
+from training.commands.train import (
+    add_override_arguments,
+    apply_overrides,
+    json_ready,
+    make_preset,
+    run_training,
+)
 
 METHODS = ("cnn_ppo", "supervised_cnn", "constant_velocity", "stay_put")
 
@@ -40,6 +46,50 @@ def summarise(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
                 test["cnn_ppo"]["rmse_km"][k] / best_kin[k] - 1.0 for k in range(4)
             ],
         }
+    return out
+
+
+def shrinkage_table(
+    data: Path, run_dirs: dict[str, Path], scales: list[float], threads: int = 1
+) -> dict[str, Any]:
+    """Each rotation's trained actor re-scored on its held-out file with other shrinkages.
+
+    ``run_dirs`` maps a held-out source to its run folder. Returns, per correction_scale, the
+    per-source test RMSE and its ratio to the best kinematic baseline, and the worst case over
+    sources and horizons (the selection criterion of NetworkConfig.correction_scale).
+    """
+    import torch
+
+    from training.commands.train import _baseline_summaries, _load_windows
+    from training.dataset import load_dataset
+    from training.networks import load_actor, with_correction_scale
+    from training.scoring import TorchPolicy, horizon_errors_km, summarise_errors
+
+    torch.set_num_threads(threads)
+    ds = load_dataset(data)
+    out: dict[str, Any] = {}
+    for source, run_dir in run_dirs.items():
+        log = json.loads((run_dir / "train_log.json").read_text())
+        preset = make_preset(log["preset"])
+        _, _, _, test = _load_windows(ds, preset, source)
+        actor, _ = load_actor(run_dir / "actor.pt")
+        base = _baseline_summaries(test)
+        best = [
+            min(base["constant_velocity"]["rmse_km"][k], base["stay_put"]["rmse_km"][k])
+            for k in range(4)
+        ]
+        for lam in scales:
+            policy = TorchPolicy(with_correction_scale(actor, lam))
+            rmse = summarise_errors(horizon_errors_km(policy, test, preset.feature))["rmse_km"]
+            row = out.setdefault(f"{lam:g}", {"sources": {}})
+            row["sources"][source] = {
+                "rmse_km": rmse,
+                "vs_best_kinematic": [rmse[k] / best[k] - 1.0 for k in range(4)],
+            }
+    for row in out.values():
+        row["worst_vs_best_kinematic"] = max(
+            max(r["vs_best_kinematic"]) for r in row["sources"].values()
+        )
     return out
 
 
@@ -82,7 +132,17 @@ def main() -> None:
     parser.add_argument("--train", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--conclusion", default="")
+    parser.add_argument(
+        "--tag", default="", help="run folders RUNS/run-cross{TAG}-S (experiments side by side)"
+    )
+    parser.add_argument(
+        "--shrink-grid",
+        default="",
+        help="comma-separated correction_scale values to re-score each rotation's actor with",
+    )
+    add_override_arguments(parser)
     args = parser.parse_args()
+    preset = apply_overrides(make_preset("full"), args)
     import polars as pl
 
     sources = sorted(
@@ -95,14 +155,14 @@ def main() -> None:
         for source in sources:
             run_training(
                 args.data,
-                args.runs / f"run-cross-{source}",
-                make_preset("full"),
+                args.runs / f"run-cross{args.tag}-{source}",
+                preset,
                 threads=args.threads,
                 skip_ablations=True,
                 holdout_source=source,
             )
     runs = {
-        s: json.loads((args.runs / f"run-cross-{s}" / "train_log.json").read_text())
+        s: json.loads((args.runs / f"run-cross{args.tag}-{s}" / "train_log.json").read_text())
         for s in sources
     }
     doc = {
@@ -111,6 +171,12 @@ def main() -> None:
         "rotations": summarise(runs),
         "conclusion": args.conclusion,
     }
+    if args.shrink_grid:
+        scales = [float(x) for x in args.shrink_grid.split(",")]
+        dirs = {s: args.runs / f"run-cross{args.tag}-{s}" for s in sources}
+        doc["shrinkage"] = shrinkage_table(args.data, dirs, scales, args.threads)
+        for lam, row in doc["shrinkage"].items():
+            print(f"correction_scale {lam}: worst {100 * row['worst_vs_best_kinematic']:+.1f} %")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(json_ready(doc), indent=1) + "\n")
     write_markdown(doc, args.out.with_suffix(".md"))

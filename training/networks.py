@@ -24,7 +24,7 @@ The supervised CNN baseline is the same :class:`Actor` trained by regression on 
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +69,17 @@ class NetworkConfig:
     newest map (its centroid). g = 0 trusts the prior, g = 1 stops the vessel."""
     span_km: float = MAX_STEP_KM
     """Half-width of the raster (the feature configuration's span_km), for the centroid."""
+    straightness_steps: int = 0
+    """0: off. k > 0: keep only the fraction s**straightness_power of the constant-velocity
+    prior, s = |sum of the last k hourly moves| / sum of their lengths (1 on a straight track, 0
+    for a vessel that came back to where it was, read from the window's own maps); the rest of the
+    prior is blended towards stay-put. Evidence every vessel carries in any waters, unlike a
+    learnt gate, which only knows the traffic it was trained on."""
+    straightness_power: float = 1.0
+    """Exponent p of the straightness keep factor (larger: stop sooner)."""
+    correction_scale: float = 1.0
+    """Shrinkage lambda of the learnt correction: the network's tanh output is multiplied by it
+    (1: as trained; below 1 pulls the action towards the kinematic prior). Set after training."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form for checkpoints and the training log."""
@@ -121,14 +132,34 @@ class Actor(nn.Module):
         nn.init.zeros_(self.mean_head.bias)
         self.log_std = nn.Parameter(torch.full((2,), float(config.init_log_std)))
         self.register_buffer("scale_km", torch.tensor(float(config.scale_km)))
+        self.register_buffer(  # from the config, not the weights: set after training
+            "correction_scale", torch.tensor(float(config.correction_scale)), persistent=False
+        )
         self.gate_head: nn.Linear | None = None
         if config.prior_gate:
             self.gate_head = nn.Linear(self.backbone.out_dim, 1)
             nn.init.orthogonal_(self.gate_head.weight, gain=0.01)
             nn.init.constant_(self.gate_head.bias, -4.0)  # g ~ 0.02: start on the prior
+        assert 0 <= config.straightness_steps <= config.in_channels, "straightness_steps > maps"
+        if config.prior_gate or config.straightness_steps > 0:
             cell = 2.0 * config.span_km / config.grid_n
             centres = (torch.arange(config.grid_n, dtype=torch.float32) + 0.5) * cell
             self.register_buffer("cell_centres_km", centres - config.span_km)
+
+    def moves_km(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B, C, 2]`` (right, forward) km of every map's centroid (the hourly moves)."""
+        centres: torch.Tensor = self.cell_centres_km  # type: ignore[assignment]
+        mass = maps.sum(dim=(2, 3)).clamp_min(1e-6)
+        right = (maps.sum(dim=2) * centres).sum(-1) / mass
+        forward = (maps.sum(dim=3) * centres).sum(-1) / mass
+        return torch.stack([right, forward], dim=-1)
+
+    def straightness(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B]`` in [0, 1]: |sum| / sum |.| of the newest ``straightness_steps`` moves."""
+        moves = self.moves_km(maps)[:, -self.config.straightness_steps :]
+        path = torch.linalg.vector_norm(moves, dim=-1).sum(dim=1)
+        net = torch.linalg.vector_norm(moves.sum(dim=1), dim=-1)
+        return (net / path.clamp_min(1e-3)).clamp(0.0, 1.0)
 
     def last_move_km(self, maps: torch.Tensor) -> torch.Tensor:
         """``[B, 2]`` (right, forward) km of the newest map's centroid (its hourly move).
@@ -145,12 +176,19 @@ class Actor(nn.Module):
         """``[B, 2]`` deterministic action in km: ``tanh(W h + b) * scale_km`` (minus the gated
         last move with ``prior_gate``)."""
         scale: torch.Tensor = self.scale_km  # type: ignore[assignment]
+        shrink: torch.Tensor = self.correction_scale  # type: ignore[assignment]
         h = self.backbone(maps)
-        out = torch.tanh(self.mean_head(h)) * scale
+        out = torch.tanh(self.mean_head(h)) * scale * shrink
+        if self.gate_head is None and self.config.straightness_steps == 0:
+            return out
+        # Fraction of the constant-velocity prior kept; the rest is blended towards stay-put.
+        keep = torch.ones_like(out[:, :1])
         if self.gate_head is not None:
-            gate = torch.sigmoid(self.gate_head(h))
-            out = out - gate * self.last_move_km(maps)
-        return out
+            keep = keep * (1.0 - torch.sigmoid(self.gate_head(h)))
+        if self.config.straightness_steps > 0:
+            s = self.straightness(maps).unsqueeze(-1)
+            keep = keep * s.pow(self.config.straightness_power)
+        return out - (1.0 - keep) * self.last_move_km(maps)
 
     def distribution(self, maps: torch.Tensor) -> Normal:
         """The policy's diagonal Gaussian over actions for each state."""
@@ -210,6 +248,15 @@ class ActorCritic(nn.Module):
         """Copy a supervised actor's weights in; the critic's backbone starts from the same CNN."""
         self.actor.load_state_dict(actor.state_dict())
         self.critic.backbone.load_state_dict(actor.backbone.state_dict())
+
+
+def with_correction_scale(actor: Actor, correction_scale: float) -> Actor:
+    """A copy of ``actor`` (eval mode) whose learnt correction is shrunk by ``correction_scale``."""
+    config = replace(actor.config, correction_scale=float(correction_scale))
+    out = Actor(config)
+    out.load_state_dict(actor.state_dict())
+    out.eval()
+    return out
 
 
 def count_parameters(module: nn.Module) -> int:

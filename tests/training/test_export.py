@@ -32,11 +32,21 @@ torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _trained_looking_actor(config: FeatureConfig, seed: int = 0, gate: bool = False) -> Actor:
+def _trained_looking_actor(
+    config: FeatureConfig, seed: int = 0, gate: bool = False, straightness: int = 0
+) -> Actor:
     """An actor whose outputs are far from zero (random weights with a larger last layer)."""
     torch.manual_seed(seed)
     actor = Actor(
-        NetworkConfig(grid_n=config.grid_n, input_scale=1.7, scale_km=20.0, prior_gate=gate)
+        NetworkConfig(
+            grid_n=config.grid_n,
+            input_scale=1.7,
+            scale_km=20.0,
+            prior_gate=gate,
+            straightness_steps=straightness,
+            straightness_power=2.0,
+            correction_scale=0.6 if straightness else 1.0,
+        )
     )
     with torch.no_grad():
         actor.mean_head.weight.normal_(0.0, 0.5)
@@ -46,12 +56,15 @@ def _trained_looking_actor(config: FeatureConfig, seed: int = 0, gate: bool = Fa
     return actor.eval()
 
 
-@pytest.mark.parametrize(("grid_n", "gate"), [(16, True), (16, False), (32, False)])
+@pytest.mark.parametrize(
+    ("grid_n", "gate", "straightness"),
+    [(16, True, 0), (16, True, 10), (16, False, 0), (32, False, 0)],
+)
 def test_onnx_runtime_matches_pytorch_on_random_valid_states(
-    tmp_path: Path, grid_n: int, gate: bool
+    tmp_path: Path, grid_n: int, gate: bool, straightness: int
 ) -> None:
     cfg = FeatureConfig(grid_n=grid_n)
-    actor = _trained_looking_actor(cfg, gate=gate)
+    actor = _trained_looking_actor(cfg, gate=gate, straightness=straightness)
     path = tmp_path / "actor.onnx"
     card = export_actor(
         actor,

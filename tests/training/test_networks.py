@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 import torch
 
@@ -16,6 +18,7 @@ from training.networks import (
     count_parameters,
     load_actor,
     save_actor,
+    with_correction_scale,
 )
 
 torch.set_num_threads(1)
@@ -139,3 +142,67 @@ def test_prior_gate_blends_constant_velocity_into_stay_put() -> None:
         go = decode_action(batch, actor(maps).numpy(), cfg)
     np.testing.assert_allclose(stop, 0.0, atol=1e-4)
     np.testing.assert_allclose(go, moves[:, -1], atol=1e-3)
+
+
+def _track_features(moves_km: np.ndarray) -> tuple[Any, Any, torch.Tensor]:
+    """Features of tracks made of the given ``[B, 10, 2]`` (east, north) hourly moves in km."""
+    from service.features import FeatureConfig, build_features
+    from service.geodesy import from_local_km
+
+    cfg = FeatureConfig(grid_n=16)
+    b = moves_km.shape[0]
+    lat = np.zeros((b, 11))
+    lon = np.zeros((b, 11))
+    lat[:, 0], lon[:, 0] = 50.0, 3.0
+    for k in range(10):
+        lat[:, k + 1], lon[:, k + 1] = from_local_km(
+            lat[:, k], lon[:, k], moves_km[:, k, 0], moves_km[:, k, 1]
+        )
+    batch = build_features(lat, lon, cfg)
+    return cfg, batch, torch.from_numpy(batch.maps)
+
+
+def test_straightness_keeps_the_prior_on_straight_tracks_and_stops_shuttles() -> None:
+    """Straightness read from the maps equals |sum| / sum |.| of the true moves; a straight track
+    keeps constant velocity, a vessel back where it started 10 h ago (a shuttle) stays put."""
+    from service.features import decode_action
+
+    rng = np.random.default_rng(7)
+    straight = np.tile(np.array([[[6.0, 8.0]]]), (1, 10, 1))
+    shuttle = np.tile(np.array([[[5.0, 2.0]], [[-5.0, -2.0]]]), (5, 1)).reshape(1, 10, 2)
+    wander = rng.uniform(-20, 20, (4, 10, 2))
+    moves = np.concatenate([straight, shuttle, wander])
+    cfg, batch, maps = _track_features(moves)
+    actor = Actor(NetworkConfig(grid_n=16, straightness_steps=10, span_km=cfg.span_km))
+    expect = np.linalg.norm(moves.sum(1), axis=-1) / np.linalg.norm(moves, axis=-1).sum(1)
+    got = actor.straightness(maps).detach().numpy()
+    np.testing.assert_allclose(got, expect, atol=1e-3)
+    with torch.no_grad():
+        actor.mean_head.weight.zero_()
+        actor.mean_head.bias.zero_()
+        move = decode_action(batch, actor(maps).numpy(), cfg)
+    np.testing.assert_allclose(move[0], moves[0, -1], atol=1e-3)  # constant velocity
+    np.testing.assert_allclose(move[1], 0.0, atol=1e-3)  # stay-put
+    np.testing.assert_allclose(move[2:], expect[2:, None] * moves[2:, -1], atol=1e-2)
+
+
+def test_correction_scale_shrinks_only_the_learnt_correction_and_survives_a_checkpoint(
+    tmp_path: Path,
+) -> None:
+    """lambda = 0 is the (straightness-blended) prior alone, 0.5 halves the correction, and the
+    setting travels in the checkpoint's config (the buffer itself is not a weight)."""
+    rng = np.random.default_rng(8)
+    _, _, maps = _track_features(rng.uniform(-20, 20, (5, 10, 2)))
+    actor = Actor(NetworkConfig(grid_n=16, prior_gate=True, straightness_steps=4))
+    with torch.no_grad():
+        actor.mean_head.weight.normal_(0.0, 0.5)
+        full = actor(maps)
+        prior = with_correction_scale(actor, 0.0)(maps)
+        half = with_correction_scale(actor, 0.5)(maps)
+    assert float((full - prior).abs().max()) > 0.1
+    torch.testing.assert_close(half, 0.5 * (full + prior))
+    save_actor(tmp_path / "a.pt", with_correction_scale(actor, 0.5))
+    loaded, _ = load_actor(tmp_path / "a.pt")
+    assert loaded.config.correction_scale == 0.5
+    with torch.no_grad():
+        torch.testing.assert_close(loaded(maps), half)

@@ -2,13 +2,21 @@
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.training.cnn_ppo_data import build_dataset
-from training.commands.train import _load_windows, json_ready, make_preset
+from training.commands.train import (
+    _load_windows,
+    add_arguments,
+    apply_overrides,
+    json_ready,
+    make_preset,
+)
 from training.dataset import Dataset
 
 
@@ -48,3 +56,31 @@ def test_presets_and_strict_json(tmp_path: Path) -> None:
         "a": [None, 1.0],
         "b": None,
     }
+
+
+def test_balance_sources_oversamples_every_file_to_the_largest(dataset: Dataset) -> None:
+    preset = dataclasses.replace(make_preset("full"), balance_sources=True)
+    plain, _, val, _ = _load_windows(dataset, make_preset("full"))
+    fit, _, val_b, _ = _load_windows(dataset, preset)
+    source_of = dict(dataset.points.select("voyage_idx", "source").unique().iter_rows())
+    before = np.unique([source_of[int(v)] for v in plain.voyage_idx], return_counts=True)
+    after = np.unique([source_of[int(v)] for v in fit.voyage_idx], return_counts=True)
+    assert list(after[0]) == list(before[0]) and len(after[0]) > 1
+    assert set(after[1]) == {before[1].max()}
+    assert set(fit.voyage_idx) == set(plain.voyage_idx)  # oversampled, nothing new or lost
+    assert len(val_b) == len(val)
+
+
+def test_override_options_change_only_what_is_given() -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    full = make_preset("full")
+    same = apply_overrides(full, parser.parse_args([]))
+    assert same == full
+    args = parser.parse_args(
+        ["--straightness-power", "4", "--correction-scale", "0.5", "--anchor-coef", "0"]
+    )
+    changed = apply_overrides(full, args)
+    assert changed.network["straightness_power"] == 4.0
+    assert changed.correction_scale == 0.5 and changed.ppo.anchor_coef == 0.0
+    assert changed.network["prior_gate"] == full.network["prior_gate"]

@@ -24,6 +24,8 @@ Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.networks.sa
 - ``feature_config``, ``network_config``, ``supervised_config``, ``ppo_config``, ``env``
   (num_envs, reward, own_predictions, augment, max_steps, scale_delta_by_horizon,
   distance_reward_floor): the hyper-parameters;
+- ``correction_scale``: the shrinkage applied to the saved actor's learnt correction (the
+  ``cnn_ppo`` summaries below are of the shrunk actor, ``cnn_ppo_unshrunk`` of the trained one);
 - ``delta_km``: the supervised CNN's mean 1 h haversine error on the fit windows, km;
 - ``supervised``: ``train_time_s``, ``best_epoch``, ``val_1h_mean_km``, ``curve`` (per epoch);
 - ``ppo``: ``train_time_s``, ``env_steps``, ``best_update``, ``best_val_score_km``,
@@ -70,7 +72,14 @@ from service.kinematics import constant_velocity
 from service.model_card import sha256_file
 from training.environment import RewardKind, VoyageEnv
 from training.export import code_revision
-from training.networks import Actor, ActorCritic, NetworkConfig, count_parameters, save_actor
+from training.networks import (
+    Actor,
+    ActorCritic,
+    NetworkConfig,
+    count_parameters,
+    save_actor,
+    with_correction_scale,
+)
 from training.ppo import PPOConfig, PPOResult, train_ppo
 from training.scoring import (
     TorchPolicy,
@@ -110,6 +119,12 @@ class Preset:
     kernel_supervised: SupervisedConfig
     ablation_updates: int
     ablation_supervised: SupervisedConfig
+    balance_sources: bool = False
+    """Oversample the fit windows of each source file to the count of the largest one (so the
+    harbour file, ~65 % of the windows, does not set the model alone)."""
+    correction_scale: float = 1.0
+    """Shrinkage lambda applied to the learnt correction of the saved CNN-PPO actor after
+    training (NetworkConfig.correction_scale; chosen by the cross-region worst case)."""
     seed: int = 1
     repeat_seeds: tuple[int, ...] = ()
     """Extra PPO seeds of the main configuration (reported beside the shipped one, never picked)."""
@@ -154,7 +169,9 @@ def make_preset(name: str) -> Preset:
         return Preset(
             name="full",
             feature=feature,
-            network={"prior_gate": True},
+            # Straightness of the last 10 h sets how much of the constant-velocity prior is kept
+            # (reports/cnn-ppo-cross-region.md: the worst leave-one-region-out case).
+            network={"prior_gate": True, "straightness_steps": 10, "straightness_power": 2.0},
             supervised=sup,
             ppo=PPOConfig(
                 total_updates=100,
@@ -201,6 +218,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--holdout-source",
         default=None,
         help="cross-region: train on the other source files, test on every voyage of this one",
+    )
+    add_override_arguments(parser)
+
+
+def add_override_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options that change a preset's prior, shrinkage and KL anchor (experiments)."""
+    parser.add_argument(
+        "--straightness-steps", type=int, default=None, help="NetworkConfig.straightness_steps"
+    )
+    parser.add_argument(
+        "--straightness-power", type=float, default=None, help="NetworkConfig.straightness_power"
+    )
+    parser.add_argument(
+        "--correction-scale",
+        type=float,
+        default=None,
+        help="shrinkage of the learnt correction applied after training (Preset.correction_scale)",
+    )
+    parser.add_argument(
+        "--anchor-coef", type=float, default=None, help="PPO's KL anchor to the supervised CNN"
+    )
+    parser.add_argument(
+        "--no-prior-gate", action="store_true", help="actor without the learnt prior gate"
+    )
+    parser.add_argument(
+        "--balance-sources", action="store_true", help="oversample fit windows per source file"
+    )
+
+
+def apply_overrides(preset: Preset, args: argparse.Namespace) -> Preset:
+    """``preset`` with the options of :func:`add_override_arguments` that were given."""
+    network = dict(preset.network)
+    if getattr(args, "prior_gate", False):
+        network["prior_gate"] = True
+    if args.no_prior_gate:
+        network["prior_gate"] = False
+    if args.straightness_steps is not None:
+        network["straightness_steps"] = args.straightness_steps
+    if args.straightness_power is not None:
+        network["straightness_power"] = args.straightness_power
+    ppo = preset.ppo
+    if args.anchor_coef is not None:
+        ppo = dataclasses.replace(ppo, anchor_coef=args.anchor_coef)
+    scale = preset.correction_scale if args.correction_scale is None else args.correction_scale
+    balance = preset.balance_sources or args.balance_sources
+    return dataclasses.replace(
+        preset, network=network, ppo=ppo, correction_scale=scale, balance_sources=balance
     )
 
 
@@ -348,6 +412,8 @@ def _load_windows(
     val = train.subset(val_mask)
     fit_plain = plain.subset(~np.isin(plain.voyage_idx, held))
     rng = np.random.default_rng(preset.seed)
+    if preset.balance_sources:
+        fit = _balance_sources(fit, ds.voyages, rng)
     if len(val) > preset.max_val_windows:
         val = val.subset(np.sort(rng.choice(len(val), preset.max_val_windows, replace=False)))
     if preset.max_fit_windows is not None and len(fit) > preset.max_fit_windows:
@@ -360,6 +426,27 @@ def _load_windows(
             )
         )
     return fit, fit_plain, val, test
+
+
+def _balance_sources(windows: Windows, voyages: Any, rng: np.random.Generator) -> Windows:
+    """``windows`` with each source file's windows oversampled (with replacement, on top of one
+    copy of each) to the count of the largest source."""
+    source_of = dict(
+        zip(
+            voyages.get_column("voyage_idx").to_list(),
+            voyages.get_column("source").to_list(),
+            strict=True,
+        )
+    )
+    src = np.array([source_of[int(v)] for v in windows.voyage_idx])
+    names, counts = np.unique(src, return_counts=True)
+    target = int(counts.max())
+    parts = []
+    for name, count in zip(names, counts, strict=True):
+        idx = np.flatnonzero(src == name)
+        extra = rng.choice(idx, target - int(count), replace=True) if count < target else idx[:0]
+        parts.append(np.concatenate([idx, extra]))
+    return windows.subset(np.sort(np.concatenate(parts)).astype(np.int64))
 
 
 def run_training(
@@ -396,6 +483,7 @@ def run_training(
             "root": str(data),
             "manifest_sha256": sha256_file(data / "manifest.json"),
             "offsets_min": list(preset.offsets_min if preset.augment else (0,)),
+            "balance_sources": preset.balance_sources,
             "n_fit_windows": len(fit),
             "n_val_windows": len(val),
             "n_test_windows": len(test),
@@ -461,6 +549,9 @@ def run_training(
         f"CNN-PPO: best validation {ppo.best_score_km:.3f} km at update {ppo.best_update}, "
         f"{ppo.train_time_s:.0f} s"
     )
+    trained = ppo.best_actor
+    shipped = with_correction_scale(trained, preset.correction_scale)
+    log["correction_scale"] = preset.correction_scale
     log["ppo"] = {
         "train_time_s": ppo.train_time_s,
         "env_steps": ppo.env_steps,
@@ -471,7 +562,7 @@ def run_training(
     }
     save_actor(
         out / "actor.pt",
-        ppo.best_actor,
+        shipped,
         {"feature_config": preset.feature.to_dict(), "delta_km": delta},
     )
     log["training_time_s"] = {
@@ -480,12 +571,14 @@ def run_training(
         "cnn_ppo_total": sup.train_time_s + ppo.train_time_s,
     }
     log["validation"] = {
-        "cnn_ppo": _score(ppo.best_actor, val, preset.feature),
+        "cnn_ppo": _score(shipped, val, preset.feature),
+        "cnn_ppo_unshrunk": _score(trained, val, preset.feature),
         "supervised_cnn": _score(sup.actor, val, preset.feature),
         **_baseline_summaries(val),
     }
     log["test"] = {
-        "cnn_ppo": _score(ppo.best_actor, test, preset.feature),
+        "cnn_ppo": _score(shipped, test, preset.feature),
+        "cnn_ppo_unshrunk": _score(trained, test, preset.feature),
         "supervised_cnn": _score(sup.actor, test, preset.feature),
         **_baseline_summaries(test),
     }
@@ -705,9 +798,7 @@ def _write(out: Path, log: dict[str, Any], t_start: float) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts train``."""
-    preset = make_preset(args.preset)
-    if args.prior_gate:
-        preset = dataclasses.replace(preset, network={**preset.network, "prior_gate": True})
+    preset = apply_overrides(make_preset(args.preset), args)
     log = run_training(
         args.data,
         args.out,
