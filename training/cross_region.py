@@ -119,6 +119,45 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
             f"| {source} | {row['n_test_windows']} | {fmt('cnn_ppo')} | {fmt('supervised_cnn')} "
             f"| {fmt('constant_velocity')} | {fmt('stay_put')} | {rel} |"
         )
+    if doc.get("shrinkage"):
+        lines += [
+            "",
+            "Shrinkage of the learnt correction (NetworkConfig.correction_scale, applied after "
+            "training) re-scored on each rotation's held-out file; CNN-PPO vs best kinematic "
+            "at 1 / 2 / 3 / 4 h:",
+            "",
+            "| correction_scale | " + " | ".join(doc["rotations"]) + " | worst |",
+            "| --- | " + " | ".join("---" for _ in doc["rotations"]) + " | --- |",
+        ]
+        for lam, row in doc["shrinkage"].items():
+            cells = [
+                " / ".join(f"{100 * x:+.0f}" for x in row["sources"][s]["vs_best_kinematic"])
+                for s in doc["rotations"]
+            ]
+            worst = 100 * row["worst_vs_best_kinematic"]
+            lines.append(f"| {lam} | " + " | ".join(cells) + f" | {worst:+.0f} % |")
+    if doc.get("experiments"):
+        lines += [
+            "",
+            "## What was tried (same three rotations, full preset, one seed each)",
+            "",
+            "| run | change | "
+            + " | ".join(doc["rotations"])
+            + " | worst | in-region validation score, km |",
+            "| --- | --- | " + " | ".join("---" for _ in doc["rotations"]) + " | --- | --- |",
+        ]
+        for tag, ex in doc["experiments"].items():
+            cells = [
+                " / ".join(f"{100 * x:+.0f}" for x in ex["vs_best_kinematic"].get(s, []))
+                for s in doc["rotations"]
+            ]
+            val = ex.get("in_region_val_score_km")
+            val_txt = f"{val:.3f}" if isinstance(val, float) else "not run"
+            lines.append(
+                f"| {tag} | {ex['change']} | "
+                + " | ".join(cells)
+                + f" | {100 * ex['worst']:+.0f} % | {val_txt} |"
+            )
     lines += ["", doc.get("conclusion", ""), ""]
     path.write_text("\n".join(lines))
 
@@ -139,6 +178,11 @@ def main() -> None:
         "--shrink-grid",
         default="",
         help="comma-separated correction_scale values to re-score each rotation's actor with",
+    )
+    parser.add_argument(
+        "--experiments",
+        default="",
+        help="JSON file of earlier experiments ({run: {change, vs_best_kinematic, worst, ...}})",
     )
     add_override_arguments(parser)
     args = parser.parse_args()
@@ -171,6 +215,8 @@ def main() -> None:
         "rotations": summarise(runs),
         "conclusion": args.conclusion,
     }
+    if args.experiments:
+        doc["experiments"] = json.loads(Path(args.experiments).read_text())
     if args.shrink_grid:
         scales = [float(x) for x in args.shrink_grid.split(",")]
         dirs = {s: args.runs / f"run-cross{args.tag}-{s}" for s in sources}

@@ -134,9 +134,13 @@ def export_actor(
     dataset_manifest_hash: str | None,
     training: dict[str, Any],
     metrics: dict[str, Any],
-    tolerance_km: float = 1e-5,
+    tolerance_km: float = 1e-4,
 ) -> ModelCard:
     """Export ``actor`` to ``onnx_path``, verify it, and write its sidecar; returns the sidecar.
+
+    ``tolerance_km`` (10 cm) leaves room for float32 rounding in the straightness keep factor
+    (sums over every cell of ten maps, raised to straightness_power = 8: about 4e-5 km seen);
+    an export error is orders of magnitude larger.
 
     Raises:
         ModelError: ONNX Runtime disagrees with PyTorch by more than ``tolerance_km``.

@@ -169,9 +169,13 @@ def make_preset(name: str) -> Preset:
         return Preset(
             name="full",
             feature=feature,
-            # Straightness of the last 10 h sets how much of the constant-velocity prior is kept
-            # (reports/cnn-ppo-cross-region.md: the worst leave-one-region-out case).
-            network={"prior_gate": True, "straightness_steps": 10, "straightness_power": 2.0},
+            # Straightness of the last 10 h sets how much of the constant-velocity prior is kept,
+            # and the learnt correction is shrunk to 0 after training: both chosen by the worst
+            # leave-one-region-out case (reports/cnn-ppo-cross-region.md), p = 8 over 2 and 4,
+            # lambda = 0 over 0.25 / 0.5 / 1 (the correction learnt in two regions made the
+            # third worse at every p tried).
+            network={"prior_gate": True, "straightness_steps": 10, "straightness_power": 8.0},
+            correction_scale=0.0,
             supervised=sup,
             ppo=PPOConfig(
                 total_updates=100,
@@ -552,6 +556,7 @@ def run_training(
     trained = ppo.best_actor
     shipped = with_correction_scale(trained, preset.correction_scale)
     log["correction_scale"] = preset.correction_scale
+    log["network_config"] = shipped.config.to_dict()  # the saved actor's, shrinkage included
     log["ppo"] = {
         "train_time_s": ppo.train_time_s,
         "env_steps": ppo.env_steps,
