@@ -51,7 +51,7 @@ from training.evaluation import (
     table,
 )
 from training.evaluation_replay import replay_samples
-from training.networks import load_actor
+from training.networks import NetworkConfig, load_actor
 from training.readers import tracktable_paths
 from training.scoring import TorchPolicy
 from training.supervised import SupervisedConfig
@@ -158,8 +158,11 @@ def _specs(
     budget_s: float,
     max_epochs: int,
     supervised: SupervisedCNN | None,
+    run_logged: dict[str, Any] | None = None,
 ) -> list[MethodSpec]:
-    """Every baseline; the supervised CNN from ``supervised`` or fitted afresh."""
+    """Every baseline; the supervised CNN from ``supervised`` or fitted afresh with the run's
+    logged network and supervised settings (``run_logged``: its train log)."""
+    run_logged = run_logged or {}
     specs: list[MethodSpec] = []
     for method in classical_baselines():
         cls = type(method)
@@ -196,12 +199,20 @@ def _specs(
             )
         )
     else:
-        sup_cfg = SupervisedConfig(epochs=cfg.supervised_epochs, patience=4, seed=cfg.seed)
+        sup_cfg = SupervisedConfig(
+            **{
+                **(run_logged.get("supervised_config") or {}),
+                "epochs": cfg.supervised_epochs,
+                "seed": cfg.seed,
+            }
+        )
+        net_dict = run_logged.get("network_config")
+        net_cfg = NetworkConfig(**net_dict) if net_dict else None
         specs.append(
             MethodSpec(
                 SupervisedCNN.name,
-                lambda: SupervisedCNN(feature_config, sup_cfg),
-                signature=json.dumps([feature_config.to_dict(), sup_cfg.to_dict()]),
+                lambda: SupervisedCNN(feature_config, sup_cfg, network_config=net_cfg),
+                signature=json.dumps([feature_config.to_dict(), sup_cfg.to_dict(), net_dict]),
                 modules=(*COMMON_MODULES, *SUPERVISED_MODULES),
             )
         )
@@ -233,6 +244,7 @@ def cross_region(
     offsets_min: Sequence[int],
     cache: FitCache,
     shipped_revision: str | None = None,
+    train_log: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train on two source files, test on the third, for each file in turn."""
     sources = sorted(dataset.points.get_column("source").unique().to_list())
@@ -258,6 +270,7 @@ def cross_region(
             cfg.cross_budget_s,
             min(cfg.max_epochs, cfg.cross_max_epochs),
             None,
+            train_log,
         )
         cross_run = _cross_run(cfg, held_out)
         if cross_run is not None:
@@ -379,7 +392,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
         supervised.fit_seconds = float(
             train_log.get("training_time_s", {}).get("supervised_cnn", float("nan"))
         )
-    specs = _specs(feature_config, cfg, cfg.neural_budget_s, cfg.max_epochs, supervised)
+    specs = _specs(feature_config, cfg, cfg.neural_budget_s, cfg.max_epochs, supervised, train_log)
     specs.append(
         MethodSpec(
             MODEL_NAME,
@@ -486,6 +499,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
             offsets,
             cache,
             shipped_revision=(policy.card.training or {}).get("code_revision"),
+            train_log=train_log,
         )
     figures = write_figures(doc, runs, by_set, cfg.out / "figures")
     doc["figures"] = [str(p.relative_to(cfg.out)) for p in figures]

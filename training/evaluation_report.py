@@ -512,7 +512,8 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         "rasters; LSTM, GCN and Transformer see the same ten moves as a sequence in the same "
         "frame.",
         "- CNN (supervised): `training.supervised` (the run's checkpoint, the network that set "
-        "delta; fitted afresh in the cross-region rotation).",
+        "delta; fitted afresh in the cross-region rotation with the run's logged network "
+        "configuration and supervised settings).",
         "",
     ]
     tuned = []

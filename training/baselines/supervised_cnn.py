@@ -14,7 +14,7 @@ import numpy as np
 
 from service.features import FeatureConfig
 from service.geodesy import FloatArray
-from training.networks import Actor, load_actor
+from training.networks import Actor, NetworkConfig, load_actor
 from training.supervised import SupervisedConfig, predict_positions, train_supervised_cnn
 
 if TYPE_CHECKING:
@@ -34,9 +34,12 @@ class SupervisedCNN:
         *,
         val_fraction: float = 0.1,
         actor: Actor | None = None,
+        network_config: NetworkConfig | None = None,
     ) -> None:
         self.feature_config = feature_config
         self.config = config or SupervisedConfig()
+        self.network_config = network_config
+        """CNN sizes and prior options (None: :class:`NetworkConfig` defaults for the features)."""
         self.val_fraction = val_fraction
         self.actor = actor
         self.fit_seconds = float("nan")
@@ -63,6 +66,7 @@ class SupervisedCNN:
             train.subset(np.flatnonzero(~is_val)),
             self.config,
             feature_config=self.feature_config,
+            network_config=self.network_config,
             val_windows=train.subset(np.flatnonzero(is_val)) if is_val.any() else None,
         )
         self.actor = result.actor
