@@ -46,6 +46,7 @@ Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.networks.sa
   "arms": {"arm name": {"config", "val", "test" (summaries), "score_km", "best_update",
   "train_time_s", "final_mean_reward", "reward_curve"}}}``; the augmentation arms also hold
   ``supervised_val`` and ``supervised_test`` (the CNN with and without augmentation);
+- the ablation and seed-repeat arms are scored as trained (``correction_scale`` not applied);
 - ``seed_repeats``: ``shipped_seed`` and ``runs`` (per extra PPO seed an arm as above): the
   run-to-run spread of the main configuration;
 - ``checkpoints``: file names of the actors in the run folder.
