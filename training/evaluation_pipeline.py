@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import subprocess
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -52,6 +51,7 @@ from training.evaluation import (
 )
 from training.evaluation_replay import replay_samples
 from training.networks import NetworkConfig, load_actor
+from training.provenance import code_revision
 from training.readers import tracktable_paths
 from training.scoring import TorchPolicy
 from training.supervised import SupervisedConfig
@@ -217,20 +217,6 @@ def _specs(
             )
         )
     return specs
-
-
-def _revision() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=TRAINING_DIR.parent,
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return out.stdout.strip() or None
 
 
 def _source_files() -> dict[str, Path]:
@@ -438,7 +424,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     doc: dict[str, Any] = {
         "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "command": cfg.command,
-        "code_revision": _revision(),
+        "code_revision": code_revision(),
         "config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
         "model": {
             "path": str(cfg.model),

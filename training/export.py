@@ -11,7 +11,6 @@ on random valid states before the sidecar is written.
 from __future__ import annotations
 
 import datetime as dt
-import subprocess
 import warnings
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from service.features import FeatureConfig, build_features
 from service.geodesy import from_local_km
 from service.model_card import ActionSpec, ModelCard, sha256_file, sidecar_path
 from training.networks import Actor
+from training.provenance import code_revision
 
 #: ONNX operator set of the exported graph.
 OPSET = 17
@@ -46,22 +46,6 @@ class DeterministicActor(nn.Module):
         """``tanh(mean head) * scale_km`` of the scaled input."""
         out: torch.Tensor = self.actor.mean(features)
         return out
-
-
-def code_revision(repo: Path | None = None) -> str | None:
-    """``git rev-parse HEAD`` of the working tree (None outside a git checkout)."""
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            cwd=repo or Path(__file__).resolve().parent.parent,
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=10,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return out.stdout.strip() or None
 
 
 def random_valid_states(

@@ -17,7 +17,6 @@ import hashlib
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -42,6 +41,7 @@ from training.dataset import (
     Windows,
     make_windows,
 )
+from training.provenance import code_revision
 from training.readers import ColumnMap, SourceKind, read_file, read_nmea_with_counts
 from training.resampling import MINUTE_S, concat_ranges, resample
 from training.voyages import long_voyages, segment_voyages
@@ -143,20 +143,6 @@ def _raw_frame(fixes: Fixes, columns: list[str]) -> pl.DataFrame:
         "nav_status": fixes.nav_status,
     }
     return pl.DataFrame({name: value for name, value in data.items() if name in columns})
-
-
-def _git_revision() -> str | None:
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "HEAD"],
-            capture_output=True,
-            text=True,
-            check=True,
-            cwd=Path(__file__).resolve().parent,
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return out.stdout.strip() or None
 
 
 def split_voyages(voyage_ids: list[str], test_fraction: float, seed: int) -> np.ndarray:
@@ -456,7 +442,7 @@ def _build(
     manifest: dict[str, Any] = {
         "format": FORMAT,
         "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "code_revision": _git_revision(),
+        "code_revision": code_revision(),
         "vessels": int(mmsi_kept.len()),
         "voyages": int(voyages_df.height),
         "points": int(n_points),

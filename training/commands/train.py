@@ -72,7 +72,6 @@ from service.geodesy import haversine_km
 from service.kinematics import constant_velocity
 from service.model_card import sha256_file
 from training.environment import RewardKind, VoyageEnv
-from training.export import code_revision
 from training.networks import (
     Actor,
     ActorCritic,
@@ -82,6 +81,7 @@ from training.networks import (
     with_correction_scale,
 )
 from training.ppo import PPOConfig, PPOResult, train_ppo
+from training.provenance import code_revision
 from training.scoring import (
     TorchPolicy,
     horizon_errors_km,
