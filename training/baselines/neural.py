@@ -32,14 +32,12 @@ from torch import nn
 from service.features import (
     FeatureBatch,
     FeatureConfig,
-    build_features,
-    decode_action,
     displacements_km,
     features_from_displacements,
     to_frame,
 )
 from service.geodesy import FloatArray
-from service.rollout import rollout, step_positions
+from service.rollout import rollout, rollout_actor
 from training.baselines.base import one_step_targets
 
 if TYPE_CHECKING:
@@ -246,17 +244,8 @@ def sequence_rollout(
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`service.rollout.rollout` for a ``"sequence"`` network: the same sliding window,
     prior and action decoding, with the sequence input in place of the rasters."""
-    lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64)).copy()
-    lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64)).copy()
-    out_lat = np.empty((lat.shape[0], steps))
-    out_lon = np.empty((lat.shape[0], steps))
-    config = model.feature_config
-    for k in range(steps):
-        batch = build_features(lat, lon, config)
-        action = model._act(model._inputs_from(batch, displacements_km(lat, lon)))
-        move = decode_action(batch, action, config)
-        nxt_lat, nxt_lon = step_positions(lat[:, -1], lon[:, -1], move)
-        out_lat[:, k], out_lon[:, k] = nxt_lat, nxt_lon
-        lat = np.concatenate([lat[:, 1:], nxt_lat[:, None]], axis=1)
-        lon = np.concatenate([lon[:, 1:], nxt_lon[:, None]], axis=1)
-    return out_lat, out_lon
+
+    def act(batch: FeatureBatch, lat: FloatArray, lon: FloatArray) -> npt.NDArray[np.float64]:
+        return model._act(model._inputs_from(batch, displacements_km(lat, lon)))
+
+    return rollout_actor(lat_hist_deg, lon_hist_deg, act, model.feature_config, steps)
