@@ -91,8 +91,12 @@ def test_replayed_real_tracks_forecast_like_vts_evaluate(
             else:
                 assert f["method"] == "stay-put"  # tracktable has no SOG/COG
                 lat, lon = stay_put(hist.lat_deg[-1], hist.lon_deg[-1], 4)
-            np.testing.assert_allclose(got[:, 0], lat[0], rtol=0, atol=1e-9)
-            np.testing.assert_allclose(got[:, 1], lon[0], rtol=0, atol=1e-9)
+            # The kinematic paths are float64 end to end; the actor is float32, and ONNX Runtime
+            # may round differently for the API's batch of many vessels than for a batch of one:
+            # 1e-6 deg (about 0.1 m) is far below any forecast error and far above that rounding.
+            atol = 1e-6 if f["method"] == "cnn-ppo" else 1e-9
+            np.testing.assert_allclose(got[:, 0], lat[0], rtol=0, atol=atol)
+            np.testing.assert_allclose(got[:, 1], lon[0], rtol=0, atol=atol)
             checked[f["method"]] = checked.get(f["method"], 0) + 1
     # Real data: most reports are good, a few are GPS jumps; many vessels have the full 10 h.
     assert accepted > 0.97 * len(reports)
