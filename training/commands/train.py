@@ -635,63 +635,29 @@ def run_training(
         "augment": preset.augment,
         "warm_start": True,
     }
-    base = _arm(
-        ctx,
-        _run_ppo(
+
+    def arm(label: str, changes: dict[str, Any], **ppo: Any) -> dict[str, Any]:
+        """One ablation arm: the main configuration with ``changes``, equal PPO budget."""
+        settings = {**base_cfg, **changes}
+        warm = ppo.pop("warm", sup.actor)
+        result = _run_ppo(
             ctx,
-            sup.actor,
+            warm if settings["warm_start"] else None,
             delta,
             updates=n_up,
-            reward=preset.reward,
-            own_predictions=preset.own_predictions,
-            augment=preset.augment,
-            label="ablation main",
-        ),
-        base_cfg,
-    )
+            reward=settings["reward"],
+            own_predictions=settings["own_predictions"],
+            augment=settings["augment"],
+            label=f"ablation {label}",
+            **ppo,
+        )
+        return _arm(ctx, result, settings)
+
+    base = arm("main", {})
     other_reward: RewardKind = "binary" if preset.reward == "distance" else "distance"
-    scratch = _arm(
-        ctx,
-        _run_ppo(
-            ctx,
-            None,
-            delta,
-            updates=n_up,
-            reward=preset.reward,
-            own_predictions=preset.own_predictions,
-            augment=preset.augment,
-            label="ablation scratch",
-        ),
-        {**base_cfg, "warm_start": False},
-    )
-    rew = _arm(
-        ctx,
-        _run_ppo(
-            ctx,
-            sup.actor,
-            delta,
-            updates=n_up,
-            reward=other_reward,
-            own_predictions=preset.own_predictions,
-            augment=preset.augment,
-            label=f"ablation {other_reward}",
-        ),
-        {**base_cfg, "reward": other_reward},
-    )
-    teacher = _arm(
-        ctx,
-        _run_ppo(
-            ctx,
-            sup.actor,
-            delta,
-            updates=n_up,
-            reward=preset.reward,
-            own_predictions=not preset.own_predictions,
-            augment=preset.augment,
-            label="ablation teacher",
-        ),
-        {**base_cfg, "own_predictions": not preset.own_predictions},
-    )
+    scratch = arm("scratch", {"warm_start": False})
+    rew = arm(other_reward, {"reward": other_reward})
+    teacher = arm("teacher", {"own_predictions": not preset.own_predictions})
     # Augmentation off: no reflections, no start offsets, for the CNN and for PPO.
     sup_plain = train_supervised_cnn(
         fit_plain,
@@ -700,41 +666,13 @@ def run_training(
         network_config=network,
         val_windows=val,
     )
-    plain = _arm(
-        ctx,
-        _run_ppo(
-            ctx,
-            sup_plain.actor,
-            delta,
-            updates=n_up,
-            reward=preset.reward,
-            own_predictions=preset.own_predictions,
-            augment=False,
-            fit=fit_plain,
-            label="ablation no-augment",
-        ),
-        {**base_cfg, "augment": False},
-    )
+    plain = arm("no-augment", {"augment": False}, warm=sup_plain.actor, fit=fit_plain)
     plain["supervised_val"] = _score(sup_plain.actor, val, preset.feature)
     plain["supervised_test"] = _score(sup_plain.actor, test, preset.feature)
     base_aug = dict(base)
     base_aug["supervised_val"] = log["validation"]["supervised_cnn"]
     base_aug["supervised_test"] = log["test"]["supervised_cnn"]
-    anchor = _arm(
-        ctx,
-        _run_ppo(
-            ctx,
-            sup.actor,
-            delta,
-            updates=n_up,
-            reward=preset.reward,
-            own_predictions=preset.own_predictions,
-            augment=preset.augment,
-            label="ablation no-anchor",
-            anchor_coef=0.0,
-        ),
-        {**base_cfg, "anchor_coef": 0.0},
-    )
+    anchor = arm("no-anchor", {"anchor_coef": 0.0}, anchor_coef=0.0)
     own_name = "own_predictions" if preset.own_predictions else "teacher_forcing"
     other_name = "teacher_forcing" if preset.own_predictions else "own_predictions"
     log["ablations"] = {
