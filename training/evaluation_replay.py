@@ -187,12 +187,14 @@ def replay_samples(
     *,
     split: str = "test",
     api_policy: ServingPolicy | None = None,
+    window: WindowPolicy | None = None,
 ) -> Replay:
     """The judged protocol's samples for the voyages of ``split``.
 
     ``voyages`` is the dataset's ``voyages.parquet`` (source, mmsi, start_s, end_s, split);
     ``files`` maps a source (file stem) to its tracktable file; with ``api_policy`` every sample
-    also carries the answer of the API's forecasting under the deployed window rules.
+    also carries the answer of the API's forecasting under the deployed window rules (or under
+    ``window``, to measure what another window setting costs).
     """
     stats = ReplayStats()
     rows: list[ReplaySample] = []
@@ -223,6 +225,7 @@ def replay_samples(
                     fixes.lon[keep],
                     stats,
                     api_policy=api_policy,
+                    window=window,
                 )
             )
             if got:
