@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from datetime import UTC, datetime, timedelta
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
@@ -19,21 +19,14 @@ from service.db.migrate import open_database
 from tests.faults.tcp_proxy import TcpProxy
 from tests.service.actor_factory import build_actor
 from tests.service.db.conftest import pg_url as pg_url
+from tests.service.report_factory import steaming_north
 
 T0 = datetime(2020, 6, 30, 0, 0, tzinfo=UTC)
 MMSI = 367_100_001
 
 
 def _reports(n: int) -> list[dict[str, object]]:
-    return [
-        {
-            "mmsi": MMSI,
-            "timestamp": (T0 + timedelta(minutes=10 * i)).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "lat": 40.0 + i * 0.0278,
-            "lon": -74.0,
-        }
-        for i in range(n)
-    ]
+    return steaming_north(n, MMSI, T0)
 
 
 @pytest.fixture

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
-from datetime import UTC, datetime, timedelta
+from datetime import UTC, datetime
 from pathlib import Path
 
 import pytest
@@ -17,6 +17,7 @@ from service.db import repository as repo
 from service.db.migrate import open_database
 from service.errors import ModelError, SchemaError
 from tests.service.actor_factory import build_actor
+from tests.service.report_factory import steaming_north
 
 T0 = datetime(2020, 6, 30, 0, 0, tzinfo=UTC)
 MMSI = 367_000_001
@@ -35,15 +36,7 @@ def _settings(tmp_path: Path, **extra: object) -> Settings:
 
 def _reports(n: int, mmsi: int = MMSI) -> list[dict[str, object]]:
     """A vessel steaming north at about 10 kn, one report every 10 minutes."""
-    return [
-        {
-            "mmsi": mmsi,
-            "timestamp": (T0 + timedelta(minutes=10 * i)).strftime("%Y-%m-%dT%H:%M:%SZ"),
-            "lat": 40.0 + i * 0.0278,
-            "lon": -74.0,
-        }
-        for i in range(n)
-    ]
+    return steaming_north(n, mmsi, T0)
 
 
 def _add_key(settings: Settings, scopes: list[str]) -> str:
