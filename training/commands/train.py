@@ -540,16 +540,21 @@ def run_training(
     )
 
     # ---- CNN-PPO
-    ppo = _run_ppo(
-        ctx,
-        sup.actor,
-        delta,
-        updates=preset.ppo.total_updates,
-        reward=preset.reward,
-        own_predictions=preset.own_predictions,
-        augment=preset.augment,
-        label="cnn-ppo",
-    )
+    def run_main_ppo(label: str, seed: int | None = None) -> PPOResult:
+        """The main configuration's PPO run from the supervised warm start."""
+        return _run_ppo(
+            ctx,
+            sup.actor,
+            delta,
+            updates=preset.ppo.total_updates,
+            reward=preset.reward,
+            own_predictions=preset.own_predictions,
+            augment=preset.augment,
+            label=label,
+            seed=seed,
+        )
+
+    ppo = run_main_ppo("cnn-ppo")
     _log(
         f"CNN-PPO: best validation {ppo.best_score_km:.3f} km at update {ppo.best_update}, "
         f"{ppo.train_time_s:.0f} s"
@@ -700,17 +705,7 @@ def run_training(
     t0 = time.perf_counter()
     repeats = {}
     for seed in preset.repeat_seeds:
-        res = _run_ppo(
-            ctx,
-            sup.actor,
-            delta,
-            updates=preset.ppo.total_updates,
-            reward=preset.reward,
-            own_predictions=preset.own_predictions,
-            augment=preset.augment,
-            label=f"seed {seed}",
-            seed=seed,
-        )
+        res = run_main_ppo(f"seed {seed}", seed=seed)
         repeats[str(seed)] = _arm(ctx, res, {"seed": seed})
     if repeats:
         log["seed_repeats"] = {
