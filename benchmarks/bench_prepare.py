@@ -42,16 +42,16 @@ import polars as pl  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
-from training.cleaning import CleaningConfig, clean  # noqa: E402
-from training.readers import (  # noqa: E402
+from training.data.cleaning import CleaningConfig, clean  # noqa: E402
+from training.data.readers import (  # noqa: E402
     ColumnMap,
     read_generic_csv,
     read_noaa,
     read_traj,
     tracktable_paths,
 )
-from training.resampling import resample  # noqa: E402
-from training.voyages import long_voyages, segment_voyages  # noqa: E402
+from training.data.resampling import resample  # noqa: E402
+from training.data.voyages import long_voyages, segment_voyages  # noqa: E402
 
 NOAA = REPO.parent / "shared" / "data" / "noaa"
 TARGET_ROWS_PER_S = 1_000_000
@@ -158,7 +158,7 @@ def bench_stages(
 CHILD = """
 import json, sys, time
 from pathlib import Path
-from training.pipeline import PrepareConfig, prepare
+from training.data.prepare import PrepareConfig, prepare
 paths = tuple(Path(p) for p in sys.argv[4:])
 t0 = time.perf_counter()
 config = PrepareConfig(source=sys.argv[2], inputs=paths, group_rows=int(sys.argv[3]))

@@ -62,8 +62,8 @@ def free_port() -> int:
 
 def load_reports() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The replay file's reports sorted by time: (mmsi, t_s, lat, lon) arrays."""
-    from training.readers import tracktable_paths
-    from training.readers.tracktable import read_traj
+    from training.data.readers import tracktable_paths
+    from training.data.readers.tracktable import read_traj
 
     (path,) = [p for p in tracktable_paths() if p.name == REPLAY_FILE]
     df = read_traj(path).sort("t_s")

@@ -17,14 +17,14 @@ from pathlib import Path
 
 import numpy as np
 
-from service.ais import MAX_HORIZON_H
 from service.config import Settings
-from service.geodesy import haversine_km
+from service.core.ais import MAX_HORIZON_H
+from service.core.geodesy import haversine_km
 from service.predictor import OnnxPolicy
 from service.resources import window_policy
-from training.dataset import load_dataset
-from training.evaluation_replay import replay_samples
-from training.readers import tracktable_paths
+from training.data.dataset import load_dataset
+from training.data.readers import tracktable_paths
+from training.evaluation.replay import replay_samples
 
 RESOLUTIONS_S = (1, 60, 300, 600)
 

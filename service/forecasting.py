@@ -1,8 +1,9 @@
 """Forecasts from stored windows: the CNN-PPO rollout, or a named kinematic fallback.
 
 For each vessel the stored window becomes the hourly history anchored at its latest fix
-(:func:`service.resample.hourly_history`). A vessel whose continuous track covers the model's
-``history_steps`` hours is rolled out by the actor (:func:`service.rollout.rollout`, the same loop
+(:func:`service.core.resample.hourly_history`). A vessel whose continuous track covers the model's
+``history_steps`` hours is rolled out by the actor (:func:`service.core.rollout.rollout`, the same
+loop
 ``vts evaluate`` uses), all such vessels of a request together: one ONNX Runtime call per forecast
 step for the whole batch, never a loop over vessels. Every other vessel gets a named fallback, in
 this order of preference:
@@ -25,12 +26,12 @@ from typing import Final, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from service.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
-from service.features import FeatureConfig
-from service.geodesy import FloatArray, unwrap_lon_deg, wrap_lon_deg
-from service.kinematics import constant_velocity, dead_reckoning, stay_put
-from service.resample import HourlyHistory, hourly_history
-from service.rollout import rollout
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.core.features import FeatureConfig
+from service.core.geodesy import FloatArray, unwrap_lon_deg, wrap_lon_deg
+from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.core.resample import HourlyHistory, hourly_history
+from service.core.rollout import rollout
 from service.window_store import Track
 
 
@@ -106,7 +107,7 @@ _KEY_STRIDE: Final = float(2**33)
 
 @dataclass(frozen=True)
 class HourlyHistories:
-    """:class:`service.resample.HourlyHistory` of many vessels as arrays ``[B, S + 1]``."""
+    """:class:`service.core.resample.HourlyHistory` of many vessels as arrays ``[B, S + 1]``."""
 
     t_s: FloatArray
     lat_deg: FloatArray
@@ -118,7 +119,7 @@ class HourlyHistories:
 def hourly_histories(
     tracks: Sequence[Track], *, steps: int = HISTORY_STEPS, max_gap_s: float = VOYAGE_GAP_S
 ) -> HourlyHistories:
-    """:func:`service.resample.hourly_history` of every track, in one vectorised pass.
+    """:func:`service.core.resample.hourly_history` of every track, in one vectorised pass.
 
     The same arithmetic as the per-track function (continuity from the last gap above
     ``max_gap_s``, clamped linear interpolation with ``np.interp``'s formula, longitude unwrapped
@@ -147,7 +148,7 @@ def hourly_histories(
     ends = np.cumsum(counts)
     starts = ends - counts
     vessel = np.repeat(np.arange(b), counts)
-    # Continuous since the first fix after the last gap (service.resample.continuous_since_s).
+    # Continuous since the first fix after the last gap (service.core.resample.continuous_since_s).
     after_gap = np.full(t.size, -1, np.int64)
     gap = np.flatnonzero(np.diff(t) > max_gap_s) + 1
     gap = gap[np.isin(gap, starts, invert=True)]

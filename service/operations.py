@@ -27,12 +27,12 @@ from sqlalchemy.exc import IntegrityError
 
 from service.auth import ApiKeyMiddleware, KeyGuard, KeySnapshot, load_snapshot
 from service.config import Settings
+from service.core.model_card import ModelCard, sidecar_path
 from service.db.engine import Database
 from service.db.forecast_log import ForecastLogCollector, ForecastLogWriter
 from service.db.migrate import open_database
 from service.db.repository import record_model_load, verify_model_file
 from service.errors import DatabaseUnavailableError, ModelError
-from service.model_card import ModelCard, sidecar_path
 from service.resources import Resources
 
 log = logging.getLogger("vts.operations")

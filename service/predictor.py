@@ -17,9 +17,9 @@ import numpy as np
 import numpy.typing as npt
 import onnxruntime as ort
 
+from service.core.features import FeatureConfig
+from service.core.model_card import ModelCard, sha256_file, sidecar_path
 from service.errors import ModelError
-from service.features import FeatureConfig
-from service.model_card import ModelCard, sha256_file, sidecar_path
 
 #: The only execution provider the service uses (one worker per process, scaled by replicas).
 EXECUTION_PROVIDER = "CPUExecutionProvider"

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Final
 
-from service.ais import (
+from service.core.ais import (
     COG_NOT_AVAILABLE_DEG,
     COURSE_FLIP_WINDOW_S,
     HEADING_NOT_AVAILABLE_DEG,
@@ -33,8 +33,8 @@ from service.ais import (
     SOG_NOT_AVAILABLE_KN,
     NavigationStatus,
 )
+from service.core.geodesy import implied_speed_kn
 from service.errors import InvalidReportError
-from service.geodesy import implied_speed_kn
 
 #: Positions are kept to 1e-7 deg (about 1 cm; AIS resolves 1/600,000 deg).
 DEG_SCALE: Final = 10_000_000

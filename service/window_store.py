@@ -47,15 +47,15 @@ from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import NoScriptError, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
-from service.ais import (
+from service.core.ais import (
     COURSE_FLIP_WINDOW_S,
     MAX_COURSE_CHANGE_DEG,
     MAX_SOG_KN,
     METERS_PER_NM,
     VOYAGE_GAP_S,
 )
+from service.core.geodesy import EARTH_RADIUS_KM, FloatArray
 from service.errors import StoreUnavailableError
-from service.geodesy import EARTH_RADIUS_KM, FloatArray
 from service.report_validation import (
     DEG_SCALE,
     TENTHS,

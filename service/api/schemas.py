@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
+from service.core.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
 from service.forecasting import Forecast
 from service.report_validation import format_timestamp
 

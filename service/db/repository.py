@@ -15,9 +15,9 @@ from typing import Any
 from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session
 
+from service.core.model_card import ModelCard, sha256_file
 from service.db.models import SCOPES, ApiKey, ForecastLogEntry, ModelRecord
 from service.errors import ModelError
-from service.model_card import ModelCard, sha256_file
 
 # --- model registry -------------------------------------------------------------------------
 

@@ -2,7 +2,8 @@
 
 The graph is ``tanh(flatten(features) @ W + b) * scale_km`` with fixed random weights: input
 ``features`` ``[B, C, N, N]`` float32, output ``action_km`` ``[B, 2]``, dynamic batch, plus its
-:class:`service.model_card.ModelCard` sidecar with the true sha256. Tests use it until (and beside)
+:class:`service.core.model_card.ModelCard` sidecar with the true sha256. Tests use it until (and
+beside)
 the committed ``models/cnn_ppo_actor.onnx``.
 """
 
@@ -14,8 +15,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from service.features import FeatureConfig
-from service.model_card import ActionSpec, ModelCard, sha256_file, sidecar_path
+from service.core.features import FeatureConfig
+from service.core.model_card import ActionSpec, ModelCard, sha256_file, sidecar_path
 
 OPSET = 17
 

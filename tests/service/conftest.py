@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.config import DEFAULT_MODEL_PATH, Settings
-from service.features import FeatureConfig
+from service.core.features import FeatureConfig
 from tests.service.actor_factory import build_actor
 
 #: The small test actor: the exported model's I/O on a 16 x 16 raster.

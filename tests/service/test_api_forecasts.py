@@ -12,11 +12,11 @@ from fastapi.testclient import TestClient
 
 from service.api.deps import get_predictor
 from service.api.schemas import ForecastBatch, ForecastOut
-from service.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.core.resample import hourly_history
+from service.core.rollout import rollout
 from service.predictor import OnnxPolicy
 from service.report_validation import format_timestamp
-from service.resample import hourly_history
-from service.rollout import rollout
 
 MMSI = 367_000_001
 T0 = 1_593_475_200  # 2020-06-30T00:00:00Z

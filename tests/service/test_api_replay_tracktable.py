@@ -2,7 +2,8 @@
 
 At several moments of the replay every vessel is forecast through ``POST /v1/forecasts``; each
 ``cnn-ppo`` forecast must equal what ``vts evaluate`` computes for the same hourly history
-(``training.evaluation.PolicyForecaster``: :func:`service.rollout.rollout` with the OnnxPolicy),
+(``training.evaluation.comparison.PolicyForecaster``: :func:`service.core.rollout.rollout` with
+the OnnxPolicy),
 and each fallback must equal its kinematic baseline.
 """
 
@@ -17,12 +18,12 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.kinematics import constant_velocity, stay_put
+from service.core.kinematics import constant_velocity, stay_put
+from service.core.resample import hourly_history
 from service.predictor import OnnxPolicy
 from service.report_validation import format_timestamp
-from service.resample import hourly_history
-from training.evaluation import PolicyForecaster
-from training.readers.tracktable import read_traj
+from training.data.readers.tracktable import read_traj
+from training.evaluation.comparison import PolicyForecaster
 
 TRAJ = "VirginiaBeach_2020_06_04_to_06_filtered.traj"
 

@@ -6,14 +6,14 @@ import numpy as np
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from service.features import (
+from service.core.features import (
     FeatureConfig,
     build_features,
     decode_action,
     encode_target,
     features_from_displacements,
 )
-from service.geodesy import from_local_km
+from service.core.geodesy import from_local_km
 
 ONEHOT_NORTH = FeatureConfig(grid_n=32, encoding="onehot", frame="north", prior="none")
 

@@ -1,4 +1,4 @@
-"""The vectorised hourly histories equal service.resample.hourly_history bit for bit."""
+"""The vectorised hourly histories equal service.core.resample.hourly_history bit for bit."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.core.geodesy import wrap_lon_deg
 from service.forecasting import Method, forecast_tracks, history_of, hourly_histories
-from service.geodesy import wrap_lon_deg
 from service.window_store import Track
-from training.readers.tracktable import read_traj
+from training.data.readers.tracktable import read_traj
 
 
 def make_track(mmsi: int, t: np.ndarray, lat: np.ndarray, lon: np.ndarray) -> Track:

@@ -6,8 +6,8 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from service import geodesy
-from service.ais import MAX_STEP_KM
+from service.core import geodesy
+from service.core.ais import MAX_STEP_KM
 
 lats = st.floats(-80, 80)
 lons = st.floats(-180, 179.999)

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from service.features import FeatureConfig
-from service.geodesy import destination, haversine_km
-from service.kinematics import constant_velocity, dead_reckoning, stay_put
-from service.resample import hourly_history, interp_track
-from service.rollout import rollout
+from service.core.features import FeatureConfig
+from service.core.geodesy import destination, haversine_km
+from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.core.resample import hourly_history, interp_track
+from service.core.rollout import rollout
 
 
 def _straight(n: int, lat0: float = 40.0, lon0: float = -70.0, km_h: float = 18.52):

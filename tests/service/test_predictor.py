@@ -10,11 +10,11 @@ import onnxruntime as ort
 import pytest
 
 from service.config import DEFAULT_MODEL_PATH
+from service.core.features import FeatureConfig, build_features
+from service.core.model_card import sidecar_path
+from service.core.rollout import rollout
 from service.errors import ModelError
-from service.features import FeatureConfig, build_features
-from service.model_card import sidecar_path
 from service.predictor import OnnxPolicy
-from service.rollout import rollout
 from tests.service.actor_factory import build_actor
 
 

@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from service.geodesy import destination
+from service.core.geodesy import destination
 from service.report_validation import Fix
 from service.window_store import (
     IngestResult,

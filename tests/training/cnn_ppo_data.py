@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from training.dataset import Dataset, load_dataset
-from training.pipeline import PrepareConfig, prepare
-from training.readers import tracktable_paths
+from training.data.dataset import Dataset, load_dataset
+from training.data.prepare import PrepareConfig, prepare
+from training.data.readers import tracktable_paths
 
 
 def build_dataset(root: Path) -> Dataset:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from training.cleaning import Fixes
+from training.data.cleaning import Fixes
 
 
 def make_fixes(

@@ -7,9 +7,9 @@ import pytest
 import torch
 from torch import nn
 
-from service.features import FeatureConfig
-from service.geodesy import destination, from_local_km, haversine_km
-from service.kinematics import constant_velocity, dead_reckoning
+from service.core.features import FeatureConfig
+from service.core.geodesy import destination, from_local_km, haversine_km
+from service.core.kinematics import constant_velocity, dead_reckoning
 from training.baselines import (
     ConstantVelocity,
     DeadReckoning,
@@ -30,7 +30,7 @@ from training.baselines.kalman import kalman_cv_forecast_km
 from training.baselines.neural import sequence_inputs
 from training.baselines.polynomial import GRID as POLY_GRID
 from training.baselines.polynomial import polynomial_forecast_km
-from training.dataset import WINDOW_POINTS, Windows
+from training.data.dataset import WINDOW_POINTS, Windows
 
 torch.set_num_threads(1)
 

@@ -10,8 +10,8 @@ import polars as pl
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.geodesy import destination, haversine_km, implied_speed_kn
-from training.cleaning import (
+from service.core.geodesy import destination, haversine_km, implied_speed_kn
+from training.data.cleaning import (
     DROP_REASONS,
     BBox,
     CleaningConfig,
@@ -19,7 +19,7 @@ from training.cleaning import (
     clean,
     sequential_filter,
 )
-from training.readers import read_noaa
+from training.data.readers import read_noaa
 
 MMSI = 367_000_001
 
@@ -288,7 +288,7 @@ def test_fast_chain_filter_equals_the_reference_loop(
         vessel_type=np.full(t.size, -1, np.int16),
         nav_status=np.full(t.size, -1, np.int16),
     )
-    from training.cleaning import _group_start, _implied_speed_rule
+    from training.data.cleaning import _group_start, _implied_speed_rule
 
     bad, violates, restart = _implied_speed_rule(fixes.t_s, fixes.lat, fixes.lon, 30.0, 600.0)
     start = _group_start(fixes.mmsi)

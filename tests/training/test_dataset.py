@@ -12,10 +12,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.errors import DataFormatError
-from training.cleaning import CleaningConfig
-from training.dataset import ORIGIN, WINDOW_POINTS, Windows, load_dataset, make_windows
-from training.pipeline import PrepareConfig, prepare, split_voyages
-from training.readers import ColumnMap
+from training.data.cleaning import CleaningConfig
+from training.data.dataset import ORIGIN, WINDOW_POINTS, Windows, load_dataset, make_windows
+from training.data.prepare import PrepareConfig, prepare, split_voyages
+from training.data.readers import ColumnMap
 
 
 def minute_points(voyage_minutes: list[int], t0: int = 1_600_000_020) -> pl.DataFrame:
@@ -269,8 +269,8 @@ def test_windows_from_raw_fixes_never_span_a_report_gap_over_one_hour(
     steps: list[tuple[int, int]],
 ) -> None:
     from tests.training.helpers import make_fixes
-    from training.resampling import resample
-    from training.voyages import segment_voyages
+    from training.data.resampling import resample
+    from training.data.voyages import segment_voyages
 
     vessel = np.sort(np.array([s[0] for s in steps]))
     t = 1_600_000_000 + np.cumsum([s[1] for s in steps]).astype(np.int64)

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.ais import HISTORY_STEPS
-from service.features import FeatureConfig, build_features, displacements_km, encode_target
+from service.core.ais import HISTORY_STEPS
+from service.core.features import FeatureConfig, build_features, displacements_km, encode_target
 from tests.training.cnn_ppo_data import build_dataset
-from training.augment import offset_windows, reflect_windows, rotate_windows
-from training.dataset import Dataset, Windows
-from training.environment import VoyageEnv, reward_from_error
+from training.data.dataset import Dataset, Windows
+from training.model.augment import offset_windows, reflect_windows, rotate_windows
+from training.model.environment import VoyageEnv, reward_from_error
 
 CFG = FeatureConfig(grid_n=32, encoding="bilinear", frame="motion", prior="constant_velocity")
 H = HISTORY_STEPS + 1

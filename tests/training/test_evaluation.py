@@ -12,15 +12,17 @@ import numpy as np
 import polars as pl
 import pytest
 
-from service.features import FeatureConfig
-from service.geodesy import destination, from_local_km
-from service.kinematics import constant_velocity
-from service.model_card import sha256_file
+from service.core.features import FeatureConfig
+from service.core.geodesy import destination, from_local_km
+from service.core.kinematics import constant_velocity
+from service.core.model_card import sha256_file
 from tests.service.actor_factory import build_actor
 from training.baselines import KalmanCV
-from training.cleaning import clean
-from training.dataset import WINDOW_POINTS, Windows
-from training.evaluation import (
+from training.data.cleaning import clean
+from training.data.dataset import WINDOW_POINTS, Windows
+from training.data.prepare import PrepareConfig, prepare
+from training.data.readers import tracktable_paths
+from training.evaluation.comparison import (
     FitCache,
     MethodSpec,
     SampleSet,
@@ -33,9 +35,7 @@ from training.evaluation import (
     summarise,
     verdict_words,
 )
-from training.evaluation_replay import ReplayStats, replay_track
-from training.pipeline import PrepareConfig, prepare
-from training.readers import tracktable_paths
+from training.evaluation.replay import ReplayStats, replay_track
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -13,12 +13,12 @@ import onnx
 import pytest
 import torch
 
-from service.features import FeatureConfig
-from service.model_card import ModelCard, sha256_file, sidecar_path
+from service.core.features import FeatureConfig
+from service.core.model_card import ModelCard, sha256_file, sidecar_path
+from service.core.rollout import rollout
 from service.predictor import OnnxPolicy
-from service.rollout import rollout
 from tests.training.cnn_ppo_data import build_dataset
-from training.export import (
+from training.model.export import (
     INPUT_NAME,
     OPSET,
     OUTPUT_NAME,
@@ -26,7 +26,7 @@ from training.export import (
     onnx_session,
     random_valid_states,
 )
-from training.networks import Actor, NetworkConfig
+from training.model.networks import Actor, NetworkConfig
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[2]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from training.networks import (
+from training.model.networks import (
     Actor,
     ActorCritic,
     Backbone,
@@ -115,8 +115,8 @@ def test_prior_gate_blends_constant_velocity_into_stay_put() -> None:
     prior (constant velocity); the gate reads the last move back from the newest map exactly."""
     import numpy as np
 
-    from service.features import FeatureConfig, build_features, decode_action
-    from service.geodesy import from_local_km
+    from service.core.features import FeatureConfig, build_features, decode_action
+    from service.core.geodesy import from_local_km
 
     cfg = FeatureConfig(grid_n=16)
     rng = np.random.default_rng(4)
@@ -146,8 +146,8 @@ def test_prior_gate_blends_constant_velocity_into_stay_put() -> None:
 
 def _track_features(moves_km: np.ndarray) -> tuple[Any, Any, torch.Tensor]:
     """Features of tracks made of the given ``[B, 10, 2]`` (east, north) hourly moves in km."""
-    from service.features import FeatureConfig, build_features
-    from service.geodesy import from_local_km
+    from service.core.features import FeatureConfig, build_features
+    from service.core.geodesy import from_local_km
 
     cfg = FeatureConfig(grid_n=16)
     b = moves_km.shape[0]
@@ -165,7 +165,7 @@ def _track_features(moves_km: np.ndarray) -> tuple[Any, Any, torch.Tensor]:
 def test_straightness_keeps_the_prior_on_straight_tracks_and_stops_shuttles() -> None:
     """Straightness read from the maps equals |sum| / sum |.| of the true moves; a straight track
     keeps constant velocity, a vessel back where it started 10 h ago (a shuttle) stays put."""
-    from service.features import decode_action
+    from service.core.features import decode_action
 
     rng = np.random.default_rng(7)
     straight = np.tile(np.array([[[6.0, 8.0]]]), (1, 10, 1))

@@ -9,8 +9,8 @@ import numpy as np
 import polars as pl
 import pytest
 
-from training.cleaning import CleaningConfig, clean
-from training.readers import read_nmea, read_nmea_with_counts
+from training.data.cleaning import CleaningConfig, clean
+from training.data.readers import read_nmea, read_nmea_with_counts
 
 #: ../shared/data/README.md: sentences, position reports (with a position), vessels.
 LOGS = {

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 import torch
 
-from service.features import FeatureConfig
+from service.core.features import FeatureConfig
 from tests.training.cnn_ppo_data import build_dataset
-from training.dataset import Dataset
-from training.environment import VoyageEnv
-from training.networks import ActorCritic, NetworkConfig
-from training.ppo import PPOConfig, compute_gae, ppo_loss, train_ppo
+from training.data.dataset import Dataset
+from training.model.environment import VoyageEnv
+from training.model.networks import ActorCritic, NetworkConfig
+from training.model.ppo import PPOConfig, compute_gae, ppo_loss, train_ppo
 
 torch.set_num_threads(1)
 

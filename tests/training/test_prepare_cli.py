@@ -9,7 +9,7 @@ from pathlib import Path
 
 import polars as pl
 
-from training.dataset import load_dataset
+from training.data.dataset import load_dataset
 
 REPO = Path(__file__).resolve().parents[2]
 

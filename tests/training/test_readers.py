@@ -12,7 +12,13 @@ import pytest
 from polars.testing import assert_frame_equal
 
 from service.errors import DataFormatError
-from training.readers import ColumnMap, read_generic_csv, read_noaa, read_traj, tracktable_paths
+from training.data.readers import (
+    ColumnMap,
+    read_generic_csv,
+    read_noaa,
+    read_traj,
+    tracktable_paths,
+)
 
 NOAA_FILES = {
     "marinecadastre_2022-01-03_first100k.csv": 99_999,

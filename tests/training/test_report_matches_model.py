@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from service.model_card import ModelCard, sha256_file, sidecar_path
+from service.core.model_card import ModelCard, sha256_file, sidecar_path
 
 REPO = Path(__file__).resolve().parents[2]
 MODEL = REPO / "models" / "cnn_ppo_actor.onnx"

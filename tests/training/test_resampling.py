@@ -6,12 +6,12 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.resample import interp_track
+from service.core.resample import interp_track
 from tests.training.helpers import make_fixes
-from training.cleaning import clean
-from training.readers import read_traj, tracktable_paths
-from training.resampling import resample
-from training.voyages import long_voyages, segment_voyages
+from training.data.cleaning import clean
+from training.data.readers import read_traj, tracktable_paths
+from training.data.resampling import resample
+from training.data.voyages import long_voyages, segment_voyages
 
 
 def one_voyage(fixes):

@@ -17,7 +17,7 @@ from training.commands.train import (
     json_ready,
     make_preset,
 )
-from training.dataset import Dataset
+from training.data.dataset import Dataset
 
 
 @pytest.fixture(scope="module")

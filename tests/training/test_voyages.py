@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from tests.training.helpers import make_fixes
-from training.voyages import long_voyages, segment_voyages
+from training.data.voyages import long_voyages, segment_voyages
 
 
 def test_a_gap_over_one_hour_splits_and_one_of_exactly_one_hour_does_not() -> None:

@@ -8,12 +8,13 @@
   BP (:mod:`~training.baselines.bp`), LSTM (:mod:`~training.baselines.lstm`), GCN
   (:mod:`~training.baselines.gcn`), Transformer (:mod:`~training.baselines.transformer`).
 
-The supervised CNN comes from :mod:`training.supervised` (it also sets CNN-PPO's reward delta).
+The supervised CNN comes from :mod:`training.model.supervised` (it also sets CNN-PPO's reward
+delta).
 """
 
 from __future__ import annotations
 
-from service.features import FeatureConfig
+from service.core.features import FeatureConfig
 from training.baselines.base import Forecaster
 from training.baselines.bp import make_bp
 from training.baselines.gcn import make_gcn

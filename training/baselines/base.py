@@ -3,7 +3,7 @@
 A :class:`Forecaster` is fitted once on training windows and then forecasts ``steps`` hourly
 positions after each history of ``HISTORY_STEPS + 1`` hourly positions. Methods that predict one
 hour at a time (the learnt ones) are rolled out autoregressively: each predicted position joins
-the window, exactly as :func:`service.rollout.rollout` does for CNN-PPO.
+the window, exactly as :func:`service.core.rollout.rollout` does for CNN-PPO.
 """
 
 from __future__ import annotations
@@ -13,17 +13,17 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 
-from service.ais import HISTORY_STEPS
-from service.features import (
+from service.core.ais import HISTORY_STEPS
+from service.core.features import (
     FeatureConfig,
     displacements_km,
     encode_target,
     features_from_displacements,
 )
-from service.geodesy import FloatArray, to_local_km
+from service.core.geodesy import FloatArray, to_local_km
 
 if TYPE_CHECKING:
-    from training.dataset import Windows
+    from training.data.dataset import Windows
 
 #: Column of the origin (the latest history point) in a dataset window.
 ORIGIN = HISTORY_STEPS
@@ -75,7 +75,7 @@ def one_step_targets(
     action ``[S, 2]`` (km, window frame) that reaches the true next hourly position.
 
     This is the supervised target every learnt baseline is trained on: the same
-    :func:`service.features.encode_target` the supervised CNN and CNN-PPO use. States are built
+    :func:`service.core.features.encode_target` the supervised CNN and CNN-PPO use. States are built
     in chunks so that the rasters of all windows never sit in memory at once.
     """
     lat, lon = history(windows)

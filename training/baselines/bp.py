@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from service.features import FeatureConfig
+from service.core.features import FeatureConfig
 from training.baselines.neural import NeuralForecaster, NeuralTrainConfig
 
 

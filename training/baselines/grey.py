@@ -16,13 +16,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from service.ais import HISTORY_STEPS, MAX_HORIZON_H
-from service.geodesy import FloatArray, from_local_km
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
+from service.core.geodesy import FloatArray, from_local_km
 from training.baselines.base import local_history_km
 from training.baselines.tuning import grid_search
 
 if TYPE_CHECKING:
-    from training.dataset import Windows
+    from training.data.dataset import Windows
 
 #: Candidate (points, sub-samples per hour, shift km).
 GRID = tuple(

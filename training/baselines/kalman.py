@@ -14,13 +14,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from service.ais import MAX_HORIZON_H
-from service.geodesy import FloatArray, from_local_km
+from service.core.ais import MAX_HORIZON_H
+from service.core.geodesy import FloatArray, from_local_km
 from training.baselines.base import local_history_km
 from training.baselines.tuning import grid_search
 
 if TYPE_CHECKING:
-    from training.dataset import Windows
+    from training.data.dataset import Windows
 
 #: Candidate process-noise densities (km^2/h^3) for a measurement noise of 1 km.
 Q_GRID = tuple(float(q) for q in np.logspace(-3, 3, 13))

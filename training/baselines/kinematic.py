@@ -1,6 +1,7 @@
 """The kinematic forecasts an operator already has, wrapped as :class:`Forecaster`\\ s.
 
-They reuse :mod:`service.kinematics` (the service's fallbacks), so the evaluation scores exactly
+They reuse :mod:`service.core.kinematics` (the service's fallbacks), so the evaluation scores
+exactly
 what the API would answer with. Nothing is fitted.
 """
 
@@ -10,11 +11,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from service.geodesy import FloatArray
-from service.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.core.geodesy import FloatArray
+from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
 
 if TYPE_CHECKING:
-    from training.dataset import Windows
+    from training.data.dataset import Windows
 
 
 class StayPut:
@@ -55,7 +56,7 @@ class ConstantVelocity:
         cog_deg: FloatArray,
         steps: int,
     ) -> tuple[FloatArray, FloatArray]:
-        """See :func:`service.kinematics.constant_velocity`."""
+        """See :func:`service.core.kinematics.constant_velocity`."""
         return constant_velocity(hist_lat_deg, hist_lon_deg, steps)
 
 
@@ -80,7 +81,7 @@ class DeadReckoning:
         cog_deg: FloatArray,
         steps: int,
     ) -> tuple[FloatArray, FloatArray]:
-        """See :func:`service.kinematics.dead_reckoning`; NaN rows where SOG or COG is NaN."""
+        """See :func:`service.core.kinematics.dead_reckoning`; NaN rows where SOG or COG is NaN."""
         sog = np.asarray(sog_kn, np.float64)
         cog = np.asarray(cog_deg, np.float64)
         known = np.isfinite(sog) & np.isfinite(cog)

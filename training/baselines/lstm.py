@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from service.features import FeatureConfig
+from service.core.features import FeatureConfig
 from training.baselines.neural import SEQUENCE_FEATURES, NeuralForecaster, NeuralTrainConfig
 
 

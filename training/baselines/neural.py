@@ -3,10 +3,11 @@
 Every neural baseline (BP, LSTM, GCN, Transformer) learns the same thing as the supervised CNN and
 CNN-PPO: from a window's state, the action (km, window frame, a correction to the feature
 configuration's prior) that reaches the next hourly position, built with
-:func:`service.features.encode_target`. Two input kinds exist:
+:func:`service.core.features.encode_target`. Two input kinds exist:
 
-- ``"maps"``: the feature matrix ``[B, C, N, N]`` itself (:func:`service.features.build_features`);
-  forecasts go through :func:`service.rollout.rollout`, the loop the service uses;
+- ``"maps"``: the feature matrix ``[B, C, N, N]`` itself
+(:func:`service.core.features.build_features`);
+  forecasts go through :func:`service.core.rollout.rollout`, the loop the service uses;
 - ``"sequence"``: the ten hourly displacements and positions of the window, in the same frame as
   the maps, as a ``[B, 10, 4]`` sequence (right/forward displacement and position relative to the
   origin, scaled by the raster half-width); forecasts go through :func:`sequence_rollout`, the
@@ -29,19 +30,19 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
-from service.features import (
+from service.core.features import (
     FeatureBatch,
     FeatureConfig,
     displacements_km,
     features_from_displacements,
     to_frame,
 )
-from service.geodesy import FloatArray
-from service.rollout import rollout, rollout_actor
+from service.core.geodesy import FloatArray
+from service.core.rollout import rollout, rollout_actor
 from training.baselines.base import one_step_targets
 
 if TYPE_CHECKING:
-    from training.dataset import Windows
+    from training.data.dataset import Windows
 
 InputKind = Literal["maps", "sequence"]
 
@@ -213,7 +214,7 @@ class NeuralForecaster:
 
     # -- forecasting ----------------------------------------------------------------------------
     def policy(self, maps: npt.NDArray[np.float32]) -> npt.NDArray[np.float64]:
-        """The fitted network as a :data:`service.rollout.Policy` (``"maps"`` input only)."""
+        """The fitted network as a :data:`service.core.rollout.Policy` (``"maps"`` input only)."""
         assert self.input_kind == "maps", f"{self.name} takes sequences, not feature maps"
         return self._act(torch.from_numpy(np.ascontiguousarray(maps, np.float32)))
 
@@ -242,7 +243,7 @@ class NeuralForecaster:
 def sequence_rollout(
     lat_hist_deg: FloatArray, lon_hist_deg: FloatArray, model: NeuralForecaster, steps: int
 ) -> tuple[FloatArray, FloatArray]:
-    """:func:`service.rollout.rollout` for a ``"sequence"`` network: the same sliding window,
+    """:func:`service.core.rollout.rollout` for a ``"sequence"`` network: the same sliding window,
     prior and action decoding, with the sequence input in place of the rasters."""
 
     def act(batch: FeatureBatch, lat: FloatArray, lon: FloatArray) -> npt.NDArray[np.float64]:

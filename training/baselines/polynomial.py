@@ -12,13 +12,13 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from service.ais import HISTORY_STEPS, MAX_HORIZON_H
-from service.geodesy import FloatArray, from_local_km
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
+from service.core.geodesy import FloatArray, from_local_km
 from training.baselines.base import local_history_km
 from training.baselines.tuning import grid_search
 
 if TYPE_CHECKING:
-    from training.dataset import Windows
+    from training.data.dataset import Windows
 
 #: Candidate (degree, points) pairs: degrees 1-3 over the last 3..11 hourly positions.
 GRID = tuple((d, m) for d in (1, 2, 3) for m in range(d + 2, HISTORY_STEPS + 2))

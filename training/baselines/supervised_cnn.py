@@ -1,7 +1,8 @@
-"""The supervised CNN of :mod:`training.supervised` (owned there) as a :class:`Forecaster`.
+"""The supervised CNN of :mod:`training.model.supervised` (owned there) as a :class:`Forecaster`.
 
 Either loaded from a training run's checkpoint (the network that set CNN-PPO's reward delta) or
-fitted here with :func:`training.supervised.train_supervised_cnn` (the cross-region score), with
+fitted here with :func:`training.model.supervised.train_supervised_cnn` (the cross-region score),
+with
 validation voyages split from the training windows as the training command does.
 """
 
@@ -12,13 +13,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from service.features import FeatureConfig
-from service.geodesy import FloatArray
-from training.networks import Actor, NetworkConfig, load_actor
-from training.supervised import SupervisedConfig, predict_positions, train_supervised_cnn
+from service.core.features import FeatureConfig
+from service.core.geodesy import FloatArray
+from training.model.networks import Actor, NetworkConfig, load_actor
+from training.model.supervised import SupervisedConfig, predict_positions, train_supervised_cnn
 
 if TYPE_CHECKING:
-    from training.dataset import Windows
+    from training.data.dataset import Windows
 
 
 class SupervisedCNN:
@@ -49,14 +50,14 @@ class SupervisedCNN:
 
     @classmethod
     def from_checkpoint(cls, path: Path, feature_config: FeatureConfig) -> SupervisedCNN:
-        """The network saved by :func:`training.networks.save_actor` at ``path``."""
+        """The network saved by :func:`training.model.networks.save_actor` at ``path``."""
         actor, extra = load_actor(path)
         model = cls(feature_config, actor=actor)
         model.info = {"checkpoint": str(path), **extra}
         return model
 
     def fit(self, train: Windows) -> None:
-        """Train with :func:`training.supervised.train_supervised_cnn` (early stopping on
+        """Train with :func:`training.model.supervised.train_supervised_cnn` (early stopping on
         ``val_fraction`` of the training voyages)."""
         rng = np.random.default_rng(self.config.seed)
         voyages = np.unique(train.voyage_idx)
@@ -85,6 +86,6 @@ class SupervisedCNN:
         cog_deg: FloatArray,
         steps: int,
     ) -> tuple[FloatArray, FloatArray]:
-        """Autoregressive forecasts through :func:`service.rollout.rollout`."""
+        """Autoregressive forecasts through :func:`service.core.rollout.rollout`."""
         assert self.actor is not None, "fit the supervised CNN or load it from a checkpoint first"
         return predict_positions(self.actor, hist_lat_deg, hist_lon_deg, self.feature_config, steps)

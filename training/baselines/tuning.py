@@ -12,12 +12,12 @@ from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
-from service.ais import MAX_HORIZON_H
-from service.geodesy import FloatArray, haversine_km
+from service.core.ais import MAX_HORIZON_H
+from service.core.geodesy import FloatArray, haversine_km
 from training.baselines.base import future, history
 
 if TYPE_CHECKING:
-    from training.dataset import Windows
+    from training.data.dataset import Windows
 
 P = TypeVar("P")
 

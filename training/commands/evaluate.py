@@ -4,7 +4,7 @@
                  [--out reports] [--cache var/eval-cache] [--threads 2]
 
 Writes ``<out>/evaluation.md``, ``<out>/evaluation.json`` and ``<out>/figures/*.png`` (see
-:mod:`training.evaluation_pipeline`). The fitted baselines' forecasts are cached (``--cache``), so
+:mod:`training.evaluation.pipeline`). The fitted baselines' forecasts are cached (``--cache``), so
 re-scoring a newly exported model only rolls the model out.
 """
 
@@ -67,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the evaluation; 0 on success, 2 when an input is missing."""
     from service.errors import VtsError
-    from training.evaluation_pipeline import EvaluationConfig, evaluate
+    from training.evaluation.pipeline import EvaluationConfig, evaluate
 
     torch.set_num_threads(args.threads)
     run_dir = args.run if args.run is not None and args.run.is_dir() else None

@@ -3,7 +3,8 @@
     vts export --run var/run --out models
 
 Reads ``RUN/actor.pt`` and ``RUN/train_log.json`` (see :mod:`training.commands.train`), writes
-``OUT/cnn_ppo_actor.onnx`` and ``OUT/cnn_ppo_actor.json`` (a :class:`service.model_card.ModelCard`:
+``OUT/cnn_ppo_actor.onnx`` and ``OUT/cnn_ppo_actor.json`` (a
+:class:`service.core.model_card.ModelCard`:
 feature configuration, action units and scale, delta, opset, dataset manifest hash, validation
 metrics, code revision, training summary), after checking the graph with ``onnx.checker`` and
 ONNX Runtime against PyTorch (max abs difference <= 1e-5 km).
@@ -16,10 +17,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-from service.features import FeatureConfig
-from service.model_card import sidecar_path
-from training.export import export_actor
-from training.networks import load_actor
+from service.core.features import FeatureConfig
+from service.core.model_card import sidecar_path
+from training.model.export import export_actor
+from training.model.networks import load_actor
 
 MODEL_FILE = "cnn_ppo_actor.onnx"
 

@@ -16,11 +16,11 @@ import argparse
 import sys
 from pathlib import Path
 
-from service.ais import MAX_SOG_KN, VOYAGE_GAP_S
+from service.core.ais import MAX_SOG_KN, VOYAGE_GAP_S
 from service.errors import VtsError
-from training.cleaning import BBox, CleaningConfig
-from training.pipeline import DEFAULT_SEED, PrepareConfig, prepare
-from training.readers import ColumnMap, tracktable_paths
+from training.data.cleaning import BBox, CleaningConfig
+from training.data.prepare import DEFAULT_SEED, PrepareConfig, prepare
+from training.data.readers import ColumnMap, tracktable_paths
 
 
 def parse_vessel_types(spec: str) -> tuple[int, ...] | None:

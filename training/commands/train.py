@@ -6,14 +6,14 @@ Stages, each with a progress line (samples/s, loss or mean reward, time left):
 1. training windows from the train split, sampled at the preset's start offsets within the hour
    (augmentation); held-out validation voyages (``val_fraction`` of the train voyages) for early
    stopping;
-2. the supervised CNN (:mod:`training.supervised`); ``delta_km`` = its mean 1 h error on the
+2. the supervised CNN (:mod:`training.model.supervised`); ``delta_km`` = its mean 1 h error on the
    training windows;
-3. CNN-PPO (:mod:`training.ppo`) warm-started from it, over the MDP of
-   :mod:`training.environment`; the actor with the best validation score is kept;
+3. CNN-PPO (:mod:`training.model.ppo`) warm-started from it, over the MDP of
+   :mod:`training.model.environment`; the actor with the best validation score is kept;
 4. the conv-kernel ablation (paper Fig. 9, on the supervised stage = the warm start) and the
    go-past-the-paper ablations (shorter PPO runs of equal budget per arm).
 
-Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.networks.save_actor`),
+Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.model.networks.save_actor`),
 ``supervised_cnn.pt`` (the supervised CNN), ``train_log.json``.
 
 ``train_log.json`` keys (read by ``vts export`` and ``vts evaluate``):
@@ -66,13 +66,20 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from service.ais import HISTORY_STEPS, MAX_HORIZON_H
-from service.features import FeatureConfig
-from service.geodesy import haversine_km
-from service.kinematics import constant_velocity
-from service.model_card import sha256_file
-from training.environment import RewardKind, VoyageEnv
-from training.networks import (
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
+from service.core.features import FeatureConfig
+from service.core.geodesy import haversine_km
+from service.core.kinematics import constant_velocity
+from service.core.model_card import sha256_file
+from training.evaluation.scoring import (
+    TorchPolicy,
+    horizon_errors_km,
+    rollout_score_km,
+    split_validation,
+    summarise_errors,
+)
+from training.model.environment import RewardKind, VoyageEnv
+from training.model.networks import (
     Actor,
     ActorCritic,
     NetworkConfig,
@@ -80,19 +87,12 @@ from training.networks import (
     save_actor,
     with_correction_scale,
 )
-from training.ppo import PPOConfig, PPOResult, train_ppo
+from training.model.ppo import PPOConfig, PPOResult, train_ppo
+from training.model.supervised import SupervisedConfig, SupervisedResult, train_supervised_cnn
 from training.provenance import code_revision
-from training.scoring import (
-    TorchPolicy,
-    horizon_errors_km,
-    rollout_score_km,
-    split_validation,
-    summarise_errors,
-)
-from training.supervised import SupervisedConfig, SupervisedResult, train_supervised_cnn
 
 if TYPE_CHECKING:
-    from training.dataset import Dataset, Windows
+    from training.data.dataset import Dataset, Windows
 
 ORIGIN = HISTORY_STEPS
 
@@ -396,8 +396,8 @@ def _load_windows(
     """
     import polars as pl
 
-    from training.augment import offset_windows
-    from training.dataset import make_windows
+    from training.data.dataset import make_windows
+    from training.model.augment import offset_windows
 
     if holdout_source is None:
         train_points = ds.points.filter(pl.col("split") == "train")
@@ -464,7 +464,7 @@ def run_training(
     holdout_source: str | None = None,
 ) -> dict[str, Any]:
     """Run every stage of ``vts train``; returns (and writes) the training log."""
-    from training.dataset import load_dataset
+    from training.data.dataset import load_dataset
 
     t_start = time.perf_counter()
     torch.set_num_threads(threads)

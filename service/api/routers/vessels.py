@@ -9,9 +9,9 @@ from typing import Annotated
 import orjson
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
-from service.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
 from service.api.deps import PredictorDep, ResourcesDep, StoreDep
 from service.api.schemas import ForecastOut, TrackOut, TrackPoint, forecast_body
+from service.core.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
 from service.report_validation import format_timestamp
 
 router = APIRouter(prefix="/v1/vessels", tags=["vessels"])

@@ -9,11 +9,11 @@ from pathlib import Path
 import pytest
 
 from service.auth import generate_key, hash_token
+from service.core.model_card import ModelCard
 from service.db import repository as repo
 from service.db.engine import Database
 from service.db.migrate import open_database
 from service.errors import ModelError
-from service.model_card import ModelCard
 from tests.service.actor_factory import build_actor
 
 T0 = datetime(2020, 6, 30, 2, 0, tzinfo=UTC)

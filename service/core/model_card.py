@@ -1,0 +1,81 @@
+"""The JSON sidecar written next to every exported model, and its reader.
+
+The sidecar is the contract between training and the service: the feature configuration the
+service rebuilds states with, the action units, the ONNX tensor names, the hash that ties it to its
+ONNX file, and the metrics of the evaluation that produced it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.core.features import FeatureConfig
+
+
+class ActionSpec(BaseModel):
+    """What the ONNX output means."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    units: str = "km"
+    """Units of the two action components."""
+    components: tuple[str, str] = ("right", "forward")
+    """Axes of the action in the window's frame (see ``features.frame``)."""
+    scale_km: float = Field(gt=0)
+    """The actor's tanh-bounded mean is multiplied by this inside the graph."""
+
+
+class ModelCard(BaseModel):
+    """Everything the service needs to know about one exported actor."""
+
+    model_config = ConfigDict(extra="forbid", protected_namespaces=())
+
+    name: str = "cnn-ppo"
+    version: str
+    onnx_file: str
+    onnx_sha256: str
+    opset: int
+    input_name: str = "features"
+    output_name: str = "action_km"
+    features: dict[str, Any]
+    action: ActionSpec
+    delta_km: float | None = None
+    """Reward threshold: the supervised CNN's mean 1 h distance error on the training set."""
+    dataset_manifest_hash: str | None = None
+    metrics: dict[str, Any] = Field(default_factory=dict)
+    code_revision: str | None = None
+    created_at: str | None = None
+    training: dict[str, Any] = Field(default_factory=dict)
+
+    @property
+    def feature_config(self) -> FeatureConfig:
+        """The feature configuration as the dataclass the feature code takes."""
+        return FeatureConfig.from_dict(self.features)
+
+    def save(self, path: Path) -> None:
+        """Write the sidecar as indented JSON."""
+        path.write_text(json.dumps(self.model_dump(mode="json"), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: Path) -> ModelCard:
+        """Read and validate a sidecar."""
+        return cls.model_validate_json(path.read_text())
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with path.open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def sidecar_path(onnx_path: Path) -> Path:
+    """``models/x.onnx`` -> ``models/x.json``."""
+    return onnx_path.with_suffix(".json")

@@ -1,0 +1,1 @@
+"""Data stage: readers of AIS sources, cleaning, voyages, resampling, the prepared dataset."""

@@ -1,0 +1,2 @@
+"""Evaluation stage: every method scored on identical samples, the judged replay, cross-region
+rotations, figures and reports."""

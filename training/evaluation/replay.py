@@ -1,0 +1,266 @@
+"""The DESIGN's "How forecasts are judged" protocol, run offline on the raw tracktable reports.
+
+For every test voyage of a prepared dataset, its raw reports (straight from the tracktable file,
+not the resampled points) are replayed in time order into the service's own
+:class:`service.window_store.InProcessWindowStore` with the deployed window rules
+(:func:`service.resources.window_policy` of the default settings: 10 h window, position jumps over
+30 kn and course flips rejected, one fix kept per 300 s slot). On the hourly UTC grid, each
+vessel gets a forecast when its cleaned track (:func:`training.data.cleaning.clean`: no fix implying
+over 30 kn) is continuous (no gap over 1 h) over the previous 10 h and the next 4 h. Every method
+forecasts from :func:`service.core.resample.hourly_history` of the stored window, anchored at the
+vessel's latest report (the forecast's origin); the API's own answer
+(:func:`service.forecasting.forecast_tracks`: CNN-PPO, or a named fallback when the window holds
+less than 10 h) is recorded beside them. The truth is the cleaned track at origin + k h.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from service.config import Settings
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.core.resample import hourly_history, interp_track
+from service.forecasting import ServingPolicy, forecast_tracks
+from service.report_validation import Fix
+from service.resources import window_policy
+from service.window_store import InProcessWindowStore, WindowPolicy
+from training.data.cleaning import clean
+from training.data.readers import read_traj
+from training.evaluation.comparison import SampleSet
+
+
+@dataclass
+class ReplayStats:
+    """Counts of what the replay saw, for the report."""
+
+    voyages: int = 0
+    """Test voyages replayed."""
+    voyages_with_samples: int = 0
+    """Voyages that produced at least one forecast."""
+    raw_reports: int = 0
+    """Raw reports replayed."""
+    stored: int = 0
+    """Reports the window store accepted."""
+    rejected: dict[str, int] = field(default_factory=dict)
+    """Reports the store refused, by reason."""
+    grid_hours: int = 0
+    """Hourly grid points visited."""
+    samples: int = 0
+    """Forecasts made (grid hours with 10 h behind and 4 h ahead of continuous track)."""
+    history_h: dict[str, int] = field(default_factory=dict)
+    """Whole hours of continuous stored window behind each sample's origin, by value (the model
+    needs 10)."""
+    api_methods: dict[str, int] = field(default_factory=dict)
+    """What the API answered with (``cnn-ppo`` or a fallback), by method."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return dict(self.__dict__)
+
+
+@dataclass
+class ReplaySample:
+    """One judged forecast: the hourly history, the truth, and the API's own answer."""
+
+    hist_lat: np.ndarray
+    """``[11]`` hourly history (deg) of the stored window."""
+    hist_lon: np.ndarray
+    true_lat: np.ndarray
+    """``[4]`` cleaned track at origin + 1..4 h (deg)."""
+    true_lon: np.ndarray
+    origin_t_s: float
+    """The vessel's latest report time (epoch s)."""
+    api_method: str | None = None
+    """What :func:`service.forecasting.forecast_tracks` answered with under the deployed rules."""
+    api_history_h: int | None = None
+    api_lat: np.ndarray | None = None
+    """``[4]`` the API's forecast (deg)."""
+    api_lon: np.ndarray | None = None
+
+
+def _continuous(t_s: np.ndarray, lo_s: float, hi_s: float) -> bool:
+    """Whether sorted times ``t_s`` cover ``[lo_s, hi_s]`` with no gap over 1 h."""
+    i0 = int(np.searchsorted(t_s, lo_s, side="right")) - 1
+    i1 = int(np.searchsorted(t_s, hi_s, side="left"))
+    if i0 < 0 or i1 >= len(t_s):
+        return False
+    return bool(np.all(np.diff(t_s[i0 : i1 + 1]) <= VOYAGE_GAP_S))
+
+
+async def replay_track(
+    mmsi: int,
+    raw: pl.DataFrame,
+    clean_t: np.ndarray,
+    clean_lat: np.ndarray,
+    clean_lon: np.ndarray,
+    stats: ReplayStats,
+    *,
+    api_policy: ServingPolicy | None = None,
+    window: WindowPolicy | None = None,
+) -> list[ReplaySample]:
+    """Replay one vessel's raw reports ``raw`` (mmsi, t_s, lat, lon, sorted by time) hour by hour
+    into a fresh window store; the cleaned track ``clean_*`` gives continuity and truth.
+
+    The store applies ``window`` (default: the deployed settings'). With ``api_policy`` each
+    sample also records what :func:`service.forecasting.forecast_tracks` (the API's forecast)
+    answers from the same stored window. Counts go into ``stats``.
+    """
+    store = InProcessWindowStore(window or window_policy(Settings()))
+    t = raw.get_column("t_s").to_numpy()
+    lat = raw.get_column("lat").to_numpy()
+    lon = raw.get_column("lon").to_numpy()
+    samples = []
+    if len(t) == 0 or len(clean_t) == 0:
+        return samples
+    first_grid = int(np.ceil(t[0] / STEP_S)) * STEP_S
+    cursor = 0
+    last_origin = None
+    for g in range(first_grid, int(t[-1]) + 1, STEP_S):
+        stats.grid_hours += 1
+        upto = int(np.searchsorted(t, g, side="right"))
+        fixes = [
+            Fix(mmsi=mmsi, t_s=int(t[i]), lat_deg=float(lat[i]), lon_deg=float(lon[i]))
+            for i in range(cursor, upto)
+        ]
+        cursor = upto
+        if fixes:
+            for outcome in await store.ingest(fixes, now_s=time.time()):
+                if outcome.result.accepted:
+                    stats.stored += 1
+                else:
+                    key = str(outcome.result.value)
+                    stats.rejected[key] = stats.rejected.get(key, 0) + 1
+        track = await store.window(mmsi)
+        if track is None or len(track) < 2:
+            continue
+        origin = float(track.t_s[-1])
+        if origin == last_origin:
+            continue
+        if not _continuous(
+            clean_t, origin - HISTORY_STEPS * STEP_S, origin + MAX_HORIZON_H * STEP_S
+        ):
+            continue
+        hist = hourly_history(track.t_s, track.lat_deg, track.lon_deg, steps=HISTORY_STEPS)
+        key = str(hist.history_h)
+        stats.history_h[key] = stats.history_h.get(key, 0) + 1
+        tq = origin + STEP_S * np.arange(1, MAX_HORIZON_H + 1, dtype=np.float64)
+        true_lat, true_lon = interp_track(clean_t, clean_lat, clean_lon, tq)
+        sample = ReplaySample(hist.lat_deg, hist.lon_deg, true_lat, true_lon, origin)
+        if api_policy is not None:
+            (answer,) = forecast_tracks(tracks=[track], policy=api_policy)
+            assert answer.origin_t_s == origin, "the API's origin is the latest stored fix"
+            sample.api_method = str(answer.method)
+            sample.api_history_h = answer.history_h
+            sample.api_lat = np.array([p.lat_deg for p in answer.points])
+            sample.api_lon = np.array([p.lon_deg for p in answer.points])
+        samples.append(sample)
+        last_origin = origin
+    return samples
+
+
+@dataclass(frozen=True)
+class Replay:
+    """What :func:`replay_samples` returns."""
+
+    samples: SampleSet
+    """Name ``"replay"``; groups = voyage_idx."""
+    stats: ReplayStats
+    origin_t_s: np.ndarray
+    """``[R]`` origin times (epoch s)."""
+    api_lat: np.ndarray | None
+    """``[R, 4]`` the API's answers (deg), None without an ``api_policy``."""
+    api_lon: np.ndarray | None
+    api_methods: list[str] | None
+    """``[R]`` what produced each API answer."""
+
+
+def replay_samples(
+    voyages: pl.DataFrame,
+    files: dict[str, Path],
+    *,
+    split: str = "test",
+    api_policy: ServingPolicy | None = None,
+    window: WindowPolicy | None = None,
+) -> Replay:
+    """The judged protocol's samples for the voyages of ``split``.
+
+    ``voyages`` is the dataset's ``voyages.parquet`` (source, mmsi, start_s, end_s, split);
+    ``files`` maps a source (file stem) to its tracktable file; with ``api_policy`` every sample
+    also carries the answer of the API's forecasting under the deployed window rules (or under
+    ``window``, to measure what another window setting costs).
+    """
+    stats = ReplayStats()
+    rows: list[ReplaySample] = []
+    groups: list[int] = []
+    chosen = voyages.filter(pl.col("split") == split).sort("voyage_idx")
+    for source in chosen.get_column("source").unique().sort().to_list():
+        if source not in files:
+            continue
+        raw_all = read_traj(files[source])
+        raw_all = raw_all.filter(
+            pl.col("lat").is_not_null() & pl.col("lon").is_not_null() & pl.col("t_s").is_not_null()
+        ).sort(["mmsi", "t_s"])
+        fixes = clean(raw_all).fixes
+        for voy in chosen.filter(pl.col("source") == source).iter_rows(named=True):
+            stats.voyages += 1
+            mmsi, lo, hi = int(voy["mmsi"]), int(voy["start_s"]), int(voy["end_s"])
+            raw = raw_all.filter(
+                (pl.col("mmsi") == mmsi) & (pl.col("t_s") >= lo - 60) & (pl.col("t_s") <= hi + 60)
+            )
+            stats.raw_reports += raw.height
+            keep = (fixes.mmsi == mmsi) & (fixes.t_s >= lo - 60) & (fixes.t_s <= hi + 60)
+            got = asyncio.run(
+                replay_track(
+                    mmsi,
+                    raw,
+                    fixes.t_s[keep].astype(np.float64),
+                    fixes.lat[keep],
+                    fixes.lon[keep],
+                    stats,
+                    api_policy=api_policy,
+                    window=window,
+                )
+            )
+            if got:
+                stats.voyages_with_samples += 1
+            rows.extend(got)
+            groups.extend([int(voy["voyage_idx"])] * len(got))
+    stats.samples = len(rows)
+    n = len(rows)
+
+    def stack(values: list[np.ndarray], width: int) -> np.ndarray:
+        return np.array(values, np.float64).reshape(n, width)
+
+    samples = SampleSet(
+        name="replay",
+        hist_lat=stack([r.hist_lat for r in rows], HISTORY_STEPS + 1),
+        hist_lon=stack([r.hist_lon for r in rows], HISTORY_STEPS + 1),
+        sog_kn=np.full(n, np.nan),
+        cog_deg=np.full(n, np.nan),
+        true_lat=stack([r.true_lat for r in rows], MAX_HORIZON_H),
+        true_lon=stack([r.true_lon for r in rows], MAX_HORIZON_H),
+        groups=np.asarray(groups, np.int64),
+    )
+    api_lat = api_lon = None
+    methods = None
+    if api_policy is not None:
+        api_lat = stack([r.api_lat for r in rows], MAX_HORIZON_H)  # type: ignore[misc]
+        api_lon = stack([r.api_lon for r in rows], MAX_HORIZON_H)  # type: ignore[misc]
+        methods = [str(r.api_method) for r in rows]
+        for r in rows:
+            stats.api_methods[str(r.api_method)] = stats.api_methods.get(str(r.api_method), 0) + 1
+    return Replay(
+        samples=samples,
+        stats=stats,
+        origin_t_s=np.array([r.origin_t_s for r in rows], np.float64),
+        api_lat=api_lat,
+        api_lon=api_lon,
+        api_methods=methods,
+    )

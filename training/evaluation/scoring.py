@@ -1,0 +1,97 @@
+"""Scoring learnt actors on windows: a numpy policy wrapper and per-horizon distance errors.
+
+Multi-hour errors come from :func:`service.core.rollout.rollout`, the same autoregressive loop the
+API
+runs, so a validation score here means what a forecast from the service means.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
+from service.core.features import FeatureConfig, build_features, decode_action
+from service.core.geodesy import FloatArray, haversine_km
+from service.core.rollout import rollout, step_positions
+from training.model.networks import Actor
+
+if TYPE_CHECKING:
+    from training.data.dataset import Windows
+
+ORIGIN = HISTORY_STEPS
+
+
+class TorchPolicy:
+    """A PyTorch actor as a :data:`service.core.rollout.Policy`: ``[B, C, N, N]`` -> ``[B, 2]``
+    km."""
+
+    def __init__(self, actor: Actor, *, chunk: int = 4096) -> None:
+        self.actor = actor
+        self.chunk = chunk
+
+    def __call__(self, maps: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """Deterministic actions (the tanh mean times scale_km), computed without gradients."""
+        was_training = self.actor.training
+        self.actor.eval()
+        out = np.empty((maps.shape[0], 2), np.float32)
+        with torch.no_grad():
+            for lo in range(0, maps.shape[0], self.chunk):
+                x = torch.from_numpy(np.ascontiguousarray(maps[lo : lo + self.chunk]))
+                out[lo : lo + self.chunk] = self.actor.mean(x).numpy()
+        self.actor.train(was_training)
+        return out
+
+
+def horizon_errors_km(
+    policy: TorchPolicy, windows: Windows, config: FeatureConfig, steps: int = MAX_HORIZON_H
+) -> FloatArray:
+    """``[S, steps]`` haversine errors of autoregressive forecasts; NaN where no truth exists."""
+    h = ORIGIN + 1
+    pred_lat, pred_lon = rollout(windows.lat[:, :h], windows.lon[:, :h], policy, config, steps)
+    true_lat = windows.lat[:, h : h + steps]
+    true_lon = windows.lon[:, h : h + steps]
+    return haversine_km(pred_lat, pred_lon, true_lat, true_lon)
+
+
+def one_step_errors_km(policy: TorchPolicy, windows: Windows, config: FeatureConfig) -> FloatArray:
+    """``[S]`` haversine errors of the 1 h forecast from each window's true history."""
+    h = ORIGIN + 1
+    batch = build_features(windows.lat[:, :h], windows.lon[:, :h], config)
+    move = decode_action(batch, policy(batch.maps), config)
+    lat, lon = step_positions(windows.lat[:, ORIGIN], windows.lon[:, ORIGIN], move)
+    return haversine_km(lat, lon, windows.lat[:, h], windows.lon[:, h])
+
+
+def summarise_errors(errors_km: FloatArray) -> dict[str, list[float]]:
+    """Per-horizon ``rmse_km``, ``mean_km``, ``median_km`` and ``n`` of ``[S, H]`` errors."""
+    out: dict[str, list[float]] = {"rmse_km": [], "mean_km": [], "median_km": [], "n": []}
+    for k in range(errors_km.shape[1]):
+        e = errors_km[:, k]
+        e = e[np.isfinite(e)]
+        out["rmse_km"].append(float(np.sqrt(np.mean(e**2))) if e.size else float("nan"))
+        out["mean_km"].append(float(np.mean(e)) if e.size else float("nan"))
+        out["median_km"].append(float(np.median(e)) if e.size else float("nan"))
+        out["n"].append(float(e.size))
+    return out
+
+
+def rollout_score_km(errors_km: FloatArray) -> float:
+    """Validation score for early stopping: RMSE averaged over the horizons 1..H, km."""
+    rmse = summarise_errors(errors_km)["rmse_km"]
+    return float(np.nanmean(rmse))
+
+
+def split_validation(
+    windows: Windows, fraction: float, seed: int
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """Boolean masks ``(fit, validation)`` holding out ``fraction`` of the voyages (not windows)."""
+    voyages = np.unique(windows.voyage_idx)
+    rng = np.random.default_rng(seed)
+    n_val = max(1, round(fraction * voyages.size)) if voyages.size > 1 else 0
+    held = rng.choice(voyages, size=n_val, replace=False) if n_val else np.array([], np.int64)
+    val = np.isin(windows.voyage_idx, held)
+    return ~val, val

@@ -1,0 +1,140 @@
+"""Data augmentation for the displacement maps: reflections, rotations, start offsets in the hour.
+
+Every transform acts on the hourly moves of a window, each measured in the tangent frame at its own
+start (as :func:`service.core.features.displacements_km` measures them), and re-integrates the
+positions
+from the window's first point with :func:`service.core.geodesy.from_local_km`. The features of a
+transformed window are therefore exactly the transformed features (the state is translation
+invariant, so where the window starts does not matter), and the future points move with the history.
+
+- :func:`reflect_windows` mirrors a window across its forward axis (the direction of the latest
+  motion, the motion frame's forward): a vessel turning to port becomes one turning to starboard.
+  It is valid in either frame.
+- :func:`rotate_windows` turns a whole window about its origin; it only changes the state in the
+  north-up frame (in the motion frame the features are rotation invariant by construction).
+- :func:`offset_windows` samples the hourly grid at several start minutes within the hour
+  (``training.data.dataset.make_windows(offset_min=...)``): new windows of the same voyages.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+import numpy.typing as npt
+
+from service.core.ais import HISTORY_STEPS
+from service.core.features import FeatureConfig, displacements_km
+from service.core.geodesy import FloatArray, from_local_km
+
+if TYPE_CHECKING:
+    import polars as pl
+
+    from training.data.dataset import Windows
+
+
+def integrate_moves(
+    lat0_deg: FloatArray, lon0_deg: FloatArray, moves_en_km: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """Positions ``[B, S + 1]`` from start points ``[B]`` and (east, north) km moves ``[B, S, 2]``.
+
+    Each move is applied in the frame tangent at its start; NaN moves give NaN positions onwards.
+    """
+    batch, steps, _ = moves_en_km.shape
+    lat = np.empty((batch, steps + 1))
+    lon = np.empty((batch, steps + 1))
+    lat[:, 0], lon[:, 0] = lat0_deg, lon0_deg
+    for k in range(steps):
+        lat[:, k + 1], lon[:, k + 1] = from_local_km(
+            lat[:, k], lon[:, k], moves_en_km[:, k, 0], moves_en_km[:, k, 1]
+        )
+    return lat, lon
+
+
+def _transform_moves(
+    windows: Windows, matrices: npt.NDArray[np.float64], index: npt.NDArray[np.bool_]
+) -> Windows:
+    """Apply per-window 2 x 2 linear maps ``[S, 2, 2]`` to the moves of the selected windows."""
+    lat = windows.lat.copy()
+    lon = windows.lon.copy()
+    if index.any():
+        moves = displacements_km(windows.lat[index], windows.lon[index])  # [B, 14, 2]
+        moved = np.einsum("bij,bsj->bsi", matrices[index], moves)
+        new_lat, new_lon = integrate_moves(windows.lat[index, 0], windows.lon[index, 0], moved)
+        lat[index], lon[index] = new_lat, new_lon
+    # cog is not transformed consistently by every map; it is only for dead reckoning baselines.
+    cog = windows.cog_deg.copy()
+    cog[index] = np.nan
+    return dataclasses.replace(windows, lat=lat, lon=lon, cog_deg=cog)
+
+
+def forward_axis(windows: Windows, config: FeatureConfig) -> FloatArray:
+    """``[S, 2]`` unit (east, north) direction of each window's latest motion (north if stopped)."""
+    h = HISTORY_STEPS + 1
+    hist = displacements_km(windows.lat[:, :h], windows.lon[:, :h])
+    recent = hist[:, -config.heading_steps :, :].sum(axis=1)
+    norm = np.linalg.norm(recent, axis=-1, keepdims=True)
+    axis = np.tile(np.array([0.0, 1.0]), (len(windows), 1))
+    moving = norm[:, 0] >= config.min_heading_km
+    axis[moving] = recent[moving] / norm[moving]
+    return axis
+
+
+def reflect_windows(
+    windows: Windows, index: npt.NDArray[np.bool_], config: FeatureConfig
+) -> Windows:
+    """Windows with those selected by ``index`` mirrored across their forward axis."""
+    h = forward_axis(windows, config)
+    # Reflection across the unit vector h: 2 h h^T - I.
+    mats = 2.0 * np.einsum("bi,bj->bij", h, h) - np.eye(2)[None]
+    return _transform_moves(windows, mats, np.asarray(index, bool))
+
+
+def rotate_windows(
+    windows: Windows, angle_rad: npt.NDArray[np.float64], index: npt.NDArray[np.bool_]
+) -> Windows:
+    """Windows with those selected by ``index`` rotated counter-clockwise by ``angle_rad`` [S]."""
+    c, s = np.cos(angle_rad), np.sin(angle_rad)
+    mats = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    return _transform_moves(windows, mats, np.asarray(index, bool))
+
+
+def random_augment(
+    windows: Windows,
+    config: FeatureConfig,
+    rng: np.random.Generator,
+    *,
+    reflect_p: float = 0.5,
+    rotate: bool | None = None,
+) -> Windows:
+    """A random reflection (probability ``reflect_p``) and, in the north frame, a random rotation.
+
+    ``rotate`` defaults to ``config.frame == "north"`` (a rotation changes nothing in the motion
+    frame but costs time).
+    """
+    out = windows
+    if reflect_p > 0:
+        out = reflect_windows(out, rng.random(len(out)) < reflect_p, config)
+    if rotate is None:
+        rotate = config.frame == "north"
+    if rotate:
+        angles = rng.uniform(-np.pi, np.pi, len(out))
+        out = rotate_windows(out, angles, np.ones(len(out), bool))
+    return out
+
+
+def offset_windows(points: pl.DataFrame, offsets_min: Sequence[int]) -> Windows:
+    """Windows of ``points`` on hourly grids starting ``offsets_min`` minutes after each voyage."""
+    from training.data.dataset import make_windows
+
+    parts = [make_windows(points, offset_min=int(o)) for o in offsets_min]
+    return concat_windows(parts)
+
+
+def concat_windows(parts: Sequence[Windows]) -> Windows:
+    """One :class:`Windows` holding the windows of ``parts`` in order."""
+    from training.data.dataset import Windows
+
+    return Windows.concat(list(parts))

@@ -1,0 +1,282 @@
+"""The CNN actor-critic of CNN-PPO: C1 3x3 conv, C2 2x2 conv, F1 fully connected (the paper).
+
+States are the ``[B, C, N, N]`` displacement maps of :mod:`service.core.features`. The backbone is
+
+    C1: Conv2d(C -> c1_channels, c1_kernel, stride c1_stride, same padding) + ReLU
+    C2: Conv2d(c1_channels -> c2_channels, c2_kernel, stride c2_stride) + ReLU
+    F1: Linear(flattened -> hidden) + ReLU
+
+with the flattened size found by a dry forward pass (stable-baselines3's ``NatureCNN`` habit), not
+by hand arithmetic, so every kernel of the ablation builds without edits. Strides keep the raster
+small: at N = 32 the 10 x 32 x 32 input becomes 32 x 8 x 8 before F1.
+
+Heads:
+- the actor is a diagonal Gaussian over the 2-d action (right, forward km in the window's frame, a
+  correction to the feature prior) with a tanh-bounded mean ``tanh(W h + b) * scale_km`` and a
+  state-independent log standard deviation (cleanrl's ``ppo_continuous_action``); its last layer
+  starts near zero, so an untrained actor already returns the prior (constant velocity);
+- the critic is a linear value head on its own copy of the backbone (stable-baselines3's
+  ``share_features_extractor=False``), so large early value errors cannot disturb the features the
+  actor was warm-started with.
+
+The supervised CNN baseline is the same :class:`Actor` trained by regression on its mean.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+from service.core.ais import MAX_STEP_KM
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """Sizes of the CNN; the input shape comes from the feature configuration."""
+
+    in_channels: int = 10
+    """Maps per state (one per hourly displacement)."""
+    grid_n: int = 32
+    """Raster side length in cells."""
+    c1_kernel: int = 3
+    """C1 kernel side (the paper: 3)."""
+    c2_kernel: int = 2
+    """C2 kernel side (the paper: 2)."""
+    c1_channels: int = 16
+    """C1 output channels."""
+    c2_channels: int = 32
+    """C2 output channels."""
+    c1_stride: int = 2
+    """C1 stride (halves the raster)."""
+    c2_stride: int = 2
+    """C2 stride (halves it again)."""
+    hidden: int = 128
+    """F1 width."""
+    scale_km: float = MAX_STEP_KM
+    """The actor's mean is ``tanh(.) * scale_km`` km per component."""
+    init_log_std: float = 0.0
+    """Initial log of the Gaussian's standard deviation in km (0: 1 km)."""
+    input_scale: float = 1.0
+    """Factor applied to the maps inside the network (and so inside the exported graph)."""
+    prior_gate: bool = False
+    """Add a learnt gate g in [0, 1] that blends the feature prior (constant velocity) towards
+    stay-put: action = tanh(.) * scale_km - g * last move, the last move read back from the
+    newest map (its centroid). g = 0 trusts the prior, g = 1 stops the vessel."""
+    span_km: float = MAX_STEP_KM
+    """Half-width of the raster (the feature configuration's span_km), for the centroid."""
+    straightness_steps: int = 0
+    """0: off. k > 0: keep only the fraction s**straightness_power of the constant-velocity
+    prior, s = |sum of the last k hourly moves| / sum of their lengths (1 on a straight track, 0
+    for a vessel that came back to where it was, read from the window's own maps); the rest of the
+    prior is blended towards stay-put. Evidence every vessel carries in any waters, unlike a
+    learnt gate, which only knows the traffic it was trained on."""
+    straightness_power: float = 1.0
+    """Exponent p of the straightness keep factor (larger: stop sooner)."""
+    correction_scale: float = 1.0
+    """Shrinkage lambda of the learnt correction: the network's tanh output is multiplied by it
+    (1: as trained; below 1 pulls the action towards the kinematic prior). Set after training."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form for checkpoints and the training log."""
+        return asdict(self)
+
+
+class Backbone(nn.Module):
+    """C1 -> C2 -> F1 feature extractor; ``out_dim`` features per state."""
+
+    def __init__(self, config: NetworkConfig) -> None:
+        super().__init__()
+        self.convs = nn.Sequential(
+            nn.Conv2d(
+                config.in_channels,
+                config.c1_channels,
+                config.c1_kernel,
+                stride=config.c1_stride,
+                padding=config.c1_kernel // 2,
+            ),
+            nn.ReLU(),
+            nn.Conv2d(config.c1_channels, config.c2_channels, config.c2_kernel, config.c2_stride),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():  # dry forward pass: the flattened size for F1
+            dummy = torch.zeros(1, config.in_channels, config.grid_n, config.grid_n)
+            n_flat = int(self.convs(dummy).shape[1])
+        assert n_flat > 0, f"the convolutions leave nothing of a {config.grid_n}-cell raster"
+        self.n_flat = n_flat
+        self.fc = nn.Sequential(nn.Linear(n_flat, config.hidden), nn.ReLU())
+        self.out_dim = config.hidden
+        self.register_buffer("input_scale", torch.tensor(float(config.input_scale)))
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B, hidden]`` features of ``[B, C, N, N]`` states."""
+        scale: torch.Tensor = self.input_scale  # type: ignore[assignment]
+        out: torch.Tensor = self.fc(self.convs(maps * scale))
+        return out
+
+
+class Actor(nn.Module):
+    """Gaussian policy: tanh-bounded mean (km) and a state-independent log-std."""
+
+    def __init__(self, config: NetworkConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = Backbone(config)
+        self.mean_head = nn.Linear(self.backbone.out_dim, 2)
+        nn.init.orthogonal_(self.mean_head.weight, gain=0.01)
+        nn.init.zeros_(self.mean_head.bias)
+        self.log_std = nn.Parameter(torch.full((2,), float(config.init_log_std)))
+        self.register_buffer("scale_km", torch.tensor(float(config.scale_km)))
+        self.register_buffer(  # from the config, not the weights: set after training
+            "correction_scale", torch.tensor(float(config.correction_scale)), persistent=False
+        )
+        self.gate_head: nn.Linear | None = None
+        if config.prior_gate:
+            self.gate_head = nn.Linear(self.backbone.out_dim, 1)
+            nn.init.orthogonal_(self.gate_head.weight, gain=0.01)
+            nn.init.constant_(self.gate_head.bias, -4.0)  # g ~ 0.02: start on the prior
+        assert 0 <= config.straightness_steps <= config.in_channels, "straightness_steps > maps"
+        if config.prior_gate or config.straightness_steps > 0:
+            cell = 2.0 * config.span_km / config.grid_n
+            centres = (torch.arange(config.grid_n, dtype=torch.float32) + 0.5) * cell
+            self.register_buffer("cell_centres_km", centres - config.span_km)
+
+    def moves_km(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B, C, 2]`` (right, forward) km of every map's centroid (the hourly moves)."""
+        centres: torch.Tensor = self.cell_centres_km  # type: ignore[assignment]
+        mass = maps.sum(dim=(2, 3)).clamp_min(1e-6)
+        right = (maps.sum(dim=2) * centres).sum(-1) / mass
+        forward = (maps.sum(dim=3) * centres).sum(-1) / mass
+        return torch.stack([right, forward], dim=-1)
+
+    def straightness(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B]`` in [0, 1]: |sum| / sum |.| of the newest ``straightness_steps`` moves."""
+        moves = self.moves_km(maps)[:, -self.config.straightness_steps :]
+        path = torch.linalg.vector_norm(moves, dim=-1).sum(dim=1)
+        net = torch.linalg.vector_norm(moves.sum(dim=1), dim=-1)
+        return (net / path.clamp_min(1e-3)).clamp(0.0, 1.0)
+
+    def last_move_km(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B, 2]`` (right, forward) km of the newest map's centroid (its hourly move).
+
+        Exact for bilinear maps of moves inside the raster (the prior of the feature code)."""
+        newest = maps[:, -1]
+        centres: torch.Tensor = self.cell_centres_km  # type: ignore[assignment]
+        mass = newest.sum(dim=(1, 2)).clamp_min(1e-6)
+        right = (newest.sum(dim=1) * centres).sum(-1) / mass
+        forward = (newest.sum(dim=2) * centres).sum(-1) / mass
+        return torch.stack([right, forward], dim=-1)
+
+    def mean(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B, 2]`` deterministic action in km: ``tanh(W h + b) * scale_km`` (minus the gated
+        last move with ``prior_gate``)."""
+        scale: torch.Tensor = self.scale_km  # type: ignore[assignment]
+        shrink: torch.Tensor = self.correction_scale  # type: ignore[assignment]
+        h = self.backbone(maps)
+        out = torch.tanh(self.mean_head(h)) * scale * shrink
+        if self.gate_head is None and self.config.straightness_steps == 0:
+            return out
+        # Fraction of the constant-velocity prior kept; the rest is blended towards stay-put.
+        keep = torch.ones_like(out[:, :1])
+        if self.gate_head is not None:
+            keep = keep * (1.0 - torch.sigmoid(self.gate_head(h)))
+        if self.config.straightness_steps > 0:
+            s = self.straightness(maps).unsqueeze(-1)
+            keep = keep * s.pow(self.config.straightness_power)
+        return out - (1.0 - keep) * self.last_move_km(maps)
+
+    def distribution(self, maps: torch.Tensor) -> Normal:
+        """The policy's diagonal Gaussian over actions for each state."""
+        mean = self.mean(maps)
+        return Normal(mean, self.log_std.exp().expand_as(mean))
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        """The deterministic action (what the service runs)."""
+        return self.mean(maps)
+
+
+class Critic(nn.Module):
+    """State-value head on its own backbone."""
+
+    def __init__(self, config: NetworkConfig) -> None:
+        super().__init__()
+        self.backbone = Backbone(config)
+        self.value_head = nn.Linear(self.backbone.out_dim, 1)
+        nn.init.orthogonal_(self.value_head.weight, gain=1.0)
+        nn.init.zeros_(self.value_head.bias)
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B]`` value estimates."""
+        out: torch.Tensor = self.value_head(self.backbone(maps)).squeeze(-1)
+        return out
+
+
+class ActorCritic(nn.Module):
+    """The CNN-PPO agent: an :class:`Actor` and a :class:`Critic`."""
+
+    def __init__(self, config: NetworkConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.actor = Actor(config)
+        self.critic = Critic(config)
+
+    def get_value(self, maps: torch.Tensor) -> torch.Tensor:
+        """``[B]`` state values."""
+        out: torch.Tensor = self.critic(maps)
+        return out
+
+    def get_action_and_value(
+        self, maps: torch.Tensor, action: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Sample (or score) actions: ``(action [B, 2], log_prob [B], entropy [B], value [B])``."""
+        dist = self.actor.distribution(maps)
+        if action is None:
+            action = dist.sample()
+        return (
+            action,
+            dist.log_prob(action).sum(-1),
+            dist.entropy().sum(-1),
+            self.critic(maps),
+        )
+
+    def warm_start(self, actor: Actor) -> None:
+        """Copy a supervised actor's weights in; the critic's backbone starts from the same CNN."""
+        self.actor.load_state_dict(actor.state_dict())
+        self.critic.backbone.load_state_dict(actor.backbone.state_dict())
+
+
+def with_correction_scale(actor: Actor, correction_scale: float) -> Actor:
+    """A copy of ``actor`` (eval mode) whose learnt correction is shrunk by ``correction_scale``."""
+    config = replace(actor.config, correction_scale=float(correction_scale))
+    out = Actor(config)
+    out.load_state_dict(actor.state_dict())
+    out.eval()
+    return out
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+def save_actor(path: Path, actor: Actor, extra: dict[str, Any] | None = None) -> None:
+    """Write an actor's weights, its :class:`NetworkConfig` and ``extra`` JSON-ready metadata."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(
+        {"network": actor.config.to_dict(), "state_dict": actor.state_dict(), "extra": extra or {}},
+        path,
+    )
+
+
+def load_actor(path: Path) -> tuple[Actor, dict[str, Any]]:
+    """Inverse of :func:`save_actor`: ``(actor in eval mode, extra)``."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    actor = Actor(NetworkConfig(**blob["network"]))
+    actor.load_state_dict(blob["state_dict"])
+    actor.eval()
+    return actor, dict(blob["extra"])
