@@ -13,6 +13,9 @@ this order of preference:
 - ``stay-put``: the latest position held.
 
 A forecast's ``origin`` is the vessel's latest accepted fix and point ``k`` is at ``origin + k h``.
+Every point carries ``radius90_km`` (:mod:`service.core.uncertainty`): the conformal radius of the
+model sidecar's table for its method, horizon and the vessel's situation, or the conservative 30 kn
+bound where the sidecar has no table (or no model is loaded).
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from service.core.geodesy import FloatArray, unwrap_lon_deg, wrap_lon_deg
 from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
 from service.core.resample import HourlyHistory, hourly_history
 from service.core.rollout import rollout
+from service.core.uncertainty import RadiusCalibration, radius90_km, situation_of
 from service.window_store import Track
 
 
@@ -70,6 +74,8 @@ class ForecastPoint:
     t_s: float
     lat_deg: float
     lon_deg: float
+    radius90_km: float
+    """Distance from the point within which the true position falls with 90 % probability."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -212,12 +218,20 @@ def _timed(
     return call
 
 
+def calibration_of(policy: ServingPolicy | None) -> RadiusCalibration | None:
+    """The radius table of the policy's sidecar (``policy.card.calibration``), if it has one."""
+    card = getattr(policy, "card", None)
+    table = getattr(card, "calibration", None)
+    return table if isinstance(table, RadiusCalibration) else None
+
+
 def forecast_tracks(
     *,
     tracks: Sequence[Track],
     policy: ServingPolicy | None,
     horizon_h: int = MAX_HORIZON_H,
     observe_inference_s: Callable[[float], None] | None = None,
+    calibration: RadiusCalibration | None = None,
 ) -> list[Forecast]:
     """Forecasts for stored windows, in the order given.
 
@@ -226,6 +240,8 @@ def forecast_tracks(
         policy: the model; None serves fallbacks only (model not loaded).
         horizon_h: hours ahead, 1..4.
         observe_inference_s: called with the seconds of each batched policy call (metrics).
+        calibration: the ``radius90_km`` table; default: the policy sidecar's
+            (:func:`calibration_of`).
     """
     validate_horizon(horizon_h)
     steps = policy.feature_config.history_steps if policy is not None else HISTORY_STEPS
@@ -236,6 +252,8 @@ def forecast_tracks(
     ]
     lat_out = np.empty((len(tracks), horizon_h))
     lon_out = np.empty((len(tracks), horizon_h))
+    radius_out = np.empty((len(tracks), horizon_h))
+    table = calibration if calibration is not None else calibration_of(policy)
     for method in Method:
         idx = [i for i, m in enumerate(methods) if m is method]
         if not idx:
@@ -257,6 +275,12 @@ def forecast_tracks(
         else:
             lat_k, lon_k = stay_put(lat_h[:, -1], lon_h[:, -1], horizon_h)
         lat_out[idx], lon_out[idx] = lat_k, lon_k
+        situation = situation_of(
+            lat_h, lon_h, hist.history_h[idx], np.array([tracks[i].sog_kn[-1] for i in idx])
+        )
+        radius_out[idx] = radius90_km(
+            table, method.value, situation, lat_k, lon_k, lat_h[:, -1], lon_h[:, -1]
+        )
     version = policy.version if policy is not None else None
     out: list[Forecast] = []
     for i, track in enumerate(tracks):
@@ -275,6 +299,7 @@ def forecast_tracks(
                         t_s=t0 + (k + 1) * STEP_S,
                         lat_deg=float(lat_out[i, k]),
                         lon_deg=float(lon_out[i, k]),
+                        radius90_km=float(radius_out[i, k]),
                     )
                     for k in range(horizon_h)
                 ),

@@ -101,6 +101,10 @@ class ForecastPointOut(BaseModel):
     timestamp: str
     lat: float
     lon: float
+    radius90_km: float = Field(
+        description="Distance (km) from the point within which the true position falls with "
+        "90 % probability, for this horizon, method and the vessel's situation."
+    )
 
 
 class ForecastOut(BaseModel):
@@ -140,6 +144,7 @@ def forecast_body(forecast: Forecast) -> dict[str, Any]:
                 "timestamp": format_timestamp(p.t_s),
                 "lat": p.lat_deg,
                 "lon": p.lon_deg,
+                "radius90_km": p.radius90_km,
             }
             for p in forecast.points
         ],

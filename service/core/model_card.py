@@ -15,6 +15,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.core.features import FeatureConfig
+from service.core.uncertainty import RadiusCalibration
 
 
 class ActionSpec(BaseModel):
@@ -51,6 +52,9 @@ class ModelCard(BaseModel):
     code_revision: str | None = None
     created_at: str | None = None
     training: dict[str, Any] = Field(default_factory=dict)
+    calibration: RadiusCalibration | None = None
+    """The conformal ``radius90_km`` table (:mod:`service.core.uncertainty`). Optional: a sidecar
+    without it still loads, and every forecast then gets the conservative 30 kn bound."""
 
     @property
     def feature_config(self) -> FeatureConfig:

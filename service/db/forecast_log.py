@@ -76,6 +76,7 @@ def record_from_forecast(
                     "timestamp": _rfc3339(datetime.fromtimestamp(float(p.t_s), UTC)),
                     "lat": float(p.lat_deg),
                     "lon": float(p.lon_deg),
+                    "radius90_km": float(p.radius90_km),
                 }
                 for p in forecast.points
             ),
@@ -93,6 +94,7 @@ def record_from_forecast(
             "timestamp": _rfc3339(p["timestamp"]),
             "lat": float(p["lat"]),
             "lon": float(p["lon"]),
+            **({} if p.get("radius90_km") is None else {"radius90_km": float(p["radius90_km"])}),
         }
         for p in data["points"]
     )

@@ -115,7 +115,7 @@ class ForecastLogEntry(Base):
     horizon_h: Mapped[int] = mapped_column(Integer)
     """Number of hourly points."""
     points: Mapped[list[dict[str, Any]]] = mapped_column(JSON)
-    """``[{"horizon_h", "timestamp", "lat", "lon"}, ...]`` exactly as served."""
+    """``[{"horizon_h", "timestamp", "lat", "lon", "radius90_km"}, ...]`` exactly as served."""
     method: Mapped[str] = mapped_column(String(32))
     """``cnn-ppo`` or the named fallback."""
     model_version: Mapped[str | None] = mapped_column(String(128))

@@ -85,7 +85,8 @@ class ForecastRecord:
     origin_lon: float
     """Degrees."""
     points: tuple[dict[str, Any], ...]
-    """``{"horizon_h", "timestamp" (RFC 3339), "lat", "lon"}`` per hour, as served."""
+    """``{"horizon_h", "timestamp" (RFC 3339), "lat", "lon", "radius90_km"}`` per hour, as
+    served."""
     method: str
     model_version: str | None
     history_h: float

@@ -38,6 +38,8 @@ class LoggedPoint(BaseModel):
     timestamp: str
     lat: float
     lon: float
+    radius90_km: float | None = None
+    """As served (None for entries logged before radii existed)."""
 
 
 class LoggedForecast(BaseModel):

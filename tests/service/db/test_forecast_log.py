@@ -204,7 +204,13 @@ def test_record_from_the_internal_forecast() -> None:
         origin_lat_deg=40.5,
         origin_lon_deg=-74.0,
         points=tuple(
-            ForecastPoint(horizon_h=k, t_s=origin_s + 3600 * k, lat_deg=40.5 + k, lon_deg=-74.0)
+            ForecastPoint(
+                horizon_h=k,
+                t_s=origin_s + 3600 * k,
+                lat_deg=40.5 + k,
+                lon_deg=-74.0,
+                radius90_km=2.5 * k,
+            )
             for k in (1, 2)
         ),
         history_h=3,
@@ -216,5 +222,6 @@ def test_record_from_the_internal_forecast() -> None:
         "timestamp": "2020-06-30T04:07:55Z",
         "lat": 42.5,
         "lon": -74.0,
+        "radius90_km": 5.0,
     }
     assert rec.history_h == 3.0 and rec.model_version is None
