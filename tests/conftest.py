@@ -1,4 +1,4 @@
-"""Shared test fixtures: paths to the real AIS files in ../shared/data."""
+"""Shared test fixtures: the trimmed excerpts of real AIS files under tests/data/."""
 
 from __future__ import annotations
 
@@ -7,11 +7,10 @@ from pathlib import Path
 import pytest
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+TEST_DATA = REPO_ROOT / "tests" / "data"
 
 
 @pytest.fixture(scope="session")
-def shared_data() -> Path:
-    """The real AIS files (NOAA CSV, NMEA logs) shipped beside the repository."""
-    assert SHARED_DATA.is_dir(), f"expected the real AIS data at {SHARED_DATA}"
-    return SHARED_DATA
+def ais_data() -> Path:
+    """The real AIS excerpts (NOAA CSV, NMEA logs) in the repository; see tests/data/README.md."""
+    return TEST_DATA

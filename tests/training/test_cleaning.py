@@ -225,8 +225,8 @@ def test_bbox_filter_and_a_box_across_the_antimeridian() -> None:
     assert box.contains(np.array([40.0, 50.0]), np.array([-70.0, -70.0])).tolist() == [True, False]
 
 
-def test_every_drop_counted_once_on_a_real_noaa_file(shared_data) -> None:
-    raw = read_noaa(shared_data / "noaa" / "marinecadastre_2024-12-31_sample20k.csv")
+def test_every_drop_counted_once_on_a_real_noaa_file(ais_data) -> None:
+    raw = read_noaa(ais_data / "marinecadastre_2024-12-31_excerpt.csv")
     result = clean(raw, CleaningConfig(vessel_types=None))
     assert set(result.drops) == set(DROP_REASONS)
     assert sum(result.drops.values()) == raw.height - len(result.fixes)

@@ -231,8 +231,8 @@ def test_join_files_lets_voyages_cross_file_boundaries(tmp_path: Path) -> None:
     assert set(crossing.get_column("source")) == {"day1"}
 
 
-def test_vessel_groups_give_the_same_dataset_as_one_pass(shared_data: Path, tmp_path: Path) -> None:
-    src = shared_data / "noaa" / "marinecadastre_2022-01-03_first100k.csv"
+def test_vessel_groups_give_the_same_dataset_as_one_pass(ais_data: Path, tmp_path: Path) -> None:
+    src = ais_data / "marinecadastre_2022-01-03_excerpt.csv"
 
     def run(group_rows: int, name: str) -> Path:
         config = PrepareConfig(
@@ -246,8 +246,9 @@ def test_vessel_groups_give_the_same_dataset_as_one_pass(shared_data: Path, tmp_
         return tmp_path / name
 
     whole = load_dataset(run(10_000_000, "whole"))
-    grouped = load_dataset(run(30_000, "grouped"))
+    grouped = load_dataset(run(60, "grouped"))  # 203 raw rows in groups of at most 60
     assert grouped.manifest["inputs"][0]["vessel_groups"] == 4
+    assert whole.manifest["voyages"] > 0
     for key in ("voyages", "points", "rows_kept", "drops", "train_samples", "test_samples"):
         assert grouped.manifest[key] == whole.manifest[key], key
     cols = ["voyage_id", "mmsi", "t_s", "lat", "lon", "sog_kn", "cog_deg", "split"]
