@@ -1,0 +1,238 @@
+"""Traffic map: a hand-built lane seen from a vessel on it, coverage, storage, rotations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.core.geodesy import from_local_km
+from service.core.traffic_map import (
+    C_MAP,
+    CHANNELS,
+    VELOCITY_SCALE_KMH,
+    TrafficMap,
+    TrafficMapConfig,
+    TrafficMapError,
+)
+
+DENSITY, V_RIGHT, V_FORWARD, LANE_C, LANE_S = range(C_MAP)
+#: Patch of 16 x 16 cells of 2 km: samples the 2 km level of the pyramid.
+N, SPAN_KM = 16, 16.0
+CELL_KM = 2 * SPAN_KM / N
+
+
+def lane(
+    lat0: float,
+    lon0: float,
+    bearing_deg: float,
+    speed_kmh: float,
+    *,
+    half_length_km: float = 60.0,
+    step_km: float = 0.1,
+    two_way: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Points every ``step_km`` along a straight lane through (lat0, lon0), with velocities."""
+    s = np.arange(-half_length_km, half_length_km + 1e-9, step_km)
+    b = np.radians(bearing_deg)
+    ue, un = np.sin(b), np.cos(b)
+    lat, lon = from_local_km(lat0, lon0, s * ue, s * un)
+    ve = np.full(s.size, speed_kmh * ue)
+    vn = np.full(s.size, speed_kmh * un)
+    if two_way:
+        lat, lon = np.concatenate([lat, lat]), np.concatenate([lon, lon])
+        ve, vn = np.concatenate([ve, -ve]), np.concatenate([vn, -vn])
+    return lat, lon, ve, vn
+
+
+def heading_of(bearing_deg: float) -> np.ndarray:
+    b = np.radians(bearing_deg)
+    return np.array([[np.sin(b), np.cos(b)]])
+
+
+def centres_km() -> np.ndarray:
+    return (np.arange(N) + 0.5) * CELL_KM - SPAN_KM
+
+
+def test_lane_lies_along_the_forward_axis_of_a_vessel_sailing_it() -> None:
+    tmap = TrafficMap.build(*lane(40.0, -70.0, 60.0, 20.0))
+    p = tmap.patch([40.0], [-70.0], heading_of(60.0), grid_n=N, span_km=SPAN_KM)
+    assert p.shape == (1, C_MAP, N, N) and p.dtype == np.float32
+    dens = p[0, DENSITY]
+    # The lane is the centre columns, every forward row; nothing beyond the diagonal lane's
+    # staircase of map cells and the bilinear footprint (about two cells).
+    right = centres_km()
+    assert (dens[:, np.abs(right) <= CELL_KM].max(axis=1) > 0).all()
+    assert dens[:, np.abs(right) > 2.5 * CELL_KM].max() == 0.0
+    # Along the lane, traffic moves forward at 20 km/h, nothing sideways; the lane axis is forward.
+    w = dens / dens.sum()
+    assert np.sum(w * p[0, V_FORWARD]) * VELOCITY_SCALE_KMH == pytest.approx(20.0 * 0.75, rel=0.3)
+    core = dens > 0.5 * dens.max()
+    # Inside the lane core, bilinear weights alone scale velocity down; direction is exact.
+    assert np.allclose(p[0, V_RIGHT][core], 0.0, atol=1e-3)
+    assert (p[0, V_FORWARD][core] > 0).all()
+    assert np.allclose(p[0, LANE_C][core], p[0, V_FORWARD][core], rtol=1e-2)
+    assert np.allclose(p[0, LANE_S][core], 0.0, atol=1e-3)
+
+
+def test_vessel_against_the_lane_and_across_it() -> None:
+    tmap = TrafficMap.build(*lane(40.0, -70.0, 0.0, 20.0))
+    against = tmap.patch([40.0], [-70.0], heading_of(180.0), grid_n=N, span_km=SPAN_KM)[0]
+    core = against[DENSITY] > 0.5 * against[DENSITY].max()
+    assert (against[V_FORWARD][core] < 0).all()
+    assert (against[LANE_C][core] > 0).all()  # the lane's axis is still the forward axis
+    across = tmap.patch([40.0], [-70.0], heading_of(90.0), grid_n=N, span_km=SPAN_KM)[0]
+    on_lane_rows = np.abs(centres_km()) <= CELL_KM
+    assert (across[DENSITY][on_lane_rows, :].max(axis=0) > 0).all()
+    assert across[DENSITY][~on_lane_rows, :].max() == 0.0
+    core = across[DENSITY] > 0.5 * across[DENSITY].max()
+    # Heading east, northbound traffic comes from the left: v_right < 0, lane axis crosswise.
+    assert (across[V_RIGHT][core] < 0).all()
+    assert np.allclose(across[V_FORWARD][core], 0.0, atol=1e-3)
+    assert (across[LANE_C][core] < 0).all()
+
+
+def test_two_way_lane_keeps_its_axis_where_mean_velocity_cancels() -> None:
+    tmap = TrafficMap.build(*lane(40.0, -70.0, 30.0, 20.0, two_way=True))
+    p = tmap.patch([40.0], [-70.0], heading_of(30.0), grid_n=N, span_km=SPAN_KM)[0]
+    core = p[DENSITY] > 0.5 * p[DENSITY].max()
+    assert np.allclose(p[V_FORWARD][core], 0.0, atol=1e-3)
+    assert (p[LANE_C][core] * VELOCITY_SCALE_KMH > 5.0).all()
+
+
+def test_outside_the_map_every_channel_is_exactly_zero() -> None:
+    tmap = TrafficMap.build(*lane(40.0, -70.0, 0.0, 20.0))
+    far_lat, far_lon = from_local_km(40.0, -70.0, 300.0, 0.0)
+    lat = [float(far_lat), 10.0, float("nan"), 40.0]
+    lon = [float(far_lon), 100.0, -70.0, -69.0]  # the last: 85 km east, inside the box
+    heading = np.tile([[0.0, 1.0]], (4, 1))
+    p = tmap.patch(lat, lon, heading, grid_n=N, span_km=SPAN_KM)
+    assert p.shape == (4, C_MAP, N, N)
+    assert np.all(p == 0.0)
+    assert not tmap.covers(lat, lon).any()
+    assert tmap.covers([40.0], [-70.0]).all()
+
+
+def test_a_batch_is_the_stack_of_single_vessels() -> None:
+    tmap = TrafficMap.build(*lane(40.0, -70.0, 45.0, 15.0))
+    lat = np.array([40.0, 40.05, 39.9])
+    lon = np.array([-70.0, -70.02, -70.1])
+    heading = np.array([[0.6, 0.8], [0.0, 1.0], [-1.0, 0.0]])
+    batch = tmap.patch(lat, lon, heading)
+    for i in range(3):
+        one = tmap.patch(lat[i : i + 1], lon[i : i + 1], heading[i : i + 1])
+        np.testing.assert_allclose(batch[i : i + 1], one, atol=1e-6)
+
+
+def test_antimeridian_lane_is_one_lane() -> None:
+    tmap = TrafficMap.build(*lane(10.0, 179.95, 90.0, 20.0))
+    west = TrafficMap.build(*lane(10.0, 20.0, 90.0, 20.0))
+    a = tmap.patch([10.0], [179.95], heading_of(90.0), grid_n=N, span_km=SPAN_KM)
+    b = west.patch([10.0], [20.0], heading_of(90.0), grid_n=N, span_km=SPAN_KM)
+    assert (a[0, DENSITY] > 0).sum() == (b[0, DENSITY] > 0).sum() > 0
+    np.testing.assert_allclose(a, b, atol=0.05)
+
+
+def test_save_load_round_trip_hash_and_determinism(tmp_path: Path) -> None:
+    tmap = TrafficMap.build(*lane(40.0, -70.0, 20.0, 20.0))
+    path = tmp_path / "map.npz"
+    tmap.save(path)
+    again = TrafficMap.load(path)
+    assert again.content_sha256 == tmap.content_sha256
+    lat, lon = np.array([40.0, 40.1]), np.array([-70.0, -69.95])
+    heading = np.array([[0.0, 1.0], [0.6, -0.8]])
+    np.testing.assert_array_equal(tmap.patch(lat, lon, heading), again.patch(lat, lon, heading))
+    assert tmap.to_bytes() == TrafficMap.build(*lane(40.0, -70.0, 20.0, 20.0)).to_bytes()
+    other = TrafficMap.build(*lane(40.0, -70.0, 21.0, 20.0))
+    assert other.content_sha256 != tmap.content_sha256
+    assert path.stat().st_size < 100_000
+
+
+def test_a_tampered_file_fails_its_content_hash(tmp_path: Path) -> None:
+    tmap = TrafficMap.build(*lane(40.0, -70.0, 20.0, 20.0))
+    path = tmp_path / "map.npz"
+    tmap.save(path)
+    with np.load(path) as data:
+        arrays = {k: np.array(data[k]) for k in data.files}
+    arrays["values_0"][0, 0] += 1.0
+    np.savez_compressed(path, **arrays)
+    with pytest.raises(TrafficMapError, match="content hash"):
+        TrafficMap.load(path)
+    path.write_bytes(b"not a zip file")
+    with pytest.raises(TrafficMapError, match="unreadable"):
+        TrafficMap.load(path)
+
+
+def test_cell_cap_keeps_the_most_visited_cells() -> None:
+    busy = lane(40.0, -70.0, 0.0, 20.0, half_length_km=3.0, step_km=0.01)
+    quiet = lane(40.5, -70.0, 90.0, 20.0, half_length_km=30.0, step_km=0.5)
+    points = [np.concatenate([a, b]) for a, b in zip(busy, quiet, strict=True)]
+    tmap = TrafficMap.build(*points, config=TrafficMapConfig(max_cells=10))
+    assert tmap.n_cells == 10
+    assert tmap.covers([40.0], [-70.0]).all()
+    assert not tmap.covers([40.5], [-70.0]).any()
+
+
+def test_unknown_velocity_counts_in_density_only() -> None:
+    lat, lon, ve, vn = lane(40.0, -70.0, 0.0, 20.0)
+    tmap = TrafficMap.build(lat, lon, np.full_like(ve, np.nan), vn)
+    p = tmap.patch([40.0], [-70.0], heading_of(0.0), grid_n=N, span_km=SPAN_KM)[0]
+    assert p[DENSITY].max() > 0
+    assert np.all(p[1:] == 0.0)
+    assert CHANNELS[0] == "density"
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    bearing=st.floats(0.0, 360.0),
+    lat0=st.floats(-60.0, 60.0),
+    lon0=st.floats(-180.0, 180.0),
+    speed=st.floats(5.0, 40.0),
+)
+def test_any_lane_seen_from_a_vessel_sailing_it_lies_forward(
+    bearing: float, lat0: float, lon0: float, speed: float
+) -> None:
+    tmap = TrafficMap.build(*lane(lat0, lon0, bearing, speed))
+    p = tmap.patch([lat0], [lon0], heading_of(bearing), grid_n=N, span_km=SPAN_KM)[0]
+    dens = p[DENSITY]
+    w = dens / dens.sum()
+    right = centres_km()[None, :]
+    fwd = centres_km()[:, None]
+    # Mass sits on the forward axis, spread along it: rotation invariant up to the cells (the
+    # vessel may sit anywhere in its map cell, so the lane's centre line is within a cell).
+    assert abs(np.sum(w * right)) < 0.75 * CELL_KM
+    assert np.sqrt(np.sum(w * right**2)) < 1.5 * CELL_KM
+    assert np.sqrt(np.sum(w * fwd**2)) > 0.4 * SPAN_KM
+    # Velocity points forward at the lane's speed (bilinear weights shrink it at the lane edge).
+    vf = np.sum(w * p[V_FORWARD]) * VELOCITY_SCALE_KMH
+    vr = np.sum(w * p[V_RIGHT]) * VELOCITY_SCALE_KMH
+    assert 0.4 * speed < vf <= speed * 1.01
+    assert abs(vr) < 0.05 * speed
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    turn=st.floats(0.0, 360.0),
+    flow_bearing=st.floats(0.0, 360.0),
+    lat0=st.floats(-60.0, 60.0),
+)
+def test_uniform_flow_rotates_with_the_vessel(
+    turn: float, flow_bearing: float, lat0: float
+) -> None:
+    """A uniform flow seen from any heading: velocity channels are the flow in the vessel frame."""
+    rng = np.random.default_rng(0)
+    e, n = rng.uniform(-30.0, 30.0, (2, 40_000))
+    lat, lon = from_local_km(lat0, 0.0, e, n)
+    fb = np.radians(flow_bearing)
+    ve, vn = np.full(e.size, 18.0 * np.sin(fb)), np.full(e.size, 18.0 * np.cos(fb))
+    tmap = TrafficMap.build(lat, lon, ve, vn)
+    p = tmap.patch([lat0], [0.0], heading_of(turn), grid_n=8, span_km=8.0)[0]
+    rel = np.radians(flow_bearing - turn)  # flow angle from forward, clockwise (towards right)
+    assert (p[DENSITY] > 0.5).all()
+    assert np.allclose(p[V_RIGHT] * VELOCITY_SCALE_KMH, 18.0 * np.sin(rel), atol=0.05)
+    assert np.allclose(p[V_FORWARD] * VELOCITY_SCALE_KMH, 18.0 * np.cos(rel), atol=0.05)
+    assert np.allclose(p[LANE_C] * VELOCITY_SCALE_KMH, 18.0 * np.cos(2 * rel), atol=0.05)
+    assert np.allclose(p[LANE_S] * VELOCITY_SCALE_KMH, 18.0 * np.sin(2 * rel), atol=0.05)
