@@ -66,12 +66,23 @@ class Metrics:
         )
         self.forecast_batch_size = Histogram(
             "vts_forecast_batch_size",
-            "Vessels per batched rollout of concurrent single-vessel forecast requests.",
+            "Concurrent single-vessel forecast requests answered together (one store round "
+            "trip, one rollout for those not cached).",
             buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
             registry=r,
         )
         self.forecasts = Counter(
             "vts_forecasts", "Vessel forecasts served, by method.", ["method"], registry=r
+        )
+        self.forecast_cache_hits = Counter(
+            "vts_forecast_cache_hits",
+            "Vessel forecasts answered from the forecast cache (window unchanged since computed).",
+            registry=r,
+        )
+        self.forecast_cache_misses = Counter(
+            "vts_forecast_cache_misses",
+            "Vessel forecasts computed because no current one was cached.",
+            registry=r,
         )
         self.vessels_tracked = Gauge(
             "vts_vessels_tracked",

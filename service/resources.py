@@ -30,6 +30,7 @@ from typing import Any, Protocol
 from service.config import Settings
 from service.errors import ModelError, StoreUnavailableError
 from service.forecast_batcher import ForecastBatcher
+from service.forecast_cache import ForecastCache, backend_for
 from service.metrics import Metrics
 from service.predictor import OnnxPolicy
 from service.window_store import (
@@ -76,9 +77,18 @@ class Resources:
     stack: AsyncExitStack
     forecast_batcher: ForecastBatcher = field(default_factory=ForecastBatcher)
     """Coalesces concurrent single-vessel forecasts into one rollout."""
+    forecast_cache: ForecastCache | None = None
+    """Forecasts cached per window generation beside the store (:mod:`service.forecast_cache`)."""
     forecast_sink: ForecastSink = field(default_factory=NullForecastSink)
     readiness_checks: list[ReadinessCheck] = field(default_factory=list)
     started_s: float = field(default_factory=time.time)
+
+    def cache_for(self, store: WindowStore) -> ForecastCache:
+        """The forecast cache of ``store``: the process's own for its store, else (a store swapped
+        in through ``dependency_overrides``) one built for it."""
+        if self.forecast_cache is not None and store is self.store:
+            return self.forecast_cache
+        return ForecastCache(backend_for(store), metrics=self.metrics)
 
 
 def window_policy(settings: Settings) -> WindowPolicy:
@@ -143,6 +153,7 @@ async def open_resources(settings: Settings) -> AsyncIterator[Resources]:
             forecast_batcher=ForecastBatcher(
                 observe_batch_size=metrics.forecast_batch_size.observe
             ),
+            forecast_cache=ForecastCache(backend_for(store), metrics=metrics),
         )
 
         async def store_ready() -> tuple[str, bool]:

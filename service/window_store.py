@@ -21,7 +21,10 @@ The Redis store keeps one sorted set per vessel (score = report second, member =
 21-byte record, so members are unique per report) under a key hash-tagged with the MMSI
 (``{prefix}:{<mmsi>}:w``), which puts all of a vessel's keys in one Redis Cluster slot. An ingest
 batch is one pipeline (one round trip): one ``EVALSHA`` of the registered window script per vessel
-plus one ``ZADD`` to the vessel index. With the default 300 s slots a 10 h window holds at most 122
+plus one ``ZADD`` to the vessel index. Beside the window, a small hash ``{prefix}:{<mmsi>}:f``
+holds the window's generation (field ``g``, incremented by the script whenever it stores a fix,
+in the same atomic step) and the forecasts cached for it (:mod:`service.forecast_cache`); it
+expires with the window. With the default 300 s slots a 10 h window holds at most 122
 members, below Redis's ``zset-max-listpack-entries`` (128), so it stays in the compact listpack
 encoding (a few KiB per vessel).
 """
@@ -292,6 +295,9 @@ class _Vessel:
     times: list[int] = field(default_factory=list)
     members: list[bytes] = field(default_factory=list)
     seen_s: float = 0.0
+    generation: int = 0
+    """Set from the store's counter whenever a fix is stored (the window changed), so it is
+    unique over the store's life (a forgotten vessel that returns never repeats one)."""
 
 
 class InProcessWindowStore:
@@ -302,6 +308,7 @@ class InProcessWindowStore:
         self._vessels: dict[int, _Vessel] = {}
         self._lock = asyncio.Lock()
         self._next_sweep_s = 0.0
+        self._generations = 0
 
     def _sweep(self, now_s: float) -> None:
         if now_s < self._next_sweep_s:
@@ -376,8 +383,19 @@ class InProcessWindowStore:
                 if vessel is None:
                     vessel = self._vessels[fix.mmsi] = _Vessel()
                 vessel.seen_s = now_s
-                out.append(self._apply(vessel, fix))
+                outcome = self._apply(vessel, fix)
+                if outcome.result is IngestResult.STORED:
+                    self._generations += 1
+                    vessel.generation = self._generations
+                out.append(outcome)
             return out
+
+    def generation(self, mmsi: int) -> int | None:
+        """The vessel's window generation (changed by every stored fix), None when unknown."""
+        vessel = self._alive(mmsi, time.time())
+        if vessel is None or not vessel.members:
+            return None
+        return vessel.generation
 
     async def window(self, mmsi: int) -> Track | None:
         """The stored window of one vessel, or None when it is unknown or expired."""
@@ -421,8 +439,10 @@ def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
 
 
 #: The window rules of InProcessWindowStore._apply, run inside Redis for one vessel.
-#: KEYS[1] window sorted set. ARGV: window_s, resolution_s, ttl_s, max_speed_kn, reset_after_gap_s,
-#: max_course_change_deg, course_flip_window_s, the fixes' packed records concatenated. Returns one
+#: KEYS[1] window sorted set, KEYS[2] the vessel's forecast-cache hash (its field ``g``, the
+#: window generation, is incremented when a fix is stored). ARGV: window_s, resolution_s, ttl_s,
+#: max_speed_kn, reset_after_gap_s, max_course_change_deg, course_flip_window_s, the fixes'
+#: packed records concatenated. Returns one
 #: string of 13-byte results per fix (RESULT_DTYPE): the result code, floor(10 x implied speed kn
 #: or course change deg), the neighbour's t_s.
 WINDOW_SCRIPT: Final = """
@@ -465,6 +485,7 @@ local function turn(m1, m2)
   return math.abs((c2 - c1 + 1800) % 3600 - 1800) / 10
 end
 local batch = ARGV[8]
+local stored = false
 for off = 1, #batch, 21 do
   local m = string.sub(batch, off, off + 20)
   local t, la, lo = pos(m)
@@ -506,6 +527,7 @@ for off = 1, #batch, 21 do
         if code == 0 then
           if #inslot > 0 then redis.call('ZREM', key, unpack(inslot)) end
           redis.call('ZADD', key, t, m)
+          stored = true
           if (not latest) or t > latest then latest = t end
           local first = redis.call('ZREVRANGEBYSCORE', key, latest - window_s, '-inf',
                                    'LIMIT', 0, 1, 'WITHSCORES')[2]
@@ -516,7 +538,11 @@ for off = 1, #batch, 21 do
   end
   out[#out + 1] = struct.pack('<BdI4', code, info, nt)
 end
-if latest then redis.call('EXPIRE', key, ttl) end
+if stored then redis.call('HINCRBY', KEYS[2], 'g', 1) end
+if latest then
+  redis.call('EXPIRE', key, ttl)
+  redis.call('EXPIRE', KEYS[2], ttl)
+end
 return table.concat(out)
 """
 
@@ -582,6 +608,10 @@ class RedisWindowStore:
         """The key of a vessel's window, hash-tagged with its MMSI for Redis Cluster."""
         return f"{self.prefix}:{{{mmsi}}}:w"
 
+    def forecast_key(self, mmsi: int) -> str:
+        """The key of a vessel's window generation and cached forecasts (same hash slot)."""
+        return f"{self.prefix}:{{{mmsi}}}:f"
+
     async def _load_script(self) -> str:
         sha = await self.client.script_load(WINDOW_SCRIPT)
         self._sha = str(sha)
@@ -615,7 +645,8 @@ class RedisWindowStore:
                 pipe = self.client.pipeline(transaction=False)
                 for mmsi, idx in by_vessel.items():
                     batch = b"".join([encode_fix(fixes[i]) for i in idx])
-                    pipe.evalsha(sha, 1, self.window_key(mmsi), *head, batch)
+                    keys = (self.window_key(mmsi), self.forecast_key(mmsi))
+                    pipe.evalsha(sha, 2, *keys, *head, batch)
                 mapping: dict[str, float] = {str(m): now_s for m in by_vessel}
                 pipe.zadd(self._index_key, mapping)
                 replies = await pipe.execute(raise_on_error=False)

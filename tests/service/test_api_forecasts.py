@@ -188,7 +188,10 @@ def test_forecast_metrics_and_openapi(client: TestClient) -> None:
     text = client.get("/metrics").text
     assert 'vts_forecasts_total{method="cnn-ppo"} 2.0' in text
     assert 'vts_forecast_duration_seconds_count{kind="single"} 1.0' in text
-    assert "vts_inference_duration_seconds_count 8.0" in text
+    # The batch asks again with nothing changed: answered from the cache, no second rollout.
+    assert "vts_inference_duration_seconds_count 4.0" in text
+    assert "vts_forecast_cache_hits_total 1.0" in text
+    assert "vts_forecast_cache_misses_total 1.0" in text
     assert 'route="/v1/vessels/{mmsi}/forecast"' in text and str(MMSI) not in text
     spec = client.get("/openapi.json").json()
     assert {"/v1/positions", "/v1/positions/batch", "/v1/forecasts", "/readyz"} <= set(
@@ -208,7 +211,8 @@ def test_forecast_sink_receives_served_forecasts(client: TestClient) -> None:
     client.app.state.resources.forecast_sink = Sink()  # type: ignore[attr-defined]
     ingest(client, reports(MMSI, 30))
     client.get(f"/v1/vessels/{MMSI}/forecast")
-    client.post("/v1/forecasts", json={"mmsis": [MMSI, MMSI + 5]})
+    client.post("/v1/forecasts", json={"mmsis": [MMSI, MMSI + 5], "horizon_h": 2})
+    client.get(f"/v1/vessels/{MMSI}/forecast")  # nothing changed: cached, nothing new issued
     assert [f["mmsi"] for f in got] == [MMSI, MMSI]
     assert got[0]["method"] == "stay-put"
     assert ForecastOut.model_validate(got[1]).origin.timestamp == format_timestamp(T0 + 30 * 60)

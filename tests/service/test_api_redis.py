@@ -51,7 +51,9 @@ def test_redis_store_answers_like_the_in_process_store(
     assert sorted(keys) == sorted(
         [
             f"{prefix}:{{{MMSI}}}:w".encode(),
+            f"{prefix}:{{{MMSI}}}:f".encode(),  # window generation and cached forecasts
             f"{prefix}:{{{MMSI + 1}}}:w".encode(),
+            f"{prefix}:{{{MMSI + 1}}}:f".encode(),
             f"{prefix}:vessels".encode(),
         ]
     )

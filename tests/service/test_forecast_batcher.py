@@ -1,16 +1,20 @@
-"""Concurrent single-vessel forecasts share one store read and one rollout, same answers."""
+"""Concurrent single-vessel forecasts share one cache lookup and one rollout, same answers."""
 
 from __future__ import annotations
 
 import asyncio
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import orjson
 import pytest
 
+from service.api.schemas import forecast_body
 from service.errors import StoreUnavailableError
 from service.forecast_batcher import ForecastBatcher
+from service.forecast_cache import ForecastCache, PassThroughBackend
 from service.forecasting import forecast_tracks
 from service.predictor import OnnxPolicy
 from service.window_store import InProcessWindowStore, Track
@@ -54,23 +58,27 @@ async def test_concurrent_requests_share_one_read_and_one_rollout(actor_path: Pa
     batcher = ForecastBatcher(observe_batch_size=sizes.append)
     tracks = [track(367_000_000 + i, 11 if i % 3 else 0.5, 1e-5 * i) for i in range(7)]
     store = CountingStore(tracks)
+    cache = ForecastCache(PassThroughBackend(store))
+
+    def ask(mmsi: int, horizon_h: int) -> Any:
+        return batcher.forecast(mmsi, cache=cache, policy=policy, horizon_h=horizon_h)
+
     got = await asyncio.gather(
-        *(batcher.forecast(t.mmsi, store=store, policy=policy, horizon_h=3) for t in tracks),
-        batcher.forecast(tracks[0].mmsi, store=store, policy=policy, horizon_h=2),
-        batcher.forecast(999_999_999, store=store, policy=policy, horizon_h=3),
+        *(ask(t.mmsi, 3) for t in tracks), ask(tracks[0].mmsi, 2), ask(999_999_999, 3)
     )
     assert len(store.reads) == 1  # one store round trip for all nine requests
-    assert sorted(sizes) == [1, 7]  # one rollout per horizon
+    assert sizes == [9]
     alone = forecast_tracks(tracks=tracks, policy=policy, horizon_h=3)
-    assert list(got[:7]) == alone
+    assert [orjson.loads(g.body) for g in got[:7]] == [forecast_body(f) for f in alone]
     assert [f.method.value for f in alone[:3]] == ["stay-put", "cnn-ppo", "cnn-ppo"]
-    assert got[7] is not None and got[7].points == alone[0].points[:2]
+    assert [g.method for g in got[:3]] == ["stay-put", "cnn-ppo", "cnn-ppo"]
+    two_h = orjson.loads(got[7].body)
+    assert two_h["points"] == forecast_body(alone[0])["points"][:2]
     assert got[8] is None  # unknown vessel
     # A lone request is answered without waiting for company.
-    single = await asyncio.wait_for(
-        batcher.forecast(tracks[1].mmsi, store=store, policy=policy, horizon_h=3), 1
-    )
-    assert single == alone[1] and sizes[-1] == 1
+    single = await asyncio.wait_for(ask(tracks[1].mmsi, 3), 1)
+    assert single is not None and orjson.loads(single.body) == forecast_body(alone[1])
+    assert sizes[-1] == 1
 
 
 async def test_errors_reach_every_waiting_request() -> None:
@@ -79,13 +87,13 @@ async def test_errors_reach_every_waiting_request() -> None:
             raise StoreUnavailableError("down")
 
     batcher = ForecastBatcher()
-    down = Down([])
+    down = ForecastCache(PassThroughBackend(Down([])))
     with pytest.raises(StoreUnavailableError):
         await asyncio.gather(
-            *(batcher.forecast(m, store=down, policy=None, horizon_h=1) for m in (1, 2))
+            *(batcher.forecast(m, cache=down, policy=None, horizon_h=1) for m in (1, 2))
         )
-    store = CountingStore([track(367_000_001, 1, 0.0)])
+    cache = ForecastCache(PassThroughBackend(CountingStore([track(367_000_001, 1, 0.0)])))
     with pytest.raises(ValueError, match="horizon_h"):
-        await batcher.forecast(367_000_001, store=store, policy=None, horizon_h=9)
-    ok = await batcher.forecast(367_000_001, store=store, policy=None, horizon_h=1)
-    assert ok is not None and ok.method.value == "constant-velocity"
+        await batcher.forecast(367_000_001, cache=cache, policy=None, horizon_h=9)
+    ok = await batcher.forecast(367_000_001, cache=cache, policy=None, horizon_h=1)
+    assert ok is not None and ok.method == "constant-velocity"

@@ -6,11 +6,10 @@ import math
 import time
 from typing import Annotated
 
-import orjson
 from fastapi import APIRouter, HTTPException, Path, Query, Response, status
 
 from service.api.deps import PredictorDep, ResourcesDep, StoreDep
-from service.api.schemas import ForecastOut, TrackOut, TrackPoint, forecast_body
+from service.api.schemas import ForecastOut, TrackOut, TrackPoint
 from service.core.ais import MAX_HORIZON_H, MMSI_MAX, MMSI_MIN
 from service.report_validation import format_timestamp
 
@@ -37,26 +36,24 @@ async def get_forecast(
 ) -> Response:
     """Where the vessel will be 1..horizon_h hours after its latest fix.
 
-    Concurrent requests share one store read and one rollout (``resources.forecast_batcher``);
-    metrics and the sink come from the resources (one dependency instead of three more).
+    Answered from the forecast cache while the vessel's window is unchanged
+    (:mod:`service.forecast_cache`); concurrent requests share one cache lookup and one rollout
+    (``resources.forecast_batcher``); metrics and the sink come from the resources.
     """
     start = time.perf_counter()
     metrics = resources.metrics
-    forecast = await resources.forecast_batcher.forecast(
+    served = await resources.forecast_batcher.forecast(
         mmsi,
-        store=store,
+        cache=resources.cache_for(store),
         policy=policy,
         horizon_h=horizon_h,
+        sink=resources.forecast_sink,
         observe_inference_s=metrics.inference_duration.observe,
     )
-    if forecast is None:
+    if served is None:
         raise _unknown(mmsi)
-    out = forecast_body(forecast)
-    content = orjson.dumps(out)
-    metrics.forecasts.labels(forecast.method.value).inc()
     metrics.forecast_duration.labels("single").observe(time.perf_counter() - start)
-    resources.forecast_sink.submit([out])
-    return Response(content, media_type="application/json")
+    return Response(served.body, media_type="application/json")
 
 
 def _opt(value: float) -> float | None:

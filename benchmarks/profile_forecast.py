@@ -1,0 +1,169 @@
+"""Where the time of one ``GET /v1/vessels/{mmsi}/forecast`` goes: cProfile of the server side.
+
+The app runs in this process (``create_app`` with its lifespan) on the real Redis store
+(127.0.0.1:6379, a private key prefix, removed afterwards) and the served model; requests are
+handed to the ASGI app directly (no HTTP client, no socket), so the profile holds only the
+service's own work: middleware, routing, dependencies, the store read, features, rollout, JSON.
+Real tracktable reports (``US_coastal_2020_06_30.traj``) are ingested first. Profiled: 400 single
+4 h forecasts of vessels with the model's full history, one at a time, twice: "uncached" (the
+vessel's forecast cache is emptied before each request, outside the profile) and "cached" (asked
+again with nothing changed).
+
+    .venv/bin/python benchmarks/profile_forecast.py --out reports/profile-forecast.txt
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import cProfile
+import io
+import json
+import pstats
+import sys
+import tempfile
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.bench_service import (  # noqa: E402
+    encode_batches,
+    full_history_vessels,
+    load_reports,
+    resolve_model,
+)
+from service.app import create_app  # noqa: E402
+from service.config import Settings  # noqa: E402
+
+REDIS_URL = "redis://127.0.0.1:6379/0"
+
+
+async def call(app: Any, method: str, path: str, body: bytes = b"") -> tuple[int, bytes]:
+    """One request through the ASGI app; (status, body)."""
+    route, _, query = path.partition("?")
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": method,
+        "scheme": "http",
+        "path": route,
+        "raw_path": route.encode(),
+        "query_string": query.encode(),
+        "headers": [(b"host", b"127.0.0.1"), (b"content-length", str(len(body)).encode())]
+        + ([(b"content-type", b"application/json")] if body else []),
+        "client": ("127.0.0.1", 1),
+        "server": ("127.0.0.1", 80),
+        "app": app,
+    }
+    sent = False
+
+    async def receive() -> dict[str, Any]:
+        nonlocal sent
+        if sent:
+            await asyncio.sleep(3600)
+        sent = True
+        return {"type": "http.request", "body": body, "more_body": False}
+
+    status = 0
+    chunks: list[bytes] = []
+
+    async def send(message: dict[str, Any]) -> None:
+        nonlocal status
+        if message["type"] == "http.response.start":
+            status = message["status"]
+        elif message["type"] == "http.response.body":
+            chunks.append(message.get("body", b""))
+
+    await app(scope, receive, send)
+    return status, b"".join(chunks)
+
+
+def top(profile: cProfile.Profile, n: int) -> str:
+    """The ``n`` entries with the most cumulative time."""
+    buf = io.StringIO()
+    stats = pstats.Stats(profile, stream=buf)
+    stats.strip_dirs().sort_stats("cumulative").print_stats(n)
+    return buf.getvalue()
+
+
+async def run(args: argparse.Namespace, workdir: Path) -> str:
+    """Ingest, then profile uncached and cached forecasts; the report text."""
+    import redis.asyncio as aioredis
+
+    rows = load_reports()
+    head = rows[: int(len(rows) * 0.9)]
+    model, _ = resolve_model(workdir)
+    prefix = f"vtsprof-{uuid.uuid4().hex[:8]}"
+    settings = Settings(
+        redis_url=REDIS_URL,
+        redis_key_prefix=prefix,
+        model_path=model,
+        database_url=f"sqlite:///{workdir / 'prof.sqlite3'}",
+        log_level="WARNING",
+    )
+    app = create_app(settings)
+    client = aioredis.Redis.from_url(REDIS_URL)
+    out: list[str] = []
+    try:
+        async with app.router.lifespan_context(app):
+            for body in encode_batches(head, 10_000):
+                status, data = await call(app, "POST", "/v1/positions/batch", body)
+                assert status == 200, data[:200]
+            steps = app.state.resources.policy.feature_config.history_steps
+            full = full_history_vessels(head, steps)[: args.vessels]
+            paths = [f"/v1/vessels/{m}/forecast?horizon_h=4" for m in full]
+            for path in paths[:20]:  # warm-up
+                await call(app, "GET", path)
+            for label in ("uncached", "cached"):
+                profile = cProfile.Profile()
+                wall: list[float] = []
+                for k in range(args.requests):
+                    mmsi = full[k % len(full)]
+                    if label == "uncached":
+                        await client.hdel(f"{prefix}:{{{mmsi}}}:f", "h4")
+                    start = time.perf_counter()
+                    profile.enable()
+                    status, data = await call(app, "GET", paths[k % len(paths)])
+                    profile.disable()
+                    wall.append(time.perf_counter() - start)
+                    assert status == 200, data[:200]
+                wall.sort()
+                median_ms = 1e3 * wall[len(wall) // 2]
+                out.append(
+                    f"## {label}: {args.requests} requests, median {median_ms:.3f} ms per "
+                    f"request in process (profiler on)\n"
+                )
+                out.append(top(profile, args.top))
+            settings_line = json.dumps(vars(args), default=str)
+            out.insert(0, f"# One forecast request, profiled\n\n{settings_line}\n")
+    finally:
+        keys = [k async for k in client.scan_iter(match=f"{prefix}:*", count=1000)]
+        if keys:
+            await client.delete(*keys)
+        await client.aclose()
+    return "\n".join(out)
+
+
+def main() -> int:
+    """Profile and write the report."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--requests", type=int, default=400)
+    parser.add_argument("--vessels", type=int, default=100)
+    parser.add_argument("--top", type=int, default=40)
+    parser.add_argument("--out", type=Path, default=ROOT / "reports" / "profile-forecast.txt")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="vts-prof-") as tmp:
+        text = asyncio.run(run(args, Path(tmp)))
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

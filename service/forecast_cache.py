@@ -1,0 +1,380 @@
+"""Forecasts cached per (vessel, window generation, horizon, model version), shared by replicas.
+
+A forecast is a function of the vessel's stored window and the model, so it is computed once per
+window and served again until the window changes. The window store keeps a **generation** per
+vessel that changes, in the same atomic step, whenever a fix is stored
+(:mod:`service.window_store`); a cached forecast carries the generation it was computed from and
+is served only while that generation is current. So an answer given after a report was accepted
+always starts from that report: never stale, whichever replica ingested it.
+
+Where the forecasts live follows the store:
+
+- Redis (:class:`RedisCacheBackend`): in the vessel's hash ``{prefix}:{<mmsi>}:f`` beside its
+  window (field ``g`` the generation, field ``h<horizon>`` the forecast as
+  ``<generation>\\n<model version>\\n<method>\\n<JSON>``), shared by every replica and worker and
+  expiring with the window. One registered script answers a lookup in one round trip: the cached
+  JSON when generation and model match, else the window to compute from (with the generation it
+  was read at). A computed forecast is written back by a second script only if the generation is
+  still the one it was computed from, so a forecast racing an ingest is never cached.
+- In-process (:class:`InProcessCacheBackend`): a bounded dict checked against the in-process
+  store's generation (one process only, like that store).
+- Any other store (tests' stand-ins): :class:`PassThroughBackend`, nothing cached.
+
+The whole serialised forecast is cached (``forecast_body`` then orjson), so a cached answer carries
+exactly the fields of a computed one. Hits and misses are counted in
+``vts_forecast_cache_hits_total`` / ``vts_forecast_cache_misses_total``. Only computed forecasts go
+to the forecast sink (the forecast log), once per window and horizon; answering again from the
+cache issues nothing new.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Final, Protocol
+
+import numpy as np
+import orjson
+from redis.exceptions import NoScriptError, RedisError
+
+from service.api.schemas import forecast_body
+from service.errors import StoreUnavailableError
+from service.forecasting import ServingPolicy, forecast_tracks
+from service.metrics import Metrics
+from service.window_store import (
+    RECORD_DTYPE,
+    RECORD_SIZE,
+    InProcessWindowStore,
+    RedisWindowStore,
+    Track,
+    WindowStore,
+)
+
+#: Model key of forecasts served without a model (fallbacks only).
+NO_MODEL: Final = "no-model"
+#: Misses above this many vessels are computed on a worker thread (the event loop keeps serving).
+THREAD_MIN_VESSELS: Final = 32
+
+#: KEYS[1] window, KEYS[2] forecast hash. ARGV[1] field (h<horizon>), ARGV[2] model version.
+#: Returns {1, "<method>\n<json>"} on a hit, else {0, generation, the window's packed members}.
+LOOKUP_SCRIPT: Final = """
+local v = redis.call('HMGET', KEYS[2], 'g', ARGV[1])
+local g = v[1] or '0'
+if v[2] then
+  local pre = g .. '\\n' .. ARGV[2] .. '\\n'
+  if string.sub(v[2], 1, #pre) == pre and redis.call('EXISTS', KEYS[1]) == 1 then
+    return {1, string.sub(v[2], #pre + 1)}
+  end
+end
+return {0, g, table.concat(redis.call('ZRANGE', KEYS[1], 0, -1))}
+"""
+
+#: KEYS[1] window, KEYS[2] forecast hash. ARGV[1] field, ARGV[2] generation computed from,
+#: ARGV[3] "<model>\n<method>\n<json>". Stores only while the generation is current and the
+#: window exists; the hash then expires with the window. Returns 1 when stored.
+STORE_SCRIPT: Final = """
+if (redis.call('HGET', KEYS[2], 'g') or '0') ~= ARGV[2] then return 0 end
+local ttl = redis.call('PTTL', KEYS[1])
+if ttl <= 0 then return 0 end
+redis.call('HSET', KEYS[2], ARGV[1], ARGV[2] .. '\\n' .. ARGV[3])
+redis.call('PEXPIRE', KEYS[2], ttl)
+return 1
+"""
+
+
+@dataclass(frozen=True, slots=True)
+class Served:
+    """One answered forecast: its method and its JSON body (a ForecastOut object)."""
+
+    method: str
+    body: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class Lookup:
+    """What the cache holds for one (vessel, horizon): a hit, or the window to compute from."""
+
+    hit: Served | None = None
+    track: Track | None = None
+    generation: int | None = None
+    """The window generation ``track`` was read at; None: do not cache what is computed."""
+
+
+@dataclass(frozen=True, slots=True)
+class Entry:
+    """A computed forecast to cache."""
+
+    mmsi: int
+    horizon_h: int
+    generation: int
+    served: Served
+
+
+class CacheBackend(Protocol):
+    """Where cached forecasts live (see the module docstring)."""
+
+    async def lookup(self, wanted: Sequence[tuple[int, int]], model: str) -> list[Lookup | None]:
+        """One entry per ``(mmsi, horizon_h)``; None for an unknown vessel. One round trip."""
+        ...
+
+    async def put(self, entries: Sequence[Entry], model: str) -> int:
+        """Cache what is still current; how many were stored. One round trip."""
+        ...
+
+
+def _field(horizon_h: int) -> str:
+    return f"h{horizon_h}"
+
+
+def _split(value: bytes) -> Served:
+    method, _, body = value.partition(b"\n")
+    return Served(method.decode(), body)
+
+
+class RedisCacheBackend:
+    """Forecasts in the vessel's Redis hash beside its window, shared by all replicas."""
+
+    def __init__(self, store: RedisWindowStore) -> None:
+        self.store = store
+        self._shas: dict[str, str] = {}
+
+    async def _run(
+        self, script: str, calls: Sequence[tuple[tuple[str, str], tuple[Any, ...]]]
+    ) -> list[Any]:
+        client = self.store.client
+        try:
+            sha = self._shas.get(script) or str(await client.script_load(script))
+            self._shas[script] = sha
+            for attempt in range(2):
+                pipe = client.pipeline(transaction=False)
+                for keys, args in calls:
+                    pipe.evalsha(sha, 2, *keys, *args)
+                replies = await pipe.execute(raise_on_error=False)
+                if attempt == 0 and any(isinstance(r, NoScriptError) for r in replies):
+                    sha = self._shas[script] = str(await client.script_load(script))
+                    continue
+                break
+        except (OSError, RedisError) as exc:
+            raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
+        for reply in replies:
+            if isinstance(reply, BaseException):
+                raise StoreUnavailableError(f"Redis failed the forecast cache: {reply}")
+        return list(replies)
+
+    def _keys(self, mmsi: int) -> tuple[str, str]:
+        return self.store.window_key(mmsi), self.store.forecast_key(mmsi)
+
+    async def lookup(self, wanted: Sequence[tuple[int, int]], model: str) -> list[Lookup | None]:
+        """Hits, or windows with their generation, of every ``(mmsi, horizon_h)``."""
+        if not wanted:
+            return []
+        replies = await self._run(
+            LOOKUP_SCRIPT, [(self._keys(m), (_field(h), model)) for m, h in wanted]
+        )
+        out: list[Lookup | None] = []
+        misses: list[tuple[int, int, bytes, int]] = []
+        for k, ((mmsi, _h), reply) in enumerate(zip(wanted, replies, strict=True)):
+            if int(reply[0]) == 1:
+                out.append(Lookup(hit=_split(reply[1])))
+                continue
+            out.append(None)
+            if reply[2]:
+                misses.append((k, mmsi, reply[2], int(reply[1])))
+        if misses:
+            blobs = [b for _, _, b, _ in misses]
+            records = np.frombuffer(b"".join(blobs), dtype=RECORD_DTYPE)
+            tracks = Track.many_from_records(
+                [m for _, m, _, _ in misses], records, [len(b) // RECORD_SIZE for b in blobs]
+            )
+            for (k, _m, _b, g), track in zip(misses, tracks, strict=True):
+                out[k] = Lookup(track=track, generation=g)
+        return out
+
+    async def put(self, entries: Sequence[Entry], model: str) -> int:
+        """Write the entries whose generation is still current (one pipeline)."""
+        if not entries:
+            return 0
+        replies = await self._run(
+            STORE_SCRIPT,
+            [
+                (
+                    self._keys(e.mmsi),
+                    (
+                        _field(e.horizon_h),
+                        str(e.generation),
+                        b"%s\n%s\n%s" % (model.encode(), e.served.method.encode(), e.served.body),
+                    ),
+                )
+                for e in entries
+            ],
+        )
+        return sum(int(r) for r in replies)
+
+
+class InProcessCacheBackend:
+    """Forecasts in this process, checked against the in-process store's generations."""
+
+    def __init__(self, store: InProcessWindowStore, *, max_entries: int = 100_000) -> None:
+        self.store = store
+        self.max_entries = max_entries
+        self._entries: OrderedDict[tuple[int, int], tuple[int, str, Served]] = OrderedDict()
+
+    async def lookup(self, wanted: Sequence[tuple[int, int]], model: str) -> list[Lookup | None]:
+        """Hits from the dict; misses read from the store with the generation before the read."""
+        out: list[Lookup | None] = []
+        misses: dict[int, int | None] = {}
+        for mmsi, h in wanted:
+            generation = self.store.generation(mmsi)
+            entry = self._entries.get((mmsi, h))
+            if generation is not None and entry is not None and entry[:2] == (generation, model):
+                out.append(Lookup(hit=entry[2]))
+            else:
+                out.append(None)
+                misses[mmsi] = generation
+        if misses:
+            windows = await self.store.windows(list(misses))
+            for k, (mmsi, _h) in enumerate(wanted):
+                if out[k] is None and mmsi in windows:
+                    out[k] = Lookup(track=windows[mmsi], generation=misses[mmsi])
+        return out
+
+    async def put(self, entries: Sequence[Entry], model: str) -> int:
+        """Keep the entries whose generation is still current (oldest dropped over the bound)."""
+        stored = 0
+        for e in entries:
+            if self.store.generation(e.mmsi) != e.generation:
+                continue
+            key = (e.mmsi, e.horizon_h)
+            self._entries[key] = (e.generation, model, e.served)
+            self._entries.move_to_end(key)
+            stored += 1
+        while len(self._entries) > self.max_entries:
+            self._entries.popitem(last=False)
+        return stored
+
+
+class PassThroughBackend:
+    """No cache: every lookup reads the window (stores without generations)."""
+
+    def __init__(self, store: WindowStore) -> None:
+        self.store = store
+
+    async def lookup(self, wanted: Sequence[tuple[int, int]], model: str) -> list[Lookup | None]:
+        """The windows; nothing is ever a hit."""
+        windows = await self.store.windows(list(dict.fromkeys(m for m, _ in wanted)))
+        return [Lookup(track=windows[m]) if m in windows else None for m, _ in wanted]
+
+    async def put(self, entries: Sequence[Entry], model: str) -> int:
+        """Nothing is kept."""
+        return 0
+
+
+def backend_for(store: WindowStore) -> CacheBackend:
+    """The cache that goes with a store (see the module docstring)."""
+    if isinstance(store, RedisWindowStore):
+        return RedisCacheBackend(store)
+    if isinstance(store, InProcessWindowStore):
+        return InProcessCacheBackend(store)
+    return PassThroughBackend(store)
+
+
+class Sink(Protocol):
+    """Receives computed forecasts (``service.resources.ForecastSink``)."""
+
+    def submit(self, forecasts: Sequence[Any]) -> None:
+        """Take forecast objects (dicts); must neither block nor raise."""
+        ...
+
+
+@dataclass
+class ForecastCache:
+    """Cached forecasts over a backend; computes the misses in one batched rollout per horizon."""
+
+    backend: CacheBackend
+    metrics: Metrics | None = None
+
+    async def forecasts(
+        self,
+        wanted: Sequence[tuple[int, int]],
+        *,
+        policy: ServingPolicy | None,
+        sink: Sink | None = None,
+        observe_inference_s: Callable[[float], None] | None = None,
+        in_thread: bool = False,
+    ) -> list[Served | None]:
+        """The forecast of every ``(mmsi, horizon_h)`` in order; None for an unknown vessel.
+
+        One lookup round trip; the misses of each horizon are rolled out together (on a worker
+        thread when ``in_thread`` and there are more than THREAD_MIN_VESSELS); one write-back
+        round trip. Computed forecasts go to ``sink``. Store errors are raised.
+        """
+        keys = list(dict.fromkeys(wanted))
+        model = policy.version if policy is not None else NO_MODEL
+        found = await self.backend.lookup(keys, model)
+        answers: dict[tuple[int, int], Served | None] = {}
+        todo: dict[int, list[tuple[int, Lookup]]] = {}
+        for key, lookup in zip(keys, found, strict=True):
+            if lookup is None or lookup.hit is not None:
+                answers[key] = None if lookup is None else lookup.hit
+            else:
+                todo.setdefault(key[1], []).append((key[0], lookup))
+        hits = sum(1 for a in answers.values() if a is not None)
+        entries: list[Entry] = []
+        computed: list[dict[str, Any]] = []
+        for horizon_h, items in todo.items():
+            tracks = [lookup.track for _, lookup in items if lookup.track is not None]
+            if in_thread and len(tracks) > THREAD_MIN_VESSELS:
+                bodies = await asyncio.to_thread(
+                    _compute, tracks, policy, horizon_h, observe_inference_s
+                )
+            else:
+                bodies = _compute(tracks, policy, horizon_h, observe_inference_s)
+            for (mmsi, lookup), (out, served) in zip(items, bodies, strict=True):
+                answers[(mmsi, horizon_h)] = served
+                computed.append(out)
+                if lookup.generation is not None:
+                    entries.append(Entry(mmsi, horizon_h, lookup.generation, served))
+        if entries:
+            # The answers are right either way; a failed write-back only costs a recomputation.
+            with contextlib.suppress(StoreUnavailableError):
+                await self.backend.put(entries, model)
+        if self.metrics is not None:
+            m = self.metrics
+            m.forecast_cache_hits.inc(hits)
+            m.forecast_cache_misses.inc(len(computed))
+            by_method: dict[str, int] = {}
+            for a in answers.values():
+                if a is not None:
+                    by_method[a.method] = by_method.get(a.method, 0) + 1
+            for method, n in by_method.items():
+                m.forecasts.labels(method).inc(n)
+        if computed and sink is not None:
+            sink.submit(computed)
+        return [answers[key] for key in wanted]
+
+
+def _compute(
+    tracks: list[Track],
+    policy: ServingPolicy | None,
+    horizon_h: int,
+    observe_inference_s: Callable[[float], None] | None,
+) -> list[tuple[dict[str, Any], Served]]:
+    forecasts = forecast_tracks(
+        tracks=tracks, policy=policy, horizon_h=horizon_h, observe_inference_s=observe_inference_s
+    )
+    out = []
+    for f in forecasts:
+        body = forecast_body(f)
+        out.append((body, Served(f.method.value, orjson.dumps(body))))
+    return out
+
+
+def batch_body(served: Sequence[Served], missing: Sequence[int]) -> bytes:
+    """The JSON of a ForecastBatch from the forecasts' bodies, without re-encoding them."""
+    return b'{"forecasts":[%s],"missing":%s}' % (
+        b",".join(s.body for s in served),
+        orjson.dumps(list(missing)),
+    )

@@ -1,0 +1,158 @@
+"""The forecast cache: hits, misses, invalidation by ingest, never stale (both stores, replicas)."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import AsyncIterator, Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import orjson
+import pytest
+from fastapi.testclient import TestClient
+
+from service.forecast_cache import Entry, ForecastCache, backend_for
+from service.predictor import OnnxPolicy
+from service.report_validation import Fix, format_timestamp
+from service.window_store import InProcessWindowStore, WindowPolicy, WindowStore
+from tests.service.stores import REDIS_URL, delete_prefix, redis_store, test_prefix
+from tests.service.test_api_forecasts import MMSI, T0, ingest, reports
+
+
+def metric(client: TestClient, name: str) -> float:
+    for line in client.get("/metrics").text.splitlines():
+        if line.startswith(name + " "):
+            return float(line.split()[1])
+    raise AssertionError(f"{name} not exported")
+
+
+def later_report(minutes: int, **fields: Any) -> dict[str, Any]:
+    """The next report of the vessel of ``reports(MMSI, ...)``, ``minutes`` after T0."""
+    return reports(MMSI, minutes, every_min=minutes, **fields)[-1]
+
+
+@pytest.fixture(params=["in-process", "redis"])
+def store_kind(request: pytest.FixtureRequest) -> Iterator[dict[str, Any]]:
+    """Settings overrides for each store; the Redis one under a private prefix."""
+    if request.param == "in-process":
+        yield {}
+        return
+    prefix = test_prefix()
+    yield {"redis_url": REDIS_URL, "redis_key_prefix": prefix}
+    asyncio.run(delete_prefix(REDIS_URL, prefix))
+
+
+def test_asking_again_is_a_hit_and_a_new_report_is_served_at_once(
+    make_client: Callable[..., TestClient], store_kind: dict[str, Any]
+) -> None:
+    client = make_client(**store_kind)
+    ingest(client, reports(MMSI, 11 * 60, every_min=6))
+    first = client.get(f"/v1/vessels/{MMSI}/forecast").json()
+    assert first["method"] == "cnn-ppo"
+    again = client.get(f"/v1/vessels/{MMSI}/forecast").json()
+    assert again == first
+    assert metric(client, "vts_forecast_cache_hits_total") == 1.0
+    assert metric(client, "vts_forecast_cache_misses_total") == 1.0
+    assert metric(client, "vts_inference_duration_seconds_count") == 4.0  # one rollout only
+    # Another horizon is another entry; the batch endpoint reuses the cached 4 h forecast.
+    two = client.get(f"/v1/vessels/{MMSI}/forecast", params={"horizon_h": 2}).json()
+    assert two["points"] == first["points"][:2]
+    batch = client.post("/v1/forecasts", json={"mmsis": [MMSI], "horizon_h": 4}).json()
+    assert batch["forecasts"] == [first]
+    assert metric(client, "vts_forecast_cache_hits_total") == 2.0
+    # A new report invalidates: the next answer starts from it.
+    new = later_report(11 * 60 + 3)
+    assert client.post("/v1/positions", json=new).json()["result"] == "stored"
+    after = client.get(f"/v1/vessels/{MMSI}/forecast").json()
+    assert after["origin"]["timestamp"] == new["timestamp"]
+    assert after != first
+    # A duplicate changes nothing: still cached.
+    hits = metric(client, "vts_forecast_cache_hits_total")
+    assert client.post("/v1/positions", json=new).json()["result"] == "duplicate"
+    assert client.get(f"/v1/vessels/{MMSI}/forecast").json() == after
+    assert metric(client, "vts_forecast_cache_hits_total") == hits + 1
+    # A late report inside the window (not the newest) changes the window: recomputed.
+    late = later_report(11 * 60 - 3)  # an empty 300 s slot between two stored fixes
+    late["lat"] -= 0.002
+    assert client.post("/v1/positions", json=late).json()["result"] == "stored"
+    misses = metric(client, "vts_forecast_cache_misses_total")
+    redone = client.get(f"/v1/vessels/{MMSI}/forecast").json()
+    assert metric(client, "vts_forecast_cache_misses_total") == misses + 1
+    assert redone["origin"]["timestamp"] == new["timestamp"]
+    assert str(MMSI) not in client.get("/metrics").text  # no MMSI label
+
+
+def test_two_replicas_on_one_redis_never_serve_a_stale_forecast(
+    make_client: Callable[..., TestClient],
+) -> None:
+    prefix = test_prefix()
+    try:
+        a = make_client(redis_url=REDIS_URL, redis_key_prefix=prefix)
+        b = make_client(redis_url=REDIS_URL, redis_key_prefix=prefix)
+        ingest(a, reports(MMSI, 11 * 60, every_min=6))
+        first = a.get(f"/v1/vessels/{MMSI}/forecast").json()
+        # Replica b finds a's forecast in Redis: no rollout of its own.
+        assert b.get(f"/v1/vessels/{MMSI}/forecast").json() == first
+        assert metric(b, "vts_forecast_cache_hits_total") == 1.0
+        assert metric(b, "vts_inference_duration_seconds_count") == 0.0
+        for k in range(1, 6):  # b ingests, a answers, and the other way round
+            ingester, asker = (b, a) if k % 2 else (a, b)
+            new = later_report(11 * 60 + 2 * k)
+            r = ingester.post("/v1/positions/batch", json={"reports": [new]})
+            assert r.json()["accepted"] == 1
+            got = asker.get(f"/v1/vessels/{MMSI}/forecast").json()
+            assert got["origin"]["timestamp"] == new["timestamp"]
+            batch = ingester.post("/v1/forecasts", json={"mmsis": [MMSI]}).json()
+            assert batch["forecasts"] == [got]  # the other replica's answer, from the cache
+    finally:
+        asyncio.run(delete_prefix(REDIS_URL, prefix))
+
+
+async def _stores(kind: str) -> AsyncIterator[WindowStore]:
+    if kind == "in-process":
+        yield InProcessWindowStore(WindowPolicy())
+        return
+    async for store in redis_store(WindowPolicy()):
+        yield store
+
+
+def _fix(minute: int) -> Fix:
+    return Fix(
+        mmsi=MMSI,
+        t_s=T0 + 60 * minute,
+        lat_deg=round(40.0 + 0.0022 * minute, 7),
+        lon_deg=round(-73.0 + 0.0015 * minute, 7),
+    )
+
+
+@pytest.mark.anyio
+@pytest.mark.parametrize("kind", ["in-process", "redis"])
+async def test_a_forecast_computed_while_a_report_arrives_is_not_cached(
+    kind: str, actor_path: Path
+) -> None:
+    policy = OnnxPolicy(actor_path)
+    async for store in _stores(kind):
+        cache = ForecastCache(backend_for(store))
+        await store.ingest([_fix(m) for m in range(0, 11 * 60, 6)], now_s=time.time())
+        backend = cache.backend
+        (lookup,) = await backend.lookup([(MMSI, 4)], policy.version)
+        assert lookup is not None and lookup.hit is None and lookup.track is not None
+        # A report is accepted between the read and the write-back of the forecast ...
+        (outcome,) = await store.ingest([_fix(11 * 60)], now_s=time.time())
+        assert outcome.result.value == "stored"
+        (served,) = await cache.forecasts([(MMSI, 4)], policy=policy)
+        assert served is not None
+        # ... so the forecast from the older window is refused by the cache.
+        assert lookup.generation is not None
+        stale = Entry(MMSI, 4, lookup.generation, served)
+        assert await backend.put([stale], policy.version) == 0
+        (hit,) = await backend.lookup([(MMSI, 4)], policy.version)
+        assert hit is not None and hit.hit is not None
+        origin = orjson.loads(hit.hit.body)["origin"]["timestamp"]
+        assert origin == format_timestamp(T0 + 60 * 11 * 60)
+        # Another model version never gets this model's forecast.
+        (other,) = await backend.lookup([(MMSI, 4)], "another-model")
+        assert other is not None and other.hit is None
+        # An unknown vessel is None, not a miss.
+        assert await backend.lookup([(MMSI + 1, 4)], policy.version) == [None]
