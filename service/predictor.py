@@ -19,6 +19,7 @@ import onnxruntime as ort
 
 from service.core.features import FeatureConfig
 from service.core.model_card import ModelCard, sha256_file, sidecar_path
+from service.core.traffic_map import CHANNELS, TrafficMap, TrafficMapError
 from service.errors import ModelError
 
 #: The only execution provider the service uses (one worker per process, scaled by replicas).
@@ -38,12 +39,15 @@ class OnnxPolicy:
         feature_config: the feature configuration the states must be built with.
         version: the model version served (``card.version``).
         model_path: the ONNX file loaded.
+        traffic_map: the regional traffic map the sidecar names (verified like the ONNX file),
+            or None for a model without map input.
     """
 
     card: ModelCard
     feature_config: FeatureConfig
     version: str
     model_path: Path
+    traffic_map: TrafficMap | None
 
     def __init__(self, model_path: Path, *, threads: int = 1) -> None:
         """Load ``model_path`` and its sidecar; ``threads`` is ONNX Runtime's intra-op threads.
@@ -83,6 +87,7 @@ class OnnxPolicy:
         except Exception as exc:  # ONNX Runtime raises its own non-exported exception types
             raise ModelError(f"ONNX Runtime cannot load {model_path}: {exc}") from exc
         self._check_io(session, card, feature_config)
+        self.traffic_map = self._load_traffic_map(model_path, card)
         self._session = session
         self._input_name = card.input_name
         self._output_names = [card.output_name]
@@ -95,6 +100,53 @@ class OnnxPolicy:
         self.feature_config = feature_config
         self.version = card.version
         self.model_path = model_path
+
+    @staticmethod
+    def _load_traffic_map(model_path: Path, card: ModelCard) -> TrafficMap | None:
+        """The sidecar's traffic map, checked against its sha256; None when it names none."""
+        ref = card.traffic_map
+        if ref is None:
+            return None
+        path = model_path.parent / ref.file
+        if not path.is_file():
+            raise ModelError(f"traffic map not found: {path} (named by {sidecar_path(model_path)})")
+        digest = sha256_file(path)
+        if digest != ref.sha256:
+            raise ModelError(
+                f"{path} has sha256 {digest} but the sidecar records {ref.sha256}: the traffic "
+                "map and the model do not belong together"
+            )
+        unknown = sorted(set(ref.channels) - set(CHANNELS))
+        if unknown:
+            raise ModelError(f"sidecar names unknown traffic-map channels {unknown}")
+        try:
+            tmap = TrafficMap.load(path)
+        except TrafficMapError as exc:
+            raise ModelError(str(exc)) from exc
+        if tmap.content_sha256 != ref.content_sha256:
+            raise ModelError(
+                f"{path} holds map {tmap.content_sha256}, the sidecar records {ref.content_sha256}"
+            )
+        return tmap
+
+    def map_patches(
+        self, lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike, heading: npt.ArrayLike
+    ) -> npt.NDArray[np.float32] | None:
+        """``[B, C, N, N]`` traffic-map patches as the sidecar describes them; None without a map.
+
+        ``heading`` is each window's forward axis (``FeatureBatch.heading``); the channels are the
+        sidecar's ``traffic_map.channels`` in its order, zero outside the map's coverage.
+        """
+        ref = self.card.traffic_map
+        if self.traffic_map is None or ref is None:
+            return None
+        patches = self.traffic_map.patch(
+            lat_deg, lon_deg, heading, grid_n=ref.grid_n, span_km=ref.span_km
+        )
+        if list(ref.channels) == list(CHANNELS):
+            return patches
+        index = [CHANNELS.index(name) for name in ref.channels]
+        return np.ascontiguousarray(patches[:, index])
 
     @staticmethod
     def _check_io(session: ort.InferenceSession, card: ModelCard, config: FeatureConfig) -> None:

@@ -31,6 +31,27 @@ class ActionSpec(BaseModel):
     """The actor's tanh-bounded mean is multiplied by this inside the graph."""
 
 
+class TrafficMapRef(BaseModel):
+    """The regional traffic map shipped beside a model (:mod:`service.core.traffic_map`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    file: str
+    """File name in the ONNX file's folder, e.g. ``cnn_ppo_actor.traffic.npz``."""
+    sha256: str
+    """sha256 of the file's bytes: the service refuses a map that does not match."""
+    content_sha256: str
+    """The map's own content hash (:attr:`TrafficMap.content_sha256`)."""
+    channels: list[str]
+    """Patch channels in the order the model takes them."""
+    grid_n: int = Field(ge=1)
+    """Patch side in cells."""
+    span_km: float = Field(gt=0)
+    """Patch half-width in km."""
+    cells: int = Field(ge=0)
+    """Occupied 1 km cells (coverage, for the report)."""
+
+
 class ModelCard(BaseModel):
     """Everything the service needs to know about one exported actor."""
 
@@ -52,6 +73,8 @@ class ModelCard(BaseModel):
     code_revision: str | None = None
     created_at: str | None = None
     training: dict[str, Any] = Field(default_factory=dict)
+    traffic_map: TrafficMapRef | None = None
+    """The regional traffic map the model takes patches of; None: a model without map input."""
     calibration: RadiusCalibration | None = None
     """The conformal ``radius90_km`` table (:mod:`service.core.uncertainty`). Optional: a sidecar
     without it still loads, and every forecast then gets the conservative 30 kn bound."""
