@@ -29,11 +29,11 @@ from typing import Final, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, METERS_PER_NM, STEP_S, VOYAGE_GAP_S
 from service.core.features import FeatureConfig
-from service.core.geodesy import FloatArray, unwrap_lon_deg, wrap_lon_deg
+from service.core.geodesy import FloatArray, haversine_km, unwrap_lon_deg, wrap_lon_deg
 from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
-from service.core.resample import HourlyHistory, hourly_history
+from service.core.resample import HourlyHistory, continuous_since_s, hourly_history
 from service.core.rollout import rollout
 from service.core.uncertainty import RadiusCalibration, radius90_km, situation_of
 from service.window_store import Track
@@ -218,6 +218,22 @@ def _timed(
     return call
 
 
+def speed_hint_kn(track: Track) -> float:
+    """The latest reported SOG, else the mean speed over the track's last continuous stretch
+    (the radius's speed for a vessel with under an hour of track); NaN when neither exists."""
+    if np.isfinite(track.sog_kn[-1]):
+        return float(track.sog_kn[-1])
+    t = track.t_s
+    since = int(np.searchsorted(t, continuous_since_s(t)))
+    span_s = float(t[-1] - t[since])
+    if span_s < 60.0:
+        return float("nan")
+    km = haversine_km(
+        track.lat_deg[since], track.lon_deg[since], track.lat_deg[-1], track.lon_deg[-1]
+    )
+    return float(km / (span_s / STEP_S) / (METERS_PER_NM / 1000.0))
+
+
 def calibration_of(policy: ServingPolicy | None) -> RadiusCalibration | None:
     """The radius table of the policy's sidecar (``policy.card.calibration``), if it has one."""
     card = getattr(policy, "card", None)
@@ -276,7 +292,7 @@ def forecast_tracks(
             lat_k, lon_k = stay_put(lat_h[:, -1], lon_h[:, -1], horizon_h)
         lat_out[idx], lon_out[idx] = lat_k, lon_k
         situation = situation_of(
-            lat_h, lon_h, hist.history_h[idx], np.array([tracks[i].sog_kn[-1] for i in idx])
+            lat_h, lon_h, hist.history_h[idx], np.array([speed_hint_kn(tracks[i]) for i in idx])
         )
         radius_out[idx] = radius90_km(
             table, method.value, situation, lat_k, lon_k, lat_h[:, -1], lon_h[:, -1]

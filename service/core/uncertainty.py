@@ -38,10 +38,10 @@ from service.core.ais import MAX_STEP_KM
 from service.core.geodesy import FloatArray, haversine_km, knots_to_km_per_h
 from service.core.kinematics import constant_velocity
 
-#: Default speed bin edges (km/h of the last hour's move): stopped, slow, manoeuvring, under way.
-SPEED_EDGES_KM_H: Final = (1.0, 5.0, 15.0)
+#: Default speed bin edges (km/h of the last hour's move): stopped, slow, under way.
+SPEED_EDGES_KM_H: Final = (1.0, 8.0)
 #: Default back-test bin edges (km): constant velocity has been right, roughly right, wrong.
-BACKTEST_EDGES_KM: Final = (0.5, 2.0)
+BACKTEST_EDGES_KM: Final = (0.5, 5.0)
 #: Nominal coverage of ``radius90_km``.
 COVERAGE: Final = 0.9
 
@@ -76,7 +76,7 @@ class RadiusCalibration(BaseModel):
     coverage: float = Field(default=COVERAGE, gt=0, lt=1)
     speed_edges_km_h: list[float] = Field(default_factory=lambda: list(SPEED_EDGES_KM_H))
     backtest_edges_km: list[float] = Field(default_factory=lambda: list(BACKTEST_EDGES_KM))
-    min_cell_n: int = 50
+    min_cell_n: int = 40
     """Fewest errors a bin or cell needs to get its own radius."""
     horizons_h: int = 4
     methods: dict[str, MethodCalibration]

@@ -161,6 +161,7 @@ def test_vts_train_smoke_and_export_end_to_end(tmp_path: Path) -> None:
     policy = OnnxPolicy(path)
     assert policy.card.delta_km == pytest.approx(log["delta_km"])
     assert policy.card.dataset_manifest_hash == sha256_file(ds.root / "manifest.json")
+    assert policy.card.calibration is not None and "cnn-ppo" in policy.card.calibration.methods
     w = ds.test
     lat, lon = rollout(w.lat[:20, :11], w.lon[:20, :11], policy, policy.feature_config, 4)
     assert lat.shape == (20, 4) and np.isfinite(lat).all() and np.isfinite(lon).all()

@@ -7,7 +7,10 @@ Reads ``RUN/actor.pt`` and ``RUN/train_log.json`` (see :mod:`training.commands.t
 :class:`service.core.model_card.ModelCard`:
 feature configuration, action units and scale, delta, opset, dataset manifest hash, validation
 metrics, code revision, training summary), after checking the graph with ``onnx.checker`` and
-ONNX Runtime against PyTorch (max abs difference <= 1e-5 km).
+ONNX Runtime against PyTorch (max abs difference <= 1e-5 km). The sidecar also carries the
+``radius90_km`` table (:func:`training.evaluation.calibration.calibrate`), fitted through the
+service's own forecasting on the run's validation windows, rebuilt from ``--data`` (default: the
+dataset the run was trained on).
 """
 
 from __future__ import annotations
@@ -18,9 +21,10 @@ from pathlib import Path
 from typing import Any
 
 from service.core.features import FeatureConfig
-from service.core.model_card import sidecar_path
+from service.core.model_card import ModelCard, sidecar_path
 from training.model.export import export_actor
 from training.model.networks import load_actor
+from training.provenance import code_revision
 
 MODEL_FILE = "cnn_ppo_actor.onnx"
 
@@ -31,6 +35,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("models"), help="folder for the model")
     parser.add_argument(
         "--checkpoint", default="actor.pt", help="actor checkpoint in the run folder"
+    )
+    parser.add_argument(
+        "--data",
+        type=Path,
+        default=None,
+        help="dataset for the radius90_km calibration (default: the run's dataset root)",
     )
 
 
@@ -54,6 +64,35 @@ def training_summary(log: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def add_calibration(onnx_path: Path, log: dict[str, Any], data: Path | None) -> ModelCard:
+    """Fit the ``radius90_km`` table on the run's validation windows and store it in the
+    sidecar beside ``onnx_path``; returns the updated sidecar."""
+    from service.predictor import OnnxPolicy
+    from training.evaluation.calibration import calibrate, service_forecaster, validation_windows
+
+    root = data or Path(log.get("dataset", {}).get("root") or "var/dataset")
+    if not (root / "manifest.json").is_file():
+        raise SystemExit(
+            f"vts export: no dataset at {root} to calibrate radius90_km on; pass --data with "
+            "the dataset vts train used"
+        )
+    windows = validation_windows(root, log["preset"], holdout_source=log.get("holdout_source"))
+    policy = OnnxPolicy(onnx_path)
+    card = policy.card
+    card.calibration = calibrate(
+        service_forecaster(policy),
+        windows,
+        source={
+            "split": "validation voyages of vts train",
+            "preset": log["preset"],
+            "data": str(root),
+            "code_revision": code_revision(),
+        },
+    )
+    card.save(sidecar_path(onnx_path))
+    return card
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts export``."""
     actor, extra = load_actor(args.run / args.checkpoint)
@@ -75,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
         training=training_summary(log),
         metrics=metrics,
     )
+    card = add_calibration(onnx_path, log, args.data)
     size_mb = onnx_path.stat().st_size / 1e6
     print(
         f"wrote {onnx_path} ({size_mb:.2f} MB, sha256 {card.onnx_sha256[:12]}, opset {card.opset}) "

@@ -1,0 +1,99 @@
+"""Split-conformal ``radius90_km``: the quantile rule, and coverage on held-back real voyages."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.core.ais import HISTORY_STEPS
+from service.core.uncertainty import radius90_km, situation_of
+from tests.training.cnn_ppo_data import build_dataset
+from training.data.dataset import make_windows
+from training.evaluation.calibration import (
+    calibrate,
+    conformal_quantile,
+    kinematic_forecasts,
+    window_errors_km,
+)
+
+
+def test_conformal_quantile_is_the_finite_sample_rank() -> None:
+    # n = 9: rank ceil(10 * 0.9) = 9, the largest; n = 19: rank 18.
+    assert conformal_quantile(np.arange(1.0, 10.0)) == 9.0
+    assert conformal_quantile(np.arange(1.0, 20.0)) == 18.0
+    # n = 8: rank 9 > 8, no finite radius at 90 %.
+    assert conformal_quantile(np.arange(1.0, 9.0)) is None
+    assert conformal_quantile([np.nan, 1.0, 2.0], coverage=0.5) == 2.0
+
+
+@pytest.fixture(scope="module")
+def windows(tmp_path_factory: pytest.TempPathFactory):  # type: ignore[no-untyped-def]
+    ds = build_dataset(tmp_path_factory.mktemp("calibration"))
+    return make_windows(ds.points)
+
+
+def test_radius_covers_held_back_voyages_at_90_percent(windows) -> None:  # type: ignore[no-untyped-def]
+    rng = np.random.default_rng(7)
+    voyages = np.unique(windows.voyage_idx)
+    held = rng.choice(voyages, size=voyages.size // 2, replace=False)
+    test_mask = np.isin(windows.voyage_idx, held)
+    fit, test = windows.subset(~test_mask), windows.subset(test_mask)
+    table = calibrate(None, fit)
+    assert {"constant-velocity", "stay-put"} <= set(table.methods)
+    assert "dead-reckoning" not in table.methods  # tracktable has no SOG/COG
+    hist_h = np.full(len(test), HISTORY_STEPS)
+    situation = situation_of(test.lat[:, :11], test.lon[:, :11], hist_h, test.sog_kn)
+    for method, (lat, lon) in kinematic_forecasts(test, 4).items():
+        if method not in table.methods:
+            continue
+        radius = radius90_km(
+            table,
+            method,
+            situation,
+            lat,
+            lon,
+            test.lat[:, HISTORY_STEPS],
+            test.lon[:, HISTORY_STEPS],
+        )
+        assert np.all(np.diff(radius, axis=1) >= 0), "radius must not shrink with the horizon"
+        errors = window_errors_km(test, lat, lon)
+        for k in range(4):
+            ok = np.isfinite(errors[:, k])
+            coverage = float(np.mean(errors[ok, k] <= radius[ok, k]))
+            assert 0.82 <= coverage <= 0.97, (method, k + 1, coverage)
+        # Situation cells make it sharper than one radius for all: stopped vessels get less.
+        stopped = situation.speed_km_h < 1.0
+        assert radius[stopped, 0].mean() < table.methods[method].radius90_km[0]
+
+
+def test_table_round_trips_through_a_sidecar(windows, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from service.core.model_card import ModelCard
+
+    table = calibrate(None, windows.subset(np.arange(400)))
+    card = ModelCard.model_validate(
+        {
+            "version": "v",
+            "onnx_file": "m.onnx",
+            "onnx_sha256": "0" * 64,
+            "opset": 17,
+            "features": {},
+            "action": {"scale_km": 1.0},
+        }
+    )
+    assert card.calibration is None  # a sidecar without the table still loads
+    card.calibration = table
+    card.save(tmp_path / "m.json")
+    assert ModelCard.load(tmp_path / "m.json").calibration == table
+
+
+def test_the_committed_model_carries_its_radius_table() -> None:
+    from service.config import DEFAULT_MODEL_PATH
+    from service.core.model_card import ModelCard, sidecar_path
+
+    if not DEFAULT_MODEL_PATH.is_file():
+        pytest.skip("no committed model yet")
+    table = ModelCard.load(sidecar_path(DEFAULT_MODEL_PATH)).calibration
+    assert table is not None, "calibrate it: python -m training.evaluation.calibration"
+    assert {"cnn-ppo", "constant-velocity", "stay-put"} <= set(table.methods)

@@ -1,0 +1,292 @@
+"""Calibration of ``radius90_km``: split-conformal radii from validation residuals.
+
+    python -m training.evaluation.calibration --data var/dataset --model models/cnn_ppo_actor.onnx
+
+:func:`calibrate` is the one function: given a forecaster (windows -> forecasts ``[S, H]``,
+normally :func:`service_forecaster`, the service's own :func:`service.forecasting.forecast_tracks`
+and therefore its rollout) and calibration windows the model never fitted, it returns the
+:class:`service.core.uncertainty.RadiusCalibration` table the sidecar carries: per method (the
+model's and every kinematic fallback that can be computed on the windows), horizon and situation
+cell (speed x constant-velocity back-test, :func:`service.core.uncertainty.situation_of`), the
+finite-sample conformal quantile of the haversine errors. ``vts export`` calls it on the run's
+validation windows (:func:`validation_windows`); the command line above recalibrates an already
+exported model in place (the sidecar only: the ONNX file and its sha256 do not change).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
+from service.core.geodesy import FloatArray, haversine_km
+from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.core.uncertainty import (
+    BACKTEST_EDGES_KM,
+    COVERAGE,
+    SPEED_EDGES_KM_H,
+    MethodCalibration,
+    RadiusCalibration,
+    bin_index,
+    situation_of,
+)
+from service.forecasting import Method, ServingPolicy, forecast_tracks
+from service.window_store import Track
+
+if TYPE_CHECKING:
+    from training.data.dataset import Windows
+
+#: Index of the origin in a window's hourly points.
+ORIGIN = HISTORY_STEPS
+#: Forecasts ``(lat, lon)`` ``[S, H]`` (deg) from the origin of each window.
+Forecaster = Callable[["Windows"], tuple[FloatArray, FloatArray]]
+
+
+def conformal_quantile(errors_km: npt.ArrayLike, coverage: float = COVERAGE) -> float | None:
+    """The ``ceil((n + 1) * coverage)``-th smallest of ``n`` finite errors (None when that rank
+    exceeds ``n``: too few errors for a finite radius at this coverage)."""
+    e = np.sort(np.asarray(errors_km, np.float64))
+    e = e[np.isfinite(e)]
+    rank = math.ceil((e.size + 1) * coverage)
+    return float(e[rank - 1]) if 1 <= rank <= e.size else None
+
+
+def _radii(errors_km: FloatArray, coverage: float, min_n: int) -> list[float] | None:
+    """Per-horizon conformal radii of ``[n, H]`` errors, made non-decreasing in the horizon;
+    None when any horizon has fewer than ``min_n`` finite errors."""
+    out: list[float] = []
+    for k in range(errors_km.shape[1]):
+        e = errors_km[:, k]
+        q = conformal_quantile(e, coverage) if np.isfinite(e).sum() >= min_n else None
+        if q is None:
+            return None
+        out.append(q)
+    return [float(x) for x in np.maximum.accumulate(out)]
+
+
+def method_table(
+    errors_km: FloatArray,
+    speed_bin: npt.NDArray[np.int64],
+    backtest_bin: npt.NDArray[np.int64],
+    *,
+    n_speed: int,
+    n_backtest: int,
+    coverage: float,
+    min_cell_n: int,
+) -> MethodCalibration | None:
+    """One method's radii from its errors ``[S, H]`` and each window's bins (None: too few)."""
+    overall = _radii(errors_km, coverage, min_cell_n)
+    if overall is None:
+        return None
+    by_speed: list[list[float] | None] = []
+    by_cell: list[list[list[float] | None]] = []
+    n_by_cell: list[list[int]] = []
+    for s in range(n_speed):
+        in_s = speed_bin == s
+        by_speed.append(_radii(errors_km[in_s], coverage, min_cell_n))
+        row: list[list[float] | None] = []
+        counts: list[int] = []
+        for b in range(n_backtest):
+            cell = in_s & (backtest_bin == b)
+            row.append(_radii(errors_km[cell], coverage, min_cell_n))
+            counts.append(int(np.isfinite(errors_km[cell, 0]).sum()))
+        by_cell.append(row)
+        n_by_cell.append(counts)
+    return MethodCalibration(
+        n=int(np.isfinite(errors_km[:, 0]).sum()),
+        radius90_km=overall,
+        by_speed=by_speed,
+        by_cell=by_cell,
+        n_by_cell=n_by_cell,
+    )
+
+
+def kinematic_forecasts(windows: Windows, steps: int) -> dict[str, tuple[FloatArray, FloatArray]]:
+    """The fallbacks' forecasts from every window's origin (dead reckoning only where the
+    windows report SOG and COG)."""
+    lat = windows.lat[:, : ORIGIN + 1]
+    lon = windows.lon[:, : ORIGIN + 1]
+    out = {
+        Method.CONSTANT_VELOCITY.value: constant_velocity(lat, lon, steps),
+        Method.STAY_PUT.value: stay_put(lat[:, -1], lon[:, -1], steps),
+    }
+    dr_lat, dr_lon = dead_reckoning(lat[:, -1], lon[:, -1], windows.sog_kn, windows.cog_deg, steps)
+    out[Method.DEAD_RECKONING.value] = (dr_lat, dr_lon)  # NaN rows where SOG/COG are missing
+    return out
+
+
+def window_errors_km(windows: Windows, lat: FloatArray, lon: FloatArray) -> FloatArray:
+    """``[S, H]`` haversine errors against each window's truth (NaN where there is none)."""
+    h = lat.shape[1]
+    truth_lat = windows.lat[:, ORIGIN + 1 : ORIGIN + 1 + h]
+    truth_lon = windows.lon[:, ORIGIN + 1 : ORIGIN + 1 + h]
+    return haversine_km(lat, lon, truth_lat, truth_lon)
+
+
+def calibrate(
+    forecaster: Forecaster | None,
+    windows: Windows,
+    *,
+    method: str = Method.CNN_PPO.value,
+    kinematic: bool = True,
+    coverage: float = COVERAGE,
+    min_cell_n: int = 40,
+    speed_edges_km_h: tuple[float, ...] = SPEED_EDGES_KM_H,
+    backtest_edges_km: tuple[float, ...] = BACKTEST_EDGES_KM,
+    steps: int = MAX_HORIZON_H,
+    source: dict[str, Any] | None = None,
+) -> RadiusCalibration:
+    """The ``radius90_km`` table of ``forecaster`` (as ``method``) and the kinematic fallbacks.
+
+    Args:
+        forecaster: the model's forecasts from each window's origin (:func:`service_forecaster`);
+            None calibrates the kinematic methods only.
+        windows: calibration windows (11 hourly points of history + up to 4 of truth) the model
+            was not fitted on: the validation voyages.
+        method: the API method name the forecaster's radii are stored under.
+        kinematic: also calibrate constant velocity, stay-put and (where the windows carry
+            SOG/COG) dead reckoning, the service's fallbacks.
+        coverage: the nominal coverage (0.9 for ``radius90_km``).
+        min_cell_n: fewest errors a bin or cell needs for its own radius.
+        source: provenance stored with the table.
+    """
+    forecasts: dict[str, tuple[FloatArray, FloatArray]] = {}
+    if forecaster is not None:
+        forecasts[method] = forecaster(windows)
+    if kinematic:
+        forecasts.update(kinematic_forecasts(windows, steps))
+    hist_h = np.full(len(windows), HISTORY_STEPS)
+    situation = situation_of(
+        windows.lat[:, : ORIGIN + 1], windows.lon[:, : ORIGIN + 1], hist_h, windows.sog_kn
+    )
+    s_bin = bin_index(situation.speed_km_h, list(speed_edges_km_h))
+    b_bin = bin_index(situation.backtest_km, list(backtest_edges_km))
+    tables: dict[str, MethodCalibration] = {}
+    for name, (lat, lon) in forecasts.items():
+        table = method_table(
+            window_errors_km(windows, lat, lon),
+            s_bin,
+            b_bin,
+            n_speed=len(speed_edges_km_h) + 2,
+            n_backtest=len(backtest_edges_km) + 2,
+            coverage=coverage,
+            min_cell_n=min_cell_n,
+        )
+        if table is not None:
+            tables[name] = table
+    return RadiusCalibration(
+        coverage=coverage,
+        speed_edges_km_h=list(speed_edges_km_h),
+        backtest_edges_km=list(backtest_edges_km),
+        min_cell_n=min_cell_n,
+        horizons_h=steps,
+        methods=tables,
+        source={"windows": len(windows), **(source or {})},
+    )
+
+
+def window_tracks(windows: Windows) -> list[Track]:
+    """Each window's 11 hourly history points as a stored window (SOG/COG at the origin only)."""
+    tracks = []
+    h = ORIGIN + 1
+    for i in range(len(windows)):
+        sog = np.full(h, np.nan)
+        cog = np.full(h, np.nan)
+        sog[-1], cog[-1] = windows.sog_kn[i], windows.cog_deg[i]
+        tracks.append(
+            Track(
+                mmsi=int(windows.mmsi[i]),
+                t_s=windows.t_s[i, :h].astype(np.float64),
+                lat_deg=windows.lat[i, :h].astype(np.float64),
+                lon_deg=windows.lon[i, :h].astype(np.float64),
+                sog_kn=sog,
+                cog_deg=cog,
+                heading_deg=np.full(h, np.nan),
+                vessel_type=None,
+                nav_status=None,
+            )
+        )
+    return tracks
+
+
+def service_forecaster(policy: ServingPolicy, steps: int = MAX_HORIZON_H) -> Forecaster:
+    """The service's own forecasting (:func:`service.forecasting.forecast_tracks`) as a
+    forecaster: every window must get the model (10 h of history), never a fallback."""
+
+    def forecast(windows: Windows) -> tuple[FloatArray, FloatArray]:
+        answers = forecast_tracks(tracks=window_tracks(windows), policy=policy, horizon_h=steps)
+        methods = {a.method for a in answers}
+        assert methods <= {Method.CNN_PPO}, f"calibration windows got fallbacks: {methods}"
+        lat = np.array([[p.lat_deg for p in a.points] for a in answers], np.float64)
+        lon = np.array([[p.lon_deg for p in a.points] for a in answers], np.float64)
+        return lat.reshape(len(windows), steps), lon.reshape(len(windows), steps)
+
+    return forecast
+
+
+def validation_windows(
+    data: Path, preset_name: str, *, holdout_source: str | None = None
+) -> Windows:
+    """The validation windows ``vts train`` held out for ``preset_name`` (every window of the
+    validation voyages; with ``holdout_source`` those of the other source files' voyages)."""
+    from training.commands.train import _load_windows, make_preset
+    from training.data.dataset import load_dataset
+
+    _, _, val, _ = _load_windows(load_dataset(data), make_preset(preset_name), holdout_source)
+    return val
+
+
+def calibrate_model_file(model_path: Path, data: Path, *, preset: str | None = None) -> Any:
+    """Recalibrate an exported model's sidecar in place on its run's validation windows; returns
+    the updated :class:`service.core.model_card.ModelCard`."""
+    from service.core.model_card import ModelCard, sidecar_path
+    from service.predictor import OnnxPolicy
+    from training.provenance import code_revision
+
+    card_path = sidecar_path(model_path)
+    card = ModelCard.load(card_path)
+    name = preset or str(card.training.get("preset") or "full")
+    holdout = card.training.get("holdout_source")
+    windows = validation_windows(data, name, holdout_source=holdout)
+    policy = OnnxPolicy(model_path)
+    card.calibration = calibrate(
+        service_forecaster(policy),
+        windows,
+        source={
+            "split": "validation voyages of vts train",
+            "preset": name,
+            "data": str(data),
+            "command": f"python -m training.evaluation.calibration --data {data} "
+            f"--model {model_path}",
+            "code_revision": code_revision(),
+        },
+    )
+    card.save(card_path)
+    return card
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Recalibrate a model sidecar (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, default=Path("var/dataset"))
+    parser.add_argument("--model", type=Path, default=Path("models/cnn_ppo_actor.onnx"))
+    parser.add_argument("--preset", default=None, help="default: the sidecar's training preset")
+    args = parser.parse_args(argv)
+    card = calibrate_model_file(args.model, args.data, preset=args.preset)
+    table = card.calibration
+    assert table is not None
+    for name, m in table.methods.items():
+        radii = " / ".join(f"{r:.2f}" for r in m.radius90_km)
+        print(f"{name}: n = {m.n}, overall radius90 {radii} km")
+    print(f"wrote the calibration into {args.model.with_suffix('.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
