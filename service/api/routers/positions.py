@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 from collections import Counter
 from typing import Any, Final
 
+import orjson
 from fastapi import APIRouter, HTTPException, Request, status
 from pydantic import TypeAdapter, ValidationError
 
 from service.api.deps import MetricsDep, ResourcesDep, SettingsDep, StoreDep
 from service.api.schemas import BatchResult, PositionAccepted, PositionReport, RejectedReport
+from service.config import Settings
 from service.errors import InvalidReportError, StoreUnavailableError
 from service.metrics import Metrics
 from service.report_validation import Fix, clean_report
@@ -94,13 +97,22 @@ BATCH_BODY_SCHEMA: Final[dict[str, Any]] = {
 }
 
 
-def _parse_batch(body: bytes, max_reports: int) -> list[Any]:
+def _lenient_json(body: bytes) -> Any:
+    """The standard library's parse (it accepts NaN and Infinity, which the report rules then
+    reject one report at a time), or 422 for a body that is not JSON."""
     try:
-        data = json.loads(body)
+        return json.loads(body)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT, f"malformed JSON: {exc}"
         ) from exc
+
+
+def _parse_batch(body: bytes, max_reports: int) -> list[Any]:
+    try:
+        data = orjson.loads(body)  # fast; strict JSON (no NaN / Infinity literals)
+    except orjson.JSONDecodeError:
+        data = _lenient_json(body)
     if not isinstance(data, dict) or not isinstance(data.get("reports"), list):
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
@@ -131,16 +143,64 @@ def _parse_batch(body: bytes, max_reports: int) -> list[Any]:
     },
 )
 async def post_batch(request: Request, store: StoreDep, resources: ResourcesDep) -> BatchResult:
-    """Accept a batch of reports; each valid one is stored, each invalid one says why."""
+    """Accept a batch of reports; each valid one is stored, each invalid one says why.
+
+    The batch is validated and stored in slices of ``ingest_slice_reports`` (one store round
+    trip each, in order, so each vessel's reports still arrive in batch order); between slices
+    the event loop serves other requests, so a large batch never stalls forecasts.
+    """
     settings, metrics = resources.settings, resources.metrics
     raw = _parse_batch(await request.body(), settings.max_batch_reports)
     now_s = time.time()
     rejected: list[RejectedReport] = []
+    counts: Counter[str] = Counter()
+    accepted = 0
+    size = settings.ingest_slice_reports
+    for lo in range(0, len(raw), size):
+        if lo:
+            await asyncio.sleep(0)  # the in-process store never yields on its own
+        invalid_before = len(rejected)
+        fixes, where = _clean_slice(raw[lo : lo + size], lo, now_s, settings, rejected)
+        counts[INVALID] += len(rejected) - invalid_before
+        try:
+            outcomes = await store.ingest(fixes, now_s=now_s)
+        except StoreUnavailableError:
+            _count_unavailable(metrics, len(raw) - lo)
+            if not lo:
+                raise  # nothing stored: the app's 503
+            metrics.store_unavailable.inc()
+            raise HTTPException(
+                status.HTTP_503_SERVICE_UNAVAILABLE,
+                f"the window store became unavailable after {lo} of {len(raw)} reports were "
+                "applied; sending the whole batch again is safe (reports already stored count "
+                "as duplicates)",
+                headers={"Retry-After": str(settings.retry_after_s)},
+            ) from None
+        for i, outcome in zip(where, outcomes, strict=True):
+            counts[outcome.result.value] += 1
+            if outcome.result.accepted:
+                accepted += 1
+            else:
+                rejected.append(
+                    RejectedReport(index=i, error=outcome.reason or outcome.result.value)
+                )
+    for result, n in counts.items():
+        if n:
+            metrics.reports_ingested.labels(result).inc(n)
+    rejected.sort(key=lambda r: r.index)
+    return BatchResult(accepted=accepted, rejected=rejected)
+
+
+def _clean_slice(
+    raw: list[Any], offset: int, now_s: float, settings: Settings, rejected: list[RejectedReport]
+) -> tuple[list[Fix], list[int]]:
+    """Fixes of the valid reports of one slice and their batch indices; the others appended to
+    ``rejected`` with their reasons."""
     parsed: list[tuple[int, PositionReport]] = []
     try:
-        parsed = list(enumerate(_REPORTS.validate_python(raw)))
+        parsed = list(enumerate(_REPORTS.validate_python(raw), offset))
     except ValidationError:
-        for i, item in enumerate(raw):
+        for i, item in enumerate(raw, offset):
             try:
                 parsed.append((i, _REPORT.validate_python(item)))
             except ValidationError as exc:
@@ -153,21 +213,4 @@ async def post_batch(request: Request, store: StoreDep, resources: ResourcesDep)
             where.append(i)
         except InvalidReportError as exc:
             rejected.append(RejectedReport(index=i, error=str(exc)))
-    try:
-        outcomes = await store.ingest(fixes, now_s=now_s)
-    except StoreUnavailableError:
-        _count_unavailable(metrics, len(raw))
-        raise
-    counts: Counter[str] = Counter(o.result.value for o in outcomes)
-    counts[INVALID] += len(rejected)
-    accepted = 0
-    for i, outcome in zip(where, outcomes, strict=True):
-        if outcome.result.accepted:
-            accepted += 1
-        else:
-            rejected.append(RejectedReport(index=i, error=outcome.reason or outcome.result.value))
-    for result, n in counts.items():
-        if n:
-            metrics.reports_ingested.labels(result).inc(n)
-    rejected.sort(key=lambda r: r.index)
-    return BatchResult(accepted=accepted, rejected=rejected)
+    return fixes, where
