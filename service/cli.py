@@ -1,6 +1,6 @@
 """The ``vts`` command line.
 
-``serve`` and ``keys`` belong to the service and need no PyTorch. ``prepare``, ``train``,
+``serve``, ``keys`` and ``feed`` belong to the service and need no PyTorch. ``prepare``, ``train``,
 ``evaluate`` and ``export`` are the offline half: they are handed to ``training.cli`` (imported
 only when one of them is asked for, so the service runtime never loads training code).
 """
@@ -12,7 +12,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from service import keys_cli
+from service import feed, keys_cli
 
 TRAINING_COMMANDS = ("prepare", "train", "evaluate", "export")
 
@@ -20,12 +20,38 @@ TRAINING_COMMANDS = ("prepare", "train", "evaluate", "export")
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
+    from service.config import get_settings
+
+    settings = get_settings()
+    workers = settings.workers if args.workers is None else args.workers
+    if workers < 1:
+        print(f"vts serve: --workers must be at least 1, got {workers}", file=sys.stderr)
+        return 2
+    if workers > 1 and not settings.redis_url:
+        print(
+            f"vts serve: {workers} workers need a shared window store, but VTS_REDIS_URL is not "
+            "set: the in-process store lives inside one process, so each worker would hold "
+            "different windows and forecasts. Set VTS_REDIS_URL (e.g. redis://127.0.0.1:6379/0) "
+            "or serve with --workers 1.",
+            file=sys.stderr,
+        )
+        return 2
+    if workers > 1:
+        # Migrate once here: N workers starting together would each run the migrations.
+        from service.db.migrate import open_database
+        from service.errors import DatabaseUnavailableError, SchemaError
+
+        try:
+            open_database(settings.database_url).dispose()
+        except (DatabaseUnavailableError, SchemaError) as exc:
+            print(f"vts serve: {exc}", file=sys.stderr)
+            return 2
     uvicorn.run(
         "service.app:create_app",
         factory=True,
         host=args.host,
         port=args.port,
-        workers=1,
+        workers=workers,
         log_config=None,
         access_log=False,
     )
@@ -44,8 +70,22 @@ def build_parser() -> argparse.ArgumentParser:
     serve = sub.add_parser("serve", help="run the forecast API")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes sharing Redis (default VTS_WORKERS, 1); more than 1 needs "
+        "VTS_REDIS_URL",
+    )
     serve.set_defaults(func=_serve)
     keys_cli.add_arguments(sub.add_parser("keys", help="manage API keys: create | list | revoke"))
+    feed.add_arguments(
+        sub.add_parser(
+            "feed",
+            help="post AIS from an NMEA stream (tcp://, udp://) or log to the API",
+            description=(feed.__doc__ or "").split("\n\n")[0],
+        )
+    )
     for name in TRAINING_COMMANDS:
         sub.add_parser(name, help=f"offline: {name} (needs the 'train' extra)", add_help=False)
     return parser
