@@ -51,8 +51,12 @@ C_MAP: Final = len(CHANNELS)
 VELOCITY_SCALE_KMH: Final = MAX_STEP_KM
 #: File format tag written into every map file.
 FORMAT: Final = "vts-traffic-map/1"
-#: Side of one in-memory lookup tile, in cells (``_TileTable.flat_index`` shifts by 3 = log2 8).
+#: Side of one in-memory lookup tile, in cells.
 TILE: Final = 8
+#: Side of a stored tile with its apron (the right and upper neighbours' edge cells).
+APRON: Final = TILE + 1
+#: Vessels sampled per inner chunk of :meth:`TrafficMap.patch` (keeps temporaries in cache).
+CHUNK: Final = 128
 #: Stored per cell (level files): density, mean v east, mean v north, axial east, axial north.
 _STORED: Final = ("density", "ve_kmh", "vn_kmh", "axial_c_kmh", "axial_s_kmh")
 
@@ -121,10 +125,14 @@ class _Level:
 
 
 class _TileTable:
-    """O(1) lookup of a level's cells: tile index -> slot, slot 0 an all-zero tile.
+    """O(1) bilinear lookup of a level's cells: tile index -> slot, slot 0 an all-zero tile.
 
-    The grid keeps an empty margin of at least one cell on every side at every level, so an index
-    clipped onto the box's edge reads zeros: no mask is needed for positions outside the map.
+    Each tile of ``TILE`` x ``TILE`` cells is stored with an apron of its right and upper
+    neighbours' cells (``APRON`` = ``TILE + 1`` per side), so the four corners of a bilinear sample
+    share one slot: rows ``r``, ``r + 1``, ``r + APRON``, ``r + APRON + 1``. Tiles that hold no
+    traffic but whose apron does get a slot too. The grid keeps an empty margin of at least one
+    cell on every side at every level, so an index clipped onto the box's edge reads zeros: no
+    mask is needed for positions outside the map.
     """
 
     def __init__(self, level: _Level) -> None:
@@ -134,27 +142,41 @@ class _TileTable:
         self.tiles_y = -(-level.height // TILE)
         ix = level.keys % level.width
         iy = level.keys // level.width
-        tile = (iy // TILE) * self.tiles_x + ix // TILE
-        occupied, slot_of_cell = np.unique(tile, return_inverse=True)
+        # Every cell lands in its own tile and in the aprons of the tiles left, below and
+        # below-left of it when it sits on their shared edge.
+        tx, ty, lx, ly = ix // TILE, iy // TILE, ix % TILE, iy % TILE
+        copies_tx, copies_ty, copies_lx, copies_ly, copies_cell = [tx], [ty], [lx], [ly], []
+        copies_cell.append(np.arange(ix.size))
+        for dx, dy in ((1, 0), (0, 1), (1, 1)):
+            edge = ((lx == 0) | (dx == 0)) & ((ly == 0) | (dy == 0)) & (tx >= dx) & (ty >= dy)
+            copies_tx.append(tx[edge] - dx)
+            copies_ty.append(ty[edge] - dy)
+            copies_lx.append(np.where(dx == 1, TILE, lx)[edge])
+            copies_ly.append(np.where(dy == 1, TILE, ly)[edge])
+            copies_cell.append(np.flatnonzero(edge))
+        ctx, cty = np.concatenate(copies_tx), np.concatenate(copies_ty)
+        clx, cly = np.concatenate(copies_lx), np.concatenate(copies_ly)
+        cell = np.concatenate(copies_cell)
+        tile = cty * self.tiles_x + ctx
+        occupied, slot_of_copy = np.unique(tile, return_inverse=True)
         self.slot = np.zeros(self.tiles_x * self.tiles_y, np.int32)
         self.slot[occupied] = np.arange(1, occupied.size + 1, dtype=np.int32)
-        values = np.zeros((occupied.size + 1, TILE * TILE, C_MAP), np.float32)
-        local = (iy % TILE) * TILE + ix % TILE
-        values[slot_of_cell + 1, local] = level.values
+        values = np.zeros((occupied.size + 1, APRON * APRON, C_MAP), np.float32)
+        values[slot_of_copy + 1, cly * APRON + clx] = level.values[cell]
         self.values = values.reshape(-1, C_MAP)
-        """``[(tiles + 1) * 64, 5]``: row ``slot * 64 + local`` of a cell."""
+        """``[(slots + 1) * APRON**2, 5]``: row ``slot * APRON**2 + ly * APRON + lx``."""
 
-    def flat_index(self, ix: npt.NDArray[np.int32], iy: npt.NDArray[np.int32]) -> npt.NDArray[Any]:
-        """Rows of :attr:`values` for integer cells (any shape); edge cells outside the box."""
+    def row_index(self, ix: npt.NDArray[np.int32], iy: npt.NDArray[np.int32]) -> npt.NDArray[Any]:
+        """Rows of :attr:`values` of integer cells (any shape); neighbours at +1 and +APRON."""
         ixc = np.clip(ix, 0, self.width - 1)
         iyc = np.clip(iy, 0, self.height - 1)
-        slot = self.slot[(iyc >> 3) * self.tiles_x + (ixc >> 3)]
-        rows: npt.NDArray[Any] = (slot << 6) + ((iyc & 7) << 3) + (ixc & 7)
+        slot = self.slot[(iyc // TILE) * self.tiles_x + ixc // TILE]
+        rows: npt.NDArray[Any] = slot * (APRON * APRON) + (iyc % TILE) * APRON + ixc % TILE
         return rows
 
     def gather(self, ix: npt.NDArray[Any], iy: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
         """``[..., 5]`` stored values at integer cells; zeros outside the level's box."""
-        out: npt.NDArray[np.float32] = np.take(self.values, self.flat_index(ix, iy), axis=0)
+        out: npt.NDArray[np.float32] = np.take(self.values, self.row_index(ix, iy), axis=0)
         return out
 
 
@@ -351,13 +373,29 @@ class TrafficMap:
         assert grid_n >= 1 and span_km > 0, f"bad patch size grid_n={grid_n}, span_km={span_km}"
         cell = 2.0 * span_km / grid_n
         k = self.level_for(cell) if level is None else level
+        out = np.empty((batch, C_MAP, grid_n, grid_n), np.float32)
+        centres = ((np.arange(grid_n) + 0.5) * cell - span_km).astype(np.float32)
+        for start in range(0, batch, CHUNK):
+            rows = slice(start, start + CHUNK)
+            self._sample(out[rows], lat[rows], lon[rows], h[rows], centres, k)
+        return out
+
+    def _sample(
+        self,
+        out: npt.NDArray[np.float32],
+        lat: FloatArray,
+        lon: FloatArray,
+        h: FloatArray,
+        centres: npt.NDArray[np.float32],
+        k: int,
+    ) -> None:
+        """Fill ``out`` ``[b, 5, N, N]`` with the patches of one chunk of vessels."""
         lvl = self._levels[k]
         table = self._tables[k]
         g = self._grid
-
+        f32 = np.float32
         # Patch cell centres in the vessel frame -> east/north km -> level-k cell units, with the
         # bilinear weights between level-k cell centres (centre of cell i at i + 0.5).
-        centres = ((np.arange(grid_n) + 0.5) * cell - span_km).astype(np.float32)
         x0, y0 = g.coords(lat, lon)
         finite = np.isfinite(x0) & np.isfinite(y0) & np.isfinite(h).all(axis=1)
         x0 = np.where(finite, x0 / lvl.scale - 0.5, -1e6)
@@ -367,46 +405,42 @@ class TrafficMap:
         gy = 1.0 / (KM_PER_DEG * g.dlat_deg * lvl.scale)
         he = np.where(finite, h[:, 0], 0.0)
         hn = np.where(finite, h[:, 1], 1.0)
+        base_x, base_y = np.floor(x0), np.floor(y0)
         # u = x0 + gx * east, east = right * hn + fwd * he (from_frame); v likewise with north.
-        f32 = np.float32
-        ur = (gx * hn).astype(f32)[:, None, None] * centres[None, None, :]
-        uf = (gx * he).astype(f32)[:, None, None] * centres[None, :, None]
-        vr = (-gy * he).astype(f32)[:, None, None] * centres[None, None, :]
-        vf = (gy * hn).astype(f32)[:, None, None] * centres[None, :, None]
-        u = (ur + uf) + (x0 - np.floor(x0)).astype(f32)[:, None, None]
-        v = (vr + vf) + (y0 - np.floor(y0)).astype(f32)[:, None, None]
+        col = centres[None, None, :]
+        row = centres[None, :, None]
+        u = (gx * hn).astype(f32)[:, None, None] * col + (gx * he).astype(f32)[:, None, None] * row
+        u += (x0 - base_x).astype(f32)[:, None, None]
+        v = (gy * hn).astype(f32)[:, None, None] * row - (gy * he).astype(f32)[:, None, None] * col
+        v += (y0 - base_y).astype(f32)[:, None, None]
         iu = np.floor(u)
         iv = np.floor(v)
         fu = u - iu
         fv = v - iv
-        iu0 = (
-            iu.astype(np.int32) + np.floor(x0).clip(-(2**30), 2**30).astype(np.int32)[:, None, None]
-        )
-        iv0 = (
-            iv.astype(np.int32) + np.floor(y0).clip(-(2**30), 2**30).astype(np.int32)[:, None, None]
-        )
-        rows = table.flat_index(
-            np.stack([iu0, iu0 + 1, iu0, iu0 + 1]), np.stack([iv0, iv0, iv0 + 1, iv0 + 1])
-        )  # [4, B, N, N]
+        limit = 2**30
+        ix = iu.astype(np.int32) + base_x.clip(-limit, limit).astype(np.int32)[:, None, None]
+        iy = iv.astype(np.int32) + base_y.clip(-limit, limit).astype(np.int32)[:, None, None]
+        r = table.row_index(ix, iy)  # [b, N, N]
+        vals = table.values
         gu = 1 - fu
         gv = 1 - fv
-        weights = np.stack([gu * gv, fu * gv, gu * fv, fu * fv])  # [4, B, N, N]
-        corners = np.take(table.values, rows, axis=0)  # [4, B, N, N, 5]
-        # [5, B, N, N]: density, ve, vn, axial c, axial s (east/north frame)
-        s = np.einsum("kbyxc,kbyx->cbyx", corners, weights)
+        # [b, N, N, 5]: density, ve, vn, axial c, axial s (east/north frame)
+        s = np.take(vals, r, axis=0) * (gu * gv)[..., None]
+        s += np.take(vals, r + 1, axis=0) * (fu * gv)[..., None]
+        s += np.take(vals, r + APRON, axis=0) * (gu * fv)[..., None]
+        s += np.take(vals, r + APRON + 1, axis=0) * (fu * fv)[..., None]
+        s = np.moveaxis(s, -1, 1)  # [b, 5, N, N] view
 
         he1 = he.astype(f32)[:, None, None]
         hn1 = hn.astype(f32)[:, None, None]
         c2 = he1 * he1 - hn1 * hn1  # cos 2beta, beta = forward angle from east
         s2 = 2.0 * he1 * hn1
         inv = f32(1.0 / VELOCITY_SCALE_KMH)
-        out = np.empty((batch, C_MAP, grid_n, grid_n), np.float32)
-        out[:, 0] = s[0]
-        out[:, 1] = (s[1] * hn1 - s[2] * he1) * inv
-        out[:, 2] = (s[1] * he1 + s[2] * hn1) * inv
-        out[:, 3] = (s[3] * c2 + s[4] * s2) * inv
-        out[:, 4] = (s[3] * s2 - s[4] * c2) * inv
-        return out
+        out[:, 0] = s[:, 0]
+        out[:, 1] = (s[:, 1] * hn1 - s[:, 2] * he1) * inv
+        out[:, 2] = (s[:, 1] * he1 + s[:, 2] * hn1) * inv
+        out[:, 3] = (s[:, 3] * c2 + s[:, 4] * s2) * inv
+        out[:, 4] = (s[:, 3] * s2 - s[:, 4] * c2) * inv
 
     # ----------------------------------------------------------------- storage
     def _arrays(self) -> dict[str, npt.NDArray[Any]]:

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.core.geodesy import from_local_km
+from service.core.geodesy import KM_PER_DEG, from_local_km
 from service.core.traffic_map import (
     C_MAP,
     CHANNELS,
@@ -236,3 +236,48 @@ def test_uniform_flow_rotates_with_the_vessel(
     assert np.allclose(p[V_FORWARD] * VELOCITY_SCALE_KMH, 18.0 * np.cos(rel), atol=0.05)
     assert np.allclose(p[LANE_C] * VELOCITY_SCALE_KMH, 18.0 * np.cos(2 * rel), atol=0.05)
     assert np.allclose(p[LANE_S] * VELOCITY_SCALE_KMH, 18.0 * np.sin(2 * rel), atol=0.05)
+
+
+def _reference_patch(
+    tmap: TrafficMap, lat: float, lon: float, heading: np.ndarray, k: int
+) -> np.ndarray:
+    """Bilinear sampling of level k straight from its sorted cells (no tiles), east/north."""
+    lvl = tmap._levels[k]
+    grid = tmap._grid
+    dense = np.zeros((lvl.height, lvl.width, C_MAP), np.float64)
+    dense[lvl.keys // lvl.width, lvl.keys % lvl.width] = lvl.values
+    he, hn = heading
+    c = centres_km()
+    right, fwd = np.meshgrid(c, c)  # [iy, ix]
+    east, north = right * hn + fwd * he, -right * he + fwd * hn
+    x0, y0 = grid.coords(np.array(lat), np.array(lon))
+    u = x0 / lvl.scale + east / (KM_PER_DEG * np.cos(np.radians(lat)) * grid.dlon_deg * lvl.scale)
+    v = y0 / lvl.scale + north / (KM_PER_DEG * grid.dlat_deg * lvl.scale)
+    u, v = u - 0.5, v - 0.5
+    i0, j0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    fu, fv = u - i0, v - j0
+    out = np.zeros((*u.shape, C_MAP))
+    for di, wu in ((0, 1 - fu), (1, fu)):
+        for dj, wv in ((0, 1 - fv), (1, fv)):
+            out += dense[j0 + dj, i0 + di] * (wu * wv)[..., None]
+    return out
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), bearing=st.floats(0.0, 360.0))
+def test_tiled_lookup_equals_a_dense_reference(seed: int, bearing: float) -> None:
+    """Scattered traffic: tile edges and aprons give what a dense level array gives."""
+    rng = np.random.default_rng(seed)
+    e, n = rng.uniform(-25.0, 25.0, (2, 3000))
+    lat, lon = from_local_km(50.0, 5.0, e, n)
+    ve, vn = rng.normal(0.0, 10.0, (2, e.size))
+    tmap = TrafficMap.build(lat, lon, ve, vn)
+    h = heading_of(bearing)[0]
+    vlat, vlon = from_local_km(50.0, 5.0, *rng.uniform(-10.0, 10.0, 2))
+    for k in (0, 1, 2):
+        got = tmap.patch([vlat], [vlon], h[None], grid_n=N, span_km=SPAN_KM, level=k)[0]
+        ref = _reference_patch(tmap, float(vlat), float(vlon), h, k)
+        np.testing.assert_allclose(got[DENSITY], ref[..., 0], atol=1e-4)
+        he, hn = h
+        v_right = (ref[..., 1] * hn - ref[..., 2] * he) / VELOCITY_SCALE_KMH
+        np.testing.assert_allclose(got[V_RIGHT], v_right, atol=1e-4)
