@@ -28,11 +28,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+import polars as pl
 import torch
 
 from service.core.ais import MAX_HORIZON_H
 from service.core.features import FeatureConfig
 from service.core.geodesy import FloatArray, delta_lon_deg, haversine_km
+from service.core.priors import lead_times_s
+from service.core.resample import interp_track
 from service.core.rollout import Policy, rollout
 from training.baselines.base import ORIGIN, Forecaster, future, history
 
@@ -218,6 +221,10 @@ class SampleSet:
     true_lon: FloatArray
     groups: npt.NDArray[np.int64]
     """``[S]`` voyage of each sample (the bootstrap's clusters)."""
+    lead_lat: FloatArray | None = None
+    """``[S, 4]`` the track at :func:`service.core.priors.lead_times_s` of each origin (deg), for
+    the methods that need the current velocity (``uses_leads``); None where unknown."""
+    lead_lon: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.hist_lat)
@@ -237,14 +244,36 @@ class SampleSet:
         h = hashlib.sha256(self.name.encode())
         for arr in (self.hist_lat, self.hist_lon, self.sog_kn, self.cog_deg, self.true_lat):
             h.update(np.ascontiguousarray(arr, np.float64).tobytes())
+        for lead in (self.lead_lat, self.lead_lon):
+            if lead is not None:
+                h.update(np.ascontiguousarray(lead, np.float64).tobytes())
         return h.hexdigest()
 
+    def subset(self, index: npt.NDArray[np.bool_] | npt.NDArray[np.int64]) -> SampleSet:
+        """The samples selected by a mask or an index array (same name)."""
+        return SampleSet(
+            name=self.name,
+            hist_lat=self.hist_lat[index],
+            hist_lon=self.hist_lon[index],
+            sog_kn=self.sog_kn[index],
+            cog_deg=self.cog_deg[index],
+            true_lat=self.true_lat[index],
+            true_lon=self.true_lon[index],
+            groups=self.groups[index],
+            lead_lat=None if self.lead_lat is None else self.lead_lat[index],
+            lead_lon=None if self.lead_lon is None else self.lead_lon[index],
+        )
+
     @classmethod
-    def from_windows(cls, name: str, windows: Windows, steps: int) -> SampleSet:
-        """The windows with every one of ``steps`` future hours known."""
+    def from_windows(
+        cls, name: str, windows: Windows, steps: int, points: pl.DataFrame | None = None
+    ) -> SampleSet:
+        """The windows with every one of ``steps`` future hours known; with the dataset's
+        per-minute ``points`` also their lead positions (:func:`window_leads`)."""
         w = windows.subset(complete_windows(windows, steps))
         lat, lon = history(w)
         tl, tn = future(w, steps)
+        leads = window_leads(points, w) if points is not None else (None, None)
         return cls(
             name=name,
             hist_lat=lat,
@@ -254,7 +283,34 @@ class SampleSet:
             true_lat=tl,
             true_lon=tn,
             groups=np.asarray(w.voyage_idx, np.int64),
+            lead_lat=leads[0],
+            lead_lon=leads[1],
         )
+
+
+def window_leads(points: pl.DataFrame, windows: Windows) -> tuple[FloatArray, FloatArray]:
+    """``[S, 4]`` lead positions (:func:`service.core.priors.lead_times_s` of each window's
+    origin) interpolated on the window's voyage in the per-minute ``points`` (voyage_idx, t_s,
+    lat, lon); clamped to the voyage's ends."""
+    frame = points.select(["voyage_idx", "t_s", "lat", "lon"]).sort(["voyage_idx", "t_s"])
+    voy = frame.get_column("voyage_idx").cast(pl.Int64).to_numpy()
+    t = frame.get_column("t_s").cast(pl.Float64).to_numpy()
+    lat = frame.get_column("lat").to_numpy()
+    lon = frame.get_column("lon").to_numpy()
+    tq = lead_times_s(windows.t_s[:, ORIGIN])
+    vq = np.repeat(np.asarray(windows.voyage_idx, np.int64)[:, None], tq.shape[1], axis=1)
+    flat_t, flat_v = tq.ravel(), vq.ravel()
+    out_lat = np.full(flat_t.size, np.nan)
+    out_lon = np.full(flat_t.size, np.nan)
+    starts = np.searchsorted(voy, flat_v, side="left")
+    stops = np.searchsorted(voy, flat_v, side="right")
+    for v in np.unique(flat_v):
+        rows = np.flatnonzero(flat_v == v)
+        lo, hi = int(starts[rows[0]]), int(stops[rows[0]])
+        if hi <= lo:
+            continue
+        out_lat[rows], out_lon[rows] = interp_track(t[lo:hi], lat[lo:hi], lon[lo:hi], flat_t[rows])
+    return out_lat.reshape(tq.shape), out_lon.reshape(tq.shape)
 
 
 @dataclass
@@ -292,18 +348,25 @@ def single_forecast_latency_ms(
     times = []
     for i in range(repeats + 2):
         j = i % n
-        sl = slice(j, j + 1)
+        one = samples.subset(np.arange(j, j + 1))
         start = time.perf_counter()
-        method.predict(
-            samples.hist_lat[sl],
-            samples.hist_lon[sl],
-            samples.sog_kn[sl],
-            samples.cog_deg[sl],
-            steps,
-        )
+        forecast(method, one, steps)
         if i >= 2:
             times.append(time.perf_counter() - start)
     return float(np.median(times) * 1000.0)
+
+
+def forecast(method: Forecaster, samples: SampleSet, steps: int) -> tuple[FloatArray, FloatArray]:
+    """``method``'s ``(lat, lon)`` ``[S, steps]`` on ``samples``: through ``predict_samples`` for
+    a method that needs lead positions (``uses_leads``), NaN where the set has none."""
+    if getattr(method, "uses_leads", False):
+        if samples.lead_lat is None:
+            nan = np.full((len(samples), steps), np.nan)
+            return nan, nan.copy()
+        return method.predict_samples(samples, steps)  # type: ignore[attr-defined,no-any-return]
+    return method.predict(
+        samples.hist_lat, samples.hist_lon, samples.sog_kn, samples.cog_deg, steps
+    )
 
 
 def method_info(method: Forecaster) -> dict[str, Any]:
@@ -345,6 +408,8 @@ class MethodSpec:
     fit: bool = True
     """Whether :meth:`Forecaster.fit` is called on the training windows."""
     cacheable: bool = True
+    uses_leads: bool = False
+    """Fitted with ``fit_samples`` on the training samples with lead positions."""
 
 
 class FitCache:
@@ -394,14 +459,15 @@ def windows_fingerprint(windows: Windows) -> str:
     return h.hexdigest()
 
 
-def fit_key(spec: MethodSpec, train: Windows) -> str:
-    """Cache key of ``spec`` fitted on ``train``: settings, code and data."""
-    parts = [
-        spec.name,
-        spec.signature,
-        module_fingerprint(spec.modules),
-        windows_fingerprint(train),
-    ]
+def fit_key(spec: MethodSpec, train: Windows, train_samples: SampleSet | None = None) -> str:
+    """Cache key of ``spec`` fitted on ``train`` (or ``train_samples`` for a method that uses
+    lead positions): settings, code and data."""
+    data = (
+        train_samples.fingerprint()
+        if spec.uses_leads and train_samples is not None
+        else windows_fingerprint(train)
+    )
+    parts = [spec.name, spec.signature, module_fingerprint(spec.modules), data]
     return hashlib.sha256("|".join(parts).encode()).hexdigest()[:32]
 
 
@@ -412,13 +478,20 @@ def run_method(
     *,
     cache: FitCache,
     log: Callable[[str], None] = print,
+    train_samples: SampleSet | None = None,
 ) -> MethodRun:
     """Fit ``spec``'s method on ``train`` (or take the fitted method from the cache), forecast
     every sample set and time one single-vessel forecast (one torch thread).
 
-    A set whose samples lack SOG/COG gets no dead-reckoning forecast (it is not scored there).
+    A method that uses lead positions is fitted on ``train_samples`` instead. A set whose samples
+    lack SOG/COG gets no dead-reckoning forecast (it is not scored there); one without lead
+    positions none from a method that needs them.
     """
-    key = fit_key(spec, train) if spec.fit and spec.cacheable else ""
+    if spec.uses_leads and spec.fit:
+        assert train_samples is not None and train_samples.lead_lat is not None, (
+            f"{spec.name} needs training samples with lead positions"
+        )
+    key = fit_key(spec, train, train_samples) if spec.fit and spec.cacheable else ""
     hit = cache.load(key) if key else None
     if hit is not None:
         method, fit_seconds = hit
@@ -426,7 +499,11 @@ def run_method(
     else:
         method = spec.make()
         start = time.perf_counter()
-        if spec.fit:
+        if spec.fit and spec.uses_leads:
+            assert train_samples is not None
+            log(f"  {spec.name}: fitting on {len(train_samples)} samples")
+            method.fit_samples(train_samples)  # type: ignore[attr-defined]
+        elif spec.fit:
             log(f"  {spec.name}: fitting on {len(train)} windows")
             method.fit(train)
         fit_seconds = (
@@ -444,9 +521,7 @@ def run_method(
     for samples in sample_sets:
         if len(samples) == 0:
             continue
-        lat, lon = method.predict(
-            samples.hist_lat, samples.hist_lon, samples.sog_kn, samples.cog_deg, samples.steps
-        )
+        lat, lon = forecast(method, samples, samples.steps)
         if np.all(np.isfinite(lat)) and np.all(np.isfinite(lon)):
             run.forecasts[samples.name] = (lat, lon)
         elif np.any(np.isfinite(lat)):

@@ -1,194 +1,754 @@
-"""Cross-region score of CNN-PPO: train on two tracktable files, test on every voyage of the third.
+"""Issue 8's evaluation protocol: leave-one-region-out over the tracktable files and a time split
+of the New York week, every method scored through the judged replay (what the API answers).
 
-    python -m training.evaluation.cross_region --data var/dataset --runs var --out
-    reports/cnn-ppo-cross-region
-        [--train] [--threads 1]
+    python -m training.evaluation.cross_region --data var/e/dataset --root var/rotations \\
+        --out reports/cnn-ppo-cross-region [--seeds 0,1,2] [--ablations a,b] [--train]
+        [--train-args "--preset full"] [--model NAME=PATH.onnx ...]
 
-With ``--train`` it first runs ``vts train --preset full --skip-ablations --holdout-source S``
-into ``RUNS/run-cross-S`` for each source file S; it then reads those runs' ``train_log.json``
-and writes the per-horizon test RMSE / mean of CNN-PPO, the supervised CNN, constant velocity and
-stay-put, with CNN-PPO's margin over the best kinematic baseline, to ``OUT.json`` and ``OUT.md``.
+Rotations (:func:`rotation_specs`): ``holdout-<file>`` trains on every voyage of the other two
+files and tests on every voyage of ``<file>``; ``time-<NY file>`` trains on the New York points
+before the cut (the first 80 % of the file's time span) and tests on forecasts whose origin lies
+after it (history may reach back before the cut, as it would online).
+
+For each rotation, in ``ROOT/<rotation>/`` (every step is skipped when its output exists, so
+the program resumes where it stopped):
+
+1. ``dataset/``: a prepared dataset whose ``split`` column is the rotation (:func:`split_rotation`);
+   ``vts train --data ROOT/<rotation>/dataset`` trains on it as on any prepared dataset;
+2. ``judged.pkl``: the judged replay (:mod:`training.evaluation.replay`) of the held-out raw
+   reports: stored windows at each origin, hourly histories, lead positions and the truth;
+3. the baselines, fitted on the training part only (choices on a voyage-level validation part of
+   it): stay-put, constant velocity, dead reckoning from the current velocity, the Kalman filter
+   and the prior gate (:mod:`training.baselines.prior_gate`), cached under ``fit-cache/``;
+4. with ``--train``: ``run-s<seed>/`` and ``model-s<seed>/`` (``vts train`` then ``vts export``)
+   per seed, and ``run-ablate-<name>/``, ``model-ablate-<name>/`` per ablation (seed 0);
+5. every exported model found there is scored through
+   :func:`service.forecasting.forecast_tracks` (the API's forecasting, fallbacks included) on the
+   stored windows; ``forecasts/`` keeps every method's ``[S, 4]`` forecasts beside the truth.
+
+The report states issue 8's bar and goal and which are met.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as dt
+import functools
+import hashlib
 import json
+import pickle
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from training.commands.train import (
-    add_override_arguments,
-    apply_overrides,
-    json_ready,
-    make_preset,
-    run_training,
-)
+import numpy as np
+import numpy.typing as npt
+import polars as pl
 
-METHODS = ("cnn_ppo", "supervised_cnn", "constant_velocity", "stay_put")
+from service.core.ais import MAX_HORIZON_H
+from service.core.geodesy import haversine_km
+from training.evaluation.comparison import SampleSet, rmse
+
+#: The New York file: the one with harbour craft no other file has, and the time-split rotation.
+NEW_YORK = "NYHarbor_2020_12_first_week"
+#: Share of the time span at the end that the time split tests on.
+TIME_TEST_FRACTION = 0.2
+#: Priors whose best per horizon sets the bar.
+PRIOR_NAMES = ("constant velocity", "dead reckoning (current velocity)", "stay-put")
+GATE = "prior gate"
+MODEL = "CNN-PPO"
+#: Issue 8's bar (RMSE / best prior, every horizon) per rotation kind, and its goal.
+BAR_DEFAULT = 1.00
+BAR_NEW_YORK_HELD_OUT = 1.15
+GOAL = 0.80
 
 
-def summarise(runs: dict[str, dict[str, Any]]) -> dict[str, Any]:
-    """Per held-out source: test summaries and CNN-PPO's RMSE relative to the best kinematic."""
-    out: dict[str, Any] = {}
-    for source, log in runs.items():
-        test = log["test"]
-        best_kin = [
-            min(test["constant_velocity"]["rmse_km"][k], test["stay_put"]["rmse_km"][k])
-            for k in range(4)
-        ]
-        out[source] = {
-            "n_fit_windows": log["dataset"]["n_fit_windows"],
-            "n_test_windows": log["dataset"]["n_test_windows"],
-            "delta_km": log["delta_km"],
-            "ppo_best_update": log["ppo"]["best_update"],
-            "test": {m: test[m] for m in METHODS},
-            "cnn_ppo_vs_best_kinematic_rmse": [
-                test["cnn_ppo"]["rmse_km"][k] / best_kin[k] - 1.0 for k in range(4)
-            ],
+def _log(message: str) -> None:
+    stamp = dt.datetime.now(dt.UTC).strftime("%H:%M:%S")
+    print(f"[{stamp}] {message}", flush=True)
+
+
+# -- rotations ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Rotation:
+    """One train/test division of the data."""
+
+    name: str
+    kind: str
+    """``holdout`` (leave one file out) or ``time`` (split one file in time)."""
+    source: str
+    """The held-out file, or the file split in time."""
+
+    @property
+    def bar(self) -> float:
+        """Issue 8's bar on RMSE / best prior for this rotation."""
+        if self.kind == "holdout" and self.source == NEW_YORK:
+            return BAR_NEW_YORK_HELD_OUT
+        return BAR_DEFAULT
+
+
+def rotation_specs(sources: Sequence[str], time_source: str = NEW_YORK) -> list[Rotation]:
+    """Leave-one-out for every source, then the time split of ``time_source`` (if present)."""
+    out = [Rotation(f"holdout-{s}", "holdout", s) for s in sorted(sources)]
+    if time_source in sources:
+        out.append(Rotation(f"time-{time_source}", "time", time_source))
+    return out
+
+
+def time_cut_s(t_s: npt.ArrayLike, test_fraction: float = TIME_TEST_FRACTION) -> float:
+    """The cut of a time split: ``t_min + (1 - test_fraction) (t_max - t_min)``."""
+    t = np.asarray(t_s, np.float64)
+    lo, hi = float(t.min()), float(t.max())
+    return lo + (1.0 - test_fraction) * (hi - lo)
+
+
+@dataclass(frozen=True)
+class RotationSplit:
+    """What :func:`split_rotation` returns."""
+
+    points: pl.DataFrame
+    """The rotation's per-minute points with ``split`` = train / test (a voyage the time cut
+    crosses becomes two voyages, the part after the cut with a new ``voyage_idx``)."""
+    voyages: pl.DataFrame
+    """``voyages.parquet`` rows of those points."""
+    replay_voyages: pl.DataFrame
+    """The original voyages to replay for the judged samples (``split`` = test)."""
+    cut_s: float | None
+    """Time split: judged samples need an origin at or after this time."""
+
+
+def split_rotation(
+    points: pl.DataFrame,
+    voyages: pl.DataFrame,
+    rotation: Rotation,
+    test_fraction: float = TIME_TEST_FRACTION,
+) -> RotationSplit:
+    """The train/test division of ``rotation`` over a prepared dataset's points and voyages."""
+    if rotation.kind == "holdout":
+        held = pl.when(pl.col("source") == rotation.source).then(pl.lit("test"))
+        split = held.otherwise(pl.lit("train")).alias("split")
+        pts = points.with_columns(split)
+        voy = voyages.with_columns(split)
+        replay = voy.filter(pl.col("split") == "test")
+        return RotationSplit(pts, voy, replay, None)
+    assert rotation.kind == "time", f"unknown rotation kind {rotation.kind!r}"
+    pts = points.filter(pl.col("source") == rotation.source)
+    cut = time_cut_s(pts.get_column("t_s").to_numpy(), test_fraction)
+    after = pl.col("t_s") >= cut
+    first_new = int(voyages.get_column("voyage_idx").max()) + 1  # type: ignore[arg-type]
+    ids = pts.get_column("voyage_idx").unique().sort().to_list()
+    renumber = {v: first_new + i for i, v in enumerate(ids)}
+    pts = pts.with_columns(
+        pl.when(after).then(pl.lit("test")).otherwise(pl.lit("train")).alias("split"),
+        pl.when(after)
+        .then(pl.col("voyage_idx").replace_strict(renumber, return_dtype=pl.Int32))
+        .otherwise(pl.col("voyage_idx"))
+        .alias("voyage_idx"),
+        pl.when(after)
+        .then(pl.col("voyage_id") + "/after-cut")
+        .otherwise(pl.col("voyage_id"))
+        .alias("voyage_id"),
+    ).sort(["voyage_idx", "t_s"])
+    voy = _voyages_of(pts, voyages)
+    src = voyages.filter(pl.col("source") == rotation.source)
+    replay = src.filter(pl.col("end_s") > cut).with_columns(pl.lit("test").alias("split"))
+    return RotationSplit(pts, voy, replay, cut)
+
+
+def _voyages_of(points: pl.DataFrame, original: pl.DataFrame) -> pl.DataFrame:
+    """``voyages.parquet`` rows for ``points`` (the per-voyage extents recomputed; fix counts
+    and first/last fix times taken from the original voyage and clipped to the part)."""
+    per = points.group_by("voyage_idx", maintain_order=True).agg(
+        pl.col("voyage_id").first(),
+        pl.col("mmsi").first(),
+        pl.col("source").first(),
+        pl.col("split").first(),
+        pl.col("t_s").min().alias("start_s"),
+        pl.col("t_s").max().alias("end_s"),
+        pl.len().cast(pl.Int64).alias("n_points"),
+    )
+    base = original.select(
+        pl.col("voyage_id").alias("_orig_id"), "n_fixes", "first_fix_s", "last_fix_s"
+    )
+    per = per.with_columns(pl.col("voyage_id").str.replace("/after-cut", "").alias("_orig_id"))
+    per = per.join(base, on="_orig_id", how="left").drop("_orig_id")
+    return per.with_columns(
+        pl.max_horizontal("first_fix_s", "start_s").alias("first_fix_s"),
+        pl.min_horizontal("last_fix_s", "end_s").alias("last_fix_s"),
+    ).select(original.columns)
+
+
+def write_rotation_dataset(
+    base_root: Path, rotation: Rotation, out: Path, test_fraction: float = TIME_TEST_FRACTION
+) -> RotationSplit:
+    """A prepared dataset in ``out`` whose split is ``rotation`` (skipped if already there)."""
+    from service.core.model_card import sha256_file
+    from training.data.dataset import (
+        MANIFEST,
+        POINTS,
+        VOYAGES,
+        WINDOWS_TEST,
+        WINDOWS_TRAIN,
+        make_windows,
+    )
+
+    points = pl.read_parquet(base_root / POINTS)
+    voyages = pl.read_parquet(base_root / VOYAGES)
+    split = split_rotation(points, voyages, rotation, test_fraction)
+    if (out / MANIFEST).is_file():
+        return split
+    out.mkdir(parents=True, exist_ok=True)
+    split.points.write_parquet(out / POINTS)
+    split.voyages.write_parquet(out / VOYAGES)
+    train = make_windows(split.points.filter(pl.col("split") == "train"))
+    test = make_windows(split.points.filter(pl.col("split") == "test"))
+    train.save(out / WINDOWS_TRAIN)
+    test.save(out / WINDOWS_TEST)
+    manifest = json.loads((base_root / MANIFEST).read_text())
+    is_test = split.voyages.get_column("split") == "test"
+    manifest.update(
+        {
+            "voyages": split.voyages.height,
+            "points": split.points.height,
+            "train_voyages": int((~is_test).sum()),
+            "test_voyages": int(is_test.sum()),
+            "train_samples": len(train),
+            "test_samples": len(test),
+            "rotation": {
+                "name": rotation.name,
+                "kind": rotation.kind,
+                "source": rotation.source,
+                "cut_s": split.cut_s,
+                "test_fraction": test_fraction if rotation.kind == "time" else None,
+                "base_dataset": str(base_root),
+                "base_manifest_sha256": sha256_file(base_root / MANIFEST),
+            },
+            "files": {
+                name: sha256_file(out / name)
+                for name in (POINTS, VOYAGES, WINDOWS_TRAIN, WINDOWS_TEST)
+            },
         }
-    return out
+    )
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+    return split
 
 
-def shrinkage_table(
-    data: Path, run_dirs: dict[str, Path], scales: list[float], threads: int = 1
-) -> dict[str, Any]:
-    """Each rotation's trained actor re-scored on its held-out file with other shrinkages.
+# -- judged samples -------------------------------------------------------------------------------
+@dataclass
+class Judged:
+    """The judged replay of one rotation's held-out reports."""
 
-    ``run_dirs`` maps a held-out source to its run folder. Returns, per correction_scale, the
-    per-source test RMSE and its ratio to the best kinematic baseline, and the worst case over
-    sources and horizons (the selection criterion of NetworkConfig.correction_scale).
-    """
-    import torch
+    samples: SampleSet
+    tracks: list[Any]
+    """The stored window (``service.window_store.Track``) at each origin."""
+    origin_t_s: npt.NDArray[np.float64]
+    stats: dict[str, Any]
 
-    from training.commands.train import _baseline_summaries, _load_windows
-    from training.data.dataset import load_dataset
-    from training.evaluation.scoring import TorchPolicy, horizon_errors_km, summarise_errors
-    from training.model.networks import load_actor, with_correction_scale
 
-    torch.set_num_threads(threads)
-    ds = load_dataset(data)
-    out: dict[str, Any] = {}
-    for source, run_dir in run_dirs.items():
-        log = json.loads((run_dir / "train_log.json").read_text())
-        preset = make_preset(log["preset"])
-        _, _, _, test = _load_windows(ds, preset, source)
-        actor, _ = load_actor(run_dir / "actor.pt")
-        base = _baseline_summaries(test)
-        best = [
-            min(base["constant_velocity"]["rmse_km"][k], base["stay_put"]["rmse_km"][k])
-            for k in range(4)
-        ]
-        for lam in scales:
-            policy = TorchPolicy(with_correction_scale(actor, lam))
-            rmse = summarise_errors(horizon_errors_km(policy, test, preset.feature))["rmse_km"]
-            row = out.setdefault(f"{lam:g}", {"sources": {}})
-            row["sources"][source] = {
-                "rmse_km": rmse,
-                "vs_best_kinematic": [rmse[k] / best[k] - 1.0 for k in range(4)],
-            }
-    for row in out.values():
-        row["worst_vs_best_kinematic"] = max(
-            max(r["vs_best_kinematic"]) for r in row["sources"].values()
+def judged_samples(path: Path, split: RotationSplit) -> Judged:
+    """The judged replay of ``split.replay_voyages`` (cached in ``path``); for a time split only
+    the forecasts whose origin is at or after the cut."""
+    if path.is_file():
+        with path.open("rb") as fh:
+            cached: Judged = pickle.load(fh)  # our own cache file
+        return cached
+    from training.data.readers import tracktable_paths
+    from training.evaluation.replay import replay_samples
+
+    files = {p.stem: p for p in tracktable_paths()}
+    rep = replay_samples(split.replay_voyages, files, keep_tracks=True)
+    keep = np.ones(len(rep.samples), np.bool_)
+    if split.cut_s is not None:
+        keep = rep.origin_t_s >= split.cut_s
+    idx = np.flatnonzero(keep)
+    tracks = rep.tracks or []
+    judged = Judged(
+        samples=rep.samples.subset(idx),
+        tracks=[tracks[i] for i in idx],
+        origin_t_s=rep.origin_t_s[idx],
+        stats={**rep.stats.to_dict(), "kept_after_cut": len(idx)},
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("wb") as fh:
+        pickle.dump(judged, fh)
+    tmp.replace(path)
+    return judged
+
+
+# -- methods --------------------------------------------------------------------------------------
+#: Start offsets (min) of the baselines' training windows: a stride of 15 min.
+TRAIN_OFFSETS_MIN = (0, 15, 30, 45)
+
+
+def fit_baselines(
+    rot_dir: Path, judged: Judged, log: Callable[[str], None] = _log
+) -> dict[str, dict[str, Any]]:
+    """Stay-put, constant velocity, dead reckoning (current velocity), Kalman and the prior gate
+    fitted on the rotation's training part; ``{name: {"lat", "lon", "fit_seconds", "info"}}``."""
+    from training.baselines.kalman import KalmanCV
+    from training.baselines.kinematic import ConstantVelocity, StayPut
+    from training.baselines.prior_gate import DeadReckoningFixes, PriorGate
+    from training.data.dataset import Windows, load_dataset, make_windows
+    from training.evaluation.comparison import FitCache, MethodSpec, run_method
+
+    ds = load_dataset(rot_dir / "dataset")
+    train_pts = ds.points.filter(pl.col("split") == "train")
+    train = Windows.concat([make_windows(train_pts, offset_min=o) for o in TRAIN_OFFSETS_MIN])
+    train_samples = SampleSet.from_windows("train", train, MAX_HORIZON_H, train_pts)
+    common = ("service.core.priors", "service.core.kinematics", "service.core.geodesy")
+    specs = [
+        MethodSpec("stay-put", StayPut, "StayPut", fit=False),
+        MethodSpec("constant velocity", ConstantVelocity, "CV", fit=False),
+        MethodSpec(
+            "dead reckoning (current velocity)",
+            DeadReckoningFixes,
+            "DRfix",
+            fit=False,
+            uses_leads=True,
+        ),
+        MethodSpec(
+            "Kalman CV",
+            KalmanCV,
+            "KalmanCV",
+            modules=(*common, "training.baselines.kalman", "training.baselines.tuning"),
+        ),
+        MethodSpec(
+            GATE,
+            PriorGate,
+            "PriorGate-default",
+            modules=(*common, "training.baselines.prior_gate"),
+            uses_leads=True,
+        ),
+    ]
+    cache = FitCache(rot_dir / "fit-cache")
+    out: dict[str, dict[str, Any]] = {}
+    for spec in specs:
+        run = run_method(
+            spec, train, [judged.samples], cache=cache, log=log, train_samples=train_samples
         )
+        if judged.samples.name not in run.forecasts:
+            continue
+        lat, lon = run.forecasts[judged.samples.name]
+        out[spec.name] = {
+            "lat": lat,
+            "lon": lon,
+            "fit_seconds": run.fit_seconds,
+            "info": run.info,
+        }
+    out["_train"] = {"windows": len(train), "samples": len(train_samples)}
     return out
+
+
+def model_forecasts(model: Path, judged: Judged) -> dict[str, Any]:
+    """An exported model's forecasts through :func:`service.forecasting.forecast_tracks` (the
+    API's forecasting, fallbacks included) on the stored windows at every judged origin."""
+    from service.forecasting import forecast_tracks
+    from service.predictor import OnnxPolicy
+
+    policy = OnnxPolicy(model, threads=1)
+    start = time.perf_counter()
+    answers = forecast_tracks(tracks=judged.tracks, policy=policy)
+    seconds = time.perf_counter() - start
+    lat = np.array([[p.lat_deg for p in a.points] for a in answers], np.float64)
+    lon = np.array([[p.lon_deg for p in a.points] for a in answers], np.float64)
+    for a, t in zip(answers, judged.origin_t_s, strict=True):
+        assert a.origin_t_s == t, "the API's origin is the latest stored fix"
+    methods: dict[str, int] = {}
+    for a in answers:
+        methods[str(a.method)] = methods.get(str(a.method), 0) + 1
+    return {
+        "lat": lat,
+        "lon": lon,
+        "api_methods": methods,
+        "version": policy.version,
+        "onnx_sha256": policy.card.onnx_sha256,
+        "forecast_seconds": seconds,
+    }
+
+
+def _vts() -> list[str]:
+    exe = Path(sys.executable).parent / "vts"
+    return [str(exe)] if exe.is_file() else [sys.executable, "-m", "service.cli"]
+
+
+def train_and_export(
+    dataset: Path,
+    run: Path,
+    model: Path,
+    *,
+    seed: int,
+    ablate: Sequence[str] = (),
+    train_args: str = "",
+    log: Callable[[str], None] = _log,
+) -> Path | None:
+    """``vts train`` into ``run`` then ``vts export`` into ``model`` unless an exported model is
+    already there; the ONNX path, or None when a step failed (its log is in ``run``)."""
+    onnx = _find_onnx(model)
+    if onnx is not None:
+        return onnx
+    run.mkdir(parents=True, exist_ok=True)
+    if not (run / "train_log.json").is_file():
+        cmd = [
+            *_vts(),
+            "train",
+            "--data",
+            str(dataset),
+            "--out",
+            str(run),
+            "--seed",
+            str(seed),
+            *[x for name in ablate for x in ("--ablate", name)],
+            *shlex.split(train_args),
+        ]
+        log(f"  train: {shlex.join(cmd)}")
+        start = time.perf_counter()
+        with (run / "train.out").open("w") as fh:
+            code = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False).returncode
+        log(f"  train: exit {code} after {time.perf_counter() - start:.0f} s")
+        if code != 0:
+            return None
+    cmd = [*_vts(), "export", "--run", str(run), "--out", str(model)]
+    log(f"  export: {shlex.join(cmd)}")
+    with (run / "export.out").open("w") as fh:
+        code = subprocess.run(cmd, stdout=fh, stderr=subprocess.STDOUT, check=False).returncode
+    if code != 0:
+        return None
+    return _find_onnx(model)
+
+
+def _find_onnx(folder: Path) -> Path | None:
+    found = sorted(folder.glob("*.onnx")) if folder.is_dir() else []
+    return found[0] if found else None
+
+
+# -- scoring --------------------------------------------------------------------------------------
+def score(lat: npt.ArrayLike, lon: npt.ArrayLike, samples: SampleSet) -> list[float]:
+    """Per-horizon RMSE (km) of forecasts ``[S, 4]`` against the judged truth."""
+    d = haversine_km(
+        np.asarray(lat, np.float64), np.asarray(lon, np.float64), samples.true_lat, samples.true_lon
+    )
+    assert np.all(np.isfinite(d)), "non-finite forecasts on the judged samples"
+    return [float(x) for x in rmse(d)]
+
+
+def best_prior(rmse_km: dict[str, list[float]]) -> tuple[list[float], list[str]]:
+    """Per horizon the lowest RMSE among :data:`PRIOR_NAMES` and which prior it is."""
+    values, names = [], []
+    for k in range(MAX_HORIZON_H):
+        name = min(PRIOR_NAMES, key=lambda n: rmse_km[n][k])
+        values.append(rmse_km[name][k])
+        names.append(name)
+    return values, names
+
+
+def verdict(
+    model_ratio: Sequence[float],
+    model_rmse: Sequence[float],
+    gate_rmse: Sequence[float],
+    bar: float,
+) -> dict[str, Any]:
+    """Issue 8's checks for one rotation: the bar (``ratio <= bar`` at every horizon), below
+    the prior gate at every horizon, and the goal (``ratio <= 0.80`` at every horizon)."""
+    bar_met = all(r <= bar + 1e-12 for r in model_ratio)
+    below_gate = all(m < g for m, g in zip(model_rmse, gate_rmse, strict=True))
+    goal_met = all(r <= GOAL + 1e-12 for r in model_ratio)
+    return {
+        "bar": bar,
+        "bar_met": bar_met,
+        "below_prior_gate": below_gate,
+        "goal": GOAL,
+        "goal_met": goal_met,
+    }
+
+
+def summarise_rotation(
+    rotation: Rotation,
+    judged: Judged,
+    forecasts: dict[str, dict[str, Any]],
+    seeds: dict[int, str],
+    ablations: dict[str, str],
+) -> dict[str, Any]:
+    """Per method the RMSE and its ratio to the best prior; the CNN-PPO seeds' mean and spread;
+    the ablation arms; the verdict."""
+    samples = judged.samples
+    rmse_km = {name: score(f["lat"], f["lon"], samples) for name, f in forecasts.items()}
+    best, best_names = best_prior(rmse_km)
+    ratio = {name: [v / b for v, b in zip(r, best, strict=True)] for name, r in rmse_km.items()}
+    out: dict[str, Any] = {
+        "rotation": rotation.name,
+        "kind": rotation.kind,
+        "source": rotation.source,
+        "n_samples": len(samples),
+        "n_voyages": len(np.unique(samples.groups)),
+        "replay": judged.stats,
+        "rmse_km": rmse_km,
+        "ratio_to_best_prior": ratio,
+        "best_prior_km": best,
+        "best_prior_name": best_names,
+        "info": {
+            n: {k: v for k, v in f.items() if k not in ("lat", "lon")} for n, f in forecasts.items()
+        },
+    }
+    seed_rows = [rmse_km[name] for name in seeds.values() if name in rmse_km]
+    if seed_rows:
+        arr = np.array(seed_rows)
+        mean = arr.mean(axis=0)
+        out["cnn_ppo"] = {
+            "seeds": sorted(seeds),
+            "rmse_km_mean": mean.tolist(),
+            "rmse_km_sd": arr.std(axis=0, ddof=1).tolist() if len(arr) > 1 else None,
+            "rmse_km_min": arr.min(axis=0).tolist(),
+            "rmse_km_max": arr.max(axis=0).tolist(),
+            "ratio_mean": (mean / np.array(best)).tolist(),
+            "ratio_worst_seed": (arr.max(axis=0) / np.array(best)).tolist(),
+        }
+        if GATE in rmse_km:
+            out["verdict"] = verdict(
+                out["cnn_ppo"]["ratio_mean"], mean.tolist(), rmse_km[GATE], rotation.bar
+            )
+            out["verdict_worst_seed"] = verdict(
+                out["cnn_ppo"]["ratio_worst_seed"],
+                arr.max(axis=0).tolist(),
+                rmse_km[GATE],
+                rotation.bar,
+            )
+    if GATE in rmse_km:
+        out["prior_gate_verdict"] = verdict(ratio[GATE], rmse_km[GATE], rmse_km[GATE], rotation.bar)
+    out["ablations"] = {arm: name for arm, name in ablations.items() if name in rmse_km}
+    return out
+
+
+def _forecast_cache(path: Path, key: str, make: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """``make()`` stored as ``path`` (npz of lat/lon plus JSON info) under ``key``."""
+    meta = path.with_suffix(".json")
+    if path.is_file() and meta.is_file():
+        info = json.loads(meta.read_text())
+        if info.get("_key") == key:
+            with np.load(path) as z:
+                return {**info, "lat": z["lat"], "lon": z["lon"]}
+    got = make()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, lat=got["lat"], lon=got["lon"])
+    from training.commands.train import json_ready
+
+    info = {k: v for k, v in got.items() if k not in ("lat", "lon")}
+    meta.write_text(json.dumps(json_ready({**info, "_key": key}), indent=1) + "\n")
+    return got
+
+
+def evaluate_rotation(
+    rotation: Rotation,
+    base: Path,
+    root: Path,
+    *,
+    seeds: Sequence[int],
+    ablations: Sequence[str],
+    train: bool,
+    train_args: str,
+    extra_models: dict[str, Path],
+    test_fraction: float = TIME_TEST_FRACTION,
+) -> dict[str, Any]:
+    """Everything for one rotation (resumable); its summary."""
+    rot_dir = root / rotation.name
+    _log(f"rotation {rotation.name}")
+    split = write_rotation_dataset(base, rotation, rot_dir / "dataset", test_fraction)
+    judged = judged_samples(rot_dir / "judged.pkl", split)
+    _log(f"  judged: {len(judged.samples)} samples from {judged.stats.get('voyages')} voyages")
+    fitted = fit_baselines(rot_dir, judged)
+    train_info = fitted.pop("_train")
+    forecasts: dict[str, dict[str, Any]] = {}
+    judged_key = judged.samples.fingerprint()[:16]
+    for name, f in fitted.items():
+        forecasts[name] = f
+        np.savez(rot_dir / f"forecasts-{_slug(name)}.npz", lat=f["lat"], lon=f["lon"])
+    seeds_done: dict[int, str] = {}
+    ablations_done: dict[str, str] = {}
+    arms: list[tuple[str, Path, Path, int, tuple[str, ...]]] = []
+    for seed in seeds:
+        arms.append(
+            (f"{MODEL} seed {seed}", rot_dir / f"run-s{seed}", rot_dir / f"model-s{seed}", seed, ())
+        )
+    for arm in ablations:
+        names = tuple(a for a in arm.split("+") if a)
+        arms.append(
+            (
+                f"{MODEL} without {arm}",
+                rot_dir / f"run-ablate-{_slug(arm)}",
+                rot_dir / f"model-ablate-{_slug(arm)}",
+                seeds[0] if seeds else 0,
+                names,
+            )
+        )
+    for label, run, model_dir, seed, ablate in arms:
+        onnx = (
+            train_and_export(
+                rot_dir / "dataset", run, model_dir, seed=seed, ablate=ablate, train_args=train_args
+            )
+            if train
+            else _find_onnx(model_dir)
+        )
+        if onnx is None:
+            continue
+        key = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] + judged_key
+        forecasts[label] = _forecast_cache(
+            rot_dir / "forecasts" / f"{_slug(label)}.npz",
+            key,
+            functools.partial(model_forecasts, onnx, judged),
+        )
+        if ablate:
+            ablations_done["+".join(ablate)] = label
+        else:
+            seeds_done[seed] = label
+    for label, onnx in extra_models.items():
+        key = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] + judged_key
+        forecasts[label] = _forecast_cache(
+            rot_dir / "forecasts" / f"{_slug(label)}.npz",
+            key,
+            functools.partial(model_forecasts, onnx, judged),
+        )
+    summary = summarise_rotation(rotation, judged, forecasts, seeds_done, ablations_done)
+    summary["train"] = train_info
+    summary["extra_models"] = {k: str(v) for k, v in extra_models.items()}
+    return summary
+
+
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in name.lower()).strip("-")
+
+
+# -- report ---------------------------------------------------------------------------------------
+def _cells(values: Sequence[float] | None, fmt: str = "{:.2f}") -> str:
+    return " / ".join(fmt.format(v) for v in values) if values else "n/a"
+
+
+def _yes(flag: bool | None) -> str:
+    return "n/a" if flag is None else ("**yes**" if flag else "**no**")
 
 
 def write_markdown(doc: dict[str, Any], path: Path) -> None:
-    """The cross-region table as Markdown."""
+    """The report as Markdown."""
     lines = [
-        "# CNN-PPO cross-region: train on two tracktable files, test on the third",
+        "# CNN-PPO out of region and in time: issue 8's evaluation protocol",
         "",
-        f"Command: `{doc['command']}`. Each rotation trains the supervised CNN and CNN-PPO of the "
-        "full preset (no ablations) on every voyage of the other two files and tests on every "
-        "voyage of the held-out file. Autoregressive haversine RMSE at 1 / 2 / 3 / 4 h, km; "
-        "the last column is CNN-PPO's RMSE relative to the better of constant velocity and "
-        "stay-put at each horizon (negative: CNN-PPO is better).",
+        f"Command: `{doc['command']}` (code revision {doc['code_revision']}, {doc['created_at']}).",
         "",
-        "| held-out file | test windows | CNN-PPO | supervised CNN | constant velocity | "
-        "stay-put | CNN-PPO vs best kinematic |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "Rotations: leave-one-region-out over the three tracktable files (train on every voyage "
+        "of the other two, test on every voyage of the held-out file) and a time split of the "
+        "New York week (train on its points before the cut at "
+        f"{int(100 * (1 - TIME_TEST_FRACTION))} % of the file's time span, test on forecasts "
+        "whose origin lies after it). Every method "
+        'is scored on the judged replay of the held-out raw reports (DESIGN, "How forecasts are '
+        "judged\": reports replayed into the service's window store, a forecast on the hourly "
+        "grid wherever the cleaned track is continuous over the previous 10 h and the next 4 h); "
+        "the CNN-PPO through `service.forecasting.forecast_tracks`, i.e. what the API answers "
+        "(fallbacks included). RMSE in km at 1 / 2 / 3 / 4 h; *ratio* = RMSE / the best of "
+        "constant velocity, dead reckoning from the current velocity (the last 15 minutes of "
+        "fixes; tracktable has no SOG/COG) and stay-put at that horizon. Baselines and every "
+        "choice (the gate's early stopping, Kalman's noise) are fitted on the training part "
+        "only, with a voyage-level validation part of it; the test part is never used for a "
+        "choice.",
+        "",
+        "**Bar (issue 8):** at every horizon ratio <= 1.00 on the US-coastal and Virginia Beach "
+        "rotations and the New York time split, <= 1.15 with New York held out, and RMSE below "
+        "the prior gate trained on the same data on every rotation. **Goal:** ratio <= 0.80 "
+        "everywhere.",
+        "",
     ]
-    for source, row in doc["rotations"].items():
-        t = row["test"]
-
-        def fmt(m: str, t: dict[str, Any] = t) -> str:
-            return " / ".join(f"{x:.2f}" for x in t[m]["rmse_km"])
-
-        rel = " / ".join(f"{100 * x:+.0f} %" for x in row["cnn_ppo_vs_best_kinematic_rmse"])
+    lines += ["## Verdict", ""]
+    status = doc.get("model_status", "")
+    if status:
+        lines += [status, ""]
+    lines += [
+        "| rotation | samples | CNN-PPO ratio (mean of seeds) | bar | bar met | below prior gate "
+        "| goal (0.80) met | prior gate ratio |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in doc["rotations"]:
+        v = r.get("verdict", {})
+        cp = r.get("cnn_ppo", {})
         lines.append(
-            f"| {source} | {row['n_test_windows']} | {fmt('cnn_ppo')} | {fmt('supervised_cnn')} "
-            f"| {fmt('constant_velocity')} | {fmt('stay_put')} | {rel} |"
+            f"| {r['rotation']} | {r['n_samples']} | {_cells(cp.get('ratio_mean'))} "
+            f"| {r['bar'] if 'bar' in r else v.get('bar')} | {_yes(v.get('bar_met'))} "
+            f"| {_yes(v.get('below_prior_gate'))} | {_yes(v.get('goal_met'))} "
+            f"| {_cells(r['ratio_to_best_prior'].get(GATE))} |"
         )
-    if doc.get("shrinkage"):
+    lines += [""]
+    for r in doc["rotations"]:
         lines += [
+            f"## {r['rotation']}",
             "",
-            "Shrinkage of the learnt correction (NetworkConfig.correction_scale, applied after "
-            "training) re-scored on each rotation's held-out file; CNN-PPO vs best kinematic "
-            "at 1 / 2 / 3 / 4 h:",
+            f"{r['n_samples']} judged forecasts from {r['n_voyages']} voyages; trained on "
+            f"{r['train']['windows']} windows (stride 15 min) of the training part. Best prior "
+            f"per horizon: {', '.join(r['best_prior_name'])}.",
             "",
-            "| correction_scale | " + " | ".join(doc["rotations"]) + " | worst |",
-            "| --- | " + " | ".join("---" for _ in doc["rotations"]) + " | --- |",
+            "| method | RMSE km 1 / 2 / 3 / 4 h | ratio to best prior |",
+            "| --- | --- | --- |",
         ]
-        for lam, row in doc["shrinkage"].items():
-            cells = [
-                " / ".join(f"{100 * x:+.0f}" for x in row["sources"][s]["vs_best_kinematic"])
-                for s in doc["rotations"]
-            ]
-            worst = 100 * row["worst_vs_best_kinematic"]
-            lines.append(f"| {lam} | " + " | ".join(cells) + f" | {worst:+.0f} % |")
-    if doc.get("experiments"):
-        lines += [
-            "",
-            "## What was tried (same three rotations, full preset, one seed each)",
-            "",
-            "| run | change | "
-            + " | ".join(doc["rotations"])
-            + " | worst | in-region validation score, km |",
-            "| --- | --- | " + " | ".join("---" for _ in doc["rotations"]) + " | --- | --- |",
-        ]
-        for tag, ex in doc["experiments"].items():
-            cells = [
-                " / ".join(f"{100 * x:+.0f}" for x in ex["vs_best_kinematic"].get(s, []))
-                for s in doc["rotations"]
-            ]
-            val = ex.get("in_region_val_score_km")
-            val_txt = f"{val:.3f}" if isinstance(val, float) else "not run"
+        for name, values in r["rmse_km"].items():
             lines.append(
-                f"| {tag} | {ex['change']} | "
-                + " | ".join(cells)
-                + f" | {100 * ex['worst']:+.0f} % | {val_txt} |"
+                f"| {name} | {_cells(values)} | {_cells(r['ratio_to_best_prior'][name])} |"
             )
-    lines += ["", doc.get("conclusion", ""), ""]
+        cp = r.get("cnn_ppo")
+        if cp:
+            sd = cp.get("rmse_km_sd")
+            lines += [
+                "",
+                f"CNN-PPO over seeds {cp['seeds']}: mean {_cells(cp['rmse_km_mean'])} km, "
+                f"sd {_cells(sd) if sd else 'n/a (one seed)'}, range "
+                f"{_cells(cp['rmse_km_min'])} to {_cells(cp['rmse_km_max'])}; worst seed's "
+                f"ratio {_cells(cp['ratio_worst_seed'])}.",
+            ]
+        if r.get("ablations") and r.get("cnn_ppo"):
+            lines += [
+                "",
+                "Ablation (seed 0, the named input removed in training and forecasting); RMSE "
+                "change against the seed-0 model (positive: the input helps):",
+                "",
+                "| without | RMSE km 1 / 2 / 3 / 4 h | change km |",
+                "| --- | --- | --- |",
+            ]
+            main = r["rmse_km"].get(f"{MODEL} seed {r['cnn_ppo']['seeds'][0]}")
+            for arm, label in r["ablations"].items():
+                vals = r["rmse_km"][label]
+                diff = [a - b for a, b in zip(vals, main, strict=True)] if main else None
+                lines.append(f"| {arm} | {_cells(vals)} | {_cells(diff, '{:+.2f}')} |")
+        lines += [""]
+    if doc.get("conclusion"):
+        lines += ["## What this says", "", doc["conclusion"], ""]
     path.write_text("\n".join(lines))
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     """Command line (see the module docstring)."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, default=Path("var/dataset"))
-    parser.add_argument("--runs", type=Path, default=Path("var"))
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("var/e/dataset"), help="base dataset")
+    parser.add_argument("--root", type=Path, default=Path("var/rotations"))
     parser.add_argument("--out", type=Path, default=Path("reports/cnn-ppo-cross-region"))
-    parser.add_argument("--train", action="store_true")
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--conclusion", default="")
+    parser.add_argument("--seeds", default="0,1,2", help="CNN-PPO seeds per rotation")
     parser.add_argument(
-        "--tag", default="", help="run folders RUNS/run-cross{TAG}-S (experiments side by side)"
+        "--ablations", default="", help="comma-separated inputs to ablate ('a+b' removes both)"
     )
+    parser.add_argument("--train", action="store_true", help="train and export missing models")
+    parser.add_argument("--train-args", default="", help="extra arguments of vts train")
     parser.add_argument(
-        "--shrink-grid",
-        default="",
-        help="comma-separated correction_scale values to re-score each rotation's actor with",
+        "--model",
+        action="append",
+        default=[],
+        help="NAME=PATH.onnx: also score this exported model on every rotation",
     )
-    parser.add_argument(
-        "--experiments",
-        default="",
-        help="JSON file of earlier experiments ({run: {change, vs_best_kinematic, worst, ...}})",
-    )
-    add_override_arguments(parser)
-    args = parser.parse_args()
-    preset = apply_overrides(make_preset("full"), args)
-    import polars as pl
+    parser.add_argument("--rotations", default="", help="comma-separated subset of rotations")
+    parser.add_argument("--test-fraction", type=float, default=TIME_TEST_FRACTION)
+    parser.add_argument("--conclusion", default="", help="text of the report's last section")
+    parser.add_argument("--model-status", default="", help="a line on what the CNN-PPO rows are")
+    args = parser.parse_args(argv)
+    from training.commands.train import json_ready
+    from training.provenance import code_revision
 
     sources = sorted(
         pl.read_parquet(args.data / "points.parquet", columns=["source"])
@@ -196,38 +756,53 @@ def main() -> None:
         .unique()
         .to_list()
     )
-    if args.train:
-        for source in sources:
-            run_training(
-                args.data,
-                args.runs / f"run-cross{args.tag}-{source}",
-                preset,
-                threads=args.threads,
-                skip_ablations=True,
-                holdout_source=source,
-            )
-    runs = {
-        s: json.loads((args.runs / f"run-cross{args.tag}-{s}" / "train_log.json").read_text())
-        for s in sources
-    }
+    rotations = rotation_specs(sources)
+    if args.rotations:
+        wanted = set(args.rotations.split(","))
+        rotations = [r for r in rotations if r.name in wanted]
+    seeds = [int(s) for s in args.seeds.split(",") if s != ""]
+    ablations = [a for a in args.ablations.split(",") if a]
+    extra = {}
+    for item in args.model:
+        name, _, p = item.partition("=")
+        extra[name] = Path(p)
+    summaries = []
+    for rotation in rotations:
+        summary = evaluate_rotation(
+            rotation,
+            args.data,
+            args.root,
+            seeds=seeds,
+            ablations=ablations,
+            train=args.train,
+            train_args=args.train_args,
+            extra_models=extra,
+            test_fraction=args.test_fraction,
+        )
+        summary["bar"] = rotation.bar
+        summaries.append(summary)
+        _log(
+            f"  {rotation.name}: "
+            + "; ".join(f"{n} {_cells(v)}" for n, v in summary["ratio_to_best_prior"].items())
+        )
     doc = {
-        "command": "python -m training.evaluation.cross_region --data var/dataset --runs var "
-        "--train",
-        "code_revision": {s: log.get("code_revision") for s, log in runs.items()},
-        "rotations": summarise(runs),
+        "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": "python -m training.evaluation.cross_region "
+        + shlex.join(list(argv) if argv is not None else sys.argv[1:]),
+        "code_revision": code_revision(),
+        "bar": {
+            "default": BAR_DEFAULT,
+            "new_york_held_out": BAR_NEW_YORK_HELD_OUT,
+            "goal": GOAL,
+            "also": "CNN-PPO RMSE below the prior gate at every horizon on every rotation",
+        },
+        "model_status": args.model_status,
+        "rotations": summaries,
         "conclusion": args.conclusion,
     }
-    if args.experiments:
-        doc["experiments"] = json.loads(Path(args.experiments).read_text())
-    if args.shrink_grid:
-        scales = [float(x) for x in args.shrink_grid.split(",")]
-        dirs = {s: args.runs / f"run-cross{args.tag}-{s}" for s in sources}
-        doc["shrinkage"] = shrinkage_table(args.data, dirs, scales, args.threads)
-        for lam, row in doc["shrinkage"].items():
-            print(f"correction_scale {lam}: worst {100 * row['worst_vs_best_kinematic']:+.1f} %")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(json_ready(doc), indent=1) + "\n")
-    write_markdown(doc, args.out.with_suffix(".md"))
+    write_markdown(json_ready(doc), args.out.with_suffix(".md"))
     print(args.out.with_suffix(".md").read_text())
 
 

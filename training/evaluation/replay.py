@@ -26,11 +26,12 @@ import polars as pl
 
 from service.config import Settings
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
-from service.core.resample import hourly_history, interp_track
+from service.core.priors import lead_times_s
+from service.core.resample import continuous_since_s, hourly_history, interp_track
 from service.forecasting import ServingPolicy, forecast_tracks
 from service.report_validation import Fix
 from service.resources import window_policy
-from service.window_store import InProcessWindowStore, WindowPolicy
+from service.window_store import InProcessWindowStore, Track, WindowPolicy
 from training.data.cleaning import clean
 from training.data.readers import read_traj
 from training.evaluation.comparison import SampleSet
@@ -83,6 +84,23 @@ class ReplaySample:
     api_lat: np.ndarray | None = None
     """``[4]`` the API's forecast (deg)."""
     api_lon: np.ndarray | None = None
+    lead_lat: np.ndarray | None = None
+    """``[4]`` the stored window at :func:`service.core.priors.lead_times_s` of the origin."""
+    lead_lon: np.ndarray | None = None
+    sog_kn: float = float("nan")
+    """The latest stored fix's SOG (kn), NaN where not reported."""
+    cog_deg: float = float("nan")
+    track: Track | None = None
+    """The stored window at the origin (kept with ``keep_tracks``), what the API forecasts from."""
+
+
+def track_leads(track: Track) -> tuple[np.ndarray, np.ndarray]:
+    """``[4]`` lead positions of a stored window: its continuous part interpolated at
+    :func:`service.core.priors.lead_times_s` of its latest fix (clamped to its first fix)."""
+    t = np.asarray(track.t_s, np.float64)
+    keep = t >= continuous_since_s(t)
+    tq = lead_times_s(np.array([t[-1]]))[0]
+    return interp_track(t[keep], track.lat_deg[keep], track.lon_deg[keep], tq)
 
 
 def _continuous(t_s: np.ndarray, lo_s: float, hi_s: float) -> bool:
@@ -104,6 +122,7 @@ async def replay_track(
     *,
     api_policy: ServingPolicy | None = None,
     window: WindowPolicy | None = None,
+    keep_tracks: bool = False,
 ) -> list[ReplaySample]:
     """Replay one vessel's raw reports ``raw`` (mmsi, t_s, lat, lon, sorted by time) hour by hour
     into a fresh window store; the cleaned track ``clean_*`` gives continuity and truth.
@@ -116,7 +135,7 @@ async def replay_track(
     t = raw.get_column("t_s").to_numpy()
     lat = raw.get_column("lat").to_numpy()
     lon = raw.get_column("lon").to_numpy()
-    samples = []
+    samples: list[ReplaySample] = []
     if len(t) == 0 or len(clean_t) == 0:
         return samples
     first_grid = int(np.ceil(t[0] / STEP_S)) * STEP_S
@@ -153,6 +172,10 @@ async def replay_track(
         tq = origin + STEP_S * np.arange(1, MAX_HORIZON_H + 1, dtype=np.float64)
         true_lat, true_lon = interp_track(clean_t, clean_lat, clean_lon, tq)
         sample = ReplaySample(hist.lat_deg, hist.lon_deg, true_lat, true_lon, origin)
+        sample.lead_lat, sample.lead_lon = track_leads(track)
+        sample.sog_kn, sample.cog_deg = float(track.sog_kn[-1]), float(track.cog_deg[-1])
+        if keep_tracks:
+            sample.track = track
         if api_policy is not None:
             (answer,) = forecast_tracks(tracks=[track], policy=api_policy)
             assert answer.origin_t_s == origin, "the API's origin is the latest stored fix"
@@ -179,6 +202,9 @@ class Replay:
     api_lon: np.ndarray | None
     api_methods: list[str] | None
     """``[R]`` what produced each API answer."""
+    tracks: list[Track] | None = None
+    """``[R]`` the stored window at each origin (``keep_tracks``), to re-forecast with any
+    serving policy through :func:`service.forecasting.forecast_tracks`."""
 
 
 def replay_samples(
@@ -188,6 +214,7 @@ def replay_samples(
     split: str = "test",
     api_policy: ServingPolicy | None = None,
     window: WindowPolicy | None = None,
+    keep_tracks: bool = False,
 ) -> Replay:
     """The judged protocol's samples for the voyages of ``split``.
 
@@ -226,6 +253,7 @@ def replay_samples(
                     stats,
                     api_policy=api_policy,
                     window=window,
+                    keep_tracks=keep_tracks,
                 )
             )
             if got:
@@ -242,11 +270,13 @@ def replay_samples(
         name="replay",
         hist_lat=stack([r.hist_lat for r in rows], HISTORY_STEPS + 1),
         hist_lon=stack([r.hist_lon for r in rows], HISTORY_STEPS + 1),
-        sog_kn=np.full(n, np.nan),
-        cog_deg=np.full(n, np.nan),
+        sog_kn=np.array([r.sog_kn for r in rows], np.float64),
+        cog_deg=np.array([r.cog_deg for r in rows], np.float64),
         true_lat=stack([r.true_lat for r in rows], MAX_HORIZON_H),
         true_lon=stack([r.true_lon for r in rows], MAX_HORIZON_H),
         groups=np.asarray(groups, np.int64),
+        lead_lat=stack([r.lead_lat for r in rows], 4),  # type: ignore[misc]
+        lead_lon=stack([r.lead_lon for r in rows], 4),  # type: ignore[misc]
     )
     api_lat = api_lon = None
     methods = None
@@ -263,4 +293,5 @@ def replay_samples(
         api_lat=api_lat,
         api_lon=api_lon,
         api_methods=methods,
+        tracks=[r.track for r in rows] if keep_tracks else None,  # type: ignore[misc]
     )
