@@ -34,6 +34,8 @@ MS_BUCKETS_S: Final = (
     1.0,
     2.5,
 )
+#: Buckets (km) for forecast errors: 100 m .. 100 km.
+KM_BUCKETS: Final = (0.1, 0.25, 0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0)
 #: The Content-Type of the exposition format.
 CONTENT_TYPE: Final = CONTENT_TYPE_LATEST
 
@@ -110,6 +112,29 @@ class Metrics:
             "vts_http_requests",
             "HTTP requests by route template, method and status code.",
             ["route", "method", "status"],
+            registry=r,
+        )
+        # Live verification (service.verification): counted by the replica that scored the
+        # point, so the sum over replicas counts each point once.
+        self.forecast_error = Histogram(
+            "vts_forecast_error_km",
+            "Distance from a logged forecast point to the track that came true, by horizon and "
+            "method (constant-velocity-reference: constant velocity from the same origin).",
+            ["horizon_h", "method"],
+            buckets=KM_BUCKETS,
+            registry=r,
+        )
+        self.forecast_scored = Counter(
+            "vts_forecast_scored",
+            "Served forecast points (those with a radius90_km) verified against the later "
+            "track, by horizon and method; the denominator of the coverage.",
+            ["horizon_h", "method"],
+            registry=r,
+        )
+        self.forecast_within_radius = Counter(
+            "vts_forecast_within_radius",
+            "Verified forecast points whose true position fell within radius90_km.",
+            ["horizon_h", "method"],
             registry=r,
         )
 

@@ -6,10 +6,11 @@ resources are open, which registers :meth:`Operations.stop` on their exit stack.
 
 Start-up: the database is migrated to Alembic head (or the service refuses to start with a
 ``SchemaError``); the loaded model is recorded in the registry after its ONNX file's hash is
-checked against its sidecar (``ModelError`` on a mismatch); the forecast-log writer starts; the
-API-key table is read. While running, the database may go away: forecasts are still served, the
-log buffers and catches up (or counts what it dropped), keys keep their last known state, and the
-``database`` readiness check reports it.
+checked against its sidecar (``ModelError`` on a mismatch); the forecast-log writer and the live
+verification (:mod:`service.verification`) start; the API-key table is read. While running, the
+database may go away: forecasts are still served, the log buffers and catches up (or counts what
+it dropped), verification retries, keys keep their last known state, and the ``database``
+readiness check reports it.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from service.db.migrate import open_database
 from service.db.repository import record_model_load, verify_model_file
 from service.errors import DatabaseUnavailableError, ModelError
 from service.resources import Resources
+from service.verification import ForecastVerifier
 
 log = logging.getLogger("vts.operations")
 
@@ -49,6 +51,8 @@ class Operations:
         self.registry: CollectorRegistry | None = None
         self.database: Database | None = None
         self.writer: ForecastLogWriter | None = None
+        self.verifier: ForecastVerifier | None = None
+        """Live verification of the logged forecasts (:mod:`service.verification`)."""
         self.model_id: int | None = None
         self.guard = KeyGuard(self._load_keys, refresh_s=5.0)
         self._collector: ForecastLogCollector | None = None
@@ -59,10 +63,11 @@ class Operations:
         """Add the key middleware, the forecast-log route and a last-resort error handler that
         never shows a stack trace. Call it before the app's outer middleware (request log,
         CORS) is added, so that those also see the answers to unauthorised requests."""
-        from service.api.routers import forecast_log
+        from service.api.routers import forecast_log, verification
 
         app.state.operations = self
         app.include_router(forecast_log.router)
+        app.include_router(verification.router)
         app.add_middleware(
             ApiKeyMiddleware,
             guard=self.guard,
@@ -91,6 +96,16 @@ class Operations:
             model_id=self.model_id,
         )
         self.writer.start()
+        writer = self.writer
+        self.verifier = ForecastVerifier(
+            self.database,
+            resources.store,
+            resources.metrics,
+            settle_s=2.0 * self.settings.window_resolution_s,
+            before_cycle=lambda: writer.flush(timeout_s=1.0),
+        )
+        self.verifier.start()
+        resources.report_listeners.append(self.verifier.notify)
         self.registry = resources.metrics.registry
         self._collector = ForecastLogCollector(self.writer)
         self.registry.register(self._collector)
@@ -139,7 +154,11 @@ class Operations:
         raise AssertionError("unreachable")
 
     async def stop(self) -> None:
-        """Flush the log (bounded wait), unregister its metrics, close the database."""
+        """Stop verifying, flush the log (bounded wait), unregister its metrics, close the
+        database."""
+        if self.verifier is not None:
+            await self.verifier.stop()
+            self.verifier = None
         if self.writer is not None:
             await asyncio.to_thread(self.writer.stop, timeout_s=5.0)
             self.writer = None

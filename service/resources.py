@@ -14,6 +14,8 @@ Hooks for extensions (persistence, API keys):
   the default drops them. A sink must not
   block or raise.
 - ``readiness_checks``: async callables returning ``(name, ok)``; ``/readyz`` runs them all.
+- ``report_listeners``: called with the MMSIs of every ingest request's stored reports (the live
+  verification queues those vessels); must not block or raise.
 """
 
 from __future__ import annotations
@@ -81,6 +83,7 @@ class Resources:
     """Forecasts cached per window generation beside the store (:mod:`service.forecast_cache`)."""
     forecast_sink: ForecastSink = field(default_factory=NullForecastSink)
     readiness_checks: list[ReadinessCheck] = field(default_factory=list)
+    report_listeners: list[Callable[[Sequence[int]], None]] = field(default_factory=list)
     started_s: float = field(default_factory=time.time)
 
     def cache_for(self, store: WindowStore) -> ForecastCache:

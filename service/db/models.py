@@ -8,6 +8,7 @@ from typing import Any, ClassVar
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     DateTime,
     Dialect,
     Float,
@@ -127,6 +128,36 @@ class ForecastLogEntry(Base):
     """Continuous history behind the forecast, hours."""
     issued_at: Mapped[datetime]
     """Server clock when the forecast was computed; retention is measured on it."""
+    scored_h: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    """Leading points already verified (0..horizon_h); claimed atomically by the verifier."""
+
+
+class ForecastScore(Base):
+    """One verified forecast point: its error against the track that came true, once."""
+
+    __tablename__ = "forecast_scores"
+    __table_args__ = (
+        UniqueConstraint("forecast_id", "horizon_h", "method"),
+        Index("ix_forecast_scores_issued_at", "issued_at"),
+    )
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
+    forecast_id: Mapped[int] = mapped_column(
+        BigId, ForeignKey("forecast_log.id", ondelete="CASCADE")
+    )
+    issued_at: Mapped[datetime]
+    """The forecast's ``issued_at`` (server clock), copied for the interval query."""
+    method: Mapped[str] = mapped_column(String(40))
+    """The served method, or ``constant-velocity-reference`` from the same origin."""
+    horizon_h: Mapped[int] = mapped_column(Integer)
+    error_km: Mapped[float] = mapped_column(Float)
+    """Haversine distance from the point to the track interpolated at the point's time."""
+    radius90_km: Mapped[float | None] = mapped_column(Float)
+    """As served (None for the reference and for entries logged without one)."""
+    within_radius: Mapped[bool | None] = mapped_column(Boolean)
+    """``error_km <= radius90_km`` (None without a radius)."""
+    scored_at: Mapped[datetime]
+    """Server clock when it was scored."""
 
 
 class ApiKey(Base):

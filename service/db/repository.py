@@ -12,11 +12,11 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import delete, func, insert, select
+from sqlalchemy import case, delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from service.core.model_card import ModelCard, sha256_file
-from service.db.models import SCOPES, ApiKey, ForecastLogEntry, ModelRecord
+from service.db.models import SCOPES, ApiKey, ForecastLogEntry, ForecastScore, ModelRecord
 from service.errors import ModelError
 
 # --- model registry -------------------------------------------------------------------------
@@ -147,9 +147,97 @@ def count_forecasts(session: Session) -> int:
 
 
 def delete_forecasts_before(session: Session, *, cutoff: datetime) -> int:
-    """Retention: delete every entry issued before ``cutoff``; returns how many went."""
+    """Retention: delete every entry issued before ``cutoff`` (and its scores); returns how many
+    entries went."""
+    session.execute(delete(ForecastScore).where(ForecastScore.issued_at < cutoff))
     result = session.execute(delete(ForecastLogEntry).where(ForecastLogEntry.issued_at < cutoff))
     return int(getattr(result, "rowcount", 0) or 0)
+
+
+# --- verification ---------------------------------------------------------------------------
+
+
+def pending_forecasts(
+    session: Session, *, mmsis: Sequence[int], origin_since: datetime, limit: int = 50_000
+) -> list[ForecastLogEntry]:
+    """Logged forecasts of ``mmsis`` with points not yet verified, origin at or after
+    ``origin_since``, oldest first (the (mmsi, origin_time) index)."""
+    if not mmsis:
+        return []
+    query = (
+        select(ForecastLogEntry)
+        .where(
+            ForecastLogEntry.mmsi.in_(list(mmsis)),
+            ForecastLogEntry.origin_time >= origin_since,
+            ForecastLogEntry.scored_h < ForecastLogEntry.horizon_h,
+        )
+        .order_by(ForecastLogEntry.origin_time, ForecastLogEntry.id)
+        .limit(limit)
+    )
+    return list(session.scalars(query))
+
+
+def claim_points(session: Session, *, forecast_id: int, scored_h: int, through_h: int) -> bool:
+    """Claim points ``scored_h + 1 .. through_h`` of a forecast for scoring: one atomic
+    compare-and-set on ``scored_h``; False when another verifier got there first."""
+    result = session.execute(
+        update(ForecastLogEntry)
+        .where(ForecastLogEntry.id == forecast_id, ForecastLogEntry.scored_h == scored_h)
+        .values(scored_h=through_h)
+        .execution_options(synchronize_session=False)
+    )
+    return int(getattr(result, "rowcount", 0) or 0) == 1
+
+
+def insert_scores(session: Session, *, rows: Sequence[dict[str, Any]]) -> int:
+    """Insert score rows (:class:`ForecastScore` columns as dicts); returns how many."""
+    if rows:
+        session.execute(insert(ForecastScore), list(rows))
+    return len(rows)
+
+
+@dataclass(frozen=True)
+class ScoreSummary:
+    """Aggregates of the scores of one method at one horizon."""
+
+    method: str
+    horizon_h: int
+    n: int
+    sum_sq_km2: float
+    sum_abs_km: float
+    n_with_radius: int
+    n_within: int
+
+
+def score_summaries(session: Session, *, since: datetime, until: datetime) -> list[ScoreSummary]:
+    """Per (method, horizon) counts and sums of the scores of forecasts issued in
+    ``[since, until)``, computed by the database (one GROUP BY over the issued_at index)."""
+    query = (
+        select(
+            ForecastScore.method,
+            ForecastScore.horizon_h,
+            func.count(),
+            func.sum(ForecastScore.error_km * ForecastScore.error_km),
+            func.sum(ForecastScore.error_km),
+            func.count(ForecastScore.within_radius),
+            func.sum(case((ForecastScore.within_radius.is_(True), 1), else_=0)),
+        )
+        .where(ForecastScore.issued_at >= since, ForecastScore.issued_at < until)
+        .group_by(ForecastScore.method, ForecastScore.horizon_h)
+        .order_by(ForecastScore.method, ForecastScore.horizon_h)
+    )
+    return [
+        ScoreSummary(
+            method=str(m),
+            horizon_h=int(h),
+            n=int(n),
+            sum_sq_km2=float(sq or 0.0),
+            sum_abs_km=float(ab or 0.0),
+            n_with_radius=int(nr or 0),
+            n_within=int(nw or 0),
+        )
+        for m, h, n, sq, ab, nr, nw in session.execute(query)
+    ]
 
 
 # --- API keys -------------------------------------------------------------------------------

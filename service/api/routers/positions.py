@@ -64,7 +64,11 @@ def _count_unavailable(metrics: Metrics, n: int) -> None:
     responses={422: {"description": "The report is invalid; `detail` says why."}},
 )
 async def post_position(
-    report: PositionReport, store: StoreDep, settings: SettingsDep, metrics: MetricsDep
+    report: PositionReport,
+    store: StoreDep,
+    settings: SettingsDep,
+    metrics: MetricsDep,
+    resources: ResourcesDep,
 ) -> PositionAccepted:
     """Accept one position report into its vessel's window."""
     now_s = time.time()
@@ -81,6 +85,8 @@ async def post_position(
     metrics.reports_ingested.labels(outcome.result.value).inc()
     if not outcome.result.accepted:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, outcome.reason)
+    for listener in resources.report_listeners:
+        listener([fix.mmsi])
     return PositionAccepted(mmsi=fix.mmsi, result=outcome.result.value)
 
 
@@ -176,6 +182,12 @@ async def post_batch(request: Request, store: StoreDep, resources: ResourcesDep)
                 "as duplicates)",
                 headers={"Retry-After": str(settings.retry_after_s)},
             ) from None
+        if resources.report_listeners:
+            mmsis = list(
+                {f.mmsi for f, o in zip(fixes, outcomes, strict=True) if o.result.accepted}
+            )
+            for listener in resources.report_listeners:
+                listener(mmsis)
         for i, outcome in zip(where, outcomes, strict=True):
             counts[outcome.result.value] += 1
             if outcome.result.accepted:

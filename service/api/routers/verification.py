@@ -1,0 +1,94 @@
+"""``GET /v1/verification``: how the served forecasts came true, by method and horizon.
+
+Aggregates the scores of :mod:`service.verification` over the forecasts *issued* (server clock)
+in ``[since, until)``, in SQL, so the answer is the same after a restart and from every replica.
+The constant-velocity forecast from the same origins is reported as its own method,
+``constant-velocity-reference``. 503 with ``Retry-After`` while the database is down.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, Request
+from pydantic import BaseModel, Field
+from sqlalchemy.exc import SQLAlchemyError
+from starlette.concurrency import run_in_threadpool
+
+from service.verification import default_until, verification_summary
+
+router = APIRouter(prefix="/v1/verification", tags=["verification"])
+
+
+class HorizonVerification(BaseModel):
+    """Scores of one method at one horizon."""
+
+    n: int = Field(description="Forecast points scored.")
+    rmse_km: float
+    mae_km: float
+    coverage90: float | None = Field(
+        description="Share of points whose true position fell within radius90_km (null for "
+        "the reference, which has no radius)."
+    )
+
+
+class VerificationOut(BaseModel):
+    """Scores of the forecasts issued in ``[since, until)``."""
+
+    since: str
+    until: str
+    by_method: dict[str, dict[str, HorizonVerification]] = Field(
+        description='{"<method>": {"<horizon_h>": {...}}}; constant-velocity-reference is '
+        "constant velocity from the same origins."
+    )
+
+
+def _rfc3339(value: datetime) -> str:
+    return value.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def _aware(value: datetime) -> datetime:
+    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
+
+
+@router.get(
+    "",
+    response_model=VerificationOut,
+    responses={503: {"description": "database unavailable; retry after Retry-After seconds"}},
+)
+async def get_verification(
+    request: Request,
+    since: Annotated[datetime, Query(description="earliest issue time (server clock), RFC 3339")],
+    until: Annotated[
+        datetime | None, Query(description="issued before this (default: now), RFC 3339")
+    ] = None,
+) -> VerificationOut:
+    """Error (RMSE, MAE) and radius90_km coverage of the logged forecasts, by method and
+    horizon, scored against the reports that came after them."""
+    operations = request.app.state.operations
+    database = operations.database
+    retry = {"Retry-After": str(operations.settings.retry_after_s)}
+    if database is None:
+        raise HTTPException(503, "database unavailable", headers=retry)
+    since_utc = _aware(since)
+    until_utc = default_until() if until is None else _aware(until)
+    try:
+        summary = await run_in_threadpool(
+            verification_summary, database, since=since_utc, until=until_utc
+        )
+    except SQLAlchemyError:
+        raise HTTPException(503, "database unavailable", headers=retry) from None
+    return VerificationOut(
+        since=_rfc3339(since_utc),
+        until=_rfc3339(until_utc),
+        by_method={
+            method: {
+                h: HorizonVerification(
+                    n=s.n, rmse_km=s.rmse_km, mae_km=s.mae_km, coverage90=s.coverage90
+                )
+                for h, s in horizons.items()
+            }
+            for method, horizons in summary.items()
+        },
+    )

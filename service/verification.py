@@ -1,0 +1,311 @@
+"""Live verification: every logged forecast point is scored once against the track that came true.
+
+When a vessel's reports are ingested, its MMSI is queued (:meth:`ForecastVerifier.notify`, called
+by the ingest routes). About once a second the verifier reads the queued vessels' windows from the
+store (one round trip) and, in a worker thread, their logged forecasts with points not yet scored
+(:func:`service.db.repository.pending_forecasts`). A point is due once the vessel's latest report
+is ``settle_s`` past it (two window slots by default, so the stored fixes around the point are
+final: a later report in the same slot can no longer replace them); it is then scored against the
+stored track linearly interpolated at the point's time
+(:func:`service.core.resample.interp_track`, between fixes at most 1 h apart; a point the window
+no longer covers, or that falls in a gap, is passed over unscored). Beside each served point the
+constant-velocity forecast from the same origin (the last hour's move before the origin, the
+service's own fallback) is scored as method ``constant-velocity-reference``, so the model is
+always set against what a console already draws.
+
+Each point is scored once however many replicas run: a verifier first claims points ``k+1..m`` of
+a forecast with an atomic compare-and-set on ``forecast_log.scored_h``
+(:func:`service.db.repository.claim_points`) and writes their scores in the same transaction; a
+replica that loses the race writes nothing. The Prometheus series (``vts_forecast_error_km``,
+``vts_forecast_scored_total``, ``vts_forecast_within_radius_total``) are counted by the replica
+that committed, after the commit. ``GET /v1/verification`` aggregates the scores in SQL, so they
+survive restarts.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
+from typing import Any, Final
+
+import numpy as np
+
+from service.core.ais import MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.core.geodesy import haversine_km
+from service.core.kinematics import constant_velocity
+from service.core.resample import hourly_history, interp_track
+from service.db.engine import Database
+from service.db.models import ForecastLogEntry
+from service.db.repository import claim_points, insert_scores, pending_forecasts
+from service.metrics import Metrics
+from service.window_store import Track, WindowStore
+
+log = logging.getLogger("vts.verification")
+
+#: The method label of the constant-velocity forecast from the same origin as a served one.
+REFERENCE_METHOD: Final = "constant-velocity-reference"
+#: Most vessels verified per cycle (the rest wait for the next).
+MAX_VESSELS_PER_CYCLE: Final = 2_000
+
+
+def _epoch_s(value: Any) -> float:
+    if isinstance(value, datetime):
+        return (value if value.tzinfo else value.replace(tzinfo=UTC)).timestamp()
+    text = str(value)
+    return datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith("Z") else text).timestamp()
+
+
+def truth_at(track: Track, t_s: float) -> tuple[float, float] | None:
+    """The stored track at ``t_s`` by linear interpolation between the fixes around it, or None
+    when ``t_s`` lies outside the window or inside a gap over 1 h."""
+    t = track.t_s
+    if t_s < t[0] or t_s > t[-1]:
+        return None
+    i = int(np.searchsorted(t, t_s, side="left"))
+    if t[i] == t_s:
+        return float(track.lat_deg[i]), float(track.lon_deg[i])
+    if t[i] - t[i - 1] > VOYAGE_GAP_S:
+        return None
+    lat, lon = interp_track(
+        t[i - 1 : i + 1], track.lat_deg[i - 1 : i + 1], track.lon_deg[i - 1 : i + 1], [t_s]
+    )
+    return float(lat[0]), float(lon[0])
+
+
+def reference_forecast(
+    track: Track, origin: tuple[float, float, float], steps: int
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Constant velocity ``[steps]`` (lat, lon) from the track as it stood at the forecast's
+    origin ``(t_s, lat, lon)``: the stored fixes before it plus the origin fix itself (a later
+    report in the same window slot may have replaced it since). The service's fallback rule, the
+    last hour's move; None without an hour of track."""
+    t0, lat0, lon0 = origin
+    keep = track.t_s < t0
+    if not keep.any():
+        return None
+    t = np.append(track.t_s[keep], t0)
+    hist = hourly_history(
+        t, np.append(track.lat_deg[keep], lat0), np.append(track.lon_deg[keep], lon0), steps=1
+    )
+    if hist.history_h < 1:
+        return None
+    lat, lon = constant_velocity(hist.lat_deg[None, :], hist.lon_deg[None, :], steps)
+    return lat[0], lon[0]
+
+
+@dataclass(frozen=True)
+class PointScores:
+    """What :func:`score_entry` found for one logged forecast."""
+
+    through_h: int
+    """Leading points done after this pass (scored, or passed over as unscorable)."""
+    rows: list[dict[str, Any]]
+    """Score rows (``forecast_scores`` columns) for the newly done points."""
+
+
+def score_entry(
+    entry: ForecastLogEntry, track: Track, *, now: datetime, settle_s: float = 0.0
+) -> PointScores:
+    """Score the points of ``entry`` after its ``scored_h`` that ``track``'s latest fix is at
+    least ``settle_s`` past."""
+    latest = float(track.t_s[-1]) - settle_s
+    through = entry.scored_h
+    rows: list[dict[str, Any]] = []
+    reference: tuple[np.ndarray, np.ndarray] | bool | None = False  # False: not computed yet
+    origin_s = _epoch_s(entry.origin_time)
+    for point in entry.points[entry.scored_h :]:
+        t_p = _epoch_s(point["timestamp"])
+        if t_p > latest:
+            break
+        through += 1
+        truth = truth_at(track, t_p)
+        if truth is None:
+            continue
+        k = int(point["horizon_h"])
+        error = float(haversine_km(point["lat"], point["lon"], truth[0], truth[1]))
+        radius = point.get("radius90_km")
+        base = {"forecast_id": entry.id, "issued_at": entry.issued_at, "scored_at": now}
+        rows.append(
+            {
+                **base,
+                "method": entry.method,
+                "horizon_h": k,
+                "error_km": error,
+                "radius90_km": None if radius is None else float(radius),
+                "within_radius": None if radius is None else bool(error <= float(radius)),
+            }
+        )
+        if reference is False:
+            origin = (origin_s, entry.origin_lat, entry.origin_lon)
+            reference = reference_forecast(track, origin, len(entry.points))
+        if isinstance(reference, tuple):
+            ref_error = haversine_km(reference[0][k - 1], reference[1][k - 1], truth[0], truth[1])
+            rows.append(
+                {
+                    **base,
+                    "method": REFERENCE_METHOD,
+                    "horizon_h": k,
+                    "error_km": float(ref_error),
+                    "radius90_km": None,
+                    "within_radius": None,
+                }
+            )
+    return PointScores(through_h=through, rows=rows)
+
+
+class ForecastVerifier:
+    """Scores logged forecasts as their vessels' reports arrive; see the module docstring."""
+
+    def __init__(
+        self,
+        database: Database,
+        store: WindowStore,
+        metrics: Metrics | None = None,
+        *,
+        interval_s: float = 1.0,
+        settle_s: float = 600.0,
+        before_cycle: Callable[[], object] | None = None,
+        clock: Callable[[], datetime] = lambda: datetime.now(UTC),
+    ) -> None:
+        """``before_cycle`` runs in the worker thread before each cycle (the app flushes its
+        own forecast log there, so its latest forecasts are in the database); ``settle_s``: how
+        far the latest report must be past a point before it is scored (two window slots)."""
+        self.database = database
+        self.store = store
+        self.metrics = metrics
+        self.interval_s = interval_s
+        self.settle_s = settle_s
+        self.before_cycle = before_cycle
+        self.clock = clock
+        self._dirty: set[int] = set()
+        self._task: asyncio.Task[None] | None = None
+        self.scored_total = 0
+        """Score rows this verifier committed (served points and references)."""
+        self.lost_claims_total = 0
+        """Forecasts another verifier claimed first."""
+
+    def notify(self, mmsis: Iterable[int]) -> None:
+        """Queue vessels that have new reports (never blocks, never raises)."""
+        self._dirty.update(mmsis)
+
+    @property
+    def queued(self) -> int:
+        """Vessels waiting for the next cycle."""
+        return len(self._dirty)
+
+    async def run_once(self) -> int:
+        """One cycle over the queued vessels; returns the score rows written. On a store or
+        database failure the vessels stay queued for the next cycle."""
+        if not self._dirty:
+            return 0
+        mmsis = sorted(self._dirty)[:MAX_VESSELS_PER_CYCLE]
+        self._dirty.difference_update(mmsis)
+        try:
+            if self.before_cycle is not None:
+                await asyncio.to_thread(self.before_cycle)
+            tracks = await self.store.windows(mmsis)
+            return await asyncio.to_thread(self.score_tracks, tracks)
+        except Exception as exc:  # store or database down: keep them queued
+            self._dirty.update(mmsis)
+            log.warning("verification cycle failed, will retry: %s", exc)
+            return 0
+
+    def score_tracks(self, tracks: Mapping[int, Track]) -> int:
+        """Score every pending forecast of these vessels against their tracks (one
+        transaction); returns the score rows written."""
+        tracks = {m: t for m, t in tracks.items() if len(t) > 0}
+        if not tracks:
+            return 0
+        now = self.clock()
+        first_s = min(float(t.t_s[0]) for t in tracks.values())
+        since = datetime.fromtimestamp(first_s - MAX_HORIZON_H * STEP_S, UTC)
+        written: list[dict[str, Any]] = []
+        with self.database.session() as session:
+            for entry in pending_forecasts(session, mmsis=list(tracks), origin_since=since):
+                result = score_entry(entry, tracks[entry.mmsi], now=now, settle_s=self.settle_s)
+                if result.through_h == entry.scored_h:
+                    continue
+                if not claim_points(
+                    session,
+                    forecast_id=entry.id,
+                    scored_h=entry.scored_h,
+                    through_h=result.through_h,
+                ):
+                    self.lost_claims_total += 1
+                    continue
+                insert_scores(session, rows=result.rows)
+                written.extend(result.rows)
+        self.scored_total += len(written)
+        if self.metrics is not None:
+            m = self.metrics
+            for row in written:
+                labels = (str(row["horizon_h"]), row["method"])
+                m.forecast_error.labels(*labels).observe(row["error_km"])
+                if row["within_radius"] is not None:
+                    m.forecast_scored.labels(*labels).inc()
+                    if row["within_radius"]:
+                        m.forecast_within_radius.labels(*labels).inc()
+        return len(written)
+
+    async def drain(self, *, timeout_s: float = 10.0) -> None:
+        """Run cycles until nothing is queued (tests, shutdown)."""
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while self._dirty and asyncio.get_running_loop().time() < deadline:
+            await self.run_once()
+
+    def start(self) -> None:
+        """Start the background cycle (on the running event loop)."""
+        if self._task is None:
+            self._task = asyncio.create_task(self._loop(), name="vts-verification")
+
+    async def stop(self) -> None:
+        """Stop the background cycle."""
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    async def _loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.interval_s)
+            await self.run_once()
+
+
+@dataclass(frozen=True)
+class HorizonScore:
+    """The verification of one method at one horizon."""
+
+    n: int
+    rmse_km: float
+    mae_km: float
+    coverage90: float | None
+    """Share of the points within their radius90_km (None: no radius, the reference)."""
+
+
+def verification_summary(
+    database: Database, *, since: datetime, until: datetime
+) -> dict[str, dict[str, HorizonScore]]:
+    """``{method: {"<horizon_h>": HorizonScore}}`` over forecasts issued in ``[since, until)``."""
+    from service.db.repository import score_summaries
+
+    with database.session() as session:
+        rows = score_summaries(session, since=since, until=until)
+    out: dict[str, dict[str, HorizonScore]] = {}
+    for r in rows:
+        out.setdefault(r.method, {})[str(r.horizon_h)] = HorizonScore(
+            n=r.n,
+            rmse_km=float(np.sqrt(r.sum_sq_km2 / r.n)),
+            mae_km=r.sum_abs_km / r.n,
+            coverage90=r.n_within / r.n_with_radius if r.n_with_radius else None,
+        )
+    return out
+
+
+def default_until(now: datetime | None = None) -> datetime:
+    """The end of an open interval: just after now (server clock)."""
+    return (now or datetime.now(UTC)) + timedelta(seconds=1)

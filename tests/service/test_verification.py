@@ -1,0 +1,120 @@
+"""Live verification through the app: logged forecast points scored once against the later track,
+``GET /v1/verification`` from SQL (surviving a restart) and the Prometheus series."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.core.geodesy import haversine_km
+from service.core.kinematics import constant_velocity
+from service.core.resample import hourly_history, interp_track
+from service.verification import REFERENCE_METHOD
+from tests.service.test_api_forecasts import MMSI, T0, ingest, reports
+
+
+def drain(client: TestClient) -> None:
+    """Run the app's verifier until nothing is queued (its forecast log flushed first)."""
+    verifier = client.app.state.operations.verifier  # type: ignore[attr-defined]
+    client.portal.call(verifier.drain)  # type: ignore[union-attr]
+
+
+def track_of(client: TestClient, mmsi: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    points = client.get(f"/v1/vessels/{mmsi}/track").json()["points"]
+    t = np.array([p["timestamp"] for p in points], dtype="datetime64[s]").astype(np.int64)
+    return (
+        t.astype(np.float64),
+        np.array([p["lat"] for p in points]),
+        np.array([p["lon"] for p in points]),
+    )
+
+
+def later(mmsi: int, start_min: int, end_min: int) -> list[dict[str, Any]]:
+    """The reports of :func:`reports` after ``start_min`` up to ``end_min`` (every 2 min)."""
+    return reports(mmsi, end_min)[start_min // 2 + 1 :]
+
+
+def test_forecast_points_are_scored_once_against_the_later_track(
+    make_client: Callable[..., TestClient], tmp_path: Path
+) -> None:
+    url = f"sqlite:///{tmp_path / 'verify.sqlite3'}"
+    client = make_client(database_url=url)
+    since = datetime.now(UTC) - timedelta(seconds=5)
+    ingest(client, reports(MMSI, 660))  # 11 h: the model
+    forecast = client.get(f"/v1/vessels/{MMSI}/forecast").json()
+    assert forecast["method"] == "cnn-ppo"
+    t, lat, lon = track_of(client, MMSI)
+    hist = hourly_history(t, lat, lon, steps=1)
+    ref_lat, ref_lon = constant_velocity(hist.lat_deg[None], hist.lon_deg[None], 4)
+    ingest(client, later(MMSI, 660, 780))  # +2 h: points 1 and 2 have come true
+    drain(client)
+    ingest(client, later(MMSI, 780, 960))  # +5 h: all four
+    drain(client)
+    ingest(client, later(MMSI, 960, 1000))  # more reports score nothing twice
+    drain(client)
+    t, lat, lon = track_of(client, MMSI)
+    answer = client.get("/v1/verification", params={"since": since.isoformat()}).json()
+    assert set(answer) == {"since", "until", "by_method"}
+    assert set(answer["by_method"]) == {"cnn-ppo", REFERENCE_METHOD}
+    for k, p in enumerate(forecast["points"]):
+        tp = T0 + 660 * 60 + 3600 * (k + 1)
+        true_lat, true_lon = interp_track(t, lat, lon, [tp])
+        want = float(haversine_km(p["lat"], p["lon"], true_lat[0], true_lon[0]))
+        got = answer["by_method"]["cnn-ppo"][str(k + 1)]
+        assert got["n"] == 1
+        assert got["rmse_km"] == pytest.approx(want, abs=1e-9)
+        assert got["mae_km"] == pytest.approx(want, abs=1e-9)
+        assert got["coverage90"] == (1.0 if want <= p["radius90_km"] else 0.0)
+        ref = answer["by_method"][REFERENCE_METHOD][str(k + 1)]
+        want_ref = float(haversine_km(ref_lat[0, k], ref_lon[0, k], true_lat[0], true_lon[0]))
+        assert ref["n"] == 1 and ref["coverage90"] is None
+        assert ref["rmse_km"] == pytest.approx(want_ref, abs=1e-9)
+    metrics = client.get("/metrics").text
+    assert 'vts_forecast_error_km_count{horizon_h="4",method="cnn-ppo"} 1.0' in metrics
+    assert (
+        f'vts_forecast_error_km_count{{horizon_h="1",method="{REFERENCE_METHOD}"}} 1.0' in metrics
+    )
+    assert 'vts_forecast_scored_total{horizon_h="2",method="cnn-ppo"} 1.0' in metrics
+    assert 'vts_forecast_within_radius_total{horizon_h="1",method="cnn-ppo"} 1.0' in metrics
+    series = [line for line in metrics.splitlines() if line.startswith("vts_forecast_")]
+    assert series and not any("mmsi" in line for line in series)
+    # An interval that holds no issue time answers no methods.
+    empty = client.get(
+        "/v1/verification",
+        params={"since": "2020-01-01T00:00:00Z", "until": since.strftime("%Y-%m-%dT%H:%M:%SZ")},
+    ).json()
+    assert empty["by_method"] == {}
+    # A restart (new process state, same database) answers the same.
+    client.__exit__(None, None, None)
+    again = make_client(database_url=url)
+    assert again.get("/v1/verification", params={"since": since.isoformat()}).json() == answer
+
+
+def test_a_point_not_yet_reached_waits_and_a_gap_is_passed_over(
+    make_client: Callable[..., TestClient],
+) -> None:
+    client = make_client()
+    since = datetime.now(UTC) - timedelta(seconds=5)
+    ingest(client, reports(MMSI, 90))  # constant velocity
+    assert client.get(f"/v1/vessels/{MMSI}/forecast").json()["method"] == "constant-velocity"
+    ingest(client, later(MMSI, 90, 140))  # under 1 h later: nothing due
+    drain(client)
+    answer = client.get("/v1/verification", params={"since": since.isoformat()}).json()
+    assert answer["by_method"] == {}
+    ingest(client, later(MMSI, 140, 160))
+    drain(client)
+    got = client.get("/v1/verification", params={"since": since.isoformat()}).json()["by_method"]
+    assert {m: sorted(v) for m, v in got.items()} == {
+        "constant-velocity": ["1"],
+        REFERENCE_METHOD: ["1"],
+    }
+    # The served constant velocity and the reference are the same forecast.
+    assert got["constant-velocity"]["1"]["rmse_km"] == pytest.approx(
+        got[REFERENCE_METHOD]["1"]["rmse_km"], abs=1e-9
+    )
