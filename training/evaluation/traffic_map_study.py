@@ -1,0 +1,312 @@
+"""What the traffic map's channels buy, measured on the New York week split in time.
+
+    python -m training.evaluation.traffic_map_study --data var/dataset \\
+        --out reports/traffic-map-study [--seeds 0,1,2] [--epochs 40] [--split ny-time|voyage]
+
+Split (``ny-time``, default): the NY file's points before 80 % of its time span train, the rest
+test (the evaluation's ``time-NYHarbor`` cut); windows at every 15 min start offset, each wholly on
+one side. ``voyage``: all three files with the dataset's own voyage-level split. Validation:
+20 % of the training voyages, held out; every choice (patch span, early stopping) is made on them,
+never on the test windows.
+
+One small CNN, trained from scratch per arm and seed with the same optimiser, predicts the 1-4 h
+displacement from the origin directly (per horizon a learnt blend of constant velocity and
+stay-put plus a correction, in the vessel's motion frame; not an autoregressive rollout), from
+
+* ``rasters``: the 10 hourly displacement rasters (16 x 16, the shipped features) only;
+* ``rasters+map``: the same plus the 5 traffic-map channels of the patch around the origin;
+  training and validation windows see out-of-fold maps (5 folds of voyages: never their own
+  voyage), test windows the map of every training voyage;
+* ``rasters+map (leaky)``: the map of every training voyage for the training windows too, to show
+  what a model fitted on its own traces learns.
+
+Reports RMSE (haversine km) at 1-4 h on validation and test for each arm (mean and spread over
+seeds), with constant velocity and stay-put on the same windows, for all test windows and for those
+whose origin lies in a mapped cell. Writes ``OUT.json`` and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import polars as pl
+import torch
+from torch import nn
+
+from service.core.ais import MAX_HORIZON_H
+from service.core.features import FeatureConfig, build_features, from_frame, to_frame
+from service.core.geodesy import from_local_km, haversine_km, to_local_km
+from service.core.traffic_map import C_MAP, TrafficMap
+from training.data.dataset import ORIGIN, Windows, load_dataset, make_windows
+from training.data.traffic import out_of_fold_maps
+from training.evaluation.scoring import split_validation
+
+NY = "NYHarbor_2020_12_first_week"
+TIME_FRACTION = 0.8
+OFFSETS_MIN = (0, 15, 30, 45)
+FEATURES = FeatureConfig(grid_n=16, encoding="bilinear", frame="motion", prior="constant_velocity")
+#: Output scale of the network's correction (km).
+OUT_SCALE_KM = 10.0
+
+
+@dataclass(frozen=True)
+class Part:
+    """Model inputs and truth of one set of windows."""
+
+    windows: Windows
+    maps: npt.NDArray[np.float32]
+    """[S, 10, N, N] displacement rasters."""
+    heading: npt.NDArray[np.float64]
+    prior_km: npt.NDArray[np.float64]
+    """[S, 2] last hourly move (right, forward)."""
+    target_rf: npt.NDArray[np.float64]
+    """[S, 4, 2] true displacement from the origin at 1-4 h (right, forward) km; NaN if none."""
+
+
+def make_part(windows: Windows) -> Part:
+    lat, lon = windows.lat, windows.lon
+    fb = build_features(lat[:, : ORIGIN + 1], lon[:, : ORIGIN + 1], FEATURES)
+    e, n = to_local_km(
+        lat[:, ORIGIN, None], lon[:, ORIGIN, None], lat[:, ORIGIN + 1 :], lon[:, ORIGIN + 1 :]
+    )
+    target = to_frame(np.stack([e, n], axis=-1), fb.heading)
+    return Part(windows, fb.maps, fb.heading, fb.prior_km, target)
+
+
+def windows_of(points: pl.DataFrame) -> Windows:
+    return Windows.concat([make_windows(points, offset_min=m) for m in OFFSETS_MIN])
+
+
+class Net(nn.Module):
+    """Small CNN: rasters (+ map channels) and the last move -> per horizon 1-4 h a gate between
+    constant velocity and stay-put and a correction (right, forward):
+    ``move_k = sigmoid(g_k) * k * last_move + correction_k``."""
+
+    def __init__(self, in_channels: int, grid_n: int) -> None:
+        super().__init__()
+        self.conv = nn.Sequential(
+            nn.Conv2d(in_channels, 16, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(16, 32, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(32, 32, 3, stride=2, padding=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            width = self.conv(torch.zeros(1, in_channels, grid_n, grid_n)).shape[1]
+        self.head = nn.Sequential(nn.Linear(width + 2, 64), nn.ReLU(), nn.Linear(64, 3 * 4))
+        self.register_buffer("steps", torch.arange(1, 5, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
+        """``[B, 4, 2]`` displacement from the origin at 1-4 h (right, forward) km."""
+        z = self.head(torch.cat([self.conv(x), prior / OUT_SCALE_KM], dim=1)).view(-1, 4, 3)
+        gate = torch.sigmoid(z[..., 0:1])
+        cv = self.steps[None, :, None] * prior[:, None, :]
+        return gate * cv + z[..., 1:] * OUT_SCALE_KM
+
+
+def cv_rf(part: Part) -> npt.NDArray[np.float64]:
+    """Constant velocity's 1-4 h displacement (right, forward)."""
+    k = np.arange(1, MAX_HORIZON_H + 1, dtype=np.float64)
+    out: npt.NDArray[np.float64] = k[None, :, None] * part.prior_km[:, None, :]
+    return out
+
+
+def errors_km(part: Part, pred_rf: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    """[S, 4] haversine error of predicted displacements (NaN where no truth)."""
+    w = part.windows
+    en = from_frame(pred_rf, part.heading)
+    lat0 = np.repeat(w.lat[:, ORIGIN, None], 4, axis=1)
+    lon0 = np.repeat(w.lon[:, ORIGIN, None], 4, axis=1)
+    plat, plon = from_local_km(lat0, lon0, en[..., 0], en[..., 1])
+    err = haversine_km(plat, plon, w.lat[:, ORIGIN + 1 :], w.lon[:, ORIGIN + 1 :])
+    return np.where(np.isfinite(w.lat[:, ORIGIN + 1 :]), err, np.nan)
+
+
+def rmse(err: npt.NDArray[np.float64]) -> list[float]:
+    return [float(np.sqrt(np.nanmean(err[:, k] ** 2))) for k in range(err.shape[1])]
+
+
+def train_net(
+    x_fit: npt.NDArray[np.float32],
+    fit: Part,
+    x_val: npt.NDArray[np.float32],
+    val: Part,
+    *,
+    seed: int,
+    epochs: int,
+) -> tuple[Net, int]:
+    """Train on ``fit``, keep the epoch with the best mean validation RMSE."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    net = Net(x_fit.shape[1], x_fit.shape[2])
+    opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
+    xf = torch.from_numpy(x_fit)
+    pf = torch.from_numpy(fit.prior_km.astype(np.float32))
+    resid = fit.target_rf
+    mask = torch.from_numpy(np.isfinite(resid).astype(np.float32))
+    tf = torch.from_numpy(np.nan_to_num(resid).astype(np.float32))
+    best, best_state, best_epoch, since = np.inf, None, 0, 0
+    for epoch in range(epochs):
+        net.train()
+        order = rng.permutation(len(fit.windows))
+        for i in range(0, order.size, 256):
+            b = torch.from_numpy(order[i : i + 256])
+            out = net(xf[b], pf[b])
+            loss = nn.functional.huber_loss(out, tf[b], reduction="none", delta=2.0) * mask[b]
+            loss = loss.sum() / mask[b].sum().clamp(min=1.0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        score = float(np.mean(rmse(errors_km(val, predict(net, x_val, val)))))
+        if score < best:
+            best, best_epoch, since = score, epoch, 0
+            best_state = {k: v.clone() for k, v in net.state_dict().items()}
+        else:
+            since += 1
+            if since >= 6:
+                break
+    assert best_state is not None
+    net.load_state_dict(best_state)
+    return net, best_epoch
+
+
+def predict(net: Net, x: npt.NDArray[np.float32], part: Part) -> npt.NDArray[np.float64]:
+    net.eval()
+    with torch.no_grad():
+        out = net(torch.from_numpy(x), torch.from_numpy(part.prior_km.astype(np.float32)))
+    return out.numpy().astype(np.float64)
+
+
+def stack(part: Part, patches: npt.NDArray[np.float32] | None) -> npt.NDArray[np.float32]:
+    if patches is None:
+        return np.ascontiguousarray(part.maps)
+    return np.ascontiguousarray(np.concatenate([part.maps, patches], axis=1))
+
+
+def summary(values: list[list[float]]) -> dict[str, list[float]]:
+    arr = np.asarray(values)
+    return {"mean": arr.mean(axis=0).round(3).tolist(), "std": arr.std(axis=0).round(3).tolist()}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("var/dataset"))
+    parser.add_argument("--out", type=Path, default=Path("reports/traffic-map-study"))
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--epochs", type=int, default=40)
+    parser.add_argument("--spans", default="55.56,20")
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--split",
+        choices=("ny-time", "voyage"),
+        default="ny-time",
+        help="ny-time: the NY week split in time (default); voyage: every file, the dataset's "
+        "own voyage-level split",
+    )
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    spans = [float(s) for s in args.spans.split(",")]
+    started = time.perf_counter()
+
+    points = load_dataset(args.data).points
+    cut: int | None = None
+    if args.split == "ny-time":
+        points = points.filter(pl.col("source") == NY)
+        t = points.get_column("t_s").to_numpy()
+        cut = int(t.min() + TIME_FRACTION * (t.max() - t.min()))
+        before = points.filter(pl.col("t_s") < cut).with_columns(pl.lit("train").alias("split"))
+        after = points.filter(pl.col("t_s") >= cut).with_columns(pl.lit("test").alias("split"))
+    else:
+        before = points.filter(pl.col("split") == "train")
+        after = points.filter(pl.col("split") == "test")
+    train_w, test_w = windows_of(before), windows_of(after)
+    fit_mask, val_mask = split_validation(train_w, 0.2, seed=0)
+    fit, val, test = (
+        make_part(train_w.subset(fit_mask)),
+        make_part(train_w.subset(val_mask)),
+        make_part(test_w),
+    )
+    oof = out_of_fold_maps(before, n_folds=5, seed=0)
+    full: TrafficMap = oof.full
+    covered = full.covers(test.windows.lat[:, ORIGIN], test.windows.lon[:, ORIGIN])
+
+    def patches(part: Part, how: str, span: float) -> npt.NDArray[np.float32]:
+        w = part.windows
+        lat, lon = w.lat[:, ORIGIN], w.lon[:, ORIGIN]
+        if how == "oof":
+            return oof.patch(w.voyage_idx, lat, lon, part.heading, span_km=span)
+        return full.patch(lat, lon, part.heading, span_km=span)
+
+    result: dict[str, Any] = {
+        "command": f"python -m training.evaluation.traffic_map_study --data {args.data} "
+        f"--out {args.out} --seeds {args.seeds} --epochs {args.epochs} --spans {args.spans} "
+        f"--split {args.split}",
+        "split": args.split,
+        "cut_s": cut,
+        "windows": {"fit": len(fit.windows), "val": len(val.windows), "test": len(test.windows)},
+        "test_origin_in_map": float(covered.mean()),
+        "test_windows_outside_map": int((~covered).sum()),
+        "test_voyages": int(np.unique(test.windows.voyage_idx).size),
+        "map_cells": full.n_cells,
+        "baselines": {},
+        "arms": {},
+    }
+    for name, pred in (("constant_velocity", cv_rf), ("stay_put", lambda p: 0.0 * cv_rf(p))):
+        result["baselines"][name] = {
+            "val": rmse(errors_km(val, pred(val))),
+            "test": rmse(errors_km(test, pred(test))),
+            "test_in_map": rmse(errors_km(test, pred(test))[covered]),
+            "test_outside_map": rmse(errors_km(test, pred(test))[~covered]),
+        }
+
+    arms: list[tuple[str, str | None, float | None]] = [("rasters", None, None)]
+    for span in spans:
+        arms.append((f"rasters+map span {span:g} km", "oof", span))
+    arms.append((f"rasters+map (leaky) span {spans[0]:g} km", "leaky", spans[0]))
+    for name, how, span in arms:
+        runs: dict[str, list[list[float]]] = {"val": [], "test": [], "in": [], "out": []}
+        epochs_used = []
+        for seed in seeds:
+            if how is None:
+                xf, xv, xt = stack(fit, None), stack(val, None), stack(test, None)
+            else:
+                assert span is not None
+                fit_how = "oof" if how == "oof" else "full"
+                xf = stack(fit, patches(fit, fit_how, span))
+                xv = stack(val, patches(val, fit_how, span))
+                xt = stack(test, patches(test, "full", span))
+            net, best_epoch = train_net(xf, fit, xv, val, seed=seed, epochs=args.epochs)
+            epochs_used.append(best_epoch)
+            runs["val"].append(rmse(errors_km(val, predict(net, xv, val))))
+            err = errors_km(test, predict(net, xt, test))
+            runs["test"].append(rmse(err))
+            runs["in"].append(rmse(err[covered]))
+            runs["out"].append(rmse(err[~covered]))
+        result["arms"][name] = {
+            "in_channels": 10 + (0 if how is None else C_MAP),
+            "best_epochs": epochs_used,
+            "val": summary(runs["val"]),
+            "test": summary(runs["test"]),
+            "test_in_map": summary(runs["in"]),
+            "test_outside_map": summary(runs["out"]),
+        }
+        print(name, json.dumps(result["arms"][name]), flush=True)
+    result["wall_s"] = round(time.perf_counter() - started, 1)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
