@@ -46,6 +46,8 @@ _ARMOUR: Final = re.compile(rb"[0-W`-w]*")
 _MS_EPOCH: Final = 100_000_000_000
 #: Most multi-part messages awaiting their next part (a stream of broken ones cannot grow it).
 MAX_PENDING: Final = 4096
+#: A part waiting longer than this (receive time, live streams) counts as incomplete.
+MULTIPART_TIMEOUT_S: Final = 10
 
 
 @dataclass
@@ -157,6 +159,7 @@ class _Pending:
     parts: list[AISSentence]
     t_s: int | None
     time_source: str
+    received_s: int | None
 
 
 @dataclass
@@ -216,21 +219,34 @@ class NmeaDecoder:
         if not isinstance(parsed, AISSentence):  # pragma: no cover - _is_ais said it was
             counts.malformed += 1
             return None
+        if received_s is not None and self._pending:
+            self._expire(received_s - MULTIPART_TIMEOUT_S)
         if parsed.frag_cnt == 1:
             return self._finish(parsed, t_s, source)
-        return self._part(parsed, t_s, source)
+        return self._part(parsed, t_s, source, received_s)
 
-    def _part(self, part: AISSentence, t_s: int | None, source: str) -> NmeaPosition | None:
+    def _expire(self, before_s: int) -> None:
+        """Parts received before ``before_s`` will not be completed: count them (live streams)."""
+        while self._pending:
+            oldest = next(iter(self._pending))
+            received = self._pending[oldest].received_s
+            if received is None or received >= before_s:
+                return
+            self.counts.incomplete_multipart += len(self._pending.pop(oldest).parts)
+
+    def _part(
+        self, part: AISSentence, t_s: int | None, source: str, received_s: int | None
+    ) -> NmeaPosition | None:
         counts = self.counts
         key = (part.frag_cnt, part.seq_id, part.channel)
         waiting = self._pending.get(key)
         if part.frag_num == 1:
-            if waiting is not None:
-                counts.incomplete_multipart += len(waiting.parts)
+            if waiting is not None:  # a new message under the same key: the old one is broken
+                counts.incomplete_multipart += len(self._pending.pop(key).parts)
             elif len(self._pending) >= MAX_PENDING:
                 oldest = next(iter(self._pending))
                 counts.incomplete_multipart += len(self._pending.pop(oldest).parts)
-            self._pending[key] = _Pending(2, [part], t_s, source)
+            self._pending[key] = _Pending(2, [part], t_s, source, received_s)
             return None
         if waiting is None or waiting.next_part != part.frag_num:
             counts.incomplete_multipart += 1
