@@ -17,8 +17,14 @@ stay-put plus a correction, in the vessel's motion frame; not an autoregressive 
 * ``rasters+map``: the same plus the 5 traffic-map channels of the patch around the origin;
   training and validation windows see out-of-fold maps (5 folds of voyages: never their own
   voyage), test windows the map of every training voyage;
+* the same, with the map's channels zeroed for half of each batch's windows (map dropout), so the
+  network learns what to do where there is no map; every map arm is also scored on the test
+  windows with its map channels zeroed (a vessel outside coverage);
 * ``rasters+map (leaky)``: the map of every training voyage for the training windows too, to show
   what a model fitted on its own traces learns.
+
+The patch span (55.56 km = the rasters', or 20 km) is chosen on validation; the dropout and leaky
+arms use the chosen one.
 
 Reports RMSE (haversine km) at 1-4 h on validation and test for each arm (mean and spread over
 seeds), with constant velocity and stay-put on the same windows, for all test windows and for those
@@ -143,8 +149,13 @@ def train_net(
     *,
     seed: int,
     epochs: int,
+    map_dropout: float = 0.0,
 ) -> tuple[Net, int]:
-    """Train on ``fit``, keep the epoch with the best mean validation RMSE."""
+    """Train on ``fit``, keep the epoch with the best mean validation RMSE.
+
+    ``map_dropout``: share of each batch's windows whose map channels (10 onward) are zeroed, so
+    the network learns what to do where there is no map.
+    """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     net = Net(x_fit.shape[1], x_fit.shape[2])
@@ -160,7 +171,12 @@ def train_net(
         order = rng.permutation(len(fit.windows))
         for i in range(0, order.size, 256):
             b = torch.from_numpy(order[i : i + 256])
-            out = net(xf[b], pf[b])
+            xb = xf[b]
+            if map_dropout > 0:
+                drop = torch.from_numpy(rng.random(b.numel()) < map_dropout)
+                xb = xb.clone()
+                xb[drop, 10:] = 0.0
+            out = net(xb, pf[b])
             loss = nn.functional.huber_loss(out, tf[b], reduction="none", delta=2.0) * mask[b]
             loss = loss.sum() / mask[b].sum().clamp(min=1.0)
             opt.zero_grad()
@@ -269,12 +285,9 @@ def main() -> int:
             "test_outside_map": rmse(errors_km(test, pred(test))[~covered]),
         }
 
-    arms: list[tuple[str, str | None, float | None]] = [("rasters", None, None)]
-    for span in spans:
-        arms.append((f"rasters+map span {span:g} km", "oof", span))
-    arms.append((f"rasters+map (leaky) span {spans[0]:g} km", "leaky", spans[0]))
-    for name, how, span in arms:
-        runs: dict[str, list[list[float]]] = {"val": [], "test": [], "in": [], "out": []}
+    def run_arm(name: str, how: str | None, span: float | None, drop: float = 0.0) -> float:
+        """Train and score one arm over the seeds; returns its mean validation RMSE."""
+        runs: dict[str, list[list[float]]] = {"val": [], "test": [], "in": [], "out": [], "z": []}
         epochs_used = []
         for seed in seeds:
             if how is None:
@@ -285,22 +298,41 @@ def main() -> int:
                 xf = stack(fit, patches(fit, fit_how, span))
                 xv = stack(val, patches(val, fit_how, span))
                 xt = stack(test, patches(test, "full", span))
-            net, best_epoch = train_net(xf, fit, xv, val, seed=seed, epochs=args.epochs)
+            net, best_epoch = train_net(
+                xf, fit, xv, val, seed=seed, epochs=args.epochs, map_dropout=drop
+            )
             epochs_used.append(best_epoch)
             runs["val"].append(rmse(errors_km(val, predict(net, xv, val))))
             err = errors_km(test, predict(net, xt, test))
             runs["test"].append(rmse(err))
             runs["in"].append(rmse(err[covered]))
             runs["out"].append(rmse(err[~covered]))
-        result["arms"][name] = {
+            if how is not None:
+                zeroed = xt.copy()
+                zeroed[:, 10:] = 0.0
+                runs["z"].append(rmse(errors_km(test, predict(net, zeroed, test))))
+        arm: dict[str, Any] = {
             "in_channels": 10 + (0 if how is None else C_MAP),
+            "map_dropout": drop,
             "best_epochs": epochs_used,
             "val": summary(runs["val"]),
             "test": summary(runs["test"]),
             "test_in_map": summary(runs["in"]),
-            "test_outside_map": summary(runs["out"]),
         }
-        print(name, json.dumps(result["arms"][name]), flush=True)
+        if (~covered).any():
+            arm["test_outside_map"] = summary(runs["out"])
+        if runs["z"]:
+            arm["test_map_zeroed"] = summary(runs["z"])
+        result["arms"][name] = arm
+        print(name, json.dumps(arm), flush=True)
+        return float(np.mean(arm["val"]["mean"]))
+
+    run_arm("rasters", None, None)
+    val_of_span = {span: run_arm(f"rasters+map span {span:g} km", "oof", span) for span in spans}
+    best_span = min(val_of_span, key=val_of_span.__getitem__)
+    result["chosen_span_km"] = best_span
+    run_arm(f"rasters+map span {best_span:g} km, map dropout 0.5", "oof", best_span, drop=0.5)
+    run_arm(f"rasters+map (leaky) span {best_span:g} km", "leaky", best_span)
     result["wall_s"] = round(time.perf_counter() - started, 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
