@@ -121,6 +121,8 @@ def load_policy(settings: Settings) -> tuple[OnnxPolicy | None, str | None]:
         log.warning("model not loaded, serving fallbacks only: %s", exc)
         return None, str(exc)
     log.info("model %s loaded from %s", policy.version, settings.model_path)
+    if policy.traffic_map is not None:
+        log.info("traffic map %r loaded beside the model", policy.traffic_map)
     return policy, None
 
 
