@@ -42,22 +42,33 @@ def test_forecasts_survive_a_database_outage(tmp_path: Path, pg_url: str, proxy:
     build_actor(model)
     proxied = make_url(pg_url).set(port=proxy.port).render_as_string(hide_password=False)
     settings = Settings(database_url=proxied, model_path=model)
+    reports = _reports(70 + 26)
+    later = iter(reports[70:])
+
+    def report_then_forecast(client: TestClient) -> int:
+        """A new report, then its forecast: each forecast is computed (not a cache hit), so each
+        one is a new entry of the forecast log."""
+        assert client.post("/v1/positions", json=next(later)).status_code == 202
+        assert client.get(f"/v1/vessels/{MMSI}/forecast").status_code == 200
+        # Asked again before the next report: the same forecast, served from the cache and not
+        # logged a second time.
+        assert client.get(f"/v1/vessels/{MMSI}/forecast").status_code == 200
+        return 1
+
     with TestClient(create_app(settings)) as client:
         ops = client.app.state.operations  # type: ignore[attr-defined]
         ops.writer.max_backoff_s = 0.2  # retry quickly in the test
-        assert client.post("/v1/positions/batch", json={"reports": _reports(70)}).status_code == 200
+        assert client.post("/v1/positions/batch", json={"reports": reports[:70]}).status_code == 200
         served = 0
         for _ in range(5):
-            assert client.get(f"/v1/vessels/{MMSI}/forecast").status_code == 200
-            served += 1
+            served += report_then_forecast(client)
         assert ops.writer.flush(timeout_s=10)
 
         proxy.down()
         started = time.monotonic()
         for _ in range(20):
-            r = client.get(f"/v1/vessels/{MMSI}/forecast")
-            assert r.status_code == 200, r.text
-            served += 1
+            served += report_then_forecast(client)
+        assert client.post("/v1/positions", json=next(later)).status_code == 202
         batch = client.post("/v1/forecasts", json={"mmsis": [MMSI], "horizon_h": 4})
         assert batch.status_code == 200 and len(batch.json()["forecasts"]) == 1
         served += 1
