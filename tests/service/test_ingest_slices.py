@@ -97,7 +97,7 @@ def test_an_outage_after_some_slices_says_what_was_applied(
     client.app.dependency_overrides[get_store] = lambda: store  # type: ignore[attr-defined]
     r = client.post("/v1/positions/batch", json={"reports": [report(i) for i in range(25)]})
     assert r.status_code == 503 and r.headers["Retry-After"] == "3"
-    assert "after 10 of 25 reports were applied" in r.json()["detail"]
+    assert "after 10 of 25 valid reports were applied" in r.json()["detail"]
     text = client.get("/metrics").text
     assert 'vts_reports_ingested_total{result="store_unavailable"} 15.0' in text
 

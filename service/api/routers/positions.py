@@ -6,6 +6,7 @@ import asyncio
 import json
 import time
 from collections import Counter
+from collections.abc import Iterator, Sequence
 from typing import Any, Final
 
 import orjson
@@ -151,50 +152,59 @@ def _parse_batch(body: bytes, max_reports: int) -> list[Any]:
 async def post_batch(request: Request, store: StoreDep, resources: ResourcesDep) -> BatchResult:
     """Accept a batch of reports; each valid one is stored, each invalid one says why.
 
-    The batch is validated and stored in slices of ``ingest_slice_reports`` (one store round
-    trip each, in order, so each vessel's reports still arrive in batch order); between slices
-    the event loop serves other requests, so a large batch never stalls forecasts.
+    The batch is validated in slices of ``ingest_slice_reports``, then stored in slices of
+    about as many reports grouped by vessel (one store round trip each; a vessel's reports keep
+    their batch order and vessels are independent, so the outcome is that of one pass).
+    Between slices the event loop serves other requests, so a large batch never stalls
+    forecasts.
     """
     settings, metrics = resources.settings, resources.metrics
     raw = _parse_batch(await request.body(), settings.max_batch_reports)
     now_s = time.time()
     rejected: list[RejectedReport] = []
-    counts: Counter[str] = Counter()
-    accepted = 0
     size = settings.ingest_slice_reports
+    fixes: list[Fix] = []
+    where: list[int] = []
     for lo in range(0, len(raw), size):
         if lo:
+            await asyncio.sleep(0)
+        _clean_slice(raw[lo : lo + size], lo, now_s, settings, rejected, fixes, where)
+    counts: Counter[str] = Counter({INVALID: len(rejected)})
+    accepted = 0
+    applied = 0
+    for part in _vessel_slices(fixes, size):
+        if applied:
             await asyncio.sleep(0)  # the in-process store never yields on its own
-        invalid_before = len(rejected)
-        fixes, where = _clean_slice(raw[lo : lo + size], lo, now_s, settings, rejected)
-        counts[INVALID] += len(rejected) - invalid_before
+        batch = [fixes[k] for k in part]
         try:
-            outcomes = await store.ingest(fixes, now_s=now_s)
+            outcomes = await store.ingest(batch, now_s=now_s)
         except StoreUnavailableError:
-            _count_unavailable(metrics, len(raw) - lo)
-            if not lo:
+            if not applied:
+                _count_unavailable(metrics, len(raw))
                 raise  # nothing stored: the app's 503
+            _count_unavailable(metrics, len(fixes) - applied)
             metrics.store_unavailable.inc()
             raise HTTPException(
                 status.HTTP_503_SERVICE_UNAVAILABLE,
-                f"the window store became unavailable after {lo} of {len(raw)} reports were "
-                "applied; sending the whole batch again is safe (reports already stored count "
-                "as duplicates)",
+                f"the window store became unavailable after {applied} of {len(fixes)} valid "
+                "reports were applied; sending the whole batch again is safe (reports already "
+                "stored count as duplicates)",
                 headers={"Retry-After": str(settings.retry_after_s)},
             ) from None
+        applied += len(batch)
         if resources.report_listeners:
             mmsis = list(
-                {f.mmsi for f, o in zip(fixes, outcomes, strict=True) if o.result.accepted}
+                {f.mmsi for f, o in zip(batch, outcomes, strict=True) if o.result.accepted}
             )
             for listener in resources.report_listeners:
                 listener(mmsis)
-        for i, outcome in zip(where, outcomes, strict=True):
+        for k, outcome in zip(part, outcomes, strict=True):
             counts[outcome.result.value] += 1
             if outcome.result.accepted:
                 accepted += 1
             else:
                 rejected.append(
-                    RejectedReport(index=i, error=outcome.reason or outcome.result.value)
+                    RejectedReport(index=where[k], error=outcome.reason or outcome.result.value)
                 )
     for result, n in counts.items():
         if n:
@@ -203,11 +213,34 @@ async def post_batch(request: Request, store: StoreDep, resources: ResourcesDep)
     return BatchResult(accepted=accepted, rejected=rejected)
 
 
+def _vessel_slices(fixes: Sequence[Fix], size: int) -> Iterator[list[int]]:
+    """Indices of ``fixes`` in slices of about ``size``, grouped by vessel in order of first
+    appearance, each vessel's fixes in their order (one spanning a cut continues in the next
+    slice), so a store sees each vessel about once per batch, not once per slice."""
+    by_vessel: dict[int, list[int]] = {}
+    for k, fix in enumerate(fixes):
+        by_vessel.setdefault(fix.mmsi, []).append(k)
+    part: list[int] = []
+    for idx in by_vessel.values():
+        part.extend(idx)
+        while len(part) >= size:
+            yield part[:size]
+            part = part[size:]
+    if part:
+        yield part
+
+
 def _clean_slice(
-    raw: list[Any], offset: int, now_s: float, settings: Settings, rejected: list[RejectedReport]
-) -> tuple[list[Fix], list[int]]:
-    """Fixes of the valid reports of one slice and their batch indices; the others appended to
-    ``rejected`` with their reasons."""
+    raw: list[Any],
+    offset: int,
+    now_s: float,
+    settings: Settings,
+    rejected: list[RejectedReport],
+    fixes: list[Fix],
+    where: list[int],
+) -> None:
+    """Append the fixes of the valid reports of one slice to ``fixes`` (their batch indices to
+    ``where``) and the others to ``rejected`` with their reasons."""
     parsed: list[tuple[int, PositionReport]] = []
     try:
         parsed = list(enumerate(_REPORTS.validate_python(raw), offset))
@@ -217,12 +250,9 @@ def _clean_slice(
                 parsed.append((i, _REPORT.validate_python(item)))
             except ValidationError as exc:
                 rejected.append(RejectedReport(index=i, error=validation_message(exc)))
-    fixes: list[Fix] = []
-    where: list[int] = []
     for i, report in parsed:
         try:
             fixes.append(to_fix(report, now_s=now_s, max_future_s=settings.max_future_s))
             where.append(i)
         except InvalidReportError as exc:
             rejected.append(RejectedReport(index=i, error=str(exc)))
-    return fixes, where
