@@ -173,6 +173,14 @@ class PriorGate:
         voyage-level validation part of them."""
         import torch
 
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # tiny full-batch steps: more threads only add overhead
+        try:
+            self._fit(train, torch)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _fit(self, train: SampleSet, torch: Any) -> None:
         cfg = self.config
         start = time.perf_counter()
         assert train.steps >= cfg.steps, "training samples need every horizon of the gate"
