@@ -18,8 +18,10 @@ The situation of a forecast is read from the same hourly history the forecast st
 - the method that produced the forecast (``cnn-ppo`` or a fallback).
 
 A cell with fewer than ``min_cell_n`` calibration errors uses its speed row, then the method's
-overall radius. A method the table does not hold (e.g. ``dead-reckoning`` calibrated on data
-without SOG/COG), or a model sidecar without a table, gets the *conservative bound*:
+overall radius; a vessel whose speed is unknown (a single fix, no SOG) and whose speed row has no
+calibration data gets the conservative bound below. A method the table does not hold (e.g.
+``dead-reckoning`` calibrated on data without SOG/COG), or a model sidecar without a table, gets
+the *conservative bound*:
 ``MAX_STEP_KM * k + distance(point_k, origin)``, the farthest a vessel obeying the 30 kn limit can
 be from the point after ``k`` hours (coverage 100 % for such vessels, but wide). The training side
 (``training/evaluation/calibration.py``) builds the table; the service only reads it.
@@ -153,15 +155,24 @@ def radius90_km(
         return conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
     s_bin = bin_index(situation.speed_km_h, calibration.speed_edges_km_h)
     b_bin = bin_index(situation.backtest_km, calibration.backtest_edges_km)
-    return resolved_table(table, h)[s_bin, b_bin]
+    out = resolved_table(table, h)[s_bin, b_bin]
+    unresolved = ~np.isfinite(out[:, 0])
+    if unresolved.any():
+        bound = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
+        out[unresolved] = bound[unresolved]
+    return np.asarray(out, np.float64)
 
 
 def resolved_table(table: MethodCalibration, horizons_h: int) -> FloatArray:
     """``[speed bin, back-test bin, horizon]`` radii with every thin cell filled from its speed
-    row or the method's overall radius (the lookup order of :func:`radius90_km`)."""
+    row or the method's overall radius (the lookup order of :func:`radius90_km`); NaN in the
+    unknown-speed row when it has no calibration data of its own (the conservative bound)."""
     overall = table.radius90_km[:horizons_h]
+    unknown = len(table.by_speed) - 1
     rows = []
     for s, cells in enumerate(table.by_cell):
         row = table.by_speed[s]
+        if row is None and s == unknown:
+            row = [float("nan")] * horizons_h
         rows.append([(c or row or overall)[:horizons_h] for c in cells])
     return np.asarray(rows, np.float64)
