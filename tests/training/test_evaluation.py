@@ -199,7 +199,10 @@ def test_vts_evaluate_smoke_writes_the_report(tiny_dataset: Path, tmp_path: Path
         "grey GM(1,1)",
         "stay-put",
         "constant velocity",
+        "dead reckoning (current velocity)",
+        "prior gate",
     }
+    # dead reckoning from the reported SOG/COG: tracktable has none; from the fixes: every sample
     assert set(test) == expected, "dead reckoning needs SOG/COG, which tracktable lacks"
     n = doc["sample_sets"]["test"]["n"]
     assert n > 0 and all(len(rows) == 4 and rows[0]["n"] == n for rows in test.values())

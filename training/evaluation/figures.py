@@ -47,6 +47,8 @@ COLOURS = {
     "stay-put": "tab:gray",
     "constant velocity": "tab:blue",
     "dead reckoning": "black",
+    "dead reckoning (current velocity)": "dimgray",
+    "prior gate": "darkred",
     "service API (deployed)": "tab:orange",
 }
 

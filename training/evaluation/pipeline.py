@@ -35,6 +35,7 @@ from training.baselines import (
     classical_baselines,
     neural_baselines,
 )
+from training.baselines.prior_gate import DeadReckoningFixes, PriorGate, PriorGateConfig
 from training.baselines.supervised_cnn import SupervisedCNN
 from training.data.dataset import Dataset, Windows, load_dataset, make_windows
 from training.data.readers import tracktable_paths
@@ -61,7 +62,15 @@ MODEL_NAME = "CNN-PPO"
 #: deployed window rules.
 API_NAME = "service API (deployed)"
 #: What CNN-PPO must beat (DESIGN, issue 3), in the order the verdict lists them.
-MUST_BEAT = ("stay-put", "constant velocity", "dead reckoning", "Kalman CV", "CNN (supervised)")
+MUST_BEAT = (
+    "stay-put",
+    "constant velocity",
+    "dead reckoning",
+    "dead reckoning (current velocity)",
+    "Kalman CV",
+    "prior gate",
+    "CNN (supervised)",
+)
 TRAINING_DIR = Path(__file__).resolve().parent.parent
 
 
@@ -174,6 +183,27 @@ def _specs(
                 modules=(*COMMON_MODULES, "service.core.kinematics", cls.__module__),
             )
         )
+    # The two that need the current velocity (lead positions): issue 8's floor.
+    lead_modules = (*COMMON_MODULES, "service.core.kinematics", "service.core.priors")
+    specs.append(
+        MethodSpec(
+            DeadReckoningFixes.name,
+            DeadReckoningFixes,
+            signature="DeadReckoningFixes",
+            modules=(*lead_modules, "training.baselines.prior_gate"),
+            fit=False,
+            uses_leads=True,
+        )
+    )
+    specs.append(
+        MethodSpec(
+            PriorGate.name,
+            PriorGate,
+            signature=json.dumps(asdict(PriorGateConfig())),
+            modules=(*lead_modules, "training.baselines.prior_gate"),
+            uses_leads=True,
+        )
+    )
     train_cfg = NeuralTrainConfig(max_seconds=budget_s, max_epochs=max_epochs, seed=cfg.seed)
     for index, method in enumerate(neural_baselines(feature_config, train_cfg)):
 
@@ -245,7 +275,10 @@ def cross_region(
         if cfg.max_train_windows is not None and len(train) > cfg.max_train_windows:
             keep = np.random.default_rng(0).choice(len(train), cfg.max_train_windows, False)
             train = train.subset(np.sort(keep))
-        samples = SampleSet.from_windows(f"cross:{held_out}", make_windows(test_pts), 4)
+        samples = SampleSet.from_windows(
+            f"cross:{held_out}", make_windows(test_pts), 4, dataset.points
+        )
+        train_samples = SampleSet.from_windows("train", train, 4, train_pts)
         _log(f"cross-region: test {held_out} ({len(samples)} samples), train {len(train)} windows")
         if len(samples) == 0 or len(train) == 0:
             out["rotations"].append({"test_source": held_out, "skipped": "no windows"})
@@ -261,7 +294,10 @@ def cross_region(
         cross_run = _cross_run(cfg, held_out)
         if cross_run is not None:
             specs.append(cross_run[0])
-        runs = [run_method(spec, train, [samples], cache=cache, log=_log) for spec in specs]
+        runs = [
+            run_method(spec, train, [samples], cache=cache, log=_log, train_samples=train_samples)
+            for spec in specs
+        ]
         rotation: dict[str, Any] = {
             "test_source": held_out,
             "train_sources": [s for s in sources if s != held_out],
@@ -355,9 +391,10 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     )
 
     sets = [
-        SampleSet.from_windows("test", dataset.test, 4),
-        SampleSet.from_windows("test_1h", dataset.test, 1),
+        SampleSet.from_windows("test", dataset.test, 4, dataset.points),
+        SampleSet.from_windows("test_1h", dataset.test, 1, dataset.points),
     ]
+    train_samples = SampleSet.from_windows("train", train, 4, dataset.points)
     replay_stats: dict[str, Any] = {}
     replay = None
     if cfg.replay:
@@ -390,7 +427,9 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     )
     runs: list[MethodRun] = []
     for spec in specs:
-        runs.append(run_method(spec, train, sets, cache=cache, log=_log))
+        runs.append(
+            run_method(spec, train, sets, cache=cache, log=_log, train_samples=train_samples)
+        )
     if replay is not None and replay.api_lat is not None and len(replay.samples) > 0:
         model_run = next(r for r in runs if r.name == MODEL_NAME)
         used = np.array([m == "cnn-ppo" for m in replay.api_methods or []], np.bool_)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 MODEL = "CNN-PPO"
-KINEMATIC = ("stay-put", "constant velocity", "dead reckoning")
+KINEMATIC = ("stay-put", "constant velocity", "dead reckoning", "dead reckoning (current velocity)")
 
 
 def _f(value: Any, digits: int = 2) -> str:
@@ -500,6 +500,13 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         "",
         "- stay-put / constant velocity / dead reckoning: `service.core.kinematics` (the service's "
         "fallbacks).",
+        "- dead reckoning (current velocity): great-circle motion at the speed and course of the "
+        "last 15 minutes of fixes (the reported SOG/COG where present and plausible); prior gate: "
+        "13 scalars (`service.core.priors.gate_features`: two speeds, 3 h and 10 h straightness, "
+        "back-test errors of the three priors from 1-3 h before the origin), one 32-unit layer, "
+        "per horizon a softmax over constant velocity, that dead reckoning and stay-put, early "
+        "stopping on a voyage-level validation part of the training windows "
+        "(`training.baselines.prior_gate`; issue 8's floor).",
         "- Kalman CV: constant-velocity Kalman filter on local km over the 11 hourly points, "
         "two-point initialisation, white-noise-acceleration process noise tuned on the training "
         "windows (mean 1-4 h RMSE).",
