@@ -96,6 +96,39 @@ def rotation_report(
     }
 
 
+def local_report(
+    data: Path, source: str, *, shipped: Path, fraction: float = 0.5
+) -> dict[str, Any]:
+    """A centre recalibrating on its own waters: the table fitted on every window of the
+    earliest ``fraction`` of ``source``'s voyages (by start time), tested on the judged replay
+    of the rest."""
+    from training.data.dataset import load_dataset, make_windows
+
+    ds = load_dataset(data)
+    own = ds.voyages.filter(pl.col("source") == source).sort("start_s")
+    n_cal = max(1, round(fraction * own.height))
+    cal_ids = own.get_column("voyage_idx").head(n_cal).to_list()
+    test_ids = own.get_column("voyage_idx").tail(own.height - n_cal).to_list()
+    policy = OnnxPolicy(shipped)
+    windows = make_windows(ds.points.filter(pl.col("voyage_idx").is_in(cal_ids)))
+    table = calibrate(service_forecaster(policy), windows, source={"local": source})
+    voyages = ds.voyages.with_columns(
+        pl.when(pl.col("voyage_idx").is_in(test_ids))
+        .then(pl.lit("test"))
+        .otherwise(pl.lit("train"))
+        .alias("split")
+    )
+    lo, hi = BAR
+    judged = judged_coverage(voyages, policy, table)
+    return {
+        "calibration_voyages": n_cal,
+        "calibration_windows": len(windows),
+        "test_voyages": len(test_ids),
+        **judged,
+        "served_meets_bar": [lo <= c <= hi for c in judged["served"]["coverage"]],
+    }
+
+
 def judged_coverage(
     voyages: pl.DataFrame, policy: OnnxPolicy, table: RadiusCalibration
 ) -> dict[str, Any]:
@@ -136,9 +169,19 @@ def judged_coverage(
     }.items():
         r = radius90_km(table, name, situation, f_lat, f_lon, o_lat, o_lon)
         fallbacks[name] = _coverage(haversine_km(f_lat, f_lon, s.true_lat, s.true_lon), r)
+    stopped = situation.speed_km_h < 1.0
+    by_motion = {}
+    for label, mask in (("stopped (< 1 km/h)", stopped), ("moving", ~stopped)):
+        c = _coverage(errors[mask], radius[mask])
+        c["p90_error_km"] = [
+            float(np.nanpercentile(errors[mask, k], 90)) if mask.any() else float("nan")
+            for k in range(MAX_HORIZON_H)
+        ]
+        by_motion[label] = c
     return {
         "samples": len(answers),
         "served": served,
+        "by_motion": by_motion,
         "by_method": by_method,
         "fallback_tables": fallbacks,
         "replay": rep.stats.to_dict(),
@@ -203,21 +246,83 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
         f"{r['samples']} forecasts, coverage as served {row(sv['coverage'], True)}, mean radius "
         f"{row(sv['mean_radius_km'], False)} km, RMSE {row(sv['rmse_km'], False)} km.",
     ]
+    lines += [
+        "",
+        "## Stopped and moving vessels (as served)",
+        "",
+        "| held out | vessels | samples | coverage | mean radius km | 90th percentile error km |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for source, r in doc["rotations"].items():
+        for label, c in r["by_motion"].items():
+            lines.append(
+                f"| {source} | {label} | {c['n'][0]} | {row(c['coverage'], True)} | "
+                f"{row(c['mean_radius_km'], False)} | {row(c['p90_error_km'], False)} |"
+            )
+    lines += [
+        "",
+        "## Recalibrated on the region's own earlier voyages",
+        "",
+        "What a centre does with its own data (`python -m training.evaluation.calibration "
+        "--data <its prepared dataset>`): the table fitted on every window of the earliest half "
+        "of the file's voyages (by start time), the judged replay of the later half as the test. "
+        "The shipped model saw the training-split voyages of all files, so for it only the time "
+        "order is held out.",
+        "",
+        "| region | calibration voyages / windows | test voyages | samples | coverage as served | "
+        "mean radius km | bar |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for source, r in doc["local"].items():
+        met = "met" if all(r["served_meets_bar"]) else "**missed**"
+        lines.append(
+            f"| {source} | {r['calibration_voyages']} / {r['calibration_windows']} | "
+            f"{r['test_voyages']} | {r['samples']} | {row(r['served']['coverage'], True)} | "
+            f"{row(r['served']['mean_radius_km'], False)} | {met} |"
+        )
     misses = [
         f"{source} at {k + 1} h ({100 * r['served']['coverage'][k]:.1f} %)"
         for source, r in doc["rotations"].items()
         for k, ok in enumerate(r["served_meets_bar"])
         if not ok
     ]
+    local_misses = [
+        f"{source} at {k + 1} h ({100 * r['served']['coverage'][k]:.1f} %)"
+        for source, r in doc["local"].items()
+        for k, ok in enumerate(r["served_meets_bar"])
+        if not ok
+    ]
+    in_region = doc["in_region"]["served"]["coverage"]
     lines += [
         "",
         "## Verdict",
         "",
-        "Bar met at every horizon of every rotation."
+        "Leave-one-region-out: bar met at every horizon of every rotation."
         if not misses
-        else "Bar **missed** at: " + "; ".join(misses) + ". A table fitted on two regions "
-        "does not carry its coverage to the third there: the situations (speed, back-test) do "
-        "not capture everything that differs between the waters.",
+        else "Leave-one-region-out: bar **missed** at " + "; ".join(misses) + ". A table "
+        "fitted on two regions does not carry its coverage to the third: the error of a forecast "
+        "in the same situation (speed, back-test) differs between these waters (see the table "
+        "of stopped and moving vessels: where the held-out region's 90th-percentile error is "
+        "above the radius fitted on the other two, it is under-covered, and over-covered where "
+        "it is below).",
+        "",
+        "Recalibrated locally: "
+        + (
+            "bar met everywhere."
+            if not local_misses
+            else "bar **missed** at " + "; ".join(local_misses) + ": the later voyages of a "
+            "file are not exchangeable with its earlier ones either (different vessels and "
+            "days), and where the test holds few voyages or forecasts (see the table) a few "
+            "voyages move the coverage by tens of points."
+        ),
+        "",
+        "In region (test voyages of all three files, the table from the validation voyages): "
+        + " / ".join(f"{100 * c:.1f} %" for c in in_region)
+        + (
+            " - within the bar."
+            if all(BAR[0] <= c <= BAR[1] for c in in_region)
+            else " - the bar is missed where below 85 %."
+        ),
         "",
     ]
     path.write_text("\n".join(lines))
@@ -248,6 +353,11 @@ def main(argv: list[str] | None = None) -> int:
     doc["in_region"] = judged_coverage(load_dataset(args.data).voyages, policy, shipped)
     cov = doc["in_region"]["served"]["coverage"]
     print("in region (test voyages): " + " / ".join(f"{100 * c:.1f} %" for c in cov))
+    doc["local"] = {}
+    for source in sources:
+        doc["local"][source] = local_report(args.data, source, shipped=args.model)
+        cov = doc["local"][source]["served"]["coverage"]
+        print(f"{source} recalibrated locally: " + " / ".join(f"{100 * c:.1f} %" for c in cov))
     for source in sources:
         doc["rotations"][source] = rotation_report(
             args.data, source, shipped=args.model, rotations=args.rotations, preset=args.preset
