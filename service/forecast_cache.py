@@ -15,7 +15,10 @@ Where the forecasts live follows the store:
   expiring with the window. One registered script answers a lookup in one round trip: the cached
   JSON when generation and model match, else the window to compute from (with the generation it
   was read at). A computed forecast is written back by a second script only if the generation is
-  still the one it was computed from, so a forecast racing an ingest is never cached.
+  still the one it was computed from, so a forecast racing an ingest is never cached. A batch
+  is one pipeline of script calls of up to SCRIPT_VESSELS vessels each (one reply per call, not
+  per vessel). Such a call spans hash slots: on Redis Cluster the chunks would have to be
+  grouped by slot (the service's client is a plain Redis client today).
 - In-process (:class:`InProcessCacheBackend`): a bounded dict checked against the in-process
   store's generation (one process only, like that store).
 - Any other store (tests' stand-ins): :class:`PassThroughBackend`, nothing cached.
@@ -58,30 +61,56 @@ NO_MODEL: Final = "no-model"
 #: Misses above this many vessels are computed on a worker thread (the event loop keeps serving).
 THREAD_MIN_VESSELS: Final = 32
 
-#: KEYS[1] window, KEYS[2] forecast hash. ARGV[1] field (h<horizon>), ARGV[2] model version.
-#: Returns {1, "<method>\n<json>"} on a hit, else {0, generation, the window's packed members}.
+#: Vessels per script call: a batch lookup or write-back is one pipeline of calls of up to this
+#: many vessels each (one reply per call instead of one per vessel).
+SCRIPT_VESSELS: Final = 128
+
+#: KEYS: (window, forecast hash) of each vessel. ARGV[1] model version, then one field
+#: (h<horizon>) per vessel. Returns three items per vessel: 1, "<method>\n<json>", "" on a hit,
+#: else 0, the generation, the window's packed members ("" when there is no window).
 LOOKUP_SCRIPT: Final = """
-local v = redis.call('HMGET', KEYS[2], 'g', ARGV[1])
-local g = v[1] or '0'
-if v[2] then
-  local pre = g .. '\\n' .. ARGV[2] .. '\\n'
-  if string.sub(v[2], 1, #pre) == pre and redis.call('EXISTS', KEYS[1]) == 1 then
-    return {1, string.sub(v[2], #pre + 1)}
+local out = {}
+for i = 1, #KEYS / 2 do
+  local w, f = KEYS[2 * i - 1], KEYS[2 * i]
+  local v = redis.call('HMGET', f, 'g', ARGV[i + 1])
+  local g = v[1] or '0'
+  local hit = false
+  if v[2] then
+    local pre = g .. '\\n' .. ARGV[1] .. '\\n'
+    if string.sub(v[2], 1, #pre) == pre and redis.call('EXISTS', w) == 1 then
+      out[#out + 1] = 1
+      out[#out + 1] = string.sub(v[2], #pre + 1)
+      out[#out + 1] = ''
+      hit = true
+    end
+  end
+  if not hit then
+    out[#out + 1] = 0
+    out[#out + 1] = g
+    out[#out + 1] = table.concat(redis.call('ZRANGE', w, 0, -1))
   end
 end
-return {0, g, table.concat(redis.call('ZRANGE', KEYS[1], 0, -1))}
+return out
 """
 
-#: KEYS[1] window, KEYS[2] forecast hash. ARGV[1] field, ARGV[2] generation computed from,
-#: ARGV[3] "<model>\n<method>\n<json>". Stores only while the generation is current and the
-#: window exists; the hash then expires with the window. Returns 1 when stored.
+#: KEYS: (window, forecast hash) of each vessel. ARGV: field, generation computed from and
+#: "<model>\n<method>\n<json>" per vessel. Each is stored only while its generation is current
+#: and its window exists; the hash then expires with the window. Returns how many were stored.
 STORE_SCRIPT: Final = """
-if (redis.call('HGET', KEYS[2], 'g') or '0') ~= ARGV[2] then return 0 end
-local ttl = redis.call('PTTL', KEYS[1])
-if ttl <= 0 then return 0 end
-redis.call('HSET', KEYS[2], ARGV[1], ARGV[2] .. '\\n' .. ARGV[3])
-redis.call('PEXPIRE', KEYS[2], ttl)
-return 1
+local stored = 0
+for i = 1, #KEYS / 2 do
+  local w, f = KEYS[2 * i - 1], KEYS[2 * i]
+  local field, gen, value = ARGV[3 * i - 2], ARGV[3 * i - 1], ARGV[3 * i]
+  if (redis.call('HGET', f, 'g') or '0') == gen then
+    local ttl = redis.call('PTTL', w)
+    if ttl > 0 then
+      redis.call('HSET', f, field, gen .. '\\n' .. value)
+      redis.call('PEXPIRE', f, ttl)
+      stored = stored + 1
+    end
+  end
+end
+return stored
 """
 
 
@@ -141,9 +170,7 @@ class RedisCacheBackend:
         self.store = store
         self._shas: dict[str, str] = {}
 
-    async def _run(
-        self, script: str, calls: Sequence[tuple[tuple[str, str], tuple[Any, ...]]]
-    ) -> list[Any]:
+    async def _run(self, script: str, calls: Sequence[tuple[list[str], list[Any]]]) -> list[Any]:
         client = self.store.client
         try:
             sha = self._shas.get(script) or str(await client.script_load(script))
@@ -151,7 +178,7 @@ class RedisCacheBackend:
             for attempt in range(2):
                 pipe = client.pipeline(transaction=False)
                 for keys, args in calls:
-                    pipe.evalsha(sha, 2, *keys, *args)
+                    pipe.evalsha(sha, len(keys), *keys, *args)
                 replies = await pipe.execute(raise_on_error=False)
                 if attempt == 0 and any(isinstance(r, NoScriptError) for r in replies):
                     sha = self._shas[script] = str(await client.script_load(script))
@@ -164,25 +191,35 @@ class RedisCacheBackend:
                 raise StoreUnavailableError(f"Redis failed the forecast cache: {reply}")
         return list(replies)
 
-    def _keys(self, mmsi: int) -> tuple[str, str]:
-        return self.store.window_key(mmsi), self.store.forecast_key(mmsi)
+    def _keys(self, mmsis: Sequence[int]) -> list[str]:
+        keys: list[str] = []
+        for m in mmsis:
+            keys += (self.store.window_key(m), self.store.forecast_key(m))
+        return keys
 
     async def lookup(self, wanted: Sequence[tuple[int, int]], model: str) -> list[Lookup | None]:
         """Hits, or windows with their generation, of every ``(mmsi, horizon_h)``."""
         if not wanted:
             return []
+        chunks = [wanted[lo : lo + SCRIPT_VESSELS] for lo in range(0, len(wanted), SCRIPT_VESSELS)]
         replies = await self._run(
-            LOOKUP_SCRIPT, [(self._keys(m), (_field(h), model)) for m, h in wanted]
+            LOOKUP_SCRIPT,
+            [
+                (self._keys([m for m, _ in chunk]), [model, *(_field(h) for _, h in chunk)])
+                for chunk in chunks
+            ],
         )
+        flat = [x for reply in replies for x in reply]
         out: list[Lookup | None] = []
         misses: list[tuple[int, int, bytes, int]] = []
-        for k, ((mmsi, _h), reply) in enumerate(zip(wanted, replies, strict=True)):
-            if int(reply[0]) == 1:
-                out.append(Lookup(hit=_split(reply[1])))
+        for k, (mmsi, _h) in enumerate(wanted):
+            code, a, b = flat[3 * k : 3 * k + 3]
+            if int(code) == 1:
+                out.append(Lookup(hit=_split(a)))
                 continue
             out.append(None)
-            if reply[2]:
-                misses.append((k, mmsi, reply[2], int(reply[1])))
+            if b:
+                misses.append((k, mmsi, b, int(a)))
         if misses:
             blobs = [b for _, _, b, _ in misses]
             records = np.frombuffer(b"".join(blobs), dtype=RECORD_DTYPE)
@@ -197,20 +234,15 @@ class RedisCacheBackend:
         """Write the entries whose generation is still current (one pipeline)."""
         if not entries:
             return 0
-        replies = await self._run(
-            STORE_SCRIPT,
-            [
-                (
-                    self._keys(e.mmsi),
-                    (
-                        _field(e.horizon_h),
-                        str(e.generation),
-                        b"%s\n%s\n%s" % (model.encode(), e.served.method.encode(), e.served.body),
-                    ),
-                )
-                for e in entries
-            ],
-        )
+        calls = []
+        for lo in range(0, len(entries), SCRIPT_VESSELS):
+            chunk = entries[lo : lo + SCRIPT_VESSELS]
+            args: list[Any] = []
+            for e in chunk:
+                value = b"%s\n%s\n%s" % (model.encode(), e.served.method.encode(), e.served.body)
+                args += (_field(e.horizon_h), str(e.generation), value)
+            calls.append((self._keys([e.mmsi for e in chunk]), args))
+        replies = await self._run(STORE_SCRIPT, calls)
         return sum(int(r) for r in replies)
 
 

@@ -156,3 +156,30 @@ async def test_a_forecast_computed_while_a_report_arrives_is_not_cached(
         assert other is not None and other.hit is None
         # An unknown vessel is None, not a miss.
         assert await backend.lookup([(MMSI + 1, 4)], policy.version) == [None]
+
+
+def test_a_large_batch_reuses_what_is_cached_and_recomputes_only_what_changed(
+    make_client: Callable[..., TestClient], store_kind: dict[str, Any]
+) -> None:
+    client = make_client(**store_kind)
+    vessels = [MMSI + k for k in range(300)]  # more than one script call's worth
+    batch = [r for m in vessels for r in reports(m, 70, every_min=10)]
+    assert client.post("/v1/positions/batch", json={"reports": batch}).json()["accepted"] == len(
+        batch
+    )
+    body = {"mmsis": [*vessels[:150], 999_999_999, *vessels[150:]], "horizon_h": 3}
+    cold = client.post("/v1/forecasts", json=body).json()
+    assert cold["missing"] == [999_999_999] and len(cold["forecasts"]) == 300
+    assert [f["mmsi"] for f in cold["forecasts"]] == vessels
+    assert metric(client, "vts_forecast_cache_misses_total") == 300.0
+    warm = client.post("/v1/forecasts", json=body).json()
+    assert warm == cold
+    assert metric(client, "vts_forecast_cache_hits_total") == 300.0
+    moved = reports(vessels[170], 80, every_min=80)[-1]
+    assert client.post("/v1/positions", json=moved).json()["result"] == "stored"
+    again = client.post("/v1/forecasts", json=body).json()
+    assert metric(client, "vts_forecast_cache_misses_total") == 301.0
+    pairs = zip(cold["forecasts"], again["forecasts"], strict=True)
+    changed = [k for k, (a, b) in enumerate(pairs) if a != b]
+    assert changed == [170]
+    assert again["forecasts"][170]["origin"]["timestamp"] == moved["timestamp"]
