@@ -106,6 +106,10 @@ def history_of(track: Track, *, history_steps: int = HISTORY_STEPS) -> HourlyHis
     return hourly_history(track.t_s, track.lat_deg, track.lon_deg, steps=history_steps)
 
 
+#: Up to this many tracks the per-track function is cheaper than the vectorised pass (a lone
+#: forecast: about 0.02 ms against 0.19 ms); both give the same bits.
+_PER_TRACK_MAX: Final = 4
+
 #: Composite search keys ``vessel * 2**33 + t_s`` are exact in float64 for whole-second times
 #: below 2**32 and up to 2**20 vessels.
 _KEY_STRIDE: Final = float(2**33)
@@ -140,7 +144,7 @@ def hourly_histories(
         return HourlyHistories(empty, empty, empty, np.empty(0, np.int64))
     t = np.concatenate([tr.t_s for tr in tracks])
     whole = bool(np.all(t >= 0) and np.all(t < 2**32) and np.all(t == np.floor(t)))
-    if b >= 2**20 or not whole:
+    if b <= _PER_TRACK_MAX or b >= 2**20 or not whole:
         per = [history_of(tr, history_steps=steps) for tr in tracks]
         return HourlyHistories(
             np.stack([h.t_s for h in per]),
@@ -292,7 +296,11 @@ def forecast_tracks(
             lat_k, lon_k = stay_put(lat_h[:, -1], lon_h[:, -1], horizon_h)
         lat_out[idx], lon_out[idx] = lat_k, lon_k
         situation = situation_of(
-            lat_h, lon_h, hist.history_h[idx], np.array([speed_hint_kn(tracks[i]) for i in idx])
+            lat_h,
+            lon_h,
+            hist.history_h[idx],
+            # Only read for vessels with under an hour of track (situation_of).
+            np.array([speed_hint_kn(tracks[i]) if hist.history_h[i] < 1 else np.nan for i in idx]),
         )
         radius_out[idx] = radius90_km(
             table, method.value, situation, lat_k, lon_k, lat_h[:, -1], lon_h[:, -1]
