@@ -41,7 +41,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.core.ais import MAX_STEP_KM
-from service.core.geodesy import KM_PER_DEG, FloatArray, delta_lon_deg
+from service.core.geodesy import KM_PER_DEG, FloatArray, delta_lon_deg, from_local_km
 
 #: The channels of a patch, in order.
 CHANNELS: Final = ("density", "v_right", "v_forward", "lane_cos2", "lane_sin2")
@@ -335,6 +335,79 @@ class TrafficMap:
         iy = np.floor(np.where(finite, y, -1.0)).astype(np.int64)
         density = self._tables[0].gather(ix, iy)[..., 0]
         return np.asarray(finite & (density > 0))
+
+    def sample(
+        self, lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike, *, level: int = 0
+    ) -> npt.NDArray[np.float32]:
+        """``[..., 5]`` stored values at points, bilinear between cell centres, east/north frame.
+
+        Columns: density in [0, 1], mean velocity east and north (km/h), and the lane axis
+        ``mean(speed * (cos 2a, sin 2a))`` (km/h, ``a`` the traffic's angle from east). Zero where
+        the map holds no traffic.
+        """
+        lat = np.asarray(lat_deg, np.float64)
+        lon = np.asarray(lon_deg, np.float64)
+        lvl = self._levels[level]
+        table = self._tables[level]
+        x0, y0 = self._grid.coords(lat, lon)
+        finite = np.isfinite(x0) & np.isfinite(y0)
+        u = np.where(finite, x0 / lvl.scale - 0.5, -1e6)
+        v = np.where(finite, y0 / lvl.scale - 0.5, -1e6)
+        iu, iv = np.floor(u), np.floor(v)
+        fu = (u - iu).astype(np.float32)[..., None]
+        fv = (v - iv).astype(np.float32)[..., None]
+        limit = 2**30
+        r = table.row_index(
+            iu.clip(-limit, limit).astype(np.int32), iv.clip(-limit, limit).astype(np.int32)
+        )
+        vals = table.values
+        out: npt.NDArray[np.float32] = (
+            np.take(vals, r, axis=0) * ((1 - fu) * (1 - fv))
+            + np.take(vals, r + 1, axis=0) * (fu * (1 - fv))
+            + np.take(vals, r + APRON, axis=0) * ((1 - fu) * fv)
+            + np.take(vals, r + APRON + 1, axis=0) * (fu * fv)
+        )
+        return out
+
+    def follow_lanes(
+        self,
+        lat_deg: npt.ArrayLike,
+        lon_deg: npt.ArrayLike,
+        velocity_en_kmh: npt.ArrayLike,
+        *,
+        steps: int = 4,
+        substeps: int = 6,
+        min_axis_kmh: float = 1.0,
+        level: int = 1,
+    ) -> FloatArray:
+        """``[B, steps, 2]`` (east, north) km from the origin after 1..steps h along the lanes.
+
+        A kinematic prior that uses the map: each vessel keeps its own speed, but at every
+        substep (1 h / ``substeps``) turns onto the local lane axis (the direction of the two along
+        the axis closer to its current course) where the map's lane axis is at least
+        ``min_axis_kmh`` strong; elsewhere (no traffic, crossing flows) it keeps its course, as
+        constant velocity does. A vessel with zero velocity stays put.
+        """
+        lat = np.asarray(lat_deg, np.float64).ravel().copy()
+        lon = np.asarray(lon_deg, np.float64).ravel().copy()
+        vel = np.asarray(velocity_en_kmh, np.float64).reshape(-1, 2).copy()
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        dt_h = 1.0 / substeps
+        pos = np.zeros((lat.size, 2))
+        out = np.zeros((lat.size, steps, 2))
+        for step in range(steps):
+            for _ in range(substeps):
+                cur_lat, cur_lon = from_local_km(lat, lon, pos[:, 0], pos[:, 1])
+                val = self.sample(cur_lat, cur_lon, level=level).astype(np.float64)
+                ac, as_ = val[:, 3], val[:, 4]
+                strong = (np.hypot(ac, as_) >= min_axis_kmh) & (speed > 0)
+                angle = 0.5 * np.arctan2(as_, ac)
+                axis = np.stack([np.cos(angle), np.sin(angle)], axis=1)
+                sign = np.where(np.sum(axis * vel, axis=1) < 0, -1.0, 1.0)[:, None]
+                vel = np.where(strong[:, None], sign * axis * speed[:, None], vel)
+                pos = pos + vel * dt_h
+            out[:, step] = pos
+        return out
 
     def level_for(self, cell_km: float) -> int:
         """The pyramid level a patch of ``cell_km`` cells samples: the coarsest not above it."""

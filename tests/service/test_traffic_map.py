@@ -281,3 +281,29 @@ def test_tiled_lookup_equals_a_dense_reference(seed: int, bearing: float) -> Non
         he, hn = h
         v_right = (ref[..., 1] * hn - ref[..., 2] * he) / VELOCITY_SCALE_KMH
         np.testing.assert_allclose(got[V_RIGHT], v_right, atol=1e-4)
+
+
+def test_follow_lanes_turns_with_a_bending_lane() -> None:
+    """A quarter circle of radius 20 km from northward to eastward; a vessel entering it heading
+    north at 20 km/h follows the arc, where constant velocity runs straight on."""
+    theta = np.linspace(0.0, np.pi / 2, 400)
+    e, n = 20.0 - 20.0 * np.cos(theta), 20.0 * np.sin(theta)
+    lat, lon = from_local_km(40.0, -70.0, e, n)
+    ve, vn = 20.0 * np.sin(theta), 20.0 * np.cos(theta)
+    tmap = TrafficMap.build(lat, lon, ve, vn)
+    moves = tmap.follow_lanes([40.0], [-70.0], [[0.0, 20.0]], steps=1, substeps=20)
+    assert moves.shape == (1, 1, 2)
+    on_arc = np.array([20.0 - 20.0 * np.cos(1.0), 20.0 * np.sin(1.0)])  # 20 km along it
+    assert np.linalg.norm(moves[0, 0] - on_arc) < 4.0
+    assert np.linalg.norm(np.array([0.0, 20.0]) - on_arc) > 9.0  # what constant velocity misses
+    # Without traffic (or stopped) it is constant velocity (or stay-put).
+    far = tmap.follow_lanes([10.0, 40.0], [10.0, -70.0], [[3.0, 4.0], [0.0, 0.0]])
+    np.testing.assert_allclose(far[0], [[3.0, 4.0], [6.0, 8.0], [9.0, 12.0], [12.0, 16.0]])
+    np.testing.assert_allclose(far[1], 0.0)
+
+
+def test_follow_lanes_keeps_direction_along_a_two_way_lane() -> None:
+    tmap = TrafficMap.build(*lane(40.0, -70.0, 45.0, 20.0, two_way=True))
+    b = np.radians(45.0)
+    sw = tmap.follow_lanes([40.0], [-70.0], [[-10 * np.sin(b), -8 * np.cos(b)]], steps=1)
+    assert sw[0, 0, 0] < -5.0 and sw[0, 0, 1] < -5.0  # south-west, not flipped
