@@ -1,5 +1,5 @@
-# The production-shaped stack: API + Redis (append-only) + PostgreSQL + Prometheus.
-#   export POSTGRES_PASSWORD=... REDIS_PASSWORD=...    # required: compose refuses to start without
+# The production-shaped stack: API + Redis (append-only) + PostgreSQL + Prometheus + Grafana.
+#   export POSTGRES_PASSWORD=... REDIS_PASSWORD=... GRAFANA_ADMIN_PASSWORD=...  # required
 #   docker compose up --build -d
 # See docs/operations.md. Ports are published on loopback only; put a TLS proxy in front.
 name: vts-forecast
@@ -94,7 +94,35 @@ services:
       retries: 5
     restart: unless-stopped
 
+  # Dashboards on http://127.0.0.1:3000 (user admin): ingest, latency, errors, model vs constant
+  # velocity by horizon and radius90_km coverage, provisioned from deploy/grafana/.
+  grafana:
+    image: grafana/grafana:11.1.0
+    environment:
+      GF_SECURITY_ADMIN_USER: admin
+      GF_SECURITY_ADMIN_PASSWORD: "${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD}"
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/vts-forecast.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/etc/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "127.0.0.1:3000:3000"
+    depends_on:
+      prometheus:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:3000/api/health"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+    restart: unless-stopped
+    security_opt:
+      - no-new-privileges:true
+
 volumes:
   redis-data:
   postgres-data:
   prometheus-data:
+  grafana-data:

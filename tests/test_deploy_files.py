@@ -258,3 +258,65 @@ print("ok")
         [sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120
     )
     assert run.returncode == 0 and run.stdout.strip().endswith("ok"), run.stderr[-2000:]
+
+
+GRAFANA = ROOT / "deploy" / "grafana"
+
+
+def test_grafana_is_provisioned_with_the_dashboard(compose: dict[str, Any]) -> None:
+    grafana = compose["services"]["grafana"]
+    assert grafana["depends_on"]["prometheus"]["condition"] == "service_healthy"
+    assert all(str(p).startswith("127.0.0.1:") for p in grafana["ports"])
+    mounts = dict(
+        v.rsplit(":", 1)[0].split(":", 1) for v in grafana["volumes"] if v.endswith(":ro")
+    )
+    assert mounts["./deploy/grafana/provisioning"] == "/etc/grafana/provisioning"
+    (source,) = yaml.safe_load((GRAFANA / "provisioning/datasources/prometheus.yml").read_text())[
+        "datasources"
+    ]
+    assert source["type"] == "prometheus" and source["url"] == "http://prometheus:9090"
+    (provider,) = yaml.safe_load((GRAFANA / "provisioning/dashboards/vts.yml").read_text())[
+        "providers"
+    ]
+    host_dir = {inside: host for host, inside in mounts.items()}[provider["options"]["path"]]
+    assert host_dir == "./deploy/grafana/dashboards"
+    home = grafana["environment"]["GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH"]
+    assert home.startswith(provider["options"]["path"] + "/")
+    assert (ROOT / host_dir / Path(home).name).is_file()
+    dashboard = json.loads((ROOT / host_dir / Path(home).name).read_text())
+    uids = {p["datasource"]["uid"] for p in dashboard["panels"] if p["type"] != "row"} | {
+        t["datasource"]["uid"] for p in dashboard["panels"] for t in p.get("targets", [])
+    }
+    assert uids == {source["uid"]}, "every panel queries the provisioned Prometheus"
+    assert "grafana-data" in compose["volumes"]
+
+
+def test_dashboard_shows_what_operators_watch_from_metrics_the_app_exposes(
+    tmp_path: Path,
+) -> None:
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.config import Settings
+
+    dashboard = json.loads((GRAFANA / "dashboards" / "vts-forecast.json").read_text())
+    panels = [p for p in dashboard["panels"] if p["type"] != "row"]
+    titles = " ".join(p["title"].lower() for p in panels)
+    for topic in ("ingested", "latency", "5xx", "constant velocity", "coverage"):
+        assert topic in titles, f"no panel about {topic}"
+    ids = [p["id"] for p in dashboard["panels"]]
+    assert len(ids) == len(set(ids))
+    exprs = [t["expr"] for p in panels for t in p["targets"]]
+    # Model against constant velocity at every horizon, and coverage by horizon.
+    for h in range(1, 5):
+        assert any(f'horizon_h="{h}"' in e and "vts_forecast_error_km" in e for e in exprs)
+    assert any(
+        "vts_forecast_within_radius_total" in e and "vts_forecast_scored_total" in e for e in exprs
+    )
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'vts.sqlite3'}")
+    with TestClient(create_app(settings)) as client:
+        exposed = client.get("/metrics").text
+    types = set(re.findall(r"^# TYPE (vts_[a-z_]+)", exposed, re.M))
+    for name in {n for e in exprs for n in re.findall(r"\b(vts_[a-z_]+)", e)}:
+        base = re.sub(r"_(bucket|sum|count)$", "", name)
+        assert name in types or base in types, f"the dashboard uses {name}, not on /metrics"
