@@ -49,7 +49,7 @@ from torch import nn
 from service.core.ais import MAX_HORIZON_H
 from service.core.features import FeatureConfig, build_features, from_frame, to_frame
 from service.core.geodesy import from_local_km, haversine_km, to_local_km
-from service.core.traffic_map import C_MAP, TrafficMap
+from service.core.traffic_map import TrafficMap
 from training.data.dataset import ORIGIN, Windows, load_dataset, make_windows
 from training.data.traffic import out_of_fold_maps
 from training.evaluation.scoring import split_validation
@@ -91,12 +91,13 @@ def windows_of(points: pl.DataFrame) -> Windows:
 
 
 class Net(nn.Module):
-    """Small CNN: rasters (+ map channels) and the last move -> per horizon 1-4 h a gate between
-    constant velocity and stay-put and a correction (right, forward):
-    ``move_k = sigmoid(g_k) * k * last_move + correction_k``."""
+    """Small CNN: rasters (+ map channels) and the last move -> per horizon 1-4 h a softmax over
+    the priors (constant velocity, optionally lane following) and stay-put, plus a correction
+    (right, forward): ``move_k = sum_p w_kp * prior_kp + correction_k``."""
 
-    def __init__(self, in_channels: int, grid_n: int) -> None:
+    def __init__(self, in_channels: int, grid_n: int, n_priors: int = 1) -> None:
         super().__init__()
+        self.n_priors = n_priors
         self.conv = nn.Sequential(
             nn.Conv2d(in_channels, 16, 3, padding=1),
             nn.ReLU(),
@@ -108,15 +109,19 @@ class Net(nn.Module):
         )
         with torch.no_grad():
             width = self.conv(torch.zeros(1, in_channels, grid_n, grid_n)).shape[1]
-        self.head = nn.Sequential(nn.Linear(width + 2, 64), nn.ReLU(), nn.Linear(64, 3 * 4))
-        self.register_buffer("steps", torch.arange(1, 5, dtype=torch.float32))
+        extra = 2 * 4 * n_priors
+        self.head = nn.Sequential(
+            nn.Linear(width + extra, 64), nn.ReLU(), nn.Linear(64, (n_priors + 1 + 2) * 4)
+        )
 
-    def forward(self, x: torch.Tensor, prior: torch.Tensor) -> torch.Tensor:
-        """``[B, 4, 2]`` displacement from the origin at 1-4 h (right, forward) km."""
-        z = self.head(torch.cat([self.conv(x), prior / OUT_SCALE_KM], dim=1)).view(-1, 4, 3)
-        gate = torch.sigmoid(z[..., 0:1])
-        cv = self.steps[None, :, None] * prior[:, None, :]
-        return gate * cv + z[..., 1:] * OUT_SCALE_KM
+    def forward(self, x: torch.Tensor, priors: torch.Tensor) -> torch.Tensor:
+        """``[B, 4, 2]`` displacement at 1-4 h (right, forward) km; priors ``[B, P, 4, 2]``."""
+        b = x.shape[0]
+        z = self.head(torch.cat([self.conv(x), priors.reshape(b, -1) / OUT_SCALE_KM], dim=1))
+        z = z.view(b, 4, self.n_priors + 3)
+        w = torch.softmax(z[..., : self.n_priors + 1], dim=-1)[..., : self.n_priors]  # [B, 4, P]
+        blend = (w[..., None] * priors.permute(0, 2, 1, 3)).sum(dim=2)
+        return blend + z[..., self.n_priors + 1 :] * OUT_SCALE_KM
 
 
 def cv_rf(part: Part) -> npt.NDArray[np.float64]:
@@ -143,8 +148,10 @@ def rmse(err: npt.NDArray[np.float64]) -> list[float]:
 
 def train_net(
     x_fit: npt.NDArray[np.float32],
+    pri_fit: npt.NDArray[np.float32],
     fit: Part,
     x_val: npt.NDArray[np.float32],
+    pri_val: npt.NDArray[np.float32],
     val: Part,
     *,
     seed: int,
@@ -158,10 +165,10 @@ def train_net(
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    net = Net(x_fit.shape[1], x_fit.shape[2])
+    net = Net(x_fit.shape[1], x_fit.shape[2], pri_fit.shape[1])
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
     xf = torch.from_numpy(x_fit)
-    pf = torch.from_numpy(fit.prior_km.astype(np.float32))
+    pf = torch.from_numpy(pri_fit)
     resid = fit.target_rf
     mask = torch.from_numpy(np.isfinite(resid).astype(np.float32))
     tf = torch.from_numpy(np.nan_to_num(resid).astype(np.float32))
@@ -182,7 +189,7 @@ def train_net(
             opt.zero_grad()
             loss.backward()
             opt.step()
-        score = float(np.mean(rmse(errors_km(val, predict(net, x_val, val)))))
+        score = float(np.mean(rmse(errors_km(val, predict(net, x_val, pri_val)))))
         if score < best:
             best, best_epoch, since = score, epoch, 0
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -195,11 +202,18 @@ def train_net(
     return net, best_epoch
 
 
-def predict(net: Net, x: npt.NDArray[np.float32], part: Part) -> npt.NDArray[np.float64]:
+def predict(
+    net: Net, x: npt.NDArray[np.float32], priors: npt.NDArray[np.float32]
+) -> npt.NDArray[np.float64]:
     net.eval()
     with torch.no_grad():
-        out = net(torch.from_numpy(x), torch.from_numpy(part.prior_km.astype(np.float32)))
+        out = net(torch.from_numpy(x), torch.from_numpy(priors))
     return out.numpy().astype(np.float64)
+
+
+def stack_priors(*priors: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
+    """``[S, P, 4, 2]`` float32 of ``[S, 4, 2]`` prior displacements."""
+    return np.ascontiguousarray(np.stack(priors, axis=1).astype(np.float32))
 
 
 def stack(part: Part, patches: npt.NDArray[np.float32] | None) -> npt.NDArray[np.float32]:
@@ -263,6 +277,22 @@ def main() -> int:
             return oof.patch(w.voyage_idx, lat, lon, part.heading, span_km=span)
         return full.patch(lat, lon, part.heading, span_km=span)
 
+    def lane_rf(part: Part, how: str) -> npt.NDArray[np.float64]:
+        """Lane following's 1-4 h displacement (right, forward), own speed from the last hour."""
+        w = part.windows
+        lat, lon = w.lat[:, ORIGIN], w.lon[:, ORIGIN]
+        vel_en = from_frame(part.prior_km, part.heading)  # km in the last hour = km/h
+        moves = np.zeros((len(w), MAX_HORIZON_H, 2))
+        fold = oof.fold_of(w.voyage_idx) if how == "oof" else np.full(len(w), -1)
+        for k in np.unique(fold):
+            rows = np.flatnonzero(fold == k)
+            tmap = full if k < 0 else oof.maps[int(k)]
+            moves[rows] = tmap.follow_lanes(lat[rows], lon[rows], vel_en[rows])
+        out: npt.NDArray[np.float64] = to_frame(moves, part.heading)
+        return out
+
+    lane_val, lane_test = lane_rf(val, "oof"), lane_rf(test, "full")
+
     result: dict[str, Any] = {
         "command": f"python -m training.evaluation.traffic_map_study --data {args.data} "
         f"--out {args.out} --seeds {args.seeds} --epochs {args.epochs} --spans {args.spans} "
@@ -277,20 +307,36 @@ def main() -> int:
         "baselines": {},
         "arms": {},
     }
-    for name, pred in (("constant_velocity", cv_rf), ("stay_put", lambda p: 0.0 * cv_rf(p))):
+    for name, pv, pt in (
+        ("constant_velocity", cv_rf(val), cv_rf(test)),
+        ("stay_put", 0.0 * cv_rf(val), 0.0 * cv_rf(test)),
+        ("lane_following", lane_val, lane_test),
+    ):
         result["baselines"][name] = {
-            "val": rmse(errors_km(val, pred(val))),
-            "test": rmse(errors_km(test, pred(test))),
-            "test_in_map": rmse(errors_km(test, pred(test))[covered]),
-            "test_outside_map": rmse(errors_km(test, pred(test))[~covered]),
+            "val": rmse(errors_km(val, pv)),
+            "test": rmse(errors_km(test, pt)),
+            "test_in_map": rmse(errors_km(test, pt)[covered]),
         }
 
-    def run_arm(name: str, how: str | None, span: float | None, drop: float = 0.0) -> float:
+    def run_arm(
+        name: str, how: str | None, span: float | None, drop: float = 0.0, lane: bool = False
+    ) -> float:
         """Train and score one arm over the seeds; returns its mean validation RMSE."""
+        if lane:
+            lane_fit = lane_rf(fit, "oof" if how != "leaky" else "full")
+            pf = stack_priors(cv_rf(fit), lane_fit)
+            pv = stack_priors(cv_rf(val), lane_val if how != "leaky" else lane_rf(val, "full"))
+            pt = stack_priors(cv_rf(test), lane_test)
+        else:
+            pf, pv, pt = (
+                stack_priors(cv_rf(fit)),
+                stack_priors(cv_rf(val)),
+                stack_priors(cv_rf(test)),
+            )
         runs: dict[str, list[list[float]]] = {"val": [], "test": [], "in": [], "out": [], "z": []}
         epochs_used = []
         for seed in seeds:
-            if how is None:
+            if how is None or span is None:
                 xf, xv, xt = stack(fit, None), stack(val, None), stack(test, None)
             else:
                 assert span is not None
@@ -299,27 +345,28 @@ def main() -> int:
                 xv = stack(val, patches(val, fit_how, span))
                 xt = stack(test, patches(test, "full", span))
             net, best_epoch = train_net(
-                xf, fit, xv, val, seed=seed, epochs=args.epochs, map_dropout=drop
+                xf, pf, fit, xv, pv, val, seed=seed, epochs=args.epochs, map_dropout=drop
             )
             epochs_used.append(best_epoch)
-            runs["val"].append(rmse(errors_km(val, predict(net, xv, val))))
-            err = errors_km(test, predict(net, xt, test))
+            runs["val"].append(rmse(errors_km(val, predict(net, xv, pv))))
+            err = errors_km(test, predict(net, xt, pt))
             runs["test"].append(rmse(err))
             runs["in"].append(rmse(err[covered]))
             runs["out"].append(rmse(err[~covered]))
-            if how is not None:
+            if xt.shape[1] > 10:
                 zeroed = xt.copy()
                 zeroed[:, 10:] = 0.0
-                runs["z"].append(rmse(errors_km(test, predict(net, zeroed, test))))
+                runs["z"].append(rmse(errors_km(test, predict(net, zeroed, pt))))
         arm: dict[str, Any] = {
-            "in_channels": 10 + (0 if how is None else C_MAP),
+            "in_channels": xt.shape[1],
+            "lane_prior": lane,
             "map_dropout": drop,
             "best_epochs": epochs_used,
             "val": summary(runs["val"]),
             "test": summary(runs["test"]),
             "test_in_map": summary(runs["in"]),
         }
-        if (~covered).any():
+        if (~covered).sum() >= 20:
             arm["test_outside_map"] = summary(runs["out"])
         if runs["z"]:
             arm["test_map_zeroed"] = summary(runs["z"])
@@ -333,6 +380,8 @@ def main() -> int:
     result["chosen_span_km"] = best_span
     run_arm(f"rasters+map span {best_span:g} km, map dropout 0.5", "oof", best_span, drop=0.5)
     run_arm(f"rasters+map (leaky) span {best_span:g} km", "leaky", best_span)
+    run_arm("rasters + lane-following prior", "oof", None, lane=True)
+    run_arm("rasters + lane-following prior (leaky)", "leaky", None, lane=True)
     result["wall_s"] = round(time.perf_counter() - started, 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
