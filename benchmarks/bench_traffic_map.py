@@ -11,7 +11,8 @@ training part of each split of the bundled tracktable files, and measures
   channels should be empty);
 * the map's size (file bytes, occupied cells) and build time;
 * the cost of :meth:`TrafficMap.patch` per call at batch 1 and 1,000 (16 x 16 and 8 x 8 patches,
-  span 55.56 km as the rasters), on this machine, median of repeats.
+  span 55.56 km as the rasters) and of :meth:`TrafficMap.follow_lanes` (4 h, 6 substeps per hour),
+  on this machine, median of repeats, with the load average (the machine is shared).
 
     python benchmarks/bench_traffic_map.py [--data var/dataset] [--out reports/traffic-map-bench]
 
@@ -22,9 +23,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -55,9 +58,7 @@ def coverage(tmap: TrafficMap, windows: Windows, *, grid_n: int = 16) -> dict[st
     for k in range(1, 5):
         ok = np.isfinite(lat[:, ORIGIN + k])
         future[f"{k}h"] = float(tmap.covers(lat[ok, ORIGIN + k], lon[ok, ORIGIN + k]).mean())
-    feats = build_features(
-        lat[:, : ORIGIN + 1], lon[:, : ORIGIN + 1], FeatureConfig(grid_n=grid_n)
-    )
+    feats = build_features(lat[:, : ORIGIN + 1], lon[:, : ORIGIN + 1], FeatureConfig(grid_n=grid_n))
     patches = tmap.patch(lat[:, ORIGIN], lon[:, ORIGIN], feats.heading, grid_n=grid_n)
     nonzero = (patches[:, 0] > 0).reshape(len(windows), -1)
     return {
@@ -94,6 +95,17 @@ def cost_ms(
     return float(np.median(times) * 1e3)
 
 
+def median_ms(call: Callable[[], object], repeats: int) -> float:
+    """Median ms of ``call`` over repeats (after a warm-up)."""
+    call()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        call()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times) * 1e3)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=Path("var/dataset"))
@@ -102,8 +114,7 @@ def main() -> int:
     dataset = load_dataset(args.data)
     points = dataset.points
     result: dict[str, Any] = {
-        "command": "python benchmarks/bench_traffic_map.py "
-        f"--data {args.data} --out {args.out}",
+        "command": f"python benchmarks/bench_traffic_map.py --data {args.data} --out {args.out}",
         "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
         "offsets_min": list(OFFSETS_MIN),
     }
@@ -159,6 +170,14 @@ def main() -> int:
         for n in (16, 8)
         for b in (1, 1000)
     }
+    velocity = heading * 15.0  # km/h along each window's forward axis
+    result["follow_lanes_cost_ms"] = {
+        f"ny_map_b{b}": median_ms(
+            lambda b=b: tmap.follow_lanes(lat[:b], lon[:b], velocity[:b]), 100 if b == 1 else 5
+        )
+        for b in (1, 1000)
+    }
+    result["load_average"] = list(os.getloadavg())
 
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
