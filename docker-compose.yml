@@ -40,6 +40,42 @@ services:
     security_opt:
       - no-new-privileges:true
 
+  # AIS from a live NMEA 0183 stream into the API (`vts feed`, the same image; README "Live AIS").
+  # Point the source at your receiver or network stream (tcp://host:port; or udp://:port with
+  # that port published), create a key (vts keys create --name feed --scope ingest) and uncomment.
+  # feed:
+  #   image: vts-forecast:latest
+  #   command:
+  #     - python
+  #     - -m
+  #     - service.cli
+  #     - feed
+  #     - tcp://ais-receiver.example:10110
+  #     - --api
+  #     - http://api:8000
+  #     - --metrics-port
+  #     - "9108"
+  #     - --metrics-host
+  #     - 0.0.0.0
+  #   environment:
+  #     VTS_API_KEY: "${VTS_FEED_API_KEY:?set VTS_FEED_API_KEY (an ingest key)}"
+  #   depends_on:
+  #     api:
+  #       condition: service_healthy
+  #   healthcheck:
+  #     test:
+  #       - CMD
+  #       - python
+  #       - -c
+  #       - "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:9108/metrics', timeout=2).status != 200)"
+  #     interval: 15s
+  #     timeout: 3s
+  #     retries: 3
+  #   restart: unless-stopped
+  #   read_only: true
+  #   security_opt:
+  #     - no-new-privileges:true
+
   redis:
     image: redis:7.2-alpine
     environment:

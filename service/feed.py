@@ -168,16 +168,15 @@ class Pending:
         return len(self._items)
 
     def put(self, item: dict[str, Any], stop: threading.Event) -> bool:
-        """Add a report, waiting while the buffer is full; False when stopping."""
+        """Add a report, waiting while the buffer is full (not once stopping: a decoded report
+        is never dropped); False when stopping."""
         with self._cond:
             while len(self._items) >= self.limit and not stop.is_set():
                 self._cond.wait(0.2)
-            if stop.is_set():
-                return False
             self._items.append(item)
             if len(self._items) == 1 or len(self._items) % 100 == 0:
                 self._cond.notify_all()
-            return True
+            return not stop.is_set()
 
     def close(self) -> None:
         with self._cond:
@@ -372,8 +371,8 @@ class Feed:
                     if first is None:
                         first = (time.monotonic(), report.t_s)
                     ahead = first[0] + (report.t_s - first[1]) - time.monotonic()
-                    if ahead > 0 and self.stop.wait(ahead):
-                        return
+                    if ahead > 0:
+                        self.stop.wait(ahead)  # a stop ends the wait; the report is still kept
                 if not self.pending.put(report_body(report), self.stop):
                     return
         except BaseException as exc:  # reported by the poster, which then exits non-zero

@@ -174,7 +174,7 @@ class NmeaDecoder:
     ship_types: dict[int, int] = field(default_factory=dict)
     """MMSI -> ship type, from every static message (and type 19) seen so far."""
     _pending: dict[tuple[int, int | None, str], _Pending] = field(default_factory=dict)
-    _pghp_time: int | None = None
+    _pghp_line: bytes | None = None
 
     def decode_line(
         self, raw_line: bytes | str, received_s: int | None = None
@@ -184,31 +184,30 @@ class NmeaDecoder:
         counts.lines += 1
         line = raw_line.encode("latin-1") if isinstance(raw_line, str) else raw_line
         line = line.strip()
-        t_tag: int | None = None
+        tag = b""
         if line[:1] == b"\\":
             end = line.find(b"\\", 1)
             if end < 0:
                 counts.other_lines += 1
                 return None
-            t_tag = time_from_tag_block(line[1:end])
-            line = line[end + 1 :]
+            tag, line = line[1:end], line[end + 1 :]
         if not _is_ais(line):
             if line.startswith(b"$PGHP"):
-                self._pghp_time = time_from_pghp(line)
+                self._pghp_line = line  # parsed only if the next sentence needs its time
             counts.other_lines += 1
             return None
         counts.sentences += 1
         star = line.rfind(b"*")
         sentence, suffix = (line[: star + 3], line[star + 3 :]) if star > 0 else (line, b"")
-        pghp_time, self._pghp_time = self._pghp_time, None
+        pghp_line, self._pghp_line = self._pghp_line, None
         if not _checksum_ok(sentence):
             counts.bad_checksum += 1
             return None
-        t_s, source = t_tag, "tag_block"
+        t_s, source = (time_from_tag_block(tag) if tag else None), "tag_block"
         if t_s is None:
-            t_s, source = time_from_suffix(suffix), "uscg"
-        if t_s is None:
-            t_s, source = pghp_time, "pghp"
+            t_s, source = time_from_suffix(suffix) if suffix else None, "uscg"
+        if t_s is None and pghp_line is not None:
+            t_s, source = time_from_pghp(pghp_line), "pghp"
         if t_s is None:
             t_s, source = received_s, "received" if received_s is not None else "none"
         try:

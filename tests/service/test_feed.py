@@ -30,7 +30,8 @@ from tests.service.feed_harness import (
     wait_until,
 )
 
-DATA = Path(__file__).resolve().parents[1] / "data"
+REPO = Path(__file__).resolve().parents[2]
+DATA = REPO / "tests" / "data"
 #: Two real logs with their own times ($PGHP), 1,014 + 162 position reports.
 DMA = gzip.decompress((DATA / "dma_ais_sample_2013-11-12_excerpt.txt.gz").read_bytes())
 STREAM = (DATA / "dma_aislib_stream_example_excerpt.txt").read_bytes()
@@ -130,7 +131,7 @@ def test_sigterm_posts_what_the_feed_holds(actor_path: Path, tmp_path: Path) -> 
         assert "posting what is held" in log
         held = recorder.count()
         assert 0 < held < 1_014  # what 3 s of the recording held, not the whole file
-        assert f"posted {held} " in log.splitlines()[-1]
+        assert f"decoded {held}, posted {held} " in log.splitlines()[-1]  # none left behind
 
 
 def test_udp_source_counts_bad_sentences_on_its_metrics(actor_path: Path, tmp_path: Path) -> None:
@@ -278,3 +279,47 @@ def test_a_multipart_part_waiting_over_ten_seconds_counts_as_incomplete() -> Non
     assert decoder.counts.incomplete_multipart == 1
     decoder.finish()
     assert decoder.counts.incomplete_multipart == 1  # counted once
+
+
+def test_the_feed_runs_on_the_service_dependencies_only() -> None:
+    """What the image holds: no training code, polars or torch behind ``vts feed``."""
+    blocked = ["torch", "polars", "pyarrow", "matplotlib", "scipy", "onnx", "training", "httpx"]
+    code = f"""
+import sys
+for name in {blocked!r}:
+    sys.modules[name] = None
+from service.cli import build_parser
+from service.feed import report_body
+from service.nmea import NmeaDecoder
+args = build_parser().parse_args(["feed", "udp://:10110", "--api", "http://api:8000"])
+assert args.func.__module__ == "service.feed"
+r = NmeaDecoder().decode_line(b"!AIVDM,1,1,,B,177KQJ5000G?tO`K>RA1wUbN0TKH,0*5C", received_s=0)
+print(report_body(r)["mmsi"])
+"""
+    run = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=60
+    )
+    assert run.returncode == 0 and run.stdout.strip() == "477553000", run.stderr[-2000:]
+
+
+def test_the_commented_compose_feed_service_is_valid_once_uncommented() -> None:
+    import re
+
+    import yaml
+
+    text = (REPO / "docker-compose.yml").read_text()
+    lines = text.splitlines()
+    start = lines.index("  # feed:")
+    end = next(i for i in range(start + 1, len(lines)) if not lines[i].startswith("  #   "))
+    uncommented = lines[:start] + ["  " + ln[4:] for ln in lines[start:end]] + lines[end:]
+    services = yaml.safe_load("\n".join(uncommented))["services"]
+    feed, api = services["feed"], services["api"]
+    assert feed["image"] == api["image"]
+    command = feed["command"]
+    assert command[:4] == ["python", "-m", "service.cli", "feed"]
+    assert command[command.index("--api") + 1] == "http://api:8000"
+    assert feed["depends_on"] == {"api": {"condition": "service_healthy"}}
+    port = command[command.index("--metrics-port") + 1]
+    assert f"127.0.0.1:{port}/metrics" in " ".join(feed["healthcheck"]["test"])
+    assert re.fullmatch(r"\$\{\w+:\?[^}]*\}", feed["environment"]["VTS_API_KEY"])
+    assert "ports" not in feed  # a TCP client; nothing to publish
