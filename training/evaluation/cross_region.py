@@ -473,6 +473,7 @@ def summarise_rotation(
     forecasts: dict[str, dict[str, Any]],
     seeds: dict[int, str],
     ablations: dict[str, str],
+    extra_labels: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Per method the RMSE and its ratio to the best prior; the CNN-PPO seeds' mean and spread;
     the ablation arms; the verdict."""
@@ -518,9 +519,44 @@ def summarise_rotation(
                 rmse_km[GATE],
                 rotation.bar,
             )
+    out["versus"] = _versus(samples, forecasts, [*seeds.values(), *extra_labels], best_names)
     if GATE in rmse_km:
         out["prior_gate_verdict"] = verdict(ratio[GATE], rmse_km[GATE], rmse_km[GATE], rotation.bar)
     out["ablations"] = {arm: name for arm, name in ablations.items() if name in rmse_km}
+    return out
+
+
+def _versus(
+    samples: SampleSet,
+    forecasts: dict[str, dict[str, Any]],
+    models: Sequence[str],
+    best_names: Sequence[str],
+) -> dict[str, Any]:
+    """Per model, RMSE minus the prior gate's and minus the best prior's (per horizon) with a 95 %
+    cluster-bootstrap interval over voyages (negative: the model is better)."""
+    from training.evaluation.comparison import bootstrap_rmse_difference
+
+    def dist(name: str) -> npt.NDArray[np.float64]:
+        f = forecasts[name]
+        return haversine_km(f["lat"], f["lon"], samples.true_lat, samples.true_lon)
+
+    out: dict[str, Any] = {}
+    best = np.stack([dist(n)[:, k] for k, n in enumerate(best_names)], axis=1)
+    for model in models:
+        if model not in forecasts:
+            continue
+        row: dict[str, Any] = {}
+        others = {"best prior": best}
+        if GATE in forecasts:
+            others[GATE] = dist(GATE)
+        for other, d_other in others.items():
+            diff, lo, hi = bootstrap_rmse_difference(dist(model), d_other, samples.groups)
+            row[other] = {
+                "diff_km": diff.tolist(),
+                "ci95_low_km": lo.tolist(),
+                "ci95_high_km": hi.tolist(),
+            }
+        out[model] = row
     return out
 
 
@@ -612,7 +648,9 @@ def evaluate_rotation(
             key,
             functools.partial(model_forecasts, onnx, judged),
         )
-    summary = summarise_rotation(rotation, judged, forecasts, seeds_done, ablations_done)
+    summary = summarise_rotation(
+        rotation, judged, forecasts, seeds_done, ablations_done, list(extra_models)
+    )
     summary["train"] = train_info
     summary["extra_models"] = {k: str(v) for k, v in extra_models.items()}
     return summary
@@ -704,6 +742,17 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
                 f"{_cells(cp['rmse_km_min'])} to {_cells(cp['rmse_km_max'])}; worst seed's "
                 f"ratio {_cells(cp['ratio_worst_seed'])}.",
             ]
+        for model, row in r.get("versus", {}).items():
+            parts = []
+            for other, d in row.items():
+                cells = " / ".join(
+                    f"{a:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+                    for a, lo, hi in zip(
+                        d["diff_km"], d["ci95_low_km"], d["ci95_high_km"], strict=True
+                    )
+                )
+                parts.append(f"vs {other}: {cells}")
+            lines += ["", f"{model}, RMSE difference km (95 % CI over voyages) " + "; ".join(parts)]
         if r.get("ablations") and r.get("cnn_ppo"):
             lines += [
                 "",
