@@ -1,8 +1,9 @@
 """Live verification: every logged forecast point is scored once against the track that came true.
 
 When a vessel's reports are ingested, its MMSI is queued (:meth:`ForecastVerifier.notify`, called
-by the ingest routes). About once a second the verifier reads the queued vessels' windows from the
-store (one round trip) and, in a worker thread, their logged forecasts with points not yet scored
+by the ingest routes). About once a second the verifier asks the database which queued vessels
+have logged forecasts with points not yet scored, reads only those vessels' windows from the store
+(one round trip) and, in a worker thread, scores their pending forecasts
 (:func:`service.db.repository.pending_forecasts`). A point is due once the vessel's latest report
 is ``settle_s`` past it (two window slots by default, so the stored fixes around the point are
 final: a later report in the same slot can no longer replace them); it is then scored against the
@@ -34,13 +35,18 @@ from typing import Any, Final
 
 import numpy as np
 
-from service.core.ais import MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.core.ais import VOYAGE_GAP_S
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
 from service.core.resample import hourly_history, interp_track
 from service.db.engine import Database
 from service.db.models import ForecastLogEntry
-from service.db.repository import claim_points, insert_scores, pending_forecasts
+from service.db.repository import (
+    claim_points,
+    insert_scores,
+    pending_forecasts,
+    vessels_with_pending,
+)
 from service.metrics import Metrics
 from service.window_store import Track, WindowStore
 
@@ -187,6 +193,7 @@ class ForecastVerifier:
         """Score rows this verifier committed (served points and references)."""
         self.lost_claims_total = 0
         """Forecasts another verifier claimed first."""
+        self._failing = False
 
     def notify(self, mmsis: Iterable[int]) -> None:
         """Queue vessels that have new reports (never blocks, never raises)."""
@@ -207,12 +214,25 @@ class ForecastVerifier:
         try:
             if self.before_cycle is not None:
                 await asyncio.to_thread(self.before_cycle)
-            tracks = await self.store.windows(mmsis)
-            return await asyncio.to_thread(self.score_tracks, tracks)
+            waiting = await asyncio.to_thread(self._waiting, mmsis)
+            written = 0
+            if waiting:
+                tracks = await self.store.windows(waiting)
+                written = await asyncio.to_thread(self.score_tracks, tracks)
         except Exception as exc:  # store or database down: keep them queued
             self._dirty.update(mmsis)
-            log.warning("verification cycle failed, will retry: %s", exc)
+            if not self._failing:
+                log.warning("verification cycle failed, will retry: %s", exc)
+            self._failing = True
             return 0
+        if self._failing:
+            log.info("verification: working again")
+        self._failing = False
+        return written
+
+    def _waiting(self, mmsis: list[int]) -> list[int]:
+        with self.database.session() as session:
+            return vessels_with_pending(session, mmsis=mmsis)
 
     def score_tracks(self, tracks: Mapping[int, Track]) -> int:
         """Score every pending forecast of these vessels against their tracks (one
@@ -221,11 +241,9 @@ class ForecastVerifier:
         if not tracks:
             return 0
         now = self.clock()
-        first_s = min(float(t.t_s[0]) for t in tracks.values())
-        since = datetime.fromtimestamp(first_s - MAX_HORIZON_H * STEP_S, UTC)
         written: list[dict[str, Any]] = []
         with self.database.session() as session:
-            for entry in pending_forecasts(session, mmsis=list(tracks), origin_since=since):
+            for entry in pending_forecasts(session, mmsis=list(tracks)):
                 result = score_entry(entry, tracks[entry.mmsi], now=now, settle_s=self.settle_s)
                 if result.through_h == entry.scored_h:
                     continue

@@ -158,23 +158,37 @@ def delete_forecasts_before(session: Session, *, cutoff: datetime) -> int:
 
 
 def pending_forecasts(
-    session: Session, *, mmsis: Sequence[int], origin_since: datetime, limit: int = 50_000
+    session: Session, *, mmsis: Sequence[int], limit: int = 50_000
 ) -> list[ForecastLogEntry]:
-    """Logged forecasts of ``mmsis`` with points not yet verified, origin at or after
-    ``origin_since``, oldest first (the (mmsi, origin_time) index)."""
+    """Logged forecasts of ``mmsis`` with points not yet verified, oldest first (the (mmsi,
+    origin_time) index)."""
     if not mmsis:
         return []
     query = (
         select(ForecastLogEntry)
         .where(
             ForecastLogEntry.mmsi.in_(list(mmsis)),
-            ForecastLogEntry.origin_time >= origin_since,
             ForecastLogEntry.scored_h < ForecastLogEntry.horizon_h,
         )
         .order_by(ForecastLogEntry.origin_time, ForecastLogEntry.id)
         .limit(limit)
     )
     return list(session.scalars(query))
+
+
+def vessels_with_pending(session: Session, *, mmsis: Sequence[int]) -> list[int]:
+    """Those of ``mmsis`` with at least one logged forecast not yet fully verified."""
+    if not mmsis:
+        return []
+    query = (
+        select(ForecastLogEntry.mmsi)
+        .where(
+            ForecastLogEntry.mmsi.in_(list(mmsis)),
+            ForecastLogEntry.scored_h < ForecastLogEntry.horizon_h,
+        )
+        .distinct()
+    )
+    return sorted(int(m) for m in session.scalars(query))
 
 
 def claim_points(session: Session, *, forecast_id: int, scored_h: int, through_h: int) -> bool:
