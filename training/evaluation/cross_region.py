@@ -385,6 +385,7 @@ def train_and_export(
     seed: int,
     ablate: Sequence[str] = (),
     train_args: str = "",
+    seed_flag: str = "--seed",
     log: Callable[[str], None] = _log,
 ) -> Path | None:
     """``vts train`` into ``run`` then ``vts export`` into ``model`` unless an exported model is
@@ -401,8 +402,7 @@ def train_and_export(
             str(dataset),
             "--out",
             str(run),
-            "--seed",
-            str(seed),
+            *([seed_flag, str(seed)] if seed_flag else []),
             *[x for name in ablate for x in ("--ablate", name)],
             *shlex.split(train_args),
         ]
@@ -589,6 +589,7 @@ def evaluate_rotation(
     train_args: str,
     extra_models: dict[str, Path],
     test_fraction: float = TIME_TEST_FRACTION,
+    seed_flag: str = "--seed",
 ) -> dict[str, Any]:
     """Everything for one rotation (resumable); its summary."""
     rot_dir = root / rotation.name
@@ -624,7 +625,13 @@ def evaluate_rotation(
     for label, run, model_dir, seed, ablate in arms:
         onnx = (
             train_and_export(
-                rot_dir / "dataset", run, model_dir, seed=seed, ablate=ablate, train_args=train_args
+                rot_dir / "dataset",
+                run,
+                model_dir,
+                seed=seed,
+                ablate=ablate,
+                train_args=train_args,
+                seed_flag=seed_flag,
             )
             if train
             else _find_onnx(model_dir)
@@ -786,6 +793,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--train", action="store_true", help="train and export missing models")
     parser.add_argument("--train-args", default="", help="extra arguments of vts train")
     parser.add_argument(
+        "--seed-flag", default="--seed", help="vts train's seed option ('' to pass none)"
+    )
+    parser.add_argument(
         "--model",
         action="append",
         default=[],
@@ -827,6 +837,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             train_args=args.train_args,
             extra_models=extra,
             test_fraction=args.test_fraction,
+            seed_flag=args.seed_flag,
         )
         summary["bar"] = rotation.bar
         summaries.append(summary)
