@@ -1,0 +1,86 @@
+"""``service.core.uncertainty``: situations, bins and the radius lookup on hand-built tables."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from service.core.ais import MAX_STEP_KM
+from service.core.geodesy import from_local_km, haversine_km
+from service.core.uncertainty import (
+    MethodCalibration,
+    RadiusCalibration,
+    Situation,
+    bin_index,
+    radius90_km,
+    situation_of,
+)
+
+
+def _track(east_km_per_h: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    lat, lon = [40.0], [-70.0]
+    for e in east_km_per_h:
+        la, lo = from_local_km(np.array([lat[-1]]), np.array([lon[-1]]), np.array([e]), np.zeros(1))
+        lat.append(float(la[0]))
+        lon.append(float(lo[0]))
+    return np.array([lat]), np.array([lon])
+
+
+def test_situation_speed_and_backtest_known_answers() -> None:
+    # 10 km/h east for two hours, then 4 km/h: constant velocity from 1 h ago was 6 km off.
+    lat, lon = _track([10.0, 10.0, 4.0])
+    s = situation_of(lat, lon, [3])
+    assert s.speed_km_h[0] == pytest.approx(4.0, rel=1e-3)
+    assert s.backtest_km[0] == pytest.approx(6.0, rel=1e-3)
+    # One hour of history: no back-test; under an hour: the reported SOG (kn -> km/h).
+    assert np.isnan(situation_of(lat, lon, [1]).backtest_km[0])
+    s0 = situation_of(lat, lon, [0], sog_kn=[10.0])
+    assert s0.speed_km_h[0] == pytest.approx(18.52) and np.isnan(s0.backtest_km[0])
+    assert np.isnan(situation_of(lat, lon, [0], sog_kn=[np.nan]).speed_km_h[0])
+
+
+def test_bins_with_unknown_last() -> None:
+    got = bin_index(np.array([0.0, 0.99, 1.0, 7.9, 8.0, 100.0, np.nan]), [1.0, 8.0])
+    assert got.tolist() == [0, 0, 1, 1, 2, 2, 3]
+
+
+def _table() -> RadiusCalibration:
+    # 4 speed bins (3 + unknown) x 4 back-test bins (3 + unknown); two horizons.
+    cells: list[list[list[float] | None]] = [[None] * 4 for _ in range(4)]
+    cells[0][0] = [1.0, 2.0]
+    cells[2][2] = [30.0, 40.0]
+    return RadiusCalibration(
+        horizons_h=2,
+        methods={
+            "cnn-ppo": MethodCalibration(
+                n=1000,
+                radius90_km=[10.0, 20.0],
+                by_speed=[[3.0, 4.0], None, [25.0, 35.0], None],
+                by_cell=cells,
+                n_by_cell=[[0] * 4 for _ in range(4)],
+            )
+        },
+    )
+
+
+def test_lookup_cell_then_speed_row_then_overall_then_bound() -> None:
+    table = _table()
+    situation = Situation(
+        speed_km_h=np.array([0.1, 0.1, 20.0, 20.0, 3.0, np.nan]),
+        backtest_km=np.array([0.1, 3.0, 6.0, np.nan, 1.0, np.nan]),
+    )
+    lat = np.full((6, 2), 40.1)
+    lon = np.full((6, 2), -70.0)
+    origin_lat, origin_lon = np.full(6, 40.0), np.full(6, -70.0)
+    r = radius90_km(table, "cnn-ppo", situation, lat, lon, origin_lat, origin_lon)
+    bound = MAX_STEP_KM * np.arange(1, 3) + haversine_km(40.0, -70.0, 40.1, -70.0)
+    np.testing.assert_allclose(r[0], [1.0, 2.0])  # its cell
+    np.testing.assert_allclose(r[1], [3.0, 4.0])  # thin cell: the speed row
+    np.testing.assert_allclose(r[2], [30.0, 40.0])
+    np.testing.assert_allclose(r[3], [25.0, 35.0])  # unknown back-test: the speed row
+    np.testing.assert_allclose(r[4], [10.0, 20.0])  # thin cell and row: overall
+    np.testing.assert_allclose(r[5], bound)  # unknown speed, no data for it: the 30 kn bound
+    # A method the table lacks, and no table at all: the bound.
+    for t, m in ((table, "dead-reckoning"), (None, "cnn-ppo")):
+        got = radius90_km(t, m, situation, lat, lon, origin_lat, origin_lon)
+        np.testing.assert_allclose(got, np.tile(bound, (6, 1)))
