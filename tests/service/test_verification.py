@@ -118,3 +118,9 @@ def test_a_point_not_yet_reached_waits_and_a_gap_is_passed_over(
     assert got["constant-velocity"]["1"]["rmse_km"] == pytest.approx(
         got[REFERENCE_METHOD]["1"]["rmse_km"], abs=1e-9
     )
+
+
+def test_verification_needs_the_read_scope() -> None:
+    from service.auth import required_scope
+
+    assert required_scope("GET", "/v1/verification", metrics_require_key=False) == "read"
