@@ -59,7 +59,8 @@ def test_forecast_points_are_scored_once_against_the_later_track(
     ingest(client, later(MMSI, 960, 1000))  # more reports score nothing twice
     drain(client)
     t, lat, lon = track_of(client, MMSI)
-    answer = client.get("/v1/verification", params={"since": since.isoformat()}).json()
+    interval = {"since": since.isoformat(), "until": (since + timedelta(hours=1)).isoformat()}
+    answer = client.get("/v1/verification", params=interval).json()
     assert set(answer) == {"since", "until", "by_method"}
     assert set(answer["by_method"]) == {"cnn-ppo", REFERENCE_METHOD}
     for k, p in enumerate(forecast["points"]):
@@ -93,7 +94,7 @@ def test_forecast_points_are_scored_once_against_the_later_track(
     # A restart (new process state, same database) answers the same.
     client.__exit__(None, None, None)
     again = make_client(database_url=url)
-    assert again.get("/v1/verification", params={"since": since.isoformat()}).json() == answer
+    assert again.get("/v1/verification", params=interval).json() == answer
 
 
 def test_a_point_not_yet_reached_waits_and_a_gap_is_passed_over(
