@@ -372,7 +372,13 @@ def model_forecasts(model: Path, judged: Judged) -> dict[str, Any]:
     }
 
 
+#: The ``vts`` command the rotations train and export with ("" = this environment's).
+VTS_COMMAND: list[str] = []
+
+
 def _vts() -> list[str]:
+    if VTS_COMMAND:
+        return list(VTS_COMMAND)
     exe = Path(sys.executable).parent / "vts"
     return [str(exe)] if exe.is_file() else [sys.executable, "-m", "service.cli"]
 
@@ -793,6 +799,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--train", action="store_true", help="train and export missing models")
     parser.add_argument("--train-args", default="", help="extra arguments of vts train")
     parser.add_argument(
+        "--vts",
+        default="",
+        help="command that runs vts for training/export (default: this environment's vts)",
+    )
+    parser.add_argument(
         "--seed-flag", default="--seed", help="vts train's seed option ('' to pass none)"
     )
     parser.add_argument(
@@ -806,6 +817,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--conclusion", default="", help="text of the report's last section")
     parser.add_argument("--model-status", default="", help="a line on what the CNN-PPO rows are")
     args = parser.parse_args(argv)
+    VTS_COMMAND[:] = shlex.split(args.vts)
     from training.commands.train import json_ready
     from training.provenance import code_revision
 
