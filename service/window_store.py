@@ -442,9 +442,14 @@ def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
 #: KEYS[1] window sorted set, KEYS[2] the vessel's forecast-cache hash (its field ``g``, the
 #: window generation, is incremented when a fix is stored). ARGV: window_s, resolution_s, ttl_s,
 #: max_speed_kn, reset_after_gap_s, max_course_change_deg, course_flip_window_s, the fixes'
-#: packed records concatenated. Returns one
-#: string of 13-byte results per fix (RESULT_DTYPE): the result code, floor(10 x implied speed kn
-#: or course change deg), the neighbour's t_s.
+#: packed records concatenated. Returns one string of 13-byte results per fix (RESULT_DTYPE):
+#: the result code, floor(10 x implied speed kn or course change deg), the neighbour's t_s.
+#: A call with more than two fixes reads the window once (one ZRANGE), applies every fix to it
+#: in Lua arrays (binary search; the same rules in the same order as the in-process store) and
+#: writes back only the difference (one ZREM, one ZADD): a few commands per vessel and call
+#: instead of about seven per fix (7.6 against 18-21 us of Redis CPU per report for the real
+#: day in 10,000-report batches). One or two fixes take targeted commands per fix, which is
+#: cheaper than reading the whole window.
 WINDOW_SCRIPT: Final = """
 local key = KEYS[1]
 local window_s = tonumber(ARGV[1])
@@ -455,6 +460,7 @@ local gap = tonumber(ARGV[5])
 local maxturn = tonumber(ARGV[6])
 local flip_s = tonumber(ARGV[7])
 local R = 6371.004
+local SMALL = 2
 local function pos(m)
   local t, la, lo = struct.unpack('<I4i4i4', m)
   return t, la / 1e7, lo / 1e7
@@ -471,10 +477,6 @@ local function speed(t1, la1, lo1, t2, la2, lo2)
   if dt == 0 then return 1e9 end
   return d / 1.852 / dt
 end
-local top = redis.call('ZREVRANGE', key, 0, 0)[1]
-local latest = nil
-if top then latest = pos(top) end
-local out = {}
 local function cog(m)
   local c = struct.unpack('<I2', string.sub(m, 15, 16))
   return c
@@ -484,33 +486,113 @@ local function turn(m1, m2)
   if c1 == 65535 or c2 == 65535 then return 0 end
   return math.abs((c2 - c1 + 1800) % 3600 - 1800) / 10
 end
-local batch = ARGV[8]
+local out = {}
 local stored = false
-for off = 1, #batch, 21 do
-  local m = string.sub(batch, off, off + 20)
-  local t, la, lo = pos(m)
-  local code, info, nt = 0, 0, 0
-  if latest and t < latest - window_s and
-     redis.call('ZRANGEBYSCORE', key, t, latest - window_s, 'LIMIT', 0, 1)[1] then
-    code, nt = 3, latest
-  else
-    local same = redis.call('ZRANGEBYSCORE', key, t, t)[1]
-    if same then
-      if string.sub(same, 5, 12) == string.sub(m, 5, 12) then code = 1 else code = 4 end
+local batch = ARGV[8]
+local latest = nil
+if #batch <= 21 * SMALL then
+  -- Few fixes: targeted commands per fix (no full read of the window).
+  local top = redis.call('ZREVRANGE', key, 0, 0)[1]
+  if top then latest = pos(top) end
+  for off = 1, #batch, 21 do
+    local m = string.sub(batch, off, off + 20)
+    local t, la, lo = pos(m)
+    local code, info, nt = 0, 0, 0
+    if latest and t < latest - window_s and
+       redis.call('ZRANGEBYSCORE', key, t, latest - window_s, 'LIMIT', 0, 1)[1] then
+      code, nt = 3, latest
     else
-      local nb = {
-        redis.call('ZREVRANGEBYSCORE', key, '(' .. t, '-inf', 'LIMIT', 0, 1)[1],
-        redis.call('ZRANGEBYSCORE', key, '(' .. t, '+inf', 'LIMIT', 0, 1)[1],
-      }
-      for j = 1, 2 do
-        if code == 0 and nb[j] then
-          local t2, la2, lo2 = pos(nb[j])
+      local same = redis.call('ZRANGEBYSCORE', key, t, t)[1]
+      if same then
+        if string.sub(same, 5, 12) == string.sub(m, 5, 12) then code = 1 else code = 4 end
+      else
+        local nb = {
+          redis.call('ZREVRANGEBYSCORE', key, '(' .. t, '-inf', 'LIMIT', 0, 1)[1],
+          redis.call('ZRANGEBYSCORE', key, '(' .. t, '+inf', 'LIMIT', 0, 1)[1],
+        }
+        for j = 1, 2 do
+          if code == 0 and nb[j] then
+            local t2, la2, lo2 = pos(nb[j])
+            if math.abs(t2 - t) <= gap then
+              local v = speed(t2, la2, lo2, t, la, lo)
+              if v > vmax then
+                code, info, nt = 5, math.floor(v * 10), t2
+              else
+                local c = turn(nb[j], m)
+                if math.abs(t2 - t) <= flip_s and c > maxturn then
+                  code, info, nt = 6, math.floor(c * 10 + 0.5), t2
+                end
+              end
+            end
+          end
+        end
+        if code == 0 then
+          local s0 = math.floor(t / res) * res
+          local inslot = redis.call('ZRANGEBYSCORE', key, s0, '(' .. (s0 + res))
+          for _, e in ipairs(inslot) do
+            if pos(e) > t then code = 2 end
+          end
+          if code == 0 then
+            if #inslot > 0 then redis.call('ZREM', key, unpack(inslot)) end
+            redis.call('ZADD', key, t, m)
+            stored = true
+            if (not latest) or t > latest then latest = t end
+            local first = redis.call('ZREVRANGEBYSCORE', key, latest - window_s, '-inf',
+                                     'LIMIT', 0, 1, 'WITHSCORES')[2]
+            if first then redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. first) end
+          end
+        end
+      end
+    end
+    out[#out + 1] = struct.pack('<BdI4', code, info, nt)
+  end
+else
+  -- The window as parallel arrays T (times, ascending) and M (members).
+  local M = redis.call('ZRANGE', key, 0, -1)
+  local T = {}
+  local orig = {}
+  for k = 1, #M do
+    T[k] = struct.unpack('<I4', M[k])
+    orig[M[k]] = true
+  end
+  -- First index whose time is >= x (#T + 1 when none).
+  local function lower(x)
+    local lo, hi = 1, #T + 1
+    while lo < hi do
+      local mid = math.floor((lo + hi) / 2)
+      if T[mid] < x then lo = mid + 1 else hi = mid end
+    end
+    return lo
+  end
+  local function drop(first, last)
+    for _ = first, last do
+      table.remove(T, first)
+      table.remove(M, first)
+    end
+  end
+  latest = T[#T]
+  for off = 1, #batch, 21 do
+    local m = string.sub(batch, off, off + 20)
+    local t, la, lo = pos(m)
+    local code, info, nt = 0, 0, 0
+    local k = lower(t)
+    if latest and t < latest - window_s and k <= #T and T[k] <= latest - window_s then
+      code, nt = 3, latest
+    elseif k <= #T and T[k] == t then
+      if string.sub(M[k], 5, 12) == string.sub(m, 5, 12) then code = 1 else code = 4 end
+    else
+      local nb = {}
+      if k > 1 then nb[#nb + 1] = k - 1 end
+      if k <= #T then nb[#nb + 1] = k end
+      for _, j in ipairs(nb) do
+        if code == 0 then
+          local t2, la2, lo2 = pos(M[j])
           if math.abs(t2 - t) <= gap then
             local v = speed(t2, la2, lo2, t, la, lo)
             if v > vmax then
               code, info, nt = 5, math.floor(v * 10), t2
             else
-              local c = turn(nb[j], m)
+              local c = turn(M[j], m)
               if math.abs(t2 - t) <= flip_s and c > maxturn then
                 code, info, nt = 6, math.floor(c * 10 + 0.5), t2
               end
@@ -520,23 +602,46 @@ for off = 1, #batch, 21 do
       end
       if code == 0 then
         local s0 = math.floor(t / res) * res
-        local inslot = redis.call('ZRANGEBYSCORE', key, s0, '(' .. (s0 + res))
-        for _, e in ipairs(inslot) do
-          if pos(e) > t then code = 2 end
+        local slo, shi = lower(s0), lower(s0 + res)
+        for e = slo, shi - 1 do
+          if T[e] > t then code = 2 end
         end
         if code == 0 then
-          if #inslot > 0 then redis.call('ZREM', key, unpack(inslot)) end
-          redis.call('ZADD', key, t, m)
+          drop(slo, shi - 1)
+          local at = lower(t)
+          table.insert(T, at, t)
+          table.insert(M, at, m)
           stored = true
           if (not latest) or t > latest then latest = t end
-          local first = redis.call('ZREVRANGEBYSCORE', key, latest - window_s, '-inf',
-                                   'LIMIT', 0, 1, 'WITHSCORES')[2]
-          if first then redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. first) end
+          -- Keep every fix from latest - window_s on, and the last one before.
+          local cut = lower(latest - window_s + 1) - 1
+          if cut > 1 then drop(1, cut - 1) end
         end
       end
     end
+    out[#out + 1] = struct.pack('<BdI4', code, info, nt)
   end
-  out[#out + 1] = struct.pack('<BdI4', code, info, nt)
+  if stored then
+    local keep = {}
+    for k = 1, #M do keep[M[k]] = true end
+    local gone = {}
+    for member in pairs(orig) do
+      if not keep[member] then gone[#gone + 1] = member end
+    end
+    for lo = 1, #gone, 1000 do
+      redis.call('ZREM', key, unpack(gone, lo, math.min(lo + 999, #gone)))
+    end
+    local add = {}
+    for k = 1, #M do
+      if not orig[M[k]] then
+        add[#add + 1] = T[k]
+        add[#add + 1] = M[k]
+      end
+    end
+    for lo = 1, #add, 1000 do
+      redis.call('ZADD', key, unpack(add, lo, math.min(lo + 999, #add)))
+    end
+  end
 end
 if stored then redis.call('HINCRBY', KEYS[2], 'g', 1) end
 if latest then
