@@ -194,6 +194,7 @@ class ForecastVerifier:
         self.lost_claims_total = 0
         """Forecasts another verifier claimed first."""
         self._failing = False
+        self._cycle = asyncio.Lock()
 
     def notify(self, mmsis: Iterable[int]) -> None:
         """Queue vessels that have new reports (never blocks, never raises)."""
@@ -205,8 +206,12 @@ class ForecastVerifier:
         return len(self._dirty)
 
     async def run_once(self) -> int:
-        """One cycle over the queued vessels; returns the score rows written. On a store or
-        database failure the vessels stay queued for the next cycle."""
+        """One cycle over the queued vessels (after any cycle in flight); returns the score rows
+        written. On a store or database failure the vessels stay queued for the next cycle."""
+        async with self._cycle:
+            return await self._run_cycle()
+
+    async def _run_cycle(self) -> int:
         if not self._dirty:
             return 0
         mmsis = sorted(self._dirty)[:MAX_VESSELS_PER_CYCLE]
@@ -270,10 +275,12 @@ class ForecastVerifier:
         return len(written)
 
     async def drain(self, *, timeout_s: float = 10.0) -> None:
-        """Run cycles until nothing is queued (tests, shutdown)."""
+        """Run cycles until nothing is queued and no cycle is in flight (tests, shutdown)."""
         deadline = asyncio.get_running_loop().time() + timeout_s
-        while self._dirty and asyncio.get_running_loop().time() < deadline:
+        while True:
             await self.run_once()
+            if not self._dirty or asyncio.get_running_loop().time() >= deadline:
+                return
 
     def start(self) -> None:
         """Start the background cycle (on the running event loop)."""
