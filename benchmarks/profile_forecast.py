@@ -84,10 +84,11 @@ async def call(app: Any, method: str, path: str, body: bytes = b"") -> tuple[int
 
 
 def top(profile: cProfile.Profile, n: int) -> str:
-    """The ``n`` entries with the most cumulative time."""
+    """The ``n`` entries with the most cumulative time, then the ``n`` with the most own time."""
     buf = io.StringIO()
     stats = pstats.Stats(profile, stream=buf)
     stats.strip_dirs().sort_stats("cumulative").print_stats(n)
+    stats.sort_stats("tottime").print_stats(n)
     return buf.getvalue()
 
 

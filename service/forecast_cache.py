@@ -7,7 +7,9 @@ vessel that changes, in the same atomic step, whenever a fix is stored
 is served only while that generation is current. So an answer given after a report was accepted
 always starts from that report: never stale, whichever replica ingested it.
 
-Where the forecasts live follows the store:
+The model part of the key is its version and a digest of its sidecar (a recalibrated
+``radius90_km`` table with the same ONNX file is a new key). Where the forecasts live follows
+the store:
 
 - Redis (:class:`RedisCacheBackend`): in the vessel's hash ``{prefix}:{<mmsi>}:f`` beside its
   window (field ``g`` the generation, field ``h<horizon>`` the forecast as
@@ -34,9 +36,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import hashlib
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Final, Protocol
 
 import numpy as np
@@ -327,6 +330,21 @@ class ForecastCache:
 
     backend: CacheBackend
     metrics: Metrics | None = None
+    _model_keys: dict[int, tuple[object, str]] = field(default_factory=dict)
+
+    def model_key(self, policy: ServingPolicy | None) -> str:
+        """The model part of the cache key: its version and a digest of its sidecar, so that a
+        recalibrated sidecar (new ``radius90_km`` table, same ONNX and version) is a new key."""
+        if policy is None:
+            return NO_MODEL
+        known = self._model_keys.get(id(policy))
+        if known is not None and known[0] is policy:
+            return known[1]
+        card = getattr(policy, "card", None)
+        digest = hashlib.sha256(repr(card).encode()).hexdigest()[:12] if card is not None else ""
+        key = f"{policy.version}:{digest}" if digest else policy.version
+        self._model_keys[id(policy)] = (policy, key)
+        return key
 
     async def forecasts(
         self,
@@ -344,7 +362,7 @@ class ForecastCache:
         round trip. Computed forecasts go to ``sink``. Store errors are raised.
         """
         keys = list(dict.fromkeys(wanted))
-        model = policy.version if policy is not None else NO_MODEL
+        model = self.model_key(policy)
         found = await self.backend.lookup(keys, model)
         answers: dict[tuple[int, int], Served | None] = {}
         todo: dict[int, list[tuple[int, Lookup]]] = {}

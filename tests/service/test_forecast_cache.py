@@ -134,9 +134,11 @@ async def test_a_forecast_computed_while_a_report_arrives_is_not_cached(
     policy = OnnxPolicy(actor_path)
     async for store in _stores(kind):
         cache = ForecastCache(backend_for(store))
+        model = cache.model_key(policy)
+        assert model.startswith(policy.version + ":")
         await store.ingest([_fix(m) for m in range(0, 11 * 60, 6)], now_s=time.time())
         backend = cache.backend
-        (lookup,) = await backend.lookup([(MMSI, 4)], policy.version)
+        (lookup,) = await backend.lookup([(MMSI, 4)], model)
         assert lookup is not None and lookup.hit is None and lookup.track is not None
         # A report is accepted between the read and the write-back of the forecast ...
         (outcome,) = await store.ingest([_fix(11 * 60)], now_s=time.time())
@@ -146,8 +148,8 @@ async def test_a_forecast_computed_while_a_report_arrives_is_not_cached(
         # ... so the forecast from the older window is refused by the cache.
         assert lookup.generation is not None
         stale = Entry(MMSI, 4, lookup.generation, served)
-        assert await backend.put([stale], policy.version) == 0
-        (hit,) = await backend.lookup([(MMSI, 4)], policy.version)
+        assert await backend.put([stale], model) == 0
+        (hit,) = await backend.lookup([(MMSI, 4)], model)
         assert hit is not None and hit.hit is not None
         origin = orjson.loads(hit.hit.body)["origin"]["timestamp"]
         assert origin == format_timestamp(T0 + 60 * 11 * 60)
@@ -155,7 +157,7 @@ async def test_a_forecast_computed_while_a_report_arrives_is_not_cached(
         (other,) = await backend.lookup([(MMSI, 4)], "another-model")
         assert other is not None and other.hit is None
         # An unknown vessel is None, not a miss.
-        assert await backend.lookup([(MMSI + 1, 4)], policy.version) == [None]
+        assert await backend.lookup([(MMSI + 1, 4)], model) == [None]
 
 
 def test_a_large_batch_reuses_what_is_cached_and_recomputes_only_what_changed(
@@ -183,3 +185,17 @@ def test_a_large_batch_reuses_what_is_cached_and_recomputes_only_what_changed(
     changed = [k for k, (a, b) in enumerate(pairs) if a != b]
     assert changed == [170]
     assert again["forecasts"][170]["origin"]["timestamp"] == moved["timestamp"]
+
+
+def test_a_recalibrated_sidecar_is_a_new_model_key() -> None:
+    from types import SimpleNamespace
+
+    from service.forecast_cache import NO_MODEL, PassThroughBackend
+
+    cache = ForecastCache(PassThroughBackend(InProcessWindowStore()))
+    old = SimpleNamespace(version="v1", card={"calibration": [1.0, 2.0]})
+    new = SimpleNamespace(version="v1", card={"calibration": [1.0, 2.5]})
+    keys = {cache.model_key(old), cache.model_key(new)}  # type: ignore[arg-type]
+    assert len(keys) == 2 and all(k.startswith("v1:") for k in keys)
+    assert cache.model_key(old) == cache.model_key(old)  # type: ignore[arg-type]
+    assert cache.model_key(None) == NO_MODEL
