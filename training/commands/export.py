@@ -68,7 +68,12 @@ def add_calibration(onnx_path: Path, log: dict[str, Any], data: Path | None) -> 
     """Fit the ``radius90_km`` table on the run's validation windows and store it in the
     sidecar beside ``onnx_path``; returns the updated sidecar."""
     from service.predictor import OnnxPolicy
-    from training.evaluation.calibration import calibrate, service_forecaster, validation_windows
+    from training.evaluation.calibration import (
+        calibrate,
+        dataset_points,
+        service_forecaster,
+        validation_windows,
+    )
 
     root = data or Path(log.get("dataset", {}).get("root") or "var/dataset")
     if not (root / "manifest.json").is_file():
@@ -80,7 +85,7 @@ def add_calibration(onnx_path: Path, log: dict[str, Any], data: Path | None) -> 
     policy = OnnxPolicy(onnx_path)
     card = policy.card
     card.calibration = calibrate(
-        service_forecaster(policy),
+        service_forecaster(policy, points=dataset_points(root)),
         windows,
         source={
             "split": "validation voyages of vts train",

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+import polars as pl
 
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
 from service.core.geodesy import FloatArray, haversine_km
@@ -191,36 +192,86 @@ def calibrate(
     )
 
 
-def window_tracks(windows: Windows) -> list[Track]:
-    """Each window's 11 hourly history points as a stored window (SOG/COG at the origin only)."""
-    tracks = []
+def window_tracks(
+    windows: Windows, points: pl.DataFrame | None = None, *, step_s: int = 300
+) -> list[Track]:
+    """Each window's history as the service would hold it at the origin.
+
+    With ``points`` (the dataset's per-minute points): the voyage's points of the 10 h before the
+    origin every ``step_s`` seconds, ending at the origin (the window store's 300 s slots), with
+    their SOG/COG, so a model that reads the fine track (time since the last fix, current
+    velocity) sees what it sees online. Without: the window's 11 hourly points, SOG/COG at the
+    origin only.
+    """
     h = ORIGIN + 1
-    for i in range(len(windows)):
-        sog = np.full(h, np.nan)
-        cog = np.full(h, np.nan)
-        sog[-1], cog[-1] = windows.sog_kn[i], windows.cog_deg[i]
-        tracks.append(
-            Track(
-                mmsi=int(windows.mmsi[i]),
-                t_s=windows.t_s[i, :h].astype(np.float64),
-                lat_deg=windows.lat[i, :h].astype(np.float64),
-                lon_deg=windows.lon[i, :h].astype(np.float64),
-                sog_kn=sog,
-                cog_deg=cog,
-                heading_deg=np.full(h, np.nan),
-                vessel_type=None,
-                nav_status=None,
+    if points is None:
+        return [
+            _track(
+                int(windows.mmsi[i]),
+                windows.t_s[i, :h],
+                windows.lat[i, :h],
+                windows.lon[i, :h],
+                np.r_[np.full(h - 1, np.nan), windows.sog_kn[i]],
+                np.r_[np.full(h - 1, np.nan), windows.cog_deg[i]],
             )
-        )
+            for i in range(len(windows))
+        ]
+    cols = ["voyage_idx", "t_s", "lat", "lon", "sog_kn", "cog_deg"]
+    frame = points.select([c for c in cols if c in points.columns]).sort(["voyage_idx", "t_s"])
+    voyage = frame.get_column("voyage_idx").to_numpy()
+    t = frame.get_column("t_s").to_numpy().astype(np.float64)
+    lat = frame.get_column("lat").to_numpy()
+    lon = frame.get_column("lon").to_numpy()
+    nan = np.full(t.size, np.nan)
+    sog = frame.get_column("sog_kn").to_numpy() if "sog_kn" in frame.columns else nan
+    cog = frame.get_column("cog_deg").to_numpy() if "cog_deg" in frame.columns else nan
+    tracks = []
+    for i in range(len(windows)):
+        origin, first = float(windows.t_s[i, ORIGIN]), float(windows.t_s[i, 0])
+        v = int(windows.voyage_idx[i])
+        lo = int(np.searchsorted(voyage, v, side="left"))
+        hi = int(np.searchsorted(voyage, v, side="right"))
+        a = lo + int(np.searchsorted(t[lo:hi], first, side="left"))
+        b = lo + int(np.searchsorted(t[lo:hi], origin, side="right"))
+        sel = np.arange(a, b)
+        sel = sel[np.mod(origin - t[sel], step_s) == 0]
+        assert sel.size and t[sel[-1]] == origin, f"window {i}: origin not among the points"
+        tracks.append(_track(int(windows.mmsi[i]), t[sel], lat[sel], lon[sel], sog[sel], cog[sel]))
     return tracks
 
 
-def service_forecaster(policy: ServingPolicy, steps: int = MAX_HORIZON_H) -> Forecaster:
+def _track(
+    mmsi: int,
+    t_s: npt.ArrayLike,
+    lat: npt.ArrayLike,
+    lon: npt.ArrayLike,
+    sog: npt.ArrayLike,
+    cog: npt.ArrayLike,
+) -> Track:
+    t = np.asarray(t_s, np.float64)
+    return Track(
+        mmsi=mmsi,
+        t_s=t,
+        lat_deg=np.asarray(lat, np.float64),
+        lon_deg=np.asarray(lon, np.float64),
+        sog_kn=np.asarray(sog, np.float64),
+        cog_deg=np.asarray(cog, np.float64),
+        heading_deg=np.full(t.size, np.nan),
+        vessel_type=None,
+        nav_status=None,
+    )
+
+
+def service_forecaster(
+    policy: ServingPolicy, steps: int = MAX_HORIZON_H, *, points: pl.DataFrame | None = None
+) -> Forecaster:
     """The service's own forecasting (:func:`service.forecasting.forecast_tracks`) as a
-    forecaster: every window must get the model (10 h of history), never a fallback."""
+    forecaster on :func:`window_tracks` (from the dataset's ``points`` when given): every
+    window must get the model (10 h of history), never a fallback."""
 
     def forecast(windows: Windows) -> tuple[FloatArray, FloatArray]:
-        answers = forecast_tracks(tracks=window_tracks(windows), policy=policy, horizon_h=steps)
+        tracks = window_tracks(windows, points)
+        answers = forecast_tracks(tracks=tracks, policy=policy, horizon_h=steps)
         methods = {a.method for a in answers}
         assert methods <= {Method.CNN_PPO}, f"calibration windows got fallbacks: {methods}"
         lat = np.array([[p.lat_deg for p in a.points] for a in answers], np.float64)
@@ -242,6 +293,13 @@ def validation_windows(
     return val
 
 
+def dataset_points(data: Path) -> pl.DataFrame:
+    """The per-minute points of a prepared dataset (for :func:`window_tracks`)."""
+    from training.data.dataset import load_dataset
+
+    return load_dataset(data).points
+
+
 def calibrate_model_file(model_path: Path, data: Path, *, preset: str | None = None) -> Any:
     """Recalibrate an exported model's sidecar in place on its run's validation windows; returns
     the updated :class:`service.core.model_card.ModelCard`."""
@@ -256,7 +314,7 @@ def calibrate_model_file(model_path: Path, data: Path, *, preset: str | None = N
     windows = validation_windows(data, name, holdout_source=holdout)
     policy = OnnxPolicy(model_path)
     card.calibration = calibrate(
-        service_forecaster(policy),
+        service_forecaster(policy, points=dataset_points(data)),
         windows,
         source={
             "split": "validation voyages of vts train",

@@ -72,7 +72,11 @@ def rotation_report(
     table: RadiusCalibration | None = ModelCard.load(sidecar_path(model_path)).calibration
     if not held_out_model or table is None:
         windows = validation_windows(data, preset, holdout_source=source)
-        table = calibrate(service_forecaster(policy), windows, source={"holdout": source})
+        table = calibrate(
+            service_forecaster(policy, points=load_dataset(data).points),
+            windows,
+            source={"holdout": source},
+        )
     ds = load_dataset(data)
     voyages = ds.voyages.with_columns(
         pl.when(pl.col("source") == source)
@@ -111,7 +115,9 @@ def local_report(
     test_ids = own.get_column("voyage_idx").tail(own.height - n_cal).to_list()
     policy = OnnxPolicy(shipped)
     windows = make_windows(ds.points.filter(pl.col("voyage_idx").is_in(cal_ids)))
-    table = calibrate(service_forecaster(policy), windows, source={"local": source})
+    table = calibrate(
+        service_forecaster(policy, points=ds.points), windows, source={"local": source}
+    )
     voyages = ds.voyages.with_columns(
         pl.when(pl.col("voyage_idx").is_in(test_ids))
         .then(pl.lit("test"))
