@@ -38,3 +38,12 @@ groups:
         labels: {severity: ticket}
         annotations:
           summary: "single-vessel forecast p99 above 50 ms for 10 min"
+      - alert: VtsRadiusCoverageLow
+        expr: >
+          (sum by (horizon_h) (increase(vts_forecast_within_radius_total[6h]))
+            / sum by (horizon_h) (increase(vts_forecast_scored_total[6h])) < 0.85)
+          and sum by (horizon_h) (increase(vts_forecast_scored_total[6h])) > 200
+        for: 30m
+        labels: {severity: ticket}
+        annotations:
+          summary: "radius90_km covers only {{ $value | humanizePercentage }} at {{ $labels.horizon_h }} h over 6 h: recalibrate on local data"
