@@ -795,11 +795,18 @@ def summarise(res: dict[str, Any]) -> dict[str, Any]:
         if load != "floor":
             hits = sum(r["cache"]["vts_forecast_cache_hits_total"] for r in runs)
             misses = sum(r["cache"]["vts_forecast_cache_misses_total"] for r in runs)
-            out[load]["hit_ratio"] = hits / (hits + misses) if hits + misses else None
+            # Each worker counts its own; a scrape reaches one of them, so only one worker's
+            # counters are a true count.
+            ok = res["workers"] == 1 and hits + misses > 0
+            out[load]["hit_ratio"] = hits / (hits + misses) if ok else None
             out[load]["server_cpu_ms_per_request"] = statistics.median(
                 1e3 * r["server_cpu_s"] / r["requests"] for r in runs
             )
     return out
+
+
+def _ratio(value: float | None) -> str:
+    return "n/a (per-worker counters)" if value is None else f"{100 * value:.0f} %"
 
 
 def write_report(result: dict[str, Any], out_dir: Path) -> None:
@@ -859,7 +866,7 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         "issue load: requests/s, cache hit ratio, server CPU per request",
         [
             f"{s['issue_load']['requests_per_s']:,.0f}/s, "
-            f"{100 * (s['issue_load']['hit_ratio'] or 0):.0f} % hits, "
+            f"{_ratio(s['issue_load']['hit_ratio'])} hits, "
             f"{s['issue_load']['server_cpu_ms_per_request']:.2f} ms"
             for s in sums
         ],
@@ -870,7 +877,7 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         [
             f"{s['uniform_load']['p99_ms']:.1f} ms ({s['uniform_load']['p50_ms']:.1f}), "
             f"{s['uniform_load']['requests_per_s']:,.0f}/s, "
-            f"{100 * (s['uniform_load']['hit_ratio'] or 0):.0f} % hits, "
+            f"{_ratio(s['uniform_load']['hit_ratio'])} hits, "
             f"{s['uniform_load']['server_cpu_ms_per_request']:.2f} ms CPU; "
             f"{verdict(s['uniform_load']['p99_ms'], 'single_p99_ms')}"
             for s in sums
@@ -882,7 +889,7 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         [
             f"{s['console_load']['p99_ms']:.1f} ms ({s['console_load']['p50_ms']:.1f}), "
             f"{s['console_load']['requests_per_s']:,.0f}/s, "
-            f"{100 * (s['console_load']['hit_ratio'] or 0):.0f} % hits"
+            f"{_ratio(s['console_load']['hit_ratio'])} hits"
             for s in sums
         ],
         "(what the cache buys)",
