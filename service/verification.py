@@ -16,7 +16,7 @@ always set against what a console already draws.
 
 Each point is scored once however many replicas run: a verifier first claims points ``k+1..m`` of
 a forecast with an atomic compare-and-set on ``forecast_log.scored_h``
-(:func:`service.db.repository.claim_points`) and writes their scores in the same transaction; a
+(:func:`service.db.repository.claim_many`) and writes their scores in the same transaction; a
 replica that loses the race writes nothing. The Prometheus series (``vts_forecast_error_km``,
 ``vts_forecast_scored_total``, ``vts_forecast_within_radius_total``) are counted by the replica
 that committed, after the commit. ``GET /v1/verification`` aggregates the scores in SQL, so they
@@ -42,7 +42,7 @@ from service.core.resample import hourly_history, interp_track
 from service.db.engine import Database
 from service.db.models import ForecastLogEntry
 from service.db.repository import (
-    claim_points,
+    claim_many,
     insert_scores,
     pending_forecasts,
     vessels_with_pending,
@@ -246,22 +246,17 @@ class ForecastVerifier:
         if not tracks:
             return 0
         now = self.clock()
-        written: list[dict[str, Any]] = []
         with self.database.session() as session:
+            results = {}
             for entry in pending_forecasts(session, mmsis=list(tracks)):
                 result = score_entry(entry, tracks[entry.mmsi], now=now, settle_s=self.settle_s)
-                if result.through_h == entry.scored_h:
-                    continue
-                if not claim_points(
-                    session,
-                    forecast_id=entry.id,
-                    scored_h=entry.scored_h,
-                    through_h=result.through_h,
-                ):
-                    self.lost_claims_total += 1
-                    continue
-                insert_scores(session, rows=result.rows)
-                written.extend(result.rows)
+                if result.through_h > entry.scored_h:
+                    results[entry.id] = (entry.scored_h, result)
+            claims = [(i, k, r.through_h) for i, (k, r) in results.items()]
+            won = claim_many(session, claims=claims)
+            self.lost_claims_total += len(results) - len(won)
+            written = [row for i in sorted(won) for row in results[i][1].rows]
+            insert_scores(session, rows=written)
         self.scored_total += len(written)
         if self.metrics is not None:
             m = self.metrics

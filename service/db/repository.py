@@ -16,7 +16,7 @@ from sqlalchemy import case, delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from service.core.model_card import ModelCard, sha256_file
-from service.db.models import SCOPES, ApiKey, ForecastLogEntry, ForecastScore, ModelRecord
+from service.db.models import SCOPES, ApiKey, Base, ForecastLogEntry, ForecastScore, ModelRecord
 from service.errors import ModelError
 
 # --- model registry -------------------------------------------------------------------------
@@ -191,22 +191,33 @@ def vessels_with_pending(session: Session, *, mmsis: Sequence[int]) -> list[int]
     return sorted(int(m) for m in session.scalars(query))
 
 
-def claim_points(session: Session, *, forecast_id: int, scored_h: int, through_h: int) -> bool:
-    """Claim points ``scored_h + 1 .. through_h`` of a forecast for scoring: one atomic
-    compare-and-set on ``scored_h``; False when another verifier got there first."""
-    result = session.execute(
-        update(ForecastLogEntry)
-        .where(ForecastLogEntry.id == forecast_id, ForecastLogEntry.scored_h == scored_h)
-        .values(scored_h=through_h)
-        .execution_options(synchronize_session=False)
-    )
-    return int(getattr(result, "rowcount", 0) or 0) == 1
+def claim_many(session: Session, *, claims: Sequence[tuple[int, int, int]]) -> set[int]:
+    """Claim points ``k+1 .. m`` of forecasts for scoring, given as ``(forecast_id, k, m)``: an
+    atomic compare-and-set on ``scored_h``, one ``UPDATE ... WHERE id IN (...) AND scored_h = k
+    RETURNING id`` per distinct ``(k, m)``; returns the ids this session claimed (the others
+    another verifier claimed first)."""
+    groups: dict[tuple[int, int], list[int]] = {}
+    for forecast_id, scored_h, through_h in claims:
+        groups.setdefault((scored_h, through_h), []).append(forecast_id)
+    table = Base.metadata.tables[ForecastLogEntry.__tablename__]
+    won: set[int] = set()
+    for (scored_h, through_h), ids in groups.items():
+        for lo in range(0, len(ids), 1000):
+            result = session.execute(
+                update(table)
+                .where(table.c.id.in_(ids[lo : lo + 1000]), table.c.scored_h == scored_h)
+                .values(scored_h=through_h)
+                .returning(table.c.id)
+            )
+            won.update(int(i) for i in result.scalars())
+    return won
 
 
 def insert_scores(session: Session, *, rows: Sequence[dict[str, Any]]) -> int:
-    """Insert score rows (:class:`ForecastScore` columns as dicts); returns how many."""
+    """Insert score rows (:class:`ForecastScore` columns as dicts) with one executemany;
+    returns how many."""
     if rows:
-        session.execute(insert(ForecastScore), list(rows))
+        session.execute(insert(Base.metadata.tables[ForecastScore.__tablename__]), list(rows))
     return len(rows)
 
 
