@@ -92,6 +92,11 @@ def test_two_workers_share_one_redis(tmp_path: Path) -> None:
                 tmp_path / "serve.log"
             ).read_text()
             time.sleep(0.2)
+        # Both workers started: each loads the model once (the first may answer alone before).
+        log_text = (tmp_path / "serve.log").read_text
+        while log_text().count("loaded from") < 2:
+            assert time.time() < deadline and proc.poll() is None, log_text()
+            time.sleep(0.2)
         status, body = _request(port, "/v1/positions/batch", {"reports": reports(MMSI, 11 * 60)})
         assert status == 200 and body["accepted"] == len(reports(MMSI, 11 * 60))
         answers = [_request(port, f"/v1/vessels/{MMSI}/forecast") for _ in range(12)]
@@ -102,8 +107,7 @@ def test_two_workers_share_one_redis(tmp_path: Path) -> None:
         for _ in range(6):  # whichever worker answers, it starts from the new report
             status, got = _request(port, f"/v1/vessels/{MMSI}/forecast")
             assert status == 200 and got["origin"]["timestamp"] == later["timestamp"]
-        # Both workers started and loaded the model.
-        assert (tmp_path / "serve.log").read_text().count("loaded from") == 2
+        assert log_text().count("loaded from") == 2
     finally:
         proc.terminate()
         proc.wait(timeout=30)
