@@ -41,7 +41,7 @@ import numpy as np
 import numpy.typing as npt
 
 from service.core.ais import MAX_STEP_KM
-from service.core.geodesy import KM_PER_DEG, FloatArray, delta_lon_deg, from_local_km
+from service.core.geodesy import KM_PER_DEG, FloatArray, delta_lon_deg
 
 #: The channels of a patch, in order.
 CHANNELS: Final = ("density", "v_right", "v_forward", "lane_cos2", "lane_sin2")
@@ -168,8 +168,9 @@ class _TileTable:
 
     def row_index(self, ix: npt.NDArray[np.int32], iy: npt.NDArray[np.int32]) -> npt.NDArray[Any]:
         """Rows of :attr:`values` of integer cells (any shape); neighbours at +1 and +APRON."""
-        ixc = np.clip(ix, 0, self.width - 1)
-        iyc = np.clip(iy, 0, self.height - 1)
+        # np.minimum/np.maximum, not np.clip: np.clip costs ~20 us of Python per call.
+        ixc = np.minimum(np.maximum(ix, 0), self.width - 1)
+        iyc = np.minimum(np.maximum(iy, 0), self.height - 1)
         slot = self.slot[(iyc // TILE) * self.tiles_x + ixc // TILE]
         rows: npt.NDArray[Any] = slot * (APRON * APRON) + (iyc % TILE) * APRON + ixc % TILE
         return rows
@@ -178,6 +179,12 @@ class _TileTable:
         """``[..., 5]`` stored values at integer cells; zeros outside the level's box."""
         out: npt.NDArray[np.float32] = np.take(self.values, self.row_index(ix, iy), axis=0)
         return out
+
+
+def _to_int32(x: FloatArray) -> npt.NDArray[np.int32]:
+    """Whole-number floats to int32, far-off values (outside any map) held at +-2**30."""
+    out: npt.NDArray[np.int32] = np.minimum(np.maximum(x, -(2.0**30)), 2.0**30).astype(np.int32)
+    return out
 
 
 def _aggregate(
@@ -356,10 +363,7 @@ class TrafficMap:
         iu, iv = np.floor(u), np.floor(v)
         fu = (u - iu).astype(np.float32)[..., None]
         fv = (v - iv).astype(np.float32)[..., None]
-        limit = 2**30
-        r = table.row_index(
-            iu.clip(-limit, limit).astype(np.int32), iv.clip(-limit, limit).astype(np.int32)
-        )
+        r = table.row_index(_to_int32(iu), _to_int32(iv))
         vals = table.values
         out: npt.NDArray[np.float32] = (
             np.take(vals, r, axis=0) * ((1 - fu) * (1 - fv))
@@ -388,24 +392,48 @@ class TrafficMap:
         ``min_axis_kmh`` strong; elsewhere (no traffic, crossing flows) it keeps its course, as
         constant velocity does. A vessel with zero velocity stays put.
         """
-        lat = np.asarray(lat_deg, np.float64).ravel().copy()
-        lon = np.asarray(lon_deg, np.float64).ravel().copy()
+        lat = np.asarray(lat_deg, np.float64).ravel()
+        lon = np.asarray(lon_deg, np.float64).ravel()
         vel = np.asarray(velocity_en_kmh, np.float64).reshape(-1, 2).copy()
         speed = np.hypot(vel[:, 0], vel[:, 1])
+        lvl = self._levels[level]
+        table = self._tables[level]
+        g = self._grid
+        # Positions as level cell coordinates (cell centres at integers) of the origin plus the
+        # east/north km travelled, in the frame tangent at the origin (as from_local_km).
+        x0, y0 = g.coords(lat, lon)
+        finite = np.isfinite(x0) & np.isfinite(y0)
+        x0 = np.where(finite, x0 / lvl.scale - 0.5, -1e6)
+        y0 = np.where(finite, y0 / lvl.scale - 0.5, -1e6)
+        cos_lat = np.maximum(np.cos(np.radians(np.where(finite, lat, 0.0))), 1e-6)
+        gx = 1.0 / (KM_PER_DEG * cos_lat * g.dlon_deg * lvl.scale)
+        gy = 1.0 / (KM_PER_DEG * g.dlat_deg * lvl.scale)
+        vals = table.values[:, 3:5]
         dt_h = 1.0 / substeps
         pos = np.zeros((lat.size, 2))
         out = np.zeros((lat.size, steps, 2))
+        moving = speed > 0
         for step in range(steps):
             for _ in range(substeps):
-                cur_lat, cur_lon = from_local_km(lat, lon, pos[:, 0], pos[:, 1])
-                val = self.sample(cur_lat, cur_lon, level=level).astype(np.float64)
-                ac, as_ = val[:, 3], val[:, 4]
-                strong = (np.hypot(ac, as_) >= min_axis_kmh) & (speed > 0)
-                angle = 0.5 * np.arctan2(as_, ac)
-                axis = np.stack([np.cos(angle), np.sin(angle)], axis=1)
-                sign = np.where(np.sum(axis * vel, axis=1) < 0, -1.0, 1.0)[:, None]
-                vel = np.where(strong[:, None], sign * axis * speed[:, None], vel)
-                pos = pos + vel * dt_h
+                u = x0 + gx * pos[:, 0]
+                v = y0 + gy * pos[:, 1]
+                iu, iv = np.floor(u), np.floor(v)
+                fu, fv = (u - iu)[:, None], (v - iv)[:, None]
+                r = table.row_index(_to_int32(iu), _to_int32(iv))
+                axial = (
+                    vals[r] * ((1 - fu) * (1 - fv))
+                    + vals[r + 1] * (fu * (1 - fv))
+                    + vals[r + APRON] * ((1 - fu) * fv)
+                    + vals[r + APRON + 1] * (fu * fv)
+                )
+                strength = np.hypot(axial[:, 0], axial[:, 1])
+                strong = (strength >= min_axis_kmh) & moving
+                angle = 0.5 * np.arctan2(axial[:, 1], axial[:, 0])
+                axis_e, axis_n = np.cos(angle), np.sin(angle)
+                flip = np.where(axis_e * vel[:, 0] + axis_n * vel[:, 1] < 0, -speed, speed)
+                vel[:, 0] = np.where(strong, flip * axis_e, vel[:, 0])
+                vel[:, 1] = np.where(strong, flip * axis_n, vel[:, 1])
+                pos += vel * dt_h
             out[:, step] = pos
         return out
 
@@ -490,9 +518,8 @@ class TrafficMap:
         iv = np.floor(v)
         fu = u - iu
         fv = v - iv
-        limit = 2**30
-        ix = iu.astype(np.int32) + base_x.clip(-limit, limit).astype(np.int32)[:, None, None]
-        iy = iv.astype(np.int32) + base_y.clip(-limit, limit).astype(np.int32)[:, None, None]
+        ix = iu.astype(np.int32) + _to_int32(base_x)[:, None, None]
+        iy = iv.astype(np.int32) + _to_int32(base_y)[:, None, None]
         r = table.row_index(ix, iy)  # [b, N, N]
         vals = table.values
         gu = 1 - fu
