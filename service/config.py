@@ -54,6 +54,9 @@ class Settings(BaseSettings):
     """Put /metrics behind an API key with the read scope."""
     forecast_log_retention_s: int = 7 * 86_400
     """How long logged forecasts are kept."""
+    verification_interval_s: float = Field(default=1.0, ge=0)
+    """Seconds between live-verification cycles (:mod:`service.verification`); 0 turns the
+    scoring of logged forecasts off on this replica."""
     log_level: str = "INFO"
 
 

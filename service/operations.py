@@ -101,11 +101,13 @@ class Operations:
             self.database,
             resources.store,
             resources.metrics,
+            interval_s=self.settings.verification_interval_s or 1.0,
             settle_s=2.0 * self.settings.window_resolution_s,
             before_cycle=lambda: writer.flush(timeout_s=1.0),
         )
-        self.verifier.start()
-        resources.report_listeners.append(self.verifier.notify)
+        if self.settings.verification_interval_s > 0:
+            self.verifier.start()
+            resources.report_listeners.append(self.verifier.notify)
         self.registry = resources.metrics.registry
         self._collector = ForecastLogCollector(self.writer)
         self.registry.register(self._collector)

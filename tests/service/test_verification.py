@@ -125,3 +125,14 @@ def test_verification_needs_the_read_scope() -> None:
     from service.auth import required_scope
 
     assert required_scope("GET", "/v1/verification", metrics_require_key=False) == "read"
+
+
+def test_interval_zero_turns_verification_off(make_client: Callable[..., TestClient]) -> None:
+    client = make_client(verification_interval_s=0)
+    since = datetime.now(UTC) - timedelta(seconds=5)
+    ingest(client, reports(MMSI, 90))
+    assert client.get(f"/v1/vessels/{MMSI}/forecast").status_code == 200
+    ingest(client, later(MMSI, 90, 200))
+    drain(client)
+    answer = client.get("/v1/verification", params={"since": since.isoformat()}).json()
+    assert answer["by_method"] == {}
