@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 import numpy as np
 import pytest
@@ -104,3 +105,28 @@ def test_two_verifiers_racing_on_one_database_score_each_point_once(any_url: str
     assert sum(v.score_tracks(tracks) for v in verifiers) == 0  # nothing twice
     for v in verifiers:
         v.database.dispose()
+
+
+def test_the_api_verifies_and_answers_the_same_after_a_restart(
+    any_url: str, make_client: Any
+) -> None:
+    """Through the app on SQLite and a real PostgreSQL: scored once, same answer after restart."""
+    from tests.service.test_api_forecasts import MMSI, ingest, reports
+    from tests.service.test_verification import drain, later
+
+    client = make_client(database_url=any_url)
+    since = datetime.now(UTC) - timedelta(seconds=5)
+    interval = {"since": since.isoformat(), "until": (since + timedelta(hours=1)).isoformat()}
+    ingest(client, reports(MMSI, 660))
+    assert client.post("/v1/forecasts", json={"mmsis": [MMSI]}).status_code == 200
+    for start, end in ((660, 780), (780, 960), (960, 1000)):
+        ingest(client, later(MMSI, start, end))
+        drain(client)
+    answer = client.get("/v1/verification", params=interval).json()
+    assert {m: {h: v["n"] for h, v in hs.items()} for m, hs in answer["by_method"].items()} == {
+        m: {str(k): 1 for k in range(1, 5)} for m in ("cnn-ppo", "constant-velocity-reference")
+    }
+    client.__exit__(None, None, None)
+    assert make_client(database_url=any_url).get("/v1/verification", params=interval).json() == (
+        answer
+    )
