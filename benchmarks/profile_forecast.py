@@ -19,6 +19,7 @@ import asyncio
 import cProfile
 import io
 import json
+import os
 import pstats
 import sys
 import tempfile
@@ -123,21 +124,27 @@ async def run(args: argparse.Namespace, workdir: Path) -> str:
             for label in ("uncached", "cached"):
                 profile = cProfile.Profile()
                 wall: list[float] = []
+                cpu: list[float] = []
                 for k in range(args.requests):
                     mmsi = full[k % len(full)]
                     if label == "uncached":
                         await client.hdel(f"{prefix}:{{{mmsi}}}:f", "h4")
-                    start = time.perf_counter()
+                    start, cpu0 = time.perf_counter(), time.process_time()
                     profile.enable()
                     status, data = await call(app, "GET", paths[k % len(paths)])
                     profile.disable()
                     wall.append(time.perf_counter() - start)
+                    cpu.append(time.process_time() - cpu0)
                     assert status == 200, data[:200]
                 wall.sort()
+                cpu.sort()
                 median_ms = 1e3 * wall[len(wall) // 2]
+                cpu_ms = 1e3 * sum(cpu) / len(cpu)
+                load = os.getloadavg()[0]
                 out.append(
-                    f"## {label}: {args.requests} requests, median {median_ms:.3f} ms per "
-                    f"request in process (profiler on)\n"
+                    f"## {label}: {args.requests} requests, median {median_ms:.3f} ms wall, "
+                    f"mean {cpu_ms:.3f} ms CPU of this process per request (profiler on; "
+                    f"Redis's own CPU not included); load average {load:.1f}\n"
                 )
                 out.append(top(profile, args.top))
             settings_line = json.dumps(vars(args), default=str)
