@@ -4,12 +4,13 @@
 
 For each tracktable source file S (the rotation "hold S out"):
 
-1. the model: E's rotation model ``ROTATIONS/holdout-S/model-s0/cnn_ppo_actor.onnx`` when it
-   exists (trained without S; its sidecar's table was fitted by ``vts export`` on its own
-   validation voyages), else the shipped model, recalibrated here;
-2. the table: :func:`training.evaluation.calibration.calibrate` through the service's own
-   forecasting, on the validation windows ``vts train --holdout-source S`` would hold out (voyages
-   of the other two files only), for the model and the kinematic fallbacks;
+1. the model: the rotation's own model ``ROTATIONS/holdout-S/model-s0/cnn_ppo_actor.onnx`` (from
+   ``training.evaluation.cross_region``, trained without S) when it exists, else the shipped
+   model (then only the table is held out);
+2. the table: the rotation model's sidecar table when it has one (``vts export`` fits it on that
+   run's validation voyages), else :func:`training.evaluation.calibration.calibrate` through the
+   service's own forecasting on the validation windows ``vts train --holdout-source S`` would
+   hold out (voyages of the other two files only), for the model and the kinematic fallbacks;
 3. the test: the judged replay (:func:`training.evaluation.replay.replay_samples`) of every voyage
    of S: raw reports through the service's window store, the API's forecast
    (:func:`service.forecasting.forecast_tracks` with that table: the model, or the fallback the
@@ -70,7 +71,8 @@ def rotation_report(
     model_path = e_model if held_out_model else shipped
     policy = OnnxPolicy(model_path)
     table: RadiusCalibration | None = ModelCard.load(sidecar_path(model_path)).calibration
-    if not held_out_model or table is None:
+    fitted_here = not held_out_model or table is None
+    if fitted_here:
         windows = validation_windows(data, preset, holdout_source=source)
         table = calibrate(
             service_forecaster(policy, points=load_dataset(data).points),
@@ -91,7 +93,7 @@ def rotation_report(
         "model_version": policy.version,
         "model_held_out": held_out_model,
         "table": {
-            "fitted_here": not held_out_model,
+            "fitted_here": fitted_here,
             "windows": table.source.get("windows"),
             "methods": {m: t.n for m, t in table.methods.items()},
         },
@@ -210,13 +212,19 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
         "replay of every voyage of the held-out file through the service's window store, with "
         "the API's forecast (model or fallback, as served) at each hourly origin. Coverage = share "
         "of true positions within radius90_km, at 1 / 2 / 3 / 4 h. Bar: 85-95 % at every "
-        "horizon.",
+        "horizon. Models: each rotation's own CNN-PPO trained without the held-out file "
+        "(`python -m training.evaluation.cross_region`, in the `--rotations` folder), or the "
+        "shipped model where a rotation has none (then only the table is held out).",
         "",
         "| held out | model | samples | coverage as served | mean radius km | RMSE km | bar |",
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for source, r in doc["rotations"].items():
-        model = "rotation model" if r["model_held_out"] else "shipped (table held out only)"
+        model = (
+            f"rotation model {r['model_version']}"
+            if r["model_held_out"]
+            else "shipped (table held out only)"
+        )
         met = "met" if all(r["served_meets_bar"]) else "**missed**"
         sv = r["served"]
         lines.append(
@@ -348,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     sources = sorted(load_dataset(args.data).voyages.get_column("source").unique().to_list())
     doc: dict[str, Any] = {
         "command": "python -m training.evaluation.calibration_report "
-        f"--data {args.data} --model {args.model} --out {args.out}",
+        f"--data {args.data} --model {args.model} --rotations {args.rotations} --out {args.out}",
         "code_revision": code_revision() or "unknown",
         "bar": list(BAR),
         "rotations": {},
