@@ -502,14 +502,23 @@ if #batch <= 21 * SMALL then
        redis.call('ZRANGEBYSCORE', key, t, latest - window_s, 'LIMIT', 0, 1)[1] then
       code, nt = 3, latest
     else
-      local same = redis.call('ZRANGEBYSCORE', key, t, t)[1]
+      -- A fix newer than the latest (the usual case) has no fix at its second, none after
+      -- it, and the latest one (top) before it.
+      local newest = latest and t > latest
+      local same = nil
+      if not newest then same = redis.call('ZRANGEBYSCORE', key, t, t)[1] end
       if same then
         if string.sub(same, 5, 12) == string.sub(m, 5, 12) then code = 1 else code = 4 end
       else
-        local nb = {
-          redis.call('ZREVRANGEBYSCORE', key, '(' .. t, '-inf', 'LIMIT', 0, 1)[1],
-          redis.call('ZRANGEBYSCORE', key, '(' .. t, '+inf', 'LIMIT', 0, 1)[1],
-        }
+        local nb
+        if newest then
+          nb = {top}
+        else
+          nb = {
+            redis.call('ZREVRANGEBYSCORE', key, '(' .. t, '-inf', 'LIMIT', 0, 1)[1],
+            redis.call('ZRANGEBYSCORE', key, '(' .. t, '+inf', 'LIMIT', 0, 1)[1],
+          }
+        end
         for j = 1, 2 do
           if code == 0 and nb[j] then
             local t2, la2, lo2 = pos(nb[j])
@@ -536,7 +545,7 @@ if #batch <= 21 * SMALL then
             if #inslot > 0 then redis.call('ZREM', key, unpack(inslot)) end
             redis.call('ZADD', key, t, m)
             stored = true
-            if (not latest) or t > latest then latest = t end
+            if (not latest) or t > latest then latest, top = t, m end
             local first = redis.call('ZREVRANGEBYSCORE', key, latest - window_s, '-inf',
                                      'LIMIT', 0, 1, 'WITHSCORES')[2]
             if first then redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. first) end
