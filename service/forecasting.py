@@ -30,11 +30,12 @@ import numpy as np
 import numpy.typing as npt
 
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, METERS_PER_NM, STEP_S, VOYAGE_GAP_S
-from service.core.features import FeatureConfig
+from service.core.features import FeatureConfig, build_features
 from service.core.geodesy import FloatArray, haversine_km, unwrap_lon_deg, wrap_lon_deg
 from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
 from service.core.resample import HourlyHistory, continuous_since_s, hourly_history
-from service.core.rollout import rollout
+from service.core.rollout import rollout, rollout_state
+from service.core.state import fine_track, state_vector
 from service.core.uncertainty import RadiusCalibration, radius90_km, situation_of
 from service.window_store import Track
 
@@ -208,18 +209,45 @@ def fallback_method(track: Track, history_h: int) -> Method:
 
 
 def _timed(
-    policy: ServingPolicy, observe_s: Callable[[float], None] | None
-) -> Callable[[npt.NDArray[np.float32]], npt.NDArray[np.float32]]:
+    policy: Callable[..., npt.NDArray[np.float32]], observe_s: Callable[[float], None] | None
+) -> Callable[..., npt.NDArray[np.float32]]:
     if observe_s is None:
         return policy
 
-    def call(maps: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    def call(*inputs: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
         start = time.perf_counter()
-        out = policy(maps)
+        out = policy(*inputs)
         observe_s(time.perf_counter() - start)
         return out
 
     return call
+
+
+def _rollout_model(
+    policy: ServingPolicy,
+    tracks: Sequence[Track],
+    lat_h: FloatArray,
+    lon_h: FloatArray,
+    horizon_h: int,
+    observe_s: Callable[[float], None] | None,
+) -> tuple[FloatArray, FloatArray]:
+    """The model's rollout for windows with its full history; a gated actor (a sidecar with
+    ``state_input``) also gets each vessel's state vector and priors from its fine track
+    (:mod:`service.core.state`, the function training uses)."""
+    config = policy.feature_config
+    act = getattr(policy, "act", None)
+    if getattr(policy, "state_input", None) is None or act is None:
+        return rollout(lat_h, lon_h, _timed(policy, observe_s), config, horizon_h)
+    fine = [fine_track(tr.t_s, tr.lat_deg, tr.lon_deg) for tr in tracks]
+    heading = build_features(lat_h, lon_h, config).heading
+    state = state_vector(
+        np.stack([f[0] for f in fine]),
+        np.stack([f[1] for f in fine]),
+        np.array([tr.sog_kn[-1] for tr in tracks]),
+        np.array([tr.cog_deg[-1] for tr in tracks]),
+        heading,
+    )
+    return rollout_state(lat_h, lon_h, state, _timed(act, observe_s), config, horizon_h)
 
 
 def speed_hint_kn(track: Track) -> float:
@@ -283,8 +311,8 @@ def forecast_tracks(
         lon_k: FloatArray
         if method is Method.CNN_PPO:
             assert policy is not None
-            lat_k, lon_k = rollout(
-                lat_h, lon_h, _timed(policy, observe_inference_s), policy.feature_config, horizon_h
+            lat_k, lon_k = _rollout_model(
+                policy, [tracks[i] for i in idx], lat_h, lon_h, horizon_h, observe_inference_s
             )
         elif method is Method.CONSTANT_VELOCITY:
             lat_k, lon_k = constant_velocity(lat_h, lon_h, horizon_h)

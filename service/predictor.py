@@ -18,7 +18,7 @@ import numpy.typing as npt
 import onnxruntime as ort
 
 from service.core.features import FeatureConfig
-from service.core.model_card import ModelCard, sha256_file, sidecar_path
+from service.core.model_card import ModelCard, StateInputSpec, sha256_file, sidecar_path
 from service.core.traffic_map import CHANNELS, TrafficMap, TrafficMapError
 from service.errors import ModelError
 
@@ -41,6 +41,8 @@ class OnnxPolicy:
         model_path: the ONNX file loaded.
         traffic_map: the regional traffic map the sidecar names (verified like the ONNX file),
             or None for a model without map input.
+        state_input: the sidecar's state and priors inputs (a gated actor, called through
+            :meth:`act`), or None for a rasters-only actor (called directly).
     """
 
     card: ModelCard
@@ -48,6 +50,7 @@ class OnnxPolicy:
     version: str
     model_path: Path
     traffic_map: TrafficMap | None
+    state_input: StateInputSpec | None
 
     def __init__(self, model_path: Path, *, threads: int = 1) -> None:
         """Load ``model_path`` and its sidecar; ``threads`` is ONNX Runtime's intra-op threads.
@@ -98,6 +101,7 @@ class OnnxPolicy:
         )
         self.card = card
         self.feature_config = feature_config
+        self.state_input = card.state_input
         self.version = card.version
         self.model_path = model_path
 
@@ -170,6 +174,21 @@ class OnnxPolicy:
         shape_out = list(outputs[card.output_name].shape)
         if len(shape_out) != 2 or not _dim_matches(shape_out[1], 2):
             raise ModelError(f"model output shape {shape_out} is not [B, 2]")
+        spec = card.state_input
+        if spec is None:
+            return
+        want = {
+            spec.state_name: [len(spec.columns)],
+            spec.priors_name: [len(spec.priors), 2],
+        }
+        for name, dims in want.items():
+            if name not in inputs:
+                raise ModelError(f"model has inputs {sorted(inputs)}, sidecar expects {name!r}")
+            shape = list(inputs[name].shape)
+            if len(shape) != len(dims) + 1 or not all(
+                _dim_matches(d, w) for d, w in zip(shape[1:], dims, strict=True)
+            ):
+                raise ModelError(f"model input {name!r} has shape {shape}, not [B, {dims}]")
 
     @property
     def history_steps(self) -> int:
@@ -177,7 +196,10 @@ class OnnxPolicy:
         return self.feature_config.history_steps
 
     def __call__(self, maps: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-        """Deterministic actions ``[B, 2]`` (km, window frame) for states ``[B, C, N, N]``."""
+        """Deterministic actions ``[B, 2]`` (km, window frame) for states ``[B, C, N, N]``
+        (a rasters-only actor; a gated one is called through :meth:`act`)."""
+        if self.state_input is not None:
+            raise ValueError(f"{self!r} needs the state and priors inputs; call act()")
         x = np.ascontiguousarray(maps, dtype=np.float32)
         if x.ndim != 4 or x.shape[1:] != self._input_shape:
             raise ValueError(
@@ -186,6 +208,36 @@ class OnnxPolicy:
         if x.shape[0] == 0:
             return np.zeros((0, 2), dtype=np.float32)
         (out,) = self._session.run(self._output_names, {self._input_name: x})
+        return np.asarray(out, dtype=np.float32)
+
+    def act(
+        self,
+        maps: npt.NDArray[np.float32],
+        state: npt.NDArray[np.float32],
+        priors_km: npt.NDArray[np.float32],
+    ) -> npt.NDArray[np.float32]:
+        """Hourly moves ``[B, 2]`` (km, window frame) of a gated actor for rasters ``[B, C, N,
+        N]``, state vectors ``[B, D]`` and priors ``[B, P, 2]`` (the sidecar's ``state_input``)."""
+        spec = self.state_input
+        if spec is None:
+            raise ValueError(f"{self!r} reads the rasters only; call it with the maps")
+        x = np.ascontiguousarray(maps, dtype=np.float32)
+        if x.ndim != 4 or x.shape[1:] != self._input_shape:
+            raise ValueError(
+                f"states must be [B, {', '.join(map(str, self._input_shape))}], got {x.shape}"
+            )
+        s = np.ascontiguousarray(state, dtype=np.float32)
+        p = np.ascontiguousarray(priors_km, dtype=np.float32)
+        if s.shape != (x.shape[0], len(spec.columns)) or p.shape != (
+            x.shape[0],
+            len(spec.priors),
+            2,
+        ):
+            raise ValueError(f"state {s.shape} / priors {p.shape} do not match the sidecar")
+        if x.shape[0] == 0:
+            return np.zeros((0, 2), dtype=np.float32)
+        feeds = {self._input_name: x, spec.state_name: s, spec.priors_name: p}
+        (out,) = self._session.run(self._output_names, feeds)
         return np.asarray(out, dtype=np.float32)
 
     def __repr__(self) -> str:

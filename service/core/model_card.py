@@ -52,6 +52,36 @@ class TrafficMapRef(BaseModel):
     """Occupied 1 km cells (coverage, for the report)."""
 
 
+class StateColumn(BaseModel):
+    """One column of the actor's state input: the quantity in ``units`` divided by ``scale``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str
+    units: str
+    scale: float
+
+
+class StateInputSpec(BaseModel):
+    """The state vector and priors inputs of a gated actor (:mod:`service.core.state`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    state_name: str = "state"
+    """ONNX input ``[B, len(columns)]`` float32: the state vector and the forecast-step one-hot."""
+    columns: list[StateColumn]
+    """The state input's columns, in order."""
+    priors_name: str = "priors_km"
+    """ONNX input ``[B, len(priors), 2]`` float32: (right, forward) km of each prior's hourly
+    move in the rolled window's frame."""
+    priors: list[str]
+    """The priors, in order (constant velocity, dead reckoning, stay-put)."""
+    fine_step_s: int
+    """Spacing of the fine track the state is computed from (s)."""
+    fine_points: int
+    """Points of the fine track (10 h and the origin)."""
+
+
 class ModelCard(BaseModel):
     """Everything the service needs to know about one exported actor."""
 
@@ -73,6 +103,8 @@ class ModelCard(BaseModel):
     code_revision: str | None = None
     created_at: str | None = None
     training: dict[str, Any] = Field(default_factory=dict)
+    state_input: StateInputSpec | None = None
+    """The state vector and priors inputs; None: a model that reads the rasters only."""
     traffic_map: TrafficMapRef | None = None
     """The regional traffic map the model takes patches of; None: a model without map input."""
     calibration: RadiusCalibration | None = None

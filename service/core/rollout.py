@@ -14,6 +14,7 @@ import numpy.typing as npt
 
 from service.core.features import FeatureBatch, FeatureConfig, build_features, decode_action
 from service.core.geodesy import FloatArray, from_local_km
+from service.core.state import StateBatch, priors_in_frame, with_step
 
 #: A policy maps states ``[B, C, N, N]`` float32 to deterministic actions ``[B, 2]`` (km, frame).
 Policy = Callable[[npt.NDArray[np.float32]], npt.NDArray[np.floating]]
@@ -69,3 +70,39 @@ def rollout_actor(
         lat = np.concatenate([lat[:, 1:], nxt_lat[:, None]], axis=1)
         lon = np.concatenate([lon[:, 1:], nxt_lon[:, None]], axis=1)
     return out_lat, out_lon
+
+
+#: A state-input policy: (rasters ``[B, C, N, N]``, state ``[B, D]``, priors ``[B, 3, 2]`` km in
+#: the window's frame) float32 -> deterministic actions ``[B, 2]`` (km, window frame).
+StatePolicy = Callable[
+    [npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]],
+    npt.NDArray[np.floating],
+]
+
+
+def rollout_state(
+    lat_hist_deg: npt.ArrayLike,
+    lon_hist_deg: npt.ArrayLike,
+    state: StateBatch,
+    policy: StatePolicy,
+    config: FeatureConfig,
+    steps: int,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`rollout` for an actor with the state vector and the priors as inputs.
+
+    The window slides as in :func:`rollout` (each prediction fed back into the rasters); the
+    state vector is the origin's evidence throughout, with the step index appended
+    (:func:`service.core.state.with_step`), and the three priors (constant velocity, dead
+    reckoning, stay-put, fixed at the origin in east/north) are re-expressed in each rolled
+    window's frame.
+    """
+
+    step = 0
+
+    def actor(batch: FeatureBatch, _lat: FloatArray, _lon: FloatArray) -> npt.NDArray[np.floating]:
+        nonlocal step
+        state_k = with_step(state.values, step)
+        step += 1
+        return policy(batch.maps, state_k, priors_in_frame(state, batch.heading))
+
+    return rollout_actor(lat_hist_deg, lon_hist_deg, actor, config, steps)

@@ -22,8 +22,8 @@ from typing import Any
 
 from service.core.features import FeatureConfig
 from service.core.model_card import ModelCard, sidecar_path
-from training.model.export import export_actor
-from training.model.networks import load_actor
+from training.model.export import export_actor, export_gated_actor
+from training.model.networks import load_actor, load_gated_actor
 from training.provenance import code_revision
 
 MODEL_FILE = "cnn_ppo_actor.onnx"
@@ -53,7 +53,11 @@ def training_summary(log: dict[str, Any]) -> dict[str, Any]:
         "code_revision": log.get("code_revision"),
         "threads": log.get("threads"),
         "dataset": log.get("dataset"),
-        "network_config": log.get("network_config"),
+        "network_config": log.get("network_config") or log.get("gated_config"),
+        "state_names": log.get("state_names"),
+        "split": log.get("split"),
+        "seed": log.get("seed"),
+        "ablate": log.get("ablate"),
         "network_params": log.get("network_params"),
         "ppo_config": log.get("ppo_config"),
         "supervised_config": log.get("supervised_config"),
@@ -100,9 +104,7 @@ def add_calibration(onnx_path: Path, log: dict[str, Any], data: Path | None) -> 
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts export``."""
-    actor, extra = load_actor(args.run / args.checkpoint)
     log = json.loads((args.run / "train_log.json").read_text())
-    feature_config = FeatureConfig.from_dict(extra.get("feature_config", log["feature_config"]))
     metrics = {
         "validation": log.get("validation", {}),
         "test": log.get("test", {}),
@@ -110,15 +112,20 @@ def run(args: argparse.Namespace) -> int:
         "reports/evaluation.json holds the evaluation of record",
     }
     onnx_path = args.out / MODEL_FILE
-    card = export_actor(
-        actor,
-        onnx_path,
-        feature_config=feature_config,
-        delta_km=log.get("delta_km"),
-        dataset_manifest_hash=log.get("dataset", {}).get("manifest_sha256"),
-        training=training_summary(log),
-        metrics=metrics,
-    )
+    common: dict[str, Any] = {
+        "delta_km": log.get("delta_km"),
+        "dataset_manifest_hash": log.get("dataset", {}).get("manifest_sha256"),
+        "training": training_summary(log),
+        "metrics": metrics,
+    }
+    if log.get("model") == "gated":
+        gated, extra = load_gated_actor(args.run / args.checkpoint)
+        feature_config = FeatureConfig.from_dict(extra.get("feature_config", log["feature_config"]))
+        card = export_gated_actor(gated, onnx_path, feature_config=feature_config, **common)
+    else:
+        actor, extra = load_actor(args.run / args.checkpoint)
+        feature_config = FeatureConfig.from_dict(extra.get("feature_config", log["feature_config"]))
+        card = export_actor(actor, onnx_path, feature_config=feature_config, **common)
     card = add_calibration(onnx_path, log, args.data)
     size_mb = onnx_path.stat().st_size / 1e6
     print(

@@ -59,6 +59,7 @@ import dataclasses
 import datetime as dt
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -71,6 +72,7 @@ from service.core.features import FeatureConfig
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
 from service.core.model_card import sha256_file
+from service.core.state import INPUT_NAMES, STATE_NAMES, STEP_NAMES, StateBatch
 from training.evaluation.scoring import (
     TorchPolicy,
     horizon_errors_km,
@@ -79,12 +81,24 @@ from training.evaluation.scoring import (
     summarise_errors,
 )
 from training.model.environment import RewardKind, VoyageEnv
+from training.model.gated import (
+    GatedSupervisedConfig,
+    GatedTorchPolicy,
+    StateVoyageEnv,
+    gated_horizon_errors_km,
+    train_supervised_gated,
+    window_states,
+)
 from training.model.networks import (
     Actor,
     ActorCritic,
+    GatedActor,
+    GatedActorCritic,
+    GatedConfig,
     NetworkConfig,
     count_parameters,
     save_actor,
+    save_gated_actor,
     with_correction_scale,
 )
 from training.model.ppo import PPOConfig, PPOResult, train_ppo
@@ -126,6 +140,11 @@ class Preset:
     correction_scale: float = 1.0
     """Shrinkage lambda applied to the learnt correction of the saved CNN-PPO actor after
     training (NetworkConfig.correction_scale; chosen by the cross-region worst case)."""
+    gated: GatedConfig | None = None
+    """The gated actor (state vector and priors beside the rasters, :mod:`training.model.gated`);
+    None: the rasters-only actor of the earlier design (``network``)."""
+    gated_supervised: GatedSupervisedConfig | None = None
+    """The gated actor's supervised warm start."""
     seed: int = 1
     repeat_seeds: tuple[int, ...] = ()
     """Extra PPO seeds of the main configuration (reported beside the shipped one, never picked)."""
@@ -139,12 +158,17 @@ def make_preset(name: str) -> Preset:
     feature = FeatureConfig(
         grid_n=16, encoding="bilinear", frame="motion", prior="constant_velocity"
     )
+    gated_feature = dataclasses.replace(feature, prior="none")
     if name == "smoke":
         sup = SupervisedConfig(epochs=2, max_steps_per_epoch=3, batch_size=64, patience=2)
         return Preset(
             name="smoke",
-            feature=FeatureConfig(
-                grid_n=16, encoding="bilinear", frame="motion", prior="constant_velocity"
+            feature=gated_feature,
+            gated=GatedConfig(
+                c1_channels=4, c2_channels=8, hidden=16, state_hidden=16, fuse_hidden=16
+            ),
+            gated_supervised=GatedSupervisedConfig(
+                rounds=1, epochs_per_round=1, batch_size=64, max_steps_per_epoch=3
             ),
             network={"c1_channels": 4, "c2_channels": 8, "hidden": 16},
             supervised=sup,
@@ -165,11 +189,15 @@ def make_preset(name: str) -> Preset:
             repeat_seeds=(2,),
             ablation_supervised=sup,
         )
-    if name == "full":
+    if name in ("full", "rasters-only"):
         sup = SupervisedConfig(epochs=25, patience=4, batch_size=256, learning_rate=1e-3)
+        gated = name == "full"
         return Preset(
-            name="full",
-            feature=feature,
+            name=name,
+            # The gated actor (issue 8): every start offset at a 15-minute stride.
+            feature=gated_feature if gated else feature,
+            gated=GatedConfig() if gated else None,
+            gated_supervised=GatedSupervisedConfig() if gated else None,
             # Straightness of the last 10 h sets how much of the constant-velocity prior is kept,
             # and the learnt correction is shrunk to 0 after training: both chosen by the worst
             # leave-one-region-out case (reports/cnn-ppo-cross-region.md), p = 8 over 2 and 4,
@@ -192,7 +220,7 @@ def make_preset(name: str) -> Preset:
             reward="distance",
             own_predictions=True,
             augment=True,
-            offsets_min=(0, 20, 40),
+            offsets_min=(0, 15, 30, 45) if gated else (0, 20, 40),
             val_fraction=0.2,
             max_val_windows=3000,
             max_fit_windows=None,
@@ -202,14 +230,30 @@ def make_preset(name: str) -> Preset:
             ablation_supervised=sup,
             repeat_seeds=(2, 3),
         )
-    raise ValueError(f"unknown preset {name!r}; use 'smoke' or 'full'")
+    raise ValueError(f"unknown preset {name!r}; use 'smoke', 'full' or 'rasters-only'")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vts train``."""
     parser.add_argument("--data", type=Path, default=Path("var/dataset"), help="prepared dataset")
     parser.add_argument("--out", type=Path, default=Path("var/run"), help="run folder to write")
-    parser.add_argument("--preset", choices=("smoke", "full"), default="full")
+    parser.add_argument("--preset", choices=("smoke", "full", "rasters-only"), default="full")
+    parser.add_argument(
+        "--split",
+        choices=("voyage", "time"),
+        default="voyage",
+        help="voyage: the dataset's own train/test split column; time: test = the windows whose "
+        "origin lies in the last 20 %% of the time span, train = those that end before it",
+    )
+    parser.add_argument("--seed", type=int, default=None, help="seed of every stage (default 1)")
+    parser.add_argument(
+        "--ablate",
+        action="append",
+        default=[],
+        metavar="INPUT",
+        help="hold a state input (service.core.state.STATE_NAMES, a group: velocity, speeds, "
+        "turn_rate, straightness, backtest) or 'rasters' at zero; repeatable",
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument(
         "--skip-ablations", action="store_true", help="train the main model only (development)"
@@ -735,9 +779,333 @@ def _write(out: Path, log: dict[str, Any], t_start: float) -> None:
     (out / "train_log.json").write_text(text + "\n")
 
 
+#: ``--ablate`` groups: one name for several state columns.
+ABLATION_GROUPS: dict[str, tuple[str, ...]] = {
+    "velocity": ("velocity_right", "velocity_forward"),
+    "speeds": ("speed", "cv_speed", "velocity_cv_gap"),
+    "turn_rate": ("turn_rate_right",),
+    "straightness": ("straightness_3h", "straightness_10h"),
+    "backtest": tuple(n for n in STATE_NAMES if n.startswith("backtest_")),
+    "step": STEP_NAMES,
+}
+
+
+def ablated(config: GatedConfig, names: Sequence[str]) -> GatedConfig:
+    """``config`` with the named inputs held at zero (``rasters``, a state column or a group)."""
+    columns: list[int] = list(config.ablate_state)
+    rasters = config.ablate_rasters
+    for name in names:
+        if name == "rasters":
+            rasters = True
+            continue
+        members = ABLATION_GROUPS.get(name, (name,))
+        for member in members:
+            if member not in INPUT_NAMES:
+                raise SystemExit(
+                    f"vts train: unknown --ablate {name!r}; use rasters, a group "
+                    f"({', '.join(ABLATION_GROUPS)}) or one of {', '.join(INPUT_NAMES)}"
+                )
+            columns.append(INPUT_NAMES.index(member))
+    return dataclasses.replace(
+        config, ablate_state=tuple(sorted(set(columns))), ablate_rasters=rasters
+    )
+
+
+def _gated_windows(
+    ds: Dataset, preset: Preset, holdout_source: str | None, split: str
+) -> tuple[Windows, Windows, Windows, dict[str, Any]]:
+    """``(fit, val, test, split description)`` of a gated run.
+
+    ``split="voyage"``: the dataset's split column (or ``holdout_source``'s file as the test set),
+    train windows at every start offset of the preset. ``split="time"``: every voyage's windows;
+    test = origins in the last 20 % of the time span (1 h stride, as judged), train = windows
+    that end before the cut. Validation voyages are carved out of the train windows either way.
+    """
+    import polars as pl
+
+    from training.data.dataset import make_windows, time_split_windows
+    from training.model.augment import offset_windows
+
+    info: dict[str, Any] = {"kind": split}
+    if split == "time":
+        assert holdout_source is None, "--split time and --holdout-source exclude each other"
+        every = offset_windows(ds.points, preset.offsets_min)
+        hourly = make_windows(ds.points)
+        train_mask, _, cut = time_split_windows(every)
+        test_mask = hourly.t_s[:, ORIGIN] >= cut  # the same cut, judged on the 1 h stride
+        train, test = every.subset(train_mask), hourly.subset(test_mask)
+        info["cut_s"] = cut
+    elif holdout_source is not None:
+        sources = set(ds.points.get_column("source").unique().to_list())
+        assert holdout_source in sources, f"unknown source {holdout_source!r}; have {sources}"
+        info["holdout_source"] = holdout_source
+        train = offset_windows(
+            ds.points.filter(pl.col("source") != holdout_source), preset.offsets_min
+        )
+        test = make_windows(ds.points.filter(pl.col("source") == holdout_source))
+    else:
+        train = offset_windows(ds.points.filter(pl.col("split") == "train"), preset.offsets_min)
+        test = ds.test
+    fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed)
+    fit, val = train.subset(fit_mask), train.subset(val_mask)
+    rng = np.random.default_rng(preset.seed)
+    if len(val) > preset.max_val_windows:
+        val = val.subset(np.sort(rng.choice(len(val), preset.max_val_windows, replace=False)))
+    if preset.max_fit_windows is not None and len(fit) > preset.max_fit_windows:
+        fit = fit.subset(np.sort(rng.choice(len(fit), preset.max_fit_windows, replace=False)))
+    return fit, val, test, info
+
+
+def _prior_policy(k: int) -> Callable[..., np.ndarray]:
+    """The gated rollout's policy that always takes prior ``k`` (a kinematic baseline)."""
+
+    def policy(maps: np.ndarray, state: np.ndarray, priors: np.ndarray) -> np.ndarray:
+        return np.asarray(priors[:, k, :])
+
+    return policy
+
+
+def _gated_baselines(
+    windows: Windows, states: StateBatch, feature: FeatureConfig
+) -> dict[str, Any]:
+    """Constant velocity, dead reckoning (current velocity) and stay-put through the same
+    rollout as the model, from the same states."""
+    names = ("constant_velocity", "dead_reckoning", "stay_put")
+    return {
+        name: summarise_errors(gated_horizon_errors_km(_prior_policy(k), windows, states, feature))
+        for k, name in enumerate(names)
+    }
+
+
+def _ratios(model: dict[str, Any], baselines: dict[str, Any]) -> list[float]:
+    """Per horizon: the model's RMSE over the best of the three kinematic baselines'."""
+    best = np.min([baselines[n]["rmse_km"] for n in baselines], axis=0)
+    return [float(x) for x in np.asarray(model["rmse_km"]) / best]
+
+
+def _shipped_generic(
+    windows: Windows, states: StateBatch, feature: FeatureConfig
+) -> dict[str, Any] | None:
+    """The committed generic model (``models/``) on ``windows``, if it is a gated actor with the
+    same features; None otherwise (what retraining is compared with)."""
+    from service.core.model_card import sidecar_path
+    from service.predictor import OnnxPolicy
+
+    path = Path(__file__).resolve().parents[2] / "models" / "cnn_ppo_actor.onnx"
+    if not path.is_file() or not sidecar_path(path).is_file():
+        return None
+    try:
+        policy = OnnxPolicy(path)
+    except Exception:  # a model the service cannot load says nothing about retraining
+        return None
+    if policy.state_input is None or policy.feature_config != feature:
+        return None
+    errs = gated_horizon_errors_km(policy.act, windows, states, feature)
+    return {"version": policy.version, **summarise_errors(errs)}
+
+
+def run_gated_training(
+    data: Path,
+    out: Path,
+    preset: Preset,
+    *,
+    threads: int,
+    holdout_source: str | None = None,
+    split: str = "voyage",
+    ablate: Sequence[str] = (),
+) -> dict[str, Any]:
+    """``vts train`` for the gated actor: windows and states, the supervised warm start (delta),
+    PPO fine-tuning with the paper's reward, scores on validation and test; writes
+    ``actor.pt``, ``supervised.pt`` and ``train_log.json`` in ``out``."""
+    from training.data.dataset import load_dataset
+
+    assert preset.gated is not None and preset.gated_supervised is not None
+    t_start = time.perf_counter()
+    torch.set_num_threads(threads)
+    torch.manual_seed(preset.seed)
+    out.mkdir(parents=True, exist_ok=True)
+    ds = load_dataset(data)
+    feature = preset.feature
+    fit, val, test, split_info = _gated_windows(ds, preset, holdout_source, split)
+    fit_s, val_s, test_s = (window_states(ds.points, w, feature) for w in (fit, val, test))
+    gated = ablated(preset.gated, ablate)
+    gated = dataclasses.replace(
+        gated, in_channels=feature.channels, grid_n=feature.grid_n, span_km=feature.span_km
+    )
+    _log(
+        f"windows: fit {len(fit)} (offsets {preset.offsets_min}), val {len(val)}, test "
+        f"{len(test)}; split {split_info}; ablate {list(ablate) or 'none'}"
+    )
+    log: dict[str, Any] = {
+        "preset": preset.name,
+        "model": "gated",
+        "created_at": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
+        "code_revision": code_revision(),
+        "threads": threads,
+        "seed": preset.seed,
+        "holdout_source": holdout_source,
+        "split": split_info,
+        "ablate": list(ablate),
+        "dataset": {
+            "root": str(data),
+            "manifest_sha256": sha256_file(data / "manifest.json"),
+            "offsets_min": list(preset.offsets_min),
+            "n_fit_windows": len(fit),
+            "n_val_windows": len(val),
+            "n_test_windows": len(test),
+            "n_fit_voyages": int(np.unique(fit.voyage_idx).size),
+            "n_val_voyages": int(np.unique(val.voyage_idx).size),
+            "n_test_voyages": int(np.unique(test.voyage_idx).size),
+            "velocity_from_sog_fraction": {
+                "fit": float(fit_s.from_sog.mean()) if len(fit) else None,
+                "test": float(test_s.from_sog.mean()) if len(test) else None,
+            },
+        },
+        "feature_config": feature.to_dict(),
+        "gated_config": gated.to_dict(),
+        "state_names": list(INPUT_NAMES),
+        "network_params": count_parameters(GatedActor(gated)),
+        "supervised_config": preset.gated_supervised.to_dict(),
+        "ppo_config": preset.ppo.to_dict(),
+        "env": {
+            "num_envs": preset.num_envs,
+            "reward": preset.reward,
+            "own_predictions": True,
+            "augment": False,
+            "max_steps": MAX_HORIZON_H,
+            "scale_delta_by_horizon": True,
+        },
+        "checkpoints": {"actor": "actor.pt", "supervised": "supervised.pt"},
+    }
+
+    # ---- supervised warm start: delta
+    sup = train_supervised_gated(
+        fit,
+        fit_s,
+        dataclasses.replace(preset.gated_supervised, seed=preset.seed),
+        gated=gated,
+        feature_config=feature,
+        val=val,
+        val_states=val_s,
+        log=_log,
+    )
+    delta = sup.delta_km
+    _log(
+        f"warm start: delta = {delta:.3f} km, val {sup.val_score_km:.3f} km, "
+        f"{sup.train_time_s:.0f} s"
+    )
+    save_gated_actor(out / "supervised.pt", sup.actor, {"feature_config": feature.to_dict()})
+    log["delta_km"] = delta
+    log["supervised"] = {
+        "train_time_s": sup.train_time_s,
+        "val_score_km": sup.val_score_km,
+        "curve": sup.curve,
+    }
+
+    # ---- PPO fine-tuning (the paper's reward at delta, own predictions fed back)
+    agent = GatedActorCritic(gated)
+    agent.warm_start(sup.actor)
+    env = StateVoyageEnv(
+        fit,
+        fit_s,
+        feature,
+        delta,
+        num_envs=preset.num_envs,
+        reward=preset.reward,
+        own_predictions=True,
+        seed=preset.seed,
+    )
+    cfg = dataclasses.replace(preset.ppo, seed=preset.seed)
+
+    def score(actor: Any) -> float:
+        errs = gated_horizon_errors_km(GatedTorchPolicy(actor), val, val_s, feature)
+        return rollout_score_km(errs)
+
+    ppo = train_ppo(
+        agent,  # type: ignore[arg-type]
+        env,
+        cfg,
+        score_fn=score,
+        reference=sup.actor if cfg.anchor_coef > 0 else None,  # type: ignore[arg-type]
+        log=lambda m: _log(f"[cnn-ppo] {m}"),
+    )
+    actor = ppo.best_actor
+    assert isinstance(actor, GatedActor)
+    actor.eval()
+    _log(
+        f"CNN-PPO: best validation {ppo.best_score_km:.3f} km at update {ppo.best_update} "
+        f"(0 = the warm start), {ppo.train_time_s:.0f} s"
+    )
+    save_gated_actor(
+        out / "actor.pt", actor, {"feature_config": feature.to_dict(), "delta_km": delta}
+    )
+    log["ppo"] = {
+        "train_time_s": ppo.train_time_s,
+        "env_steps": ppo.env_steps,
+        "best_update": ppo.best_update,
+        "best_val_score_km": ppo.best_score_km,
+        "reward_curve": ppo.curve,
+        "validation": ppo.validation,
+    }
+    log["training_time_s"] = {
+        "supervised": sup.train_time_s,
+        "cnn_ppo": ppo.train_time_s,
+        "cnn_ppo_total": sup.train_time_s + ppo.train_time_s,
+    }
+    for name, windows, states in (("validation", val, val_s), ("test", test, test_s)):
+        block = {
+            "cnn_ppo": summarise_errors(
+                gated_horizon_errors_km(GatedTorchPolicy(actor), windows, states, feature)
+            ),
+            "supervised": summarise_errors(
+                gated_horizon_errors_km(GatedTorchPolicy(sup.actor), windows, states, feature)
+            ),
+            **_gated_baselines(windows, states, feature),
+        }
+        base = {k: block[k] for k in ("constant_velocity", "dead_reckoning", "stay_put")}
+        block["cnn_ppo_over_best_baseline"] = _ratios(block["cnn_ppo"], base)
+        log[name] = block
+        rows = {
+            m: [round(x, 2) for x in v["rmse_km"]] for m, v in block.items() if isinstance(v, dict)
+        }
+        _log(
+            f"{name} RMSE km 1..4 h: {rows}; CNN-PPO / best baseline "
+            f"{[round(r, 3) for r in block['cnn_ppo_over_best_baseline']]}"
+        )
+    generic = _shipped_generic(test, test_s, feature)
+    if generic is not None:
+        base = {k: log["test"][k] for k in ("constant_velocity", "dead_reckoning", "stay_put")}
+        generic["over_best_baseline"] = _ratios(generic, base)
+        log["test"]["shipped_generic"] = generic
+        gain = np.asarray(log["test"]["cnn_ppo"]["rmse_km"]) / np.asarray(generic["rmse_km"])
+        log["retraining_vs_shipped_generic"] = [float(x) for x in gain]
+        _log(
+            f"retrained / shipped generic model ({generic['version']}) test RMSE 1..4 h: "
+            f"{[round(float(x), 3) for x in gain]}"
+        )
+    _write(out, log, t_start)
+    return log
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts train``."""
     preset = apply_overrides(make_preset(args.preset), args)
+    if args.seed is not None:
+        preset = dataclasses.replace(preset, seed=args.seed)
+    if preset.gated is not None:
+        log = run_gated_training(
+            args.data,
+            args.out,
+            preset,
+            threads=args.threads,
+            holdout_source=args.holdout_source,
+            split=args.split,
+            ablate=args.ablate,
+        )
+        _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
+        return 0
+    if args.split != "voyage" or args.ablate:
+        raise SystemExit("vts train: --split time and --ablate need the gated preset")
     log = run_training(
         args.data,
         args.out,

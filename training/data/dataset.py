@@ -213,3 +213,51 @@ def load_dataset(root: Path) -> Dataset:
         train=Windows.load(root / WINDOWS_TRAIN),
         test=Windows.load(root / WINDOWS_TEST),
     )
+
+
+def window_fine_tracks(
+    points: pl.DataFrame, windows: Windows
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """``[S, FINE_POINTS]`` lat, lon of each window's fine track (5-minute grid, 10 h, ending at
+    the window's origin), read from the per-minute ``points`` of its voyage.
+
+    The grid times are whole minutes (the origin is one), so every point is a per-minute point;
+    the service builds the same grid from its stored fixes (:func:`service.core.state.fine_track`).
+    """
+    from service.core.state import FINE_POINTS, FINE_STEP_S
+
+    frame = points.select(["voyage_idx", "t_s", "lat", "lon"]).sort(["voyage_idx", "t_s"])
+    voy = frame.get_column("voyage_idx").cast(pl.Int64).to_numpy()
+    t = frame.get_column("t_s").cast(pl.Int64).to_numpy()
+    lat = frame.get_column("lat").to_numpy()
+    lon = frame.get_column("lon").to_numpy()
+    stride = np.int64(2**33)
+    keys = voy * stride + t
+    origin = windows.t_s[:, ORIGIN].astype(np.int64)
+    offsets = FINE_STEP_S * np.arange(FINE_POINTS - 1, -1, -1, dtype=np.int64)
+    query = windows.voyage_idx.astype(np.int64)[:, None] * stride + origin[:, None] - offsets
+    pos = np.searchsorted(keys, query.ravel())
+    pos_c = np.minimum(pos, keys.size - 1)
+    found = keys[pos_c] == query.ravel()
+    if not bool(found.all()):
+        raise DataFormatError(
+            f"{int((~found).sum())} fine-track points are missing from the per-minute points"
+        )
+    shape = query.shape
+    return lat[pos_c].reshape(shape), lon[pos_c].reshape(shape)
+
+
+def time_split_windows(
+    windows: Windows, fraction: float = 0.2
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_], float]:
+    """Masks ``(train, test)`` of a time split and the cut (epoch s): test windows have their
+    origin in the last ``fraction`` of the windows' time span; train windows end (last future
+    hour included) before the cut, so no training truth lies in the test period."""
+    assert 0.0 < fraction < 1.0, f"fraction must be in (0, 1), got {fraction}"
+    first = float(np.nanmin(windows.t_s[:, 0]))
+    last = float(np.nanmax(windows.t_s[:, ORIGIN]))
+    cut = last - fraction * (last - first)
+    test = windows.t_s[:, ORIGIN] >= cut
+    end = windows.t_s[:, ORIGIN] + STEP_S * windows.n_future
+    train = end < cut
+    return train, test, cut

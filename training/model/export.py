@@ -22,11 +22,21 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
+from service.core.ais import MAX_HORIZON_H
 from service.core.features import FeatureConfig, build_features
 from service.core.geodesy import from_local_km
 from service.core.model_card import ActionSpec, ModelCard, sha256_file, sidecar_path
+from service.core.state import (
+    FINE_PER_HOUR,
+    FINE_POINTS,
+    STATE_COLUMNS,
+    STEP_NAMES,
+    input_spec,
+    priors_in_frame,
+    state_vector,
+)
 from service.errors import ModelError
-from training.model.networks import Actor
+from training.model.networks import Actor, GatedActor
 from training.provenance import code_revision
 
 #: ONNX operator set of the exported graph.
@@ -147,6 +157,149 @@ def export_actor(
         output_name=OUTPUT_NAME,
         features=feature_config.to_dict(),
         action=ActionSpec(scale_km=float(actor.config.scale_km)),
+        delta_km=delta_km,
+        dataset_manifest_hash=dataset_manifest_hash,
+        metrics={**metrics, "onnx_vs_torch_max_abs_km": diff},
+        code_revision=code_revision(),
+        created_at=now.isoformat().replace("+00:00", "Z"),
+        training=training,
+    )
+    card.save(sidecar_path(onnx_path))
+    return card
+
+
+#: ONNX inputs of the gated actor beside ``features``.
+STATE_INPUT_NAME = "state"
+PRIORS_INPUT_NAME = "priors_km"
+
+
+class DeterministicGatedActor(nn.Module):
+    """The served gated policy: (rasters, state, priors) -> the hourly move ``[B, 2]`` km."""
+
+    def __init__(self, actor: GatedActor) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(
+        self, features: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> torch.Tensor:
+        """Gate-weighted priors plus the bounded correction."""
+        out: torch.Tensor = self.actor.move(features, state, priors_km)
+        return out
+
+
+def random_valid_inputs(
+    config: FeatureConfig, count: int, seed: int = 0
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """``(maps, state, priors)`` of random 10 h fine tracks (0-30 kn, turns, stops), each at a
+    random forecast step: the inputs the service builds."""
+    rng = np.random.default_rng(seed)
+    n = FINE_POINTS - 1
+    speed = rng.uniform(0.0, config.max_step_km / FINE_PER_HOUR, (count, 1))
+    speed = speed * (rng.random((count, 1)) > 0.2)  # some at rest
+    course = rng.uniform(-np.pi, np.pi, (count, 1)) + np.cumsum(
+        rng.normal(0.0, 0.1, (count, n)), axis=1
+    )
+    east = speed * np.sin(course) * rng.uniform(0.5, 1.2, (count, n))
+    north = speed * np.cos(course) * rng.uniform(0.5, 1.2, (count, n))
+    lat = np.empty((count, n + 1))
+    lon = np.empty((count, n + 1))
+    lat[:, 0] = rng.uniform(-60.0, 60.0, count)
+    lon[:, 0] = rng.uniform(-180.0, 180.0, count)
+    for k in range(n):
+        lat[:, k + 1], lon[:, k + 1] = from_local_km(lat[:, k], lon[:, k], east[:, k], north[:, k])
+    batch = build_features(lat[:, ::FINE_PER_HOUR], lon[:, ::FINE_PER_HOUR], config)
+    sog = np.where(rng.random(count) < 0.5, rng.uniform(0, 30, count), np.nan)
+    cog = rng.uniform(0, 360, count)
+    states = state_vector(lat, lon, sog, cog, batch.heading)
+    step = rng.integers(0, MAX_HORIZON_H, count)
+    state = np.concatenate(
+        [states.values, np.eye(MAX_HORIZON_H, dtype=np.float32)[step]], axis=1
+    ).astype(np.float32)
+    return batch.maps, state, priors_in_frame(states, batch.heading)
+
+
+def export_gated_onnx(actor: GatedActor, path: Path, *, opset: int = OPSET) -> None:
+    """Write the gated actor's deterministic policy to ``path`` and check the graph."""
+    module = DeterministicGatedActor(actor).eval()
+    cfg = actor.config
+    dummy = (
+        torch.zeros(2, cfg.in_channels, cfg.grid_n, cfg.grid_n),
+        torch.zeros(2, cfg.state_dim),
+        torch.zeros(2, cfg.n_priors, 2),
+    )
+    names = [INPUT_NAME, STATE_INPUT_NAME, PRIORS_INPUT_NAME]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            module,
+            dummy,
+            str(path),
+            dynamo=False,
+            input_names=names,
+            output_names=[OUTPUT_NAME],
+            dynamic_axes={**{n: {0: "batch"} for n in names}, OUTPUT_NAME: {0: "batch"}},
+            opset_version=opset,
+            do_constant_folding=True,
+        )
+    onnx.checker.check_model(onnx.load(str(path)), full_check=True)
+
+
+def gated_onnx_outputs(
+    path: Path,
+    maps: npt.NDArray[np.float32],
+    state: npt.NDArray[np.float32],
+    priors: npt.NDArray[np.float32],
+) -> npt.NDArray[np.float32]:
+    """ONNX Runtime's moves for the gated graph at ``path``."""
+    feeds = {INPUT_NAME: maps, STATE_INPUT_NAME: state, PRIORS_INPUT_NAME: priors}
+    (got,) = onnx_session(path).run([OUTPUT_NAME], feeds)
+    return np.asarray(got, np.float32)
+
+
+def export_gated_actor(
+    actor: GatedActor,
+    onnx_path: Path,
+    *,
+    feature_config: FeatureConfig,
+    delta_km: float | None,
+    dataset_manifest_hash: str | None,
+    training: dict[str, Any],
+    metrics: dict[str, Any],
+    tolerance_km: float = 1e-4,
+) -> ModelCard:
+    """Export a gated actor, verify ONNX Runtime against PyTorch, write its sidecar.
+
+    Raises:
+        ModelError: ONNX Runtime disagrees with PyTorch by more than ``tolerance_km``.
+    """
+    assert feature_config.prior == "none", "the gated actor's output is the move (prior none)"
+    assert actor.config.grid_n == feature_config.grid_n, "actor and features disagree on grid_n"
+    assert actor.config.state_dim == len(STATE_COLUMNS) + len(STEP_NAMES), "state width differs"
+    export_gated_onnx(actor, onnx_path)
+    maps, state, priors = random_valid_inputs(feature_config, 64)
+    with torch.no_grad():
+        expected = actor.eval()(
+            torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors)
+        ).numpy()
+    diff = float(np.max(np.abs(gated_onnx_outputs(onnx_path, maps, state, priors) - expected)))
+    if diff > tolerance_km:
+        raise ModelError(f"ONNX Runtime differs from PyTorch by {diff:.3g} km > {tolerance_km}")
+    digest = sha256_file(onnx_path)
+    now = dt.datetime.now(dt.UTC).replace(microsecond=0)
+    card = ModelCard(
+        version=f"cnn-ppo-{now:%Y%m%d}-{digest[:8]}",
+        onnx_file=onnx_path.name,
+        onnx_sha256=digest,
+        opset=OPSET,
+        input_name=INPUT_NAME,
+        output_name=OUTPUT_NAME,
+        features=feature_config.to_dict(),
+        action=ActionSpec(
+            units="km", components=("right", "forward"), scale_km=feature_config.max_step_km
+        ),
+        state_input=input_spec(STATE_INPUT_NAME, PRIORS_INPUT_NAME),
         delta_km=delta_km,
         dataset_manifest_hash=dataset_manifest_hash,
         metrics={**metrics, "onnx_vs_torch_max_abs_km": diff},

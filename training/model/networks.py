@@ -280,3 +280,240 @@ def load_actor(path: Path) -> tuple[Actor, dict[str, Any]]:
     actor.load_state_dict(blob["state_dict"])
     actor.eval()
     return actor, dict(blob["extra"])
+
+
+@dataclass(frozen=True)
+class GatedConfig:
+    """Sizes of the gated actor: the paper's CNN on the rasters fused with an MLP on the state.
+
+    The actor's move for one hour is ``sum_i softmax(gate)_i * prior_i + tanh(c) * correction_km``
+    over the three priors of :mod:`service.core.state` (constant velocity, dead reckoning,
+    stay-put): the gate and the bounded correction are both learnt and both served.
+    """
+
+    in_channels: int = 10
+    """Maps per state (one per hourly displacement)."""
+    grid_n: int = 16
+    """Raster side length in cells."""
+    span_km: float = MAX_STEP_KM
+    """Half-width of the raster."""
+    c1_kernel: int = 3
+    """C1 kernel side (the paper: 3)."""
+    c2_kernel: int = 2
+    """C2 kernel side (the paper: 2)."""
+    c1_channels: int = 16
+    """C1 output channels."""
+    c2_channels: int = 32
+    """C2 output channels."""
+    hidden: int = 64
+    """F1 width (the raster features)."""
+    state_dim: int = 21
+    """Columns of the state input (service.core.state.INPUT_NAMES)."""
+    state_hidden: int = 64
+    """Width of the two-layer state MLP."""
+    fuse_hidden: int = 64
+    """Width of the layer that fuses raster and state features."""
+    n_priors: int = 3
+    """Priors the gate blends (service.core.state.PRIOR_NAMES)."""
+    correction_km: float = 2.0
+    """Bound of the learnt correction per component, km (tanh(.) * correction_km)."""
+    dropout: float = 0.1
+    """Dropout on the raster and state features in training."""
+    init_log_std: float = 0.0
+    """Initial log of the Gaussian's standard deviation in km (0: 1 km), for PPO."""
+    ablate_state: tuple[int, ...] = ()
+    """State columns held at zero (the ablation of an input; also in the exported graph)."""
+    ablate_rasters: bool = False
+    """Hold the rasters at zero (the ablation of the CNN's input)."""
+
+    def raster_config(self) -> NetworkConfig:
+        """The paper's C1/C2/F1 backbone sizes for the rasters."""
+        return NetworkConfig(
+            in_channels=self.in_channels,
+            grid_n=self.grid_n,
+            c1_kernel=self.c1_kernel,
+            c2_kernel=self.c2_kernel,
+            c1_channels=self.c1_channels,
+            c2_channels=self.c2_channels,
+            hidden=self.hidden,
+            span_km=self.span_km,
+        )
+
+    @property
+    def obs_dim(self) -> int:
+        """Length of one packed observation: rasters, state, priors (the PPO buffers)."""
+        return self.in_channels * self.grid_n**2 + self.state_dim + 2 * self.n_priors
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form for checkpoints and the training log."""
+        out = asdict(self)
+        out["ablate_state"] = list(self.ablate_state)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> GatedConfig:
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{**data, "ablate_state": tuple(data.get("ablate_state", ()))})
+
+
+def pack_obs(maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor) -> torch.Tensor:
+    """``[B, obs_dim]``: rasters, state and priors in one row per state (the PPO buffers)."""
+    return torch.cat([maps.flatten(1), state, priors_km.flatten(1)], dim=1)
+
+
+def unpack_obs(
+    obs: torch.Tensor, config: GatedConfig
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Inverse of :func:`pack_obs`: ``(maps [B, C, N, N], state [B, D], priors [B, P, 2])``."""
+    n_maps = config.in_channels * config.grid_n**2
+    maps = obs[:, :n_maps].reshape(-1, config.in_channels, config.grid_n, config.grid_n)
+    state = obs[:, n_maps : n_maps + config.state_dim]
+    priors = obs[:, n_maps + config.state_dim :].reshape(-1, config.n_priors, 2)
+    return maps, state, priors
+
+
+class StateEncoder(nn.Module):
+    """The paper's CNN on the rasters and a two-layer MLP on the state, fused by one layer."""
+
+    def __init__(self, config: GatedConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.backbone = Backbone(config.raster_config())
+        self.state_mlp = nn.Sequential(
+            nn.Linear(config.state_dim, config.state_hidden),
+            nn.ReLU(),
+            nn.Linear(config.state_hidden, config.state_hidden),
+            nn.ReLU(),
+        )
+        self.drop = nn.Dropout(config.dropout)
+        self.fuse = nn.Sequential(
+            nn.Linear(config.hidden + config.state_hidden, config.fuse_hidden), nn.ReLU()
+        )
+        mask = torch.ones(config.state_dim)
+        for i in config.ablate_state:
+            mask[i] = 0.0
+        self.register_buffer("state_mask", mask)
+        self.register_buffer("raster_mask", torch.tensor(0.0 if config.ablate_rasters else 1.0))
+        self.out_dim = config.fuse_hidden
+
+    def forward(self, maps: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """``[B, fuse_hidden]`` features."""
+        smask: torch.Tensor = self.state_mask  # type: ignore[assignment]
+        rmask: torch.Tensor = self.raster_mask  # type: ignore[assignment]
+        h_map = self.backbone(maps * rmask)
+        h_state = self.state_mlp(state * smask)
+        out: torch.Tensor = self.fuse(self.drop(torch.cat([h_map, h_state], dim=1)))
+        return out
+
+
+class GatedActor(nn.Module):
+    """Gaussian policy whose mean is the gated blend of the priors plus a bounded correction."""
+
+    def __init__(self, config: GatedConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = StateEncoder(config)
+        self.gate_head = nn.Linear(self.encoder.out_dim, config.n_priors)
+        nn.init.orthogonal_(self.gate_head.weight, gain=0.01)
+        nn.init.zeros_(self.gate_head.bias)
+        self.correction_head = nn.Linear(self.encoder.out_dim, 2)
+        nn.init.orthogonal_(self.correction_head.weight, gain=0.01)
+        nn.init.zeros_(self.correction_head.bias)
+        self.log_std = nn.Parameter(torch.full((2,), float(config.init_log_std)))
+        self.register_buffer("correction_km", torch.tensor(float(config.correction_km)))
+
+    def parts(
+        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(gate weights [B, P], correction [B, 2] km)``."""
+        bound: torch.Tensor = self.correction_km  # type: ignore[assignment]
+        h = self.encoder(maps, state)
+        weights = torch.softmax(self.gate_head(h), dim=-1)
+        return weights, torch.tanh(self.correction_head(h)) * bound
+
+    def move(
+        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> torch.Tensor:
+        """``[B, 2]`` the deterministic hourly move (right, forward) km."""
+        weights, correction = self.parts(maps, state, priors_km)
+        return (weights.unsqueeze(-1) * priors_km).sum(dim=1) + correction
+
+    def mean(self, obs: torch.Tensor) -> torch.Tensor:
+        """The move of packed observations (:func:`pack_obs`)."""
+        return self.move(*unpack_obs(obs, self.config))
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        """The policy's diagonal Gaussian over moves for packed observations."""
+        mean = self.mean(obs)
+        return Normal(mean, self.log_std.exp().expand_as(mean))
+
+    def forward(
+        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> torch.Tensor:
+        """The deterministic move (what the service runs)."""
+        return self.move(maps, state, priors_km)
+
+
+class GatedCritic(nn.Module):
+    """State-value head on its own encoder, over packed observations."""
+
+    def __init__(self, config: GatedConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder = StateEncoder(config)
+        self.value_head = nn.Linear(self.encoder.out_dim, 1)
+        nn.init.orthogonal_(self.value_head.weight, gain=1.0)
+        nn.init.zeros_(self.value_head.bias)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[B]`` value estimates."""
+        maps, state, _ = unpack_obs(obs, self.config)
+        out: torch.Tensor = self.value_head(self.encoder(maps, state)).squeeze(-1)
+        return out
+
+
+class GatedActorCritic(nn.Module):
+    """CNN-PPO with the state input: a :class:`GatedActor` and a :class:`GatedCritic`."""
+
+    def __init__(self, config: GatedConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.actor = GatedActor(config)
+        self.critic = GatedCritic(config)
+
+    def get_value(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[B]`` state values."""
+        out: torch.Tensor = self.critic(obs)
+        return out
+
+    def get_action_and_value(
+        self, obs: torch.Tensor, action: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(action [B, 2], log_prob [B], entropy [B], value [B])`` as ActorCritic's."""
+        dist = self.actor.distribution(obs)
+        if action is None:
+            action = dist.sample()
+        return action, dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(obs)
+
+    def warm_start(self, actor: GatedActor) -> None:
+        """Copy a supervised actor in; the critic's encoder starts from its encoder."""
+        self.actor.load_state_dict(actor.state_dict())
+        self.critic.encoder.load_state_dict(actor.encoder.state_dict())
+
+
+def save_gated_actor(path: Path, actor: GatedActor, extra: dict[str, Any] | None = None) -> None:
+    """Write a gated actor's weights, its :class:`GatedConfig` and ``extra`` metadata."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(
+        {"gated": actor.config.to_dict(), "state_dict": actor.state_dict(), "extra": extra or {}},
+        path,
+    )
+
+
+def load_gated_actor(path: Path) -> tuple[GatedActor, dict[str, Any]]:
+    """Inverse of :func:`save_gated_actor`: ``(actor in eval mode, extra)``."""
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    actor = GatedActor(GatedConfig.from_dict(blob["gated"]))
+    actor.load_state_dict(blob["state_dict"])
+    actor.eval()
+    return actor, dict(blob["extra"])

@@ -1,0 +1,358 @@
+"""Training the gated CNN-PPO actor: window states, scoring, the supervised warm start, the MDP.
+
+The actor (:class:`training.model.networks.GatedActor`) reads the rasters of
+:mod:`service.core.features`, the state vector and the three priors of :mod:`service.core.state`,
+and moves by a learnt blend of the priors plus a bounded learnt correction.
+
+- :func:`window_states`: the state of every window, from the fine track of its voyage's per-minute
+  points (the service computes the same from its stored fixes).
+- :func:`gated_horizon_errors_km`: autoregressive errors through
+  :func:`service.core.rollout.rollout_state`, the loop the service runs.
+- :func:`train_supervised_gated`: the supervised warm start. The model is rolled out over the fit
+  windows (its own predictions fed back, as served) and regressed, step by step, on the move that
+  would have reached the true position from where it stood (DAgger-style rounds, Ross et al. 2011,
+  arXiv:1011.0686), with random mirror images (rasters flipped left-right, right-handed columns
+  negated). Its mean 1 h training error is the reward threshold delta.
+- :class:`StateVoyageEnv`: :class:`training.model.environment.VoyageEnv` whose observations are
+  packed (rasters, state with the step index, priors in the rolled window's frame), for PPO.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import nn
+
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
+from service.core.features import FeatureConfig, build_features, decode_action, to_frame
+from service.core.geodesy import FloatArray, haversine_km, to_local_km
+from service.core.rollout import rollout_state, step_positions
+from service.core.state import (
+    INPUT_NAMES,
+    RIGHT_HANDED,
+    StateBatch,
+    priors_in_frame,
+    state_vector,
+    with_step,
+)
+from training.evaluation.scoring import rollout_score_km
+from training.model.environment import VoyageEnv
+from training.model.networks import GatedActor, GatedConfig, pack_obs
+
+if TYPE_CHECKING:
+    import polars as pl
+
+    from training.data.dataset import Windows
+
+ORIGIN = HISTORY_STEPS
+RIGHT_COLUMNS = [INPUT_NAMES.index(n) for n in RIGHT_HANDED]
+
+
+def window_states(points: pl.DataFrame, windows: Windows, config: FeatureConfig) -> StateBatch:
+    """The state vector and priors of every window at its origin."""
+    from training.data.dataset import window_fine_tracks
+
+    if len(windows) == 0:
+        return state_vector(
+            np.zeros((0, 121)), np.zeros((0, 121)), np.zeros(0), np.zeros(0), np.zeros((0, 2))
+        )
+    lat, lon = window_fine_tracks(points, windows)
+    h = ORIGIN + 1
+    heading = build_features(windows.lat[:, :h], windows.lon[:, :h], config).heading
+    return state_vector(lat, lon, windows.sog_kn, windows.cog_deg, heading)
+
+
+class GatedTorchPolicy:
+    """A :class:`GatedActor` as a :data:`service.core.rollout.StatePolicy` (no gradients)."""
+
+    def __init__(self, actor: GatedActor, *, chunk: int = 4096) -> None:
+        self.actor = actor
+        self.chunk = chunk
+
+    def __call__(
+        self,
+        maps: npt.NDArray[np.float32],
+        state: npt.NDArray[np.float32],
+        priors_km: npt.NDArray[np.float32],
+    ) -> npt.NDArray[np.float32]:
+        """Deterministic moves ``[B, 2]`` km."""
+        was_training = self.actor.training
+        self.actor.eval()
+        out = np.empty((maps.shape[0], 2), np.float32)
+        with torch.no_grad():
+            for lo in range(0, maps.shape[0], self.chunk):
+                sl = slice(lo, lo + self.chunk)
+                out[sl] = self.actor(
+                    torch.from_numpy(np.ascontiguousarray(maps[sl], np.float32)),
+                    torch.from_numpy(np.ascontiguousarray(state[sl], np.float32)),
+                    torch.from_numpy(np.ascontiguousarray(priors_km[sl], np.float32)),
+                ).numpy()
+        self.actor.train(was_training)
+        return out
+
+
+def gated_horizon_errors_km(
+    policy: Callable[..., npt.NDArray[np.floating]],
+    windows: Windows,
+    states: StateBatch,
+    config: FeatureConfig,
+    steps: int = MAX_HORIZON_H,
+) -> FloatArray:
+    """``[S, steps]`` haversine errors of the rollout; NaN where no truth exists."""
+    h = ORIGIN + 1
+    lat, lon = rollout_state(windows.lat[:, :h], windows.lon[:, :h], states, policy, config, steps)
+    return haversine_km(lat, lon, windows.lat[:, h : h + steps], windows.lon[:, h : h + steps])
+
+
+@dataclass
+class GatedSupervisedConfig:
+    """Hyper-parameters of the supervised warm start."""
+
+    rounds: int = 3
+    """Roll-out-and-refit rounds (the first rolls out the untrained blend)."""
+    epochs_per_round: int = 6
+    """Passes over each round's samples."""
+    batch_size: int = 256
+    """Samples per gradient step."""
+    learning_rate: float = 1e-3
+    """AdamW step size."""
+    weight_decay: float = 1e-3
+    """AdamW decoupled weight decay."""
+    huber_km: float = 10.0
+    """Huber loss transition, km (quadratic below: RMSE is the judged score)."""
+    patience: int = 4
+    """Epochs without a better validation score before a round stops."""
+    mirror: bool = True
+    """Random mirror images per batch."""
+    max_steps_per_epoch: int | None = None
+    """Cap on gradient steps per epoch (smoke runs)."""
+    seed: int = 0
+    """Seed of torch and of the batch order."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return asdict(self)
+
+
+@dataclass
+class GatedSupervisedResult:
+    """What :func:`train_supervised_gated` returns."""
+
+    actor: GatedActor
+    delta_km: float
+    """Mean 1 h haversine error on the fit windows (the PPO reward threshold)."""
+    val_score_km: float
+    """Best validation score (RMSE averaged over 1-4 h), km."""
+    train_time_s: float
+    curve: list[dict[str, float]] = field(default_factory=list)
+
+
+def rollout_samples(
+    actor: GatedActor, windows: Windows, states: StateBatch, config: FeatureConfig
+) -> dict[str, npt.NDArray[np.float32]]:
+    """Inputs and targets of every step of the actor's own rollout over ``windows``.
+
+    Step ``k``'s target is the (right, forward) move from the predicted position after ``k`` steps
+    to the true position at ``k + 1`` h, so the regression teaches recovery from its own errors.
+    """
+    policy = GatedTorchPolicy(actor)
+    h = ORIGIN + 1
+    lat = windows.lat[:, :h].copy()
+    lon = windows.lon[:, :h].copy()
+    parts: dict[str, list[npt.NDArray[np.float32]]] = {
+        "maps": [],
+        "state": [],
+        "priors": [],
+        "y": [],
+    }
+    for k in range(MAX_HORIZON_H):
+        valid = k < windows.n_future
+        batch = build_features(lat, lon, config)
+        state_k = with_step(states.values, k)
+        priors = priors_in_frame(states, batch.heading)
+        east, north = to_local_km(
+            lat[:, -1], lon[:, -1], windows.lat[:, h + k], windows.lon[:, h + k]
+        )
+        target = to_frame(np.stack([east, north], -1), batch.heading)
+        parts["maps"].append(batch.maps[valid])
+        parts["state"].append(state_k[valid])
+        parts["priors"].append(priors[valid])
+        parts["y"].append(target[valid].astype(np.float32))
+        move = decode_action(batch, policy(batch.maps, state_k, priors), config)
+        nxt_lat, nxt_lon = step_positions(lat[:, -1], lon[:, -1], move)
+        lat = np.concatenate([lat[:, 1:], nxt_lat[:, None]], axis=1)
+        lon = np.concatenate([lon[:, 1:], nxt_lon[:, None]], axis=1)
+    return {name: np.concatenate(v) for name, v in parts.items()}
+
+
+def mirror_batch(
+    maps: torch.Tensor,
+    state: torch.Tensor,
+    priors: torch.Tensor,
+    y: torch.Tensor,
+    flip: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The samples selected by ``flip`` [B] mirrored across their forward axis."""
+    f = flip.float()
+    sign = 1.0 - 2.0 * f
+    maps = torch.where(flip[:, None, None, None], maps.flip(-1), maps)
+    state = state.clone()
+    state[:, RIGHT_COLUMNS] = state[:, RIGHT_COLUMNS] * sign[:, None]
+    priors = priors.clone()
+    priors[..., 0] = priors[..., 0] * sign[:, None]
+    y = y.clone()
+    y[:, 0] = y[:, 0] * sign
+    return maps, state, priors, y
+
+
+def train_supervised_gated(
+    fit: Windows,
+    fit_states: StateBatch,
+    config: GatedSupervisedConfig,
+    *,
+    gated: GatedConfig,
+    feature_config: FeatureConfig,
+    val: Windows,
+    val_states: StateBatch,
+    log: Callable[[str], None] | None = None,
+) -> GatedSupervisedResult:
+    """Fit the gated actor by rounds of roll-out and regression; keep the best on validation."""
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    actor = GatedActor(gated)
+    optimizer = torch.optim.AdamW(
+        actor.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
+    )
+    loss_fn = nn.HuberLoss(delta=config.huber_km)
+    start = time.perf_counter()
+
+    def score(a: GatedActor) -> float:
+        errs = gated_horizon_errors_km(GatedTorchPolicy(a), val, val_states, feature_config)
+        return rollout_score_km(errs)
+
+    best_state = copy.deepcopy(actor.state_dict())
+    best = score(actor)
+    curve: list[dict[str, float]] = [{"round": 0.0, "epoch": 0.0, "val_score_km": best}]
+    for rnd in range(1, config.rounds + 1):
+        samples = rollout_samples(actor, fit, fit_states, feature_config)
+        x_maps = torch.from_numpy(samples["maps"])
+        x_state = torch.from_numpy(samples["state"])
+        x_priors = torch.from_numpy(samples["priors"])
+        y_all = torch.from_numpy(samples["y"])
+        n = y_all.shape[0]
+        steps = max(1, n // config.batch_size)
+        if config.max_steps_per_epoch is not None:
+            steps = min(steps, config.max_steps_per_epoch)
+        stale = 0
+        for epoch in range(1, config.epochs_per_round + 1):
+            actor.train()
+            order = torch.from_numpy(rng.permutation(n))
+            losses = []
+            for s in range(steps):
+                idx = order[s * config.batch_size : (s + 1) * config.batch_size]
+                maps, state, priors, y = x_maps[idx], x_state[idx], x_priors[idx], y_all[idx]
+                if config.mirror:
+                    flip = torch.from_numpy(rng.random(idx.shape[0]) < 0.5)
+                    maps, state, priors, y = mirror_batch(maps, state, priors, y, flip)
+                loss = loss_fn(actor(maps, state, priors), y)
+                optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(actor.parameters(), 5.0)
+                optimizer.step()
+                losses.append(float(loss.detach()))
+            val_score = score(actor)
+            curve.append(
+                {
+                    "round": float(rnd),
+                    "epoch": float(epoch),
+                    "loss": float(np.mean(losses)),
+                    "val_score_km": val_score,
+                    "wall_s": time.perf_counter() - start,
+                }
+            )
+            if val_score < best:
+                best, stale = val_score, 0
+                best_state = copy.deepcopy(actor.state_dict())
+            else:
+                stale += 1
+            if log is not None:
+                log(
+                    f"gated warm start round {rnd} epoch {epoch}: {n:,} samples, loss "
+                    f"{curve[-1]['loss']:.3f}, val {val_score:.3f} km (best {best:.3f})"
+                )
+            if stale >= config.patience:
+                break
+        actor.load_state_dict(best_state)  # the next round rolls out the best so far
+    actor.eval()
+    errs = gated_horizon_errors_km(GatedTorchPolicy(actor), fit, fit_states, feature_config, 1)
+    delta = float(np.nanmean(errs[:, 0]))
+    return GatedSupervisedResult(
+        actor=actor,
+        delta_km=delta,
+        val_score_km=best,
+        train_time_s=time.perf_counter() - start,
+        curve=curve,
+    )
+
+
+class StateVoyageEnv(VoyageEnv):
+    """:class:`VoyageEnv` with packed observations for the gated actor.
+
+    Each slot keeps its episode's origin state; every observation is the rolled window's rasters,
+    that state with the step index, and the priors in the rolled window's frame
+    (:func:`training.model.networks.pack_obs`). Actions are the hourly move (feature prior
+    ``none``). Windows are not augmented here (mirror images are the warm start's).
+    """
+
+    def __init__(
+        self,
+        windows: Windows,
+        states: StateBatch,
+        config: FeatureConfig,
+        delta_km: float,
+        **kw: Any,
+    ) -> None:
+        assert config.prior == "none", "the gated actor's action is the move itself (prior none)"
+        kw["augment"] = False
+        super().__init__(windows, config, delta_km, **kw)
+        self.states = states
+        self._slot_rows = np.zeros(self.num_envs, np.int64)
+
+    @property
+    def observation_shape(self) -> tuple[int, ...]:  # type: ignore[override]
+        """``(obs_dim,)`` of one packed observation."""
+        c, n = self.config.channels, self.config.grid_n
+        return (c * n * n + self.states.values.shape[1] + MAX_HORIZON_H + 6,)
+
+    def _reset_slots(self, slots: npt.NDArray[np.int64]) -> None:
+        if slots.size == 0:
+            return
+        pick = self.rng.integers(0, len(self.windows), slots.size)
+        w = self.windows.subset(pick)
+        h = HISTORY_STEPS + 1
+        self._win_lat[slots] = w.lat[:, :h]
+        self._win_lon[slots] = w.lon[:, :h]
+        self._fut_lat[slots] = w.lat[:, h:]
+        self._fut_lon[slots] = w.lon[:, h:]
+        self._n_steps[slots] = np.minimum(np.asarray(w.n_future, np.int64), self.max_steps)
+        self._k[slots] = 0
+        self._slot_rows[slots] = pick
+
+    def _observe(self) -> npt.NDArray[np.float32]:  # type: ignore[override]
+        self._batch = build_features(self._win_lat, self._win_lon, self.config)
+        st = self.states.subset(self._slot_rows)
+        state = np.concatenate(
+            [st.values, np.eye(MAX_HORIZON_H, dtype=np.float32)[np.minimum(self._k, 3)]], axis=1
+        )
+        priors = priors_in_frame(st, self._batch.heading)
+        packed = pack_obs(
+            torch.from_numpy(self._batch.maps), torch.from_numpy(state), torch.from_numpy(priors)
+        )
+        return packed.numpy()
