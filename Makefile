@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 HOST    ?= 127.0.0.1
 PORT    ?= 8000
 
-.PHONY: setup run test lint typecheck pytest services prepare train evaluate export bench clean
+.PHONY: setup run test lint typecheck pytest services prepare train evaluate export bench image-test clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -45,6 +45,11 @@ evaluate: setup
 
 export: setup
 	$(BIN)/vts export --run var/run --out models
+
+# Build the Dockerfile with buildah (no engine needed; root, apt-get) and smoke-test the image:
+# the API and the vts feed entry point (scripts/image_test.sh). Not part of `make test`.
+image-test: setup
+	bash scripts/image_test.sh
 
 clean:
 	rm -rf $(VENV) var .mypy_cache .ruff_cache .pytest_cache

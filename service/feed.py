@@ -399,7 +399,11 @@ class Feed:
                 log.warning("POST %s: %s; retrying in %.1f s", config.api, exc, wait)
             else:
                 if status == 200:
-                    answer = orjson.loads(data)
+                    try:
+                        answer = orjson.loads(data)
+                    except orjson.JSONDecodeError:
+                        log.warning("POST %s: 200 without a JSON body", config.api)
+                        answer = {}
                     stats.posted_batches += 1
                     stats.posted_reports += len(batch)
                     stats.accepted += int(answer.get("accepted", 0))
