@@ -15,6 +15,12 @@ scrape_configs:
       - targets: ["api:8000"]
         labels:
           service: vts-forecast
+  # The vts feed (docker-compose.yml's commented feed service): uncomment with it.
+  # - job_name: vts-feed
+  #   static_configs:
+  #     - targets: ["feed:9108"]
+  #       labels:
+  #         service: vts-feed
   - job_name: prometheus
     static_configs:
       - targets: ["localhost:9090"]

@@ -323,3 +323,4 @@ def test_the_commented_compose_feed_service_is_valid_once_uncommented() -> None:
     assert f"127.0.0.1:{port}/metrics" in " ".join(feed["healthcheck"]["test"])
     assert re.fullmatch(r"\$\{\w+:\?[^}]*\}", feed["environment"]["VTS_API_KEY"])
     assert "ports" not in feed  # a TCP client; nothing to publish
+    assert f'"feed:{port}"' in (REPO / "deploy" / "prometheus.yml").read_text()  # its scrape job
