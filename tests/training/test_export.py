@@ -15,7 +15,6 @@ import torch
 
 from service.core.features import FeatureConfig
 from service.core.model_card import ModelCard, sha256_file, sidecar_path
-from service.core.rollout import rollout
 from service.predictor import OnnxPolicy
 from tests.training.cnn_ppo_data import build_dataset
 from training.model.export import (
@@ -26,6 +25,7 @@ from training.model.export import (
     onnx_session,
     random_valid_states,
 )
+from training.model.gated import gated_horizon_errors_km, window_states
 from training.model.networks import Actor, NetworkConfig
 
 torch.set_num_threads(1)
@@ -143,11 +143,10 @@ def test_vts_train_smoke_and_export_end_to_end(tmp_path: Path) -> None:
         capture_output=True,
     )
     log = json.loads((run_dir / "train_log.json").read_text())
-    assert log["delta_km"] > 0
+    assert log["model"] == "gated" and log["delta_km"] > 0
     assert log["ppo"]["reward_curve"] and "mean_reward" in log["ppo"]["reward_curve"][0]
-    assert {row["c1_kernel"] for row in log["kernel_ablation"]} == {3, 5}
-    assert set(log["ablations"]) >= {"warm_start", "reward", "augmentation", "own_predictions"}
-    for key in ("supervised_cnn", "cnn_ppo", "cnn_ppo_total", "total"):
+    assert len(log["test"]["cnn_ppo_over_best_baseline"]) == 4
+    for key in ("supervised", "cnn_ppo", "cnn_ppo_total", "total"):
         assert log["training_time_s"][key] > 0
     subprocess.run(
         [*vts, "export", "--run", str(run_dir), "--out", str(models)],
@@ -162,9 +161,11 @@ def test_vts_train_smoke_and_export_end_to_end(tmp_path: Path) -> None:
     assert policy.card.delta_km == pytest.approx(log["delta_km"])
     assert policy.card.dataset_manifest_hash == sha256_file(ds.root / "manifest.json")
     assert policy.card.calibration is not None and "cnn-ppo" in policy.card.calibration.methods
-    w = ds.test
-    lat, lon = rollout(w.lat[:20, :11], w.lon[:20, :11], policy, policy.feature_config, 4)
-    assert lat.shape == (20, 4) and np.isfinite(lat).all() and np.isfinite(lon).all()
+    assert policy.state_input is not None
+    w = ds.test.subset(np.arange(20))
+    states = window_states(ds.points, w, policy.feature_config)
+    errors = gated_horizon_errors_km(policy.act, w, states, policy.feature_config)
+    assert errors.shape == (20, 4) and np.isfinite(errors[:, 0]).all()
 
 
 def test_committed_model_is_small_and_matches_its_sidecar_and_log() -> None:

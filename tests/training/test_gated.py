@@ -1,0 +1,155 @@
+"""The gated CNN-PPO actor: ONNX against PyTorch, training inputs equal to serving inputs, the
+time split, the window stride, mirror augmentation, and the PPO environment's observations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+import torch
+
+from service.core.features import FeatureConfig, build_features
+from service.core.state import FINE_POINTS, INPUT_NAMES, STATE_NAMES, fine_track
+from tests.training.cnn_ppo_data import build_dataset
+from training.commands.train import ablated, make_preset
+from training.data.dataset import (
+    ORIGIN,
+    Dataset,
+    make_windows,
+    time_split_windows,
+    window_fine_tracks,
+)
+from training.model.augment import reflect_windows
+from training.model.export import (
+    export_gated_actor,
+    gated_onnx_outputs,
+    random_valid_inputs,
+)
+from training.model.gated import StateVoyageEnv, mirror_batch, window_states
+from training.model.networks import GatedActor, GatedConfig, unpack_obs
+
+torch.set_num_threads(1)
+CONFIG = FeatureConfig(grid_n=16, prior="none")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Dataset:
+    return build_dataset(tmp_path_factory.mktemp("gated"))
+
+
+def _trained_looking(seed: int = 0) -> GatedActor:
+    torch.manual_seed(seed)
+    actor = GatedActor(GatedConfig(correction_km=3.0))
+    with torch.no_grad():
+        actor.gate_head.weight.normal_(0.0, 0.5)
+        actor.correction_head.weight.normal_(0.0, 0.5)
+    return actor.eval()
+
+
+def test_onnx_runtime_matches_pytorch_for_the_gated_actor(tmp_path: Path) -> None:
+    actor = _trained_looking()
+    path = tmp_path / "cnn_ppo_actor.onnx"
+    card = export_gated_actor(
+        actor,
+        path,
+        feature_config=CONFIG,
+        delta_km=3.0,
+        dataset_manifest_hash="abc",
+        training={"preset": "test"},
+        metrics={},
+    )
+    assert card.state_input is not None
+    assert [c.name for c in card.state_input.columns] == list(INPUT_NAMES)
+    for batch in (1, 7, 300):
+        maps, state, priors = random_valid_inputs(CONFIG, batch, seed=batch)
+        got = gated_onnx_outputs(path, maps, state, priors)
+        with torch.no_grad():
+            want = actor(torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors))
+            weights, correction = actor.parts(
+                torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors)
+            )
+        assert got.shape == (batch, 2)
+        assert float(want.abs().max()) > 1.0  # not a comparison of zeros
+        assert float(correction.abs().max()) > 0.1  # the learnt correction is active
+        assert float(weights.max(dim=1).values.min()) < 0.99  # the gate is not saturated
+        torch.testing.assert_close(torch.from_numpy(got), want, atol=1e-5, rtol=0)
+
+
+def test_fine_tracks_of_training_windows_equal_the_services_fine_track(dataset: Dataset) -> None:
+    w = dataset.train.subset(np.arange(0, len(dataset.train), 97))
+    lat, lon = window_fine_tracks(dataset.points, w)
+    assert lat.shape == (len(w), FINE_POINTS)
+    # the hourly window is every 12th fine point
+    np.testing.assert_array_equal(lat[:, ::12], w.lat[:, : ORIGIN + 1])
+    pts = dataset.points
+    for i in range(0, len(w), 5):
+        v = pts.filter(
+            (pl.col("voyage_idx") == int(w.voyage_idx[i]))
+            & (pl.col("t_s") <= int(w.t_s[i, ORIGIN]))
+        )
+        s_lat, s_lon = fine_track(v["t_s"].to_numpy(), v["lat"].to_numpy(), v["lon"].to_numpy())
+        np.testing.assert_allclose(s_lat, lat[i], atol=1e-12)
+        np.testing.assert_allclose(s_lon, lon[i], atol=1e-12)
+
+
+def test_time_split_keeps_training_truth_before_the_test_period(dataset: Dataset) -> None:
+    every = make_windows(dataset.points)
+    train, test, cut = time_split_windows(every, 0.2)
+    assert train.any() and test.any() and not (train & test).any()
+    end = every.t_s[:, ORIGIN] + 3600 * every.n_future
+    assert (end[train] < cut).all()
+    assert (every.t_s[test, ORIGIN] >= cut).all()
+    span = every.t_s[:, ORIGIN].max() - every.t_s[:, 0].min()
+    assert cut == pytest.approx(every.t_s[:, ORIGIN].max() - 0.2 * span)
+
+
+def test_the_full_preset_is_gated_with_a_stride_of_at_most_15_minutes() -> None:
+    full = make_preset("full")
+    assert full.gated is not None and full.feature.prior == "none"
+    offsets = sorted(full.offsets_min)
+    assert offsets[0] == 0 and max(np.diff([*offsets, 60])) <= 15
+
+
+def test_ablate_names_columns_groups_and_rasters() -> None:
+    cfg = ablated(GatedConfig(), ["backtest", "speed", "rasters"])
+    names = {INPUT_NAMES[i] for i in cfg.ablate_state}
+    assert names == {n for n in STATE_NAMES if n.startswith("backtest_")} | {"speed"}
+    assert cfg.ablate_rasters
+    with pytest.raises(SystemExit):
+        ablated(GatedConfig(), ["no-such-input"])
+
+
+def test_mirror_augmentation_equals_the_mirrored_windows_state(dataset: Dataset) -> None:
+    w = dataset.train.subset(np.arange(0, len(dataset.train), 53))
+    flip = np.ones(len(w), bool)
+    mirrored = reflect_windows(w, flip, CONFIG)
+    h = ORIGIN + 1
+    maps = build_features(w.lat[:, :h], w.lon[:, :h], CONFIG).maps
+    maps_m = build_features(mirrored.lat[:, :h], mirrored.lon[:, :h], CONFIG).maps
+    state = torch.zeros(len(w), len(INPUT_NAMES))
+    priors = torch.zeros(len(w), 3, 2)
+    y = torch.zeros(len(w), 2)
+    got, *_ = mirror_batch(torch.from_numpy(maps), state, priors, y, torch.from_numpy(flip))
+    np.testing.assert_allclose(got.numpy(), maps_m, atol=1e-4)
+    twice = mirror_batch(got, state, priors, y, torch.from_numpy(flip))[0]
+    np.testing.assert_array_equal(twice.numpy(), maps)
+
+
+def test_the_ppo_environment_packs_rasters_state_step_and_priors(dataset: Dataset) -> None:
+    w = dataset.train.subset(np.arange(40))
+    states = window_states(dataset.points, w, CONFIG)
+    env = StateVoyageEnv(w, states, CONFIG, 3.0, num_envs=8, seed=0)
+    obs = env.reset()
+    cfg = GatedConfig()
+    assert obs.shape == (8, cfg.obs_dim)
+    maps, state, _ = unpack_obs(torch.from_numpy(obs), cfg)
+    assert state[:, len(STATE_NAMES)].eq(1.0).all()  # step 1 of every episode
+    np.testing.assert_array_equal(
+        maps.numpy(), build_features(env._win_lat, env._win_lon, CONFIG).maps
+    )
+    result = env.step(np.zeros((8, 2)))
+    _, state2, _ = unpack_obs(torch.from_numpy(result.obs), cfg)
+    steps = state2[:, len(STATE_NAMES) :].argmax(dim=1).numpy()
+    assert ((steps == 1) | result.done).all()
