@@ -46,6 +46,8 @@ from training.provenance import code_revision
 
 #: The coverage bar of the issue, per horizon.
 BAR = (0.85, 0.95)
+#: Verified points of a horizon a deployment needs before it rescales its radii (simulation).
+LIVE_MIN_N = 50
 
 
 def _coverage(errors: np.ndarray, radius: np.ndarray) -> dict[str, list[float]]:
@@ -137,6 +139,35 @@ def local_report(
     }
 
 
+def live_scale(
+    errors: np.ndarray,
+    radius: np.ndarray,
+    origin_t_s: np.ndarray,
+    groups: np.ndarray,
+    *,
+    min_n: int = LIVE_MIN_N,
+    coverage: float = 0.9,
+) -> np.ndarray:
+    """``[S, H]`` multipliers of the radius a deployment could learn from its own verification:
+    for each forecast, the conformal quantile of error / radius over the points of the same
+    horizon and group (``groups``: stopped or moving) that had come true before its origin,
+    once there are ``min_n``; 1 before that. A simulation of recalibrating on live scores in
+    time order; the service does not do this (yet)."""
+    from training.evaluation.calibration import conformal_quantile
+
+    scale = np.ones_like(radius)
+    order = np.argsort(origin_t_s, kind="stable")
+    for k in range(radius.shape[1]):
+        due = origin_t_s + 3600.0 * (k + 1)
+        ratio = errors[:, k] / radius[:, k]
+        for i in order:
+            known = np.isfinite(ratio) & (due <= origin_t_s[i]) & (groups == groups[i])
+            if int(known.sum()) >= min_n:
+                q = conformal_quantile(ratio[known], coverage)
+                scale[i, k] = q if q is not None else 1.0
+    return scale
+
+
 def judged_coverage(
     voyages: pl.DataFrame, policy: OnnxPolicy, table: RadiusCalibration
 ) -> dict[str, Any]:
@@ -178,6 +209,7 @@ def judged_coverage(
         r = radius90_km(table, name, situation, f_lat, f_lon, o_lat, o_lon)
         fallbacks[name] = _coverage(haversine_km(f_lat, f_lon, s.true_lat, s.true_lon), r)
     stopped = situation.speed_km_h < 1.0
+    online = _coverage(errors, radius * live_scale(errors, radius, rep.origin_t_s, stopped))
     by_motion = {}
     for label, mask in (("stopped (< 1 km/h)", stopped), ("moving", ~stopped)):
         c = _coverage(errors[mask], radius[mask])
@@ -189,6 +221,7 @@ def judged_coverage(
     return {
         "samples": len(answers),
         "served": served,
+        "live_rescaled": online,
         "by_motion": by_motion,
         "by_method": by_method,
         "fallback_tables": fallbacks,
@@ -260,6 +293,29 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
         f"{r['samples']} forecasts, coverage as served {row(sv['coverage'], True)}, mean radius "
         f"{row(sv['mean_radius_km'], False)} km, RMSE {row(sv['rmse_km'], False)} km.",
     ]
+    lines += [
+        "",
+        "## Simulation: radii rescaled from the deployment's own verification (not served)",
+        "",
+        "What live recalibration could add (a follow-up; the service does not do it): in time "
+        "order, each forecast's radius times the conformal quantile of error / radius over the "
+        f"points of its horizon and motion group (stopped or moving) that had already come true "
+        f"in the same test, once there are {LIVE_MIN_N}. Two variants were tried on these same "
+        "tests (one scale per horizon pooled over motion, and this one per motion group), so "
+        "the table is not an untouched estimate.",
+        "",
+        "| test | coverage | mean radius km | bar |",
+        "| --- | --- | --- | --- |",
+    ]
+    rows_live = [("in region", doc["in_region"])] + [
+        (f"{source} held out", r) for source, r in doc["rotations"].items()
+    ]
+    for label, r in rows_live:
+        c = r["live_rescaled"]
+        met = "met" if all(BAR[0] <= x <= BAR[1] for x in c["coverage"]) else "**missed**"
+        lines.append(
+            f"| {label} | {row(c['coverage'], True)} | {row(c['mean_radius_km'], False)} | {met} |"
+        )
     lines += [
         "",
         "## Stopped and moving vessels (as served)",
