@@ -6,7 +6,7 @@ STAMP   := $(VENV)/.installed
 HOST    ?= 127.0.0.1
 PORT    ?= 8000
 
-.PHONY: setup run test lint typecheck pytest services prepare train evaluate export bench image-test clean
+.PHONY: setup run test lint typecheck pytest services prepare train evaluate export bench image-test image-test-if-ci clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -32,7 +32,16 @@ services:
 pytest: setup services
 	$(BIN)/pytest
 
-test: lint typecheck pytest
+# The image test needs root and apt-get (buildah, debootstrap): it runs in CI (CI=true) or when
+# VTS_IMAGE_TEST=1, and is named as not run otherwise (`make image-test` runs it alone).
+test: lint typecheck pytest image-test-if-ci
+
+image-test-if-ci: setup
+	@if [ "$${CI:-}" = "true" ] || [ "$${VTS_IMAGE_TEST:-}" = "1" ]; then \
+	  bash scripts/image_test.sh || { echo "image-test failed once; retrying (a mirror hiccup?)"; bash scripts/image_test.sh; }; \
+	else \
+	  echo "image test not run here (needs root and apt-get): CI=true or VTS_IMAGE_TEST=1 make test, or make image-test"; \
+	fi
 
 prepare: setup
 	$(BIN)/vts prepare --source tracktable --out var/dataset
@@ -47,7 +56,7 @@ export: setup
 	$(BIN)/vts export --run var/run --out models
 
 # Build the Dockerfile with buildah (no engine needed; root, apt-get) and smoke-test the image:
-# the API and the vts feed entry point (scripts/image_test.sh). Not part of `make test`.
+# the API and the vts feed entry point (scripts/image_test.sh). Part of `make test` in CI.
 image-test: setup
 	bash scripts/image_test.sh
 
