@@ -526,6 +526,11 @@ def summarise_rotation(
                 rotation.bar,
             )
     out["versus"] = _versus(samples, forecasts, [*seeds.values(), *extra_labels], best_names)
+    out["extra_verdicts"] = {
+        label: verdict(ratio[label], rmse_km[label], rmse_km[GATE], rotation.bar)
+        for label in extra_labels
+        if label in rmse_km and GATE in rmse_km
+    }
     if GATE in rmse_km:
         out["prior_gate_verdict"] = verdict(ratio[GATE], rmse_km[GATE], rmse_km[GATE], rotation.bar)
     out["ablations"] = {arm: name for arm, name in ablations.items() if name in rmse_km}
@@ -654,7 +659,11 @@ def evaluate_rotation(
             ablations_done["+".join(ablate)] = label
         else:
             seeds_done[seed] = label
-    for label, onnx in extra_models.items():
+    for label, template in extra_models.items():
+        onnx = Path(str(template).replace("{rotation}", rotation.name))
+        if not onnx.is_file():
+            _log(f"  {label}: no model at {onnx}")
+            continue
         key = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] + judged_key
         forecasts[label] = _forecast_cache(
             rot_dir / "forecasts" / f"{_slug(label)}.npz",
@@ -729,6 +738,21 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
             f"| {_yes(v.get('below_prior_gate'))} | {_yes(v.get('goal_met'))} "
             f"| {_cells(r['ratio_to_best_prior'].get(GATE))} |"
         )
+    extra_rows = [
+        (r, label, v) for r in doc["rotations"] for label, v in r.get("extra_verdicts", {}).items()
+    ]
+    if extra_rows:
+        lines += [
+            "",
+            "| rotation | model | ratio | bar met | below prior gate | goal (0.80) met |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        for r, label, v in extra_rows:
+            lines.append(
+                f"| {r['rotation']} | {label} | {_cells(r['ratio_to_best_prior'][label])} "
+                f"| {_yes(v['bar_met'])} | {_yes(v['below_prior_gate'])} "
+                f"| {_yes(v['goal_met'])} |"
+            )
     lines += [""]
     for r in doc["rotations"]:
         lines += [
@@ -810,7 +834,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         "--model",
         action="append",
         default=[],
-        help="NAME=PATH.onnx: also score this exported model on every rotation",
+        help="NAME=PATH.onnx: also score this exported model on every rotation ({rotation} in "
+        "PATH is replaced by the rotation's name)",
     )
     parser.add_argument("--rotations", default="", help="comma-separated subset of rotations")
     parser.add_argument("--test-fraction", type=float, default=TIME_TEST_FRACTION)

@@ -1,0 +1,86 @@
+"""``vts train`` / ``vts export`` for the rotations of :mod:`training.evaluation.cross_region`,
+with an optional reduced training budget so that 4 rotations x 3 seeds plus ablations fit on a
+shared 2-core machine.
+
+    python -m training.evaluation.rotation_train train --data D --out R --seed S
+        [--ablate NAME ...] [--budget full|reduced] [--threads 1]
+    python -m training.evaluation.rotation_train export --run R --out M      (= vts export)
+
+``--budget full`` is ``vts train --preset full`` itself. ``reduced`` keeps everything that
+decides the model (inputs, architecture, priors, reward, stride, validation split) and cuts only
+the optimisation budget (:data:`REDUCED`): fewer warm-start rounds and epochs, fewer PPO updates
+and at most :data:`REDUCED_MAX_FIT_WINDOWS` fit windows. The cross-region report names the budget.
+Pass it to the harness as ``--vts "python -m training.evaluation.rotation_train"``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+#: What the reduced budget changes (everything else is the full preset).
+REDUCED: dict[str, Any] = {
+    "warm_start_rounds": 2,
+    "warm_start_epochs_per_round": 3,
+    "ppo_total_updates": 20,
+    "max_fit_windows": 8000,
+    "max_val_windows": 1000,
+}
+REDUCED_MAX_FIT_WINDOWS = REDUCED["max_fit_windows"]
+
+
+def preset_for(budget: str, seed: int) -> Any:
+    """The full preset, or the full preset with :data:`REDUCED`'s budget, with ``seed``."""
+    from training.commands.train import make_preset
+
+    preset = make_preset("full")
+    if budget == "reduced":
+        assert preset.gated_supervised is not None, "the reduced budget is for the gated actor"
+        preset = dataclasses.replace(
+            preset,
+            gated_supervised=dataclasses.replace(
+                preset.gated_supervised,
+                rounds=REDUCED["warm_start_rounds"],
+                epochs_per_round=REDUCED["warm_start_epochs_per_round"],
+            ),
+            ppo=dataclasses.replace(preset.ppo, total_updates=REDUCED["ppo_total_updates"]),
+            max_fit_windows=REDUCED["max_fit_windows"],
+            max_val_windows=REDUCED["max_val_windows"],
+            notes={**preset.notes, "budget": f"reduced for the rotations: {REDUCED}"},
+        )
+    else:
+        assert budget == "full", f"unknown budget {budget!r}"
+    return dataclasses.replace(preset, seed=seed)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command line (see the module docstring)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args and args[0] == "export":
+        from service.cli import main as vts_main
+
+        sys.argv = ["vts", *args]
+        return int(vts_main() or 0)
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("command", choices=("train",))
+    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--ablate", action="append", default=[])
+    parser.add_argument("--budget", choices=("full", "reduced"), default="reduced")
+    parser.add_argument("--threads", type=int, default=1)
+    ns = parser.parse_args(args)
+    from training.commands.train import run_gated_training
+
+    run_gated_training(
+        ns.data, ns.out, preset_for(ns.budget, ns.seed), threads=ns.threads, ablate=ns.ablate
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
