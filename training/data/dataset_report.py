@@ -46,7 +46,7 @@ def summarise(ds: Dataset) -> dict[str, Any]:
     train_pts = ds.points.filter(pl.col("split") == "train")
     test_pts = ds.points.filter(pl.col("split") == "test")
     stride: dict[str, dict[str, int]] = {}
-    for minutes in (60, 30, 20):
+    for minutes in (60, 30, 20, 15, 5):
         offsets = range(0, 60, minutes)
         stride[f"{minutes}_min"] = {
             "train_samples": sum(len(make_windows(train_pts, offset_min=o)) for o in offsets),
@@ -131,7 +131,9 @@ def render(s: dict[str, Any], command: str) -> str:
         "windows; our ~20 h voyages give ~9 each. The paper's 8,060 samples from 260 voyages "
         "(31 per voyage) are more than an hourly stride of voyages this long can give, so the "
         "paper's windows overlap more densely. The same points on a finer grid of window starts "
-        "(`make_windows(points, offset_min=o)` for each offset o):",
+        "(`make_windows(points, offset_min=o)` for each offset o); `vts train` (full preset) "
+        "trains on the 15-minute stride (issue 8 item 3), validation voyages carved out of the "
+        "train voyages, the test split kept at 1 h as judged:",
         "",
         "| window stride | train samples | test samples |",
         "| --- | ---: | ---: |",
