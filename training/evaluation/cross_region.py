@@ -250,13 +250,27 @@ class Judged:
     stats: dict[str, Any]
 
 
+class _Unpickler(pickle.Unpickler):
+    """Reads this module's classes also from files pickled when it ran as ``__main__``."""
+
+    def find_class(self, module: str, name: str) -> Any:
+        if module == "__main__" and name in ("Judged",):
+            module = __name__ if __name__ != "__main__" else "__main__"
+        return super().find_class(module, name)
+
+
+def load_judged(path: Path) -> Judged:
+    """A rotation's ``judged.pkl`` (our own cache file)."""
+    with path.open("rb") as fh:
+        judged: Judged = _Unpickler(fh).load()
+    return judged
+
+
 def judged_samples(path: Path, split: RotationSplit) -> Judged:
     """The judged replay of ``split.replay_voyages`` (cached in ``path``); for a time split only
     the forecasts whose origin is at or after the cut."""
     if path.is_file():
-        with path.open("rb") as fh:
-            cached: Judged = pickle.load(fh)  # our own cache file
-        return cached
+        return load_judged(path)
     from training.data.readers import tracktable_paths
     from training.evaluation.replay import replay_samples
 
@@ -904,4 +918,7 @@ def main(argv: Sequence[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    # Run the imported module's main, so that pickled caches name its classes, not __main__'s.
+    from training.evaluation.cross_region import main as _main
+
+    _main()

@@ -26,8 +26,8 @@ import polars as pl
 
 from service.config import Settings
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
-from service.core.priors import lead_times_s
-from service.core.resample import continuous_since_s, hourly_history, interp_track
+from service.core.resample import hourly_history, interp_track
+from service.core.state import fine_track, lead_positions
 from service.forecasting import ServingPolicy, forecast_tracks
 from service.report_validation import Fix
 from service.resources import window_policy
@@ -95,12 +95,13 @@ class ReplaySample:
 
 
 def track_leads(track: Track) -> tuple[np.ndarray, np.ndarray]:
-    """``[4]`` lead positions of a stored window: its continuous part interpolated at
-    :func:`service.core.priors.lead_times_s` of its latest fix (clamped to its first fix)."""
-    t = np.asarray(track.t_s, np.float64)
-    keep = t >= continuous_since_s(t)
-    tq = lead_times_s(np.array([t[-1]]))[0]
-    return interp_track(t[keep], track.lat_deg[keep], track.lon_deg[keep], tq)
+    """``[4]`` lead positions of a stored window (:func:`service.core.priors.lead_times_s` of its
+    latest fix), taken from the service's own 5-minute fine track of it
+    (:func:`service.core.state.fine_track`, :func:`service.core.state.lead_positions`), so the
+    prior gate sees the evidence the served model sees."""
+    lat, lon = fine_track(track.t_s, track.lat_deg, track.lon_deg)
+    lead_lat, lead_lon = lead_positions(lat[None, :], lon[None, :])
+    return lead_lat[0], lead_lon[0]
 
 
 def _continuous(t_s: np.ndarray, lo_s: float, hi_s: float) -> bool:
