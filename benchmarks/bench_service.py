@@ -994,6 +994,40 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         "other engineers' jobs). The floor row is FastAPI and uvicorn alone under the same "
         "client.",
     ]
+    floor_p99 = min(s["floor"]["p99_ms"] for s in sums)
+    if floor_p99 > g["single_p99_ms"]["bar"]:
+        lines.append(
+            f"- In this run even the bare route's p99 ({floor_p99:.1f} ms, best worker count) is "
+            f"above the {g['single_p99_ms']['bar']:.0f} ms bar: with the machine this loaded the "
+            "bar cannot be shown met here by any service; the CPU figures say how far the "
+            "service itself is from it."
+        )
+    profiles = [
+        (name, out_dir / name)
+        for name in (
+            "profile-forecast-before.txt",
+            "profile-forecast-before-same-load.txt",
+            "profile-forecast.txt",
+        )
+    ]
+    found = [(n, p) for n, p in profiles if p.is_file()]
+    if found:
+        lines += [
+            "",
+            "## Profile of one forecast request",
+            "",
+            "`python benchmarks/profile_forecast.py` (cProfile of the server side in process, on "
+            "the Redis store, 400 requests one at a time; `before` files: the same program in "
+            "an export of 6dbf897, before the cache, where both passes compute every "
+            "forecast). Headlines (profiler on, so absolute times are inflated; CPU is this "
+            "process's, Redis's own not included; on this shared machine the same functions "
+            "took up to 1.5-2 x longer from one run to the next, so compare call structure and "
+            "the runs made under the same load):",
+            "",
+        ]
+        for name, path in found:
+            heads = [ln[3:] for ln in path.read_text().splitlines() if ln.startswith("## ")]
+            lines += [f"- `reports/{name}`: " + "; ".join(heads)]
     if result.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
     (out_dir / "bench-service.md").write_text("\n".join(lines) + "\n")
@@ -1114,7 +1148,15 @@ def main() -> int:
     parser.add_argument("--batch-cold", type=int, default=5)
     parser.add_argument("--batch-warm", type=int, default=10)
     parser.add_argument("--out", type=Path, default=ROOT / "reports")
+    parser.add_argument(
+        "--render", action="store_true", help="only re-write the .md from the .json in --out"
+    )
     args = parser.parse_args()
+    if args.render:
+        result = json.loads((args.out / "bench-service.json").read_text())
+        result["summary"] = [summarise(r) for r in result["runs"]]
+        write_report(result, args.out)
+        return 0
     args.workers = [int(w) for w in str(args.workers).split(",")]
     try:
         import uvloop
