@@ -1,7 +1,8 @@
 """What the traffic map's channels buy, measured on the New York week split in time.
 
     python -m training.evaluation.traffic_map_study --data var/dataset \\
-        --out reports/traffic-map-study [--seeds 0,1,2] [--epochs 40] [--split ny-time|voyage]
+        --out reports/traffic-map-study [--seeds 0,1,2] [--epochs 40] [--split ny-time|voyage] \\
+        [--state]
 
 Split (``ny-time``, default): the NY file's points before 80 % of its time span train, the rest
 test (the evaluation's ``time-NYHarbor`` cut); windows at every 15 min start offset, each wholly on
@@ -24,7 +25,10 @@ stay-put plus a correction, in the vessel's motion frame; not an autoregressive 
   what a model fitted on its own traces learns.
 
 The patch span (55.56 km = the rasters', or 20 km) is chosen on validation; the dropout and leaky
-arms use the chosen one.
+arms use the chosen one. ``--state`` gives every arm the gated model's evidence as well: the state
+vector of :func:`service.core.state.state_vector` (current velocity, turn rate, straightness,
+back-test errors) beside the rasters and dead reckoning from the current velocity as a second
+prior (the leaky arms are skipped).
 
 Reports RMSE (haversine km) at 1-4 h on validation and test for each arm (mean and spread over
 seeds), with constant velocity and stay-put on the same windows, for all test windows and for those
@@ -49,8 +53,9 @@ from torch import nn
 from service.core.ais import MAX_HORIZON_H
 from service.core.features import FeatureConfig, build_features, from_frame, to_frame
 from service.core.geodesy import from_local_km, haversine_km, to_local_km
+from service.core.state import state_vector
 from service.core.traffic_map import TrafficMap
-from training.data.dataset import ORIGIN, Windows, load_dataset, make_windows
+from training.data.dataset import ORIGIN, Windows, load_dataset, make_windows, window_fine_tracks
 from training.data.traffic import out_of_fold_maps
 from training.evaluation.scoring import split_validation
 
@@ -74,16 +79,28 @@ class Part:
     """[S, 2] last hourly move (right, forward)."""
     target_rf: npt.NDArray[np.float64]
     """[S, 4, 2] true displacement from the origin at 1-4 h (right, forward) km; NaN if none."""
+    state: npt.NDArray[np.float32] | None = None
+    """[S, 17] the gated model's state vector (:func:`service.core.state.state_vector`)."""
+    dr_rf: npt.NDArray[np.float64] | None = None
+    """[S, 4, 2] dead reckoning from the current velocity at 1-4 h (right, forward) km."""
 
 
-def make_part(windows: Windows) -> Part:
+def make_part(windows: Windows, points: pl.DataFrame | None = None) -> Part:
+    """Inputs and truth; with ``points``, also the gated model's state and dead reckoning."""
     lat, lon = windows.lat, windows.lon
     fb = build_features(lat[:, : ORIGIN + 1], lon[:, : ORIGIN + 1], FEATURES)
     e, n = to_local_km(
         lat[:, ORIGIN, None], lon[:, ORIGIN, None], lat[:, ORIGIN + 1 :], lon[:, ORIGIN + 1 :]
     )
     target = to_frame(np.stack([e, n], axis=-1), fb.heading)
-    return Part(windows, fb.maps, fb.heading, fb.prior_km, target)
+    if points is None:
+        return Part(windows, fb.maps, fb.heading, fb.prior_km, target)
+    fine_lat, fine_lon = window_fine_tracks(points, windows)
+    st = state_vector(fine_lat, fine_lon, windows.sog_kn, windows.cog_deg, fb.heading)
+    k = np.arange(1, MAX_HORIZON_H + 1, dtype=np.float64)[None, :, None]
+    dr_rf = k * to_frame(st.dr_move_en_km, fb.heading)[:, None, :]
+    state = np.ascontiguousarray(st.values, np.float32)
+    return Part(windows, fb.maps, fb.heading, fb.prior_km, target, state, dr_rf)
 
 
 def windows_of(points: pl.DataFrame) -> Windows:
@@ -95,7 +112,9 @@ class Net(nn.Module):
     the priors (constant velocity, optionally lane following) and stay-put, plus a correction
     (right, forward): ``move_k = sum_p w_kp * prior_kp + correction_k``."""
 
-    def __init__(self, in_channels: int, grid_n: int, n_priors: int = 1) -> None:
+    def __init__(
+        self, in_channels: int, grid_n: int, n_priors: int = 1, state_dim: int = 0
+    ) -> None:
         super().__init__()
         self.n_priors = n_priors
         self.conv = nn.Sequential(
@@ -109,15 +128,20 @@ class Net(nn.Module):
         )
         with torch.no_grad():
             width = self.conv(torch.zeros(1, in_channels, grid_n, grid_n)).shape[1]
-        extra = 2 * 4 * n_priors
+        extra = 2 * 4 * n_priors + state_dim
         self.head = nn.Sequential(
             nn.Linear(width + extra, 64), nn.ReLU(), nn.Linear(64, (n_priors + 1 + 2) * 4)
         )
 
-    def forward(self, x: torch.Tensor, priors: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, priors: torch.Tensor, state: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``[B, 4, 2]`` displacement at 1-4 h (right, forward) km; priors ``[B, P, 4, 2]``."""
         b = x.shape[0]
-        z = self.head(torch.cat([self.conv(x), priors.reshape(b, -1) / OUT_SCALE_KM], dim=1))
+        parts = [self.conv(x), priors.reshape(b, -1) / OUT_SCALE_KM]
+        if state is not None:
+            parts.append(state)
+        z = self.head(torch.cat(parts, dim=1))
         z = z.view(b, 4, self.n_priors + 3)
         w = torch.softmax(z[..., : self.n_priors + 1], dim=-1)[..., : self.n_priors]  # [B, 4, P]
         blend = (w[..., None] * priors.permute(0, 2, 1, 3)).sum(dim=2)
@@ -165,7 +189,9 @@ def train_net(
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    net = Net(x_fit.shape[1], x_fit.shape[2], pri_fit.shape[1])
+    state_dim = 0 if fit.state is None else fit.state.shape[1]
+    net = Net(x_fit.shape[1], x_fit.shape[2], pri_fit.shape[1], state_dim)
+    sf = None if fit.state is None else torch.from_numpy(fit.state)
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
     xf = torch.from_numpy(x_fit)
     pf = torch.from_numpy(pri_fit)
@@ -183,13 +209,13 @@ def train_net(
                 drop = torch.from_numpy(rng.random(b.numel()) < map_dropout)
                 xb = xb.clone()
                 xb[drop, 10:] = 0.0
-            out = net(xb, pf[b])
+            out = net(xb, pf[b], None if sf is None else sf[b])
             loss = nn.functional.huber_loss(out, tf[b], reduction="none", delta=2.0) * mask[b]
             loss = loss.sum() / mask[b].sum().clamp(min=1.0)
             opt.zero_grad()
             loss.backward()
             opt.step()
-        score = float(np.mean(rmse(errors_km(val, predict(net, x_val, pri_val)))))
+        score = float(np.mean(rmse(errors_km(val, predict(net, x_val, pri_val, val.state)))))
         if score < best:
             best, best_epoch, since = score, epoch, 0
             best_state = {k: v.clone() for k, v in net.state_dict().items()}
@@ -203,11 +229,15 @@ def train_net(
 
 
 def predict(
-    net: Net, x: npt.NDArray[np.float32], priors: npt.NDArray[np.float32]
+    net: Net,
+    x: npt.NDArray[np.float32],
+    priors: npt.NDArray[np.float32],
+    state: npt.NDArray[np.float32] | None = None,
 ) -> npt.NDArray[np.float64]:
     net.eval()
     with torch.no_grad():
-        out = net(torch.from_numpy(x), torch.from_numpy(priors))
+        st = None if state is None else torch.from_numpy(state)
+        out = net(torch.from_numpy(x), torch.from_numpy(priors), st)
     return out.numpy().astype(np.float64)
 
 
@@ -236,6 +266,12 @@ def main() -> int:
     parser.add_argument("--spans", default="55.56,20")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
+        "--state",
+        action="store_true",
+        help="give every arm the gated model's state vector (service.core.state) and dead "
+        "reckoning from the current velocity as a second prior; no leaky arms",
+    )
+    parser.add_argument(
         "--split",
         choices=("ny-time", "voyage"),
         default="ny-time",
@@ -261,11 +297,17 @@ def main() -> int:
         after = points.filter(pl.col("split") == "test")
     train_w, test_w = windows_of(before), windows_of(after)
     fit_mask, val_mask = split_validation(train_w, 0.2, seed=0)
+    use = (before, after) if args.state else (None, None)
     fit, val, test = (
-        make_part(train_w.subset(fit_mask)),
-        make_part(train_w.subset(val_mask)),
-        make_part(test_w),
+        make_part(train_w.subset(fit_mask), use[0]),
+        make_part(train_w.subset(val_mask), use[0]),
+        make_part(test_w, use[1]),
     )
+
+    def base(part: Part) -> list[npt.NDArray[np.float64]]:
+        """The priors every arm blends: constant velocity, and dead reckoning with ``--state``."""
+        return [cv_rf(part)] + ([] if part.dr_rf is None else [part.dr_rf])
+
     oof = out_of_fold_maps(before, n_folds=5, seed=0)
     full: TrafficMap = oof.full
     covered = full.covers(test.windows.lat[:, ORIGIN], test.windows.lon[:, ORIGIN])
@@ -296,7 +338,8 @@ def main() -> int:
     result: dict[str, Any] = {
         "command": f"python -m training.evaluation.traffic_map_study --data {args.data} "
         f"--out {args.out} --seeds {args.seeds} --epochs {args.epochs} --spans {args.spans} "
-        f"--split {args.split}",
+        f"--split {args.split}" + (" --state" if args.state else ""),
+        "state": args.state,
         "split": args.split,
         "cut_s": cut,
         "windows": {"fit": len(fit.windows), "val": len(val.windows), "test": len(test.windows)},
@@ -307,10 +350,14 @@ def main() -> int:
         "baselines": {},
         "arms": {},
     }
-    for name, pv, pt in (
+    for name, pv, pt in [
         ("constant_velocity", cv_rf(val), cv_rf(test)),
         ("stay_put", 0.0 * cv_rf(val), 0.0 * cv_rf(test)),
         ("lane_following", lane_val, lane_test),
+    ] + (
+        [("dead_reckoning_current_velocity", val.dr_rf, test.dr_rf)]
+        if val.dr_rf is not None and test.dr_rf is not None
+        else []
     ):
         result["baselines"][name] = {
             "val": rmse(errors_km(val, pv)),
@@ -322,16 +369,18 @@ def main() -> int:
         name: str, how: str | None, span: float | None, drop: float = 0.0, lane: bool = False
     ) -> float:
         """Train and score one arm over the seeds; returns its mean validation RMSE."""
+        if args.state:
+            name = name.replace("rasters", "rasters+state", 1)
         if lane:
             lane_fit = lane_rf(fit, "oof" if how != "leaky" else "full")
-            pf = stack_priors(cv_rf(fit), lane_fit)
-            pv = stack_priors(cv_rf(val), lane_val if how != "leaky" else lane_rf(val, "full"))
-            pt = stack_priors(cv_rf(test), lane_test)
+            pf = stack_priors(*base(fit), lane_fit)
+            pv = stack_priors(*base(val), lane_val if how != "leaky" else lane_rf(val, "full"))
+            pt = stack_priors(*base(test), lane_test)
         else:
             pf, pv, pt = (
-                stack_priors(cv_rf(fit)),
-                stack_priors(cv_rf(val)),
-                stack_priors(cv_rf(test)),
+                stack_priors(*base(fit)),
+                stack_priors(*base(val)),
+                stack_priors(*base(test)),
             )
         runs: dict[str, list[list[float]]] = {"val": [], "test": [], "in": [], "out": [], "z": []}
         epochs_used = []
@@ -348,15 +397,15 @@ def main() -> int:
                 xf, pf, fit, xv, pv, val, seed=seed, epochs=args.epochs, map_dropout=drop
             )
             epochs_used.append(best_epoch)
-            runs["val"].append(rmse(errors_km(val, predict(net, xv, pv))))
-            err = errors_km(test, predict(net, xt, pt))
+            runs["val"].append(rmse(errors_km(val, predict(net, xv, pv, val.state))))
+            err = errors_km(test, predict(net, xt, pt, test.state))
             runs["test"].append(rmse(err))
             runs["in"].append(rmse(err[covered]))
             runs["out"].append(rmse(err[~covered]))
             if xt.shape[1] > 10:
                 zeroed = xt.copy()
                 zeroed[:, 10:] = 0.0
-                runs["z"].append(rmse(errors_km(test, predict(net, zeroed, pt))))
+                runs["z"].append(rmse(errors_km(test, predict(net, zeroed, pt, test.state))))
         arm: dict[str, Any] = {
             "in_channels": xt.shape[1],
             "lane_prior": lane,
@@ -379,9 +428,11 @@ def main() -> int:
     best_span = min(val_of_span, key=val_of_span.__getitem__)
     result["chosen_span_km"] = best_span
     run_arm(f"rasters+map span {best_span:g} km, map dropout 0.5", "oof", best_span, drop=0.5)
-    run_arm(f"rasters+map (leaky) span {best_span:g} km", "leaky", best_span)
+    if not args.state:
+        run_arm(f"rasters+map (leaky) span {best_span:g} km", "leaky", best_span)
     run_arm("rasters + lane-following prior", "oof", None, lane=True)
-    run_arm("rasters + lane-following prior (leaky)", "leaky", None, lane=True)
+    if not args.state:
+        run_arm("rasters + lane-following prior (leaky)", "leaky", None, lane=True)
     result["wall_s"] = round(time.perf_counter() - started, 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(result, indent=2) + "\n")
