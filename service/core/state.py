@@ -143,16 +143,18 @@ def window_backtest_km(fine_lat_deg: FloatArray, fine_lon_deg: FloatArray) -> Fl
     """``[B, 3, len(LOOKBACKS_H)]`` RMS over ``BACKTEST_ORIGINS`` origins (the origin and the
     whole hours before it) of :func:`service.core.priors.backtest_errors_km`: how far each prior,
     started 1, 2 and 3 h earlier, ended from where the vessel was; several origins make the
-    evidence steadier than one."""
-    sq = []
-    for j in range(BACKTEST_ORIGINS):
-        end = fine_lat_deg.shape[1] - FINE_PER_HOUR * j
-        lat, lon = fine_lat_deg[:, :end], fine_lon_deg[:, :end]
-        lead_lat, lead_lon = lead_positions(lat, lon)
-        hourly = slice(None, None, FINE_PER_HOUR)
-        err = backtest_errors_km(lat[:, hourly], lon[:, hourly], lead_lat, lead_lon)
-        sq.append(err**2)
-    return np.asarray(np.sqrt(np.mean(sq, axis=0)), np.float64)
+    evidence steadier than one. One call over the stacked origins (each a window of equal length
+    ending at that origin)."""
+    b, points = fine_lat_deg.shape
+    span = points - FINE_PER_HOUR * (BACKTEST_ORIGINS - 1)
+    ends = [points - FINE_PER_HOUR * j for j in range(BACKTEST_ORIGINS)]
+    lat = np.concatenate([fine_lat_deg[:, e - span : e] for e in ends])
+    lon = np.concatenate([fine_lon_deg[:, e - span : e] for e in ends])
+    lead_lat, lead_lon = lead_positions(lat, lon)
+    hourly = slice(None, None, FINE_PER_HOUR)
+    err = backtest_errors_km(lat[:, hourly], lon[:, hourly], lead_lat, lead_lon)
+    sq = (err**2).reshape(BACKTEST_ORIGINS, b, *err.shape[1:])
+    return np.asarray(np.sqrt(sq.mean(axis=0)), np.float64)
 
 
 def state_vector(
