@@ -705,6 +705,21 @@ def _yes(flag: bool | None) -> str:
     return "n/a" if flag is None else ("**yes**" if flag else "**no**")
 
 
+def ablation_table(rotation: dict[str, Any], note: str = "seed 0") -> dict[str, Any] | None:
+    """A rotation summary's ablation arms against its seed-0 model, or None without them."""
+    if not rotation.get("ablations") or not rotation.get("cnn_ppo"):
+        return None
+    reference = f"{MODEL} seed {rotation['cnn_ppo']['seeds'][0]}"
+    if reference not in rotation["rmse_km"]:
+        return None
+    return {
+        "note": note,
+        "reference": reference,
+        "reference_rmse_km": rotation["rmse_km"][reference],
+        "arms": {arm: rotation["rmse_km"][label] for arm, label in rotation["ablations"].items()},
+    }
+
+
 def write_markdown(doc: dict[str, Any], path: Path) -> None:
     """The report as Markdown."""
     lines = [
@@ -804,19 +819,20 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
                 )
                 parts.append(f"vs {other}: {cells}")
             lines += ["", f"{model}, RMSE difference km (95 % CI over voyages) " + "; ".join(parts)]
-        if r.get("ablations") and r.get("cnn_ppo"):
+        table = r.get("ablation_table") or ablation_table(r)
+        if table:
             lines += [
                 "",
-                "Ablation (seed 0, the named input removed in training and forecasting); RMSE "
-                "change against the seed-0 model (positive: the input helps):",
+                f"Ablation ({table['note']}; the named input removed in training and "
+                f"forecasting); RMSE change against `{table['reference']}` "
+                f"({_cells(table['reference_rmse_km'])} km; positive: the input helps):",
                 "",
                 "| without | RMSE km 1 / 2 / 3 / 4 h | change km |",
                 "| --- | --- | --- |",
             ]
-            main = r["rmse_km"].get(f"{MODEL} seed {r['cnn_ppo']['seeds'][0]}")
-            for arm, label in r["ablations"].items():
-                vals = r["rmse_km"][label]
-                diff = [a - b for a, b in zip(vals, main, strict=True)] if main else None
+            main = table["reference_rmse_km"]
+            for arm, vals in table["arms"].items():
+                diff = [a - b for a, b in zip(vals, main, strict=True)]
                 lines.append(f"| {arm} | {_cells(vals)} | {_cells(diff, '{:+.2f}')} |")
         lines += [""]
     if doc.get("conclusion"):
@@ -854,6 +870,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--rotations", default="", help="comma-separated subset of rotations")
     parser.add_argument("--test-fraction", type=float, default=TIME_TEST_FRACTION)
     parser.add_argument("--conclusion", default="", help="text of the report's last section")
+    parser.add_argument(
+        "--ablation-doc",
+        type=Path,
+        default=None,
+        help="JSON of an earlier run (e.g. at another budget) whose ablation tables to include",
+    )
+    parser.add_argument("--ablation-note", default="seed 0", help="what that run's models are")
     parser.add_argument("--model-status", default="", help="a line on what the CNN-PPO rows are")
     args = parser.parse_args(argv)
     VTS_COMMAND[:] = shlex.split(args.vts)
@@ -896,6 +919,13 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"  {rotation.name}: "
             + "; ".join(f"{n} {_cells(v)}" for n, v in summary["ratio_to_best_prior"].items())
         )
+    if args.ablation_doc is not None:
+        other = {r["rotation"]: r for r in json.loads(args.ablation_doc.read_text())["rotations"]}
+        for summary in summaries:
+            if summary["rotation"] in other:
+                summary["ablation_table"] = ablation_table(
+                    other[summary["rotation"]], args.ablation_note
+                )
     doc = {
         "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "command": "python -m training.evaluation.cross_region "
