@@ -3,8 +3,8 @@
 At several moments of the replay every vessel is forecast through ``POST /v1/forecasts``; each
 ``cnn-ppo`` forecast must equal what ``vts evaluate`` computes for the same hourly history
 (``training.evaluation.comparison.PolicyForecaster``: :func:`service.core.rollout.rollout` with
-the OnnxPolicy),
-and each fallback must equal its kinematic baseline.
+the OnnxPolicy), or for a gated model :func:`service.core.rollout.rollout_state` from the stored
+track's fine track, and each fallback must equal its kinematic baseline.
 """
 
 from __future__ import annotations
@@ -18,8 +18,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from service.core.features import build_features
 from service.core.kinematics import constant_velocity, stay_put
 from service.core.resample import hourly_history
+from service.core.rollout import rollout_state
+from service.core.state import fine_track, state_vector
 from service.predictor import OnnxPolicy
 from service.report_validation import format_timestamp
 from training.data.readers.tracktable import read_traj
@@ -44,6 +47,20 @@ def stored_history(client: TestClient, mmsi: int, steps: int) -> Any:
     return hourly_history(
         t, [p["lat"] for p in points], [p["lon"] for p in points], steps=steps
     ), points
+
+
+def gated_rollout(policy: OnnxPolicy, points: list[dict[str, Any]]) -> Any:
+    """A gated model's forecast from the stored track: the state from its 5-minute fine track
+    (service.core.state, as training builds it), rolled out with the policy's ``act``."""
+    t = np.array([p["timestamp"].rstrip("Z") for p in points], dtype="datetime64[s]")
+    f_lat, f_lon = fine_track(
+        t.astype(np.float64), [p["lat"] for p in points], [p["lon"] for p in points]
+    )
+    hist_lat, hist_lon = f_lat[None, ::12], f_lon[None, ::12]
+    config = policy.feature_config
+    heading = build_features(hist_lat, hist_lon, config).heading
+    state = state_vector(f_lat[None], f_lon[None], np.full(1, np.nan), np.full(1, np.nan), heading)
+    return rollout_state(hist_lat, hist_lon, state, policy.act, config, 4)
 
 
 @pytest.mark.slow
@@ -79,7 +96,9 @@ def test_replayed_real_tracks_forecast_like_vts_evaluate(
             assert f["history_h"] == hist.history_h
             assert f["origin"]["timestamp"] == points[-1]["timestamp"]
             got = np.array([[p["lat"], p["lon"]] for p in f["points"]])
-            if f["method"] == "cnn-ppo":
+            if f["method"] == "cnn-ppo" and policy.state_input is not None:
+                lat, lon = gated_rollout(policy, points)
+            elif f["method"] == "cnn-ppo":
                 lat, lon = evaluate.predict(
                     hist.lat_deg[None],
                     hist.lon_deg[None],

@@ -104,5 +104,13 @@ def test_rollout_with_the_policy_moves_vessels(actor_path: Path) -> None:
 @pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="committed model not exported yet")
 def test_committed_model_loads_and_answers() -> None:
     policy = OnnxPolicy(DEFAULT_MODEL_PATH)
-    out = policy(_maps(policy.feature_config, 3))
+    maps = _maps(policy.feature_config, 3)
+    if policy.state_input is None:
+        out = policy(maps)
+    else:
+        state = np.zeros((3, len(policy.state_input.columns)), np.float32)
+        state[:, -4] = 1.0  # forecast step 1
+        priors = np.tile(np.array([[0.0, 10.0], [1.0, 9.0], [0.0, 0.0]], np.float32), (3, 1, 1))
+        out = policy.act(maps, state, priors)
+        assert np.all(np.abs(out[:, 1]) <= 12.0)  # a blend of the priors plus at most the bound
     assert out.shape == (3, 2) and np.all(np.isfinite(out))

@@ -198,6 +198,10 @@ def make_preset(name: str) -> Preset:
             feature=gated_feature if gated else feature,
             gated=GatedConfig() if gated else None,
             gated_supervised=GatedSupervisedConfig() if gated else None,
+            # Each source file's windows oversampled to the largest's: with US coastal held out
+            # the test RMSE / best baseline went 1.04 / 0.98 / 0.99 / 0.99 -> 0.85 / 0.90 / 0.92
+            # / 0.94 (train logs of `vts train --holdout-source US_coastal_2020_06_30`).
+            balance_sources=gated,
             # Straightness of the last 10 h sets how much of the constant-velocity prior is kept,
             # and the learnt correction is shrunk to 0 after training: both chosen by the worst
             # leave-one-region-out case (reports/cnn-ppo-cross-region.md), p = 8 over 2 and 4,
@@ -849,6 +853,8 @@ def _gated_windows(
     fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed)
     fit, val = train.subset(fit_mask), train.subset(val_mask)
     rng = np.random.default_rng(preset.seed)
+    if preset.balance_sources:
+        fit = _balance_sources(fit, ds.voyages, rng)
     if len(val) > preset.max_val_windows:
         val = val.subset(np.sort(rng.choice(len(val), preset.max_val_windows, replace=False)))
     if preset.max_fit_windows is not None and len(fit) > preset.max_fit_windows:
