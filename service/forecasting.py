@@ -247,7 +247,9 @@ def _rollout_model(
         np.array([tr.cog_deg[-1] for tr in tracks]),
         heading,
     )
-    return rollout_state(lat_h, lon_h, state, _timed(act, observe_s), config, horizon_h)
+    # A model retrained with the traffic map reads its patches at each rolled step's origin.
+    patches = getattr(policy, "map_patches", None) if getattr(policy, "map_channels", 0) else None
+    return rollout_state(lat_h, lon_h, state, _timed(act, observe_s), config, horizon_h, patches)
 
 
 def speed_hint_kn(track: Track) -> float:

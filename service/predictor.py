@@ -31,6 +31,26 @@ def _dim_matches(dim: Any, expected: int) -> bool:
     return not isinstance(dim, int) or dim == expected
 
 
+def _map_channels(session: ort.InferenceSession, card: ModelCard, config: FeatureConfig) -> int:
+    """Traffic-map channels the graph reads after the rasters: those the sidecar's map names when
+    the graph's input has that many more channels than the rasters (a model trained with
+    ``vts train --traffic-map``), else 0 (no map, or a map the graph does not read)."""
+    ref = card.traffic_map
+    inputs = {i.name: i for i in session.get_inputs()}
+    if ref is None or card.input_name not in inputs:
+        return 0
+    shape = list(inputs[card.input_name].shape)
+    extra = len(ref.channels)
+    if len(shape) != 4 or shape[1] != config.channels + extra:
+        return 0
+    if ref.grid_n != config.grid_n:
+        raise ModelError(
+            f"the graph reads {extra} traffic-map channels but the sidecar's map patches are "
+            f"{ref.grid_n} x {ref.grid_n}, the rasters {config.grid_n} x {config.grid_n}"
+        )
+    return extra
+
+
 class OnnxPolicy:
     """A deterministic policy backed by an ONNX Runtime session on the CPU.
 
@@ -94,8 +114,11 @@ class OnnxPolicy:
         self._session = session
         self._input_name = card.input_name
         self._output_names = [card.output_name]
+        self.map_channels = _map_channels(session, card, feature_config)
+        """Traffic-map channels the graph reads after the rasters (``vts train --traffic-map``;
+        0: none, the rollout passes no patches)."""
         self._input_shape = (
-            feature_config.channels,
+            feature_config.channels + self.map_channels,
             feature_config.grid_n,
             feature_config.grid_n,
         )
@@ -166,7 +189,8 @@ class OnnxPolicy:
                 f"model has outputs {sorted(outputs)}, sidecar expects {card.output_name!r}"
             )
         shape_in = list(inputs[card.input_name].shape)
-        want_in = [config.channels, config.grid_n, config.grid_n]
+        extra = _map_channels(session, card, config)
+        want_in = [config.channels + extra, config.grid_n, config.grid_n]
         if len(shape_in) != 4 or not all(
             _dim_matches(d, w) for d, w in zip(shape_in[1:], want_in, strict=True)
         ):

@@ -80,6 +80,11 @@ StatePolicy = Callable[
 ]
 
 
+#: Traffic-map patches ``[B, C, N, N]`` at positions ``[B]`` and headings ``[B, 2]`` (None: no
+#: map), e.g. :meth:`service.predictor.OnnxPolicy.map_patches`.
+MapPatches = Callable[[FloatArray, FloatArray, FloatArray], npt.NDArray[np.float32] | None]
+
+
 def rollout_state(
     lat_hist_deg: npt.ArrayLike,
     lon_hist_deg: npt.ArrayLike,
@@ -87,6 +92,7 @@ def rollout_state(
     policy: StatePolicy,
     config: FeatureConfig,
     steps: int,
+    map_patches: MapPatches | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`rollout` for an actor with the state vector and the priors as inputs.
 
@@ -94,7 +100,8 @@ def rollout_state(
     state vector is the origin's evidence throughout, with the step index appended
     (:func:`service.core.state.with_step`), and the three priors (constant velocity, dead
     reckoning, stay-put, fixed at the origin in east/north) are re-expressed in each rolled
-    window's frame.
+    window's frame. ``map_patches`` (a model retrained with ``--traffic-map``): the traffic-map
+    channels at each rolled step's origin and heading, appended to the rasters (None: none).
     """
 
     step = 0
@@ -103,6 +110,12 @@ def rollout_state(
         nonlocal step
         state_k = with_step(state.values, step)
         step += 1
-        return policy(batch.maps, state_k, priors_in_frame(state, batch.heading))
+        maps = batch.maps
+        extra = (
+            None if map_patches is None else map_patches(_lat[:, -1], _lon[:, -1], batch.heading)
+        )
+        if extra is not None:
+            maps = np.concatenate([maps, np.asarray(extra, np.float32)], axis=1)
+        return policy(maps, state_k, priors_in_frame(state, batch.heading))
 
     return rollout_actor(lat_hist_deg, lon_hist_deg, actor, config, steps)

@@ -121,6 +121,10 @@ def run(args: argparse.Namespace) -> int:
     if log.get("model") == "gated":
         gated, extra = load_gated_actor(args.run / args.checkpoint)
         feature_config = FeatureConfig.from_dict(extra.get("feature_config", log["feature_config"]))
+        if log.get("traffic_map"):  # vts train --traffic-map: ship the map beside the graph
+            from training.data.traffic_windows import ship_run_map
+
+            common["traffic_map"] = ship_run_map(args.run, log["traffic_map"], onnx_path)
         card = export_gated_actor(gated, onnx_path, feature_config=feature_config, **common)
     else:
         actor, extra = load_actor(args.run / args.checkpoint)

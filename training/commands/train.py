@@ -263,6 +263,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--skip-ablations", action="store_true", help="train the main model only (development)"
     )
     parser.add_argument(
+        "--traffic-map",
+        action="store_true",
+        help="retraining on one's own waters: the regional traffic map of the training part as "
+        "extra raster channels (out-of-fold maps, map dropout 0.5); vts export ships the map",
+    )
+    parser.add_argument(
         "--prior-gate",
         action="store_true",
         help="actor with the learnt constant-velocity / stay-put gate (NetworkConfig.prior_gate)",
@@ -919,10 +925,12 @@ def run_gated_training(
     holdout_source: str | None = None,
     split: str = "voyage",
     ablate: Sequence[str] = (),
+    traffic_map: bool = False,
 ) -> dict[str, Any]:
     """``vts train`` for the gated actor: windows and states, the supervised warm start (delta),
     PPO fine-tuning with the paper's reward, scores on validation and test; writes
-    ``actor.pt``, ``supervised.pt`` and ``train_log.json`` in ``out``."""
+    ``actor.pt``, ``supervised.pt`` and ``train_log.json`` in ``out``. ``traffic_map``: the
+    map's patches as extra raster channels (:mod:`training.data.traffic_windows`)."""
     from training.data.dataset import load_dataset
 
     assert preset.gated is not None and preset.gated_supervised is not None
@@ -938,6 +946,26 @@ def run_gated_training(
     gated = dataclasses.replace(
         gated, in_channels=feature.channels, grid_n=feature.grid_n, span_km=feature.span_km
     )
+    sup_config = dataclasses.replace(preset.gated_supervised, seed=preset.seed)
+    tm = None
+    if traffic_map:
+        from training.data.traffic_windows import MIRROR_NEGATE, build_run_maps
+
+        tm = build_run_maps(
+            ds.points,
+            (fit.voyage_idx, val.voyage_idx, test.voyage_idx),
+            out,
+            grid_n=feature.grid_n,
+            span_km=feature.span_km,
+            split=split,
+            holdout_source=holdout_source,
+            cut_s=split_info.get("cut_s"),
+            seed=preset.seed,
+        )
+        negate = tuple(gated.in_channels + c for c in MIRROR_NEGATE)
+        gated = dataclasses.replace(gated, in_channels=gated.in_channels + len(tm.info["channels"]))
+        sup_config = dataclasses.replace(sup_config, mirror_negate_channels=negate)
+        _log(f"traffic map: {tm.info['cells']} cells, channels {tm.info['channels']}")
     _log(
         f"windows: fit {len(fit)} (offsets {preset.offsets_min}), val {len(val)}, test "
         f"{len(test)}; split {split_info}; ablate {list(ablate) or 'none'}"
@@ -983,17 +1011,21 @@ def run_gated_training(
         },
         "checkpoints": {"actor": "actor.pt", "supervised": "supervised.pt"},
     }
+    if tm is not None:
+        log["traffic_map"] = tm.info
 
     # ---- supervised warm start: delta
     sup = train_supervised_gated(
         fit,
         fit_s,
-        dataclasses.replace(preset.gated_supervised, seed=preset.seed),
+        sup_config,
         gated=gated,
         feature_config=feature,
         val=val,
         val_states=val_s,
         log=_log,
+        fit_patches=None if tm is None else tm.fit,
+        val_patches=None if tm is None else tm.val,
     )
     delta = sup.delta_km
     _log(
@@ -1020,11 +1052,15 @@ def run_gated_training(
         reward=preset.reward,
         own_predictions=True,
         seed=preset.seed,
+        map_patches=None if tm is None else tm.fit,
+        map_channels=0 if tm is None else len(tm.info["channels"]),
     )
     cfg = dataclasses.replace(preset.ppo, seed=preset.seed)
 
     def score(actor: Any) -> float:
-        errs = gated_horizon_errors_km(GatedTorchPolicy(actor), val, val_s, feature)
+        errs = gated_horizon_errors_km(
+            GatedTorchPolicy(actor), val, val_s, feature, map_patches=None if tm is None else tm.val
+        )
         return rollout_score_km(errs)
 
     ppo = train_ppo(
@@ -1059,17 +1095,28 @@ def run_gated_training(
         "cnn_ppo_total": sup.train_time_s + ppo.train_time_s,
     }
     for name, windows, states in (("validation", val, val_s), ("test", test, test_s)):
+        mp = None if tm is None else (tm.val if name == "validation" else tm.test)
         block = {
             "cnn_ppo": summarise_errors(
-                gated_horizon_errors_km(GatedTorchPolicy(actor), windows, states, feature)
+                gated_horizon_errors_km(
+                    GatedTorchPolicy(actor), windows, states, feature, MAX_HORIZON_H, mp
+                )
             ),
             "supervised": summarise_errors(
-                gated_horizon_errors_km(GatedTorchPolicy(sup.actor), windows, states, feature)
+                gated_horizon_errors_km(
+                    GatedTorchPolicy(sup.actor), windows, states, feature, MAX_HORIZON_H, mp
+                )
             ),
             **_gated_baselines(windows, states, feature),
         }
         base = {k: block[k] for k in ("constant_velocity", "dead_reckoning", "stay_put")}
         block["cnn_ppo_over_best_baseline"] = _ratios(block["cnn_ppo"], base)
+        if tm is not None and name == "test":  # every vessel outside the map's coverage
+            block["cnn_ppo_map_zeroed"] = summarise_errors(
+                gated_horizon_errors_km(
+                    GatedTorchPolicy(actor), windows, states, feature, MAX_HORIZON_H, tm.test_zeroed
+                )
+            )
         log[name] = block
         rows = {
             m: [round(x, 2) for x in v["rmse_km"]] for m, v in block.items() if isinstance(v, dict)
@@ -1107,11 +1154,14 @@ def run(args: argparse.Namespace) -> int:
             holdout_source=args.holdout_source,
             split=args.split,
             ablate=args.ablate,
+            traffic_map=getattr(args, "traffic_map", False),
         )
         _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
         return 0
-    if args.split != "voyage" or args.ablate:
-        raise SystemExit("vts train: --split time and --ablate need the gated preset")
+    if args.split != "voyage" or args.ablate or getattr(args, "traffic_map", False):
+        raise SystemExit(
+            "vts train: --split time, --ablate and --traffic-map need the gated preset"
+        )
     log = run_training(
         args.data,
         args.out,

@@ -25,7 +25,13 @@ from torch import nn
 from service.core.ais import MAX_HORIZON_H
 from service.core.features import FeatureConfig, build_features
 from service.core.geodesy import from_local_km
-from service.core.model_card import ActionSpec, ModelCard, sha256_file, sidecar_path
+from service.core.model_card import (
+    ActionSpec,
+    ModelCard,
+    TrafficMapRef,
+    sha256_file,
+    sidecar_path,
+)
 from service.core.state import (
     FINE_PER_HOUR,
     FINE_POINTS,
@@ -268,8 +274,13 @@ def export_gated_actor(
     training: dict[str, Any],
     metrics: dict[str, Any],
     tolerance_km: float = 1e-4,
+    traffic_map: TrafficMapRef | None = None,
 ) -> ModelCard:
     """Export a gated actor, verify ONNX Runtime against PyTorch, write its sidecar.
+
+    ``traffic_map``: the sidecar entry of the map shipped beside the graph
+    (:func:`training.data.traffic.ship_traffic_map`) when the actor reads its channels after the
+    rasters (``vts train --traffic-map``); the check then feeds random map channels too.
 
     Raises:
         ModelError: ONNX Runtime disagrees with PyTorch by more than ``tolerance_km``.
@@ -279,6 +290,13 @@ def export_gated_actor(
     assert actor.config.state_dim == len(STATE_COLUMNS) + len(STEP_NAMES), "state width differs"
     export_gated_onnx(actor, onnx_path)
     maps, state, priors = random_valid_inputs(feature_config, 64)
+    n_map = actor.config.in_channels - feature_config.channels
+    assert n_map == (0 if traffic_map is None else len(traffic_map.channels)), "map channels differ"
+    if n_map:
+        rng = np.random.default_rng(1)
+        extra = rng.uniform(-1.0, 1.0, (maps.shape[0], n_map, *maps.shape[2:]))
+        extra[rng.random(maps.shape[0]) < 0.25] = 0.0  # some outside the map's coverage
+        maps = np.concatenate([maps, extra.astype(np.float32)], axis=1)
     with torch.no_grad():
         expected = actor.eval()(
             torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors)
@@ -300,6 +318,7 @@ def export_gated_actor(
             units="km", components=("right", "forward"), scale_km=feature_config.max_step_km
         ),
         state_input=input_spec(STATE_INPUT_NAME, PRIORS_INPUT_NAME),
+        traffic_map=traffic_map,
         delta_km=delta_km,
         dataset_manifest_hash=dataset_manifest_hash,
         metrics={**metrics, "onnx_vs_torch_max_abs_km": diff},

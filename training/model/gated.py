@@ -23,7 +23,7 @@ import copy
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -33,7 +33,7 @@ from torch import nn
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
 from service.core.features import FeatureConfig, build_features, decode_action, to_frame
 from service.core.geodesy import FloatArray, haversine_km, to_local_km
-from service.core.rollout import rollout_state, step_positions
+from service.core.rollout import MapPatches, rollout_state, step_positions
 from service.core.state import (
     INPUT_NAMES,
     RIGHT_HANDED,
@@ -52,6 +52,20 @@ if TYPE_CHECKING:
     from training.data.dataset import Windows
 
 ORIGIN = HISTORY_STEPS
+
+
+class WindowRows(Protocol):
+    """Traffic-map channels by window row (``training.data.traffic_windows.WindowMapPatches``)."""
+
+    def patch_rows(
+        self,
+        rows: npt.ArrayLike,
+        lat_deg: npt.ArrayLike,
+        lon_deg: npt.ArrayLike,
+        heading: npt.ArrayLike,
+    ) -> npt.NDArray[np.float32]: ...
+
+
 RIGHT_COLUMNS = [INPUT_NAMES.index(n) for n in RIGHT_HANDED]
 
 
@@ -104,10 +118,14 @@ def gated_horizon_errors_km(
     states: StateBatch,
     config: FeatureConfig,
     steps: int = MAX_HORIZON_H,
+    map_patches: MapPatches | None = None,
 ) -> FloatArray:
-    """``[S, steps]`` haversine errors of the rollout; NaN where no truth exists."""
+    """``[S, steps]`` haversine errors of the rollout; NaN where no truth exists.
+    ``map_patches``: traffic-map channels of the windows (``vts train --traffic-map``)."""
     h = ORIGIN + 1
-    lat, lon = rollout_state(windows.lat[:, :h], windows.lon[:, :h], states, policy, config, steps)
+    lat, lon = rollout_state(
+        windows.lat[:, :h], windows.lon[:, :h], states, policy, config, steps, map_patches
+    )
     return haversine_km(lat, lon, windows.lat[:, h : h + steps], windows.lon[:, h : h + steps])
 
 
@@ -135,6 +153,8 @@ class GatedSupervisedConfig:
     """Cap on gradient steps per epoch (smoke runs)."""
     seed: int = 0
     """Seed of torch and of the batch order."""
+    mirror_negate_channels: tuple[int, ...] = ()
+    """Raster channels whose sign flips in a mirror image (the traffic map's v_right, lane_sin2)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -155,7 +175,11 @@ class GatedSupervisedResult:
 
 
 def rollout_samples(
-    actor: GatedActor, windows: Windows, states: StateBatch, config: FeatureConfig
+    actor: GatedActor,
+    windows: Windows,
+    states: StateBatch,
+    config: FeatureConfig,
+    map_patches: MapPatches | None = None,
 ) -> dict[str, npt.NDArray[np.float32]]:
     """Inputs and targets of every step of the actor's own rollout over ``windows``.
 
@@ -175,17 +199,21 @@ def rollout_samples(
     for k in range(MAX_HORIZON_H):
         valid = k < windows.n_future
         batch = build_features(lat, lon, config)
+        maps = batch.maps
+        extra = None if map_patches is None else map_patches(lat[:, -1], lon[:, -1], batch.heading)
+        if extra is not None:
+            maps = np.concatenate([maps, np.asarray(extra, np.float32)], axis=1)
         state_k = with_step(states.values, k)
         priors = priors_in_frame(states, batch.heading)
         east, north = to_local_km(
             lat[:, -1], lon[:, -1], windows.lat[:, h + k], windows.lon[:, h + k]
         )
         target = to_frame(np.stack([east, north], -1), batch.heading)
-        parts["maps"].append(batch.maps[valid])
+        parts["maps"].append(maps[valid])
         parts["state"].append(state_k[valid])
         parts["priors"].append(priors[valid])
         parts["y"].append(target[valid].astype(np.float32))
-        move = decode_action(batch, policy(batch.maps, state_k, priors), config)
+        move = decode_action(batch, policy(maps, state_k, priors), config)
         nxt_lat, nxt_lon = step_positions(lat[:, -1], lon[:, -1], move)
         lat = np.concatenate([lat[:, 1:], nxt_lat[:, None]], axis=1)
         lon = np.concatenate([lon[:, 1:], nxt_lon[:, None]], axis=1)
@@ -198,11 +226,16 @@ def mirror_batch(
     priors: torch.Tensor,
     y: torch.Tensor,
     flip: torch.Tensor,
+    negate_channels: tuple[int, ...] = (),
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """The samples selected by ``flip`` [B] mirrored across their forward axis."""
+    """The samples selected by ``flip`` [B] mirrored across their forward axis (raster channels
+    ``negate_channels`` also change sign: right-handed map channels)."""
     f = flip.float()
     sign = 1.0 - 2.0 * f
     maps = torch.where(flip[:, None, None, None], maps.flip(-1), maps)
+    if negate_channels:
+        maps = maps.clone()
+        maps[:, list(negate_channels)] = maps[:, list(negate_channels)] * sign[:, None, None, None]
     state = state.clone()
     state[:, RIGHT_COLUMNS] = state[:, RIGHT_COLUMNS] * sign[:, None]
     priors = priors.clone()
@@ -222,8 +255,11 @@ def train_supervised_gated(
     val: Windows,
     val_states: StateBatch,
     log: Callable[[str], None] | None = None,
+    fit_patches: MapPatches | None = None,
+    val_patches: MapPatches | None = None,
 ) -> GatedSupervisedResult:
-    """Fit the gated actor by rounds of roll-out and regression; keep the best on validation."""
+    """Fit the gated actor by rounds of roll-out and regression; keep the best on validation.
+    ``fit_patches`` / ``val_patches``: traffic-map channels of the windows (``--traffic-map``)."""
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     actor = GatedActor(gated)
@@ -234,14 +270,16 @@ def train_supervised_gated(
     start = time.perf_counter()
 
     def score(a: GatedActor) -> float:
-        errs = gated_horizon_errors_km(GatedTorchPolicy(a), val, val_states, feature_config)
+        errs = gated_horizon_errors_km(
+            GatedTorchPolicy(a), val, val_states, feature_config, map_patches=val_patches
+        )
         return rollout_score_km(errs)
 
     best_state = copy.deepcopy(actor.state_dict())
     best = score(actor)
     curve: list[dict[str, float]] = [{"round": 0.0, "epoch": 0.0, "val_score_km": best}]
     for rnd in range(1, config.rounds + 1):
-        samples = rollout_samples(actor, fit, fit_states, feature_config)
+        samples = rollout_samples(actor, fit, fit_states, feature_config, fit_patches)
         x_maps = torch.from_numpy(samples["maps"])
         x_state = torch.from_numpy(samples["state"])
         x_priors = torch.from_numpy(samples["priors"])
@@ -260,7 +298,9 @@ def train_supervised_gated(
                 maps, state, priors, y = x_maps[idx], x_state[idx], x_priors[idx], y_all[idx]
                 if config.mirror:
                     flip = torch.from_numpy(rng.random(idx.shape[0]) < 0.5)
-                    maps, state, priors, y = mirror_batch(maps, state, priors, y, flip)
+                    maps, state, priors, y = mirror_batch(
+                        maps, state, priors, y, flip, config.mirror_negate_channels
+                    )
                 loss = loss_fn(actor(maps, state, priors), y)
                 optimizer.zero_grad()
                 loss.backward()
@@ -291,7 +331,9 @@ def train_supervised_gated(
                 break
         actor.load_state_dict(best_state)  # the next round rolls out the best so far
     actor.eval()
-    errs = gated_horizon_errors_km(GatedTorchPolicy(actor), fit, fit_states, feature_config, 1)
+    errs = gated_horizon_errors_km(
+        GatedTorchPolicy(actor), fit, fit_states, feature_config, 1, fit_patches
+    )
     delta = float(np.nanmean(errs[:, 0]))
     return GatedSupervisedResult(
         actor=actor,
@@ -317,18 +359,23 @@ class StateVoyageEnv(VoyageEnv):
         states: StateBatch,
         config: FeatureConfig,
         delta_km: float,
+        map_patches: WindowRows | None = None,
+        map_channels: int = 0,
         **kw: Any,
     ) -> None:
         assert config.prior == "none", "the gated actor's action is the move itself (prior none)"
         kw["augment"] = False
         super().__init__(windows, config, delta_km, **kw)
         self.states = states
+        self.map_patches = map_patches
+        """Traffic-map channels of the windows by row (``--traffic-map``), ``map_channels`` wide."""
+        self.map_channels = map_channels if map_patches is not None else 0
         self._slot_rows = np.zeros(self.num_envs, np.int64)
 
     @property
     def observation_shape(self) -> tuple[int, ...]:  # type: ignore[override]
         """``(obs_dim,)`` of one packed observation."""
-        c, n = self.config.channels, self.config.grid_n
+        c, n = self.config.channels + self.map_channels, self.config.grid_n
         return (c * n * n + self.states.values.shape[1] + MAX_HORIZON_H + 6,)
 
     def _reset_slots(self, slots: npt.NDArray[np.int64]) -> None:
@@ -352,7 +399,11 @@ class StateVoyageEnv(VoyageEnv):
             [st.values, np.eye(MAX_HORIZON_H, dtype=np.float32)[np.minimum(self._k, 3)]], axis=1
         )
         priors = priors_in_frame(st, self._batch.heading)
-        packed = pack_obs(
-            torch.from_numpy(self._batch.maps), torch.from_numpy(state), torch.from_numpy(priors)
-        )
+        maps = self._batch.maps
+        if self.map_patches is not None:
+            extra = self.map_patches.patch_rows(
+                self._slot_rows, self._win_lat[:, -1], self._win_lon[:, -1], self._batch.heading
+            )
+            maps = np.concatenate([maps, extra], axis=1)
+        packed = pack_obs(torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors))
         return packed.numpy()
