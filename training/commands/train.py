@@ -198,10 +198,11 @@ def make_preset(name: str) -> Preset:
             feature=gated_feature if gated else feature,
             gated=GatedConfig() if gated else None,
             gated_supervised=GatedSupervisedConfig() if gated else None,
-            # Each source file's windows oversampled to the largest's: with US coastal held out
-            # the test RMSE / best baseline went 1.04 / 0.98 / 0.99 / 0.99 -> 0.85 / 0.90 / 0.92
-            # / 0.94 (train logs of `vts train --holdout-source US_coastal_2020_06_30`).
-            balance_sources=gated,
+            # No source balancing: it helped with US coastal held out (test RMSE / best baseline
+            # 1.04 / 0.98 / 0.99 / 0.99 -> 0.85 / 0.90 / 0.92 / 0.94) but wrecked New York held
+            # out (-> 1.43 / 1.77 / 2.04 / 2.23: Virginia Beach's moving ships oversampled), so
+            # `--balance-sources` stays an option (train logs in reports/train-log.json's notes).
+            balance_sources=False,
             # Straightness of the last 10 h sets how much of the constant-velocity prior is kept,
             # and the learnt correction is shrunk to 0 after training: both chosen by the worst
             # leave-one-region-out case (reports/cnn-ppo-cross-region.md), p = 8 over 2 and 4,
