@@ -157,8 +157,11 @@ class GatedSupervisedConfig:
     """Raster channels whose sign flips in a mirror image (the traffic map's v_right, lane_sin2)."""
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready form."""
-        return asdict(self)
+        """JSON-ready form (without ``mirror_negate_channels`` when empty: no traffic map)."""
+        out = asdict(self)
+        if not out["mirror_negate_channels"]:
+            del out["mirror_negate_channels"]
+        return out
 
 
 @dataclass
