@@ -16,7 +16,13 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from service.core.features import FeatureConfig
-from service.core.model_card import ActionSpec, ModelCard, sha256_file, sidecar_path
+from service.core.model_card import (
+    ActionSpec,
+    ModelCard,
+    StateInputSpec,
+    sha256_file,
+    sidecar_path,
+)
 
 OPSET = 17
 
@@ -52,6 +58,18 @@ def build_actor(
             numpy_helper.from_array(np.array([scale_km], np.float32), "scale"),
         ],
     )
+    return _save(graph, path, version, config, ActionSpec(scale_km=scale_km))
+
+
+def _save(
+    graph: onnx.GraphProto,
+    path: Path,
+    version: str,
+    config: FeatureConfig,
+    action: ActionSpec,
+    state_input: StateInputSpec | None = None,
+) -> ModelCard:
+    """Check and write ``graph`` to ``path`` and its sidecar (true sha256) beside it."""
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
     model.ir_version = 8
     onnx.checker.check_model(model)
@@ -63,7 +81,8 @@ def build_actor(
         onnx_sha256=sha256_file(path),
         opset=OPSET,
         features=config.to_dict(),
-        action=ActionSpec(scale_km=scale_km),
+        action=action,
+        state_input=state_input,
     )
     card.save(sidecar_path(path))
     return card
@@ -119,22 +138,14 @@ def build_gated_actor(
         [helper.make_tensor_value_info("action_km", TensorProto.FLOAT, ["batch", 2])],
         initializer=[numpy_helper.from_array(v, k) for k, v in arrays.items()],
     )
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
-    model.ir_version = 8
-    onnx.checker.check_model(model)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save(model, str(path))
-    card = ModelCard(
-        version=version,
-        onnx_file=path.name,
-        onnx_sha256=sha256_file(path),
-        opset=OPSET,
-        features=config.to_dict(),
-        action=ActionSpec(scale_km=config.max_step_km),
+    return _save(
+        graph,
+        path,
+        version,
+        config,
+        ActionSpec(scale_km=config.max_step_km),
         state_input=input_spec(),
     )
-    card.save(sidecar_path(path))
-    return card
 
 
 def gated_reference(
