@@ -13,6 +13,7 @@ from training.evaluation.cross_region import (
     NEW_YORK,
     Rotation,
     best_prior,
+    cached_model_forecasts,
     rotation_specs,
     split_rotation,
     time_cut_s,
@@ -154,3 +155,30 @@ def test_best_prior_and_verdict() -> None:
     bad = verdict([0.5, 1.1, 0.5, 0.5], [1, 2, 3, 4], [2, 2, 4, 5], 1.15)
     assert bad["bar_met"] and not bad["below_prior_gate"] and not bad["goal_met"]
     assert not verdict([1.2, 0.5, 0.5, 0.5], [1, 1, 1, 1], [2, 2, 2, 2], 1.15)["bar_met"]
+
+
+def test_model_forecasts_are_cached_by_the_model_file_and_the_judged_samples(
+    tmp_path, monkeypatch
+) -> None:
+    from training.evaluation import cross_region
+
+    calls = []
+
+    def fake(model, judged):
+        calls.append(model.read_bytes())
+        return {"lat": np.full((2, 4), len(calls), float), "lon": np.zeros((2, 4)), "n": 2}
+
+    monkeypatch.setattr(cross_region, "model_forecasts", fake)
+    onnx = tmp_path / "m.onnx"
+    onnx.write_bytes(b"one")
+    first = cached_model_forecasts(tmp_path, "CNN-PPO seed 0", onnx, None, "judged-a")
+    again = cached_model_forecasts(tmp_path, "CNN-PPO seed 0", onnx, None, "judged-a")
+    assert len(calls) == 1 and again["n"] == 2
+    np.testing.assert_array_equal(again["lat"], first["lat"])
+    assert (tmp_path / "forecasts" / "cnn-ppo-seed-0.npz").is_file()
+    onnx.write_bytes(b"two")
+    assert (
+        cached_model_forecasts(tmp_path, "CNN-PPO seed 0", onnx, None, "judged-a")["lat"][0, 0] == 2
+    )
+    cached_model_forecasts(tmp_path, "CNN-PPO seed 0", onnx, None, "judged-b")
+    assert calls == [b"one", b"two", b"two"]

@@ -603,6 +603,19 @@ def _forecast_cache(path: Path, key: str, make: Callable[[], dict[str, Any]]) ->
     return got
 
 
+def cached_model_forecasts(
+    rot_dir: Path, label: str, onnx: Path, judged: Judged, judged_key: str
+) -> dict[str, Any]:
+    """:func:`model_forecasts` of one model file, cached under ``rot_dir/forecasts`` by the
+    file's sha256 and ``judged_key`` (the judged samples' fingerprint)."""
+    key = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] + judged_key
+    return _forecast_cache(
+        rot_dir / "forecasts" / f"{_slug(label)}.npz",
+        key,
+        functools.partial(model_forecasts, onnx, judged),
+    )
+
+
 def evaluate_rotation(
     rotation: Rotation,
     base: Path,
@@ -663,12 +676,7 @@ def evaluate_rotation(
         )
         if onnx is None:
             continue
-        key = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] + judged_key
-        forecasts[label] = _forecast_cache(
-            rot_dir / "forecasts" / f"{_slug(label)}.npz",
-            key,
-            functools.partial(model_forecasts, onnx, judged),
-        )
+        forecasts[label] = cached_model_forecasts(rot_dir, label, onnx, judged, judged_key)
         if ablate:
             ablations_done["+".join(ablate)] = label
         else:
@@ -678,12 +686,7 @@ def evaluate_rotation(
         if not onnx.is_file():
             _log(f"  {label}: no model at {onnx}")
             continue
-        key = hashlib.sha256(onnx.read_bytes()).hexdigest()[:16] + judged_key
-        forecasts[label] = _forecast_cache(
-            rot_dir / "forecasts" / f"{_slug(label)}.npz",
-            key,
-            functools.partial(model_forecasts, onnx, judged),
-        )
+        forecasts[label] = cached_model_forecasts(rot_dir, label, onnx, judged, judged_key)
     summary = summarise_rotation(
         rotation, judged, forecasts, seeds_done, ablations_done, list(extra_models)
     )
