@@ -486,6 +486,19 @@ local function turn(m1, m2)
   if c1 == 65535 or c2 == 65535 then return 0 end
   return math.abs((c2 - c1 + 1800) % 3600 - 1800) / 10
 end
+-- Fix m (time t, position la/lo) against the stored neighbour nm: code 5 (implied speed) or
+-- 6 (course flip) with its info and the neighbour's time, or 0, 0, 0.
+local function neighbour(nm, m, t, la, lo)
+  local t2, la2, lo2 = pos(nm)
+  if math.abs(t2 - t) > gap then return 0, 0, 0 end
+  local v = speed(t2, la2, lo2, t, la, lo)
+  if v > vmax then return 5, math.floor(v * 10), t2 end
+  local c = turn(nm, m)
+  if math.abs(t2 - t) <= flip_s and c > maxturn then
+    return 6, math.floor(c * 10 + 0.5), t2
+  end
+  return 0, 0, 0
+end
 local out = {}
 local stored = false
 local batch = ARGV[8]
@@ -520,20 +533,7 @@ if #batch <= 21 * SMALL then
           }
         end
         for j = 1, 2 do
-          if code == 0 and nb[j] then
-            local t2, la2, lo2 = pos(nb[j])
-            if math.abs(t2 - t) <= gap then
-              local v = speed(t2, la2, lo2, t, la, lo)
-              if v > vmax then
-                code, info, nt = 5, math.floor(v * 10), t2
-              else
-                local c = turn(nb[j], m)
-                if math.abs(t2 - t) <= flip_s and c > maxturn then
-                  code, info, nt = 6, math.floor(c * 10 + 0.5), t2
-                end
-              end
-            end
-          end
+          if code == 0 and nb[j] then code, info, nt = neighbour(nb[j], m, t, la, lo) end
         end
         if code == 0 then
           local s0 = math.floor(t / res) * res
@@ -594,20 +594,7 @@ else
       if k > 1 then nb[#nb + 1] = k - 1 end
       if k <= #T then nb[#nb + 1] = k end
       for _, j in ipairs(nb) do
-        if code == 0 then
-          local t2, la2, lo2 = pos(M[j])
-          if math.abs(t2 - t) <= gap then
-            local v = speed(t2, la2, lo2, t, la, lo)
-            if v > vmax then
-              code, info, nt = 5, math.floor(v * 10), t2
-            else
-              local c = turn(M[j], m)
-              if math.abs(t2 - t) <= flip_s and c > maxturn then
-                code, info, nt = 6, math.floor(c * 10 + 0.5), t2
-              end
-            end
-          end
-        end
+        if code == 0 then code, info, nt = neighbour(M[j], m, t, la, lo) end
       end
       if code == 0 then
         local s0 = math.floor(t / res) * res
