@@ -57,7 +57,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
 from pathlib import Path
@@ -631,6 +631,32 @@ async def redis_memory(redis_port: int, mmsis: list[int]) -> dict[str, float]:
     }
 
 
+async def repeated_load(
+    args: argparse.Namespace,
+    port: int,
+    paths: list[str],
+    feed: list[bytes],
+    meter: Callable[[], Meter],
+    label: str,
+) -> list[dict[str, Any]]:
+    """``args.repeats`` closed-loop runs of ``args.seconds`` on ``paths``, each streaming its
+    share of ``feed``; per run the meter's figures and the change of the cache counters."""
+    runs = []
+    per_run = len(feed) // args.repeats
+    for r in range(args.repeats):
+        before = scrape(port)
+        m = meter()
+        part = await closed_loop(
+            port, paths, seconds=args.seconds, feed=feed[r * per_run : (r + 1) * per_run]
+        )
+        part.update(m.done())
+        after = scrape(port)
+        part["cache"] = {k: after[k] - before[k] for k in after}
+        runs.append(part)
+        print(label, part, flush=True)
+    return runs
+
+
 async def run_workers(
     args: argparse.Namespace, workdir: Path, workers: int, data: dict[str, Any]
 ) -> dict[str, Any]:
@@ -691,21 +717,9 @@ async def run_workers(
         print(workers, "cpu", res["cpu_uncached"], res["cpu_cached"], flush=True)
         res["memory_h4"] = await redis_memory(redis_port, fleet_mmsis)
         # 3. The issue's load, repeated.
-        runs = []
-        feed = data["fleet_stream"]
-        per_run = len(feed) // args.repeats
-        for r in range(args.repeats):
-            before = scrape(port)
-            m = meter()
-            part = await closed_loop(
-                port, paths, seconds=args.seconds, feed=feed[r * per_run : (r + 1) * per_run]
-            )
-            part.update(m.done())
-            after = scrape(port)
-            part["cache"] = {k: after[k] - before[k] for k in after}
-            runs.append(part)
-            print(workers, "issue load", part, flush=True)
-        res["issue_load"] = runs
+        res["issue_load"] = await repeated_load(
+            args, port, paths, data["fleet_stream"], meter, f"{workers} issue load"
+        )
         # 3b. The same with every vessel reporting equally often (each one about every half
         # second): nearly every forecast is computed.
         m = meter()
@@ -714,21 +728,9 @@ async def run_workers(
         )
         res["uniform_preload"].update(m.done())
         upaths = [f"/v1/vessels/{mm}/forecast?horizon_h=4" for mm in data["uniform_mmsis"]]
-        runs = []
-        feed = data["uniform_stream"]
-        per_run = len(feed) // args.repeats
-        for r in range(args.repeats):
-            before = scrape(port)
-            m = meter()
-            part = await closed_loop(
-                port, upaths, seconds=args.seconds, feed=feed[r * per_run : (r + 1) * per_run]
-            )
-            part.update(m.done())
-            after = scrape(port)
-            part["cache"] = {k: after[k] - before[k] for k in after}
-            runs.append(part)
-            print(workers, "uniform load", part, flush=True)
-        res["uniform_load"] = runs
+        res["uniform_load"] = await repeated_load(
+            args, port, upaths, data["uniform_stream"], meter, f"{workers} uniform load"
+        )
         # 4. Memory with every horizon cached (worst case).
         http = Http(port)
         for h in (1, 2, 3):
@@ -745,21 +747,9 @@ async def run_workers(
         res["console_preload"].update(m.done())
         watched = [f"/v1/vessels/{mm}/forecast?horizon_h=4" for mm in data["watched"]]
         await one_by_one(port, watched)  # the consoles have been watching for a while
-        runs = []
-        feed = data["console_stream"]
-        per_run = len(feed) // args.repeats
-        for r in range(args.repeats):
-            before = scrape(port)
-            m = meter()
-            part = await closed_loop(
-                port, watched, seconds=args.seconds, feed=feed[r * per_run : (r + 1) * per_run]
-            )
-            part.update(m.done())
-            after = scrape(port)
-            part["cache"] = {k: after[k] - before[k] for k in after}
-            runs.append(part)
-            print(workers, "console load", part, flush=True)
-        res["console_load"] = runs
+        res["console_load"] = await repeated_load(
+            args, port, watched, data["console_stream"], meter, f"{workers} console load"
+        )
         info = redis.Redis(port=redis_port).info("memory")
         res["redis_used_memory_bytes"] = int(info["used_memory"])
     # 6. The floor: the bare route, same connections, no ingest.
