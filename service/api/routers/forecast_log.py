@@ -7,13 +7,14 @@ flushed them (within about a second); 503 with ``Retry-After`` while the databas
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request
 from pydantic import BaseModel, Field
 from sqlalchemy.exc import SQLAlchemyError
 
+from service.api.times import aware, rfc3339
 from service.db.models import ForecastLogEntry
 from service.db.repository import forecasts_for_vessel
 
@@ -64,20 +65,12 @@ class ForecastLogPage(BaseModel):
     truncated: bool = Field(description="True when more entries match than `limit`")
 
 
-def _rfc3339(value: datetime) -> str:
-    return value.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-
-
-def _aware(value: datetime) -> datetime:
-    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
-
-
 def _entry(e: ForecastLogEntry) -> LoggedForecast:
     return LoggedForecast(
-        issued_at=_rfc3339(e.issued_at),
+        issued_at=rfc3339(e.issued_at),
         method=e.method,
         model_version=e.model_version,
-        origin=LoggedOrigin(timestamp=_rfc3339(e.origin_time), lat=e.origin_lat, lon=e.origin_lon),
+        origin=LoggedOrigin(timestamp=rfc3339(e.origin_time), lat=e.origin_lat, lon=e.origin_lon),
         points=[LoggedPoint.model_validate(p) for p in e.points],
         history_h=e.history_h,
     )
@@ -101,7 +94,7 @@ def vessel_forecast_log(
     retry = {"Retry-After": str(operations.settings.retry_after_s)}
     if database is None:
         raise HTTPException(503, "database unavailable", headers=retry)
-    since_utc, until_utc = _aware(since), None if until is None else _aware(until)
+    since_utc, until_utc = aware(since), None if until is None else aware(until)
     try:
         with database.session() as session:
             rows = forecasts_for_vessel(
@@ -112,8 +105,8 @@ def vessel_forecast_log(
         raise HTTPException(503, "database unavailable", headers=retry) from None
     return ForecastLogPage(
         mmsi=mmsi,
-        since=_rfc3339(since_utc),
-        until=None if until_utc is None else _rfc3339(until_utc),
+        since=rfc3339(since_utc),
+        until=None if until_utc is None else rfc3339(until_utc),
         forecasts=entries,
         truncated=len(rows) > limit,
     )

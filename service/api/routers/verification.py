@@ -8,7 +8,7 @@ The constant-velocity forecast from the same origins is reported as its own meth
 
 from __future__ import annotations
 
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Request
@@ -16,6 +16,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 
+from service.api.times import aware, rfc3339
 from service.verification import default_until, verification_summary
 
 router = APIRouter(prefix="/v1/verification", tags=["verification"])
@@ -44,14 +45,6 @@ class VerificationOut(BaseModel):
     )
 
 
-def _rfc3339(value: datetime) -> str:
-    return value.astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
-
-
-def _aware(value: datetime) -> datetime:
-    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
-
-
 @router.get(
     "",
     response_model=VerificationOut,
@@ -71,8 +64,8 @@ async def get_verification(
     retry = {"Retry-After": str(operations.settings.retry_after_s)}
     if database is None:
         raise HTTPException(503, "database unavailable", headers=retry)
-    since_utc = _aware(since)
-    until_utc = default_until() if until is None else _aware(until)
+    since_utc = aware(since)
+    until_utc = default_until() if until is None else aware(until)
     try:
         summary = await run_in_threadpool(
             verification_summary, database, since=since_utc, until=until_utc
@@ -80,8 +73,8 @@ async def get_verification(
     except SQLAlchemyError:
         raise HTTPException(503, "database unavailable", headers=retry) from None
     return VerificationOut(
-        since=_rfc3339(since_utc),
-        until=_rfc3339(until_utc),
+        since=rfc3339(since_utc),
+        until=rfc3339(until_utc),
         by_method={
             method: {
                 h: HorizonVerification(
