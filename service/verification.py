@@ -40,6 +40,7 @@ from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
 from service.core.resample import hourly_history, interp_track
 from service.db.engine import Database
+from service.db.forecast_log import parse_time
 from service.db.models import ForecastLogEntry
 from service.db.repository import (
     claim_many,
@@ -56,13 +57,6 @@ log = logging.getLogger("vts.verification")
 REFERENCE_METHOD: Final = "constant-velocity-reference"
 #: Most vessels verified per cycle (the rest wait for the next).
 MAX_VESSELS_PER_CYCLE: Final = 2_000
-
-
-def _epoch_s(value: Any) -> float:
-    if isinstance(value, datetime):
-        return (value if value.tzinfo else value.replace(tzinfo=UTC)).timestamp()
-    text = str(value)
-    return datetime.fromisoformat(text[:-1] + "+00:00" if text.endswith("Z") else text).timestamp()
 
 
 def truth_at(track: Track, t_s: float) -> tuple[float, float] | None:
@@ -122,9 +116,9 @@ def score_entry(
     through = entry.scored_h
     rows: list[dict[str, Any]] = []
     reference: tuple[np.ndarray, np.ndarray] | bool | None = False  # False: not computed yet
-    origin_s = _epoch_s(entry.origin_time)
+    origin_s = parse_time(entry.origin_time).timestamp()
     for point in entry.points[entry.scored_h :]:
-        t_p = _epoch_s(point["timestamp"])
+        t_p = parse_time(point["timestamp"]).timestamp()
         if t_p > latest:
             break
         through += 1
