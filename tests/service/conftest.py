@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ from service.app import create_app
 from service.config import DEFAULT_MODEL_PATH, Settings
 from service.core.features import FeatureConfig
 from tests.service.actor_factory import build_actor
+from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
 
 #: The small test actor: the exported model's I/O on a 16 x 16 raster.
 TEST_FEATURES = FeatureConfig(grid_n=16)
@@ -64,3 +66,15 @@ def make_client(actor_path: Path, tmp_path: Path) -> Iterator[Callable[..., Test
 def client(make_client: Callable[..., TestClient]) -> TestClient:
     """An app with the in-process store and the test actor."""
     return make_client()
+
+
+@pytest.fixture(params=["in-process", "redis"])
+def store_kind(request: pytest.FixtureRequest) -> Iterator[dict[str, Any]]:
+    """``make_client`` overrides for each window store; the Redis one under a private prefix,
+    deleted afterwards."""
+    if request.param == "in-process":
+        yield {}
+        return
+    prefix = test_prefix()
+    yield {"redis_url": REDIS_URL, "redis_key_prefix": prefix}
+    asyncio.run(delete_prefix(REDIS_URL, prefix))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import AsyncIterator, Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,17 +30,6 @@ def metric(client: TestClient, name: str) -> float:
 def later_report(minutes: int, **fields: Any) -> dict[str, Any]:
     """The next report of the vessel of ``reports(MMSI, ...)``, ``minutes`` after T0."""
     return reports(MMSI, minutes, every_min=minutes, **fields)[-1]
-
-
-@pytest.fixture(params=["in-process", "redis"])
-def store_kind(request: pytest.FixtureRequest) -> Iterator[dict[str, Any]]:
-    """Settings overrides for each store; the Redis one under a private prefix."""
-    if request.param == "in-process":
-        yield {}
-        return
-    prefix = test_prefix()
-    yield {"redis_url": REDIS_URL, "redis_key_prefix": prefix}
-    asyncio.run(delete_prefix(REDIS_URL, prefix))
 
 
 def test_asking_again_is_a_hit_and_a_new_report_is_served_at_once(

@@ -4,7 +4,7 @@ forecasts answered between slices, and an outage after some slices says what was
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import httpx
@@ -17,18 +17,8 @@ from service.config import Settings
 from service.errors import StoreUnavailableError
 from service.report_validation import Fix
 from service.window_store import IngestOutcome, InProcessWindowStore
-from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
+from tests.service.stores import REDIS_URL, delete_prefix
 from tests.service.test_api_positions import MMSI, report
-
-
-@pytest.fixture(params=["in-process", "redis"])
-def store_kind(request: pytest.FixtureRequest) -> Iterator[dict[str, Any]]:
-    if request.param == "in-process":
-        yield {}
-        return
-    prefix = test_prefix()
-    yield {"redis_url": REDIS_URL, "redis_key_prefix": prefix}
-    asyncio.run(delete_prefix(REDIS_URL, prefix))
 
 
 def mixed_batch() -> list[Any]:
