@@ -32,11 +32,12 @@ import polars as pl
 import torch
 
 from service.core.ais import MAX_HORIZON_H
-from service.core.features import FeatureConfig
+from service.core.features import FeatureConfig, build_features
 from service.core.geodesy import FloatArray, delta_lon_deg, haversine_km
 from service.core.priors import lead_times_s
 from service.core.resample import interp_track
-from service.core.rollout import Policy, rollout
+from service.core.rollout import Policy, rollout, rollout_state
+from service.core.state import state_vector
 from training.baselines.base import ORIGIN, Forecaster, future, history
 
 if TYPE_CHECKING:
@@ -185,6 +186,12 @@ class PolicyForecaster:
     def fit(self, train: Windows) -> None:
         """The policy is already trained."""
 
+    @property
+    def uses_fine(self) -> bool:
+        """A gated actor (a sidecar with ``state_input``) reads each vessel's 5-minute fine track
+        as well as the hourly history: it forecasts through :meth:`predict_fine`."""
+        return getattr(self.policy, "state_input", None) is not None
+
     def predict(
         self,
         hist_lat_deg: FloatArray,
@@ -200,6 +207,33 @@ class PolicyForecaster:
             sl = slice(lo, lo + self.chunk)
             out_lat[sl], out_lon[sl] = rollout(
                 hist_lat_deg[sl], hist_lon_deg[sl], self.policy, self.feature_config, steps
+            )
+        return out_lat, out_lon
+
+    def predict_fine(self, samples: SampleSet, steps: int) -> tuple[FloatArray, FloatArray]:
+        """A gated actor's forecasts on ``samples`` (which carry fine tracks): the state vector
+        from each fine track (:func:`service.core.state.state_vector`, what the service computes
+        from its stored window) and :func:`service.core.rollout.rollout_state`, the service's
+        loop."""
+        assert samples.fine_lat is not None and samples.fine_lon is not None, (
+            f"sample set {samples.name!r} has no fine tracks for a gated model"
+        )
+        act = self.policy.act  # type: ignore[attr-defined]
+        out_lat = np.empty((len(samples), steps))
+        out_lon = np.empty((len(samples), steps))
+        for lo in range(0, len(samples), self.chunk):
+            sl = slice(lo, lo + self.chunk)
+            lat_h, lon_h = samples.hist_lat[sl], samples.hist_lon[sl]
+            heading = build_features(lat_h, lon_h, self.feature_config).heading
+            state = state_vector(
+                samples.fine_lat[sl],
+                samples.fine_lon[sl],
+                samples.sog_kn[sl],
+                samples.cog_deg[sl],
+                heading,
+            )
+            out_lat[sl], out_lon[sl] = rollout_state(
+                lat_h, lon_h, state, act, self.feature_config, steps
             )
         return out_lat, out_lon
 
@@ -225,6 +259,10 @@ class SampleSet:
     """``[S, 4]`` the track at :func:`service.core.priors.lead_times_s` of each origin (deg), for
     the methods that need the current velocity (``uses_leads``); None where unknown."""
     lead_lon: FloatArray | None = None
+    fine_lat: FloatArray | None = None
+    """``[S, FINE_POINTS]`` each origin's 5-minute fine track (:mod:`service.core.state`), for a
+    gated model; None where unknown."""
+    fine_lon: FloatArray | None = None
 
     def __len__(self) -> int:
         return len(self.hist_lat)
@@ -244,7 +282,7 @@ class SampleSet:
         h = hashlib.sha256(self.name.encode())
         for arr in (self.hist_lat, self.hist_lon, self.sog_kn, self.cog_deg, self.true_lat):
             h.update(np.ascontiguousarray(arr, np.float64).tobytes())
-        for lead in (self.lead_lat, self.lead_lon):
+        for lead in (self.lead_lat, self.lead_lon, self.fine_lat, self.fine_lon):
             if lead is not None:
                 h.update(np.ascontiguousarray(lead, np.float64).tobytes())
         return h.hexdigest()
@@ -262,6 +300,8 @@ class SampleSet:
             groups=self.groups[index],
             lead_lat=None if self.lead_lat is None else self.lead_lat[index],
             lead_lon=None if self.lead_lon is None else self.lead_lon[index],
+            fine_lat=None if self.fine_lat is None else self.fine_lat[index],
+            fine_lon=None if self.fine_lon is None else self.fine_lon[index],
         )
 
     @classmethod
@@ -274,6 +314,9 @@ class SampleSet:
         lat, lon = history(w)
         tl, tn = future(w, steps)
         leads = window_leads(points, w) if points is not None else (None, None)
+        from training.data.dataset import window_fine_tracks
+
+        fine = window_fine_tracks(points, w) if points is not None else (None, None)
         return cls(
             name=name,
             hist_lat=lat,
@@ -285,6 +328,8 @@ class SampleSet:
             groups=np.asarray(w.voyage_idx, np.int64),
             lead_lat=leads[0],
             lead_lon=leads[1],
+            fine_lat=fine[0],
+            fine_lon=fine[1],
         )
 
 
@@ -359,6 +404,11 @@ def single_forecast_latency_ms(
 def forecast(method: Forecaster, samples: SampleSet, steps: int) -> tuple[FloatArray, FloatArray]:
     """``method``'s ``(lat, lon)`` ``[S, steps]`` on ``samples``: through ``predict_samples`` for
     a method that needs lead positions (``uses_leads``), NaN where the set has none."""
+    if getattr(method, "uses_fine", False):
+        if samples.fine_lat is None:
+            nan = np.full((len(samples), steps), np.nan)
+            return nan, nan.copy()
+        return method.predict_fine(samples, steps)  # type: ignore[attr-defined,no-any-return]
     if getattr(method, "uses_leads", False):
         if samples.lead_lat is None:
             nan = np.full((len(samples), steps), np.nan)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -229,14 +229,21 @@ def _specs(
             )
         )
     else:
+        # A gated run logs its own warm-start settings under the same key: only the fields the
+        # paper's supervised CNN has carry over (the rest keep their defaults).
+        sup_fields = {f.name for f in fields(SupervisedConfig)}
+        logged_sup = run_logged.get("supervised_config") or {}
         sup_cfg = SupervisedConfig(
             **{
-                **(run_logged.get("supervised_config") or {}),
+                **{k: v for k, v in logged_sup.items() if k in sup_fields},
                 "epochs": cfg.supervised_epochs,
                 "seed": cfg.seed,
             }
         )
+        net_fields = {f.name for f in fields(NetworkConfig)}
         net_dict = run_logged.get("network_config")
+        if net_dict:
+            net_dict = {k: v for k, v in net_dict.items() if k in net_fields}
         net_cfg = NetworkConfig(**net_dict) if net_dict else None
         specs.append(
             MethodSpec(

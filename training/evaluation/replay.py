@@ -27,7 +27,7 @@ import polars as pl
 from service.config import Settings
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
 from service.core.resample import hourly_history, interp_track
-from service.core.state import fine_track, lead_positions
+from service.core.state import FINE_POINTS, fine_track, lead_positions
 from service.forecasting import ServingPolicy, forecast_tracks
 from service.report_validation import Fix
 from service.resources import window_policy
@@ -87,6 +87,9 @@ class ReplaySample:
     lead_lat: np.ndarray | None = None
     """``[4]`` the stored window at :func:`service.core.priors.lead_times_s` of the origin."""
     lead_lon: np.ndarray | None = None
+    fine_lat: np.ndarray | None = None
+    """``[FINE_POINTS]`` the stored window's 5-minute fine track (what a gated model reads)."""
+    fine_lon: np.ndarray | None = None
     sog_kn: float = float("nan")
     """The latest stored fix's SOG (kn), NaN where not reported."""
     cog_deg: float = float("nan")
@@ -94,14 +97,14 @@ class ReplaySample:
     """The stored window at the origin (kept with ``keep_tracks``), what the API forecasts from."""
 
 
-def track_leads(track: Track) -> tuple[np.ndarray, np.ndarray]:
+def track_leads(track: Track) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``[4]`` lead positions of a stored window (:func:`service.core.priors.lead_times_s` of its
     latest fix), taken from the service's own 5-minute fine track of it
     (:func:`service.core.state.fine_track`, :func:`service.core.state.lead_positions`), so the
-    prior gate sees the evidence the served model sees."""
+    prior gate sees the evidence the served model sees; then that fine track's lat and lon."""
     lat, lon = fine_track(track.t_s, track.lat_deg, track.lon_deg)
     lead_lat, lead_lon = lead_positions(lat[None, :], lon[None, :])
-    return lead_lat[0], lead_lon[0]
+    return lead_lat[0], lead_lon[0], lat, lon
 
 
 def _continuous(t_s: np.ndarray, lo_s: float, hi_s: float) -> bool:
@@ -173,7 +176,7 @@ async def replay_track(
         tq = origin + STEP_S * np.arange(1, MAX_HORIZON_H + 1, dtype=np.float64)
         true_lat, true_lon = interp_track(clean_t, clean_lat, clean_lon, tq)
         sample = ReplaySample(hist.lat_deg, hist.lon_deg, true_lat, true_lon, origin)
-        sample.lead_lat, sample.lead_lon = track_leads(track)
+        sample.lead_lat, sample.lead_lon, sample.fine_lat, sample.fine_lon = track_leads(track)
         sample.sog_kn, sample.cog_deg = float(track.sog_kn[-1]), float(track.cog_deg[-1])
         if keep_tracks:
             sample.track = track
@@ -278,6 +281,8 @@ def replay_samples(
         groups=np.asarray(groups, np.int64),
         lead_lat=stack([r.lead_lat for r in rows], 4),  # type: ignore[misc]
         lead_lon=stack([r.lead_lon for r in rows], 4),  # type: ignore[misc]
+        fine_lat=stack([r.fine_lat for r in rows], FINE_POINTS),  # type: ignore[misc]
+        fine_lon=stack([r.fine_lon for r in rows], FINE_POINTS),  # type: ignore[misc]
     )
     api_lat = api_lon = None
     methods = None
