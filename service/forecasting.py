@@ -30,12 +30,12 @@ import numpy as np
 import numpy.typing as npt
 
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, METERS_PER_NM, STEP_S, VOYAGE_GAP_S
-from service.core.features import FeatureConfig, build_features
+from service.core.features import FeatureConfig
 from service.core.geodesy import FloatArray, haversine_km, unwrap_lon_deg, wrap_lon_deg
 from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
 from service.core.resample import HourlyHistory, continuous_since_s, hourly_history
-from service.core.rollout import rollout, rollout_state
-from service.core.state import fine_track, state_vector
+from service.core.rollout import rollout, rollout_fine
+from service.core.state import fine_track
 from service.core.uncertainty import RadiusCalibration, radius90_km, situation_of
 from service.window_store import Track
 
@@ -239,17 +239,20 @@ def _rollout_model(
     if getattr(policy, "state_input", None) is None or act is None:
         return rollout(lat_h, lon_h, _timed(policy, observe_s), config, horizon_h)
     fine = [fine_track(tr.t_s, tr.lat_deg, tr.lon_deg) for tr in tracks]
-    heading = build_features(lat_h, lon_h, config).heading
-    state = state_vector(
+    # A model retrained with the traffic map reads its patches at each rolled step's origin.
+    patches = getattr(policy, "map_patches", None) if getattr(policy, "map_channels", 0) else None
+    return rollout_fine(
+        lat_h,
+        lon_h,
         np.stack([f[0] for f in fine]),
         np.stack([f[1] for f in fine]),
         np.array([tr.sog_kn[-1] for tr in tracks]),
         np.array([tr.cog_deg[-1] for tr in tracks]),
-        heading,
+        _timed(act, observe_s),
+        config,
+        horizon_h,
+        patches,
     )
-    # A model retrained with the traffic map reads its patches at each rolled step's origin.
-    patches = getattr(policy, "map_patches", None) if getattr(policy, "map_channels", 0) else None
-    return rollout_state(lat_h, lon_h, state, _timed(act, observe_s), config, horizon_h, patches)
 
 
 def speed_hint_kn(track: Track) -> float:

@@ -14,7 +14,7 @@ import numpy.typing as npt
 
 from service.core.features import FeatureBatch, FeatureConfig, build_features, decode_action
 from service.core.geodesy import FloatArray, from_local_km
-from service.core.state import StateBatch, priors_in_frame, with_step
+from service.core.state import StateBatch, priors_in_frame, state_vector, with_step
 
 #: A policy maps states ``[B, C, N, N]`` float32 to deterministic actions ``[B, 2]`` (km, frame).
 Policy = Callable[[npt.NDArray[np.float32]], npt.NDArray[np.floating]]
@@ -119,3 +119,30 @@ def rollout_state(
         return policy(maps, state_k, priors_in_frame(state, batch.heading))
 
     return rollout_actor(lat_hist_deg, lon_hist_deg, actor, config, steps)
+
+
+def rollout_fine(
+    lat_hist_deg: npt.ArrayLike,
+    lon_hist_deg: npt.ArrayLike,
+    fine_lat_deg: npt.ArrayLike,
+    fine_lon_deg: npt.ArrayLike,
+    sog_kn: npt.ArrayLike,
+    cog_deg: npt.ArrayLike,
+    policy: StatePolicy,
+    config: FeatureConfig,
+    steps: int,
+    map_patches: MapPatches | None = None,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`rollout_state` from each vessel's 5-minute fine track ``[B, FINE_POINTS]`` and its
+    latest SOG/COG: the state vector is built as the service builds it
+    (:func:`service.core.state.state_vector`, motion frame of the hourly history), so the online
+    forecast and ``vts evaluate`` share one path."""
+    heading = build_features(lat_hist_deg, lon_hist_deg, config).heading
+    state = state_vector(
+        np.asarray(fine_lat_deg, np.float64),
+        np.asarray(fine_lon_deg, np.float64),
+        np.asarray(sog_kn, np.float64),
+        np.asarray(cog_deg, np.float64),
+        heading,
+    )
+    return rollout_state(lat_hist_deg, lon_hist_deg, state, policy, config, steps, map_patches)

@@ -32,12 +32,11 @@ import polars as pl
 import torch
 
 from service.core.ais import MAX_HORIZON_H
-from service.core.features import FeatureConfig, build_features
+from service.core.features import FeatureConfig
 from service.core.geodesy import FloatArray, delta_lon_deg, haversine_km
 from service.core.priors import lead_times_s
 from service.core.resample import interp_track
-from service.core.rollout import Policy, rollout, rollout_state
-from service.core.state import state_vector
+from service.core.rollout import Policy, rollout, rollout_fine
 from training.baselines.base import ORIGIN, Forecaster, future, history
 
 if TYPE_CHECKING:
@@ -212,9 +211,8 @@ class PolicyForecaster:
 
     def predict_fine(self, samples: SampleSet, steps: int) -> tuple[FloatArray, FloatArray]:
         """A gated actor's forecasts on ``samples`` (which carry fine tracks): the state vector
-        from each fine track (:func:`service.core.state.state_vector`, what the service computes
-        from its stored window) and :func:`service.core.rollout.rollout_state`, the service's
-        loop."""
+        from each fine track and the service's loop (:func:`service.core.rollout.rollout_fine`, what
+        the service runs on its stored windows)."""
         assert samples.fine_lat is not None and samples.fine_lon is not None, (
             f"sample set {samples.name!r} has no fine tracks for a gated model"
         )
@@ -223,17 +221,16 @@ class PolicyForecaster:
         out_lon = np.empty((len(samples), steps))
         for lo in range(0, len(samples), self.chunk):
             sl = slice(lo, lo + self.chunk)
-            lat_h, lon_h = samples.hist_lat[sl], samples.hist_lon[sl]
-            heading = build_features(lat_h, lon_h, self.feature_config).heading
-            state = state_vector(
+            out_lat[sl], out_lon[sl] = rollout_fine(
+                samples.hist_lat[sl],
+                samples.hist_lon[sl],
                 samples.fine_lat[sl],
                 samples.fine_lon[sl],
                 samples.sog_kn[sl],
                 samples.cog_deg[sl],
-                heading,
-            )
-            out_lat[sl], out_lon[sl] = rollout_state(
-                lat_h, lon_h, state, act, self.feature_config, steps
+                act,
+                self.feature_config,
+                steps,
             )
         return out_lat, out_lon
 
