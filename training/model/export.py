@@ -152,6 +152,20 @@ def export_actor(
     diff = max_abs_difference(actor, onnx_path, states)
     if diff > tolerance_km:
         raise ModelError(f"ONNX Runtime differs from PyTorch by {diff:.3g} km > {tolerance_km}")
+    return _write_card(
+        onnx_path,
+        feature_config=feature_config,
+        action=ActionSpec(scale_km=float(actor.config.scale_km)),
+        delta_km=delta_km,
+        dataset_manifest_hash=dataset_manifest_hash,
+        metrics={**metrics, "onnx_vs_torch_max_abs_km": diff},
+        training=training,
+    )
+
+
+def _write_card(onnx_path: Path, *, feature_config: FeatureConfig, **fields: Any) -> ModelCard:
+    """The sidecar of an exported ONNX file, saved beside it: version (today's date and the
+    file's sha256), opset, I/O names, features and provenance, plus the export's own ``fields``."""
     digest = sha256_file(onnx_path)
     now = dt.datetime.now(dt.UTC).replace(microsecond=0)
     card = ModelCard(
@@ -162,13 +176,9 @@ def export_actor(
         input_name=INPUT_NAME,
         output_name=OUTPUT_NAME,
         features=feature_config.to_dict(),
-        action=ActionSpec(scale_km=float(actor.config.scale_km)),
-        delta_km=delta_km,
-        dataset_manifest_hash=dataset_manifest_hash,
-        metrics={**metrics, "onnx_vs_torch_max_abs_km": diff},
         code_revision=code_revision(),
         created_at=now.isoformat().replace("+00:00", "Z"),
-        training=training,
+        **fields,
     )
     card.save(sidecar_path(onnx_path))
     return card
@@ -304,16 +314,9 @@ def export_gated_actor(
     diff = float(np.max(np.abs(gated_onnx_outputs(onnx_path, maps, state, priors) - expected)))
     if diff > tolerance_km:
         raise ModelError(f"ONNX Runtime differs from PyTorch by {diff:.3g} km > {tolerance_km}")
-    digest = sha256_file(onnx_path)
-    now = dt.datetime.now(dt.UTC).replace(microsecond=0)
-    card = ModelCard(
-        version=f"cnn-ppo-{now:%Y%m%d}-{digest[:8]}",
-        onnx_file=onnx_path.name,
-        onnx_sha256=digest,
-        opset=OPSET,
-        input_name=INPUT_NAME,
-        output_name=OUTPUT_NAME,
-        features=feature_config.to_dict(),
+    return _write_card(
+        onnx_path,
+        feature_config=feature_config,
         action=ActionSpec(
             units="km", components=("right", "forward"), scale_km=feature_config.max_step_km
         ),
@@ -322,9 +325,5 @@ def export_gated_actor(
         delta_km=delta_km,
         dataset_manifest_hash=dataset_manifest_hash,
         metrics={**metrics, "onnx_vs_torch_max_abs_km": diff},
-        code_revision=code_revision(),
-        created_at=now.isoformat().replace("+00:00", "Z"),
         training=training,
     )
-    card.save(sidecar_path(onnx_path))
-    return card
