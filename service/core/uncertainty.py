@@ -25,19 +25,42 @@ the *conservative bound*:
 ``MAX_STEP_KM * k + distance(point_k, origin)``, the farthest a vessel obeying the 30 kn limit can
 be from the point after ``k`` hours (coverage 100 % for such vessels, but wide). The training side
 (``training/evaluation/calibration.py``) builds the table; the service only reads it.
+
+**Normalised radii (sidecar format version 2).** The table above transfers badly between waters:
+a forecast in the same cell errs more on a US coastal route than in New York harbour. Version 2
+adds, per method, a *locally adaptive* (normalised) split-conformal radius (Papadopoulos et al.
+2002; Lei et al. 2018, section 5.2): the conformity score is ``error / scale(x)`` with
+``scale(x) = floor_km + evidence_k(x)``, the vessel's own evidence at horizon ``k`` read from the
+hourly history behind the origin (:func:`evidence_km`, one of :data:`EVIDENCE`, e.g. ``reach``:
+the farthest it moved in any ``k`` hours of its window), and the radius is
+``scale(x) * q_k`` with ``q_k`` the finite-sample conformal quantile of the calibration scores at
+horizon ``k``. The scale has no fitted parameter besides the choice of evidence (the one with
+the smallest mean radius on the calibration split), so it cannot overfit, and because it grows
+with how far and how erratically this vessel has been moving, it carries from one region to
+another better than a table of absolute radii. Where the evidence is missing (under
+``min_history_h`` hours of track: a single fix, a fallback vessel) the table applies, and the
+conservative bound where nothing does. A version-1 sidecar (no ``normalised``) is served exactly
+as before. Every row of radii is made non-decreasing in the horizon.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any, Final
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from service.core.ais import MAX_STEP_KM
-from service.core.geodesy import FloatArray, haversine_km, knots_to_km_per_h
+from service.core.ais import MAX_HORIZON_H, MAX_STEP_KM
+from service.core.geodesy import (
+    FloatArray,
+    from_local_km,
+    haversine_km,
+    knots_to_km_per_h,
+    to_local_km,
+)
 from service.core.kinematics import constant_velocity
 
 #: Default speed bin edges (km/h of the last hour's move): stopped, slow, under way.
@@ -46,6 +69,17 @@ SPEED_EDGES_KM_H: Final = (1.0, 8.0)
 BACKTEST_EDGES_KM: Final = (0.5, 5.0)
 #: Nominal coverage of ``radius90_km``.
 COVERAGE: Final = 0.9
+#: Sidecar radius format written by the current fit: 1 = the cell table only, 2 adds
+#: ``normalised`` (a version-1 sidecar still loads and is served as before).
+FORMAT_VERSION: Final = 2
+#: The vessel evidence a normalised scale can be read from (:func:`evidence_km`).
+Evidence = Literal["reach", "reach_1h_x_k", "move_rms", "cv_backtest_rms"]
+EVIDENCE: Final[tuple[Evidence, ...]] = ("reach", "reach_1h_x_k", "move_rms", "cv_backtest_rms")
+#: Floor of the normalised scale (km): the order of an hourly interpolated position's noise, so a
+#: vessel that has not moved at all gets a radius of ``q_k * floor`` rather than zero.
+SCALE_FLOOR_KM: Final = 0.5
+#: Fewest whole hours of continuous track the normalised radius needs (else the table).
+MIN_EVIDENCE_H: Final = MAX_HORIZON_H + 1
 
 
 class MethodCalibration(BaseModel):
@@ -70,11 +104,33 @@ class MethodCalibration(BaseModel):
     """Calibration errors per cell."""
 
 
+class NormalisedCalibration(BaseModel):
+    """One method's normalised radius: ``q_k * (floor_km + evidence_k)`` per horizon ``k``."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    evidence: Evidence
+    """Which of :data:`EVIDENCE` the scale is read from."""
+    floor_km: float = Field(default=SCALE_FLOOR_KM, gt=0)
+    quantile: list[float]
+    """``q_k`` per horizon 1..H: conformal quantile of error / scale on the calibration split."""
+    n: int
+    """Calibration errors (windows) behind the quantiles."""
+    min_history_h: int = MIN_EVIDENCE_H
+    """Fewest whole hours of continuous track behind the origin for the evidence to count."""
+    mean_radius_km: list[float] = Field(default_factory=list)
+    """Mean radius per horizon on the calibration split (sharpness; for the record)."""
+    candidates_mean_radius_km: dict[str, float] = Field(default_factory=dict)
+    """Mean radius over horizons of every evidence tried (the smallest was chosen)."""
+
+
 class RadiusCalibration(BaseModel):
     """The conformal radius table a model sidecar carries (``ModelCard.calibration``)."""
 
     model_config = ConfigDict(extra="forbid")
 
+    format_version: int = 1
+    """1: the cell table only (sidecars before the normalised radius); 2: with ``normalised``."""
     coverage: float = Field(default=COVERAGE, gt=0, lt=1)
     speed_edges_km_h: list[float] = Field(default_factory=lambda: list(SPEED_EDGES_KM_H))
     backtest_edges_km: list[float] = Field(default_factory=lambda: list(BACKTEST_EDGES_KM))
@@ -85,6 +141,12 @@ class RadiusCalibration(BaseModel):
     """By the API's method name (``cnn-ppo``, ``constant-velocity``, ``stay-put``, ...)."""
     source: dict[str, Any] = Field(default_factory=dict)
     """How it was made: windows, data manifest hash, command, code revision."""
+    normalised: dict[str, NormalisedCalibration] = Field(default_factory=dict)
+    """Format 2: the normalised radius by method; a method without one uses ``methods``."""
+
+    def table_only(self) -> RadiusCalibration:
+        """This calibration without the normalised radii (what a version-1 sidecar serves)."""
+        return self.model_copy(update={"format_version": 1, "normalised": {}})
 
 
 @dataclass(frozen=True)
@@ -93,6 +155,10 @@ class Situation:
 
     speed_km_h: FloatArray
     backtest_km: FloatArray
+    evidence: Mapping[str, FloatArray] = field(default_factory=dict)
+    """By :data:`EVIDENCE` name: ``[B, MAX_HORIZON_H]`` km (NaN where the history is too short)."""
+    history_h: npt.NDArray[np.float64] | None = None
+    """``[B]`` whole hours of continuous track behind each origin."""
 
 
 def situation_of(
@@ -117,7 +183,67 @@ def situation_of(
         pred_lat, pred_lon = constant_velocity(lat[:, -3:-1], lon[:, -3:-1], 1)
         err = haversine_km(pred_lat[:, 0], pred_lon[:, 0], lat[:, -1], lon[:, -1])
         backtest = np.where(hist >= 2, err, np.nan)
-    return Situation(speed_km_h=np.asarray(speed, np.float64), backtest_km=backtest)
+    return Situation(
+        speed_km_h=np.asarray(speed, np.float64),
+        backtest_km=backtest,
+        evidence={name: evidence_km(lat, lon, hist, name) for name in EVIDENCE},
+        history_h=hist,
+    )
+
+
+def evidence_km(
+    lat_hist_deg: FloatArray,
+    lon_hist_deg: FloatArray,
+    history_h: FloatArray,
+    name: Evidence,
+    horizons_h: int = MAX_HORIZON_H,
+) -> FloatArray:
+    """``[B, horizons_h]`` the vessel's own evidence of how far it may go in ``k`` hours, from
+    the hourly points of its continuous history (the last ``history_h`` hours; NaN where too few):
+
+    - ``reach``: the largest ``k``-hour displacement inside the window;
+    - ``reach_1h_x_k``: ``k`` times the largest 1-hour displacement;
+    - ``move_rms``: the RMS of the ``k``-hour displacements;
+    - ``cv_backtest_rms``: the RMS over the window's earlier origins of how far constant velocity
+      (from the hour before each) ended ``k`` hours later from where the vessel was.
+    """
+    lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64))
+    lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64))
+    b, t = lat.shape
+    first = (t - 1) - np.minimum(np.asarray(history_h, np.float64), t - 1)  # first valid index
+    out = np.full((b, horizons_h), np.nan)
+    for k in range(1, horizons_h + 1):
+        span = 1 if name == "reach_1h_x_k" else k
+        lead = 1 if name == "cv_backtest_rms" else 0  # CV needs the hour before its origin
+        if t - 1 < span + lead:
+            continue
+        start = np.arange(t - span - lead)  # index of the first point each back-test reads
+        valid = start[None, :] >= first[:, None]
+        a, c = start + lead, start + lead + span  # from a to c: span hours
+        if name == "cv_backtest_rms":
+            move_e, move_n = _moves(lat[:, start], lon[:, start], lat[:, a], lon[:, a])
+            pred_lat, pred_lon = from_local_km(lat[:, a], lon[:, a], span * move_e, span * move_n)
+            d = haversine_km(pred_lat, pred_lon, lat[:, c], lon[:, c])
+        else:
+            d = haversine_km(lat[:, a], lon[:, a], lat[:, c], lon[:, c])
+        d = np.where(valid, d, np.nan)
+        ok = valid.any(axis=1)
+        with np.errstate(invalid="ignore"):
+            if name in ("reach", "reach_1h_x_k"):
+                v = np.max(np.where(valid, d, -np.inf), axis=1) * (k / span)
+            else:
+                v = np.sqrt(
+                    np.sum(np.where(valid, d**2, 0.0), axis=1) / np.maximum(valid.sum(1), 1)
+                )
+        out[:, k - 1] = np.where(ok, v, np.nan)
+    return out
+
+
+def _moves(
+    lat0: FloatArray, lon0: FloatArray, lat1: FloatArray, lon1: FloatArray
+) -> tuple[FloatArray, FloatArray]:
+    """(east, north) km of the moves from ``0`` to ``1`` in the frame tangent at ``0``."""
+    return to_local_km(lat0, lon0, lat1, lon1)
 
 
 def bin_index(values: FloatArray, edges: list[float]) -> npt.NDArray[np.int64]:
@@ -146,20 +272,46 @@ def radius90_km(
 ) -> FloatArray:
     """``[B, H]`` radii for forecasts ``lat_deg``/``lon_deg`` ``[B, H]`` of one ``method``.
 
-    Cell, then speed row, then the method's overall radius; the conservative bound where the
-    table has no such method, no table is given, or H exceeds the table's horizons.
+    The normalised radius (format 2) where the method has one and the vessel has its evidence;
+    else cell, then speed row, then the method's overall radius; the conservative bound where
+    the table has no such method, no table is given, or H exceeds the table's horizons. Each row
+    is made non-decreasing in the horizon.
     """
     h = lat_deg.shape[1]
     table = None if calibration is None else calibration.methods.get(method)
-    if table is None or calibration is None or h > calibration.horizons_h:
+    if calibration is None or h > calibration.horizons_h:
         return conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
-    s_bin = bin_index(situation.speed_km_h, calibration.speed_edges_km_h)
-    b_bin = bin_index(situation.backtest_km, calibration.backtest_edges_km)
-    out = resolved_table(table, h)[s_bin, b_bin]
-    unresolved = ~np.isfinite(out[:, 0])
-    if unresolved.any():
-        bound = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
-        out[unresolved] = bound[unresolved]
+    if table is None:
+        out = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
+    else:
+        s_bin = bin_index(situation.speed_km_h, calibration.speed_edges_km_h)
+        b_bin = bin_index(situation.backtest_km, calibration.backtest_edges_km)
+        out = resolved_table(table, h)[s_bin, b_bin]
+        unresolved = ~np.isfinite(out[:, 0])
+        if unresolved.any():
+            bound = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
+            out[unresolved] = bound[unresolved]
+    norm = calibration.normalised.get(method)
+    if norm is not None:
+        scaled = normalised_radius_km(norm, situation, h)
+        ok = np.all(np.isfinite(scaled), axis=1)
+        out[ok] = scaled[ok]
+    return np.asarray(np.maximum.accumulate(out, axis=1), np.float64)
+
+
+def normalised_radius_km(
+    norm: NormalisedCalibration, situation: Situation, horizons_h: int
+) -> FloatArray:
+    """``[B, horizons_h]`` ``q_k * (floor + evidence_k)``; NaN rows where the evidence is
+    missing, too short a history, or the calibration has fewer horizons."""
+    b = situation.speed_km_h.shape[0]
+    ev = situation.evidence.get(norm.evidence)
+    if ev is None or ev.shape[1] < horizons_h or len(norm.quantile) < horizons_h:
+        return np.full((b, horizons_h), np.nan)
+    q = np.asarray(norm.quantile[:horizons_h], np.float64)
+    out = q[None, :] * (norm.floor_km + ev[:, :horizons_h])
+    if situation.history_h is not None:
+        out[situation.history_h < norm.min_history_h] = np.nan
     return np.asarray(out, np.float64)
 
 

@@ -8,7 +8,10 @@ import pytest
 from service.core.ais import MAX_STEP_KM
 from service.core.geodesy import from_local_km, haversine_km
 from service.core.uncertainty import (
+    EVIDENCE,
+    SCALE_FLOOR_KM,
     MethodCalibration,
+    NormalisedCalibration,
     RadiusCalibration,
     Situation,
     bin_index,
@@ -84,3 +87,84 @@ def test_lookup_cell_then_speed_row_then_overall_then_bound() -> None:
     for t, m in ((table, "dead-reckoning"), (None, "cnn-ppo")):
         got = radius90_km(t, m, situation, lat, lon, origin_lat, origin_lon)
         np.testing.assert_allclose(got, np.tile(bound, (6, 1)))
+
+
+def test_evidence_known_answers() -> None:
+    # 10 h east: 2 km/h for 6 h, then 8 km/h for 4 h.
+    lat, lon = _track([2.0] * 6 + [8.0] * 4)
+    s = situation_of(lat, lon, [10])
+    k = np.arange(1, 5)
+    np.testing.assert_allclose(s.evidence["reach"][0], 8.0 * k, rtol=1e-3)
+    np.testing.assert_allclose(s.evidence["reach_1h_x_k"][0], 8.0 * k, rtol=1e-3)
+    # k-hour moves: 10 - k + 1 of them; RMS by hand.
+    for h in k:
+        speeds = [2.0] * 6 + [8.0] * 4
+        moves = [sum(speeds[a : a + h]) for a in range(10 - h + 1)]
+        want = np.sqrt(np.mean(np.square(moves)))
+        assert s.evidence["move_rms"][0, h - 1] == pytest.approx(want, rel=1e-3)
+    # Constant velocity from the hour before each earlier origin: wrong only across the change.
+    for h in k:
+        speeds = [2.0] * 6 + [8.0] * 4
+        errs = [
+            abs(sum(speeds[a + 1 : a + 1 + h]) - h * speeds[a]) for a in range(10 - h)
+        ]  # the move of hour a repeated h times, against the h hours after it
+        want = np.sqrt(np.mean(np.square(errs)))
+        assert s.evidence["cv_backtest_rms"][0, h - 1] == pytest.approx(want, rel=1e-3, abs=1e-6)
+
+
+def test_evidence_reads_only_the_continuous_history() -> None:
+    # The first six hours fast, then slow; with 4 h of history only the slow hours count.
+    lat, lon = _track([20.0] * 6 + [3.0] * 4)
+    s = situation_of(lat, lon, [4])
+    np.testing.assert_allclose(s.evidence["reach"][0], 3.0 * np.arange(1, 5), rtol=1e-3)
+    assert np.isnan(s.evidence["cv_backtest_rms"][0, 3])  # needs 5 h for 4 h ahead
+    # Under an hour: no evidence at all (a single fix).
+    s0 = situation_of(lat, lon, [0], sog_kn=[np.nan])
+    for name in EVIDENCE:
+        assert np.all(np.isnan(s0.evidence[name])), name
+
+
+def _normalised_table() -> RadiusCalibration:
+    table = _table()
+    table.format_version = 2
+    table.normalised = {
+        "cnn-ppo": NormalisedCalibration(evidence="reach", quantile=[2.0, 1.0], n=500)
+    }
+    return table
+
+
+def test_normalised_radius_is_quantile_times_floor_plus_evidence() -> None:
+    table = _normalised_table()
+    lat, lon = _track([2.0] * 6 + [8.0] * 4)
+    lat, lon = np.repeat(lat, 3, axis=0), np.repeat(lon, 3, axis=0)
+    s = situation_of(lat, lon, [10, 5, 2])  # 2 h: below min_history_h, the table applies
+    f_lat, f_lon = lat[:, -1:].repeat(2, axis=1), lon[:, -1:].repeat(2, axis=1)
+    r = radius90_km(table, "cnn-ppo", s, f_lat, f_lon, lat[:, -1], lon[:, -1])
+    floor = SCALE_FLOOR_KM
+    # q = (2, 1): 2 * (0.5 + 8) = 17, then 1 * (0.5 + 16) = 16.5 -> made non-decreasing: 17.
+    np.testing.assert_allclose(r[0], [2.0 * (floor + 8.0), 2.0 * (floor + 8.0)], rtol=1e-3)
+    np.testing.assert_allclose(r[1], r[0])  # 5 h of history: the same moves
+    old = radius90_km(table.table_only(), "cnn-ppo", s, f_lat, f_lon, lat[:, -1], lon[:, -1])
+    np.testing.assert_allclose(r[2], old[2])  # too short a history: the table as before
+    assert np.all(np.diff(r, axis=1) >= 0)
+    # A method without a normalised fit keeps its table / bound.
+    got = radius90_km(table, "dead-reckoning", s, f_lat, f_lon, lat[:, -1], lon[:, -1])
+    want = radius90_km(_table(), "dead-reckoning", s, f_lat, f_lon, lat[:, -1], lon[:, -1])
+    np.testing.assert_allclose(got, want)
+
+
+def test_a_format_1_sidecar_loads_and_serves_its_table() -> None:
+    old_json = _table().model_dump(mode="json")
+    del old_json["format_version"], old_json["normalised"]  # as written before format 2
+    loaded = RadiusCalibration.model_validate(old_json)
+    assert loaded.format_version == 1 and loaded.normalised == {}
+    lat, lon = _track([2.0] * 10)
+    s = situation_of(lat, lon, [10])
+    f_lat, f_lon = lat[:, -1:].repeat(2, axis=1), lon[:, -1:].repeat(2, axis=1)
+    np.testing.assert_allclose(
+        radius90_km(loaded, "cnn-ppo", s, f_lat, f_lon, lat[:, -1], lon[:, -1]),
+        radius90_km(_table(), "cnn-ppo", s, f_lat, f_lon, lat[:, -1], lon[:, -1]),
+    )
+    # And a format-2 table round-trips through JSON.
+    table = _normalised_table()
+    assert RadiusCalibration.model_validate_json(table.model_dump_json()) == table

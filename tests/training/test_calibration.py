@@ -97,3 +97,19 @@ def test_the_committed_model_carries_its_radius_table() -> None:
     table = ModelCard.load(sidecar_path(DEFAULT_MODEL_PATH)).calibration
     assert table is not None, "calibrate it: python -m training.evaluation.calibration"
     assert {"cnn-ppo", "constant-velocity", "stay-put"} <= set(table.methods)
+
+
+def test_calibrate_writes_format_2_with_the_sharpest_evidence(windows) -> None:  # type: ignore[no-untyped-def]
+    from service.core.uncertainty import EVIDENCE
+
+    table = calibrate(None, windows)
+    assert table.format_version == 2
+    for method, fit in table.normalised.items():
+        assert set(fit.candidates_mean_radius_km) == set(EVIDENCE), method
+        best = min(fit.candidates_mean_radius_km, key=fit.candidates_mean_radius_km.__getitem__)
+        assert fit.evidence == best
+        assert len(fit.quantile) == 4 and all(q > 0 for q in fit.quantile)
+    # Without the normalised fit: the format-1 table, identical to the format-2 table's cells.
+    old = calibrate(None, windows, normalised=False)
+    assert old.format_version == 1 and old.normalised == {}
+    assert old.methods == table.methods

@@ -8,7 +8,11 @@ and therefore its rollout) and calibration windows the model never fitted, it re
 :class:`service.core.uncertainty.RadiusCalibration` table the sidecar carries: per method (the
 model's and every kinematic fallback that can be computed on the windows), horizon and situation
 cell (speed x constant-velocity back-test, :func:`service.core.uncertainty.situation_of`), the
-finite-sample conformal quantile of the haversine errors. ``vts export`` calls it on the run's
+finite-sample conformal quantile of the haversine errors, and (sidecar format 2) per method the
+normalised radius :func:`normalised_fit`: the conformal quantile per horizon of error / scale,
+the scale being a floor plus the vessel's own evidence (:func:`service.core.uncertainty.
+evidence_km`), the evidence with the smallest mean radius on these windows. ``vts export`` calls
+it on the run's
 validation windows (:func:`validation_windows`); the command line above recalibrates an already
 exported model in place (the sidecar only: the ONNX file and its sha256 do not change).
 """
@@ -31,9 +35,16 @@ from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
 from service.core.uncertainty import (
     BACKTEST_EDGES_KM,
     COVERAGE,
+    EVIDENCE,
+    FORMAT_VERSION,
+    MIN_EVIDENCE_H,
+    SCALE_FLOOR_KM,
     SPEED_EDGES_KM_H,
+    Evidence,
     MethodCalibration,
+    NormalisedCalibration,
     RadiusCalibration,
+    Situation,
     bin_index,
     situation_of,
 )
@@ -108,6 +119,60 @@ def method_table(
     )
 
 
+def normalised_fit(
+    errors_km: FloatArray,
+    situation: Situation,
+    *,
+    coverage: float,
+    min_n: int,
+    evidence: tuple[Evidence, ...] = EVIDENCE,
+    floor_km: float = SCALE_FLOOR_KM,
+) -> NormalisedCalibration | None:
+    """One method's normalised radius from its errors ``[S, H]`` and the windows' situations.
+
+    For every candidate evidence: scores ``error / (floor + evidence_k)`` and their conformal
+    quantile ``q_k`` per horizon (the finite-sample rank, :func:`conformal_quantile`); the
+    candidate whose radii ``q_k * scale`` have the smallest mean over the windows and horizons
+    wins (None when no candidate has ``min_n`` scores at every horizon). Nothing else is fitted.
+    """
+    h = errors_km.shape[1]
+    best: tuple[float, Evidence, list[float], list[float], int] | None = None
+    tried: dict[str, float] = {}
+    for name in evidence:
+        ev = situation.evidence.get(name)
+        if ev is None or ev.shape[1] < h:
+            continue
+        scale = floor_km + ev[:, :h]
+        quantiles: list[float] = []
+        means: list[float] = []
+        n = 0
+        for k in range(h):
+            ok = np.isfinite(errors_km[:, k]) & np.isfinite(scale[:, k])
+            q = conformal_quantile(errors_km[ok, k] / scale[ok, k], coverage)
+            if q is None or int(ok.sum()) < min_n:
+                break
+            quantiles.append(q)
+            means.append(float(np.mean(q * scale[ok, k])))
+            n = int(ok.sum()) if k == 0 else n
+        if len(quantiles) < h:
+            continue
+        tried[name] = float(np.mean(means))
+        if best is None or tried[name] < best[0]:
+            best = (tried[name], name, quantiles, means, n)
+    if best is None:
+        return None
+    _, name, quantiles, means, n = best
+    return NormalisedCalibration(
+        evidence=name,
+        floor_km=floor_km,
+        quantile=quantiles,
+        n=n,
+        min_history_h=MIN_EVIDENCE_H,
+        mean_radius_km=means,
+        candidates_mean_radius_km=tried,
+    )
+
+
 def kinematic_forecasts(windows: Windows, steps: int) -> dict[str, tuple[FloatArray, FloatArray]]:
     """The fallbacks' forecasts from every window's origin (dead reckoning only where the
     windows report SOG and COG)."""
@@ -142,6 +207,9 @@ def calibrate(
     backtest_edges_km: tuple[float, ...] = BACKTEST_EDGES_KM,
     steps: int = MAX_HORIZON_H,
     source: dict[str, Any] | None = None,
+    normalised: bool = True,
+    evidence: tuple[Evidence, ...] = EVIDENCE,
+    floor_km: float = SCALE_FLOOR_KM,
 ) -> RadiusCalibration:
     """The ``radius90_km`` table of ``forecaster`` (as ``method``) and the kinematic fallbacks.
 
@@ -156,6 +224,10 @@ def calibrate(
         coverage: the nominal coverage (0.9 for ``radius90_km``).
         min_cell_n: fewest errors a bin or cell needs for its own radius.
         source: provenance stored with the table.
+        normalised: also fit the normalised radius of every method (format 2,
+            :func:`normalised_fit`); False writes a format-1 table only.
+        evidence: the candidate evidence of the normalised scale.
+        floor_km: the floor of the normalised scale.
     """
     forecasts: dict[str, tuple[FloatArray, FloatArray]] = {}
     if forecaster is not None:
@@ -169,9 +241,22 @@ def calibrate(
     s_bin = bin_index(situation.speed_km_h, list(speed_edges_km_h))
     b_bin = bin_index(situation.backtest_km, list(backtest_edges_km))
     tables: dict[str, MethodCalibration] = {}
+    scaled: dict[str, NormalisedCalibration] = {}
     for name, (lat, lon) in forecasts.items():
+        errors = window_errors_km(windows, lat, lon)
+        if normalised:
+            fit = normalised_fit(
+                errors,
+                situation,
+                coverage=coverage,
+                min_n=min_cell_n,
+                evidence=evidence,
+                floor_km=floor_km,
+            )
+            if fit is not None:
+                scaled[name] = fit
         table = method_table(
-            window_errors_km(windows, lat, lon),
+            errors,
             s_bin,
             b_bin,
             n_speed=len(speed_edges_km_h) + 2,
@@ -182,6 +267,7 @@ def calibrate(
         if table is not None:
             tables[name] = table
     return RadiusCalibration(
+        format_version=FORMAT_VERSION if normalised else 1,
         coverage=coverage,
         speed_edges_km_h=list(speed_edges_km_h),
         backtest_edges_km=list(backtest_edges_km),
@@ -189,6 +275,7 @@ def calibrate(
         horizons_h=steps,
         methods=tables,
         source={"windows": len(windows), **(source or {})},
+        normalised=scaled,
     )
 
 
@@ -342,6 +429,9 @@ def main(argv: list[str] | None = None) -> int:
     for name, m in table.methods.items():
         radii = " / ".join(f"{r:.2f}" for r in m.radius90_km)
         print(f"{name}: n = {m.n}, overall radius90 {radii} km")
+    for name, fit in table.normalised.items():
+        q = " / ".join(f"{x:.2f}" for x in fit.quantile)
+        print(f"{name}: normalised on {fit.evidence}, q {q}")
     print(f"wrote the calibration into {args.model.with_suffix('.json')}")
     return 0
 
