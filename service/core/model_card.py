@@ -82,6 +82,37 @@ class StateInputSpec(BaseModel):
     """Points of the fine track (10 h and the origin)."""
 
 
+class EnsembleMember(BaseModel):
+    """One member of a seed ensemble: the run folder it was exported from."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    run: str
+    """The member's ``vts train`` run folder, as given to ``vts export``."""
+    seed: int | None = None
+    """The seed it was trained with."""
+    checkpoint: str = "actor.pt"
+    """The checkpoint file in the run folder."""
+    train_log_sha256: str | None = None
+    """sha256 of the run's ``train_log.json`` (ties the member to its training record)."""
+    delta_km: float | None = None
+    """The member's reward threshold (its warm start's mean 1 h error on the fit windows)."""
+
+
+class EnsembleSpec(BaseModel):
+    """A graph that is a seed ensemble: its members' moves combined inside the one graph."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    combine: str
+    """How the members' outputs are combined (the mean of their moves)."""
+    members: list[EnsembleMember] = Field(min_length=1)
+    """The members, in the graph's order."""
+    source: str | None = None
+    """The ensemble's own run folder (``vts train --ensemble K``); None: members given one by
+    one (``vts export --run A --run B ...``)."""
+
+
 class ModelCard(BaseModel):
     """Everything the service needs to know about one exported actor."""
 
@@ -110,6 +141,10 @@ class ModelCard(BaseModel):
     calibration: RadiusCalibration | None = None
     """The conformal ``radius90_km`` table (:mod:`service.core.uncertainty`). Optional: a sidecar
     without it still loads, and every forecast then gets the conservative 30 kn bound."""
+    ensemble: EnsembleSpec | None = None
+    """The members of a seed-ensemble graph; None: a single actor. Optional: the service serves an
+    ensemble as it serves one actor (same inputs and output).
+    Left out of the saved JSON when None, so a single actor's sidecar keeps its keys."""
 
     @property
     def feature_config(self) -> FeatureConfig:
@@ -118,7 +153,8 @@ class ModelCard(BaseModel):
 
     def save(self, path: Path) -> None:
         """Write the sidecar as indented JSON."""
-        path.write_text(json.dumps(self.model_dump(mode="json"), indent=2) + "\n")
+        exclude = {"ensemble"} if self.ensemble is None else None
+        path.write_text(json.dumps(self.model_dump(mode="json", exclude=exclude), indent=2) + "\n")
 
     @classmethod
     def load(cls, path: Path) -> ModelCard:

@@ -1,6 +1,6 @@
 """``vts train``: the supervised CNN (delta, warm start), CNN-PPO, and the ablations.
 
-    vts train --data var/dataset --out var/run [--preset smoke|full] [--threads 2]
+    vts train --data var/dataset --out var/run [--preset smoke|full] [--threads 2] [--ensemble K]
 
 Stages, each with a progress line (samples/s, loss or mean reward, time left):
 1. training windows from the train split, sampled at the preset's start offsets within the hour
@@ -50,6 +50,24 @@ Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.model.netwo
 - ``seed_repeats``: ``shipped_seed`` and ``runs`` (per extra PPO seed an arm as above): the
   run-to-run spread of the main configuration;
 - ``checkpoints``: file names of the actors in the run folder.
+
+Seed ensemble (``--ensemble K``, the full preset's default K = 3; K = 1 is the single model
+above): K gated CNN-PPO members, seeds SEED..SEED+K-1 (each a full warm start + PPO with
+``Preset.member_ppo_updates`` PPO updates), all on the validation split of SEED, each in
+``OUT/member-<i>/`` with its own ``actor.pt`` and ``train_log.json`` (as above; ``split`` also
+holds ``validation_seed``). ``OUT/train_log.json`` then holds the keys above that describe the data
+and configuration (from the members, who share them), and:
+- ``ensemble``: ``k``, ``seeds``, ``members`` (folder names), ``combine``, ``validation_seed``;
+- ``delta_km``: the members' mean (``delta_km_members``: each); ``network_params``: the sum
+  (``network_params_per_member``); ``ppo``: ``best_update`` (per member), ``env_steps``,
+  ``train_time_s``; ``checkpoints``: ``members``; ``notes`` (the PPO cut, the shared split);
+- ``validation`` and ``test``: ``cnn_ppo`` = the ensemble (mean of the members' moves),
+  ``members`` (each member's ``cnn_ppo`` summary), the three priors,
+  ``cnn_ppo_over_best_baseline`` and ``members_over_best_baseline``; ``test.shipped_generic``
+  and ``retraining_vs_shipped_generic`` for the ensemble;
+- ``training_time_s``: ``data``, ``supervised``, ``cnn_ppo``, ``cnn_ppo_total`` (sums over the
+  members), ``members`` (each member's total), ``ensemble_scoring``, ``total``.
+``vts export --run OUT`` exports the ensemble as one graph (:mod:`training.model.ensemble`).
 """
 
 from __future__ import annotations
@@ -149,6 +167,10 @@ class Preset:
     repeat_seeds: tuple[int, ...] = ()
     """Extra PPO seeds of the main configuration (reported beside the shipped one, never picked)."""
     notes: dict[str, str] = field(default_factory=dict)
+    ensemble: int = 1
+    """Members of ``vts train``'s seed ensemble by default (``--ensemble``; 1: one model)."""
+    member_ppo_updates: int | None = None
+    """PPO updates per member when the ensemble has more than one (None: ``ppo``'s own)."""
 
 
 def make_preset(name: str) -> Preset:
@@ -234,6 +256,12 @@ def make_preset(name: str) -> Preset:
             ablation_updates=50,
             ablation_supervised=sup,
             repeat_seeds=(2, 3),
+            # Issue 8: a seed ensemble of 3 gated CNN-PPO members (their mean move) against the
+            # seed spread of one model; PPO cut from 100 to 20 updates per member (it changed the
+            # single model's validation RMSE by < 0.5 %) so 3 members fit vts train's 20 min on 2
+            # cores (one member with 30 updates: 410 s at load 5-6, warm start 222 s).
+            ensemble=3 if gated else 1,
+            member_ppo_updates=20 if gated else None,
         )
     raise ValueError(f"unknown preset {name!r}; use 'smoke', 'full' or 'rasters-only'")
 
@@ -260,6 +288,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "turn_rate, straightness, backtest) or 'rasters' at zero; repeatable",
     )
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    parser.add_argument(
+        "--ensemble",
+        type=int,
+        default=None,
+        metavar="K",
+        help="seed ensemble: K gated CNN-PPO members (seeds SEED..SEED+K-1) into OUT/member-<i>/, "
+        "exported as one graph whose move is the members' mean (default: the preset's; 1 = one "
+        "model in OUT, as before)",
+    )
     parser.add_argument(
         "--skip-ablations", action="store_true", help="train the main model only (development)"
     )
@@ -917,6 +954,35 @@ def _shipped_generic(
     return {"version": policy.version, **summarise_errors(errs)}
 
 
+@dataclass
+class GatedData:
+    """The windows and states of a gated run (shared by the members of an ensemble)."""
+
+    ds: Dataset
+    fit: Windows
+    val: Windows
+    test: Windows
+    fit_s: StateBatch
+    val_s: StateBatch
+    test_s: StateBatch
+    split_info: dict[str, Any]
+    split_seed: int
+    """The seed of the validation split and of the window subsets."""
+
+
+def prepare_gated_data(
+    data: Path, preset: Preset, holdout_source: str | None, split: str
+) -> GatedData:
+    """Load ``data`` and build the fit / validation / test windows and states of ``preset``
+    (validation voyages drawn with ``preset.seed``)."""
+    from training.data.dataset import load_dataset
+
+    ds = load_dataset(data)
+    fit, val, test, split_info = _gated_windows(ds, preset, holdout_source, split)
+    fit_s, val_s, test_s = (window_states(ds.points, w, preset.feature) for w in (fit, val, test))
+    return GatedData(ds, fit, val, test, fit_s, val_s, test_s, split_info, preset.seed)
+
+
 def run_gated_training(
     data: Path,
     out: Path,
@@ -927,22 +993,30 @@ def run_gated_training(
     split: str = "voyage",
     ablate: Sequence[str] = (),
     traffic_map: bool = False,
+    prepared: GatedData | None = None,
+    compare_generic: bool = True,
 ) -> dict[str, Any]:
     """``vts train`` for the gated actor: windows and states, the supervised warm start (delta),
     PPO fine-tuning with the paper's reward, scores on validation and test; writes
     ``actor.pt``, ``supervised.pt`` and ``train_log.json`` in ``out``. ``traffic_map``: the
-    map's patches as extra raster channels (:mod:`training.data.traffic_windows`)."""
-    from training.data.dataset import load_dataset
-
+    map's patches as extra raster channels (:mod:`training.data.traffic_windows`).
+    ``prepared``: windows and states built already (an ensemble member: the ensemble's split,
+    whatever ``preset.seed``); ``compare_generic``: score the committed model on the test set."""
     assert preset.gated is not None and preset.gated_supervised is not None
     t_start = time.perf_counter()
     torch.set_num_threads(threads)
     torch.manual_seed(preset.seed)
     out.mkdir(parents=True, exist_ok=True)
-    ds = load_dataset(data)
     feature = preset.feature
-    fit, val, test, split_info = _gated_windows(ds, preset, holdout_source, split)
-    fit_s, val_s, test_s = (window_states(ds.points, w, feature) for w in (fit, val, test))
+    shared = prepared is not None
+    if prepared is None:
+        prepared = prepare_gated_data(data, preset, holdout_source, split)
+    assert not (shared and traffic_map), "ensemble members take no traffic map"
+    ds, split_info = prepared.ds, dict(prepared.split_info)
+    fit, val, test = prepared.fit, prepared.val, prepared.test
+    fit_s, val_s, test_s = prepared.fit_s, prepared.val_s, prepared.test_s
+    if shared:
+        split_info["validation_seed"] = prepared.split_seed
     gated = ablated(preset.gated, ablate)
     gated = dataclasses.replace(
         gated, in_channels=feature.channels, grid_n=feature.grid_n, span_km=feature.span_km
@@ -1126,7 +1200,9 @@ def run_gated_training(
             f"{name} RMSE km 1..4 h: {rows}; CNN-PPO / best baseline "
             f"{[round(r, 3) for r in block['cnn_ppo_over_best_baseline']]}"
         )
-    generic = _shipped_generic(test, test_s, feature)
+    if preset.notes:
+        log["notes"] = dict(preset.notes)
+    generic = _shipped_generic(test, test_s, feature) if compare_generic else None
     if generic is not None:
         base = {k: log["test"][k] for k in ("constant_velocity", "dead_reckoning", "stay_put")}
         generic["over_best_baseline"] = _ratios(generic, base)
@@ -1141,11 +1217,182 @@ def run_gated_training(
     return log
 
 
+def member_preset(preset: Preset, index: int, k: int) -> Preset:
+    """Member ``index`` of a ``k``-member ensemble: seed ``preset.seed + index``, and PPO cut to
+    ``preset.member_ppo_updates`` when ``k > 1`` (never raised above the preset's own)."""
+    ppo = preset.ppo
+    if k > 1 and preset.member_ppo_updates is not None:
+        updates = min(ppo.total_updates, preset.member_ppo_updates)
+        ppo = dataclasses.replace(ppo, total_updates=updates)
+    return dataclasses.replace(preset, seed=preset.seed + index, ppo=ppo)
+
+
+def run_gated_ensemble(
+    data: Path,
+    out: Path,
+    preset: Preset,
+    k: int,
+    *,
+    threads: int,
+    holdout_source: str | None = None,
+    split: str = "voyage",
+    ablate: Sequence[str] = (),
+) -> dict[str, Any]:
+    """``vts train --ensemble K``: ``k`` gated CNN-PPO members (seeds ``preset.seed`` ..
+    ``preset.seed + k - 1``, each a full warm start + PPO run into ``out/member-<i>/``) on one
+    validation split (drawn with ``preset.seed``), then the ensemble (mean of the members' moves)
+    scored on validation and test; writes ``out/train_log.json`` (the module docstring)."""
+    from training.model.ensemble import COMBINE, MEMBER_DIR, EnsembleActor
+    from training.model.networks import load_gated_actor
+
+    assert k >= 2, "an ensemble has at least two members (k = 1 is run_gated_training)"
+    t_start = time.perf_counter()
+    torch.set_num_threads(threads)
+    out.mkdir(parents=True, exist_ok=True)
+    feature = preset.feature
+    prepared = prepare_gated_data(data, preset, holdout_source, split)
+    t_data = time.perf_counter() - t_start
+    names = [MEMBER_DIR.format(i=i) for i in range(k)]
+    logs: list[dict[str, Any]] = []
+    for i, name in enumerate(names):
+        member = member_preset(preset, i, k)
+        _log(f"ensemble member {i + 1}/{k}: seed {member.seed}, {member.ppo.total_updates} updates")
+        logs.append(
+            run_gated_training(
+                data,
+                out / name,
+                member,
+                threads=threads,
+                holdout_source=holdout_source,
+                split=split,
+                ablate=ablate,
+                prepared=prepared,
+                compare_generic=False,
+            )
+        )
+        _log(
+            f"ensemble member {i + 1}/{k}: {logs[-1]['training_time_s']['total']:.0f} s, "
+            f"validation RMSE 1..4 h "
+            f"{[round(x, 3) for x in logs[-1]['validation']['cnn_ppo']['rmse_km']]}"
+        )
+    t_score = time.perf_counter()
+    ensemble = EnsembleActor([load_gated_actor(out / n / "actor.pt")[0] for n in names]).eval()
+    first = logs[0]
+    log: dict[str, Any] = {
+        "preset": preset.name,
+        "model": "gated",
+        "ensemble": {
+            "k": k,
+            "seeds": [lg["seed"] for lg in logs],
+            "members": names,
+            "combine": COMBINE,
+            "validation_seed": prepared.split_seed,
+        },
+        "created_at": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
+        "code_revision": code_revision(),
+        "threads": threads,
+        "seed": preset.seed,
+        "holdout_source": holdout_source,
+        "split": prepared.split_info,
+        "ablate": list(ablate),
+        "dataset": first["dataset"],
+        "feature_config": first["feature_config"],
+        "gated_config": first["gated_config"],
+        "state_names": first["state_names"],
+        "network_params": sum(int(lg["network_params"]) for lg in logs),
+        "network_params_per_member": first["network_params"],
+        "supervised_config": first["supervised_config"],
+        "ppo_config": first["ppo_config"],
+        "env": first["env"],
+        "delta_km": float(np.mean([lg["delta_km"] for lg in logs])),
+        "delta_km_members": [lg["delta_km"] for lg in logs],
+        "ppo": {
+            "best_update": [lg["ppo"]["best_update"] for lg in logs],
+            "env_steps": sum(int(lg["ppo"]["env_steps"]) for lg in logs),
+            "train_time_s": sum(lg["ppo"]["train_time_s"] for lg in logs),
+        },
+        "checkpoints": {"members": [f"{n}/actor.pt" for n in names]},
+        "notes": {
+            **preset.notes,
+            "ensemble": f"{k} members, {COMBINE}; one validation split (seed "
+            f"{prepared.split_seed}) for all; delta_km is the members' mean",
+        },
+    }
+    if first["ppo_config"]["total_updates"] != preset.ppo.total_updates:
+        log["notes"]["ppo_updates"] = (
+            f"PPO cut to {first['ppo_config']['total_updates']} updates per member (the single "
+            f"model's {preset.ppo.total_updates}) to keep {k} members within vts train's 20 min "
+            "on 2 cores; PPO changed the single model's validation RMSE by < 0.5 %"
+        )
+    for name, windows, states in (
+        ("validation", prepared.val, prepared.val_s),
+        ("test", prepared.test, prepared.test_s),
+    ):
+        block: dict[str, Any] = {
+            "cnn_ppo": summarise_errors(
+                gated_horizon_errors_km(
+                    GatedTorchPolicy(ensemble),  # type: ignore[arg-type]
+                    windows,
+                    states,
+                    feature,
+                    MAX_HORIZON_H,
+                )
+            ),
+            "members": [lg[name]["cnn_ppo"] for lg in logs],
+            **{b: first[name][b] for b in ("constant_velocity", "dead_reckoning", "stay_put")},
+        }
+        base = {b: block[b] for b in ("constant_velocity", "dead_reckoning", "stay_put")}
+        block["cnn_ppo_over_best_baseline"] = _ratios(block["cnn_ppo"], base)
+        block["members_over_best_baseline"] = [_ratios(m, base) for m in block["members"]]
+        log[name] = block
+        _log(
+            f"ensemble {name} RMSE km 1..4 h: {[round(x, 2) for x in block['cnn_ppo']['rmse_km']]} "
+            f"(members {[[round(x, 2) for x in m['rmse_km']] for m in block['members']]}); "
+            f"/ best baseline {[round(r, 3) for r in block['cnn_ppo_over_best_baseline']]}"
+        )
+    generic = _shipped_generic(prepared.test, prepared.test_s, feature)
+    if generic is not None:
+        base = {b: log["test"][b] for b in ("constant_velocity", "dead_reckoning", "stay_put")}
+        generic["over_best_baseline"] = _ratios(generic, base)
+        log["test"]["shipped_generic"] = generic
+        gain = np.asarray(log["test"]["cnn_ppo"]["rmse_km"]) / np.asarray(generic["rmse_km"])
+        log["retraining_vs_shipped_generic"] = [float(x) for x in gain]
+    times = [lg["training_time_s"] for lg in logs]
+    log["training_time_s"] = {
+        "data": t_data,
+        "supervised": sum(t["supervised"] for t in times),
+        "cnn_ppo": sum(t["cnn_ppo"] for t in times),
+        "cnn_ppo_total": sum(t["cnn_ppo_total"] for t in times),
+        "members": [t["total"] for t in times],
+        "ensemble_scoring": time.perf_counter() - t_score,
+    }
+    _write(out, log, t_start)
+    return log
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts train``."""
     preset = apply_overrides(make_preset(args.preset), args)
     if args.seed is not None:
         preset = dataclasses.replace(preset, seed=args.seed)
+    k = preset.ensemble if args.ensemble is None else args.ensemble
+    if k < 1:
+        raise SystemExit(f"vts train: --ensemble must be at least 1, got {k}")
+    if k > 1:
+        if preset.gated is None or getattr(args, "traffic_map", False):
+            raise SystemExit("vts train: --ensemble needs the gated preset and no --traffic-map")
+        log = run_gated_ensemble(
+            args.data,
+            args.out,
+            preset,
+            k,
+            threads=args.threads,
+            holdout_source=args.holdout_source,
+            split=args.split,
+            ablate=args.ablate,
+        )
+        _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
+        return 0
     if preset.gated is not None:
         log = run_gated_training(
             args.data,

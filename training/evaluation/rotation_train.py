@@ -3,14 +3,21 @@ with an optional reduced training budget so that 4 rotations x 3 seeds plus abla
 shared 2-core machine.
 
     python -m training.evaluation.rotation_train train --data D --out R --seed S
-        [--ablate NAME ...] [--budget full|reduced] [--threads 1]
+        [--ablate NAME ...] [--budget full|reduced] [--threads 1] [--ensemble K]
     python -m training.evaluation.rotation_train export --run R --out M      (= vts export)
+    python -m training.evaluation.rotation_train export --run R0 --run R1 --run R2 --out M
 
 ``--budget full`` is ``vts train --preset full`` itself. ``reduced`` keeps everything that
 decides the model (inputs, architecture, priors, reward, stride, validation split) and cuts only
 the optimisation budget (:data:`REDUCED`): fewer warm-start rounds and epochs, fewer PPO updates
 and at most :data:`REDUCED_MAX_FIT_WINDOWS` fit windows. The cross-region report names the budget.
 Pass it to the harness as ``--vts "python -m training.evaluation.rotation_train"``.
+
+``--ensemble K`` (default 1: one model, as before) trains a seed ensemble as ``vts train
+--ensemble K`` does (members seeds S..S+K-1 in ``R/member-<i>/`` on one validation split, each
+with the budget's PPO updates, at most the full preset's ``member_ppo_updates``); ``export --run
+R`` then writes the ensemble as one graph. Several ``--run`` folders of single runs (the harness's
+``run-s0``, ``run-s1``, ``run-s2``) export as one ensemble too.
 """
 
 from __future__ import annotations
@@ -73,12 +80,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--ablate", action="append", default=[])
     parser.add_argument("--budget", choices=("full", "reduced"), default="reduced")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--ensemble", type=int, default=1, metavar="K")
     ns = parser.parse_args(args)
-    from training.commands.train import run_gated_training
+    from training.commands.train import run_gated_ensemble, run_gated_training
 
-    run_gated_training(
-        ns.data, ns.out, preset_for(ns.budget, ns.seed), threads=ns.threads, ablate=ns.ablate
-    )
+    preset = preset_for(ns.budget, ns.seed)
+    if ns.ensemble > 1:
+        run_gated_ensemble(
+            ns.data, ns.out, preset, ns.ensemble, threads=ns.threads, ablate=ns.ablate
+        )
+    else:
+        run_gated_training(ns.data, ns.out, preset, threads=ns.threads, ablate=ns.ablate)
     return 0
 
 

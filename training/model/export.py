@@ -13,7 +13,7 @@ from __future__ import annotations
 import datetime as dt
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -27,6 +27,7 @@ from service.core.features import FeatureConfig, build_features
 from service.core.geodesy import from_local_km
 from service.core.model_card import (
     ActionSpec,
+    EnsembleSpec,
     ModelCard,
     TrafficMapRef,
     sha256_file,
@@ -44,6 +45,9 @@ from service.core.state import (
 from service.errors import ModelError
 from training.model.networks import Actor, GatedActor
 from training.provenance import code_revision
+
+if TYPE_CHECKING:
+    from training.model.ensemble import EnsembleActor
 
 #: ONNX operator set of the exported graph.
 OPSET = 17
@@ -190,9 +194,11 @@ PRIORS_INPUT_NAME = "priors_km"
 
 
 class DeterministicGatedActor(nn.Module):
-    """The served gated policy: (rasters, state, priors) -> the hourly move ``[B, 2]`` km."""
+    """The served gated policy: (rasters, state, priors) -> the hourly move ``[B, 2]`` km of one
+    gated actor, or the mean of a seed ensemble's
+    (:class:`training.model.ensemble.EnsembleActor`)."""
 
-    def __init__(self, actor: GatedActor) -> None:
+    def __init__(self, actor: GatedActor | EnsembleActor) -> None:
         super().__init__()
         self.actor = actor
 
@@ -235,8 +241,8 @@ def random_valid_inputs(
     return batch.maps, state, priors_in_frame(states, batch.heading)
 
 
-def export_gated_onnx(actor: GatedActor, path: Path, *, opset: int = OPSET) -> None:
-    """Write the gated actor's deterministic policy to ``path`` and check the graph."""
+def export_gated_onnx(actor: GatedActor | EnsembleActor, path: Path, *, opset: int = OPSET) -> None:
+    """Write the gated actor's (or ensemble's) deterministic policy to ``path``, check the graph."""
     module = DeterministicGatedActor(actor).eval()
     cfg = actor.config
     dummy = (
@@ -275,7 +281,7 @@ def gated_onnx_outputs(
 
 
 def export_gated_actor(
-    actor: GatedActor,
+    actor: GatedActor | EnsembleActor,
     onnx_path: Path,
     *,
     feature_config: FeatureConfig,
@@ -285,8 +291,13 @@ def export_gated_actor(
     metrics: dict[str, Any],
     tolerance_km: float = 1e-4,
     traffic_map: TrafficMapRef | None = None,
+    ensemble: EnsembleSpec | None = None,
 ) -> ModelCard:
     """Export a gated actor, verify ONNX Runtime against PyTorch, write its sidecar.
+
+    ``actor`` may be a seed ensemble (:class:`training.model.ensemble.EnsembleActor`): one graph
+    whose output is the mean of the members' moves, checked against the mean of the members'
+    PyTorch moves; ``ensemble`` is then its sidecar entry (the members).
 
     ``traffic_map``: the sidecar entry of the map shipped beside the graph
     (:func:`training.data.traffic.ship_traffic_map`) when the actor reads its channels after the
@@ -322,6 +333,7 @@ def export_gated_actor(
         ),
         state_input=input_spec(STATE_INPUT_NAME, PRIORS_INPUT_NAME),
         traffic_map=traffic_map,
+        ensemble=ensemble,
         delta_km=delta_km,
         dataset_manifest_hash=dataset_manifest_hash,
         metrics={**metrics, "onnx_vs_torch_max_abs_km": diff},

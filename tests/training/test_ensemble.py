@@ -1,0 +1,251 @@
+"""Seed ensemble of gated CNN-PPO actors: one ONNX graph whose move is the mean of the members'
+moves; ``vts train --ensemble K``, ``vts export`` with several ``--run``, and the service."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+from service.app import create_app
+from service.config import Settings
+from service.core.features import FeatureConfig, build_features
+from service.core.model_card import ModelCard, sha256_file, sidecar_path
+from service.core.rollout import rollout_state
+from service.core.state import INPUT_NAMES, fine_track, state_vector
+from service.predictor import OnnxPolicy
+from service.window_store import Track
+from tests.service.test_api_forecasts import MMSI, ingest, reports
+from tests.training.cnn_ppo_data import build_dataset
+from training.model.ensemble import EnsembleActor, ensemble_spec, load_ensemble
+from training.model.export import (
+    OPSET,
+    export_gated_actor,
+    gated_onnx_outputs,
+    random_valid_inputs,
+)
+from training.model.networks import GatedActor, GatedConfig
+
+torch.set_num_threads(1)
+REPO = Path(__file__).resolve().parents[2]
+CONFIG = FeatureConfig(grid_n=16, encoding="bilinear", frame="motion", prior="none")
+VTS = [sys.executable, "-m", "service.cli"]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def _member(seed: int) -> GatedActor:
+    """A small gated actor with weights far from the near-zero initialisation."""
+    torch.manual_seed(seed)
+    actor = GatedActor(
+        GatedConfig(
+            c1_channels=4,
+            c2_channels=8,
+            hidden=16,
+            state_hidden=16,
+            fuse_hidden=16,
+            state_dim=len(INPUT_NAMES),
+        )
+    )
+    with torch.no_grad():
+        actor.gate_head.weight.normal_(0.0, 1.0)
+        actor.correction_head.weight.normal_(0.0, 1.0)
+        actor.correction_head.bias.normal_(0.0, 0.5)
+    return actor.eval()
+
+
+def _export(actor: GatedActor | EnsembleActor, path: Path, **kw: object) -> ModelCard:
+    return export_gated_actor(
+        actor,
+        path,
+        feature_config=CONFIG,
+        delta_km=2.0,
+        dataset_manifest_hash="a" * 64,
+        training={"preset": "test"},
+        metrics={},
+        **kw,  # type: ignore[arg-type]
+    )
+
+
+def test_ensemble_onnx_is_the_mean_of_the_members_pytorch_moves(tmp_path: Path) -> None:
+    members = [_member(s) for s in (0, 1, 2)]
+    path = tmp_path / "ens" / "cnn_ppo_actor.onnx"
+    card = _export(EnsembleActor(members), path)
+    model = onnx.load(str(path))
+    assert model.opset_import[0].version == OPSET == card.opset
+    assert [i.name for i in model.graph.input] == ["features", "state", "priors_km"]
+    assert [o.name for o in model.graph.output] == ["action_km"]
+    assert card.metrics["onnx_vs_torch_max_abs_km"] <= 1e-4
+    for batch, seed in ((1, 3), (64, 4)):
+        maps, state, priors = random_valid_inputs(CONFIG, batch, seed=seed)
+        got = gated_onnx_outputs(path, maps, state, priors)
+        feeds = [torch.from_numpy(a) for a in (maps, state, priors)]
+        with torch.no_grad():
+            moves = np.stack([m(*feeds).numpy() for m in members])
+        want = moves.mean(axis=0)
+        assert got.shape == (batch, 2)
+        assert np.abs(moves - want).max() > 0.1  # the members disagree: the mean is not trivial
+        np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
+
+
+def test_one_member_export_is_unchanged(tmp_path: Path) -> None:
+    """A single actor's graph and sidecar keys are those of today's export (no ensemble key)."""
+    actor = _member(5)
+    single = tmp_path / "single" / "cnn_ppo_actor.onnx"
+    again = tmp_path / "again" / "cnn_ppo_actor.onnx"
+    card = _export(actor, single)
+    _export(actor, again)
+    assert card.ensemble is None
+    assert "ensemble" not in json.loads(sidecar_path(single).read_text())
+    assert sha256_file(single) == sha256_file(again)  # the export is deterministic
+    maps, state, priors = random_valid_inputs(CONFIG, 16, seed=7)
+    with torch.no_grad():
+        want = actor(*(torch.from_numpy(a) for a in (maps, state, priors))).numpy()
+    np.testing.assert_allclose(gated_onnx_outputs(single, maps, state, priors), want, atol=1e-4)
+
+
+def _train_smoke(ds_root: Path, out: Path, *extra: str) -> dict[str, object]:
+    cmd = [*VTS, "train", "--data", str(ds_root), "--out", str(out), "--preset", "smoke"]
+    cmd += ["--threads", "1", *extra]
+    subprocess.run(cmd, check=True, cwd=REPO, env=ENV, timeout=240, capture_output=True)
+    return dict(json.loads((out / "train_log.json").read_text()))
+
+
+def _export_cli(out: Path, *runs: Path) -> OnnxPolicy:
+    cmd = [*VTS, "export", *[x for r in runs for x in ("--run", str(r))], "--out", str(out)]
+    subprocess.run(cmd, check=True, cwd=REPO, env=ENV, timeout=240, capture_output=True)
+    return OnnxPolicy(out / "cnn_ppo_actor.onnx")
+
+
+@pytest.fixture(scope="module")
+def ensemble_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """``(dataset root, run folder)`` of ``vts train --preset smoke --ensemble 2 --seed 4``."""
+    root = tmp_path_factory.mktemp("ensemble")
+    ds = build_dataset(root)
+    _train_smoke(ds.root, root / "run", "--ensemble", "2", "--seed", "4")
+    return ds.root, root / "run"
+
+
+def test_vts_train_ensemble_writes_members_and_the_ensemble_scores(
+    ensemble_run: tuple[Path, Path],
+) -> None:
+    _, run = ensemble_run
+    log = json.loads((run / "train_log.json").read_text())
+    assert log["ensemble"]["k"] == 2 and log["ensemble"]["seeds"] == [4, 5]
+    assert log["ensemble"]["members"] == ["member-0", "member-1"]
+    members = [json.loads((run / f"member-{i}" / "train_log.json").read_text()) for i in (0, 1)]
+    assert [m["seed"] for m in members] == [4, 5]
+    # one validation split for all members: the ensemble's validation voyages are held out by all
+    assert {m["split"]["validation_seed"] for m in members} == {4}
+    assert members[0]["dataset"] == members[1]["dataset"] == log["dataset"]
+    assert log["delta_km"] == pytest.approx(np.mean([m["delta_km"] for m in members]))
+    for name in ("validation", "test"):
+        block = log[name]
+        assert len(block["cnn_ppo"]["rmse_km"]) == 4 and len(block["members"]) == 2
+        assert block["members"][1] == members[1][name]["cnn_ppo"]
+        assert len(block["cnn_ppo_over_best_baseline"]) == 4
+    times = log["training_time_s"]
+    assert len(times["members"]) == 2 and times["total"] >= sum(times["members"])
+
+
+def test_vts_export_of_an_ensemble_run_and_of_several_runs(
+    ensemble_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    ds_root, run = ensemble_run
+    policy = _export_cli(tmp_path / "a", run)
+    card = policy.card
+    assert card.ensemble is not None and card.ensemble.source == str(run)
+    assert [m.seed for m in card.ensemble.members] == [4, 5]
+    assert [m.train_log_sha256 for m in card.ensemble.members] == [
+        sha256_file(run / f"member-{i}" / "train_log.json") for i in (0, 1)
+    ]
+    log = json.loads((run / "train_log.json").read_text())
+    assert card.delta_km == pytest.approx(log["delta_km"])
+    assert card.dataset_manifest_hash == sha256_file(ds_root / "manifest.json")
+    assert card.metrics["validation"]["cnn_ppo"] == log["validation"]["cnn_ppo"]
+    # the radius90 table is fitted on the ensemble's own forecasts (the exported graph's)
+    assert card.calibration is not None and "cnn-ppo" in card.calibration.methods
+    # the same members given one by one: the same graph outputs
+    members = [run / "member-0", run / "member-1"]
+    other = _export_cli(tmp_path / "b", *members)
+    assert other.card.ensemble is not None and other.card.ensemble.source is None
+    assert [m.run for m in other.card.ensemble.members] == [str(m) for m in members]
+    maps, state, priors = random_valid_inputs(policy.feature_config, 32, seed=2)
+    np.testing.assert_allclose(
+        other.act(maps, state, priors), policy.act(maps, state, priors), atol=1e-6
+    )
+    _, loaded = load_ensemble(members)
+    with torch.no_grad():
+        moves = [m.actor(*(torch.from_numpy(a) for a in (maps, state, priors))) for m in loaded]
+    want = torch.stack(moves).mean(0).numpy()
+    np.testing.assert_allclose(policy.act(maps, state, priors), want, atol=1e-4)
+    assert ensemble_spec(loaded).members == other.card.ensemble.members
+    # one --run of a single run: today's export, no ensemble block
+    single = _export_cli(tmp_path / "c", members[0])
+    assert single.card.ensemble is None
+    assert "ensemble" not in json.loads((tmp_path / "c" / "cnn_ppo_actor.json").read_text())
+
+
+def test_the_service_serves_an_ensemble_end_to_end(
+    ensemble_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    _, run = ensemble_run
+    policy = _export_cli(tmp_path / "m", run)
+    path = tmp_path / "m" / "cnn_ppo_actor.onnx"
+    ensemble, _ = load_ensemble([run / "member-0", run / "member-1"])
+    settings = Settings(
+        model_path=path, redis_url=None, database_url=f"sqlite:///{tmp_path / 'vts.sqlite3'}"
+    )
+    with TestClient(create_app(settings), raise_server_exceptions=True) as client:
+        assert client.get("/readyz").status_code == 200
+        ingest(client, reports(MMSI, 11 * 60, every_min=3, sog=9.0, cog=40.0))
+        body = client.get(f"/v1/vessels/{MMSI}/forecast").json()
+        points = client.get(f"/v1/vessels/{MMSI}/track").json()["points"]
+    assert body["method"] == "cnn-ppo" and body["model_version"] == policy.version
+    t = np.array([p["timestamp"].rstrip("Z") for p in points], dtype="datetime64[s]")
+    track = Track(
+        mmsi=MMSI,
+        t_s=t.astype(np.float64),
+        lat_deg=np.array([p["lat"] for p in points]),
+        lon_deg=np.array([p["lon"] for p in points]),
+        sog_kn=np.array([p.get("sog") or np.nan for p in points], np.float64),
+        cog_deg=np.array([p.get("cog") or np.nan for p in points], np.float64),
+        heading_deg=np.full(len(points), np.nan),
+        vessel_type=None,
+        nav_status=None,
+    )
+    config = policy.feature_config
+    f_lat, f_lon = fine_track(track.t_s, track.lat_deg, track.lon_deg)
+    hist_lat, hist_lon = f_lat[None, ::12], f_lon[None, ::12]
+    heading = build_features(hist_lat, hist_lon, config).heading
+    state = state_vector(f_lat[None], f_lon[None], track.sog_kn[-1:], track.cog_deg[-1:], heading)
+
+    def mean_of_members(maps: np.ndarray, st: np.ndarray, priors: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            feeds = [torch.from_numpy(np.asarray(a, np.float32)) for a in (maps, st, priors)]
+            return ensemble(*feeds).numpy()
+
+    lat, lon = rollout_state(hist_lat, hist_lon, state, mean_of_members, config, 4)
+    np.testing.assert_allclose([p["lat"] for p in body["points"]], lat[0], atol=1e-5)
+    np.testing.assert_allclose([p["lon"] for p in body["points"]], lon[0], atol=1e-5)
+
+
+def test_member_presets_cut_ppo_only_in_an_ensemble() -> None:
+    from training.commands.train import make_preset, member_preset
+    from training.evaluation.rotation_train import preset_for
+
+    full = make_preset("full")
+    assert full.ensemble == 3 and full.member_ppo_updates is not None
+    one = member_preset(full, 0, 1)
+    assert one.ppo == full.ppo and one.seed == full.seed  # --ensemble 1: the single model
+    third = member_preset(full, 2, 3)
+    assert third.seed == full.seed + 2 and third.ppo.total_updates == full.member_ppo_updates
+    reduced = preset_for("reduced", 0)  # the rotations' reduced budget is never raised
+    assert member_preset(reduced, 1, 3).ppo.total_updates == reduced.ppo.total_updates <= 20
