@@ -35,7 +35,7 @@ from service.core.geodesy import FloatArray, haversine_km, unwrap_lon_deg, wrap_
 from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
 from service.core.resample import HourlyHistory, continuous_since_s, hourly_history
 from service.core.rollout import rollout, rollout_fine
-from service.core.state import fine_track
+from service.core.state import FINE_POINTS, FINE_STEP_S, fine_track
 from service.core.uncertainty import RadiusCalibration, radius90_km, situation_of
 from service.window_store import Track
 
@@ -127,6 +127,73 @@ class HourlyHistories:
     """``[B]`` whole hours of continuous track behind each origin."""
 
 
+@dataclass(frozen=True)
+class _Packed:
+    """Many tracks' fixes concatenated (vessel-major, each sorted by time)."""
+
+    t_s: FloatArray
+    lat_deg: FloatArray
+    lon_deg: FloatArray
+    vessel: npt.NDArray[np.int64]
+    starts: npt.NDArray[np.int64]
+    ends: npt.NDArray[np.int64]
+
+
+def _pack(tracks: Sequence[Track]) -> _Packed | None:
+    """The tracks concatenated, or None where the vectorised passes do not apply (a handful of
+    tracks, where the per-track functions are cheaper; too many vessels; times that are not
+    whole seconds in ``[0, 2**32)``)."""
+    b = len(tracks)
+    if b <= _PER_TRACK_MAX or b >= 2**20:
+        return None
+    t = np.concatenate([tr.t_s for tr in tracks])
+    if not bool(np.all(t >= 0) and np.all(t < 2**32) and np.all(t == np.floor(t))):
+        return None
+    counts = np.array([len(tr) for tr in tracks], np.int64)
+    ends = np.cumsum(counts)
+    return _Packed(
+        t_s=t,
+        lat_deg=np.concatenate([tr.lat_deg for tr in tracks]),
+        lon_deg=np.concatenate([tr.lon_deg for tr in tracks]),
+        vessel=np.repeat(np.arange(b), counts),
+        starts=ends - counts,
+        ends=ends,
+    )
+
+
+def _interp_rows(packed: _Packed, tq: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """:func:`service.core.resample.interp_track` of each packed track at its row of query
+    times ``tq`` ``[B, Q]``: longitude unwrapped per track (only where a step reaches 180 deg),
+    clamped linear interpolation with ``np.interp``'s formula, so bit-for-bit the per-track
+    results (tests pin that); one pass for all tracks instead of a thousand small calls."""
+    b, q = tq.shape
+    tk, latk, vk = packed.t_s, packed.lat_deg, packed.vessel
+    k_start, k_end = packed.starts, packed.ends
+    lonk = packed.lon_deg.copy()
+    step = np.abs(np.diff(lonk)) >= 180.0
+    step &= vk[1:] == vk[:-1]
+    for v in np.unique(vk[1:][step]):
+        seg = slice(int(k_start[v]), int(k_end[v]))
+        lonk[seg] = unwrap_lon_deg(lonk[seg])
+    keys = vk * _KEY_STRIDE + tk
+    query = np.arange(b)[:, None] * _KEY_STRIDE + tq
+    j = np.searchsorted(keys, query.ravel(), side="right").reshape(b, q) - 1
+    below = j < k_start[:, None]
+    above = j >= k_end[:, None] - 1
+    inside = ~(below | above)
+    jm = np.where(inside, j, k_start[:, None])
+    jn = np.where(inside, j + 1, k_start[:, None])
+
+    def interp(values: FloatArray) -> FloatArray:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            slope = (values[jn] - values[jm]) / (tk[jn] - tk[jm])
+            out = slope * (tq - tk[jm]) + values[jm]
+        out = np.where(below, values[k_start][:, None], out)
+        return np.asarray(np.where(above, values[k_end - 1][:, None], out), np.float64)
+
+    return interp(latk), wrap_lon_deg(interp(lonk))
+
+
 def hourly_histories(
     tracks: Sequence[Track], *, steps: int = HISTORY_STEPS, max_gap_s: float = VOYAGE_GAP_S
 ) -> HourlyHistories:
@@ -143,9 +210,8 @@ def hourly_histories(
     if b == 0:
         empty = np.empty((0, steps + 1))
         return HourlyHistories(empty, empty, empty, np.empty(0, np.int64))
-    t = np.concatenate([tr.t_s for tr in tracks])
-    whole = bool(np.all(t >= 0) and np.all(t < 2**32) and np.all(t == np.floor(t)))
-    if b <= _PER_TRACK_MAX or b >= 2**20 or not whole:
+    packed = _pack(tracks)
+    if packed is None:
         per = [history_of(tr, history_steps=steps) for tr in tracks]
         return HourlyHistories(
             np.stack([h.t_s for h in per]),
@@ -153,12 +219,7 @@ def hourly_histories(
             np.stack([h.lon_deg for h in per]),
             np.array([h.history_h for h in per], np.int64),
         )
-    lat = np.concatenate([tr.lat_deg for tr in tracks])
-    lon = np.concatenate([tr.lon_deg for tr in tracks])
-    counts = np.array([len(tr) for tr in tracks], np.int64)
-    ends = np.cumsum(counts)
-    starts = ends - counts
-    vessel = np.repeat(np.arange(b), counts)
+    t, starts, ends, vessel = packed.t_s, packed.starts, packed.ends, packed.vessel
     # Continuous since the first fix after the last gap (service.core.resample.continuous_since_s).
     after_gap = np.full(t.size, -1, np.int64)
     gap = np.flatnonzero(np.diff(t) > max_gap_s) + 1
@@ -170,33 +231,27 @@ def hourly_histories(
     history_h = np.minimum(steps, np.floor((t_last - since) / STEP_S + 1e-9)).astype(np.int64)
     tq = t_last[:, None] - STEP_S * offsets[None, :]
     keep = np.arange(t.size) >= since_idx[vessel]
-    tk, latk, lonk, vk = t[keep], lat[keep], lon[keep], vessel[keep]
+    vk = vessel[keep]
     kept = np.bincount(vk, minlength=b)
     k_end = np.cumsum(kept)
-    k_start = k_end - kept
-    # Unwrap longitudes only for the vessels with a step of 180 deg or more.
-    step = np.abs(np.diff(lonk)) >= 180.0
-    step &= vk[1:] == vk[:-1]
-    for v in np.unique(vk[1:][step]):
-        seg = slice(int(k_start[v]), int(k_end[v]))
-        lonk[seg] = unwrap_lon_deg(lonk[seg])
-    keys = vk * _KEY_STRIDE + tk
-    query = np.arange(b)[:, None] * _KEY_STRIDE + tq
-    j = np.searchsorted(keys, query.ravel(), side="right").reshape(b, steps + 1) - 1
-    below = j < k_start[:, None]
-    above = j >= k_end[:, None] - 1
-    inside = ~(below | above)
-    jm = np.where(inside, j, k_start[:, None])
-    jn = np.where(inside, j + 1, k_start[:, None])
+    kept_tracks = _Packed(
+        t[keep], packed.lat_deg[keep], packed.lon_deg[keep], vk, k_end - kept, k_end
+    )
+    lat, lon = _interp_rows(kept_tracks, tq)
+    return HourlyHistories(tq, lat, lon, history_h)
 
-    def interp(values: FloatArray) -> FloatArray:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            slope = (values[jn] - values[jm]) / (tk[jn] - tk[jm])
-            out = slope * (tq - tk[jm]) + values[jm]
-        out = np.where(below, values[k_start][:, None], out)
-        return np.asarray(np.where(above, values[k_end - 1][:, None], out), np.float64)
 
-    return HourlyHistories(tq, interp(latk), wrap_lon_deg(interp(lonk)), history_h)
+def fine_tracks(tracks: Sequence[Track]) -> tuple[FloatArray, FloatArray]:
+    """``[B, FINE_POINTS]`` :func:`service.core.state.fine_track` of every track (the gated
+    model's 5-minute track), in one vectorised pass where :func:`_pack` allows, bit-for-bit the
+    per-track function's positions (a test pins that)."""
+    packed = _pack(tracks)
+    if packed is None:
+        fine = [fine_track(tr.t_s, tr.lat_deg, tr.lon_deg) for tr in tracks]
+        return np.stack([f[0] for f in fine]), np.stack([f[1] for f in fine])
+    t_last = packed.t_s[packed.ends - 1]
+    back = np.arange(FINE_POINTS - 1, -1, -1, dtype=np.float64)
+    return _interp_rows(packed, t_last[:, None] - FINE_STEP_S * back[None, :])
 
 
 def fallback_method(track: Track, history_h: int) -> Method:
@@ -238,14 +293,14 @@ def _rollout_model(
     act = getattr(policy, "act", None)
     if getattr(policy, "state_input", None) is None or act is None:
         return rollout(lat_h, lon_h, _timed(policy, observe_s), config, horizon_h)
-    fine = [fine_track(tr.t_s, tr.lat_deg, tr.lon_deg) for tr in tracks]
+    fine_lat, fine_lon = fine_tracks(tracks)
     # A model retrained with the traffic map reads its patches at each rolled step's origin.
     patches = getattr(policy, "map_patches", None) if getattr(policy, "map_channels", 0) else None
     return rollout_fine(
         lat_h,
         lon_h,
-        np.stack([f[0] for f in fine]),
-        np.stack([f[1] for f in fine]),
+        fine_lat,
+        fine_lon,
         np.array([tr.sog_kn[-1] for tr in tracks]),
         np.array([tr.cog_deg[-1] for tr in tracks]),
         _timed(act, observe_s),

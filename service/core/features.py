@@ -149,23 +149,27 @@ def rasterise(disp_rf: npt.ArrayLike, config: FeatureConfig) -> npt.NDArray[np.f
     batch, steps, _ = d.shape
     n = config.grid_n
     maps = np.zeros((batch, steps, n, n), dtype=np.float32)
-    b_idx, s_idx = np.meshgrid(np.arange(batch), np.arange(steps), indexing="ij")
+    # Cells are written through the flat view: map (b, s) starts at (b * S + s) * N * N.
+    flat = maps.reshape(-1)
+    origin = np.arange(0, batch * steps * n * n, n * n, dtype=np.int64).reshape(batch, steps)
     # Continuous cell coordinates: cell i covers [i, i + 1) * cell_km - span_km.
     pos = (d + config.span_km) / config.cell_km
     if config.encoding == "onehot":
         idx = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)
-        maps[b_idx, s_idx, idx[..., 1], idx[..., 0]] = 1.0
+        flat[origin + idx[..., 1] * n + idx[..., 0]] = 1.0
         return maps
-    # Bilinear: centres sit at i + 0.5; clip onto the outermost centres, never drop.
+    # Bilinear: centres sit at i + 0.5; clip onto the outermost centres, never drop. The four
+    # cells of one map are distinct (i0 <= N - 2), so the writes never overlap.
     centre = np.clip(pos - 0.5, 0.0, n - 1.0)
     i0 = np.minimum(np.floor(centre), n - 2).astype(np.int64)
     frac = (centre - i0).astype(np.float32)
     fx, fy = frac[..., 0], frac[..., 1]
-    ix, iy = i0[..., 0], i0[..., 1]
-    maps[b_idx, s_idx, iy, ix] = (1 - fx) * (1 - fy)
-    maps[b_idx, s_idx, iy, ix + 1] = fx * (1 - fy)
-    maps[b_idx, s_idx, iy + 1, ix] = (1 - fx) * fy
-    maps[b_idx, s_idx, iy + 1, ix + 1] = fx * fy
+    gx, gy = 1 - fx, 1 - fy
+    at = origin + i0[..., 1] * n + i0[..., 0]
+    flat[at] = gx * gy
+    flat[at + 1] = fx * gy
+    flat[at + n] = gx * fy
+    flat[at + (n + 1)] = fx * fy
     return maps
 
 

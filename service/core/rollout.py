@@ -12,9 +12,17 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from service.core.features import FeatureBatch, FeatureConfig, build_features, decode_action
-from service.core.geodesy import FloatArray, from_local_km
-from service.core.state import StateBatch, priors_in_frame, state_vector, with_step
+from service.core.features import (
+    FeatureBatch,
+    FeatureConfig,
+    build_features,
+    decode_action,
+    displacements_km,
+    features_from_displacements,
+    to_frame,
+)
+from service.core.geodesy import FloatArray, from_local_km, to_local_km
+from service.core.state import StateBatch, state_vector, with_step
 
 #: A policy maps states ``[B, C, N, N]`` float32 to deterministic actions ``[B, 2]`` (km, frame).
 Policy = Callable[[npt.NDArray[np.float32]], npt.NDArray[np.floating]]
@@ -54,21 +62,38 @@ def rollout_actor(
     actor: Actor,
     config: FeatureConfig,
     steps: int,
+    first: FeatureBatch | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`rollout` for an actor that reads more than the rasters (the window's positions too,
-    as the sequence baselines do); same sliding window, prior and action decoding."""
+    as the sequence baselines do); same sliding window, prior and action decoding.
+
+    ``first``: the windows' own features (:func:`service.core.features.build_features`), when
+    the caller has built them already. Each later step measures only the move that joined the
+    window (the others are the previous window's, element for element the same numbers
+    ``build_features`` would compute again).
+    """
     lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64)).copy()
     lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64)).copy()
+    expected = config.history_steps + 1
+    assert lat.shape == lon.shape and lat.shape[-1] == expected, (
+        f"windows must hold {expected} hourly positions, got lat {lat.shape}, lon {lon.shape}"
+    )
     out_lat = np.empty((lat.shape[0], steps))
     out_lon = np.empty((lat.shape[0], steps))
+    disp = displacements_km(lat, lon)
+    batch = first if first is not None else features_from_displacements(disp, config)
     for k in range(steps):
-        batch = build_features(lat, lon, config)
         action = np.asarray(actor(batch, lat, lon), np.float64)
         move = decode_action(batch, action, config)
         nxt_lat, nxt_lon = step_positions(lat[:, -1], lon[:, -1], move)
         out_lat[:, k], out_lon[:, k] = nxt_lat, nxt_lon
+        if k + 1 == steps:
+            break
+        east, north = to_local_km(lat[:, -1], lon[:, -1], nxt_lat, nxt_lon)
+        disp = np.concatenate([disp[:, 1:], np.stack([east, north], axis=-1)[:, None]], axis=1)
         lat = np.concatenate([lat[:, 1:], nxt_lat[:, None]], axis=1)
         lon = np.concatenate([lon[:, 1:], nxt_lon[:, None]], axis=1)
+        batch = features_from_displacements(disp, config)
     return out_lat, out_lon
 
 
@@ -93,6 +118,7 @@ def rollout_state(
     config: FeatureConfig,
     steps: int,
     map_patches: MapPatches | None = None,
+    first: FeatureBatch | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """:func:`rollout` for an actor with the state vector and the priors as inputs.
 
@@ -102,9 +128,11 @@ def rollout_state(
     reckoning, stay-put, fixed at the origin in east/north) are re-expressed in each rolled
     window's frame. ``map_patches`` (a model retrained with ``--traffic-map``): the traffic-map
     channels at each rolled step's origin and heading, appended to the rasters (None: none).
+    ``first``: the windows' features, if already built (:func:`rollout_actor`).
     """
 
     step = 0
+    priors_en = state.priors_en_km()
 
     def actor(batch: FeatureBatch, _lat: FloatArray, _lon: FloatArray) -> npt.NDArray[np.floating]:
         nonlocal step
@@ -116,9 +144,10 @@ def rollout_state(
         )
         if extra is not None:
             maps = np.concatenate([maps, np.asarray(extra, np.float32)], axis=1)
-        return policy(maps, state_k, priors_in_frame(state, batch.heading))
+        priors = to_frame(priors_en, batch.heading).astype(np.float32)
+        return policy(maps, state_k, priors)
 
-    return rollout_actor(lat_hist_deg, lon_hist_deg, actor, config, steps)
+    return rollout_actor(lat_hist_deg, lon_hist_deg, actor, config, steps, first)
 
 
 def rollout_fine(
@@ -137,12 +166,14 @@ def rollout_fine(
     latest SOG/COG: the state vector is built as the service builds it
     (:func:`service.core.state.state_vector`, motion frame of the hourly history), so the online
     forecast and ``vts evaluate`` share one path."""
-    heading = build_features(lat_hist_deg, lon_hist_deg, config).heading
+    first = build_features(lat_hist_deg, lon_hist_deg, config)
     state = state_vector(
         np.asarray(fine_lat_deg, np.float64),
         np.asarray(fine_lon_deg, np.float64),
         np.asarray(sog_kn, np.float64),
         np.asarray(cog_deg, np.float64),
-        heading,
+        first.heading,
     )
-    return rollout_state(lat_hist_deg, lon_hist_deg, state, policy, config, steps, map_patches)
+    return rollout_state(
+        lat_hist_deg, lon_hist_deg, state, policy, config, steps, map_patches, first
+    )

@@ -28,18 +28,19 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from service.core.ais import MAX_HORIZON_H, MAX_STEP_KM, STEP_S
-from service.core.features import displacements_km, to_frame
-from service.core.geodesy import FloatArray, knots_to_km_per_h, to_local_km
-from service.core.model_card import StateColumn, StateInputSpec
-from service.core.priors import (
-    LEAD_S,
-    LOOKBACKS_H,
-    backtest_errors_km,
-    current_velocity,
-    fix_velocity,
-    straightness,
+from service.core.ais import MAX_HORIZON_H, MAX_SOG_KN, MAX_STEP_KM, STEP_S
+from service.core.features import to_frame
+from service.core.geodesy import (
+    FloatArray,
+    bearing_deg,
+    destination,
+    from_local_km,
+    haversine_km,
+    knots_to_km_per_h,
+    to_local_km,
 )
+from service.core.model_card import StateColumn, StateInputSpec
+from service.core.priors import LEAD_S, LOOKBACKS_H, STRAIGHTNESS_SLACK_KM
 from service.core.resample import interp_track
 
 #: Seconds between two points of the fine track.
@@ -139,22 +140,130 @@ def lead_positions(
     return fine_lat_deg[:, idx], fine_lon_deg[:, idx]
 
 
+#: The pooled back-test as rows: one per (origin j, lookback L), origin-major. Each row reads
+#: the fine track at these distances back from its last point: the prior's start (j + L hours
+#: back), the hour before the start, the lead 15 minutes before the start, and the origin (j
+#: hours back) the prior is scored at.
+_BT_BACK: Final = np.tile(np.array(LOOKBACKS_H), BACKTEST_ORIGINS)
+_BT_ORIGIN: Final = np.repeat(np.arange(BACKTEST_ORIGINS), len(LOOKBACKS_H))
+_BT_START: Final = FINE_PER_HOUR * (_BT_ORIGIN + _BT_BACK)
+_BT_PREV: Final = _BT_START + FINE_PER_HOUR
+_BT_LEAD: Final = _BT_START + LEAD_S // FINE_STEP_S
+_BT_END: Final = FINE_PER_HOUR * _BT_ORIGIN
+_BT_ROWS: Final = len(_BT_BACK)
+#: Half an hour of fine steps (the turn rate's moves).
+_HALF: Final = FINE_PER_HOUR // 2
+
+
+@dataclass(frozen=True)
+class _Evidence:
+    """What the state vector reads of a fine track, from a few stacked numpy calls."""
+
+    backtest_km: FloatArray
+    """``[B, 3, len(LOOKBACKS_H)]`` pooled back-test errors (:func:`window_backtest_km`)."""
+    fix_kn: FloatArray
+    """``[B]`` the fixes' speed over the last 15 minutes (priors.fix_velocity)."""
+    fix_course_deg: FloatArray
+    cv_move_en_km: FloatArray
+    """``[B, 2]`` the last hour's move (displacements_km of the last two hourly points)."""
+    turn_xy_km: FloatArray
+    """``[B, 3, 2]`` (east, north) of the points 1 h, 30 min and 0 min back, origin frame."""
+    path_km: FloatArray
+    """``[B, FINE_HOURS]`` haversine length of each hourly move, oldest first."""
+    chord_3h_km: FloatArray
+    chord_10h_km: FloatArray
+
+
+def _evidence(lat: FloatArray, lon: FloatArray, *, full: bool) -> _Evidence:
+    """The back-test of :func:`service.core.priors.backtest_errors_km` on each origin's window,
+    the fixes' velocity (:func:`service.core.priors.fix_velocity`), and (``full``) the moves and
+    distances the rest of the state vector needs, element for element as those functions
+    compute them, but as one row each of a few stacked calls (one haversine, one bearing, one
+    to_local_km...) instead of a loop of small ones: a lone vessel's state vector costs
+    per-call overhead, not arithmetic."""
+    b, points = lat.shape
+    last = points - 1
+    start, prev, lead, end = (last - i for i in (_BT_START, _BT_PREV, _BT_LEAD, _BT_END))
+    hourly = np.arange(last - FINE_PER_HOUR * FINE_HOURS, last + 1, FINE_PER_HOUR)
+    # The fixes' velocity of the origin (column 0) and of each row's start.
+    v_at = np.concatenate([[last], start])
+    v_from = np.concatenate([[last - LEAD_S // FINE_STEP_S], lead])
+    p_lat, p_lon, l_lat, l_lon = lat[:, v_at], lon[:, v_at], lat[:, v_from], lon[:, v_from]
+    dist = haversine_km(l_lat, l_lon, p_lat, p_lon)
+    speed_kn = dist / (LEAD_S / 3600.0) / knots_to_km_per_h(1.0)
+    course = bearing_deg(l_lat, l_lon, p_lat, p_lon)
+    s_lat, s_lon = p_lat[:, 1:], p_lon[:, 1:]
+    # Local moves: each row's last hour before its start; the origin's last hour; the turn
+    # rate's points relative to the origin.
+    if full:
+        m_from = np.concatenate([prev, [hourly[-2]], [last] * 3])
+        m_to = np.concatenate([start, [last], [last - 2 * _HALF, last - _HALF, last]])
+    else:
+        m_from, m_to = prev, start
+    east, north = to_local_km(lat[:, m_from], lon[:, m_from], lat[:, m_to], lon[:, m_to])
+    move_e, move_n = east[:, :_BT_ROWS], north[:, :_BT_ROWS]
+    # Constant velocity: that move re-applied L times (service.core.kinematics).
+    cv_lat, cv_lon = from_local_km(s_lat, s_lon, move_e, move_n)
+    for k in range(2, max(LOOKBACKS_H) + 1):
+        more = np.flatnonzero(k <= _BT_BACK)
+        c_lat, c_lon = from_local_km(
+            cv_lat[:, more], cv_lon[:, more], move_e[:, more], move_n[:, more]
+        )
+        cv_lat[:, more], cv_lon[:, more] = c_lat, c_lon
+    # Dead reckoning at the fixes' velocity for L hours (service.core.priors.dead_reckon).
+    km = knots_to_km_per_h(speed_kn[:, 1:]) * _BT_BACK.astype(np.float64)
+    dr_lat, dr_lon = destination(s_lat, s_lon, course[:, 1:], km)
+    # Where each prior ended against the origin it is scored at (stay-put: the start itself),
+    # then the hourly moves and the two chords of the straightness.
+    e_lat, e_lon = lat[:, end], lon[:, end]
+    lat1 = [np.stack([cv_lat, dr_lat, s_lat], axis=-1).reshape(b, -1)]
+    lon1 = [np.stack([cv_lon, dr_lon, s_lon], axis=-1).reshape(b, -1)]
+    lat2 = [np.repeat(e_lat, 3, axis=1)]
+    lon2 = [np.repeat(e_lon, 3, axis=1)]
+    if full:
+        h_from = np.concatenate([hourly[:-1], [hourly[-4], hourly[0]]])
+        h_to = np.concatenate([hourly[1:], [last, last]])
+        lat1.append(lat[:, h_from])
+        lon1.append(lon[:, h_from])
+        lat2.append(lat[:, h_to])
+        lon2.append(lon[:, h_to])
+    miss = haversine_km(
+        np.concatenate(lat1, axis=1),
+        np.concatenate(lon1, axis=1),
+        np.concatenate(lat2, axis=1),
+        np.concatenate(lon2, axis=1),
+    )
+    n_err = 3 * _BT_ROWS
+    # [B, origin, lookback, prior] -> [origin, B, prior, lookback]: the layout (and so the
+    # order of additions) of the pooled back-test's mean over origins.
+    err = miss[:, :n_err].reshape(b, BACKTEST_ORIGINS, len(LOOKBACKS_H), 3).transpose(1, 0, 3, 2)
+    sq = np.ascontiguousarray(err) ** 2
+    backtest = np.asarray(np.sqrt(sq.mean(axis=0)), np.float64)
+    empty = np.empty((b, 0))
+    return _Evidence(
+        backtest_km=backtest,
+        fix_kn=speed_kn[:, 0],
+        fix_course_deg=course[:, 0],
+        cv_move_en_km=np.stack([east[:, _BT_ROWS], north[:, _BT_ROWS]], axis=-1) if full else empty,
+        turn_xy_km=np.stack([east[:, _BT_ROWS + 1 :], north[:, _BT_ROWS + 1 :]], axis=-1)
+        if full
+        else empty,
+        path_km=np.ascontiguousarray(miss[:, n_err : n_err + FINE_HOURS]) if full else empty,
+        chord_3h_km=miss[:, -2] if full else empty,
+        chord_10h_km=miss[:, -1] if full else empty,
+    )
+
+
 def window_backtest_km(fine_lat_deg: FloatArray, fine_lon_deg: FloatArray) -> FloatArray:
     """``[B, 3, len(LOOKBACKS_H)]`` RMS over ``BACKTEST_ORIGINS`` origins (the origin and the
     whole hours before it) of :func:`service.core.priors.backtest_errors_km`: how far each prior,
     started 1, 2 and 3 h earlier, ended from where the vessel was; several origins make the
-    evidence steadier than one. One call over the stacked origins (each a window of equal length
-    ending at that origin)."""
-    b, points = fine_lat_deg.shape
-    span = points - FINE_PER_HOUR * (BACKTEST_ORIGINS - 1)
-    ends = [points - FINE_PER_HOUR * j for j in range(BACKTEST_ORIGINS)]
-    lat = np.concatenate([fine_lat_deg[:, e - span : e] for e in ends])
-    lon = np.concatenate([fine_lon_deg[:, e - span : e] for e in ends])
-    lead_lat, lead_lon = lead_positions(lat, lon)
-    hourly = slice(None, None, FINE_PER_HOUR)
-    err = backtest_errors_km(lat[:, hourly], lon[:, hourly], lead_lat, lead_lon)
-    sq = (err**2).reshape(BACKTEST_ORIGINS, b, *err.shape[1:])
-    return np.asarray(np.sqrt(sq.mean(axis=0)), np.float64)
+    evidence steadier than one. Every (origin, lookback) pair is one row of stacked calls
+    (:func:`_evidence`); ``tests/service/test_forecast_path_equivalence.py`` pins the values to
+    ``backtest_errors_km`` on each origin's window."""
+    lat = np.atleast_2d(np.asarray(fine_lat_deg, np.float64))
+    lon = np.atleast_2d(np.asarray(fine_lon_deg, np.float64))
+    return _evidence(lat, lon, full=False).backtest_km
 
 
 def state_vector(
@@ -171,6 +280,10 @@ def state_vector(
         sog_kn, cog_deg: ``[B]`` the reported SOG/COG at the origin (NaN where absent).
         heading_en: ``[B, 2]`` unit (east, north) forward axis of each vessel's motion frame (the
             ``heading`` of :func:`service.core.features.build_features` of its hourly window).
+
+    The quantities are :mod:`service.core.priors`' (current velocity, straightness, back-test
+    errors), computed in a few stacked calls (:func:`_evidence`); the values are those of the
+    plain composition of those functions (a test pins them).
     """
     lat = np.atleast_2d(np.asarray(fine_lat_deg, np.float64))
     lon = np.atleast_2d(np.asarray(fine_lon_deg, np.float64))
@@ -179,32 +292,29 @@ def state_vector(
     )
     b = lat.shape[0]
     heading = np.asarray(heading_en, np.float64).reshape(b, 2)
-    hourly = slice(None, None, FINE_PER_HOUR)
-    hist_lat, hist_lon = lat[:, hourly], lon[:, hourly]
-    lead_lat, lead_lon = lead_positions(lat, lon)
+    ev = _evidence(lat, lon, full=True)
 
+    # Current velocity (service.core.priors.current_velocity): the reported SOG/COG where both
+    # are finite and the speed is at most 30 kn, else the fixes' velocity over 15 minutes.
     sog = np.broadcast_to(np.asarray(sog_kn, np.float64), (b,))
     cog = np.broadcast_to(np.asarray(cog_deg, np.float64), (b,))
-    speed_kn, course_deg = current_velocity(
-        lat[:, -1], lon[:, -1], lead_lat[:, 0], lead_lon[:, 0], sog, cog
-    )
-    fix_kn, fix_course = fix_velocity(lat[:, -1], lon[:, -1], lead_lat[:, 0], lead_lon[:, 0])
-    from_sog = (speed_kn != fix_kn) | (course_deg != fix_course)
+    ok = np.isfinite(sog) & np.isfinite(cog) & (sog >= 0) & (sog <= MAX_SOG_KN)
+    speed_kn = np.where(ok, sog, ev.fix_kn)
+    course_deg = np.where(ok, cog, ev.fix_course_deg)
+    from_sog = (speed_kn != ev.fix_kn) | (course_deg != ev.fix_course_deg)
     speed = knots_to_km_per_h(speed_kn)
     course = np.radians(course_deg)
     velocity = np.stack([speed * np.sin(course), speed * np.cos(course)], axis=-1)
 
-    cv_move = displacements_km(hist_lat[:, -2:], hist_lon[:, -2:])[:, -1]
+    cv_move = ev.cv_move_en_km
     v_rf = to_frame(velocity, heading)
     cv_speed = np.linalg.norm(cv_move, axis=-1)
     gap = np.linalg.norm(velocity - cv_move, axis=-1)
 
     # Turn rate: signed angle between the moves of the last two half hours, to starboard > 0.
-    east, north = to_local_km(lat[:, -1:], lon[:, -1:], lat, lon)
-    xy = np.stack([east, north], axis=-1)
-    half = FINE_PER_HOUR // 2
-    a = xy[:, -1 - half] - xy[:, -1 - 2 * half]
-    c = xy[:, -1] - xy[:, -1 - half]
+    xy = ev.turn_xy_km
+    a = xy[:, 1] - xy[:, 0]
+    c = xy[:, 2] - xy[:, 1]
     cross = a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]
     dot = np.sum(a * c, axis=-1)
     turning = (np.linalg.norm(a, axis=-1) >= MIN_TURN_MOVE_KM) & (
@@ -212,9 +322,10 @@ def state_vector(
     )
     turn_right = np.where(turning, -np.degrees(np.arctan2(cross, dot)) / 0.5, 0.0)
 
-    s3 = straightness(hist_lat, hist_lon, 3)
-    s10 = straightness(hist_lat, hist_lon, FINE_HOURS)
-    bt = np.log1p(window_backtest_km(lat, lon)).reshape(b, -1)
+    # Straightness (service.core.priors.straightness): chord over path of 3 h and 10 h.
+    s3 = ev.chord_3h_km / (ev.path_km[:, -3:].sum(axis=1) + STRAIGHTNESS_SLACK_KM)
+    s10 = ev.chord_10h_km / (ev.path_km.sum(axis=1) + STRAIGHTNESS_SLACK_KM)
+    bt = np.log1p(ev.backtest_km).reshape(b, -1)
 
     raw = np.concatenate(
         [
@@ -229,11 +340,14 @@ def state_vector(
         ],
         axis=1,
     )
-    scale = np.array([c[2] for c in STATE_COLUMNS])
-    values = (raw / scale).astype(np.float32)
+    values = (raw / _SCALE).astype(np.float32)
     return StateBatch(
         values=values, cv_move_en_km=cv_move, dr_move_en_km=velocity, from_sog=from_sog
     )
+
+
+#: Each column's scale (:data:`STATE_COLUMNS`).
+_SCALE: Final = np.array([c[2] for c in STATE_COLUMNS])
 
 
 def with_step(values: npt.NDArray[np.float32], step: int) -> npt.NDArray[np.float32]:
