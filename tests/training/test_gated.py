@@ -27,7 +27,14 @@ from training.model.export import (
     gated_onnx_outputs,
     random_valid_inputs,
 )
-from training.model.gated import StateVoyageEnv, mirror_batch, window_states
+from training.model.gated import (
+    GatedSupervisedConfig,
+    StateVoyageEnv,
+    mirror_batch,
+    prior_rmse_km,
+    train_supervised_gated,
+    window_states,
+)
 from training.model.networks import GatedActor, GatedConfig, unpack_obs
 
 torch.set_num_threads(1)
@@ -153,3 +160,66 @@ def test_the_ppo_environment_packs_rasters_state_step_and_priors(dataset: Datase
     _, state2, _ = unpack_obs(torch.from_numpy(result.obs), cfg)
     steps = state2[:, len(STATE_NAMES) :].argmax(dim=1).numpy()
     assert ((steps == 1) | result.done).all()
+
+
+def test_correction_relative_to_speed_leaves_still_vessels_still_and_exports(
+    tmp_path: Path,
+) -> None:
+    torch.manual_seed(3)
+    actor = GatedActor(GatedConfig(correction_km=3.0, correction_speed_kmh=10.0))
+    with torch.no_grad():
+        actor.correction_head.weight.zero_()
+        actor.correction_head.bias.fill_(1.0)  # a correction learnt on moving traffic
+    actor.eval()
+    maps, state, priors = random_valid_inputs(CONFIG, 4, seed=1)
+    priors = np.zeros_like(priors)  # every prior stands still
+    priors[2:, 0] = (0.0, 5.0)  # 5 km/h: half the bound
+    priors[3:, 0] = (0.0, 30.0)  # fast: the full bound
+    with torch.no_grad():
+        _, corr = actor.parts(
+            torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors)
+        )
+    full = float(np.tanh(1.0) * 3.0)
+    np.testing.assert_allclose(corr.numpy()[:2], 0.0, atol=1e-6)
+    np.testing.assert_allclose(corr.numpy()[2], 0.5 * full, rtol=1e-5)
+    np.testing.assert_allclose(corr.numpy()[3], full, rtol=1e-5)
+    path = tmp_path / "cnn_ppo_actor.onnx"
+    export_gated_actor(
+        actor,
+        path,
+        feature_config=CONFIG,
+        delta_km=3.0,
+        dataset_manifest_hash="abc",
+        training={"preset": "test"},
+        metrics={},
+    )
+    got = gated_onnx_outputs(path, maps, state, priors)
+    with torch.no_grad():
+        want = actor(torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors))
+    torch.testing.assert_close(torch.from_numpy(got), want, atol=1e-5, rtol=0)
+
+
+def test_warm_start_options_train_and_score_on_the_judged_ratio(dataset: Dataset) -> None:
+    w = dataset.train.subset(np.arange(0, len(dataset.train), 7))
+    fit, val = w.subset(np.arange(len(w)) % 4 != 0), w.subset(np.arange(len(w)) % 4 == 0)
+    fit_s, val_s = (window_states(dataset.points, x, CONFIG) for x in (fit, val))
+    best = prior_rmse_km(val, val_s, CONFIG).min(axis=0)
+    assert best.shape == (4,) and np.isfinite(best).all()
+    config = GatedSupervisedConfig(
+        rounds=1,
+        epochs_per_round=1,
+        batch_size=32,
+        max_steps_per_epoch=2,
+        raster_dropout=0.5,
+        horizon_weighting="best_prior",
+        val_metric="ratio",
+        gate_logit_l2=0.1,
+        correction_l2=0.5,
+    )
+    small = GatedConfig(c1_channels=4, c2_channels=8, hidden=8, state_hidden=8, fuse_hidden=8)
+    result = train_supervised_gated(
+        fit, fit_s, config, gated=small, feature_config=CONFIG, val=val, val_states=val_s
+    )
+    # the untrained actor blends the priors uniformly: its score is a ratio near 1, not km
+    assert 0.5 < result.curve[0]["val_score_km"] < 3.0
+    assert np.isfinite(result.val_score_km) and np.isfinite(result.delta_km)

@@ -36,6 +36,7 @@ from service.core.geodesy import FloatArray, haversine_km, to_local_km
 from service.core.rollout import MapPatches, rollout_state, step_positions
 from service.core.state import (
     INPUT_NAMES,
+    PRIOR_NAMES,
     RIGHT_HANDED,
     StateBatch,
     priors_in_frame,
@@ -155,6 +156,24 @@ class GatedSupervisedConfig:
     """Seed of torch and of the batch order."""
     mirror_negate_channels: tuple[int, ...] = ()
     """Raster channels whose sign flips in a mirror image (the traffic map's v_right, lane_sin2)."""
+    raster_dropout: float = 0.0
+    """Probability, per training sample, that its rasters are zeroed (modality dropout): the
+    state and the priors must carry the move on their own and the rasters only refine it.
+    Forecasting always sees the rasters."""
+    horizon_weighting: str = "none"
+    """``none``: every rolled step's squared error counts alike (the 4 h steps dominate);
+    ``best_prior``: step ``k``'s loss is divided by the best single prior's mean squared error at
+    ``k + 1`` h on the fit windows (the judged metric is RMSE over that prior, per horizon)."""
+    gate_logit_l2: float = 0.0
+    """Weight of the mean squared (centred) gate logit in the loss: keeps the softmax out of
+    saturation, where a gate stuck on one prior gets no gradient (the seed outliers: every
+    vessel stay-put, val ratio 1.00)."""
+    correction_l2: float = 0.0
+    """Weight of the mean squared correction (km^2) in the loss: the correction must pay for
+    itself (a constant correction learnt in one region is a bias in the next)."""
+    val_metric: str = "rmse"
+    """Early-stopping score: ``rmse`` (RMSE averaged over 1-4 h, km) or ``ratio`` (the mean over
+    horizons of RMSE / the best single prior's validation RMSE, the judged metric)."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (without ``mirror_negate_channels`` when empty: no traffic map)."""
@@ -162,6 +181,29 @@ class GatedSupervisedConfig:
         if not out["mirror_negate_channels"]:
             del out["mirror_negate_channels"]
         return out
+
+
+def prior_rmse_km(
+    windows: Windows,
+    states: StateBatch,
+    config: FeatureConfig,
+    map_patches: MapPatches | None = None,
+) -> npt.NDArray[np.float64]:
+    """``[3, MAX_HORIZON_H]`` RMSE of each prior (always taking it) through the gated rollout."""
+    out = np.empty((len(PRIOR_NAMES), MAX_HORIZON_H))
+    for k in range(len(PRIOR_NAMES)):
+
+        def policy(
+            maps: npt.NDArray[np.float32],
+            state: npt.NDArray[np.float32],
+            priors: npt.NDArray[np.float32],
+            k: int = k,
+        ) -> npt.NDArray[np.float32]:
+            return np.asarray(priors[:, k, :], np.float32)
+
+        errs = gated_horizon_errors_km(policy, windows, states, config, map_patches=map_patches)
+        out[k] = np.sqrt(np.nanmean(errs**2, axis=0))
+    return out
 
 
 @dataclass
@@ -198,6 +240,7 @@ def rollout_samples(
         "state": [],
         "priors": [],
         "y": [],
+        "step": [],
     }
     for k in range(MAX_HORIZON_H):
         valid = k < windows.n_future
@@ -216,6 +259,7 @@ def rollout_samples(
         parts["state"].append(state_k[valid])
         parts["priors"].append(priors[valid])
         parts["y"].append(target[valid].astype(np.float32))
+        parts["step"].append(np.full(int(valid.sum()), k, np.float32))
         move = decode_action(batch, policy(maps, state_k, priors), config)
         nxt_lat, nxt_lon = step_positions(lat[:, -1], lon[:, -1], move)
         lat = np.concatenate([lat[:, 1:], nxt_lat[:, None]], axis=1)
@@ -269,14 +313,29 @@ def train_supervised_gated(
     optimizer = torch.optim.AdamW(
         actor.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
-    loss_fn = nn.HuberLoss(delta=config.huber_km)
+    loss_fn = nn.HuberLoss(delta=config.huber_km, reduction="none")
     start = time.perf_counter()
+    assert config.horizon_weighting in ("none", "best_prior"), config.horizon_weighting
+    assert config.val_metric in ("rmse", "ratio"), config.val_metric
+    step_weight = torch.ones(MAX_HORIZON_H)
+    if config.horizon_weighting == "best_prior":
+        best_mse = prior_rmse_km(fit, fit_states, feature_config, fit_patches).min(axis=0) ** 2
+        w = best_mse.mean() / np.maximum(best_mse, 1e-6)
+        step_weight = torch.from_numpy((w / w.mean()).astype(np.float32))
+    val_best_prior = (
+        prior_rmse_km(val, val_states, feature_config, val_patches).min(axis=0)
+        if config.val_metric == "ratio"
+        else None
+    )
 
     def score(a: GatedActor) -> float:
         errs = gated_horizon_errors_km(
             GatedTorchPolicy(a), val, val_states, feature_config, map_patches=val_patches
         )
-        return rollout_score_km(errs)
+        if val_best_prior is None:
+            return rollout_score_km(errs)
+        rmse_h = np.sqrt(np.nanmean(errs**2, axis=0))
+        return float(np.nanmean(rmse_h / np.maximum(val_best_prior, 1e-6)))
 
     best_state = copy.deepcopy(actor.state_dict())
     best = score(actor)
@@ -287,6 +346,7 @@ def train_supervised_gated(
         x_state = torch.from_numpy(samples["state"])
         x_priors = torch.from_numpy(samples["priors"])
         y_all = torch.from_numpy(samples["y"])
+        w_all = step_weight[torch.from_numpy(samples["step"]).long()]
         n = y_all.shape[0]
         steps = max(1, n // config.batch_size)
         if config.max_steps_per_epoch is not None:
@@ -304,7 +364,19 @@ def train_supervised_gated(
                     maps, state, priors, y = mirror_batch(
                         maps, state, priors, y, flip, config.mirror_negate_channels
                     )
-                loss = loss_fn(actor(maps, state, priors), y)
+                if config.raster_dropout > 0.0:
+                    drop = torch.from_numpy(rng.random(idx.shape[0]) < config.raster_dropout)
+                    maps = torch.where(drop[:, None, None, None], torch.zeros_like(maps), maps)
+                logits, correction = actor.logits_and_correction(maps, state, priors)
+                weights = torch.softmax(logits, dim=-1)
+                move = (weights.unsqueeze(-1) * priors).sum(dim=1) + correction
+                per = loss_fn(move, y).mean(dim=1) * w_all[idx]
+                loss = per.mean()
+                if config.gate_logit_l2 > 0.0:
+                    centred = logits - logits.mean(dim=1, keepdim=True)
+                    loss = loss + config.gate_logit_l2 * centred.pow(2).mean()
+                if config.correction_l2 > 0.0:
+                    loss = loss + config.correction_l2 * correction.pow(2).mean()
                 optimizer.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(actor.parameters(), 5.0)

@@ -317,6 +317,11 @@ class GatedConfig:
     """Priors the gate blends (service.core.state.PRIOR_NAMES)."""
     correction_km: float = 2.0
     """Bound of the learnt correction per component, km (tanh(.) * correction_km)."""
+    correction_speed_kmh: float = 0.0
+    """0: the correction's bound is ``correction_km`` for every vessel. ``v0 > 0``: the bound is
+    ``correction_km * min(1, v / v0)``, ``v`` the longest prior move (km in the hour), so the
+    correction is relative to how fast the vessel goes: a vessel whose priors all stand still
+    cannot be pushed along an arbitrary heading by a correction learnt on moving traffic."""
     dropout: float = 0.1
     """Dropout on the raster and state features in training."""
     init_log_std: float = 0.0
@@ -422,14 +427,24 @@ class GatedActor(nn.Module):
         self.log_std = nn.Parameter(torch.full((2,), float(config.init_log_std)))
         self.register_buffer("correction_km", torch.tensor(float(config.correction_km)))
 
+    def logits_and_correction(
+        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(gate logits [B, P], correction [B, 2] km)`` (the warm start's penalties use them)."""
+        bound: torch.Tensor = self.correction_km  # type: ignore[assignment]
+        h = self.encoder(maps, state)
+        correction = torch.tanh(self.correction_head(h)) * bound
+        if self.config.correction_speed_kmh > 0.0:
+            speed = torch.linalg.vector_norm(priors_km, dim=-1).amax(dim=1, keepdim=True)
+            correction = correction * (speed / self.config.correction_speed_kmh).clamp(max=1.0)
+        return self.gate_head(h), correction
+
     def parts(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(gate weights [B, P], correction [B, 2] km)``."""
-        bound: torch.Tensor = self.correction_km  # type: ignore[assignment]
-        h = self.encoder(maps, state)
-        weights = torch.softmax(self.gate_head(h), dim=-1)
-        return weights, torch.tanh(self.correction_head(h)) * bound
+        logits, correction = self.logits_and_correction(maps, state, priors_km)
+        return torch.softmax(logits, dim=-1), correction
 
     def move(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
