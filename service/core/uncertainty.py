@@ -34,8 +34,9 @@ adds, per method, a *locally adaptive* (normalised) split-conformal radius (Papa
 hourly history behind the origin (:func:`evidence_km`, one of :data:`EVIDENCE`, e.g. ``reach``:
 the farthest it moved in any ``k`` hours of its window), and the radius is
 ``scale(x) * q_k`` with ``q_k`` the finite-sample conformal quantile of the calibration scores at
-horizon ``k``. The scale has no fitted parameter besides the choice of evidence (the one with
-the smallest mean radius on the calibration split), so it cannot overfit, and because it grows
+horizon ``k``. The scale has no fitted parameter besides the choice of evidence (the one whose
+coverage carries best between the calibration split's source files, else the sharpest), so it
+cannot overfit, and because it grows
 with how far and how erratically this vessel has been moving, it carries from one region to
 another better than a table of absolute radii. Where the evidence is missing (under
 ``min_history_h`` hours of track: a single fix, a fallback vessel) the table applies, and the
@@ -121,7 +122,10 @@ class NormalisedCalibration(BaseModel):
     mean_radius_km: list[float] = Field(default_factory=list)
     """Mean radius per horizon on the calibration split (sharpness; for the record)."""
     candidates_mean_radius_km: dict[str, float] = Field(default_factory=dict)
-    """Mean radius over horizons of every evidence tried (the smallest was chosen)."""
+    """Mean radius over horizons of every evidence tried on the calibration windows."""
+    candidates_cross_group_gap: dict[str, float] = Field(default_factory=dict)
+    """Worst ``|coverage - nominal|`` of every evidence tried when fitted on all source files
+    but one and tested on that one (the smallest was chosen; empty: one file, the sharpest)."""
 
 
 class RadiusCalibration(BaseModel):

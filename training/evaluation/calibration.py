@@ -127,19 +127,23 @@ def normalised_fit(
     min_n: int,
     evidence: tuple[Evidence, ...] = EVIDENCE,
     floor_km: float = SCALE_FLOOR_KM,
+    groups: npt.NDArray[Any] | None = None,
 ) -> NormalisedCalibration | None:
     """One method's normalised radius from its errors ``[S, H]`` and the windows' situations.
 
     For every candidate evidence: scores ``error / (floor + evidence_k)`` and their conformal
-    quantile ``q_k`` per horizon (the finite-sample rank, :func:`conformal_quantile`); the
-    candidate whose radii ``q_k * scale`` have the smallest mean over the windows and horizons
-    wins (None when no candidate has ``min_n`` scores at every horizon). Nothing else is fitted.
+    quantile ``q_k`` per horizon (the finite-sample rank, :func:`conformal_quantile`). Which
+    candidate: with ``groups`` (each window's source file) of two or more groups, the one that
+    carries its coverage best between them (the smallest worst ``|coverage - nominal|`` over the
+    groups and horizons when ``q_k`` is fitted on the other groups, :func:`cross_group_gap`; ties
+    to the sharper); else the sharpest (smallest mean radius ``q_k * scale`` over the windows
+    and horizons). None when no candidate has ``min_n`` scores at every horizon. Nothing else is
+    fitted: the quantiles always come from all the windows.
     """
     h = errors_km.shape[1]
-    best: tuple[float, Evidence, list[float], list[float], int] | None = None
-    tried: dict[str, float] = {}
-    for name in evidence:
-        ev = situation.evidence.get(name)
+    fits: dict[Evidence, tuple[list[float], list[float], int, FloatArray]] = {}
+    for cand in evidence:
+        ev = situation.evidence.get(cand)
         if ev is None or ev.shape[1] < h:
             continue
         scale = floor_km + ev[:, :h]
@@ -154,14 +158,22 @@ def normalised_fit(
             quantiles.append(q)
             means.append(float(np.mean(q * scale[ok, k])))
             n = int(ok.sum()) if k == 0 else n
-        if len(quantiles) < h:
-            continue
-        tried[name] = float(np.mean(means))
-        if best is None or tried[name] < best[0]:
-            best = (tried[name], name, quantiles, means, n)
-    if best is None:
+        if len(quantiles) == h:
+            fits[cand] = (quantiles, means, n, scale)
+    if not fits:
         return None
-    _, name, quantiles, means, n = best
+    sharp: dict[Evidence, float] = {name: float(np.mean(f[1])) for name, f in fits.items()}
+    gaps: dict[Evidence, float] = {}
+    if groups is not None and np.unique(groups).size >= 2:
+        for name, f in fits.items():
+            gap = cross_group_gap(errors_km, f[3], groups, coverage=coverage, min_n=min_n)
+            if gap is not None:
+                gaps[name] = gap
+    if gaps:
+        name = min(gaps, key=lambda c: (round(gaps[c], 3), sharp[c]))
+    else:
+        name = min(sharp, key=sharp.__getitem__)
+    quantiles, means, n, _ = fits[name]
     return NormalisedCalibration(
         evidence=name,
         floor_km=floor_km,
@@ -169,8 +181,36 @@ def normalised_fit(
         n=n,
         min_history_h=MIN_EVIDENCE_H,
         mean_radius_km=means,
-        candidates_mean_radius_km=tried,
+        candidates_mean_radius_km={str(k): v for k, v in sharp.items()},
+        candidates_cross_group_gap={str(k): v for k, v in gaps.items()},
     )
+
+
+def cross_group_gap(
+    errors_km: FloatArray,
+    scale: FloatArray,
+    groups: npt.NDArray[Any],
+    *,
+    coverage: float,
+    min_n: int,
+) -> float | None:
+    """The worst ``|coverage - nominal|`` over groups ``g`` and horizons of the radius whose
+    quantile is fitted on the windows of the other groups and tested on those of ``g`` (None
+    when no group and its complement both have ``min_n`` scores)."""
+    worst: float | None = None
+    for g in np.unique(groups):
+        test = groups == g
+        for k in range(errors_km.shape[1]):
+            ok = np.isfinite(errors_km[:, k]) & np.isfinite(scale[:, k])
+            fit, held = ok & ~test, ok & test
+            if fit.sum() < min_n or held.sum() < min_n:
+                continue
+            q = conformal_quantile(errors_km[fit, k] / scale[fit, k], coverage)
+            if q is None:
+                continue
+            got = float(np.mean(errors_km[held, k] <= q * scale[held, k]))
+            worst = max(worst or 0.0, abs(got - coverage))
+    return worst
 
 
 def kinematic_forecasts(windows: Windows, steps: int) -> dict[str, tuple[FloatArray, FloatArray]]:
@@ -210,6 +250,7 @@ def calibrate(
     normalised: bool = True,
     evidence: tuple[Evidence, ...] = EVIDENCE,
     floor_km: float = SCALE_FLOOR_KM,
+    groups: npt.NDArray[Any] | None = None,
 ) -> RadiusCalibration:
     """The ``radius90_km`` table of ``forecaster`` (as ``method``) and the kinematic fallbacks.
 
@@ -228,6 +269,8 @@ def calibrate(
             :func:`normalised_fit`); False writes a format-1 table only.
         evidence: the candidate evidence of the normalised scale.
         floor_km: the floor of the normalised scale.
+        groups: ``[S]`` each window's source file (:func:`window_sources`): the evidence is then
+            the one whose coverage carries best between the files; None: the sharpest.
     """
     forecasts: dict[str, tuple[FloatArray, FloatArray]] = {}
     if forecaster is not None:
@@ -252,6 +295,7 @@ def calibrate(
                 min_n=min_cell_n,
                 evidence=evidence,
                 floor_km=floor_km,
+                groups=groups,
             )
             if fit is not None:
                 scaled[name] = fit
@@ -378,6 +422,21 @@ def validation_windows(
 
     _, _, val, _ = _load_windows(load_dataset(data), make_preset(preset_name), holdout_source)
     return val
+
+
+def window_sources(data: Path, windows: Windows) -> npt.NDArray[np.str_]:
+    """``[S]`` the source file of each window's voyage (the ``groups`` of :func:`calibrate`)."""
+    from training.data.dataset import load_dataset
+
+    voyages = load_dataset(data).voyages
+    by_idx = dict(
+        zip(
+            voyages.get_column("voyage_idx").to_list(),
+            voyages.get_column("source").to_list(),
+            strict=True,
+        )
+    )
+    return np.array([by_idx[int(v)] for v in windows.voyage_idx], dtype=np.str_)
 
 
 def dataset_points(data: Path) -> pl.DataFrame:

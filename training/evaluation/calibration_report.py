@@ -38,16 +38,33 @@ from service.core.ais import MAX_HORIZON_H
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity, stay_put
 from service.core.model_card import ModelCard, sidecar_path
-from service.core.uncertainty import RadiusCalibration, radius90_km, situation_of
+from service.core.uncertainty import (
+    EVIDENCE,
+    Evidence,
+    RadiusCalibration,
+    radius90_km,
+    situation_of,
+)
 from service.forecasting import forecast_tracks, speed_hint_kn
 from service.predictor import OnnxPolicy
-from training.evaluation.calibration import calibrate, service_forecaster, validation_windows
+from training.evaluation.calibration import (
+    calibrate,
+    service_forecaster,
+    validation_windows,
+    window_sources,
+)
 from training.provenance import code_revision
 
 #: The coverage bar of the issue, per horizon.
 BAR = (0.85, 0.95)
 #: Verified points of a horizon a deployment needs before it rescales its radii (simulation).
 LIVE_MIN_N = 50
+#: Step (log scale, per scored point) of the adaptive conformal multiplier (simulation).
+ACI_GAMMA = 0.05
+#: Bounds of the adaptive conformal multiplier.
+ACI_BOUNDS = (0.5, 3.0)
+#: ACI steps the report also shows (sensitivity).
+ACI_GAMMAS_TRIED = (0.01, 0.02, 0.05, 0.1)
 
 
 def _coverage(errors: np.ndarray, radius: np.ndarray) -> dict[str, list[float]]:
@@ -63,44 +80,75 @@ def _coverage(errors: np.ndarray, radius: np.ndarray) -> dict[str, list[float]]:
 
 
 def rotation_report(
-    data: Path, source: str, *, shipped: Path, rotations: Path, preset: str
+    data: Path,
+    source: str,
+    *,
+    shipped: Path,
+    rotations: Path,
+    preset: str,
+    model: Path | None = None,
+    evidence: tuple[Evidence, ...] = EVIDENCE,
+    cross_file: bool = False,
 ) -> dict[str, Any]:
-    """Coverage of one rotation (hold ``source`` out); see the module docstring."""
+    """Coverage of one rotation (hold ``source`` out); see the module docstring. ``model``: the
+    rotation's model (default: ``rotations/holdout-SOURCE/model-s0``, else the shipped one)."""
     from training.data.dataset import load_dataset
 
-    e_model = rotations / f"holdout-{source}" / "model-s0" / "cnn_ppo_actor.onnx"
+    e_model = model or rotations / f"holdout-{source}" / "model-s0" / "cnn_ppo_actor.onnx"
     held_out_model = e_model.is_file()
     model_path = e_model if held_out_model else shipped
     policy = OnnxPolicy(model_path)
-    table: RadiusCalibration | None = ModelCard.load(sidecar_path(model_path)).calibration
-    fitted_here = not held_out_model or table is None
-    if fitted_here:
-        windows = validation_windows(data, preset, holdout_source=source)
-        table = calibrate(
-            service_forecaster(policy, points=load_dataset(data).points),
-            windows,
-            source={"holdout": source},
-        )
     ds = load_dataset(data)
+    # Always refit here (the current calibrate: table and normalised radii) on the validation
+    # voyages of the other two files, whatever the rotation model's own sidecar carries.
+    windows = validation_windows(data, preset, holdout_source=source)
+    table = calibrate(
+        service_forecaster(policy, points=ds.points),
+        windows,
+        groups=window_sources(data, windows) if cross_file else None,
+        evidence=evidence,
+        source={"holdout": source},
+    )
     voyages = ds.voyages.with_columns(
         pl.when(pl.col("source") == source)
         .then(pl.lit("test"))
         .otherwise(pl.lit("train"))
         .alias("split")
     )
-    lo, hi = BAR
     judged = judged_coverage(voyages, policy, table)
     return {
         "model": str(model_path),
         "model_version": policy.version,
         "model_held_out": held_out_model,
         "table": {
-            "fitted_here": fitted_here,
+            "fitted_here": True,
             "windows": table.source.get("windows"),
             "methods": {m: t.n for m, t in table.methods.items()},
+            "normalised": {m: n.model_dump(mode="json") for m, n in table.normalised.items()},
         },
         **judged,
+        **_bars(judged),
+    }
+
+
+#: Variants of the normalised fit the report also scores: (label, candidate evidence, pick the
+#: evidence across source files rather than the sharpest).
+VARIANTS: tuple[tuple[str, tuple[Evidence, ...], bool], ...] = (
+    ("evidence fixed to reach", ("reach",), False),
+    ("evidence picked across source files", EVIDENCE, True),
+)
+
+
+def _evidence_of(result: dict[str, Any]) -> str:
+    fit = result.get("table", {}).get("normalised", {}).get("cnn-ppo")
+    return str(fit["evidence"]) if fit else "-"
+
+
+def _bars(judged: dict[str, Any]) -> dict[str, Any]:
+    lo, hi = BAR
+    return {
         "served_meets_bar": [lo <= c <= hi for c in judged["served"]["coverage"]],
+        "table_only_meets_bar": [lo <= c <= hi for c in judged["table_only"]["served"]["coverage"]],
     }
 
 
@@ -128,14 +176,13 @@ def local_report(
         .otherwise(pl.lit("train"))
         .alias("split")
     )
-    lo, hi = BAR
     judged = judged_coverage(voyages, policy, table)
     return {
         "calibration_voyages": n_cal,
         "calibration_windows": len(windows),
         "test_voyages": len(test_ids),
         **judged,
-        "served_meets_bar": [lo <= c <= hi for c in judged["served"]["coverage"]],
+        **_bars(judged),
     }
 
 
@@ -168,16 +215,63 @@ def live_scale(
     return scale
 
 
+def aci_multiplier(
+    errors: np.ndarray,
+    radius: np.ndarray,
+    origin_t_s: np.ndarray,
+    gamma: float = ACI_GAMMA,
+    *,
+    coverage: float = 0.9,
+    bounds: tuple[float, float] = ACI_BOUNDS,
+) -> np.ndarray:
+    """``[S, H]`` the multiplier of the radius each forecast would have been served with under
+    adaptive conformal inference (Gibbs & Candes 2021) run on the deployment's own verification,
+    one per horizon: at every point scored, in the order of its due time, ``log m += gamma *
+    (miss - (1 - coverage))`` (bounded), ``miss`` saying the true position fell outside the
+    radius times the multiplier that forecast was served with; a forecast issued at ``t`` gets
+    the multiplier after every point due by ``t``. ``gamma = 0`` serves the radius unchanged."""
+    out = np.ones_like(radius)
+    lo, hi = np.log(bounds[0]), np.log(bounds[1])
+    issue = np.argsort(origin_t_s, kind="stable")
+    for k in range(radius.shape[1]):
+        due = origin_t_s + 3600.0 * (k + 1)
+        scored = np.argsort(due, kind="stable")
+        log_m, j = 0.0, 0
+        for i in issue:
+            while j < scored.size and due[scored[j]] <= origin_t_s[i]:
+                d = scored[j]
+                if np.isfinite(errors[d, k]):
+                    miss = float(errors[d, k] > radius[d, k] * out[d, k])
+                    log_m = float(np.clip(log_m + gamma * (miss - (1.0 - coverage)), lo, hi))
+                j += 1
+            out[i, k] = np.exp(log_m)
+    return out
+
+
 def judged_coverage(
-    voyages: pl.DataFrame, policy: OnnxPolicy, table: RadiusCalibration
+    voyages: pl.DataFrame,
+    policy: OnnxPolicy,
+    table: RadiusCalibration,
+    *,
+    aci_gamma: float = ACI_GAMMA,
 ) -> dict[str, Any]:
     """Coverage of ``table``'s radii on the judged replay of the ``test`` voyages: as served, by
-    served method, and the fallbacks' tables on every sample."""
+    served method, and the fallbacks' tables on every sample; the same for ``table`` without its
+    normalised radii (``table_only``: what a format-1 sidecar serves, the previous method)."""
     from training.data.readers import tracktable_paths
     from training.evaluation.replay import replay_samples
 
     files = {p.stem: p for p in tracktable_paths()}
     rep = replay_samples(voyages, files, split="test", keep_tracks=True)
+    out = _score(rep, policy, table, aci_gamma=aci_gamma)
+    out["table_only"] = _score(rep, policy, table.table_only(), aci_gamma=aci_gamma)
+    out["replay"] = rep.stats.to_dict()
+    return out
+
+
+def _score(
+    rep: Any, policy: OnnxPolicy, table: RadiusCalibration, *, aci_gamma: float
+) -> dict[str, Any]:
     tracks = rep.tracks or []
     s = rep.samples
     answers = forecast_tracks(tracks=tracks, policy=policy, calibration=table)
@@ -210,6 +304,13 @@ def judged_coverage(
         fallbacks[name] = _coverage(haversine_km(f_lat, f_lon, s.true_lat, s.true_lon), r)
     stopped = situation.speed_km_h < 1.0
     online = _coverage(errors, radius * live_scale(errors, radius, rep.origin_t_s, stopped))
+    aci = _coverage(errors, radius * aci_multiplier(errors, radius, rep.origin_t_s, aci_gamma))
+    aci_tried = {
+        str(g): _coverage(errors, radius * aci_multiplier(errors, radius, rep.origin_t_s, g))[
+            "coverage"
+        ]
+        for g in ACI_GAMMAS_TRIED
+    }
     by_motion = {}
     for label, mask in (("stopped (< 1 km/h)", stopped), ("moving", ~stopped)):
         c = _coverage(errors[mask], radius[mask])
@@ -222,205 +323,344 @@ def judged_coverage(
         "samples": len(answers),
         "served": served,
         "live_rescaled": online,
+        "aci": aci,
+        "aci_tried": aci_tried,
         "by_motion": by_motion,
         "by_method": by_method,
         "fallback_tables": fallbacks,
-        "replay": rep.stats.to_dict(),
     }
 
 
-def write_markdown(doc: dict[str, Any], path: Path) -> None:
-    """The report as Markdown."""
+def _row(values: list[float], pct: bool) -> str:
+    return " / ".join(f"{100 * v:.1f} %" if pct else f"{v:.2f}" for v in values)
 
-    def row(values: list[float], pct: bool) -> str:
-        return " / ".join(f"{100 * v:.1f} %" if pct else f"{v:.2f}" for v in values)
 
-    lines = [
-        "# Calibration of radius90_km: coverage on every leave-one-region-out rotation",
-        "",
-        f"Command: `{doc['command']}` (code {doc['code_revision'][:12]}). For each tracktable "
-        "file held out: the radius table is fitted (split-conformal, finite-sample rank, per "
-        "method x horizon x speed x constant-velocity back-test cell) on the validation voyages "
-        "of the other two files through the service's own forecasting; the test is the judged "
-        "replay of every voyage of the held-out file through the service's window store, with "
-        "the API's forecast (model or fallback, as served) at each hourly origin. Coverage = share "
-        "of true positions within radius90_km, at 1 / 2 / 3 / 4 h. Bar: 85-95 % at every "
-        "horizon. Models: each rotation's own CNN-PPO trained without the held-out file "
-        "(`python -m training.evaluation.cross_region`, in the `--rotations` folder), or the "
-        "shipped model where a rotation has none (then only the table is held out).",
-        "",
-        "| held out | model | samples | coverage as served | mean radius km | RMSE km | bar |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
-    ]
+def _met(coverage: list[float]) -> str:
+    return "met" if all(BAR[0] <= c <= BAR[1] for c in coverage) else "**missed**"
+
+
+def _tests(doc: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
+    """(label, model, result) of the in-region test and every rotation."""
+    out = [("in region (test voyages)", f"shipped {doc['in_region_model']}", doc["in_region"])]
     for source, r in doc["rotations"].items():
         model = (
             f"rotation model {r['model_version']}"
             if r["model_held_out"]
             else "shipped (table held out only)"
         )
-        met = "met" if all(r["served_meets_bar"]) else "**missed**"
-        sv = r["served"]
-        lines.append(
-            f"| {source} | {model} | {r['samples']} | {row(sv['coverage'], True)} | "
-            f"{row(sv['mean_radius_km'], False)} | {row(sv['rmse_km'], False)} | {met} |"
-        )
+        out.append((f"{source} held out", model, r))
+    return out
+
+
+def write_markdown(doc: dict[str, Any], path: Path) -> None:
+    """The report as Markdown."""
+    row = _row
+    lines = [
+        "# Calibration of radius90_km: coverage in region and on every leave-one-region-out "
+        "rotation",
+        "",
+        f"Command: `{doc['command']}` (code {doc['code_revision'][:12]}; machine load at start "
+        f"{doc.get('load', '?')}).",
+        "",
+        "Two radii, both split-conformal with the finite-sample rank "
+        "(`ceil((n + 1) * 0.9)`-th smallest score), fitted on the validation voyages (in region: "
+        "of all files; for a rotation: of the other two files) through the service's own "
+        "forecasting:",
+        "",
+        "- **old** (sidecar format 1, `table_only`): the radius itself per method x horizon x "
+        "speed x constant-velocity back-test cell;",
+        "- **new** (format 2, `normalised`): per method and horizon k, the conformal quantile "
+        "q_k of error / scale with scale = 0.5 km + the vessel's own evidence from the 10 h "
+        "behind the origin (`service.core.uncertainty.evidence_km`: its largest k-hour move, k x "
+        "its largest 1-hour move, the RMS of its k-hour moves or the RMS of constant velocity's "
+        "k-hour back-test errors: the one whose coverage carries best between the calibration "
+        "windows' source files, i.e. the smallest worst |coverage - 90 %| when q is fitted on "
+        "all files but one and tested on that one; the sharpest where there is one file); "
+        "radius = q_k x scale (Papadopoulos 2002; Lei et al. 2018 normalised split conformal). "
+        "Vessels without the evidence (under 5 h of track) get the old table.",
+        "",
+        "Test: the judged replay of the test voyages through the service's window store, the "
+        "API's forecast (model or fallback, as served) at every hourly origin. Coverage = share "
+        "of true positions within radius90_km, at 1 / 2 / 3 / 4 h. Bar: 85-95 % at every "
+        "horizon. Rotations use each rotation's own model trained without the held-out file "
+        "where one is given (`--rotation-model` or the `--rotations` folder), else the shipped "
+        "model (then only the radius is held out, and the model saw the held-out file's "
+        "training voyages).",
+        "",
+        "## Coverage and mean radius, old vs new",
+        "",
+        "| test | model | samples | radius | coverage as served | mean radius km | bar |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for label, model, r in _tests(doc):
+        for name, res in (("old (table)", r["table_only"]), ("new (normalised)", r)):
+            sv = res["served"]
+            lines.append(
+                f"| {label} | {model} | {r['samples']} | {name} | {row(sv['coverage'], True)} | "
+                f"{row(sv['mean_radius_km'], False)} | {_met(sv['coverage'])} |"
+            )
     lines += [
         "",
-        "## By served method, and the fallbacks' tables on every sample",
+        "RMSE of the served forecasts (km, 1-4 h): "
+        + "; ".join(f"{label}: {row(r['served']['rmse_km'], False)}" for label, _, r in _tests(doc))
+        + ".",
         "",
-        "| held out | method | samples | coverage | mean radius km |",
+        "## The normalised fits",
+        "",
+        "| fitted for | method | evidence | q per horizon | calibration windows | "
+        "worst cross-file coverage gap of each candidate | mean radius of each (km) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    fits = [("in region", doc["in_region_fit"])] + [
+        (f"{source} held out", r["table"]["normalised"]) for source, r in doc["rotations"].items()
+    ]
+    for label, fit in fits:
+        for method, f in fit.items():
+            cands = ", ".join(
+                f"{k} {v:.1f}" for k, v in sorted(f["candidates_mean_radius_km"].items())
+            )
+            gaps = ", ".join(
+                f"{k} {100 * v:.1f} pt"
+                for k, v in sorted(f.get("candidates_cross_group_gap", {}).items())
+            )
+            lines.append(
+                f"| {label} | {method} | {f['evidence']} | {row(f['quantile'], False)} | "
+                f"{f['n']} | {gaps or '-'} | {cands} |"
+            )
+    lines += [
+        "",
+        "## By served method, and the fallbacks' radii on every sample (new)",
+        "",
+        "| test | method | samples | coverage | mean radius km |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for source, r in doc["rotations"].items():
+    for label, _, r in _tests(doc):
         for m, c in r["by_method"].items():
             lines.append(
-                f"| {source} | {m} (served) | {c['samples']} | {row(c['coverage'], True)} | "
+                f"| {label} | {m} (served) | {c['samples']} | {row(c['coverage'], True)} | "
                 f"{row(c['mean_radius_km'], False)} |"
             )
         for m, c in r["fallback_tables"].items():
             lines.append(
-                f"| {source} | {m} (every sample) | {c['n'][0]} | {row(c['coverage'], True)} | "
+                f"| {label} | {m} (every sample) | {c['n'][0]} | {row(c['coverage'], True)} | "
                 f"{row(c['mean_radius_km'], False)} |"
             )
-    r = doc["in_region"]
-    sv = r["served"]
     lines += [
         "",
-        "## In region, for comparison",
+        "## Stopped and moving vessels (new, as served)",
         "",
-        "The shipped model with its sidecar's table (fitted on its validation voyages), judged "
-        "replay of the test voyages of all three files (the split vts evaluate scores): "
-        f"{r['samples']} forecasts, coverage as served {row(sv['coverage'], True)}, mean radius "
-        f"{row(sv['mean_radius_km'], False)} km, RMSE {row(sv['rmse_km'], False)} km.",
-    ]
-    lines += [
-        "",
-        "## Simulation: radii rescaled from the deployment's own verification (not served)",
-        "",
-        "What live recalibration could add (a follow-up; the service does not do it): in time "
-        "order, each forecast's radius times the conformal quantile of error / radius over the "
-        f"points of its horizon and motion group (stopped or moving) that had already come true "
-        f"in the same test, once there are {LIVE_MIN_N}. Two variants were tried on these same "
-        "tests (one scale per horizon pooled over motion, and this one per motion group), so "
-        "the table is not an untouched estimate.",
-        "",
-        "| test | coverage | mean radius km | bar |",
-        "| --- | --- | --- | --- |",
-    ]
-    rows_live = [("in region", doc["in_region"])] + [
-        (f"{source} held out", r) for source, r in doc["rotations"].items()
-    ]
-    for label, r in rows_live:
-        c = r["live_rescaled"]
-        met = "met" if all(BAR[0] <= x <= BAR[1] for x in c["coverage"]) else "**missed**"
-        lines.append(
-            f"| {label} | {row(c['coverage'], True)} | {row(c['mean_radius_km'], False)} | {met} |"
-        )
-    lines += [
-        "",
-        "## Stopped and moving vessels (as served)",
-        "",
-        "| held out | vessels | samples | coverage | mean radius km | 90th percentile error km |",
+        "| test | vessels | samples | coverage | mean radius km | 90th percentile error km |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    for source, r in doc["rotations"].items():
-        for label, c in r["by_motion"].items():
+    for label, _, r in _tests(doc):
+        for motion, c in r["by_motion"].items():
             lines.append(
-                f"| {source} | {label} | {c['n'][0]} | {row(c['coverage'], True)} | "
+                f"| {label} | {motion} | {c['n'][0]} | {row(c['coverage'], True)} | "
                 f"{row(c['mean_radius_km'], False)} | {row(c['p90_error_km'], False)} |"
             )
+    gamma = doc.get("aci_gamma", ACI_GAMMA)
+    lines += [
+        "",
+        "## Simulation: live recalibration from verification (not served)",
+        "",
+        "What recalibrating on the deployment's own verification could add, replayed in time "
+        "order on each test: **ACI** (adaptive conformal inference, Gibbs & Candes 2021) on the "
+        "new radius, one multiplier per horizon, `log m += gamma * (miss - 0.1)` at every "
+        f"point as it comes true (gamma = {gamma}, m bounded to {ACI_BOUNDS[0]}-{ACI_BOUNDS[1]}), "
+        "each forecast served with the multiplier of its issue time; and **rescaled**, the "
+        "earlier simulation: the radius times the conformal quantile of error / radius over the "
+        f"points of its horizon and motion group already come true, once there are {LIVE_MIN_N}.",
+        "",
+        "| test | variant | coverage | mean radius km | bar |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for label, _, r in _tests(doc):
+        for name, c in (
+            ("new, as served", r["served"]),
+            ("new + ACI", r["aci"]),
+            ("new + rescaled", r["live_rescaled"]),
+            ("old + ACI", r["table_only"]["aci"]),
+        ):
+            lines.append(
+                f"| {label} | {name} | {row(c['coverage'], True)} | "
+                f"{row(c['mean_radius_km'], False)} | {_met(c['coverage'])} |"
+            )
+    lines += [
+        "",
+        "ACI step sensitivity (new radius, coverage 1-4 h per test; chosen a priori: "
+        f"gamma = {gamma}):",
+        "",
+        "| gamma | " + " | ".join(label for label, _, _ in _tests(doc)) + " |",
+        "| --- |" + " --- |" * len(_tests(doc)),
+    ]
+    for g in (str(x) for x in ACI_GAMMAS_TRIED):
+        covs = [r["aci_tried"][g] for _, _, r in _tests(doc)]
+        lines.append(f"| {g} | " + " | ".join(row(c, True) for c in covs) + " |")
+    if doc.get("variants"):
+        lines += [
+            "",
+            "## Variants of the normalised fit that were tried (as served)",
+            "",
+            "The shipped design picks each method's evidence as the sharpest on the calibration "
+            "windows (what `vts export` does). Tried as well, on the same tests (so the figures "
+            "above are not an untouched estimate of a design chosen blind): the evidence fixed "
+            "to `reach` for every method, and the evidence picked as the one whose coverage "
+            "carries best between the calibration windows' source files. For rotations the "
+            "evidence the model's radius used is named.",
+            "",
+            "| variant | test | cnn-ppo evidence | coverage | mean radius km | bar |",
+            "| --- | --- | --- | --- | --- | --- |",
+        ]
+        base = {label: r for label, _, r in _tests(doc)}
+        for label, r in base.items():
+            ev = (
+                _evidence_of(r)
+                if "held out" in label
+                else doc["in_region_fit"].get("cnn-ppo", {}).get("evidence", "-")
+            )
+            c = r["served"]
+            lines.append(
+                f"| shipped: sharpest | {label} | {ev} | {row(c['coverage'], True)} | "
+                f"{row(c['mean_radius_km'], False)} | {_met(c['coverage'])} |"
+            )
+        for variant, tests in doc["variants"].items():
+            for label, r in tests.items():
+                c = r["served"]
+                lines.append(
+                    f"| {variant} | {label} | {r['cnn-ppo evidence']} | "
+                    f"{row(c['coverage'], True)} | {row(c['mean_radius_km'], False)} | "
+                    f"{_met(c['coverage'])} |"
+                )
     lines += [
         "",
         "## Recalibrated on the region's own earlier voyages",
         "",
         "What a centre does with its own data (`python -m training.evaluation.calibration "
-        "--data <its prepared dataset>`): the table fitted on every window of the earliest half "
-        "of the file's voyages (by start time), the judged replay of the later half as the test. "
-        "The shipped model saw the training-split voyages of all files, so for it only the time "
-        "order is held out.",
+        "--data <its prepared dataset>`): fitted on every window of the earliest half of the "
+        "file's voyages (by start time), the judged replay of the later half as the test, with "
+        "the shipped model (so only the time order is held out).",
         "",
-        "| region | calibration voyages / windows | test voyages | samples | coverage as served | "
-        "mean radius km | bar |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "| region | calibration voyages / windows | test voyages | samples | radius | "
+        "coverage as served | mean radius km | bar |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for source, r in doc["local"].items():
-        met = "met" if all(r["served_meets_bar"]) else "**missed**"
+        for name, res in (("old", r["table_only"]), ("new", r)):
+            c = res["served"]
+            lines.append(
+                f"| {source} | {r['calibration_voyages']} / {r['calibration_windows']} | "
+                f"{r['test_voyages']} | {r['samples']} | {name} | {row(c['coverage'], True)} | "
+                f"{row(c['mean_radius_km'], False)} | {_met(c['coverage'])} |"
+            )
+
+    def misses(res: dict[str, Any]) -> list[str]:
+        cov = res["served"]["coverage"]
+        return [
+            f"{k + 1} h ({100 * c:.1f} %)" for k, c in enumerate(cov) if not BAR[0] <= c <= BAR[1]
+        ]
+
+    lines += ["", "## Verdict", ""]
+    for label, _, r in _tests(doc):
+        new_m, old_m = misses(r), misses(r["table_only"])
         lines.append(
-            f"| {source} | {r['calibration_voyages']} / {r['calibration_windows']} | "
-            f"{r['test_voyages']} | {r['samples']} | {row(r['served']['coverage'], True)} | "
-            f"{row(r['served']['mean_radius_km'], False)} | {met} |"
+            f"- {label}: new "
+            + (
+                "**meets the bar** at every horizon"
+                if not new_m
+                else "misses at " + ", ".join(new_m)
+            )
+            + "; old "
+            + ("met it" if not old_m else "missed at " + ", ".join(old_m))
+            + "."
         )
-    misses = [
-        f"{source} at {k + 1} h ({100 * r['served']['coverage'][k]:.1f} %)"
-        for source, r in doc["rotations"].items()
-        for k, ok in enumerate(r["served_meets_bar"])
-        if not ok
-    ]
-    local_misses = [
-        f"{source} at {k + 1} h ({100 * r['served']['coverage'][k]:.1f} %)"
-        for source, r in doc["local"].items()
-        for k, ok in enumerate(r["served_meets_bar"])
-        if not ok
-    ]
-    in_region = doc["in_region"]["served"]["coverage"]
-    lines += [
-        "",
-        "## Verdict",
-        "",
-        "Leave-one-region-out: bar met at every horizon of every rotation."
-        if not misses
-        else "Leave-one-region-out: bar **missed** at " + "; ".join(misses) + ". A table "
-        "fitted on two regions does not carry its coverage to the third: the error of a forecast "
-        "in the same situation (speed, back-test) differs between these waters (see the table "
-        "of stopped and moving vessels: where the held-out region's 90th-percentile error is "
-        "above the radius fitted on the other two, it is under-covered, and over-covered where "
-        "it is below).",
-        "",
-        "Recalibrated locally: "
-        + (
-            "bar met everywhere."
-            if not local_misses
-            else "bar **missed** at " + "; ".join(local_misses) + ": the later voyages of a "
-            "file are not exchangeable with its earlier ones either (different vessels and "
-            "days), and where the test holds few voyages or forecasts (see the table) a few "
-            "voyages move the coverage by tens of points."
-        ),
-        "",
-        "In region (test voyages of all three files, the table from the validation voyages): "
-        + " / ".join(f"{100 * c:.1f} %" for c in in_region)
-        + (
-            " - within the bar."
-            if all(BAR[0] <= c <= BAR[1] for c in in_region)
-            else " - the bar is missed where below 85 %."
-        ),
-        "",
-    ]
+    lines += ["", *doc.get("notes", []), ""]
     path.write_text("\n".join(lines))
 
 
 def main(argv: list[str] | None = None) -> int:
     """Write ``OUT.json`` and ``OUT.md`` (see the module docstring)."""
+    import os
+
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, default=Path("var/dataset"))
     parser.add_argument("--model", type=Path, default=Path("models/cnn_ppo_actor.onnx"))
     parser.add_argument("--rotations", type=Path, default=Path("var/rotations"))
+    parser.add_argument(
+        "--rotation-model",
+        action="append",
+        default=[],
+        metavar="SOURCE=PATH",
+        help="the model trained without SOURCE (repeatable; else --rotations/holdout-SOURCE)",
+    )
     parser.add_argument("--preset", default="full")
+    parser.add_argument("--aci-gamma", type=float, default=ACI_GAMMA)
+    parser.add_argument(
+        "--evidence",
+        default=",".join(EVIDENCE),
+        help="candidate evidence of the normalised scale, comma-separated (default: all)",
+    )
+    parser.add_argument(
+        "--select",
+        choices=("sharpest", "cross-file"),
+        default="sharpest",
+        help="how calibrate picks the evidence: the sharpest on the calibration windows (what "
+        "vts export does), or the one that carries best between their source files",
+    )
+    parser.add_argument(
+        "--variants",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="also score the variants of the normalised fit that were tried (VARIANTS)",
+    )
     parser.add_argument("--out", type=Path, default=Path("reports/calibration"))
     args = parser.parse_args(argv)
     from training.data.dataset import load_dataset
 
+    overrides = dict(item.split("=", 1) for item in args.rotation_model)
+    evidence = tuple(e for e in EVIDENCE if e in args.evidence.split(","))
+    assert evidence, f"--evidence: none of {EVIDENCE}"
     sources = sorted(load_dataset(args.data).voyages.get_column("source").unique().to_list())
+    rot_args = "".join(f" --rotation-model {k}={v}" for k, v in sorted(overrides.items()))
+    if evidence != EVIDENCE:
+        rot_args += f" --evidence {','.join(evidence)}"
+    if args.select != "sharpest":
+        rot_args += f" --select {args.select}"
     doc: dict[str, Any] = {
         "command": "python -m training.evaluation.calibration_report "
-        f"--data {args.data} --model {args.model} --rotations {args.rotations} --out {args.out}",
+        f"--data {args.data} --model {args.model} --rotations {args.rotations}{rot_args} "
+        f"--out {args.out}",
         "code_revision": code_revision() or "unknown",
+        "load": " / ".join(f"{x:.1f}" for x in os.getloadavg()),
         "bar": list(BAR),
+        "aci_gamma": args.aci_gamma,
         "rotations": {},
     }
     policy = OnnxPolicy(args.model)
-    shipped = ModelCard.load(sidecar_path(args.model)).calibration
-    assert shipped is not None, "calibrate first: python -m training.evaluation.calibration"
-    doc["in_region"] = judged_coverage(load_dataset(args.data).voyages, policy, shipped)
+    card = ModelCard.load(sidecar_path(args.model))
+    shipped = card.calibration
+    if (
+        shipped is None
+        or not shipped.normalised
+        or args.select != "sharpest"
+        or evidence != EVIDENCE
+    ):
+        # A format-1 sidecar: fit the current calibration on its run's validation voyages.
+        name = str(card.training.get("preset") or args.preset)
+        windows = validation_windows(
+            args.data, name, holdout_source=card.training.get("holdout_source")
+        )
+        shipped = calibrate(
+            service_forecaster(policy, points=load_dataset(args.data).points),
+            windows,
+            groups=window_sources(args.data, windows) if args.select == "cross-file" else None,
+            evidence=evidence,
+            source={"split": "validation voyages of vts train", "preset": name},
+        )
+    doc["in_region_model"] = policy.version
+    doc["in_region_fit"] = {m: n.model_dump(mode="json") for m, n in shipped.normalised.items()}
+    doc["in_region"] = judged_coverage(
+        load_dataset(args.data).voyages, policy, shipped, aci_gamma=args.aci_gamma
+    )
     cov = doc["in_region"]["served"]["coverage"]
     print("in region (test voyages): " + " / ".join(f"{100 * c:.1f} %" for c in cov))
     doc["local"] = {}
@@ -429,11 +669,56 @@ def main(argv: list[str] | None = None) -> int:
         cov = doc["local"][source]["served"]["coverage"]
         print(f"{source} recalibrated locally: " + " / ".join(f"{100 * c:.1f} %" for c in cov))
     for source in sources:
+        given = overrides.get(source)
         doc["rotations"][source] = rotation_report(
-            args.data, source, shipped=args.model, rotations=args.rotations, preset=args.preset
+            args.data,
+            source,
+            shipped=args.model,
+            rotations=args.rotations,
+            preset=args.preset,
+            model=Path(given) if given else None,
+            evidence=evidence,
+            cross_file=args.select == "cross-file",
         )
         cov = doc["rotations"][source]["served"]["coverage"]
         print(f"{source}: coverage as served " + " / ".join(f"{100 * c:.1f} %" for c in cov))
+    doc["variants"] = {}
+    if args.variants:
+        windows = validation_windows(
+            args.data,
+            str(card.training.get("preset") or args.preset),
+            holdout_source=card.training.get("holdout_source"),
+        )
+        points = load_dataset(args.data).points
+        for label, ev, cross in VARIANTS:
+            fitted = calibrate(
+                service_forecaster(policy, points=points),
+                windows,
+                groups=window_sources(args.data, windows) if cross else None,
+                evidence=ev,
+            )
+            in_region = judged_coverage(load_dataset(args.data).voyages, policy, fitted)
+            in_region["table"] = {
+                "normalised": {m: n.model_dump(mode="json") for m, n in fitted.normalised.items()}
+            }
+            tables = {"in region (test voyages)": in_region}
+            for source in sources:
+                given = overrides.get(source)
+                tables[f"{source} held out"] = rotation_report(
+                    args.data,
+                    source,
+                    shipped=args.model,
+                    rotations=args.rotations,
+                    preset=args.preset,
+                    model=Path(given) if given else None,
+                    evidence=ev,
+                    cross_file=cross,
+                )
+            doc["variants"][label] = {
+                test: {"served": r["served"], "cnn-ppo evidence": _evidence_of(r)}
+                for test, r in tables.items()
+            }
+            print(f"variant {label} done")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(doc, indent=2) + "\n")
     write_markdown(doc, args.out.with_suffix(".md"))
