@@ -25,11 +25,11 @@ the store:
   store's generation (one process only, like that store).
 - Any other store (tests' stand-ins): :class:`PassThroughBackend`, nothing cached.
 
-The whole serialised forecast is cached (``forecast_body`` then orjson), so a cached answer carries
-exactly the fields of a computed one. Hits and misses are counted in
-``vts_forecast_cache_hits_total`` / ``vts_forecast_cache_misses_total``. Only computed forecasts go
-to the forecast sink (the forecast log), once per window and horizon; answering again from the
-cache issues nothing new.
+The whole serialised forecast is cached (:func:`bodies_of`: ``forecast_body``'s objects, then
+orjson), so a cached answer carries exactly the fields of a computed one. Hits and misses are
+counted in ``vts_forecast_cache_hits_total`` / ``vts_forecast_cache_misses_total``. Only computed
+forecasts go to the forecast sink (the forecast log), once per window and horizon; answering
+again from the cache issues nothing new.
 """
 
 from __future__ import annotations
@@ -46,10 +46,10 @@ import numpy as np
 import orjson
 from redis.exceptions import NoScriptError, RedisError
 
-from service.api.schemas import forecast_body
 from service.errors import StoreUnavailableError
-from service.forecasting import ServingPolicy, forecast_tracks
+from service.forecasting import Forecast, ServingPolicy, forecast_tracks
 from service.metrics import Metrics
+from service.report_validation import format_timestamp
 from service.window_store import (
     RECORD_DTYPE,
     RECORD_SIZE,
@@ -415,11 +415,62 @@ def _compute(
     forecasts = forecast_tracks(
         tracks=tracks, policy=policy, horizon_h=horizon_h, observe_inference_s=observe_inference_s
     )
-    out = []
-    for f in forecasts:
-        body = forecast_body(f)
-        out.append((body, Served(f.method.value, orjson.dumps(body))))
+    return [(body, Served(body["method"], orjson.dumps(body))) for body in bodies_of(forecasts)]
+
+
+#: From this many distinct times on, whole-second timestamps are formatted in one numpy call.
+_VECTOR_TIMES: Final = 64
+#: Whole seconds in [0, this) format the same through numpy as through time.strftime (years
+#: 1970-9999, four digits).
+_YEAR_10000_S: Final = 253_402_300_800
+
+
+def _timestamps(times: set[float]) -> dict[float, str]:
+    """:func:`service.report_validation.format_timestamp` of each time; many whole-second times
+    in one ``np.datetime_as_string`` call (the same text) instead of one strftime each."""
+    out: dict[float, str] = {}
+    if len(times) >= _VECTOR_TIMES:
+        t = np.fromiter(times, np.float64, len(times))
+        whole = t[(t == np.floor(t)) & (t >= 0) & (t < _YEAR_10000_S)]
+        text = np.datetime_as_string(whole.astype(np.int64).astype("datetime64[s]"), unit="s")
+        out = {v: s + "Z" for v, s in zip(whole.tolist(), text.tolist(), strict=True)}
+    for v in times:
+        if v not in out:
+            out[v] = format_timestamp(v)
     return out
+
+
+def bodies_of(forecasts: Sequence[Forecast]) -> list[dict[str, Any]]:
+    """:func:`service.api.schemas.forecast_body` of each forecast (the same objects, key for key
+    and in the same order; a test pins that), with the timestamps of the whole batch formatted
+    together (:func:`_timestamps`)."""
+    times = {f.origin_t_s for f in forecasts}
+    times.update(p.t_s for f in forecasts for p in f.points)
+    stamp = _timestamps(times)
+    return [
+        {
+            "mmsi": f.mmsi,
+            "method": f.method.value,
+            "model_version": f.model_version,
+            "origin": {
+                "timestamp": stamp[f.origin_t_s],
+                "lat": f.origin_lat_deg,
+                "lon": f.origin_lon_deg,
+            },
+            "points": [
+                {
+                    "horizon_h": p.horizon_h,
+                    "timestamp": stamp[p.t_s],
+                    "lat": p.lat_deg,
+                    "lon": p.lon_deg,
+                    "radius90_km": p.radius90_km,
+                }
+                for p in f.points
+            ],
+            "history_h": f.history_h,
+        }
+        for f in forecasts
+    ]
 
 
 def batch_body(served: Sequence[Served], missing: Sequence[int]) -> bytes:

@@ -205,12 +205,18 @@ def hourly_histories(
     only the per-call overhead of a thousand small numpy calls is gone. Tracks whose times are
     not whole seconds in ``[0, 2**32)`` take the per-track function.
     """
+    return _hourly_histories(tracks, _pack(tracks), steps=steps, max_gap_s=max_gap_s)
+
+
+def _hourly_histories(
+    tracks: Sequence[Track], packed: _Packed | None, *, steps: int, max_gap_s: float = VOYAGE_GAP_S
+) -> HourlyHistories:
+    """:func:`hourly_histories` of tracks already packed (:func:`_pack`)."""
     b = len(tracks)
     offsets = np.arange(steps, -1, -1, dtype=np.float64)
     if b == 0:
         empty = np.empty((0, steps + 1))
         return HourlyHistories(empty, empty, empty, np.empty(0, np.int64))
-    packed = _pack(tracks)
     if packed is None:
         per = [history_of(tr, history_steps=steps) for tr in tracks]
         return HourlyHistories(
@@ -241,11 +247,13 @@ def hourly_histories(
     return HourlyHistories(tq, lat, lon, history_h)
 
 
-def fine_tracks(tracks: Sequence[Track]) -> tuple[FloatArray, FloatArray]:
+def fine_tracks(
+    tracks: Sequence[Track], packed: _Packed | None = None
+) -> tuple[FloatArray, FloatArray]:
     """``[B, FINE_POINTS]`` :func:`service.core.state.fine_track` of every track (the gated
     model's 5-minute track), in one vectorised pass where :func:`_pack` allows, bit-for-bit the
-    per-track function's positions (a test pins that)."""
-    packed = _pack(tracks)
+    per-track function's positions (a test pins that). ``packed``: the tracks already packed."""
+    packed = packed if packed is not None else _pack(tracks)
     if packed is None:
         fine = [fine_track(tr.t_s, tr.lat_deg, tr.lon_deg) for tr in tracks]
         return np.stack([f[0] for f in fine]), np.stack([f[1] for f in fine])
@@ -285,15 +293,17 @@ def _rollout_model(
     lon_h: FloatArray,
     horizon_h: int,
     observe_s: Callable[[float], None] | None,
+    packed: _Packed | None = None,
 ) -> tuple[FloatArray, FloatArray]:
     """The model's rollout for windows with its full history; a gated actor (a sidecar with
     ``state_input``) also gets each vessel's state vector and priors from its fine track
-    (:mod:`service.core.state`, the function training uses)."""
+    (:mod:`service.core.state`, the function training uses). ``packed``: these tracks packed
+    (:func:`_pack`), if they are already."""
     config = policy.feature_config
     act = getattr(policy, "act", None)
     if getattr(policy, "state_input", None) is None or act is None:
         return rollout(lat_h, lon_h, _timed(policy, observe_s), config, horizon_h)
-    fine_lat, fine_lon = fine_tracks(tracks)
+    fine_lat, fine_lon = fine_tracks(tracks, packed)
     # A model retrained with the traffic map reads its patches at each rolled step's origin.
     patches = getattr(policy, "map_patches", None) if getattr(policy, "map_channels", 0) else None
     return rollout_fine(
@@ -353,26 +363,38 @@ def forecast_tracks(
     """
     validate_horizon(horizon_h)
     steps = policy.feature_config.history_steps if policy is not None else HISTORY_STEPS
-    hist = hourly_histories(tracks, steps=steps)
+    packed = _pack(tracks)
+    hist = _hourly_histories(tracks, packed, steps=steps)
+    history_h = hist.history_h.tolist()
     methods = [
         Method.CNN_PPO if policy is not None and h >= steps else fallback_method(track, h)
-        for track, h in zip(tracks, hist.history_h.tolist(), strict=True)
+        for track, h in zip(tracks, history_h, strict=True)
     ]
-    lat_out = np.empty((len(tracks), horizon_h))
-    lon_out = np.empty((len(tracks), horizon_h))
-    radius_out = np.empty((len(tracks), horizon_h))
+    b = len(tracks)
+    lat_out = np.empty((b, horizon_h))
+    lon_out = np.empty((b, horizon_h))
+    radius_out = np.empty((b, horizon_h))
     table = calibration if calibration is not None else calibration_of(policy)
     for method in Method:
         idx = [i for i, m in enumerate(methods) if m is method]
         if not idx:
             continue
-        lat_h, lon_h = hist.lat_deg[idx], hist.lon_deg[idx]
+        every = len(idx) == b
+        lat_h = hist.lat_deg if every else hist.lat_deg[idx]
+        lon_h = hist.lon_deg if every else hist.lon_deg[idx]
         lat_k: FloatArray
         lon_k: FloatArray
         if method is Method.CNN_PPO:
             assert policy is not None
+            chosen = tracks if every else [tracks[i] for i in idx]
             lat_k, lon_k = _rollout_model(
-                policy, [tracks[i] for i in idx], lat_h, lon_h, horizon_h, observe_inference_s
+                policy,
+                chosen,
+                lat_h,
+                lon_h,
+                horizon_h,
+                observe_inference_s,
+                packed if every else None,
             )
         elif method is Method.CONSTANT_VELOCITY:
             lat_k, lon_k = constant_velocity(lat_h, lon_h, horizon_h)
@@ -386,17 +408,21 @@ def forecast_tracks(
         situation = situation_of(
             lat_h,
             lon_h,
-            hist.history_h[idx],
+            hist.history_h if every else hist.history_h[idx],
             # Only read for vessels with under an hour of track (situation_of).
-            np.array([speed_hint_kn(tracks[i]) if hist.history_h[i] < 1 else np.nan for i in idx]),
+            np.array([speed_hint_kn(tracks[i]) if history_h[i] < 1 else np.nan for i in idx]),
         )
         radius_out[idx] = radius90_km(
             table, method.value, situation, lat_k, lon_k, lat_h[:, -1], lon_h[:, -1]
         )
     version = policy.version if policy is not None else None
+    # Python floats once per array (tolist), not one float() per element.
+    lat_l, lon_l, radius_l = lat_out.tolist(), lon_out.tolist(), radius_out.tolist()
+    ahead = [(k + 1, (k + 1) * STEP_S) for k in range(horizon_h)]
     out: list[Forecast] = []
     for i, track in enumerate(tracks):
         t0 = float(track.t_s[-1])
+        lat_i, lon_i, radius_i = lat_l[i], lon_l[i], radius_l[i]
         out.append(
             Forecast(
                 mmsi=track.mmsi,
@@ -407,15 +433,15 @@ def forecast_tracks(
                 origin_lon_deg=float(track.lon_deg[-1]),
                 points=tuple(
                     ForecastPoint(
-                        horizon_h=k + 1,
-                        t_s=t0 + (k + 1) * STEP_S,
-                        lat_deg=float(lat_out[i, k]),
-                        lon_deg=float(lon_out[i, k]),
-                        radius90_km=float(radius_out[i, k]),
+                        horizon_h=h,
+                        t_s=t0 + dt,
+                        lat_deg=lat_i[k],
+                        lon_deg=lon_i[k],
+                        radius90_km=radius_i[k],
                     )
-                    for k in range(horizon_h)
+                    for k, (h, dt) in enumerate(ahead)
                 ),
-                history_h=int(hist.history_h[i]),
+                history_h=history_h[i],
             )
         )
     return out

@@ -17,13 +17,16 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 import pytest
 
+from service.api.schemas import forecast_body
 from service.config import DEFAULT_MODEL_PATH
 from service.core.features import FeatureConfig, build_features, rasterise, to_frame
 from service.core.geodesy import haversine_km, wrap_lon_deg
 from service.core.rollout import rollout, rollout_fine
 from service.core.state import FINE_PER_HOUR, state_vector, window_backtest_km
+from service.forecast_cache import bodies_of
 from service.forecasting import Method, fine_tracks, forecast_tracks, history_of
 from service.predictor import OnnxPolicy
 from service.window_store import Track
@@ -178,3 +181,21 @@ def test_a_rasters_only_actor_rolls_out_as_the_reference(
     got = rollout(lat, lon, policy, config, 4)
     want = ref.rollout_actor(lat, lon, lambda b, _la, _lo: policy(b.maps), config, 4)
     assert float(haversine_km(got[0], got[1], want[0], want[1]).max()) <= TOLERANCE_KM
+
+
+def test_batch_bodies_equal_forecast_body(windows: list[Track]) -> None:
+    """bodies_of (timestamps of a batch formatted together) gives forecast_body's objects and
+    bytes, for every method, whole and fractional seconds, one forecast and many."""
+    policy = OnnxPolicy(DEFAULT_MODEL_PATH) if DEFAULT_MODEL_PATH.is_file() else None
+    odd = windows[0]
+    fractional = Track(
+        odd.mmsi, odd.t_s + 0.25, odd.lat_deg, odd.lon_deg, odd.sog_kn, odd.cog_deg,
+        odd.heading_deg, None, None,
+    )  # fmt: skip
+    forecasts = forecast_tracks(tracks=[*windows[:300], fractional], policy=policy, horizon_h=4)
+    assert {f.method for f in forecasts} >= {Method.CNN_PPO, Method.CONSTANT_VELOCITY}
+    for batch in (forecasts, forecasts[:1], forecasts[-1:]):
+        got = bodies_of(batch)
+        want = [forecast_body(f) for f in batch]
+        assert got == want
+        assert [orjson.dumps(g) for g in got] == [orjson.dumps(w) for w in want]
