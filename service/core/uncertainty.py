@@ -46,7 +46,6 @@ as before. Every row of radii is made non-decreasing in the horizon.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
@@ -159,10 +158,24 @@ class Situation:
 
     speed_km_h: FloatArray
     backtest_km: FloatArray
-    evidence: Mapping[str, FloatArray] = field(default_factory=dict)
-    """By :data:`EVIDENCE` name: ``[B, MAX_HORIZON_H]`` km (NaN where the history is too short)."""
     history_h: npt.NDArray[np.float64] | None = None
     """``[B]`` whole hours of continuous track behind each origin."""
+    hist_lat_deg: FloatArray | None = None
+    """``[B, S + 1]`` the hourly histories the evidence is read from (None: no evidence)."""
+    hist_lon_deg: FloatArray | None = None
+    evidence: dict[str, FloatArray] = field(default_factory=dict)
+    """By :data:`EVIDENCE` name: ``[B, MAX_HORIZON_H]`` km (NaN where the history is too short);
+    filled on first use by :meth:`evidence_for`."""
+
+    def evidence_for(self, name: Evidence) -> FloatArray | None:
+        """``[B, MAX_HORIZON_H]`` the evidence ``name`` (:func:`evidence_km`), computed once."""
+        if name not in self.evidence:
+            if self.hist_lat_deg is None or self.hist_lon_deg is None or self.history_h is None:
+                return None
+            self.evidence[name] = evidence_km(
+                self.hist_lat_deg, self.hist_lon_deg, self.history_h, name
+            )
+        return self.evidence[name]
 
 
 def situation_of(
@@ -190,8 +203,9 @@ def situation_of(
     return Situation(
         speed_km_h=np.asarray(speed, np.float64),
         backtest_km=backtest,
-        evidence={name: evidence_km(lat, lon, hist, name) for name in EVIDENCE},
         history_h=hist,
+        hist_lat_deg=lat,
+        hist_lon_deg=lon,
     )
 
 
@@ -213,34 +227,33 @@ def evidence_km(
     """
     lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64))
     lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64))
-    b, t = lat.shape
+    t = lat.shape[1]
     first = (t - 1) - np.minimum(np.asarray(history_h, np.float64), t - 1)  # first valid index
-    out = np.full((b, horizons_h), np.nan)
-    for k in range(1, horizons_h + 1):
-        span = 1 if name == "reach_1h_x_k" else k
-        lead = 1 if name == "cv_backtest_rms" else 0  # CV needs the hour before its origin
-        if t - 1 < span + lead:
-            continue
-        start = np.arange(t - span - lead)  # index of the first point each back-test reads
-        valid = start[None, :] >= first[:, None]
-        a, c = start + lead, start + lead + span  # from a to c: span hours
-        if name == "cv_backtest_rms":
-            move_e, move_n = _moves(lat[:, start], lon[:, start], lat[:, a], lon[:, a])
-            pred_lat, pred_lon = from_local_km(lat[:, a], lon[:, a], span * move_e, span * move_n)
-            d = haversine_km(pred_lat, pred_lon, lat[:, c], lon[:, c])
+    lead = 1 if name == "cv_backtest_rms" else 0  # CV needs the hour before its origin
+    # Every (horizon k, back-test start) pair as one padded grid [K, P], read in one pass.
+    ks = np.arange(1, horizons_h + 1)
+    span = np.ones_like(ks) if name == "reach_1h_x_k" else ks
+    width = max(t - 1 - lead, 1)
+    start = np.broadcast_to(np.arange(width), (horizons_h, width))
+    exists = start < (t - span - lead)[:, None]  # [K, P]
+    start = np.where(exists, start, 0)
+    a = np.minimum(start + lead, t - 1)
+    c = np.minimum(a + span[:, None], t - 1)
+    if name == "cv_backtest_rms":
+        move_e, move_n = _moves(lat[:, start], lon[:, start], lat[:, a], lon[:, a])
+        pred_lat, pred_lon = from_local_km(
+            lat[:, a], lon[:, a], span[:, None] * move_e, span[:, None] * move_n
+        )
+        d = haversine_km(pred_lat, pred_lon, lat[:, c], lon[:, c])
+    else:
+        d = haversine_km(lat[:, a], lon[:, a], lat[:, c], lon[:, c])  # [B, K, P]
+    valid = exists[None] & (start[None] >= first[:, None, None])
+    with np.errstate(invalid="ignore"):
+        if name in ("reach", "reach_1h_x_k"):
+            v = np.max(np.where(valid, d, -np.inf), axis=2) * (ks / span)[None, :]
         else:
-            d = haversine_km(lat[:, a], lon[:, a], lat[:, c], lon[:, c])
-        d = np.where(valid, d, np.nan)
-        ok = valid.any(axis=1)
-        with np.errstate(invalid="ignore"):
-            if name in ("reach", "reach_1h_x_k"):
-                v = np.max(np.where(valid, d, -np.inf), axis=1) * (k / span)
-            else:
-                v = np.sqrt(
-                    np.sum(np.where(valid, d**2, 0.0), axis=1) / np.maximum(valid.sum(1), 1)
-                )
-        out[:, k - 1] = np.where(ok, v, np.nan)
-    return out
+            v = np.sqrt(np.sum(np.where(valid, d**2, 0.0), axis=2) / np.maximum(valid.sum(2), 1))
+    return np.asarray(np.where(valid.any(axis=2), v, np.nan), np.float64)
 
 
 def _moves(
@@ -309,7 +322,7 @@ def normalised_radius_km(
     """``[B, horizons_h]`` ``q_k * (floor + evidence_k)``; NaN rows where the evidence is
     missing, too short a history, or the calibration has fewer horizons."""
     b = situation.speed_km_h.shape[0]
-    ev = situation.evidence.get(norm.evidence)
+    ev = situation.evidence_for(norm.evidence)
     if ev is None or ev.shape[1] < horizons_h or len(norm.quantile) < horizons_h:
         return np.full((b, horizons_h), np.nan)
     q = np.asarray(norm.quantile[:horizons_h], np.float64)

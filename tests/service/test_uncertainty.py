@@ -94,14 +94,14 @@ def test_evidence_known_answers() -> None:
     lat, lon = _track([2.0] * 6 + [8.0] * 4)
     s = situation_of(lat, lon, [10])
     k = np.arange(1, 5)
-    np.testing.assert_allclose(s.evidence["reach"][0], 8.0 * k, rtol=1e-3)
-    np.testing.assert_allclose(s.evidence["reach_1h_x_k"][0], 8.0 * k, rtol=1e-3)
+    np.testing.assert_allclose(s.evidence_for("reach")[0], 8.0 * k, rtol=1e-3)
+    np.testing.assert_allclose(s.evidence_for("reach_1h_x_k")[0], 8.0 * k, rtol=1e-3)
     # k-hour moves: 10 - k + 1 of them; RMS by hand.
     for h in k:
         speeds = [2.0] * 6 + [8.0] * 4
         moves = [sum(speeds[a : a + h]) for a in range(10 - h + 1)]
         want = np.sqrt(np.mean(np.square(moves)))
-        assert s.evidence["move_rms"][0, h - 1] == pytest.approx(want, rel=1e-3)
+        assert s.evidence_for("move_rms")[0, h - 1] == pytest.approx(want, rel=1e-3)
     # Constant velocity from the hour before each earlier origin: wrong only across the change.
     for h in k:
         speeds = [2.0] * 6 + [8.0] * 4
@@ -109,19 +109,21 @@ def test_evidence_known_answers() -> None:
             abs(sum(speeds[a + 1 : a + 1 + h]) - h * speeds[a]) for a in range(10 - h)
         ]  # the move of hour a repeated h times, against the h hours after it
         want = np.sqrt(np.mean(np.square(errs)))
-        assert s.evidence["cv_backtest_rms"][0, h - 1] == pytest.approx(want, rel=1e-3, abs=1e-6)
+        assert s.evidence_for("cv_backtest_rms")[0, h - 1] == pytest.approx(
+            want, rel=1e-3, abs=1e-6
+        )
 
 
 def test_evidence_reads_only_the_continuous_history() -> None:
     # The first six hours fast, then slow; with 4 h of history only the slow hours count.
     lat, lon = _track([20.0] * 6 + [3.0] * 4)
     s = situation_of(lat, lon, [4])
-    np.testing.assert_allclose(s.evidence["reach"][0], 3.0 * np.arange(1, 5), rtol=1e-3)
-    assert np.isnan(s.evidence["cv_backtest_rms"][0, 3])  # needs 5 h for 4 h ahead
+    np.testing.assert_allclose(s.evidence_for("reach")[0], 3.0 * np.arange(1, 5), rtol=1e-3)
+    assert np.isnan(s.evidence_for("cv_backtest_rms")[0, 3])  # needs 5 h for 4 h ahead
     # Under an hour: no evidence at all (a single fix).
     s0 = situation_of(lat, lon, [0], sog_kn=[np.nan])
     for name in EVIDENCE:
-        assert np.all(np.isnan(s0.evidence[name])), name
+        assert np.all(np.isnan(s0.evidence_for(name))), name
 
 
 def _normalised_table() -> RadiusCalibration:

@@ -143,7 +143,7 @@ def normalised_fit(
     h = errors_km.shape[1]
     fits: dict[Evidence, tuple[list[float], list[float], int, FloatArray]] = {}
     for cand in evidence:
-        ev = situation.evidence.get(cand)
+        ev = situation.evidence_for(cand)
         if ev is None or ev.shape[1] < h:
             continue
         scale = floor_km + ev[:, :h]
