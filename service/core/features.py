@@ -101,6 +101,20 @@ class FeatureBatch:
     """``[B, 2]`` prior displacement in the window's frame (right, forward) km."""
 
 
+def _pair(first: FloatArray, second: FloatArray) -> FloatArray:
+    """``[..., 2]`` of two equally shaped component arrays (np.stack's result, without its cost)."""
+    out = np.empty((*first.shape, 2))
+    out[..., 0] = first
+    out[..., 1] = second
+    return out
+
+
+def _norm(v: FloatArray, keepdims: bool = False) -> FloatArray:
+    """``np.linalg.norm(v, axis=-1)`` of real vectors: the same sum of squares and square root,
+    without the generic function's dispatch (hot in the rollout)."""
+    return np.asarray(np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=keepdims)), np.float64)
+
+
 def displacements_km(lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike) -> FloatArray:
     """``[..., S, 2]`` (east, north) km of each hourly move of ``[..., S + 1]`` positions.
 
@@ -109,7 +123,7 @@ def displacements_km(lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike) -> FloatArr
     lat = np.asarray(lat_deg, np.float64)
     lon = np.asarray(lon_deg, np.float64)
     east, north = to_local_km(lat[..., :-1], lon[..., :-1], lat[..., 1:], lon[..., 1:])
-    return np.stack([east, north], axis=-1)
+    return _pair(east, north)
 
 
 def to_frame(vec_en: npt.ArrayLike, heading: npt.ArrayLike) -> FloatArray:
@@ -118,7 +132,7 @@ def to_frame(vec_en: npt.ArrayLike, heading: npt.ArrayLike) -> FloatArray:
     h = np.asarray(heading, np.float64).reshape((-1,) + (1,) * (v.ndim - 2) + (2,))
     he, hn = h[..., 0], h[..., 1]
     e, n = v[..., 0], v[..., 1]
-    return np.stack([e * hn - n * he, e * he + n * hn], axis=-1)
+    return _pair(e * hn - n * he, e * he + n * hn)
 
 
 def from_frame(vec_rf: npt.ArrayLike, heading: npt.ArrayLike) -> FloatArray:
@@ -127,18 +141,19 @@ def from_frame(vec_rf: npt.ArrayLike, heading: npt.ArrayLike) -> FloatArray:
     h = np.asarray(heading, np.float64).reshape((-1,) + (1,) * (v.ndim - 2) + (2,))
     he, hn = h[..., 0], h[..., 1]
     x, y = v[..., 0], v[..., 1]
-    return np.stack([x * hn + y * he, -x * he + y * hn], axis=-1)
+    return _pair(x * hn + y * he, -x * he + y * hn)
 
 
 def motion_heading(disp_en: FloatArray, config: FeatureConfig) -> FloatArray:
     """``[B, 2]`` unit forward vectors: the direction of the latest motion, north when stopped."""
     batch = disp_en.shape[0]
+    heading = np.zeros((batch, 2))
+    heading[:, 1] = 1.0
     if config.frame == "north":
-        return np.tile(np.array([0.0, 1.0]), (batch, 1))
+        return heading
     recent = disp_en[:, -config.heading_steps :, :].sum(axis=1)
-    norm = np.linalg.norm(recent, axis=-1, keepdims=True)
+    norm = _norm(recent, keepdims=True)
     moving = norm[:, 0] >= config.min_heading_km
-    heading = np.tile(np.array([0.0, 1.0]), (batch, 1))
     heading[moving] = recent[moving] / norm[moving]
     return heading
 
@@ -155,12 +170,12 @@ def rasterise(disp_rf: npt.ArrayLike, config: FeatureConfig) -> npt.NDArray[np.f
     # Continuous cell coordinates: cell i covers [i, i + 1) * cell_km - span_km.
     pos = (d + config.span_km) / config.cell_km
     if config.encoding == "onehot":
-        idx = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)
+        idx = np.minimum(np.maximum(np.floor(pos), 0), n - 1).astype(np.int64)
         flat[origin + idx[..., 1] * n + idx[..., 0]] = 1.0
         return maps
     # Bilinear: centres sit at i + 0.5; clip onto the outermost centres, never drop. The four
     # cells of one map are distinct (i0 <= N - 2), so the writes never overlap.
-    centre = np.clip(pos - 0.5, 0.0, n - 1.0)
+    centre = np.minimum(np.maximum(pos - 0.5, 0.0), n - 1.0)
     i0 = np.minimum(np.floor(centre), n - 2).astype(np.int64)
     frac = (centre - i0).astype(np.float32)
     fx, fy = frac[..., 0], frac[..., 1]
@@ -203,7 +218,7 @@ def features_from_displacements(disp_en: npt.ArrayLike, config: FeatureConfig) -
 def clip_norm_km(vec: npt.ArrayLike, max_km: float) -> FloatArray:
     """Vectors ``[..., 2]`` scaled down (never dropped) to at most ``max_km`` long."""
     v = np.asarray(vec, np.float64)
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    norm = _norm(v, keepdims=True)
     scale = np.minimum(1.0, max_km / np.maximum(norm, 1e-12))
     return np.asarray(v * scale, np.float64)
 
