@@ -112,7 +112,9 @@ def _pair(first: FloatArray, second: FloatArray) -> FloatArray:
 def _norm(v: FloatArray, keepdims: bool = False) -> FloatArray:
     """``np.linalg.norm(v, axis=-1)`` of real vectors: the same sum of squares and square root,
     without the generic function's dispatch (hot in the rollout)."""
-    return np.asarray(np.sqrt(np.add.reduce(v * v, axis=-1, keepdims=keepdims)), np.float64)
+    squares = v * v
+    total = squares.sum(axis=-1, keepdims=True) if keepdims else squares.sum(axis=-1)
+    return np.asarray(np.sqrt(total), np.float64)
 
 
 def displacements_km(lat_deg: npt.ArrayLike, lon_deg: npt.ArrayLike) -> FloatArray:
