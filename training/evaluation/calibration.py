@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -413,15 +413,37 @@ def service_forecaster(
 
 
 def validation_windows(
-    data: Path, preset_name: str, *, holdout_source: str | None = None
+    data: Path,
+    preset_name: str,
+    *,
+    holdout_source: str | None = None,
+    seed: int | None = None,
 ) -> Windows:
     """The validation windows ``vts train`` held out for ``preset_name`` (every window of the
-    validation voyages; with ``holdout_source`` those of the other source files' voyages)."""
+    validation voyages; with ``holdout_source`` those of the other source files' voyages). The
+    validation voyages are drawn with the run's ``seed`` (:func:`run_validation_seed`; None: the
+    preset's), so a run trained with ``--seed 0`` is calibrated on its own held-out voyages."""
+    import dataclasses
+
     from training.commands.train import _load_windows, make_preset
     from training.data.dataset import load_dataset
 
-    _, _, val, _ = _load_windows(load_dataset(data), make_preset(preset_name), holdout_source)
+    preset = make_preset(preset_name)
+    if seed is not None:
+        preset = dataclasses.replace(preset, seed=int(seed))
+    _, _, val, _ = _load_windows(load_dataset(data), preset, holdout_source)
     return val
+
+
+def run_validation_seed(training: Mapping[str, Any]) -> int | None:
+    """The seed a run's validation voyages were drawn with, from its ``train_log.json`` (or the
+    sidecar's ``training`` block): a seed ensemble's ``validation_seed``, else the run's
+    ``seed``; None when neither is recorded (the preset's seed)."""
+    ensemble = training.get("ensemble")
+    if isinstance(ensemble, Mapping) and ensemble.get("validation_seed") is not None:
+        return int(ensemble["validation_seed"])
+    seed = training.get("seed")
+    return None if seed is None else int(seed)
 
 
 def window_sources(data: Path, windows: Windows) -> npt.NDArray[np.str_]:
@@ -457,7 +479,9 @@ def calibrate_model_file(model_path: Path, data: Path, *, preset: str | None = N
     card = ModelCard.load(card_path)
     name = preset or str(card.training.get("preset") or "full")
     holdout = card.training.get("holdout_source")
-    windows = validation_windows(data, name, holdout_source=holdout)
+    windows = validation_windows(
+        data, name, holdout_source=holdout, seed=run_validation_seed(card.training)
+    )
     policy = OnnxPolicy(model_path)
     card.calibration = calibrate(
         service_forecaster(policy, points=dataset_points(data)),

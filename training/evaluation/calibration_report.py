@@ -49,6 +49,7 @@ from service.forecasting import forecast_tracks, speed_hint_kn
 from service.predictor import OnnxPolicy
 from training.evaluation.calibration import (
     calibrate,
+    run_validation_seed,
     service_forecaster,
     validation_windows,
     window_sources,
@@ -100,12 +101,23 @@ def rotation_report(
     policy = OnnxPolicy(model_path)
     ds = load_dataset(data)
     # Always refit here (the current calibrate: table and normalised radii) on the validation
-    # voyages of the other two files, whatever the rotation model's own sidecar carries.
-    windows = validation_windows(data, preset, holdout_source=source)
+    # voyages of the other two files, whatever the rotation model's own sidecar carries: a
+    # rotation model's own validation voyages (its dataset, drawn with its seed), else (the
+    # shipped model) those vts train --holdout-source would hold out.
+    cal_data, holdout, seed = data, source, None
+    if held_out_model:
+        training = policy.card.training
+        root = Path(str(training.get("dataset", {}).get("root") or ""))
+        if (root / "manifest.json").is_file():
+            cal_data, seed = root, run_validation_seed(training)
+            holdout = training.get("holdout_source")
+    windows = validation_windows(cal_data, preset, holdout_source=holdout, seed=seed)
+    cal_ds = ds if cal_data == data else load_dataset(cal_data)
+    assert source not in set(window_sources(cal_data, windows).tolist()), "held-out file in cal"
     table = calibrate(
-        service_forecaster(policy, points=ds.points),
+        service_forecaster(policy, points=cal_ds.points),
         windows,
-        groups=window_sources(data, windows) if cross_file else None,
+        groups=window_sources(cal_data, windows) if cross_file else None,
         evidence=evidence,
         source={"holdout": source},
     )
@@ -122,6 +134,8 @@ def rotation_report(
         "model_held_out": held_out_model,
         "table": {
             "fitted_here": True,
+            "calibration_data": str(cal_data),
+            "validation_seed": seed,
             "windows": table.source.get("windows"),
             "methods": {m: t.n for m, t in table.methods.items()},
             "normalised": {m: n.model_dump(mode="json") for m, n in table.normalised.items()},
@@ -647,7 +661,10 @@ def main(argv: list[str] | None = None) -> int:
         # A format-1 sidecar: fit the current calibration on its run's validation voyages.
         name = str(card.training.get("preset") or args.preset)
         windows = validation_windows(
-            args.data, name, holdout_source=card.training.get("holdout_source")
+            args.data,
+            name,
+            holdout_source=card.training.get("holdout_source"),
+            seed=run_validation_seed(card.training),
         )
         shipped = calibrate(
             service_forecaster(policy, points=load_dataset(args.data).points),
@@ -688,6 +705,7 @@ def main(argv: list[str] | None = None) -> int:
             args.data,
             str(card.training.get("preset") or args.preset),
             holdout_source=card.training.get("holdout_source"),
+            seed=run_validation_seed(card.training),
         )
         points = load_dataset(args.data).points
         for label, ev, cross in VARIANTS:
