@@ -60,7 +60,8 @@ and configuration (from the members, who share them), and:
 - ``ensemble``: ``k``, ``seeds``, ``members`` (folder names), ``combine``, ``validation_seed``;
 - ``delta_km``: the members' mean (``delta_km_members``: each); ``network_params``: the sum
   (``network_params_per_member``); ``ppo``: ``best_update`` (per member), ``env_steps``,
-  ``train_time_s``; ``checkpoints``: ``members``; ``notes`` (the PPO cut, the shared split);
+  ``train_time_s``, and member 0's ``reward_curve`` and ``validation`` (``curves_of``);
+  ``checkpoints``: ``members``; ``notes`` (the PPO cut, the shared split);
 - ``validation`` and ``test``: ``cnn_ppo`` = the ensemble (mean of the members' moves),
   ``members`` (each member's ``cnn_ppo`` summary), the three priors,
   ``cnn_ppo_over_best_baseline`` and ``members_over_best_baseline``; ``test.shipped_generic``
@@ -1310,6 +1311,10 @@ def run_gated_ensemble(
             "best_update": [lg["ppo"]["best_update"] for lg in logs],
             "env_steps": sum(int(lg["ppo"]["env_steps"]) for lg in logs),
             "train_time_s": sum(lg["ppo"]["train_time_s"] for lg in logs),
+            # member 0's curves (vts evaluate draws them; each member's are in its own log)
+            "reward_curve": first["ppo"]["reward_curve"],
+            "validation": first["ppo"]["validation"],
+            "curves_of": names[0],
         },
         "checkpoints": {"members": [f"{n}/actor.pt" for n in names]},
         "notes": {
