@@ -6,7 +6,12 @@ import numpy as np
 
 from service.core.features import FeatureConfig
 from service.core.geodesy import destination, haversine_km
-from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.core.kinematics import (
+    constant_velocity,
+    dead_reckoning,
+    stay_put,
+    stay_put_backtests_better,
+)
 from service.core.resample import hourly_history, interp_track
 from service.core.rollout import rollout
 
@@ -52,3 +57,33 @@ def test_hourly_history_anchors_at_the_latest_report_and_counts_continuous_hours
     assert hist.history_h == 1
     full = hourly_history(np.arange(0, 36_001, 600.0), np.linspace(0, 1, 61), np.zeros(61))
     assert full.history_h == 10 and np.isclose(full.lat_deg[0], 0.0)
+
+
+def test_fallback_backtest_prefers_constant_velocity_on_a_straight_track() -> None:
+    lat, lon = _straight(11)
+    assert not stay_put_backtests_better(lat, lon, [10])[0]
+    assert not stay_put_backtests_better(lat, lon, [2])[0]
+
+
+def test_fallback_backtest_prefers_stay_put_for_a_shuttle_and_a_vessel_at_rest() -> None:
+    # Out 11 km and back each hour (a harbour shuttle): constant velocity is 22 km off every hour.
+    north_km = np.array([0.0, 11.0] * 5 + [0.0])
+    lat, lon = destination(40.0, -70.0, 0.0, north_km)
+    assert stay_put_backtests_better(lat[None], lon[None], [10])[0]
+    # Moving, then stopped for the last 3 h: stay-put has been right since.
+    north_km = np.concatenate([18.0 * np.arange(8), [18.0 * 7] * 3])
+    lat, lon = destination(40.0, -70.0, 0.0, north_km)
+    assert stay_put_backtests_better(lat[None], lon[None], [10])[0]
+
+
+def test_fallback_backtest_needs_two_hours_and_reads_only_the_known_hours() -> None:
+    north_km = np.array([0.0, 11.0] * 5 + [0.0])
+    lat, lon = destination(40.0, -70.0, 0.0, north_km)
+    got = stay_put_backtests_better(np.stack([lat, lat]), np.stack([lon, lon]), [0, 1])
+    assert not got.any()  # under 2 h: nothing to back-test
+    # The hours before history_h are padding and must not count: a straight last 2 h after a
+    # shuttle that the vessel's window does not hold.
+    lat2, lon2 = lat.copy(), lon.copy()
+    lat2[-3:], lon2[-3:] = destination(40.0, -70.0, 0.0, np.array([30.0, 40.0, 50.0]))
+    assert not stay_put_backtests_better(lat2[None], lon2[None], [2])[0]
+    assert stay_put_backtests_better(lat[None], lon[None], [2])[0]
