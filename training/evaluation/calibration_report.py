@@ -587,7 +587,9 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
             + ("met it" if not old_m else "missed at " + ", ".join(old_m))
             + "."
         )
-    lines += ["", *doc.get("notes", []), ""]
+    for note in doc.get("notes", []):
+        lines += ["", note]
+    lines.append("")
     path.write_text("\n".join(lines))
 
 
@@ -626,6 +628,9 @@ def main(argv: list[str] | None = None) -> int:
         default=True,
         help="also score the variants of the normalised fit that were tried (VARIANTS)",
     )
+    parser.add_argument(
+        "--note", action="append", default=[], help="a line for the verdict (repeatable)"
+    )
     parser.add_argument("--out", type=Path, default=Path("reports/calibration"))
     args = parser.parse_args(argv)
     from training.data.dataset import load_dataset
@@ -647,6 +652,7 @@ def main(argv: list[str] | None = None) -> int:
         "load": " / ".join(f"{x:.1f}" for x in os.getloadavg()),
         "bar": list(BAR),
         "aci_gamma": args.aci_gamma,
+        "notes": list(args.note),
         "rotations": {},
     }
     policy = OnnxPolicy(args.model)
