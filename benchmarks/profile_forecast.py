@@ -7,7 +7,8 @@ service's own work: middleware, routing, dependencies, the store read, features,
 Real tracktable reports (``US_coastal_2020_06_30.traj``) are ingested first. Profiled: 400 single
 4 h forecasts of vessels with the model's full history, one at a time, twice: "uncached" (the
 vessel's forecast cache is emptied before each request, outside the profile) and "cached" (asked
-again with nothing changed).
+again with nothing changed); then ``--batches`` cold 1,000-vessel batch forecasts of the service
+benchmark's fleet (:func:`profile_batch`).
 
     .venv/bin/python benchmarks/profile_forecast.py --out reports/profile-forecast.txt
 """
@@ -32,9 +33,12 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_service import (  # noqa: E402
+    FLEET_MMSI0,
     encode_batches,
+    fleet,
     full_history_vessels,
     load_reports,
+    long_segments,
     resolve_model,
 )
 from service.app import create_app  # noqa: E402
@@ -147,6 +151,8 @@ async def run(args: argparse.Namespace, workdir: Path) -> str:
                     f"Redis's own CPU not included); load average {load:.1f}\n"
                 )
                 out.append(top(profile, args.top))
+            if args.batches:
+                out.extend(await profile_batch(app, client, prefix, args))
             settings_line = json.dumps(vars(args), default=str)
             out.insert(0, f"# One forecast request, profiled\n\n{settings_line}\n")
     finally:
@@ -157,12 +163,93 @@ async def run(args: argparse.Namespace, workdir: Path) -> str:
     return "\n".join(out)
 
 
+async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Namespace) -> list[str]:
+    """Cold 1,000-vessel batch forecasts (``POST /v1/forecasts``, the benchmark's fleet: real
+    tracks, 10 h of history at 300 s, every vessel on the model path), the cache emptied before
+    each. The batch is computed on a worker thread, so the profile is taken there (around the
+    cache's ``_compute``) and, separately, on the event loop (lookup, write-back, JSON)."""
+    import service.forecast_cache as fc
+
+    segments = long_segments(load_reports(), 12.0)
+    preload, _ = fleet(
+        segments,
+        vessels=1000,
+        fast=100,
+        fast_every_s=10,
+        slow_every_s=300,
+        history_s=36_000,
+        history_vessels=1000,
+        stream_reports=0,
+        base_s=int(time.time()) - 6 * 3600 - 36_000,
+        mmsi0=FLEET_MMSI0,
+    )
+    for body in encode_batches(preload, 10_000):
+        status, data = await call(app, "POST", "/v1/positions/batch", body)
+        assert status == 200, data[:200]
+    mmsis = [FLEET_MMSI0 + k for k in range(1000)]
+    body = json.dumps({"mmsis": mmsis, "horizon_h": 4}).encode()
+    thread_profiles: list[cProfile.Profile] = []
+    compute = fc._compute
+
+    def profiled(*a: Any) -> Any:
+        profile = cProfile.Profile()
+        profile.enable()
+        try:
+            return compute(*a)
+        finally:
+            profile.disable()
+            thread_profiles.append(profile)
+
+    async def cold() -> tuple[float, float]:
+        pipe = client.pipeline(transaction=False)
+        for m in mmsis:
+            pipe.hdel(f"{prefix}:{{{m}}}:f", "h4")
+        await pipe.execute()
+        start, cpu0 = time.perf_counter(), time.process_time()
+        status, data = await call(app, "POST", "/v1/forecasts", body)
+        assert status == 200, data[:200]
+        return time.perf_counter() - start, time.process_time() - cpu0
+
+    await cold()  # warm-up
+    plain = sorted([await cold() for _ in range(args.batches)])
+    loop_profile = cProfile.Profile()
+    fc._compute = profiled  # type: ignore[assignment]
+    try:
+        for _ in range(args.batches):
+            loop_profile.enable()
+            await cold()
+            loop_profile.disable()
+    finally:
+        fc._compute = compute  # type: ignore[assignment]
+    wall_ms = 1e3 * plain[len(plain) // 2][0]
+    cpu_ms = 1e3 * sorted(c for _, c in plain)[len(plain) // 2]
+    stats = pstats.Stats(thread_profiles[0])
+    for extra in thread_profiles[1:]:
+        stats.add(extra)
+    buf = io.StringIO()
+    stats.stream = buf  # type: ignore[attr-defined]
+    stats.strip_dirs().sort_stats("cumulative").print_stats(args.top)
+    stats.sort_stats("tottime").print_stats(args.top)
+    return [
+        f"## cold 1,000-vessel batch: {args.batches} batches, median {wall_ms:.1f} ms wall, "
+        f"{cpu_ms:.1f} ms CPU of this process (profiler off for these); load average "
+        f"{os.getloadavg()[0]:.1f}\n",
+        "### the worker thread (the rollout and the JSON bodies), profiler on\n",
+        buf.getvalue(),
+        "### the event loop (lookup, write-back, response), profiler on\n",
+        top(loop_profile, args.top),
+    ]
+
+
 def main() -> int:
     """Profile and write the report."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--requests", type=int, default=400)
     parser.add_argument("--vessels", type=int, default=100)
     parser.add_argument("--top", type=int, default=40)
+    parser.add_argument(
+        "--batches", type=int, default=5, help="cold 1,000-vessel batches to profile (0: none)"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "reports" / "profile-forecast.txt")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="vts-prof-") as tmp:

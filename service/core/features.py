@@ -160,34 +160,67 @@ def motion_heading(disp_en: FloatArray, config: FeatureConfig) -> FloatArray:
     return heading
 
 
-def rasterise(disp_rf: npt.ArrayLike, config: FeatureConfig) -> npt.NDArray[np.float32]:
-    """``[B, S, N, N]`` maps of ``[B, S, 2]`` (right, forward) displacements in km."""
+def raster_cells(
+    disp_rf: npt.ArrayLike, config: FeatureConfig
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float32]]:
+    """The non-zero cells of :func:`rasterise`'s maps: flat indices into ``[B, S, N, N]`` and
+    their values (no index twice)."""
     d = np.asarray(disp_rf, np.float64)
     batch, steps, _ = d.shape
     n = config.grid_n
-    maps = np.zeros((batch, steps, n, n), dtype=np.float32)
-    # Cells are written through the flat view: map (b, s) starts at (b * S + s) * N * N.
-    flat = maps.reshape(-1)
+    # Map (b, s) starts at (b * S + s) * N * N in the flat array.
     origin = np.arange(0, batch * steps * n * n, n * n, dtype=np.int64).reshape(batch, steps)
     # Continuous cell coordinates: cell i covers [i, i + 1) * cell_km - span_km.
     pos = (d + config.span_km) / config.cell_km
     if config.encoding == "onehot":
         idx = np.minimum(np.maximum(np.floor(pos), 0), n - 1).astype(np.int64)
-        flat[origin + idx[..., 1] * n + idx[..., 0]] = 1.0
-        return maps
+        at = (origin + idx[..., 1] * n + idx[..., 0]).ravel()
+        return at, np.ones(at.size, np.float32)
     # Bilinear: centres sit at i + 0.5; clip onto the outermost centres, never drop. The four
-    # cells of one map are distinct (i0 <= N - 2), so the writes never overlap.
+    # cells of one map are distinct (i0 <= N - 2).
     centre = np.minimum(np.maximum(pos - 0.5, 0.0), n - 1.0)
     i0 = np.minimum(np.floor(centre), n - 2).astype(np.int64)
     frac = (centre - i0).astype(np.float32)
     fx, fy = frac[..., 0], frac[..., 1]
     gx, gy = 1 - fx, 1 - fy
     at = origin + i0[..., 1] * n + i0[..., 0]
-    flat[at] = gx * gy
-    flat[at + 1] = fx * gy
-    flat[at + n] = gx * fy
-    flat[at + (n + 1)] = fx * fy
+    cells = np.concatenate([at, at + 1, at + n, at + (n + 1)], axis=None)
+    values = np.concatenate([gx * gy, fx * gy, gx * fy, fx * fy], axis=None)
+    return cells, values
+
+
+def rasterise(disp_rf: npt.ArrayLike, config: FeatureConfig) -> npt.NDArray[np.float32]:
+    """``[B, S, N, N]`` maps of ``[B, S, 2]`` (right, forward) displacements in km."""
+    batch, steps = np.shape(disp_rf)[:2]
+    n = config.grid_n
+    maps = np.zeros((batch, steps, n, n), dtype=np.float32)
+    cells, values = raster_cells(disp_rf, config)
+    maps.reshape(-1)[cells] = values
     return maps
+
+
+class RasterBuffer:
+    """One ``[B, S, N, N]`` raster array refilled step after step (the rollout's): each fill
+    clears only the cells the previous one wrote, instead of allocating and zeroing megabytes
+    (a 1,000-vessel batch's rasters are 10 MB). The maps it returns are valid until the next
+    fill."""
+
+    def __init__(self) -> None:
+        self._maps: npt.NDArray[np.float32] | None = None
+        self._written: npt.NDArray[np.int64] | None = None
+
+    def fill(self, disp_rf: npt.ArrayLike, config: FeatureConfig) -> npt.NDArray[np.float32]:
+        """:func:`rasterise` of ``disp_rf``, written into the buffer."""
+        batch, steps = np.shape(disp_rf)[:2]
+        shape = (batch, steps, config.grid_n, config.grid_n)
+        if self._maps is None or self._maps.shape != shape:
+            self._maps = np.zeros(shape, dtype=np.float32)
+        elif self._written is not None:
+            self._maps.reshape(-1)[self._written] = 0.0
+        cells, values = raster_cells(disp_rf, config)
+        self._maps.reshape(-1)[cells] = values
+        self._written = cells
+        return self._maps
 
 
 def build_features(
@@ -204,12 +237,15 @@ def build_features(
     return features_from_displacements(disp_en, config)
 
 
-def features_from_displacements(disp_en: npt.ArrayLike, config: FeatureConfig) -> FeatureBatch:
-    """States from ``[B, S, 2]`` (east, north) hourly displacements in km (see build_features)."""
+def features_from_displacements(
+    disp_en: npt.ArrayLike, config: FeatureConfig, buffer: RasterBuffer | None = None
+) -> FeatureBatch:
+    """States from ``[B, S, 2]`` (east, north) hourly displacements in km (see build_features);
+    ``buffer``: the maps are written into it (valid until its next fill)."""
     d = np.asarray(disp_en, np.float64)
     heading = motion_heading(d, config)
     disp_rf = to_frame(d, heading)
-    maps = rasterise(disp_rf, config)
+    maps = rasterise(disp_rf, config) if buffer is None else buffer.fill(disp_rf, config)
     if config.prior == "constant_velocity":
         prior = disp_rf[:, -1, :].copy()
     else:

@@ -15,6 +15,7 @@ import numpy.typing as npt
 from service.core.features import (
     FeatureBatch,
     FeatureConfig,
+    RasterBuffer,
     build_features,
     decode_action,
     displacements_km,
@@ -70,7 +71,9 @@ def rollout_actor(
     ``first``: the windows' own features (:func:`service.core.features.build_features`), when
     the caller has built them already. Each later step measures only the move that joined the
     window (the others are the previous window's, element for element the same numbers
-    ``build_features`` would compute again).
+    ``build_features`` would compute again), and writes its rasters into one buffer
+    (:class:`service.core.features.RasterBuffer`): the maps an actor is handed are valid during
+    its call only (copy them to keep them).
     """
     lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64)).copy()
     lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64)).copy()
@@ -81,7 +84,8 @@ def rollout_actor(
     out_lat = np.empty((lat.shape[0], steps))
     out_lon = np.empty((lat.shape[0], steps))
     disp = displacements_km(lat, lon)
-    batch = first if first is not None else features_from_displacements(disp, config)
+    rasters = RasterBuffer()
+    batch = first if first is not None else features_from_displacements(disp, config, rasters)
     for k in range(steps):
         action = np.asarray(actor(batch, lat, lon), np.float64)
         move = decode_action(batch, action, config)
@@ -93,7 +97,7 @@ def rollout_actor(
         disp = np.concatenate([disp[:, 1:], np.stack([east, north], axis=-1)[:, None]], axis=1)
         lat = np.concatenate([lat[:, 1:], nxt_lat[:, None]], axis=1)
         lon = np.concatenate([lon[:, 1:], nxt_lon[:, None]], axis=1)
-        batch = features_from_displacements(disp, config)
+        batch = features_from_displacements(disp, config, rasters)
     return out_lat, out_lon
 
 

@@ -22,7 +22,13 @@ import pytest
 
 from service.api.schemas import forecast_body
 from service.config import DEFAULT_MODEL_PATH
-from service.core.features import FeatureConfig, build_features, rasterise, to_frame
+from service.core.features import (
+    FeatureConfig,
+    RasterBuffer,
+    build_features,
+    rasterise,
+    to_frame,
+)
 from service.core.geodesy import haversine_km, wrap_lon_deg
 from service.core.rollout import rollout, rollout_fine
 from service.core.state import FINE_PER_HOUR, state_vector, window_backtest_km
@@ -138,6 +144,11 @@ def test_state_vectors_and_rasters_equal_the_reference(windows: list[Track]) -> 
         disp = to_frame(ref.displacements_km(h_lat, h_lon), batch.heading)
         assert np.array_equal(rasterise(disp, cfg), batch.maps)
         assert np.array_equal(build_features(h_lat, h_lon, cfg).maps, batch.maps)
+        # a reused buffer (the rollout's) clears what the previous fill wrote
+        buffer = RasterBuffer()
+        for shift in (0.0, 7.5, -30.0, 0.0):
+            got_maps = buffer.fill(disp + shift, cfg)
+            assert np.array_equal(got_maps, ref.rasterise(disp + shift, cfg)), shift
 
 
 @pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="no exported model")
