@@ -194,6 +194,9 @@ def test_real_tracks_get_the_normalised_radius_single_and_batch_and_old_sidecars
         for mmsi in [*mmsis[:: max(1, len(mmsis) // 8)], 999_000_001]:
             single = client.get(f"/v1/vessels/{mmsi}/forecast").json()
             assert single == got[label][mmsi], "single and batch must agree"
+            # A shorter horizon: the same radii for the points it has.
+            short = client.get(f"/v1/vessels/{mmsi}/forecast?horizon_h=2").json()
+            assert _radii(short).tolist() == _radii(single)[:2].tolist()
         if label == "new":
             evidence = {m: _reach_km(client, m) for m in mmsis}
     methods = {f["method"] for f in got["new"].values()}
