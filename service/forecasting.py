@@ -8,7 +8,10 @@ loop
 step for the whole batch, never a loop over vessels. Every other vessel gets a named fallback, in
 this order of preference:
 
-- ``constant-velocity``: the last hour's displacement repeated (needs 1 h of continuous track);
+- ``constant-velocity``: the last hour's displacement repeated (needs 1 h of continuous track),
+  unless the vessel's own last 1-3 h say stay-put has been closer
+  (:func:`service.core.kinematics.stay_put_backtests_better`: a shuttle, a vessel that stopped);
+  then ``stay-put``;
 - ``dead-reckoning``: great-circle motion at the latest fix's SOG and COG;
 - ``stay-put``: the latest position held.
 
@@ -32,7 +35,12 @@ import numpy.typing as npt
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, METERS_PER_NM, STEP_S, VOYAGE_GAP_S
 from service.core.features import FeatureConfig
 from service.core.geodesy import FloatArray, haversine_km, unwrap_lon_deg, wrap_lon_deg
-from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
+from service.core.kinematics import (
+    constant_velocity,
+    dead_reckoning,
+    stay_put,
+    stay_put_backtests_better,
+)
 from service.core.resample import HourlyHistory, continuous_since_s, hourly_history
 from service.core.rollout import rollout, rollout_fine
 from service.core.state import FINE_POINTS, FINE_STEP_S, fine_track
@@ -263,7 +271,8 @@ def fine_tracks(
 
 
 def fallback_method(track: Track, history_h: int) -> Method:
-    """The kinematic fallback for a vessel with ``history_h`` hours of continuous track."""
+    """The kinematic fallback for a vessel with ``history_h`` hours of continuous track (before
+    :func:`forecast_tracks` turns constant velocity into stay-put where the back-test says so)."""
     if history_h >= 1:
         return Method.CONSTANT_VELOCITY
     if np.isfinite(track.sog_kn[-1]) and np.isfinite(track.cog_deg[-1]):
@@ -370,6 +379,14 @@ def forecast_tracks(
         Method.CNN_PPO if policy is not None and h >= steps else fallback_method(track, h)
         for track, h in zip(tracks, history_h, strict=True)
     ]
+    short = [i for i, m in enumerate(methods) if m is Method.CONSTANT_VELOCITY]
+    if short:
+        at_rest = stay_put_backtests_better(
+            hist.lat_deg[short], hist.lon_deg[short], hist.history_h[short]
+        )
+        for i, rest in zip(short, at_rest.tolist(), strict=True):
+            if rest:
+                methods[i] = Method.STAY_PUT
     b = len(tracks)
     lat_out = np.empty((b, horizon_h))
     lon_out = np.empty((b, horizon_h))

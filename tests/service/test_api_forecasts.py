@@ -124,6 +124,30 @@ def test_fallbacks_are_named(client: TestClient) -> None:
     assert abs(got[dr]["points"][0]["lat"] - o["lat"]) > 0.15
 
 
+def test_new_shuttle_falls_back_to_stay_put(client: TestClient) -> None:
+    """Under the model's 10 h, a vessel whose own last hours say constant velocity has been wrong
+    (11 km out in one hour, back in the next) is held where it is, and is named so."""
+    out = []
+    for m in range(0, 181, 2):
+        north_km = 11.0 * (1.0 - abs((m % 120) - 60) / 60.0)  # 0 at even hours, 11 km at odd
+        out.append(
+            {
+                "mmsi": MMSI,
+                "timestamp": format_timestamp(T0 + 60 * m),
+                "lat": 40.0 + north_km / 111.2,
+                "lon": -73.0,
+            }
+        )
+    ingest(client, out)
+    got = client.get(f"/v1/vessels/{MMSI}/forecast").json()
+    # 3 h of reports; the store keeps the latest fix of each 5-minute slot, so 2 whole hours.
+    assert got["method"] == "stay-put" and got["history_h"] == 2, got["history_h"]
+    o = got["origin"]
+    assert all(p["lat"] == o["lat"] and p["lon"] == o["lon"] for p in got["points"])
+    batch = client.post("/v1/forecasts", json={"mmsis": [MMSI], "horizon_h": 4}).json()
+    assert batch["forecasts"][0]["method"] == "stay-put"
+
+
 def test_batch_forecasts_use_one_onnx_call_per_step(client: TestClient, actor_path: Path) -> None:
     policy = OnnxPolicy(actor_path)
     calls: list[int] = []
