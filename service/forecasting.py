@@ -32,7 +32,14 @@ from typing import Final, Protocol
 import numpy as np
 import numpy.typing as npt
 
-from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, METERS_PER_NM, STEP_S, VOYAGE_GAP_S
+from service.core.ais import (
+    HISTORY_SLACK_S,
+    HISTORY_STEPS,
+    MAX_HORIZON_H,
+    METERS_PER_NM,
+    STEP_S,
+    VOYAGE_GAP_S,
+)
 from service.core.features import FeatureConfig
 from service.core.geodesy import FloatArray, haversine_km, unwrap_lon_deg, wrap_lon_deg
 from service.core.kinematics import (
@@ -242,7 +249,9 @@ def _hourly_histories(
     since_idx = np.maximum(np.maximum.reduceat(after_gap, starts), starts)
     since = t[since_idx]
     t_last = t[ends - 1]
-    history_h = np.minimum(steps, np.floor((t_last - since) / STEP_S + 1e-9)).astype(np.int64)
+    history_h = np.minimum(
+        steps, np.floor((t_last - since + HISTORY_SLACK_S) / STEP_S + 1e-9)
+    ).astype(np.int64)
     tq = t_last[:, None] - STEP_S * offsets[None, :]
     keep = np.arange(t.size) >= since_idx[vessel]
     vk = vessel[keep]

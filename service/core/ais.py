@@ -35,6 +35,11 @@ COURSE_FLIP_WINDOW_S: Final = 10.0
 VOYAGE_GAP_S: Final = 3600.0
 #: Seconds in one forecast step.
 STEP_S: Final = 3600
+#: Track a history may lack at its start and still count its hours whole (s): the window store
+#: keeps the latest fix of each 300 s slot, so the fix at exactly ``latest - 10 h`` can have been
+#: replaced by a later one of its slot; without this a vessel with 10 h of continuous reports would
+#: be served a fallback (its oldest hourly point is the first kept fix, at most 300 s later).
+HISTORY_SLACK_S: Final = 300.0
 #: Hourly displacements in a model window (the paper: the previous 10 h).
 HISTORY_STEPS: Final = 10
 #: Maximum forecast horizon in hours.

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from service.core.ais import HISTORY_STEPS, STEP_S, VOYAGE_GAP_S
+from service.core.ais import HISTORY_SLACK_S, HISTORY_STEPS, STEP_S, VOYAGE_GAP_S
 from service.core.geodesy import FloatArray, unwrap_lon_deg, wrap_lon_deg
 
 
@@ -62,12 +62,13 @@ def hourly_history(
     """The ``steps + 1`` hourly points anchored at the latest report of a sorted track.
 
     Points the continuous track does not reach are still filled (clamped to its first fix), and
-    ``history_h`` says how many whole hours are real: a model needs ``history_h == steps``.
+    ``history_h`` says how many whole hours are real, up to :data:`service.core.ais.HISTORY_SLACK_S`
+    missing at the start (the window store's slot): a model needs ``history_h == steps``.
     """
     t = np.asarray(t_s, np.float64)
     t_last = float(t[-1])
     since = continuous_since_s(t, max_gap_s)
-    history_h = min(steps, int(np.floor((t_last - since) / STEP_S + 1e-9)))
+    history_h = min(steps, int(np.floor((t_last - since + HISTORY_SLACK_S) / STEP_S + 1e-9)))
     tq = t_last - STEP_S * np.arange(steps, -1, -1, dtype=np.float64)
     keep = t >= since
     lat, lon = interp_track(

@@ -140,8 +140,7 @@ def test_new_shuttle_falls_back_to_stay_put(client: TestClient) -> None:
         )
     ingest(client, out)
     got = client.get(f"/v1/vessels/{MMSI}/forecast").json()
-    # 3 h of reports; the store keeps the latest fix of each 5-minute slot, so 2 whole hours.
-    assert got["method"] == "stay-put" and got["history_h"] == 2, got["history_h"]
+    assert got["method"] == "stay-put" and got["history_h"] == 3, got["history_h"]
     o = got["origin"]
     assert all(p["lat"] == o["lat"] and p["lon"] == o["lon"] for p in got["points"])
     batch = client.post("/v1/forecasts", json={"mmsis": [MMSI], "horizon_h": 4}).json()

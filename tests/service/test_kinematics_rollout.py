@@ -59,6 +59,15 @@ def test_hourly_history_anchors_at_the_latest_report_and_counts_continuous_hours
     assert full.history_h == 10 and np.isclose(full.lat_deg[0], 0.0)
 
 
+def test_hourly_history_tolerates_one_store_slot_missing_at_its_start() -> None:
+    # The store keeps the latest fix of each 300 s slot: 10 h of reports can be held as 9 h 56 min.
+    t = np.arange(240.0, 36_001, 300.0)
+    hist = hourly_history(t, np.linspace(0, 1, t.size), np.zeros(t.size), steps=10)
+    assert hist.history_h == 10 and hist.lat_deg[0] == 0.0  # oldest point: the first kept fix
+    late = hourly_history(t[1:], np.zeros(t.size - 1), np.zeros(t.size - 1), steps=10)
+    assert late.history_h == 9  # 9 h 51 min: an hour is missing, not a slot
+
+
 def test_fallback_backtest_prefers_constant_velocity_on_a_straight_track() -> None:
     lat, lon = _straight(11)
     assert not stay_put_backtests_better(lat, lon, [10])[0]
