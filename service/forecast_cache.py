@@ -46,8 +46,9 @@ import numpy as np
 import orjson
 from redis.exceptions import NoScriptError, RedisError
 
+from service.core.ais import STEP_S
 from service.errors import StoreUnavailableError
-from service.forecasting import Forecast, ServingPolicy, forecast_tracks
+from service.forecasting import ForecastArrays, Method, ServingPolicy, forecast_arrays
 from service.metrics import Metrics
 from service.report_validation import format_timestamp
 from service.window_store import (
@@ -412,10 +413,10 @@ def _compute(
     horizon_h: int,
     observe_inference_s: Callable[[float], None] | None,
 ) -> list[tuple[dict[str, Any], Served]]:
-    forecasts = forecast_tracks(
+    arrays = forecast_arrays(
         tracks=tracks, policy=policy, horizon_h=horizon_h, observe_inference_s=observe_inference_s
     )
-    return [(body, Served(body["method"], orjson.dumps(body))) for body in bodies_of(forecasts)]
+    return [(body, Served(body["method"], orjson.dumps(body))) for body in bodies_of(arrays)]
 
 
 #: From this many distinct times on, whole-second timestamps are formatted in one numpy call.
@@ -440,37 +441,47 @@ def _timestamps(times: set[float]) -> dict[float, str]:
     return out
 
 
-def bodies_of(forecasts: Sequence[Forecast]) -> list[dict[str, Any]]:
-    """:func:`service.api.schemas.forecast_body` of each forecast (the same objects, key for key
-    and in the same order; a test pins that), with the timestamps of the whole batch formatted
-    together (:func:`_timestamps`)."""
-    times = {f.origin_t_s for f in forecasts}
-    times.update(p.t_s for f in forecasts for p in f.points)
+def bodies_of(arrays: ForecastArrays) -> list[dict[str, Any]]:
+    """:func:`service.api.schemas.forecast_body` of each forecast of ``arrays`` (the same
+    objects, key for key and in the same order; a test pins that), straight from the arrays,
+    with the batch's timestamps formatted together (:func:`_timestamps`)."""
+    tracks = arrays.tracks
+    t0 = [float(tr.t_s[-1]) for tr in tracks]
+    ahead = [(k + 1, (k + 1) * STEP_S) for k in range(arrays.horizon_h)]
+    times = set(t0)
+    times.update(t + dt for t in t0 for _, dt in ahead)
     stamp = _timestamps(times)
-    return [
-        {
-            "mmsi": f.mmsi,
-            "method": f.method.value,
-            "model_version": f.model_version,
-            "origin": {
-                "timestamp": stamp[f.origin_t_s],
-                "lat": f.origin_lat_deg,
-                "lon": f.origin_lon_deg,
-            },
-            "points": [
-                {
-                    "horizon_h": p.horizon_h,
-                    "timestamp": stamp[p.t_s],
-                    "lat": p.lat_deg,
-                    "lon": p.lon_deg,
-                    "radius90_km": p.radius90_km,
-                }
-                for p in f.points
-            ],
-            "history_h": f.history_h,
-        }
-        for f in forecasts
-    ]
+    lat_l, lon_l = arrays.lat_deg.tolist(), arrays.lon_deg.tolist()
+    radius_l = arrays.radius90_km.tolist()
+    out = []
+    for i, tr in enumerate(tracks):
+        method = arrays.methods[i]
+        lat_i, lon_i, radius_i = lat_l[i], lon_l[i], radius_l[i]
+        t = t0[i]
+        out.append(
+            {
+                "mmsi": tr.mmsi,
+                "method": method.value,
+                "model_version": arrays.version if method is Method.CNN_PPO else None,
+                "origin": {
+                    "timestamp": stamp[t],
+                    "lat": float(tr.lat_deg[-1]),
+                    "lon": float(tr.lon_deg[-1]),
+                },
+                "points": [
+                    {
+                        "horizon_h": h,
+                        "timestamp": stamp[t + dt],
+                        "lat": lat_i[k],
+                        "lon": lon_i[k],
+                        "radius90_km": radius_i[k],
+                    }
+                    for k, (h, dt) in enumerate(ahead)
+                ],
+                "history_h": arrays.history_h[i],
+            }
+        )
+    return out
 
 
 def batch_body(served: Sequence[Served], missing: Sequence[int]) -> bytes:

@@ -199,10 +199,14 @@ def _interp_rows(packed: _Packed, tq: FloatArray) -> tuple[FloatArray, FloatArra
     jm = np.where(inside, j, k_start[:, None])
     jn = np.where(inside, j + 1, k_start[:, None])
 
+    t_m = tk[jm]
+    span, since = tk[jn] - t_m, tq - t_m
+
     def interp(values: FloatArray) -> FloatArray:
+        v_m = values[jm]
         with np.errstate(invalid="ignore", divide="ignore"):
-            slope = (values[jn] - values[jm]) / (tk[jn] - tk[jm])
-            out = slope * (tq - tk[jm]) + values[jm]
+            slope = (values[jn] - v_m) / span
+            out = slope * since + v_m
         out = np.where(below, values[k_start][:, None], out)
         return np.asarray(np.where(above, values[k_end - 1][:, None], out), np.float64)
 
@@ -361,15 +365,70 @@ def calibration_of(policy: ServingPolicy | None) -> RadiusCalibration | None:
     return table if isinstance(table, RadiusCalibration) else None
 
 
-def forecast_tracks(
+@dataclass(frozen=True)
+class ForecastArrays:
+    """The forecasts of a batch of windows as arrays: what the forecast cache serialises
+    directly, without a Forecast and four ForecastPoints per vessel."""
+
+    tracks: Sequence[Track]
+    methods: list[Method]
+    version: str | None
+    """The model version (for the ``cnn-ppo`` forecasts)."""
+    lat_deg: FloatArray
+    """``[B, H]`` the position ``k + 1`` hours after each origin."""
+    lon_deg: FloatArray
+    radius90_km: FloatArray
+    history_h: list[int]
+
+    @property
+    def horizon_h(self) -> int:
+        """Hours ahead (H)."""
+        return int(self.lat_deg.shape[1])
+
+    def forecasts(self) -> list[Forecast]:
+        """The :class:`Forecast` objects."""
+        # Python floats once per array (tolist), not one float() per element.
+        lat_l, lon_l = self.lat_deg.tolist(), self.lon_deg.tolist()
+        radius_l = self.radius90_km.tolist()
+        ahead = [(k + 1, (k + 1) * STEP_S) for k in range(self.horizon_h)]
+        out: list[Forecast] = []
+        for i, track in enumerate(self.tracks):
+            t0 = float(track.t_s[-1])
+            lat_i, lon_i, radius_i = lat_l[i], lon_l[i], radius_l[i]
+            method = self.methods[i]
+            out.append(
+                Forecast(
+                    mmsi=track.mmsi,
+                    method=method,
+                    model_version=self.version if method is Method.CNN_PPO else None,
+                    origin_t_s=t0,
+                    origin_lat_deg=float(track.lat_deg[-1]),
+                    origin_lon_deg=float(track.lon_deg[-1]),
+                    points=tuple(
+                        ForecastPoint(
+                            horizon_h=h,
+                            t_s=t0 + dt,
+                            lat_deg=lat_i[k],
+                            lon_deg=lon_i[k],
+                            radius90_km=radius_i[k],
+                        )
+                        for k, (h, dt) in enumerate(ahead)
+                    ),
+                    history_h=self.history_h[i],
+                )
+            )
+        return out
+
+
+def forecast_arrays(
     *,
     tracks: Sequence[Track],
     policy: ServingPolicy | None,
     horizon_h: int = MAX_HORIZON_H,
     observe_inference_s: Callable[[float], None] | None = None,
     calibration: RadiusCalibration | None = None,
-) -> list[Forecast]:
-    """Forecasts for stored windows, in the order given.
+) -> ForecastArrays:
+    """:func:`forecast_tracks` as arrays (:class:`ForecastArrays`), in the order given.
 
     Args:
         tracks: stored windows (each with at least one fix).
@@ -441,33 +500,31 @@ def forecast_tracks(
         radius_out[idx] = radius90_km(
             table, method.value, situation, lat_k, lon_k, lat_h[:, -1], lon_h[:, -1]
         )
-    version = policy.version if policy is not None else None
-    # Python floats once per array (tolist), not one float() per element.
-    lat_l, lon_l, radius_l = lat_out.tolist(), lon_out.tolist(), radius_out.tolist()
-    ahead = [(k + 1, (k + 1) * STEP_S) for k in range(horizon_h)]
-    out: list[Forecast] = []
-    for i, track in enumerate(tracks):
-        t0 = float(track.t_s[-1])
-        lat_i, lon_i, radius_i = lat_l[i], lon_l[i], radius_l[i]
-        out.append(
-            Forecast(
-                mmsi=track.mmsi,
-                method=methods[i],
-                model_version=version if methods[i] is Method.CNN_PPO else None,
-                origin_t_s=t0,
-                origin_lat_deg=float(track.lat_deg[-1]),
-                origin_lon_deg=float(track.lon_deg[-1]),
-                points=tuple(
-                    ForecastPoint(
-                        horizon_h=h,
-                        t_s=t0 + dt,
-                        lat_deg=lat_i[k],
-                        lon_deg=lon_i[k],
-                        radius90_km=radius_i[k],
-                    )
-                    for k, (h, dt) in enumerate(ahead)
-                ),
-                history_h=history_h[i],
-            )
-        )
-    return out
+    return ForecastArrays(
+        tracks=tracks,
+        methods=methods,
+        version=policy.version if policy is not None else None,
+        lat_deg=lat_out,
+        lon_deg=lon_out,
+        radius90_km=radius_out,
+        history_h=history_h,
+    )
+
+
+def forecast_tracks(
+    *,
+    tracks: Sequence[Track],
+    policy: ServingPolicy | None,
+    horizon_h: int = MAX_HORIZON_H,
+    observe_inference_s: Callable[[float], None] | None = None,
+    calibration: RadiusCalibration | None = None,
+) -> list[Forecast]:
+    """Forecasts for stored windows, in the order given (the arguments of
+    :func:`forecast_arrays`, whose arrays these are)."""
+    return forecast_arrays(
+        tracks=tracks,
+        policy=policy,
+        horizon_h=horizon_h,
+        observe_inference_s=observe_inference_s,
+        calibration=calibration,
+    ).forecasts()

@@ -33,7 +33,13 @@ from service.core.geodesy import haversine_km, wrap_lon_deg
 from service.core.rollout import rollout, rollout_fine
 from service.core.state import FINE_PER_HOUR, state_vector, window_backtest_km
 from service.forecast_cache import bodies_of
-from service.forecasting import Method, fine_tracks, forecast_tracks, history_of
+from service.forecasting import (
+    Method,
+    fine_tracks,
+    forecast_arrays,
+    forecast_tracks,
+    history_of,
+)
 from service.predictor import OnnxPolicy
 from service.window_store import Track
 from tests.service import reference_forecast as ref
@@ -203,10 +209,14 @@ def test_batch_bodies_equal_forecast_body(windows: list[Track]) -> None:
         odd.mmsi, odd.t_s + 0.25, odd.lat_deg, odd.lon_deg, odd.sog_kn, odd.cog_deg,
         odd.heading_deg, None, None,
     )  # fmt: skip
-    forecasts = forecast_tracks(tracks=[*windows[:300], fractional], policy=policy, horizon_h=4)
-    assert {f.method for f in forecasts} >= {Method.CNN_PPO, Method.CONSTANT_VELOCITY}
-    for batch in (forecasts, forecasts[:1], forecasts[-1:]):
-        got = bodies_of(batch)
-        want = [forecast_body(f) for f in batch]
+    tracks = [*windows[:300], fractional]
+    for batch in (tracks, tracks[:1], tracks[-1:]):
+        arrays = forecast_arrays(tracks=batch, policy=policy, horizon_h=4)
+        forecasts = arrays.forecasts()
+        if len(batch) > 1:
+            assert {f.method for f in forecasts} >= {Method.CNN_PPO, Method.CONSTANT_VELOCITY}
+        assert forecasts == forecast_tracks(tracks=batch, policy=policy, horizon_h=4)
+        got = bodies_of(arrays)
+        want = [forecast_body(f) for f in forecasts]
         assert got == want
         assert [orjson.dumps(g) for g in got] == [orjson.dumps(w) for w in want]
