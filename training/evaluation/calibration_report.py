@@ -104,7 +104,9 @@ def rotation_report(
     # voyages of the other two files, whatever the rotation model's own sidecar carries: a
     # rotation model's own validation voyages (its dataset, drawn with its seed), else (the
     # shipped model) those vts train --holdout-source would hold out.
-    cal_data, holdout, seed = data, source, None
+    cal_data: Path = data
+    holdout: str | None = source
+    seed: int | None = None
     if held_out_model:
         training = policy.card.training
         root = Path(str(training.get("dataset", {}).get("root") or ""))
@@ -510,6 +512,36 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
     for g in (str(x) for x in ACI_GAMMAS_TRIED):
         covs = [r["aci_tried"][g] for _, _, r in _tests(doc)]
         lines.append(f"| {g} | " + " | ".join(row(c, True) for c in covs) + " |")
+    if doc.get("seeds"):
+        lines += [
+            "",
+            "## Seed spread of the rotation models (as served)",
+            "",
+            "The same test with each seed's rotation model (each fitted on its own validation "
+            "voyages): how much of the coverage is the model's seed and the small test, not the "
+            "radius.",
+            "",
+            "| held out | seed | model | cnn-ppo evidence | new coverage | new mean radius km | "
+            "old coverage | new bar |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        in_bar = {"new": 0, "old": 0, "all": 0}
+        for source, by_seed in doc["seeds"].items():
+            for seed, r in by_seed.items():
+                c, o = r["served"]["coverage"], r["table_only"]["coverage"]
+                in_bar["new"] += sum(BAR[0] <= x <= BAR[1] for x in c)
+                in_bar["old"] += sum(BAR[0] <= x <= BAR[1] for x in o)
+                in_bar["all"] += len(c)
+                lines.append(
+                    f"| {source} | {seed} | {r['model_version']} | {r['cnn-ppo evidence']} | "
+                    f"{row(c, True)} | {row(r['served']['mean_radius_km'], False)} | "
+                    f"{row(o, True)} | {_met(c)} |"
+                )
+        lines += [
+            "",
+            f"Horizons within the bar over these rotation x seed tests: new {in_bar['new']} of "
+            f"{in_bar['all']}, old {in_bar['old']} of {in_bar['all']}.",
+        ]
     if doc.get("variants"):
         lines += [
             "",
@@ -631,6 +663,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--note", action="append", default=[], help="a line for the verdict (repeatable)"
     )
+    parser.add_argument(
+        "--seeds",
+        default="",
+        help="comma-separated seeds S: also score ROTATIONS/holdout-SOURCE/model-sS of each "
+        "(the seed spread of the rotation models), e.g. 0,1,2",
+    )
     parser.add_argument("--out", type=Path, default=Path("reports/calibration"))
     args = parser.parse_args(argv)
     from training.data.dataset import load_dataset
@@ -644,6 +682,8 @@ def main(argv: list[str] | None = None) -> int:
         rot_args += f" --evidence {','.join(evidence)}"
     if args.select != "sharpest":
         rot_args += f" --select {args.select}"
+    if args.seeds:
+        rot_args += f" --seeds {args.seeds}"
     doc: dict[str, Any] = {
         "command": "python -m training.evaluation.calibration_report "
         f"--data {args.data} --model {args.model} --rotations {args.rotations}{rot_args} "
@@ -705,6 +745,29 @@ def main(argv: list[str] | None = None) -> int:
         )
         cov = doc["rotations"][source]["served"]["coverage"]
         print(f"{source}: coverage as served " + " / ".join(f"{100 * c:.1f} %" for c in cov))
+    doc["seeds"] = {}
+    for seed in [int(x) for x in args.seeds.split(",") if x.strip()]:
+        for source in sources:
+            path = args.rotations / f"holdout-{source}" / f"model-s{seed}" / "cnn_ppo_actor.onnx"
+            if not path.is_file():
+                continue
+            r = rotation_report(
+                args.data,
+                source,
+                shipped=args.model,
+                rotations=args.rotations,
+                preset=args.preset,
+                model=path,
+                evidence=evidence,
+                cross_file=args.select == "cross-file",
+            )
+            doc["seeds"].setdefault(source, {})[str(seed)] = {
+                "model_version": r["model_version"],
+                "served": r["served"],
+                "table_only": r["table_only"]["served"],
+                "cnn-ppo evidence": _evidence_of(r),
+            }
+        print(f"seed {seed} done")
     doc["variants"] = {}
     if args.variants:
         windows = validation_windows(
