@@ -113,3 +113,16 @@ def test_calibrate_writes_format_2_with_the_sharpest_evidence(windows) -> None: 
     old = calibrate(None, windows, normalised=False)
     assert old.format_version == 1 and old.normalised == {}
     assert old.methods == table.methods
+
+
+def test_calibrate_caps_the_windows_it_forecasts(windows) -> None:  # type: ignore[no-untyped-def]
+    seen: list[int] = []
+
+    def forecaster(w):  # type: ignore[no-untyped-def]
+        seen.append(len(w))
+        return kinematic_forecasts(w, 4)["stay-put"]
+
+    table = calibrate(forecaster, windows, max_windows=300)
+    assert seen == [300] and table.source["windows"] == 300
+    assert table.source["windows_available"] == len(windows) > 300
+    assert calibrate(forecaster, windows, max_windows=None).source["windows"] == len(windows)

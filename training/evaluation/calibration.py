@@ -56,6 +56,8 @@ if TYPE_CHECKING:
 
 #: Index of the origin in a window's hourly points.
 ORIGIN = HISTORY_STEPS
+#: Most calibration windows :func:`calibrate` forecasts (a random subset beyond that).
+MAX_CALIBRATION_WINDOWS = 20_000
 #: Forecasts ``(lat, lon)`` ``[S, H]`` (deg) from the origin of each window.
 Forecaster = Callable[["Windows"], tuple[FloatArray, FloatArray]]
 
@@ -251,6 +253,7 @@ def calibrate(
     evidence: tuple[Evidence, ...] = EVIDENCE,
     floor_km: float = SCALE_FLOOR_KM,
     groups: npt.NDArray[Any] | None = None,
+    max_windows: int | None = MAX_CALIBRATION_WINDOWS,
 ) -> RadiusCalibration:
     """The ``radius90_km`` table of ``forecaster`` (as ``method``) and the kinematic fallbacks.
 
@@ -271,7 +274,15 @@ def calibrate(
         floor_km: the floor of the normalised scale.
         groups: ``[S]`` each window's source file (:func:`window_sources`): the evidence is then
             the one whose coverage carries best between the files; None: the sharpest.
+        max_windows: at most this many windows, drawn at random (seed 0) when there are more,
+            so a large user dataset calibrates in bounded time (a random subset is as
+            exchangeable with new forecasts as the whole); None: all.
     """
+    total = len(windows)
+    if max_windows is not None and total > max_windows:
+        keep = np.sort(np.random.default_rng(0).choice(total, max_windows, replace=False))
+        windows = windows.subset(keep)
+        groups = None if groups is None else np.asarray(groups)[keep]
     forecasts: dict[str, tuple[FloatArray, FloatArray]] = {}
     if forecaster is not None:
         forecasts[method] = forecaster(windows)
@@ -318,7 +329,7 @@ def calibrate(
         min_cell_n=min_cell_n,
         horizons_h=steps,
         methods=tables,
-        source={"windows": len(windows), **(source or {})},
+        source={"windows": len(windows), "windows_available": total, **(source or {})},
         normalised=scaled,
     )
 
