@@ -429,21 +429,41 @@ def validation_windows(
     *,
     holdout_source: str | None = None,
     seed: int | None = None,
+    split: str = "voyage",
 ) -> Windows:
     """The validation windows ``vts train`` held out for ``preset_name`` (every window of the
-    validation voyages; with ``holdout_source`` those of the other source files' voyages). The
-    validation voyages are drawn with the run's ``seed`` (:func:`run_validation_seed`; None: the
+    validation voyages, as the gated run draws them: ``training.commands.train._gated_windows``;
+    with ``holdout_source`` those of the other source files' voyages; with ``split="time"``
+    the validation voyages carved out of the windows before the time cut). The validation
+    voyages are drawn with the run's ``seed`` (:func:`run_validation_seed`; None: the
     preset's), so a run trained with ``--seed 0`` is calibrated on its own held-out voyages."""
     import dataclasses
 
-    from training.commands.train import _load_windows, make_preset
+    from training.commands.train import _gated_windows, make_preset
     from training.data.dataset import load_dataset
 
     preset = make_preset(preset_name)
     if seed is not None:
         preset = dataclasses.replace(preset, seed=int(seed))
-    _, _, val, _ = _load_windows(load_dataset(data), preset, holdout_source)
+    _, val, _, _ = _gated_windows(load_dataset(data), preset, holdout_source, split)
     return val
+
+
+def run_validation_windows(data: Path, training: Mapping[str, Any]) -> Windows:
+    """:func:`validation_windows` of a run from its ``train_log.json`` (or a sidecar's
+    ``training`` block): its preset, held-out file, split kind and validation seed."""
+    split = training.get("split") or {}
+    kind = str(split.get("kind") or "voyage") if isinstance(split, Mapping) else "voyage"
+    holdout = training.get("holdout_source")
+    if holdout is None and isinstance(split, Mapping):
+        holdout = split.get("holdout_source")
+    return validation_windows(
+        data,
+        str(training.get("preset") or "full"),
+        holdout_source=holdout,
+        seed=run_validation_seed(training),
+        split=kind,
+    )
 
 
 def run_validation_seed(training: Mapping[str, Any]) -> int | None:
@@ -489,10 +509,7 @@ def calibrate_model_file(model_path: Path, data: Path, *, preset: str | None = N
     card_path = sidecar_path(model_path)
     card = ModelCard.load(card_path)
     name = preset or str(card.training.get("preset") or "full")
-    holdout = card.training.get("holdout_source")
-    windows = validation_windows(
-        data, name, holdout_source=holdout, seed=run_validation_seed(card.training)
-    )
+    windows = run_validation_windows(data, {**card.training, "preset": name})
     policy = OnnxPolicy(model_path)
     card.calibration = calibrate(
         service_forecaster(policy, points=dataset_points(data)),

@@ -50,6 +50,7 @@ from service.predictor import OnnxPolicy
 from training.evaluation.calibration import (
     calibrate,
     run_validation_seed,
+    run_validation_windows,
     service_forecaster,
     validation_windows,
     window_sources,
@@ -105,15 +106,14 @@ def rotation_report(
     # rotation model's own validation voyages (its dataset, drawn with its seed), else (the
     # shipped model) those vts train --holdout-source would hold out.
     cal_data: Path = data
-    holdout: str | None = source
     seed: int | None = None
-    if held_out_model:
-        training = policy.card.training
-        root = Path(str(training.get("dataset", {}).get("root") or ""))
-        if (root / "manifest.json").is_file():
-            cal_data, seed = root, run_validation_seed(training)
-            holdout = training.get("holdout_source")
-    windows = validation_windows(cal_data, preset, holdout_source=holdout, seed=seed)
+    training = policy.card.training
+    root = Path(str(training.get("dataset", {}).get("root") or ""))
+    if held_out_model and (root / "manifest.json").is_file():
+        cal_data, seed = root, run_validation_seed(training)
+        windows = run_validation_windows(root, training)
+    else:
+        windows = validation_windows(data, preset, holdout_source=source)
     cal_ds = ds if cal_data == data else load_dataset(cal_data)
     assert source not in set(window_sources(cal_data, windows).tolist()), "held-out file in cal"
     table = calibrate(
@@ -706,12 +706,7 @@ def main(argv: list[str] | None = None) -> int:
     ):
         # A format-1 sidecar: fit the current calibration on its run's validation voyages.
         name = str(card.training.get("preset") or args.preset)
-        windows = validation_windows(
-            args.data,
-            name,
-            holdout_source=card.training.get("holdout_source"),
-            seed=run_validation_seed(card.training),
-        )
+        windows = run_validation_windows(args.data, {**card.training, "preset": name})
         shipped = calibrate(
             service_forecaster(policy, points=load_dataset(args.data).points),
             windows,
@@ -770,11 +765,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"seed {seed} done")
     doc["variants"] = {}
     if args.variants:
-        windows = validation_windows(
-            args.data,
-            str(card.training.get("preset") or args.preset),
-            holdout_source=card.training.get("holdout_source"),
-            seed=run_validation_seed(card.training),
+        windows = run_validation_windows(
+            args.data, {**card.training, "preset": card.training.get("preset") or args.preset}
         )
         points = load_dataset(args.data).points
         for label, ev, cross in VARIANTS:
