@@ -160,20 +160,23 @@ class GatedSupervisedConfig:
     """Probability, per training sample, that its rasters are zeroed (modality dropout): the
     state and the priors must carry the move on their own and the rasters only refine it.
     Forecasting always sees the rasters."""
-    horizon_weighting: str = "none"
+    horizon_weighting: str = "best_prior"
     """``none``: every rolled step's squared error counts alike (the 4 h steps dominate);
     ``best_prior``: step ``k``'s loss is divided by the best single prior's mean squared error at
     ``k + 1`` h on the fit windows (the judged metric is RMSE over that prior, per horizon)."""
-    gate_logit_l2: float = 0.0
+    gate_logit_l2: float = 0.1
     """Weight of the mean squared (centred) gate logit in the loss: keeps the softmax out of
     saturation, where a gate stuck on one prior gets no gradient (the seed outliers: every
     vessel stay-put, val ratio 1.00)."""
-    correction_l2: float = 0.0
+    correction_l2: float = 0.5
     """Weight of the mean squared correction (km^2) in the loss: the correction must pay for
     itself (a constant correction learnt in one region is a bias in the next)."""
-    val_metric: str = "rmse"
+    val_metric: str = "ratio"
     """Early-stopping score: ``rmse`` (RMSE averaged over 1-4 h, km) or ``ratio`` (the mean over
     horizons of RMSE / the best single prior's validation RMSE, the judged metric)."""
+    # Defaults (best_prior weighting, ratio validation, gate-logit 0.1, correction 0.5, with
+    # GatedConfig.correction_speed_kmh 10) chosen by the reduced-budget rotation study of
+    # reports/cnn-ppo-cross-region.md (3 seeds x 4 rotations per candidate).
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (without ``mirror_negate_channels`` when empty: no traffic map)."""

@@ -317,11 +317,14 @@ class GatedConfig:
     """Priors the gate blends (service.core.state.PRIOR_NAMES)."""
     correction_km: float = 2.0
     """Bound of the learnt correction per component, km (tanh(.) * correction_km)."""
-    correction_speed_kmh: float = 0.0
+    correction_speed_kmh: float = 10.0
     """0: the correction's bound is ``correction_km`` for every vessel. ``v0 > 0``: the bound is
     ``correction_km * min(1, v / v0)``, ``v`` the longest prior move (km in the hour), so the
     correction is relative to how fast the vessel goes: a vessel whose priors all stand still
-    cannot be pushed along an arbitrary heading by a correction learnt on moving traffic."""
+    cannot be pushed along an arbitrary heading by a correction learnt on moving traffic.
+    Default 10 km/h: chosen on the rotations of reports/cnn-ppo-cross-region.md (the stationary
+    harbour craft of the New York time split were moved ~1.9 km per step by a reversing
+    correction learnt on shuttles; with the relative bound they stay put)."""
     dropout: float = 0.1
     """Dropout on the raster and state features in training."""
     init_log_std: float = 0.0
