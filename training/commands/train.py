@@ -148,7 +148,8 @@ class Preset:
     max_val_windows: int
     """Validation windows scored for early stopping (a fixed random subset)."""
     max_fit_windows: int | None
-    """Cap on training windows (smoke runs only)."""
+    """Cap on training (fit) windows, drawn uniformly at random over the windows of every fit
+    voyage before any state or raster is built (None: every window)."""
     kernels: tuple[tuple[int, int], ...]
     kernel_supervised: SupervisedConfig
     ablation_updates: int
@@ -168,6 +169,8 @@ class Preset:
     repeat_seeds: tuple[int, ...] = ()
     """Extra PPO seeds of the main configuration (reported beside the shipped one, never picked)."""
     notes: dict[str, str] = field(default_factory=dict)
+    max_test_windows: int | None = None
+    """Cap on the test windows the training log scores (a random subset; None: every window)."""
     ensemble: int = 1
     """Members of ``vts train``'s seed ensemble by default (``--ensemble``; 1: one model)."""
     member_ppo_updates: int | None = None
@@ -206,6 +209,7 @@ def make_preset(name: str) -> Preset:
             val_fraction=0.2,
             max_val_windows=200,
             max_fit_windows=2000,
+            max_test_windows=2000,
             kernels=((3, 2), (5, 3)),
             kernel_supervised=SupervisedConfig(epochs=1, max_steps_per_epoch=2, batch_size=64),
             ablation_updates=1,
@@ -251,7 +255,10 @@ def make_preset(name: str) -> Preset:
             offsets_min=(0, 15, 30, 45) if gated else (0, 20, 40),
             val_fraction=0.2,
             max_val_windows=3000,
-            max_fit_windows=None,
+            # Bounded for retraining on large sets (a 4-month, 800-vessel coast gives millions of
+            # windows at a 15-minute stride): the bundled set has 5,313 fit windows, under the cap.
+            max_fit_windows=6000 if gated else None,
+            max_test_windows=5000 if gated else None,
             kernels=((2, 2), (3, 2), (3, 3), (5, 3)),
             kernel_supervised=SupervisedConfig(epochs=6, patience=2, batch_size=256),
             ablation_updates=50,
@@ -289,6 +296,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "turn_rate, straightness, backtest) or 'rasters' at zero; repeatable",
     )
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
+    parser.add_argument(
+        "--max-fit-windows",
+        type=int,
+        default=None,
+        metavar="N",
+        help="cap on training windows (random over all fit voyages; full preset 6000): the warm "
+        "start's time grows with it",
+    )
+    parser.add_argument(
+        "--max-test-windows",
+        type=int,
+        default=None,
+        metavar="N",
+        help="cap on the test windows scored in the training log (full preset 5000)",
+    )
     parser.add_argument(
         "--ensemble",
         type=int,
@@ -900,10 +922,20 @@ def _gated_windows(
     rng = np.random.default_rng(preset.seed)
     if preset.balance_sources:
         fit = _balance_sources(fit, ds.voyages, rng)
+    before = {"fit": len(fit), "val": len(val), "test": len(test)}
     if len(val) > preset.max_val_windows:
         val = val.subset(np.sort(rng.choice(len(val), preset.max_val_windows, replace=False)))
     if preset.max_fit_windows is not None and len(fit) > preset.max_fit_windows:
         fit = fit.subset(np.sort(rng.choice(len(fit), preset.max_fit_windows, replace=False)))
+    if preset.max_test_windows is not None and len(test) > preset.max_test_windows:
+        test = test.subset(np.sort(rng.choice(len(test), preset.max_test_windows, replace=False)))
+    info["caps"] = {
+        "max_fit_windows": preset.max_fit_windows,
+        "max_val_windows": preset.max_val_windows,
+        "max_test_windows": preset.max_test_windows,
+        "before": before,
+        "after": {"fit": len(fit), "val": len(val), "test": len(test)},
+    }
     return fit, val, test, info
 
 
@@ -1380,6 +1412,12 @@ def run(args: argparse.Namespace) -> int:
     preset = apply_overrides(make_preset(args.preset), args)
     if args.seed is not None:
         preset = dataclasses.replace(preset, seed=args.seed)
+    for name in ("max_fit_windows", "max_test_windows"):
+        value = getattr(args, name, None)
+        if value is not None:
+            if value < 1:
+                raise SystemExit(f"vts train: --{name.replace('_', '-')} must be at least 1")
+            preset = dataclasses.replace(preset, **{name: value})
     k = preset.ensemble if args.ensemble is None else args.ensemble
     if k < 1:
         raise SystemExit(f"vts train: --ensemble must be at least 1, got {k}")
