@@ -91,8 +91,8 @@ def add_calibration(onnx_path: Path, log: dict[str, Any], data: Path | None) -> 
     from training.evaluation.calibration import (
         calibrate,
         dataset_points,
+        run_validation_windows,
         service_forecaster,
-        validation_windows,
     )
 
     root = data or Path(log.get("dataset", {}).get("root") or "var/dataset")
@@ -101,7 +101,9 @@ def add_calibration(onnx_path: Path, log: dict[str, Any], data: Path | None) -> 
             f"vts export: no dataset at {root} to calibrate radius90_km on; pass --data with "
             "the dataset vts train used"
         )
-    windows = validation_windows(root, log["preset"], holdout_source=log.get("holdout_source"))
+    # the run's own validation windows: its split kind, held-out file and validation seed (a
+    # seed ensemble's shared validation_seed)
+    windows = run_validation_windows(root, log)
     policy = OnnxPolicy(onnx_path)
     card = policy.card
     card.calibration = calibrate(
@@ -175,17 +177,16 @@ def export_ensemble(
         raise SystemExit("vts export: the members were trained on different datasets")
     if source is None:  # members given one by one: the ensemble has no log of its own
         first = logs[0]
-        log = {
-            **first,
-            "seed": [lg.get("seed") for lg in logs],
-            "delta_km": float(sum(lg["delta_km"] for lg in logs) / len(logs)),
-        }
+        # calibration on member 0's validation windows (each member drew its own split)
+        log = {**first, "delta_km": float(sum(lg["delta_km"] for lg in logs) / len(logs))}
         summary = training_summary(log)
+        summary["member_seeds"] = [lg.get("seed") for lg in logs]
         summary["best_update"] = [lg.get("ppo", {}).get("best_update") for lg in logs]
         summary["training_time_s"] = {"members": [lg.get("training_time_s") for lg in logs]}
         metrics: dict[str, Any] = {
             "members": [{"run": m.spec.run, **_metrics(m.log)} for m in members],
             "note": "each member's errors from its own vts train (its own validation split); "
+            "radius90_km fitted on the ensemble's forecasts of member 0's validation windows; "
             "the ensemble's own scores: vts evaluate / the cross-region harness",
         }
     else:
