@@ -1012,6 +1012,12 @@ def prepare_gated_data(
 
     ds = load_dataset(data)
     fit, val, test, split_info = _gated_windows(ds, preset, holdout_source, split)
+    if len(fit) == 0 or len(val) == 0:
+        raise SystemExit(
+            f"vts train: {data} gives {len(fit)} training and {len(val)} validation windows "
+            "(a window needs 10 h of track behind its origin and 1 h ahead; vts prepare keeps "
+            "voyages of 12 h or more): prepare more or longer tracks"
+        )
     fit_s, val_s, test_s = (window_states(ds.points, w, preset.feature) for w in (fit, val, test))
     return GatedData(ds, fit, val, test, fit_s, val_s, test_s, split_info, preset.seed)
 
