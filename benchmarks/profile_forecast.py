@@ -200,13 +200,17 @@ async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Names
             profile.disable()
             thread_profiles.append(profile)
 
-    async def cold() -> tuple[float, float]:
+    async def cold(profile: cProfile.Profile | None = None) -> tuple[float, float]:
         pipe = client.pipeline(transaction=False)
         for m in mmsis:
             pipe.hdel(f"{prefix}:{{{m}}}:f", "h4")
         await pipe.execute()
         start, cpu0 = time.perf_counter(), time.process_time()
+        if profile is not None:
+            profile.enable()
         status, data = await call(app, "POST", "/v1/forecasts", body)
+        if profile is not None:
+            profile.disable()
         assert status == 200, data[:200]
         return time.perf_counter() - start, time.process_time() - cpu0
 
@@ -216,9 +220,7 @@ async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Names
     fc._compute = profiled  # type: ignore[assignment]
     try:
         for _ in range(args.batches):
-            loop_profile.enable()
-            await cold()
-            loop_profile.disable()
+            await cold(loop_profile)
     finally:
         fc._compute = compute  # type: ignore[assignment]
     wall_ms = 1e3 * plain[len(plain) // 2][0]
