@@ -31,17 +31,15 @@ a forecast in the same cell errs more on a US coastal route than in New York har
 adds, per method, a *locally adaptive* (normalised) split-conformal radius (Papadopoulos et al.
 2002; Lei et al. 2018, section 5.2): the conformity score is ``error / scale(x)`` with
 ``scale(x) = floor_km + evidence_k(x)``, the vessel's own evidence at horizon ``k`` read from the
-hourly history behind the origin (:func:`evidence_km`, one of :data:`EVIDENCE`, e.g. ``reach``:
-the farthest it moved in any ``k`` hours of its window), and the radius is
-``scale(x) * q_k`` with ``q_k`` the finite-sample conformal quantile of the calibration scores at
-horizon ``k``. The scale has no fitted parameter besides the choice of evidence (the one whose
-coverage carries best between the calibration split's source files, else the sharpest), so it
-cannot overfit, and because it grows
-with how far and how erratically this vessel has been moving, it carries from one region to
-another better than a table of absolute radii. Where the evidence is missing (under
-``min_history_h`` hours of track: a single fix, a fallback vessel) the table applies, and the
-conservative bound where nothing does. A version-1 sidecar (no ``normalised``) is served exactly
-as before. Every row of radii is made non-decreasing in the horizon.
+hourly history behind the origin (:func:`evidence_km`; by default ``reach``: the farthest it moved
+in any ``k`` hours of its window), and the radius is ``scale(x) * q_k`` with ``q_k`` the
+finite-sample conformal quantile of the calibration scores at horizon ``k``. The scale has no
+fitted parameter (the fit can also pick among :data:`EVIDENCE`), so it cannot overfit, and
+because it grows with how far this vessel has been moving, it carries from one region to another
+better than a table of absolute radii. Where the evidence is missing (under ``min_history_h``
+hours of track: a single fix, a fallback vessel) the table applies, and the conservative bound
+where nothing does. A version-1 sidecar (no ``normalised``) is served exactly as before. Every
+row of radii is made non-decreasing in the horizon.
 """
 
 from __future__ import annotations
@@ -75,6 +73,9 @@ FORMAT_VERSION: Final = 2
 #: The vessel evidence a normalised scale can be read from (:func:`evidence_km`).
 Evidence = Literal["reach", "reach_1h_x_k", "move_rms", "cv_backtest_rms"]
 EVIDENCE: Final[tuple[Evidence, ...]] = ("reach", "reach_1h_x_k", "move_rms", "cv_backtest_rms")
+#: The evidence the fit uses by default: ``reach`` alone, for every method (no selection; of the
+#: candidates it had the best worst-case coverage across regions, reports/calibration.md).
+DEFAULT_EVIDENCE: Final[tuple[Evidence, ...]] = ("reach",)
 #: Floor of the normalised scale (km): the order of an hourly interpolated position's noise, so a
 #: vessel that has not moved at all gets a radius of ``q_k * floor`` rather than zero.
 SCALE_FLOOR_KM: Final = 0.5

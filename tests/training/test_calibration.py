@@ -99,11 +99,13 @@ def test_the_committed_model_carries_its_radius_table() -> None:
     assert {"cnn-ppo", "constant-velocity", "stay-put"} <= set(table.methods)
 
 
-def test_calibrate_writes_format_2_with_the_sharpest_evidence(windows) -> None:  # type: ignore[no-untyped-def]
+def test_calibrate_writes_format_2_on_reach_or_the_sharpest_evidence(windows) -> None:  # type: ignore[no-untyped-def]
     from service.core.uncertainty import EVIDENCE
 
-    table = calibrate(None, windows)
-    assert table.format_version == 2
+    default = calibrate(None, windows)
+    assert default.format_version == 2
+    assert {f.evidence for f in default.normalised.values()} == {"reach"}  # the default
+    table = calibrate(None, windows, evidence=EVIDENCE)
     for method, fit in table.normalised.items():
         assert set(fit.candidates_mean_radius_km) == set(EVIDENCE), method
         best = min(fit.candidates_mean_radius_km, key=fit.candidates_mean_radius_km.__getitem__)

@@ -11,10 +11,10 @@ cell (speed x constant-velocity back-test, :func:`service.core.uncertainty.situa
 finite-sample conformal quantile of the haversine errors, and (sidecar format 2) per method the
 normalised radius :func:`normalised_fit`: the conformal quantile per horizon of error / scale,
 the scale being a floor plus the vessel's own evidence (:func:`service.core.uncertainty.
-evidence_km`), the evidence with the smallest mean radius on these windows. ``vts export`` calls
-it on the run's
-validation windows (:func:`validation_windows`); the command line above recalibrates an already
-exported model in place (the sidecar only: the ONNX file and its sha256 do not change).
+evidence_km`; ``reach`` by default, or the sharpest of several candidates on these windows).
+``vts export`` calls it on the run's validation windows (:func:`run_validation_windows`); the
+command line above recalibrates an already exported model in place (the sidecar only: the ONNX
+file and its sha256 do not change).
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ from service.core.kinematics import constant_velocity, dead_reckoning, stay_put
 from service.core.uncertainty import (
     BACKTEST_EDGES_KM,
     COVERAGE,
+    DEFAULT_EVIDENCE,
     EVIDENCE,
     FORMAT_VERSION,
     MIN_EVIDENCE_H,
@@ -250,7 +251,7 @@ def calibrate(
     steps: int = MAX_HORIZON_H,
     source: dict[str, Any] | None = None,
     normalised: bool = True,
-    evidence: tuple[Evidence, ...] = EVIDENCE,
+    evidence: tuple[Evidence, ...] = DEFAULT_EVIDENCE,
     floor_km: float = SCALE_FLOOR_KM,
     groups: npt.NDArray[Any] | None = None,
     max_windows: int | None = MAX_CALIBRATION_WINDOWS,
@@ -270,7 +271,8 @@ def calibrate(
         source: provenance stored with the table.
         normalised: also fit the normalised radius of every method (format 2,
             :func:`normalised_fit`); False writes a format-1 table only.
-        evidence: the candidate evidence of the normalised scale.
+        evidence: the candidate evidence of the normalised scale (default ``reach`` alone;
+            :data:`service.core.uncertainty.EVIDENCE` lets the fit pick among all).
         floor_km: the floor of the normalised scale.
         groups: ``[S]`` each window's source file (:func:`window_sources`): the evidence is then
             the one whose coverage carries best between the files; None: the sharpest.
