@@ -993,31 +993,40 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
             "service itself is from it."
         )
     profiles = [
-        (name, out_dir / name)
-        for name in (
-            "profile-forecast-before.txt",
-            "profile-forecast-before-same-load.txt",
-            "profile-forecast.txt",
+        (name, out_dir / name, what)
+        for name, what in (
+            (
+                "profile-forecast-before-issue9.txt",
+                "the same program in the tree before the issue-9 work on the uncached path "
+                "(vectorised fine tracks, stacked state vector, incremental rollout, reused "
+                "rasters, bodies from arrays), everything else as now",
+            ),
+            ("profile-forecast.txt", "the code measured above"),
+            (
+                "profile-forecast-before-same-load.txt",
+                "an export of 6dbf897, before the forecast cache (both passes compute every "
+                "forecast)",
+            ),
         )
     ]
-    found = [(n, p) for n, p in profiles if p.is_file()]
+    found = [(n, p, w) for n, p, w in profiles if p.is_file()]
     if found:
         lines += [
             "",
-            "## Profile of one forecast request",
+            "## Profile of one forecast request and of a 1,000-vessel batch",
             "",
             "`python benchmarks/profile_forecast.py` (cProfile of the server side in process, on "
-            "the Redis store, 400 requests one at a time; `before` files: the same program in "
-            "an export of 6dbf897, before the cache, where both passes compute every "
-            "forecast). Headlines (profiler on, so absolute times are inflated; CPU is this "
-            "process's, Redis's own not included; on this shared machine the same functions "
-            "took up to 1.5-2 x longer from one run to the next, so compare call structure and "
-            "the runs made under the same load):",
+            "the Redis store: single 4 h forecasts one at a time, uncached and cached, then cold "
+            "1,000-vessel batches of the fleet, profiled on the worker thread that computes them "
+            "and on the event loop). Headlines (profiler on, so absolute times are inflated; CPU "
+            "is this process's, Redis's own not included; on this shared machine the same "
+            "functions took up to 1.5-2 x longer from one run to the next, so compare call "
+            "structure and the runs made under the same load):",
             "",
         ]
-        for name, path in found:
+        for name, path, what in found:
             heads = [ln[3:] for ln in path.read_text().splitlines() if ln.startswith("## ")]
-            lines += [f"- `reports/{name}`: " + "; ".join(heads)]
+            lines += [f"- `reports/{name}` ({what}): " + "; ".join(heads)]
     if result.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
     (out_dir / "bench-service.md").write_text("\n".join(lines) + "\n")

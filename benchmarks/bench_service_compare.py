@@ -133,9 +133,9 @@ def section(
         + ", ".join(f"{a:.1f}-{b:.1f}" for a, b in loads_b)
         + "; after "
         + ", ".join(f"{a:.1f}-{b:.1f}" for a, b in loads_a)
-        + " (2 cores; the other engineers' training jobs ran throughout). Latency figures under "
-        "such contention say little about the bars on a quiet machine; the CPU figures and the "
-        "ratios are the comparison.",
+        + " (2 cores, shared with the other engineers' jobs). Latency figures under such "
+        "contention say little about the bars on a quiet machine; the CPU figures and the "
+        "before/after ratios are the comparison.",
         "",
     ]
     out: dict[str, Any] = {"before": labels[0], "after": labels[1], "workers": {}}
