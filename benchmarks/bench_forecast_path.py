@@ -4,8 +4,9 @@ The service benchmark's latencies on the shared 2-core machine move by 2x from o
 with the other engineers' jobs; this program measures only the computation a cache miss costs
 (``service.forecast_cache._compute``: hourly histories, fine tracks, state vector, the 4-step
 gated rollout with its ONNX calls, radii, JSON bodies) on the service benchmark's fleet (1,000
-real tracktable tracks, 10 h of history at 300 s, the shipped model), in batches of 1, 8, 64 and
-1,000 vessels, as process CPU time (``time.process_time``; ONNX Runtime runs on one thread).
+real tracktable tracks, 10 h of history at 300 s; ``--model``: one ONNX file for both trees),
+in batches of 1, 8, 64 and 1,000 vessels, as process CPU time (``time.process_time``; ONNX
+Runtime runs on one thread).
 
 Each tree (a checkout or export of the repository: ``--trees BEFORE AFTER``) is measured in its
 own fresh process, the trees alternating for ``--rounds`` rounds, so that both see the same
@@ -32,7 +33,7 @@ ROOT = Path(__file__).resolve().parent.parent
 BATCHES = (1, 8, 64, 1000)
 
 
-def worker(tree: Path, n_single: int) -> dict[str, Any]:
+def worker(tree: Path, n_single: int, model: Path | None) -> dict[str, Any]:
     """In a fresh process with ``tree`` first on the path: median CPU ms per batch size."""
     sys.path.insert(0, str(tree))
     import numpy as np
@@ -68,8 +69,12 @@ def worker(tree: Path, n_single: int) -> dict[str, Any]:
         a = np.array(by[m], np.float64)
         nan = np.full(len(a), np.nan)
         tracks.append(Track(m, a[:, 0], a[:, 1], a[:, 2], nan, nan, nan, None, None))
-    policy = OnnxPolicy(tree / "models" / "cnn_ppo_actor.onnx")
-    out: dict[str, Any] = {"tree": str(tree), "load_average_1m": os.getloadavg()[0]}
+    policy = OnnxPolicy(model or tree / "models" / "cnn_ppo_actor.onnx")
+    out: dict[str, Any] = {
+        "tree": str(tree),
+        "model_version": policy.version,
+        "load_average_1m": os.getloadavg()[0],
+    }
     for b in BATCHES:
         n = max(7, n_single // b)
         times = []
@@ -91,10 +96,14 @@ def main() -> int:
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--single", type=int, default=400, help="lone forecasts per round")
     parser.add_argument("--out", type=Path, default=ROOT / "reports")
+    parser.add_argument(
+        "--model", type=Path, help="ONNX file both trees serve (default: each tree's own models/)"
+    )
     parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
-        print(json.dumps(worker(args.worker.resolve(), args.single)))
+        model = args.model.resolve() if args.model else None
+        print(json.dumps(worker(args.worker.resolve(), args.single, model)))
         return 0
     trees = [t.resolve() for t in args.trees]
     runs: list[list[dict[str, Any]]] = [[], []]
@@ -103,6 +112,7 @@ def main() -> int:
         for i, tree in enumerate(trees):
             cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(tree)]
             cmd += ["--single", str(args.single)]
+            cmd += ["--model", str(args.model.resolve())] if args.model else []
             done = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True)
             if done.returncode != 0:
                 raise SystemExit(done.stderr[-3000:])
@@ -132,6 +142,9 @@ def main() -> int:
         "benchmark's fleet (real tracktable tracks, 10 h of history at 300 s, "
         "`models/cnn_ppo_actor.onnx`), each tree in a fresh process, the two alternating for "
         f"{args.rounds} rounds; each figure is the median over rounds of the round's median. "
+        "Model served: "
+        + " / ".join(sorted({r["model_version"] for tree_runs in runs for r in tree_runs}))
+        + ". "
         f"Before: {args.labels[0]}; after: {args.labels[1]}. 1-minute load average at each "
         "round's start (2 cores, shared): before "
         + ", ".join(f"{x:.1f}" for x in loads[0])
