@@ -38,8 +38,9 @@ fitted parameter (the fit can also pick among :data:`EVIDENCE`), so it cannot ov
 because it grows with how far this vessel has been moving, it carries from one region to another
 better than a table of absolute radii. Where the evidence is missing (under ``min_history_h``
 hours of track: a single fix, a fallback vessel) the table applies, and the conservative bound
-where nothing does. A version-1 sidecar (no ``normalised``) is served exactly as before. Every
-row of radii is made non-decreasing in the horizon.
+where nothing does; the normalised radius is never wider than that bound. A version-1 sidecar
+(no ``normalised``) is served exactly as before. Every row of radii is made non-decreasing in the
+horizon.
 """
 
 from __future__ import annotations
@@ -290,10 +291,10 @@ def radius90_km(
 ) -> FloatArray:
     """``[B, H]`` radii for forecasts ``lat_deg``/``lon_deg`` ``[B, H]`` of one ``method``.
 
-    The normalised radius (format 2) where the method has one and the vessel has its evidence;
-    else cell, then speed row, then the method's overall radius; the conservative bound where
-    the table has no such method, no table is given, or H exceeds the table's horizons. Each row
-    is made non-decreasing in the horizon.
+    The normalised radius (format 2, at most the 30 kn bound) where the method has one and the
+    vessel has its evidence; else cell, then speed row, then the method's overall radius; the
+    conservative bound where the table has no such method, no table is given, or H exceeds the
+    table's horizons. Each row is made non-decreasing in the horizon.
     """
     h = lat_deg.shape[1]
     table = None if calibration is None else calibration.methods.get(method)
@@ -313,7 +314,10 @@ def radius90_km(
     if norm is not None:
         scaled = normalised_radius_km(norm, situation, h)
         ok = np.all(np.isfinite(scaled), axis=1)
-        out[ok] = scaled[ok]
+        if ok.any():
+            # Never wider than the 30 kn bound: a vessel within the limit cannot be farther.
+            bound = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
+            out[ok] = np.minimum(scaled[ok], bound[ok])
     return np.asarray(np.maximum.accumulate(out, axis=1), np.float64)
 
 

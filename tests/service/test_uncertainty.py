@@ -170,3 +170,13 @@ def test_a_format_1_sidecar_loads_and_serves_its_table() -> None:
     # And a format-2 table round-trips through JSON.
     table = _normalised_table()
     assert RadiusCalibration.model_validate_json(table.model_dump_json()) == table
+
+
+def test_the_normalised_radius_never_exceeds_the_30_kn_bound() -> None:
+    table = _normalised_table()
+    table.normalised["cnn-ppo"].quantile = [50.0, 60.0]  # absurdly wide
+    lat, lon = _track([20.0] * 10)
+    s = situation_of(lat, lon, [10])
+    f_lat, f_lon = lat[:, -1:].repeat(2, axis=1), lon[:, -1:].repeat(2, axis=1)
+    r = radius90_km(table, "cnn-ppo", s, f_lat, f_lon, lat[:, -1], lon[:, -1])
+    np.testing.assert_allclose(r[0], MAX_STEP_KM * np.arange(1, 3))  # the points sit at the origin
