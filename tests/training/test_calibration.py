@@ -97,6 +97,9 @@ def test_the_committed_model_carries_its_radius_table() -> None:
     table = ModelCard.load(sidecar_path(DEFAULT_MODEL_PATH)).calibration
     assert table is not None, "calibrate it: python -m training.evaluation.calibration"
     assert {"cnn-ppo", "constant-velocity", "stay-put"} <= set(table.methods)
+    # Format 2: the normalised radius for the model and the fallbacks (vts export writes it).
+    assert table.format_version == 2
+    assert {"cnn-ppo", "constant-velocity", "stay-put"} <= set(table.normalised)
 
 
 def test_calibrate_writes_format_2_on_reach_or_the_sharpest_evidence(windows) -> None:  # type: ignore[no-untyped-def]
