@@ -1,27 +1,32 @@
-"""Coverage of ``radius90_km`` on every leave-one-region-out rotation (reports/calibration.*).
+"""Coverage of ``radius90_km`` in region and on every leave-one-region-out rotation
+(reports/calibration.*), the normalised radius (sidecar format 2) against the old cell table.
 
-    python -m training.evaluation.calibration_report --data var/dataset --out reports/calibration
+    python -m training.evaluation.calibration_report --data var/dataset \
+        --model models/cnn_ppo_actor.onnx --rotations var/m2/rot-final --seeds 0,1,2 \
+        --out reports/calibration
 
-For each tracktable source file S (the rotation "hold S out"):
+In region: the shipped model with its sidecar's calibration (refitted with the current
+:func:`training.evaluation.calibration.calibrate` when the sidecar is format 1), tested on the
+judged replay of the test voyages. For each tracktable source file S (the rotation "hold S out"):
 
-1. the model: the rotation's own model ``ROTATIONS/holdout-S/model-s0/cnn_ppo_actor.onnx`` (from
-   ``training.evaluation.cross_region``, trained without S) when it exists, else the shipped
-   model (then only the table is held out);
-2. the table: the rotation model's sidecar table when it has one (``vts export`` fits it on that
-   run's validation voyages), else :func:`training.evaluation.calibration.calibrate` through the
-   service's own forecasting on the validation windows ``vts train --holdout-source S`` would
-   hold out (voyages of the other two files only), for the model and the kinematic fallbacks;
+1. the model: ``--rotation-model S=PATH``, else ``ROTATIONS/holdout-S/model-s0/cnn_ppo_actor.onnx``
+   (trained without S), else the shipped model (then only the radius is held out);
+2. the radius: always refitted here with the current ``calibrate`` through the service's own
+   forecasting, on the rotation model's own validation windows (its rotation dataset, split and
+   seed: :func:`training.evaluation.calibration.run_validation_windows`), or for the shipped model
+   on those ``vts train --holdout-source S`` would hold out;
 3. the test: the judged replay (:func:`training.evaluation.replay.replay_samples`) of every voyage
    of S: raw reports through the service's window store, the API's forecast
-   (:func:`service.forecasting.forecast_tracks` with that table: the model, or the fallback the
-   service picks by history) at every hourly origin with 10 h behind and 4 h ahead of continuous
-   track, each point compared with the cleaned track at its time.
+   (:func:`service.forecasting.forecast_tracks` with that calibration: the model, or the fallback
+   the service picks) at every hourly origin with 10 h behind and 4 h ahead of continuous track,
+   each point compared with the cleaned track at its time.
 
-Reported per rotation and horizon: coverage (share of true positions within ``radius90_km``) of
-the forecasts as served, the mean radius, and the same for constant velocity and stay-put
-forecast on every sample (the fallbacks' own tables). The bar is 85-95 % at every horizon. With the
-shipped model, only the table is held out (the model saw the training voyages of all three
-files); the report says which model each rotation used.
+Reported per test and horizon, new and old (``RadiusCalibration.table_only``) from the same
+forecasts: coverage (share of true positions within ``radius90_km``) as served, the mean radius,
+the fallbacks' radii on every sample, stopped and moving vessels; the normalised fits; ``--seeds``
+the other seeds' rotation models; the variants of the fit that were tried (:data:`VARIANTS`); a
+simulation of live recalibration (:func:`aci_multiplier`, :func:`live_scale`); and a centre
+recalibrating on its own earlier voyages. The bar is 85-95 % at every horizon.
 """
 
 from __future__ import annotations
