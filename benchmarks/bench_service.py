@@ -215,6 +215,25 @@ def fleet(
     return preload, rows
 
 
+def issue_fleet(
+    segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]], *, stream_reports: int, base_s: int
+) -> tuple[list[Row], list[Row]]:
+    """:func:`fleet` under issue 9's load: 1,000 vessels with 10 h of history, 100 of them
+    reporting every 10 s and the rest every 5 minutes (the one place that load is written)."""
+    return fleet(
+        segments,
+        vessels=1000,
+        fast=100,
+        fast_every_s=10,
+        slow_every_s=300,
+        history_s=36_000,
+        history_vessels=1000,
+        stream_reports=stream_reports,
+        base_s=base_s,
+        mmsi0=FLEET_MMSI0,
+    )
+
+
 @contextmanager
 def redis_server(workdir: Path) -> Iterator[tuple[int, int]]:
     """A private redis-server on a spare loopback port (no persistence)."""
@@ -1046,17 +1065,10 @@ def prepare(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     real_mmsis = (full + [m for m in all_mmsis if m not in set(full)])[:1000]
     segments = long_segments(rows, 12.0)
     now = int(time.time())
-    fleet_pre, fleet_stream = fleet(
+    fleet_pre, fleet_stream = issue_fleet(
         segments,
-        vessels=1000,
-        fast=100,
-        fast_every_s=10,
-        slow_every_s=300,
-        history_s=36_000,
-        history_vessels=1000,
         stream_reports=int(2000 * args.seconds * args.repeats * 1.1),
         base_s=now - 6 * 3600 - 36_000,
-        mmsi0=FLEET_MMSI0,
     )
     uniform_pre, uniform_stream = fleet(
         segments,

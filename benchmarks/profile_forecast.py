@@ -35,8 +35,8 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.bench_service import (  # noqa: E402
     FLEET_MMSI0,
     encode_batches,
-    fleet,
     full_history_vessels,
+    issue_fleet,
     load_reports,
     long_segments,
     resolve_model,
@@ -171,17 +171,8 @@ async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Names
     import service.forecast_cache as fc
 
     segments = long_segments(load_reports(), 12.0)
-    preload, _ = fleet(
-        segments,
-        vessels=1000,
-        fast=100,
-        fast_every_s=10,
-        slow_every_s=300,
-        history_s=36_000,
-        history_vessels=1000,
-        stream_reports=0,
-        base_s=int(time.time()) - 6 * 3600 - 36_000,
-        mmsi0=FLEET_MMSI0,
+    preload, _ = issue_fleet(
+        segments, stream_reports=0, base_s=int(time.time()) - 6 * 3600 - 36_000
     )
     for body in encode_batches(preload, 10_000):
         status, data = await call(app, "POST", "/v1/positions/batch", body)
