@@ -59,8 +59,10 @@ def test_presets_and_strict_json(tmp_path: Path) -> None:
 
 
 def test_balance_sources_oversamples_every_file_to_the_largest(dataset: Dataset) -> None:
-    preset = dataclasses.replace(make_preset("full"), balance_sources=True)
-    plain, _, val, _ = _load_windows(dataset, make_preset("full"))
+    # Without the full preset's window cap (it subsamples after balancing, on large sets only).
+    uncapped = dataclasses.replace(make_preset("full"), max_fit_windows=None)
+    preset = dataclasses.replace(uncapped, balance_sources=True)
+    plain, _, val, _ = _load_windows(dataset, uncapped)
     fit, _, val_b, _ = _load_windows(dataset, preset)
     source_of = dict(dataset.points.select("voyage_idx", "source").unique().iter_rows())
     before = np.unique([source_of[int(v)] for v in plain.voyage_idx], return_counts=True)
