@@ -1,10 +1,20 @@
-"""Hand-built fixes for the pipeline tests."""
+"""Hand-built fixes for the pipeline tests, and the sidecar fields of a test export."""
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
 from training.data.cleaning import Fixes
+
+#: The provenance fields every test export passes (``export_actor(..., **TEST_CARD)``).
+TEST_CARD: dict[str, Any] = {
+    "delta_km": 3.0,
+    "dataset_manifest_hash": "abc",
+    "training": {"preset": "test"},
+    "metrics": {},
+}
 
 
 def make_fixes(

@@ -17,6 +17,7 @@ from service.core.features import FeatureConfig
 from service.core.model_card import ModelCard, sha256_file, sidecar_path
 from service.predictor import OnnxPolicy
 from tests.training.cnn_ppo_data import build_dataset
+from tests.training.helpers import TEST_CARD
 from training.model.export import (
     INPUT_NAME,
     OPSET,
@@ -70,10 +71,7 @@ def test_onnx_runtime_matches_pytorch_on_random_valid_states(
         actor,
         path,
         feature_config=cfg,
-        delta_km=3.0,
-        dataset_manifest_hash="abc",
-        training={"preset": "test"},
-        metrics={},
+        **TEST_CARD,
     )
     model = onnx.load(str(path))
     onnx.checker.check_model(model)

@@ -13,6 +13,7 @@ import torch
 from service.core.features import FeatureConfig, build_features
 from service.core.state import FINE_POINTS, INPUT_NAMES, STATE_NAMES, fine_track
 from tests.training.cnn_ppo_data import build_dataset
+from tests.training.helpers import TEST_CARD
 from training.commands.train import ablated, make_preset
 from training.data.dataset import (
     ORIGIN,
@@ -62,10 +63,7 @@ def test_onnx_runtime_matches_pytorch_for_the_gated_actor(tmp_path: Path) -> Non
         actor,
         path,
         feature_config=CONFIG,
-        delta_km=3.0,
-        dataset_manifest_hash="abc",
-        training={"preset": "test"},
-        metrics={},
+        **TEST_CARD,
     )
     assert card.state_input is not None
     assert [c.name for c in card.state_input.columns] == list(INPUT_NAMES)
@@ -188,10 +186,7 @@ def test_correction_relative_to_speed_leaves_still_vessels_still_and_exports(
         actor,
         path,
         feature_config=CONFIG,
-        delta_km=3.0,
-        dataset_manifest_hash="abc",
-        training={"preset": "test"},
-        metrics={},
+        **TEST_CARD,
     )
     got = gated_onnx_outputs(path, maps, state, priors)
     with torch.no_grad():

@@ -27,6 +27,7 @@ from service.core.traffic_map import C_MAP, CHANNELS, TrafficMap
 from service.forecasting import Method, forecast_tracks
 from service.predictor import OnnxPolicy
 from service.window_store import Track
+from tests.training.helpers import TEST_CARD
 from training.data.dataset import load_dataset
 from training.data.prepare import PrepareConfig, prepare
 from training.data.readers import tracktable_paths
@@ -90,10 +91,7 @@ def map_model(tmp_path_factory: pytest.TempPathFactory) -> tuple[GatedActor, Pat
         actor,
         path,
         feature_config=CONFIG,
-        delta_km=3.0,
-        dataset_manifest_hash="abc",
-        training={"preset": "test"},
-        metrics={},
+        **TEST_CARD,
         traffic_map=ref,
     )
     return actor, path
