@@ -32,6 +32,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service.api.routers import forecasts, health, positions, vessels
 from service.config import Settings, get_settings
 from service.errors import StoreUnavailableError
+from service.metrics import worker_exited
 from service.operations import Operations
 from service.resources import Resources, open_resources
 
@@ -169,6 +170,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                 yield
             finally:
                 del app.state.resources
+                worker_exited()
 
     app = FastAPI(
         title="VTS vessel-trajectory forecasts",

@@ -46,6 +46,8 @@ def _serve(args: argparse.Namespace) -> int:
         except (DatabaseUnavailableError, SchemaError) as exc:
             print(f"vts serve: {exc}", file=sys.stderr)
             return 2
+    if workers > 1:
+        _share_metrics_between_workers()
     uvicorn.run(
         "service.app:create_app",
         factory=True,
@@ -56,6 +58,28 @@ def _serve(args: argparse.Namespace) -> int:
         access_log=False,
     )
     return 0
+
+
+def _share_metrics_between_workers() -> None:
+    """Point prometheus_client's multi-process mode at an empty folder before the workers start,
+    so that ``/metrics`` on any worker sums them all (:mod:`service.metrics`). An operator's own
+    ``PROMETHEUS_MULTIPROC_DIR`` is used (and emptied of old value files); else a fresh one."""
+    import atexit
+    import os
+    import shutil
+    import tempfile
+    from pathlib import Path
+
+    from service.metrics import MULTIPROC_ENV
+
+    own = os.environ.get(MULTIPROC_ENV)
+    folder = Path(own or tempfile.mkdtemp(prefix="vts-metrics-"))
+    if not own:
+        atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    folder.mkdir(parents=True, exist_ok=True)
+    for old in folder.glob("*.db"):
+        old.unlink()
+    os.environ[MULTIPROC_ENV] = str(folder)
 
 
 def build_parser() -> argparse.ArgumentParser:

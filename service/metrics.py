@@ -2,10 +2,18 @@
 
 Each app owns its own :class:`prometheus_client.CollectorRegistry`, so several apps (tests) never
 collide and ``/metrics`` shows exactly this process's series.
+
+With several workers (``vts serve --workers N``) each worker is its own process, so a scrape would
+see only the worker that answered it. ``vts serve`` then sets ``PROMETHEUS_MULTIPROC_DIR``
+(:data:`MULTIPROC_ENV`) before the workers start: prometheus_client keeps every value in a file
+there per process, and :meth:`Metrics.render` sums the counters and histograms of all workers
+(gauges: the largest, or for ``vts_model_loaded`` the smallest, over the live workers), so any
+worker answers for the whole service. :func:`worker_exited` marks a worker's gauges dead.
 """
 
 from __future__ import annotations
 
+import os
 from typing import Final
 
 from prometheus_client import (
@@ -15,7 +23,11 @@ from prometheus_client import (
     Gauge,
     Histogram,
     generate_latest,
+    multiprocess,
 )
+
+#: The environment variable prometheus_client reads for multi-process mode (set by ``vts serve``).
+MULTIPROC_ENV: Final = "PROMETHEUS_MULTIPROC_DIR"
 
 #: Buckets (s) for latencies expected in milliseconds: 0.25 ms .. 2.5 s.
 MS_BUCKETS_S: Final = (
@@ -90,11 +102,13 @@ class Metrics:
             "vts_vessels_tracked",
             "Vessels with a window in the store (heard within the TTL).",
             registry=r,
+            multiprocess_mode="livemax",  # every worker counts the same shared store
         )
         self.model_loaded = Gauge(
             "vts_model_loaded",
             "1 when the ONNX model is loaded, 0 when serving fallbacks only.",
             registry=r,
+            multiprocess_mode="livemin",  # 0 if any live worker serves fallbacks only
         )
         self.store_unavailable = Counter(
             "vts_store_unavailable",
@@ -139,5 +153,16 @@ class Metrics:
         )
 
     def render(self) -> bytes:
-        """The exposition text of every metric on this registry."""
+        """The exposition text of every metric on this registry, or of every worker's where
+        several share ``PROMETHEUS_MULTIPROC_DIR`` (the module docstring)."""
+        if os.environ.get(MULTIPROC_ENV):
+            merged = CollectorRegistry()
+            multiprocess.MultiProcessCollector(merged)  # type: ignore[no-untyped-call]
+            return bytes(generate_latest(merged))
         return bytes(generate_latest(self.registry))
+
+
+def worker_exited() -> None:
+    """Drop this process's live gauges from the merged view (multi-process mode only)."""
+    if os.environ.get(MULTIPROC_ENV):
+        multiprocess.mark_process_dead(os.getpid())  # type: ignore[no-untyped-call]

@@ -108,6 +108,19 @@ def test_two_workers_share_one_redis(tmp_path: Path) -> None:
             status, got = _request(port, f"/v1/vessels/{MMSI}/forecast")
             assert status == 200 and got["origin"]["timestamp"] == later["timestamp"]
         assert log_text().count("loaded from") == 2
+        # /metrics on whichever worker answers counts the requests of both (multi-process mode).
+        for _ in range(4):
+            with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
+                text = r.read().decode()
+            forecasts = sum(
+                float(line.rsplit(" ", 1)[1])
+                for line in text.splitlines()
+                if line.startswith("vts_http_requests_total{")
+                and 'route="/v1/vessels/{mmsi}/forecast"' in line
+                and 'status="200"' in line
+            )
+            assert forecasts == 18, text
+            assert "vts_model_loaded 1.0" in text, text
     finally:
         proc.terminate()
         proc.wait(timeout=30)
