@@ -73,20 +73,37 @@ def random_valid_states(
 ) -> npt.NDArray[np.float32]:
     """``[count, C, N, N]`` states of random tracks (speeds 0-30 kn, turns of any size)."""
     rng = np.random.default_rng(seed)
-    steps = config.history_steps
-    speed = rng.uniform(0.0, config.max_step_km, (count, 1))
+    lat, lon = random_tracks(rng, count, config.history_steps, config.max_step_km, turn_sd=0.4)
+    return build_features(lat, lon, config).maps
+
+
+def random_tracks(
+    rng: np.random.Generator,
+    count: int,
+    moves: int,
+    max_move_km: float,
+    *,
+    turn_sd: float,
+    rest_share: float | None = None,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """``[count, moves + 1]`` random tracks anywhere within 60 deg of the equator: each a speed
+    up to ``max_move_km`` per move (``rest_share`` of them at rest), a random course wandering by
+    ``turn_sd`` rad per move, each move scaled by 0.5-1.2."""
+    speed = rng.uniform(0.0, max_move_km, (count, 1))
+    if rest_share is not None:
+        speed = speed * (rng.random((count, 1)) > rest_share)
     course = rng.uniform(-np.pi, np.pi, (count, 1)) + np.cumsum(
-        rng.normal(0.0, 0.4, (count, steps)), axis=1
+        rng.normal(0.0, turn_sd, (count, moves)), axis=1
     )
-    east = speed * np.sin(course) * rng.uniform(0.5, 1.2, (count, steps))
-    north = speed * np.cos(course) * rng.uniform(0.5, 1.2, (count, steps))
-    lat = np.empty((count, steps + 1))
-    lon = np.empty((count, steps + 1))
+    east = speed * np.sin(course) * rng.uniform(0.5, 1.2, (count, moves))
+    north = speed * np.cos(course) * rng.uniform(0.5, 1.2, (count, moves))
+    lat = np.empty((count, moves + 1))
+    lon = np.empty((count, moves + 1))
     lat[:, 0] = rng.uniform(-60.0, 60.0, count)
     lon[:, 0] = rng.uniform(-180.0, 180.0, count)
-    for k in range(steps):
+    for k in range(moves):
         lat[:, k + 1], lon[:, k + 1] = from_local_km(lat[:, k], lon[:, k], east[:, k], north[:, k])
-    return build_features(lat, lon, config).maps
+    return lat, lon
 
 
 def onnx_session(path: Path, threads: int = 1) -> ort.InferenceSession:
@@ -216,20 +233,14 @@ def random_valid_inputs(
     """``(maps, state, priors)`` of random 10 h fine tracks (0-30 kn, turns, stops), each at a
     random forecast step: the inputs the service builds."""
     rng = np.random.default_rng(seed)
-    n = FINE_POINTS - 1
-    speed = rng.uniform(0.0, config.max_step_km / FINE_PER_HOUR, (count, 1))
-    speed = speed * (rng.random((count, 1)) > 0.2)  # some at rest
-    course = rng.uniform(-np.pi, np.pi, (count, 1)) + np.cumsum(
-        rng.normal(0.0, 0.1, (count, n)), axis=1
+    lat, lon = random_tracks(
+        rng,
+        count,
+        FINE_POINTS - 1,
+        config.max_step_km / FINE_PER_HOUR,
+        turn_sd=0.1,
+        rest_share=0.2,  # some at rest
     )
-    east = speed * np.sin(course) * rng.uniform(0.5, 1.2, (count, n))
-    north = speed * np.cos(course) * rng.uniform(0.5, 1.2, (count, n))
-    lat = np.empty((count, n + 1))
-    lon = np.empty((count, n + 1))
-    lat[:, 0] = rng.uniform(-60.0, 60.0, count)
-    lon[:, 0] = rng.uniform(-180.0, 180.0, count)
-    for k in range(n):
-        lat[:, k + 1], lon[:, k + 1] = from_local_km(lat[:, k], lon[:, k], east[:, k], north[:, k])
     batch = build_features(lat[:, ::FINE_PER_HOUR], lon[:, ::FINE_PER_HOUR], config)
     sog = np.where(rng.random(count) < 0.5, rng.uniform(0, 30, count), np.nan)
     cog = rng.uniform(0, 360, count)
