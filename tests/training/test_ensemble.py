@@ -1,5 +1,6 @@
-"""Seed ensemble of gated CNN-PPO actors: one ONNX graph whose move is the mean of the members'
-moves; ``vts train --ensemble K``, ``vts export`` with several ``--run``, and the service."""
+"""Seed ensemble of gated CNN-PPO actors: one ONNX graph whose move is the median (or mean) of the
+members' moves; ``vts train --ensemble K`` (a common validation split, each member early-stopping
+on its own), ``vts export`` with several ``--run``, and the service."""
 
 from __future__ import annotations
 
@@ -25,7 +26,13 @@ from service.predictor import OnnxPolicy
 from service.window_store import Track
 from tests.service.test_api_forecasts import MMSI, ingest, reports
 from tests.training.cnn_ppo_data import build_dataset
-from training.model.ensemble import EnsembleActor, ensemble_spec, load_ensemble
+from training.model.ensemble import (
+    COMBINES,
+    EnsembleActor,
+    combine_key,
+    ensemble_spec,
+    load_ensemble,
+)
 from training.model.export import (
     OPSET,
     export_gated_actor,
@@ -74,10 +81,13 @@ def _export(actor: GatedActor | EnsembleActor, path: Path, **kw: object) -> Mode
     )
 
 
-def test_ensemble_onnx_is_the_mean_of_the_members_pytorch_moves(tmp_path: Path) -> None:
+@pytest.mark.parametrize("combine", ["median", "mean"])
+def test_ensemble_onnx_is_the_median_or_mean_of_the_members_pytorch_moves(
+    tmp_path: Path, combine: str
+) -> None:
     members = [_member(s) for s in (0, 1, 2)]
     path = tmp_path / "ens" / "cnn_ppo_actor.onnx"
-    card = _export(EnsembleActor(members), path)
+    card = _export(EnsembleActor(members, combine), path)
     model = onnx.load(str(path))
     assert model.opset_import[0].version == OPSET == card.opset
     assert [i.name for i in model.graph.input] == ["features", "state", "priors_km"]
@@ -89,10 +99,35 @@ def test_ensemble_onnx_is_the_mean_of_the_members_pytorch_moves(tmp_path: Path) 
         feeds = [torch.from_numpy(a) for a in (maps, state, priors)]
         with torch.no_grad():
             moves = np.stack([m(*feeds).numpy() for m in members])
-        want = moves.mean(axis=0)
+        want = np.median(moves, axis=0) if combine == "median" else moves.mean(axis=0)
         assert got.shape == (batch, 2)
-        assert np.abs(moves - want).max() > 0.1  # the members disagree: the mean is not trivial
+        assert np.abs(moves - want).max() > 0.1  # the members disagree: not trivial
         np.testing.assert_allclose(got, want, atol=1e-4, rtol=0)
+
+
+def test_the_median_ignores_one_outlying_member() -> None:
+    """Two members that agree and one far off: the median is between the two, the mean is not."""
+    members = [_member(s) for s in (0, 0, 1)]
+    maps, state, priors = random_valid_inputs(CONFIG, 32, seed=5)
+    feeds = [torch.from_numpy(a) for a in (maps, state, priors)]
+    with torch.no_grad():
+        agreed = members[0](*feeds).numpy()
+        median = EnsembleActor(members, "median")(*feeds).numpy()
+        mean = EnsembleActor(members, "mean")(*feeds).numpy()
+        outlier = members[2](*feeds).numpy()
+    np.testing.assert_allclose(median, agreed, atol=1e-6)
+    np.testing.assert_allclose(mean, (2 * agreed + outlier) / 3, atol=1e-5)
+    even = EnsembleActor(members[1:], "median")  # two members: the mean of the middle two
+    with torch.no_grad():
+        np.testing.assert_allclose(even(*feeds).numpy(), (agreed + outlier) / 2, atol=1e-5)
+
+
+def test_combine_keys_read_old_and_new_descriptions() -> None:
+    assert combine_key("median") == "median" and combine_key(COMBINES["median"]) == "median"
+    assert combine_key("mean of the members' moves (km, per forecast step)") == "mean"
+    assert combine_key(None) == "mean"  # an ensemble log from before the median
+    with pytest.raises(SystemExit, match="unknown ensemble combination"):
+        combine_key("max")
 
 
 def test_one_member_export_is_unchanged(tmp_path: Path) -> None:
@@ -142,15 +177,29 @@ def test_vts_train_ensemble_writes_members_and_the_ensemble_scores(
     assert log["ensemble"]["members"] == ["member-0", "member-1"]
     members = [json.loads((run / f"member-{i}" / "train_log.json").read_text()) for i in (0, 1)]
     assert [m["seed"] for m in members] == [4, 5]
-    # one validation split for all members: the ensemble's validation voyages are held out by all
-    assert {m["split"]["validation_seed"] for m in members} == {4}
-    assert members[0]["dataset"] == members[1]["dataset"] == log["dataset"]
+    assert log["ensemble"]["combine"] == COMBINES["median"]
+    # the common validation split (seed 4) is held out by every member; each member early-stops
+    # on voyages of its own, drawn with its seed from the rest
+    assert log["ensemble"]["validation_seed"] == 4
+    assert [m["split"]["validation_seed"] for m in members] == [4, 5]
+    assert {m["split"]["ensemble_validation_seed"] for m in members} == {4}
+    own = [m["split"]["member_validation"] for m in members]
+    assert [o["seed"] for o in own] == [4, 5] and all(o["n_val_windows"] > 0 for o in own)
+    for m, o in zip(members, own, strict=True):
+        assert m["dataset"]["n_fit_windows"] == o["n_fit_windows"]
+        assert m["dataset"]["n_val_windows"] == o["n_val_windows"]
+        # a member fits and early-stops only on the ensemble's fit windows
+        assert o["n_fit_windows"] + o["n_val_windows"] <= log["dataset"]["n_fit_windows"]
+    assert members[0]["dataset"]["n_test_windows"] == log["dataset"]["n_test_windows"]
     assert log["delta_km"] == pytest.approx(np.mean([m["delta_km"] for m in members]))
     for name in ("validation", "test"):
         block = log[name]
         assert len(block["cnn_ppo"]["rmse_km"]) == 4 and len(block["members"]) == 2
-        assert block["members"][1] == members[1][name]["cnn_ppo"]
         assert len(block["cnn_ppo_over_best_baseline"]) == 4
+    # the same test windows: each member's score there is the one in its own log
+    for i in (0, 1):
+        got, want = log["test"]["members"][i]["rmse_km"], members[i]["test"]["cnn_ppo"]["rmse_km"]
+        np.testing.assert_allclose(got, want, rtol=1e-6)
     times = log["training_time_s"]
     assert len(times["members"]) == 2 and times["total"] >= sum(times["members"])
 
@@ -249,3 +298,25 @@ def test_member_presets_cut_ppo_only_in_an_ensemble() -> None:
     assert third.seed == full.seed + 2 and third.ppo.total_updates == full.member_ppo_updates
     reduced = preset_for("reduced", 0)  # the rotations' reduced budget is never raised
     assert member_preset(reduced, 1, 3).ppo.total_updates == reduced.ppo.total_updates <= 20
+
+
+def test_member_data_holds_out_the_common_split_and_draws_its_own(
+    ensemble_run: tuple[Path, Path],
+) -> None:
+    from training.commands.train import make_preset, member_data, prepare_gated_data
+
+    ds_root, _ = ensemble_run
+    preset = make_preset("smoke")
+    prepared = prepare_gated_data(ds_root, preset, None, "voyage")
+    common = set(np.unique(prepared.val.voyage_idx).tolist())
+    fit = set(np.unique(prepared.fit.voyage_idx).tolist())
+    own = [member_data(prepared, preset, seed) for seed in (preset.seed, preset.seed + 1)]
+    for m in own:
+        m_fit = set(np.unique(m.fit.voyage_idx).tolist())
+        m_val = set(np.unique(m.val.voyage_idx).tolist())
+        assert m_val and m_fit and not m_val & m_fit  # voyage-level: no window of both
+        assert not (m_fit | m_val) & common and (m_fit | m_val) <= fit
+        assert len(m.fit_s) == len(m.fit) and len(m.val_s) == len(m.val)
+        assert m.test is prepared.test
+    # different seeds, different early-stopping voyages
+    assert set(own[0].val.voyage_idx.tolist()) != set(own[1].val.voyage_idx.tolist())

@@ -5,7 +5,9 @@
 
 A seed ensemble (:mod:`training.model.ensemble`): several ``--run`` folders of gated runs, or one
 folder of ``vts train --ensemble K`` (its ``member-<i>/``), export as ONE graph whose move is the
-mean of the members' moves (same inputs and output as one actor); the sidecar's ``ensemble``
+median of the members' moves per coordinate (``--combine mean``: their mean; an ensemble run
+keeps the combination its train log names), same inputs and output as one actor; the
+sidecar's ``ensemble``
 block names the members (run folder, seed, sha256 of their train_log.json), and the
 ``radius90_km`` table is fitted on the ensemble's own forecasts. One ``--run`` of a single run
 exports as before.
@@ -57,6 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         default=None,
         help="dataset for the radius90_km calibration (default: the run's dataset root)",
+    )
+    parser.add_argument(
+        "--combine",
+        choices=("median", "mean"),
+        default=None,
+        help="how a seed ensemble combines its members' moves (default: what the ensemble run's "
+        "train log says, else median)",
     )
 
 
@@ -124,7 +133,9 @@ def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts export``."""
     runs: list[Path] = args.run or [Path("var/run")]
     if len(runs) > 1 or member_runs(runs[0]):
-        card = export_ensemble(runs, args.out, checkpoint=args.checkpoint, data=args.data)
+        card = export_ensemble(
+            runs, args.out, checkpoint=args.checkpoint, data=args.data, combine=args.combine
+        )
     else:
         card = export_run(runs[0], args.out, checkpoint=args.checkpoint, data=args.data)
     onnx_path = args.out / MODEL_FILE
@@ -148,12 +159,24 @@ def _metrics(log: dict[str, Any]) -> dict[str, Any]:
 
 
 def export_ensemble(
-    runs: list[Path], out: Path, *, checkpoint: str = "actor.pt", data: Path | None = None
+    runs: list[Path],
+    out: Path,
+    *,
+    checkpoint: str = "actor.pt",
+    data: Path | None = None,
+    combine: str | None = None,
 ) -> ModelCard:
-    """One graph whose move is the mean of the members' (:mod:`training.model.ensemble`), from
-    a ``vts train --ensemble K`` folder (``runs == [folder]``) or from several gated run folders;
-    the ``radius90_km`` table is fitted on the exported ensemble's own forecasts."""
-    from training.model.ensemble import ensemble_spec, load_ensemble
+    """One graph whose move is the median (or mean) of the members' moves
+    (:mod:`training.model.ensemble`), from a ``vts train --ensemble K`` folder (``runs ==
+    [folder]``) or from several gated run folders; the ``radius90_km`` table is fitted on the
+    exported ensemble's own forecasts. ``combine``: a ``COMBINES`` key; None: the ensemble
+    run's own (its train log), else the default (median)."""
+    from training.model.ensemble import (
+        DEFAULT_COMBINE,
+        combine_key,
+        ensemble_spec,
+        load_ensemble,
+    )
 
     source: Path | None = None
     if len(runs) == 1:
@@ -167,7 +190,10 @@ def export_ensemble(
                     f"vts export: {r} is an ensemble run; pass it alone, or its member folders"
                 )
         members_dirs = list(runs)
-    ensemble, members = load_ensemble(members_dirs, checkpoint)
+    if combine is None:
+        block = log.get("ensemble") if source is not None else None
+        combine = combine_key(block.get("combine")) if block else DEFAULT_COMBINE
+    ensemble, members = load_ensemble(members_dirs, checkpoint, combine)
     logs = [m.log for m in members]
     for key in ("preset", "holdout_source"):
         if len({json.dumps(lg.get(key)) for lg in logs}) > 1:
@@ -206,7 +232,7 @@ def export_ensemble(
         dataset_manifest_hash=hashes.pop(),
         training=summary,
         metrics=metrics,
-        ensemble=ensemble_spec(members, None if source is None else str(source)),
+        ensemble=ensemble_spec(members, None if source is None else str(source), combine),
     )
     return add_calibration(onnx_path, log, data)
 

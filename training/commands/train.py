@@ -53,17 +53,23 @@ Files in ``--out``: ``actor.pt`` (the CNN-PPO actor, :func:`training.model.netwo
 
 Seed ensemble (``--ensemble K``, the full preset's default K = 3; K = 1 is the single model
 above): K gated CNN-PPO members, seeds SEED..SEED+K-1 (each a full warm start + PPO with
-``Preset.member_ppo_updates`` PPO updates), all on the validation split of SEED, each in
-``OUT/member-<i>/`` with its own ``actor.pt`` and ``train_log.json`` (as above; ``split`` also
-holds ``validation_seed``). ``OUT/train_log.json`` then holds the keys above that describe the data
-and configuration (from the members, who share them), and:
-- ``ensemble``: ``k``, ``seeds``, ``members`` (folder names), ``combine``, ``validation_seed``;
+``Preset.member_ppo_updates`` PPO updates), each in ``OUT/member-<i>/`` with its own
+``actor.pt`` and ``train_log.json`` (as above). The validation voyages of SEED are held out by
+every member: the ensemble is scored and its radius calibrated on them. Each member early-stops
+on validation voyages of its own, ``val_fraction`` of the remaining training voyages drawn with
+the member's seed (:func:`member_data`), and fits on the rest, so that one unlucky split steers
+one member, not all (its log's ``split`` holds ``validation_seed`` = its own and
+``ensemble_validation_seed``). ``OUT/train_log.json`` then holds the keys above that describe the
+data and configuration (from the members, who share them), and:
+- ``ensemble``: ``k``, ``seeds``, ``members`` (folder names), ``combine`` (what the sidecar says,
+  :data:`training.model.ensemble.COMBINES`), ``validation_seed`` (the common split's),
+  ``member_validation_seeds``;
 - ``delta_km``: the members' mean (``delta_km_members``: each); ``network_params``: the sum
   (``network_params_per_member``); ``ppo``: ``best_update`` (per member), ``env_steps``,
   ``train_time_s``, and member 0's ``reward_curve`` and ``validation`` (``curves_of``);
   ``checkpoints``: ``members``; ``notes`` (the PPO cut, the shared split);
-- ``validation`` and ``test``: ``cnn_ppo`` = the ensemble (mean of the members' moves),
-  ``members`` (each member's ``cnn_ppo`` summary), the three priors,
+- ``validation`` and ``test``: ``cnn_ppo`` = the ensemble (median of the members' moves),
+  ``members`` (each member's ``cnn_ppo`` summary on the same windows), the three priors,
   ``cnn_ppo_over_best_baseline`` and ``members_over_best_baseline``; ``test.shipped_generic``
   and ``retraining_vs_shipped_generic`` for the ensemble;
 - ``training_time_s``: ``data``, ``supervised``, ``cnn_ppo``, ``cnn_ppo_total`` (sums over the
@@ -1266,6 +1272,39 @@ def member_preset(preset: Preset, index: int, k: int) -> Preset:
     return dataclasses.replace(preset, seed=preset.seed + index, ppo=ppo)
 
 
+def member_data(prepared: GatedData, preset: Preset, seed: int) -> GatedData:
+    """An ensemble member's own data: early-stopping voyages (``preset.val_fraction`` of the
+    voyages of ``prepared.fit``, drawn with ``seed``, at most ``preset.max_val_windows``
+    windows) and the rest of ``prepared.fit`` to fit on; the test windows and the split
+    description are ``prepared``'s. ``prepared.val`` (the common split) stays unseen."""
+    fit_mask, val_mask = split_validation(prepared.fit, preset.val_fraction, seed)
+    fit_idx, val_idx = np.flatnonzero(fit_mask), np.flatnonzero(val_mask)
+    if val_idx.size > preset.max_val_windows:
+        rng = np.random.default_rng(seed)
+        val_idx = np.sort(rng.choice(val_idx, preset.max_val_windows, replace=False))
+    info = {
+        **prepared.split_info,
+        "ensemble_validation_seed": prepared.split_seed,
+        "member_validation": {
+            "seed": seed,
+            "n_fit_windows": int(fit_idx.size),
+            "n_val_windows": int(val_idx.size),
+            "n_val_voyages": int(np.unique(prepared.fit.voyage_idx[val_idx]).size),
+        },
+    }
+    return GatedData(
+        prepared.ds,
+        prepared.fit.subset(fit_idx),
+        prepared.fit.subset(val_idx),
+        prepared.test,
+        prepared.fit_s.subset(fit_idx),
+        prepared.fit_s.subset(val_idx),
+        prepared.test_s,
+        info,
+        seed,
+    )
+
+
 def run_gated_ensemble(
     data: Path,
     out: Path,
@@ -1276,15 +1315,19 @@ def run_gated_ensemble(
     holdout_source: str | None = None,
     split: str = "voyage",
     ablate: Sequence[str] = (),
+    combine: str | None = None,
 ) -> dict[str, Any]:
     """``vts train --ensemble K``: ``k`` gated CNN-PPO members (seeds ``preset.seed`` ..
-    ``preset.seed + k - 1``, each a full warm start + PPO run into ``out/member-<i>/``) on one
-    validation split (drawn with ``preset.seed``), then the ensemble (mean of the members' moves)
-    scored on validation and test; writes ``out/train_log.json`` (the module docstring)."""
-    from training.model.ensemble import COMBINE, MEMBER_DIR, EnsembleActor
+    ``preset.seed + k - 1``, each a full warm start + PPO run into ``out/member-<i>/``, each
+    early-stopping on validation voyages of its own, :func:`member_data`), then the ensemble
+    (``combine`` of the members' moves, default median) scored on the common validation voyages
+    (drawn with ``preset.seed``, held out by every member) and on test; writes
+    ``out/train_log.json`` (the module docstring)."""
+    from training.model.ensemble import COMBINES, DEFAULT_COMBINE, MEMBER_DIR, EnsembleActor
     from training.model.networks import load_gated_actor
 
     assert k >= 2, "an ensemble has at least two members (k = 1 is run_gated_training)"
+    combine = combine or DEFAULT_COMBINE
     t_start = time.perf_counter()
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
@@ -1295,7 +1338,11 @@ def run_gated_ensemble(
     logs: list[dict[str, Any]] = []
     for i, name in enumerate(names):
         member = member_preset(preset, i, k)
-        _log(f"ensemble member {i + 1}/{k}: seed {member.seed}, {member.ppo.total_updates} updates")
+        own = member_data(prepared, preset, member.seed)
+        _log(
+            f"ensemble member {i + 1}/{k}: seed {member.seed}, {member.ppo.total_updates} "
+            f"updates, {len(own.fit)} fit / {len(own.val)} own validation windows"
+        )
         logs.append(
             run_gated_training(
                 data,
@@ -1305,17 +1352,18 @@ def run_gated_ensemble(
                 holdout_source=holdout_source,
                 split=split,
                 ablate=ablate,
-                prepared=prepared,
+                prepared=own,
                 compare_generic=False,
             )
         )
         _log(
             f"ensemble member {i + 1}/{k}: {logs[-1]['training_time_s']['total']:.0f} s, "
-            f"validation RMSE 1..4 h "
+            f"own validation RMSE 1..4 h "
             f"{[round(x, 3) for x in logs[-1]['validation']['cnn_ppo']['rmse_km']]}"
         )
     t_score = time.perf_counter()
-    ensemble = EnsembleActor([load_gated_actor(out / n / "actor.pt")[0] for n in names]).eval()
+    actors = [load_gated_actor(out / n / "actor.pt")[0] for n in names]
+    ensemble = EnsembleActor(actors, combine).eval()
     first = logs[0]
     log: dict[str, Any] = {
         "preset": preset.name,
@@ -1324,8 +1372,9 @@ def run_gated_ensemble(
             "k": k,
             "seeds": [lg["seed"] for lg in logs],
             "members": names,
-            "combine": COMBINE,
+            "combine": COMBINES[combine],
             "validation_seed": prepared.split_seed,
+            "member_validation_seeds": [lg["seed"] for lg in logs],
         },
         "created_at": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
         "code_revision": code_revision(),
@@ -1334,7 +1383,14 @@ def run_gated_ensemble(
         "holdout_source": holdout_source,
         "split": prepared.split_info,
         "ablate": list(ablate),
-        "dataset": first["dataset"],
+        "dataset": {
+            **first["dataset"],
+            "n_fit_windows": len(prepared.fit),
+            "n_val_windows": len(prepared.val),
+            "n_fit_voyages": int(np.unique(prepared.fit.voyage_idx).size),
+            "n_val_voyages": int(np.unique(prepared.val.voyage_idx).size),
+            "members": [lg["split"]["member_validation"] for lg in logs],
+        },
         "feature_config": first["feature_config"],
         "gated_config": first["gated_config"],
         "state_names": first["state_names"],
@@ -1357,8 +1413,10 @@ def run_gated_ensemble(
         "checkpoints": {"members": [f"{n}/actor.pt" for n in names]},
         "notes": {
             **preset.notes,
-            "ensemble": f"{k} members, {COMBINE}; one validation split (seed "
-            f"{prepared.split_seed}) for all; delta_km is the members' mean",
+            "ensemble": f"{k} members, {COMBINES[combine]}; each member early-stops on "
+            "validation voyages of its own (drawn with its seed from the training voyages); the "
+            f"common validation voyages (seed {prepared.split_seed}) are held out by all and "
+            "score the ensemble; delta_km is the members' mean",
         },
     }
     if first["ppo_config"]["total_updates"] != preset.ppo.total_updates:
@@ -1371,6 +1429,14 @@ def run_gated_ensemble(
         ("validation", prepared.val, prepared.val_s),
         ("test", prepared.test, prepared.test_s),
     ):
+        members = [
+            summarise_errors(
+                gated_horizon_errors_km(
+                    GatedTorchPolicy(a), windows, states, feature, MAX_HORIZON_H
+                )
+            )
+            for a in actors
+        ]
         block: dict[str, Any] = {
             "cnn_ppo": summarise_errors(
                 gated_horizon_errors_km(
@@ -1381,8 +1447,8 @@ def run_gated_ensemble(
                     MAX_HORIZON_H,
                 )
             ),
-            "members": [lg[name]["cnn_ppo"] for lg in logs],
-            **{b: first[name][b] for b in ("constant_velocity", "dead_reckoning", "stay_put")},
+            "members": members,
+            **_gated_baselines(windows, states, feature),
         }
         base = {b: block[b] for b in ("constant_velocity", "dead_reckoning", "stay_put")}
         block["cnn_ppo_over_best_baseline"] = _ratios(block["cnn_ppo"], base)

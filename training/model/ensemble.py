@@ -1,11 +1,14 @@
 """A seed ensemble of gated CNN-PPO actors, served as one ONNX graph.
 
 Each member is a full CNN-PPO (:mod:`training.model.gated` warm start, then PPO) trained with its
-own seed; the ensemble's move for one hour is the mean of the members' moves
-(:class:`EnsembleActor`). The exported graph has the three inputs and the output of a single gated
-actor (``features``, ``state``, ``priors_km`` -> ``action_km``), so the service loads it as it
-loads one actor; the sidecar's ``ensemble`` block (:class:`service.core.model_card.EnsembleSpec`)
-names the members.
+own seed; the ensemble's move for one hour is, per coordinate, the median of the members' moves
+(:class:`EnsembleActor`; ``combine="mean"`` gives their mean, the combination of ensembles
+exported before the median). The median is what ships: one member whose gate collapsed to
+stay-put (it happens on some validation splits, ``reports/cnn-ppo-cross-region.md``) moves a
+3-member median by nothing where the other two agree, and a mean by a third of its error. The
+exported graph has the three inputs and the output of a single gated actor (``features``,
+``state``, ``priors_km`` -> ``action_km``), so the service loads it as it loads one actor; the
+sidecar's ``ensemble`` block (:class:`service.core.model_card.EnsembleSpec`) names the members.
 
 Members come from run folders of ``vts train`` (each with ``actor.pt`` and ``train_log.json``):
 a folder of ``vts train --ensemble K`` holds its members in ``member-<i>/``
@@ -29,19 +32,41 @@ from training.model.networks import GatedActor, GatedConfig, load_gated_actor
 
 #: Folder name of member ``i`` inside a ``vts train --ensemble K`` run folder.
 MEMBER_DIR = "member-{i}"
-#: What the sidecar says the ensemble does with its members.
-COMBINE = "mean of the members' moves (km, per forecast step)"
+#: How an ensemble combines its members' moves: key -> what the sidecar says it does.
+COMBINES = {
+    "median": "median of the members' moves (km, per coordinate, per forecast step)",
+    "mean": "mean of the members' moves (km, per forecast step)",
+}
+#: The combination of ``vts train --ensemble K`` and ``vts export`` unless told otherwise.
+DEFAULT_COMBINE = "median"
+
+
+def combine_key(text: str | None) -> str:
+    """The :data:`COMBINES` key of ``text`` (a key, or the description a train log or sidecar
+    holds; an ensemble whose log says nothing was a mean, the only combination before the
+    median)."""
+    if text is None:
+        return "mean"
+    for key, description in COMBINES.items():
+        if text in (key, description):
+            return key
+    if text.startswith("mean"):  # the first ensembles' description
+        return "mean"
+    raise SystemExit(f"unknown ensemble combination {text!r}; have {sorted(COMBINES)}")
 
 
 class EnsembleActor(nn.Module):
-    """``K`` gated actors whose deterministic move is the mean of theirs.
+    """``K`` gated actors whose deterministic move is the median (or mean) of theirs.
 
     ``config`` is the first member's :class:`GatedConfig`; all members must take the same
-    inputs (raster channels, grid, state width, priors)."""
+    inputs (raster channels, grid, state width, priors). ``combine``: a :data:`COMBINES` key;
+    the median of an even number of moves is the mean of the middle two."""
 
-    def __init__(self, members: Sequence[GatedActor]) -> None:
+    def __init__(self, members: Sequence[GatedActor], combine: str = DEFAULT_COMBINE) -> None:
         super().__init__()
         assert members, "an ensemble needs at least one member"
+        assert combine in COMBINES, f"unknown combination {combine!r}"
+        self.combine = combine
         first = members[0].config
         for m in members[1:]:
             c = m.config
@@ -71,8 +96,14 @@ class EnsembleActor(nn.Module):
     def move(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
     ) -> torch.Tensor:
-        """``[B, 2]`` the mean of the members' moves."""
-        return self.member_moves(maps, state, priors_km).mean(dim=0)
+        """``[B, 2]`` the median (or mean) of the members' moves, per coordinate."""
+        moves = self.member_moves(maps, state, priors_km)
+        if self.combine == "mean":
+            return moves.mean(dim=0)
+        k = moves.shape[0]
+        ordered = torch.sort(moves, dim=0).values  # exports as TopK
+        lo, hi = (k - 1) // 2, k // 2
+        return 0.5 * (ordered[lo] + ordered[hi])
 
     def forward(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
@@ -125,9 +156,10 @@ def load_member(run: Path, checkpoint: str = "actor.pt") -> LoadedMember:
 
 
 def load_ensemble(
-    runs: Sequence[Path], checkpoint: str = "actor.pt"
+    runs: Sequence[Path], checkpoint: str = "actor.pt", combine: str = DEFAULT_COMBINE
 ) -> tuple[EnsembleActor, list[LoadedMember]]:
-    """The ensemble of the gated actors in ``runs`` (each a member's run folder).
+    """The ensemble of the gated actors in ``runs`` (each a member's run folder), combined by
+    ``combine`` (a :data:`COMBINES` key).
 
     Raises:
         SystemExit: the members disagree on features, state columns or map input.
@@ -143,9 +175,11 @@ def load_ensemble(
                 )
         if bool(m.log.get("traffic_map")) or bool(first.log.get("traffic_map")):
             raise SystemExit("vts export: an ensemble of --traffic-map runs is not supported")
-    return EnsembleActor([m.actor for m in members]), members
+    return EnsembleActor([m.actor for m in members], combine), members
 
 
-def ensemble_spec(members: Sequence[LoadedMember], source: str | None = None) -> EnsembleSpec:
+def ensemble_spec(
+    members: Sequence[LoadedMember], source: str | None = None, combine: str = DEFAULT_COMBINE
+) -> EnsembleSpec:
     """The sidecar's ``ensemble`` block."""
-    return EnsembleSpec(combine=COMBINE, members=[m.spec for m in members], source=source)
+    return EnsembleSpec(combine=COMBINES[combine], members=[m.spec for m in members], source=source)
