@@ -320,3 +320,25 @@ def test_member_data_holds_out_the_common_split_and_draws_its_own(
         assert m.test is prepared.test
     # different seeds, different early-stopping voyages
     assert set(own[0].val.voyage_idx.tolist()) != set(own[1].val.voyage_idx.tolist())
+
+
+def test_vts_train_ensemble_with_shared_member_validation(
+    ensemble_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """``--member-validation shared`` (the ensembles before per-member splits): every member
+    early-stops on the common validation voyages and fits on every training window."""
+    ds_root, _ = ensemble_run
+    run = tmp_path / "shared"
+    log = _train_smoke(
+        ds_root, run, "--ensemble", "2", "--seed", "4", "--member-validation", "shared"
+    )
+    members = [json.loads((run / f"member-{i}" / "train_log.json").read_text()) for i in (0, 1)]
+    ensemble = log["ensemble"]
+    assert isinstance(ensemble, dict) and ensemble["member_validation"] == "shared"
+    assert ensemble["member_validation_seeds"] == [4, 4]
+    dataset = log["dataset"]
+    assert isinstance(dataset, dict)
+    for m in members:
+        assert m["split"]["validation_seed"] == 4 and "member_validation" not in m["split"]
+        assert m["dataset"]["n_fit_windows"] == dataset["n_fit_windows"]
+        assert m["dataset"]["n_val_windows"] == dataset["n_val_windows"]

@@ -323,8 +323,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         metavar="K",
         help="seed ensemble: K gated CNN-PPO members (seeds SEED..SEED+K-1) into OUT/member-<i>/, "
-        "exported as one graph whose move is the members' mean (default: the preset's; 1 = one "
+        "exported as one graph whose move is the members' median (default: the preset's; 1 = one "
         "model in OUT, as before)",
+    )
+    parser.add_argument(
+        "--member-validation",
+        choices=("own", "shared"),
+        default="own",
+        help="what an ensemble member early-stops on: validation voyages of its own carved out of "
+        "the training voyages (default), or the common validation voyages (the ensembles before; "
+        "each member then fits on every training voyage)",
     )
     parser.add_argument(
         "--skip-ablations", action="store_true", help="train the main model only (development)"
@@ -1316,17 +1324,21 @@ def run_gated_ensemble(
     split: str = "voyage",
     ablate: Sequence[str] = (),
     combine: str | None = None,
+    member_validation: str = "own",
 ) -> dict[str, Any]:
     """``vts train --ensemble K``: ``k`` gated CNN-PPO members (seeds ``preset.seed`` ..
     ``preset.seed + k - 1``, each a full warm start + PPO run into ``out/member-<i>/``, each
     early-stopping on validation voyages of its own, :func:`member_data`), then the ensemble
     (``combine`` of the members' moves, default median) scored on the common validation voyages
     (drawn with ``preset.seed``, held out by every member) and on test; writes
-    ``out/train_log.json`` (the module docstring)."""
+    ``out/train_log.json`` (the module docstring). ``member_validation="shared"``: every member
+    early-stops on the common validation voyages and fits on all of ``prepared.fit`` (the
+    ensembles before per-member splits; kept to measure what the split buys)."""
     from training.model.ensemble import COMBINES, DEFAULT_COMBINE, MEMBER_DIR, EnsembleActor
     from training.model.networks import load_gated_actor
 
     assert k >= 2, "an ensemble has at least two members (k = 1 is run_gated_training)"
+    assert member_validation in ("own", "shared"), member_validation
     combine = combine or DEFAULT_COMBINE
     t_start = time.perf_counter()
     torch.set_num_threads(threads)
@@ -1338,7 +1350,7 @@ def run_gated_ensemble(
     logs: list[dict[str, Any]] = []
     for i, name in enumerate(names):
         member = member_preset(preset, i, k)
-        own = member_data(prepared, preset, member.seed)
+        own = member_data(prepared, preset, member.seed) if member_validation == "own" else prepared
         _log(
             f"ensemble member {i + 1}/{k}: seed {member.seed}, {member.ppo.total_updates} "
             f"updates, {len(own.fit)} fit / {len(own.val)} own validation windows"
@@ -1374,7 +1386,8 @@ def run_gated_ensemble(
             "members": names,
             "combine": COMBINES[combine],
             "validation_seed": prepared.split_seed,
-            "member_validation_seeds": [lg["seed"] for lg in logs],
+            "member_validation": member_validation,
+            "member_validation_seeds": [lg["split"]["validation_seed"] for lg in logs],
         },
         "created_at": dt.datetime.now(dt.UTC).replace(microsecond=0).isoformat(),
         "code_revision": code_revision(),
@@ -1389,7 +1402,7 @@ def run_gated_ensemble(
             "n_val_windows": len(prepared.val),
             "n_fit_voyages": int(np.unique(prepared.fit.voyage_idx).size),
             "n_val_voyages": int(np.unique(prepared.val.voyage_idx).size),
-            "members": [lg["split"]["member_validation"] for lg in logs],
+            "members": [lg["split"].get("member_validation") for lg in logs],
         },
         "feature_config": first["feature_config"],
         "gated_config": first["gated_config"],
@@ -1413,10 +1426,15 @@ def run_gated_ensemble(
         "checkpoints": {"members": [f"{n}/actor.pt" for n in names]},
         "notes": {
             **preset.notes,
-            "ensemble": f"{k} members, {COMBINES[combine]}; each member early-stops on "
-            "validation voyages of its own (drawn with its seed from the training voyages); the "
-            f"common validation voyages (seed {prepared.split_seed}) are held out by all and "
-            "score the ensemble; delta_km is the members' mean",
+            "ensemble": f"{k} members, {COMBINES[combine]}; "
+            + (
+                "each member early-stops on validation voyages of its own (drawn with its seed "
+                "from the training voyages); "
+                if member_validation == "own"
+                else "every member early-stops on the common validation voyages; "
+            )
+            + f"the common validation voyages (seed {prepared.split_seed}) are held out by all "
+            "and score the ensemble; delta_km is the members' mean",
         },
     }
     if first["ppo_config"]["total_updates"] != preset.ppo.total_updates:
@@ -1505,6 +1523,7 @@ def run(args: argparse.Namespace) -> int:
             holdout_source=args.holdout_source,
             split=args.split,
             ablate=args.ablate,
+            member_validation=args.member_validation,
         )
         _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
         return 0

@@ -81,13 +81,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--budget", choices=("full", "reduced"), default="reduced")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--ensemble", type=int, default=1, metavar="K")
+    parser.add_argument("--member-validation", choices=("own", "shared"), default="own")
     ns = parser.parse_args(args)
     from training.commands.train import run_gated_ensemble, run_gated_training
 
     preset = preset_for(ns.budget, ns.seed)
     if ns.ensemble > 1:
         run_gated_ensemble(
-            ns.data, ns.out, preset, ns.ensemble, threads=ns.threads, ablate=ns.ablate
+            ns.data,
+            ns.out,
+            preset,
+            ns.ensemble,
+            threads=ns.threads,
+            ablate=ns.ablate,
+            member_validation=ns.member_validation,
         )
     else:
         run_gated_training(ns.data, ns.out, preset, threads=ns.threads, ablate=ns.ablate)
