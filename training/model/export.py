@@ -307,8 +307,8 @@ def export_gated_actor(
     """Export a gated actor, verify ONNX Runtime against PyTorch, write its sidecar.
 
     ``actor`` may be a seed ensemble (:class:`training.model.ensemble.EnsembleActor`): one graph
-    whose output is the mean of the members' moves, checked against the mean of the members'
-    PyTorch moves; ``ensemble`` is then its sidecar entry (the members).
+    whose output is the median (or mean) of the members' moves, checked against the ensemble's
+    PyTorch move; ``ensemble`` is then its sidecar entry (the combination and the members).
 
     ``traffic_map``: the sidecar entry of the map shipped beside the graph
     (:func:`training.data.traffic.ship_traffic_map`) when the actor reads its channels after the
