@@ -122,6 +122,15 @@ def test_the_median_ignores_one_outlying_member() -> None:
         np.testing.assert_allclose(even(*feeds).numpy(), (agreed + outlier) / 2, atol=1e-5)
 
 
+@pytest.mark.parametrize("k", [1, 2, 3, 4, 5, 9])
+def test_the_min_max_network_sorts_like_numpy(k: int) -> None:
+    from training.model.ensemble import sorted_members
+
+    values = np.random.default_rng(k).normal(size=(k, 64, 2)).astype(np.float32)
+    got = np.stack([t.numpy() for t in sorted_members(list(torch.from_numpy(values)))])
+    np.testing.assert_array_equal(got, np.sort(values, axis=0))
+
+
 def test_combine_keys_read_old_and_new_descriptions() -> None:
     assert combine_key("median") == "median" and combine_key(COMBINES["median"]) == "median"
     assert combine_key("mean of the members' moves (km, per forecast step)") == "mean"

@@ -100,16 +100,27 @@ class EnsembleActor(nn.Module):
         moves = self.member_moves(maps, state, priors_km)
         if self.combine == "mean":
             return moves.mean(dim=0)
-        k = moves.shape[0]
-        ordered = torch.sort(moves, dim=0).values  # exports as TopK
-        lo, hi = (k - 1) // 2, k // 2
-        return 0.5 * (ordered[lo] + ordered[hi])
+        ordered = sorted_members(list(moves.unbind(0)))
+        k = len(ordered)
+        return 0.5 * (ordered[(k - 1) // 2] + ordered[k // 2])
 
     def forward(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
     ) -> torch.Tensor:
         """The deterministic move (what the service runs)."""
         return self.move(maps, state, priors_km)
+
+
+def sorted_members(values: list[torch.Tensor]) -> list[torch.Tensor]:
+    """``values`` sorted elementwise (ascending) by an odd-even transposition network of
+    ``torch.minimum`` / ``torch.maximum``: exact, and in ONNX a few Min / Max nodes (a ``TopK``
+    over the member axis cost about 0.1 ms more per call at batch 1 on 2 cores)."""
+    out = list(values)
+    for rnd in range(len(out)):
+        for i in range(rnd % 2, len(out) - 1, 2):
+            lo, hi = torch.minimum(out[i], out[i + 1]), torch.maximum(out[i], out[i + 1])
+            out[i], out[i + 1] = lo, hi
+    return out
 
 
 @dataclass
