@@ -337,10 +337,31 @@ def normalised_radius_km(
     return np.asarray(out, np.float64)
 
 
+#: :func:`resolved_table` per (table object, horizons): the table is the loaded sidecar's and
+#: never changes, so the forecast path builds it once instead of on every call (about 30 us).
+_RESOLVED: dict[tuple[int, int], tuple[MethodCalibration, FloatArray]] = {}
+_RESOLVED_MAX = 64
+
+
 def resolved_table(table: MethodCalibration, horizons_h: int) -> FloatArray:
     """``[speed bin, back-test bin, horizon]`` radii with every thin cell filled from its speed
     row or the method's overall radius (the lookup order of :func:`radius90_km`); NaN in the
-    unknown-speed row when it has no calibration data of its own (the conservative bound)."""
+    unknown-speed row when it has no calibration data of its own (the conservative bound).
+    Read-only and cached per table object (a table is not changed once loaded)."""
+    key = (id(table), horizons_h)
+    hit = _RESOLVED.get(key)
+    if hit is not None and hit[0] is table:
+        return hit[1]
+    out = _resolve(table, horizons_h)
+    out.setflags(write=False)
+    if len(_RESOLVED) >= _RESOLVED_MAX:
+        _RESOLVED.clear()
+    _RESOLVED[key] = (table, out)
+    return out
+
+
+def _resolve(table: MethodCalibration, horizons_h: int) -> FloatArray:
+    """:func:`resolved_table` uncached."""
     overall = table.radius90_km[:horizons_h]
     unknown = len(table.by_speed) - 1
     rows = []

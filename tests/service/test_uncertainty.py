@@ -180,3 +180,25 @@ def test_the_normalised_radius_never_exceeds_the_30_kn_bound() -> None:
     f_lat, f_lon = lat[:, -1:].repeat(2, axis=1), lon[:, -1:].repeat(2, axis=1)
     r = radius90_km(table, "cnn-ppo", s, f_lat, f_lon, lat[:, -1], lon[:, -1])
     np.testing.assert_allclose(r[0], MAX_STEP_KM * np.arange(1, 3))  # the points sit at the origin
+
+
+def test_resolved_table_is_built_once_per_table_and_read_only() -> None:
+    from service.core.uncertainty import MethodCalibration, resolved_table
+
+    table = MethodCalibration(
+        n=50,
+        radius90_km=[1.0, 2.0, 3.0, 4.0],
+        by_speed=[None, [1.5, 2.5, 3.5, 4.5], None],
+        by_cell=[[None, None], [[0.5, 1.0, 1.5, 2.0], None], [None, None]],
+        n_by_cell=[[0, 0], [40, 0], [0, 0]],
+    )
+    first = resolved_table(table, 4)
+    assert resolved_table(table, 4) is first  # cached
+    assert not first.flags.writeable
+    np.testing.assert_array_equal(first[1, 0], [0.5, 1.0, 1.5, 2.0])  # its own cell
+    np.testing.assert_array_equal(first[1, 1], [1.5, 2.5, 3.5, 4.5])  # its speed row
+    np.testing.assert_array_equal(first[0, 0], [1.0, 2.0, 3.0, 4.0])  # the overall radius
+    assert np.isnan(first[2, 0]).all()  # the unknown-speed row without data of its own
+    other = MethodCalibration(**table.model_dump())
+    assert resolved_table(other, 4) is not first  # another table object: its own entry
+    assert resolved_table(table, 2).shape == (3, 2, 2)
