@@ -329,6 +329,15 @@ def test_member_data_holds_out_the_common_split_and_draws_its_own(
         assert m.test is prepared.test
     # different seeds, different early-stopping voyages
     assert set(own[0].val.voyage_idx.tolist()) != set(own[1].val.voyage_idx.tolist())
+    # the member's share of the fit voyages (val_fraction unless member_val_fraction is set)
+    import dataclasses
+
+    for fraction in (None, 0.1):
+        p = dataclasses.replace(preset, member_val_fraction=fraction, max_val_windows=10**6)
+        m = member_data(prepared, p, preset.seed)
+        want = max(1, round((fraction or preset.val_fraction) * len(fit)))
+        assert np.unique(m.val.voyage_idx).size == want
+        assert m.split_info["member_validation"]["fraction"] == (fraction or preset.val_fraction)
 
 
 def test_vts_train_ensemble_with_shared_member_validation(

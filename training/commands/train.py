@@ -181,6 +181,9 @@ class Preset:
     """Members of ``vts train``'s seed ensemble by default (``--ensemble``; 1: one model)."""
     member_ppo_updates: int | None = None
     """PPO updates per member when the ensemble has more than one (None: ``ppo``'s own)."""
+    member_val_fraction: float | None = None
+    """Share of the fit voyages an ensemble member keeps for its own early stopping (None:
+    ``val_fraction``)."""
 
 
 def make_preset(name: str) -> Preset:
@@ -1281,11 +1284,13 @@ def member_preset(preset: Preset, index: int, k: int) -> Preset:
 
 
 def member_data(prepared: GatedData, preset: Preset, seed: int) -> GatedData:
-    """An ensemble member's own data: early-stopping voyages (``preset.val_fraction`` of the
-    voyages of ``prepared.fit``, drawn with ``seed``, at most ``preset.max_val_windows``
-    windows) and the rest of ``prepared.fit`` to fit on; the test windows and the split
-    description are ``prepared``'s. ``prepared.val`` (the common split) stays unseen."""
-    fit_mask, val_mask = split_validation(prepared.fit, preset.val_fraction, seed)
+    """An ensemble member's own data: early-stopping voyages (``preset.member_val_fraction``,
+    else ``preset.val_fraction``, of the voyages of ``prepared.fit``, drawn with ``seed``, at
+    most ``preset.max_val_windows`` windows) and the rest of ``prepared.fit`` to fit on; the
+    test windows and the split description are ``prepared``'s. ``prepared.val`` (the common
+    split) stays unseen."""
+    fraction = preset.member_val_fraction or preset.val_fraction
+    fit_mask, val_mask = split_validation(prepared.fit, fraction, seed)
     fit_idx, val_idx = np.flatnonzero(fit_mask), np.flatnonzero(val_mask)
     if val_idx.size > preset.max_val_windows:
         rng = np.random.default_rng(seed)
@@ -1295,6 +1300,7 @@ def member_data(prepared: GatedData, preset: Preset, seed: int) -> GatedData:
         "ensemble_validation_seed": prepared.split_seed,
         "member_validation": {
             "seed": seed,
+            "fraction": fraction,
             "n_fit_windows": int(fit_idx.size),
             "n_val_windows": int(val_idx.size),
             "n_val_voyages": int(np.unique(prepared.fit.voyage_idx[val_idx]).size),

@@ -82,10 +82,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--ensemble", type=int, default=1, metavar="K")
     parser.add_argument("--member-validation", choices=("own", "shared"), default="own")
+    parser.add_argument("--member-val-fraction", type=float, default=None)
     ns = parser.parse_args(args)
     from training.commands.train import run_gated_ensemble, run_gated_training
 
     preset = preset_for(ns.budget, ns.seed)
+    if ns.member_val_fraction is not None:
+        preset = dataclasses.replace(preset, member_val_fraction=ns.member_val_fraction)
     if ns.ensemble > 1:
         run_gated_ensemble(
             ns.data,
