@@ -218,3 +218,21 @@ def test_warm_start_options_train_and_score_on_the_judged_ratio(dataset: Dataset
     # the untrained actor blends the priors uniformly: its score is a ratio near 1, not km
     assert 0.5 < result.curve[0]["val_score_km"] < 3.0
     assert np.isfinite(result.val_score_km) and np.isfinite(result.delta_km)
+
+
+def test_min_epochs_keeps_the_early_epochs_from_being_picked(dataset: Dataset) -> None:
+    """``min_epochs``: neither the untrained blend nor the first round's early epochs can be
+    the warm start's checkpoint (a member stopped after one epoch is an under-trained model)."""
+    w = dataset.train.subset(np.arange(0, len(dataset.train), 7))
+    fit, val = w.subset(np.arange(len(w)) % 4 != 0), w.subset(np.arange(len(w)) % 4 == 0)
+    fit_s, val_s = (window_states(dataset.points, x, CONFIG) for x in (fit, val))
+    small = GatedConfig(c1_channels=4, c2_channels=8, hidden=8, state_hidden=8, fuse_hidden=8)
+    config = GatedSupervisedConfig(
+        rounds=1, epochs_per_round=3, batch_size=32, max_steps_per_epoch=2, min_epochs=3
+    )
+    result = train_supervised_gated(
+        fit, fit_s, config, gated=small, feature_config=CONFIG, val=val, val_states=val_s
+    )
+    scores = [c["val_score_km"] for c in result.curve]
+    assert len(scores) == 4  # the untrained blend and three epochs (no early stop before 3)
+    assert result.val_score_km == scores[3]  # the only epoch that may be picked

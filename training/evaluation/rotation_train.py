@@ -83,10 +83,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--ensemble", type=int, default=1, metavar="K")
     parser.add_argument("--member-validation", choices=("own", "shared"), default="own")
     parser.add_argument("--member-val-fraction", type=float, default=None)
+    parser.add_argument("--min-warm-epochs", type=int, default=None)
     ns = parser.parse_args(args)
     from training.commands.train import run_gated_ensemble, run_gated_training
 
     preset = preset_for(ns.budget, ns.seed)
+    if ns.min_warm_epochs is not None:
+        assert preset.gated_supervised is not None
+        warm = dataclasses.replace(preset.gated_supervised, min_epochs=ns.min_warm_epochs)
+        preset = dataclasses.replace(preset, gated_supervised=warm)
     if ns.member_val_fraction is not None:
         preset = dataclasses.replace(preset, member_val_fraction=ns.member_val_fraction)
     if ns.ensemble > 1:

@@ -148,6 +148,9 @@ class GatedSupervisedConfig:
     """Huber loss transition, km (quadratic below: RMSE is the judged score)."""
     patience: int = 4
     """Epochs without a better validation score before a round stops."""
+    min_epochs: int = 0
+    """Epochs of the first round before the validation score may pick a checkpoint (0: the
+    untrained blend and every epoch may be picked)."""
     mirror: bool = True
     """Random mirror images per batch."""
     max_steps_per_epoch: int | None = None
@@ -343,6 +346,8 @@ def train_supervised_gated(
     best_state = copy.deepcopy(actor.state_dict())
     best = score(actor)
     curve: list[dict[str, float]] = [{"round": 0.0, "epoch": 0.0, "val_score_km": best}]
+    if config.min_epochs > 0:
+        best = float("inf")
     for rnd in range(1, config.rounds + 1):
         samples = rollout_samples(actor, fit, fit_states, feature_config, fit_patches)
         x_maps = torch.from_numpy(samples["maps"])
@@ -395,10 +400,11 @@ def train_supervised_gated(
                     "wall_s": time.perf_counter() - start,
                 }
             )
-            if val_score < best:
+            early = rnd == 1 and epoch < config.min_epochs
+            if val_score < best and not early:
                 best, stale = val_score, 0
                 best_state = copy.deepcopy(actor.state_dict())
-            else:
+            elif not early:
                 stale += 1
             if log is not None:
                 log(
