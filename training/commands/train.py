@@ -1329,13 +1329,12 @@ def run_gated_ensemble(
     holdout_source: str | None = None,
     split: str = "voyage",
     ablate: Sequence[str] = (),
-    combine: str | None = None,
     member_validation: str = "own",
 ) -> dict[str, Any]:
     """``vts train --ensemble K``: ``k`` gated CNN-PPO members (seeds ``preset.seed`` ..
     ``preset.seed + k - 1``, each a full warm start + PPO run into ``out/member-<i>/``, each
     early-stopping on validation voyages of its own, :func:`member_data`), then the ensemble
-    (``combine`` of the members' moves, default median) scored on the common validation voyages
+    (the median of the members' moves, ``DEFAULT_COMBINE``) scored on the common validation voyages
     (drawn with ``preset.seed``, held out by every member) and on test; writes
     ``out/train_log.json`` (the module docstring). ``member_validation="shared"``: every member
     early-stops on the common validation voyages and fits on all of ``prepared.fit`` (the
@@ -1345,7 +1344,7 @@ def run_gated_ensemble(
 
     assert k >= 2, "an ensemble has at least two members (k = 1 is run_gated_training)"
     assert member_validation in ("own", "shared"), member_validation
-    combine = combine or DEFAULT_COMBINE
+    combine = DEFAULT_COMBINE
     t_start = time.perf_counter()
     torch.set_num_threads(threads)
     out.mkdir(parents=True, exist_ok=True)
@@ -1453,14 +1452,24 @@ def run_gated_ensemble(
         ("validation", prepared.val, prepared.val_s),
         ("test", prepared.test, prepared.test_s),
     ):
-        members = [
-            summarise_errors(
-                gated_horizon_errors_km(
-                    GatedTorchPolicy(a), windows, states, feature, MAX_HORIZON_H
+        # the members scored these windows in their own logs, except the common validation
+        # voyages when each member early-stopped on voyages of its own
+        own_val = name == "validation" and member_validation == "own"
+        if own_val:
+            members = [
+                summarise_errors(
+                    gated_horizon_errors_km(
+                        GatedTorchPolicy(a), windows, states, feature, MAX_HORIZON_H
+                    )
                 )
-            )
-            for a in actors
-        ]
+                for a in actors
+            ]
+            baselines = _gated_baselines(windows, states, feature)
+        else:
+            members = [lg[name]["cnn_ppo"] for lg in logs]
+            baselines = {
+                b: first[name][b] for b in ("constant_velocity", "dead_reckoning", "stay_put")
+            }
         block: dict[str, Any] = {
             "cnn_ppo": summarise_errors(
                 gated_horizon_errors_km(
@@ -1472,7 +1481,7 @@ def run_gated_ensemble(
                 )
             ),
             "members": members,
-            **_gated_baselines(windows, states, feature),
+            **baselines,
         }
         base = {b: block[b] for b in ("constant_velocity", "dead_reckoning", "stay_put")}
         block["cnn_ppo_over_best_baseline"] = _ratios(block["cnn_ppo"], base)
