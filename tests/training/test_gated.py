@@ -218,6 +218,9 @@ def test_warm_start_options_train_and_score_on_the_judged_ratio(dataset: Dataset
     # the untrained actor blends the priors uniformly: its score is a ratio near 1, not km
     assert 0.5 < result.curve[0]["val_score_km"] < 3.0
     assert np.isfinite(result.val_score_km) and np.isfinite(result.delta_km)
+    # the default min_epochs (3) is capped at a one-epoch round: its only epoch is picked
+    assert config.min_epochs > config.epochs_per_round
+    assert result.val_score_km == result.curve[1]["val_score_km"]
 
 
 def test_min_epochs_keeps_the_early_epochs_from_being_picked(dataset: Dataset) -> None:

@@ -148,9 +148,12 @@ class GatedSupervisedConfig:
     """Huber loss transition, km (quadratic below: RMSE is the judged score)."""
     patience: int = 4
     """Epochs without a better validation score before a round stops."""
-    min_epochs: int = 0
+    min_epochs: int = 3
     """Epochs of the first round before the validation score may pick a checkpoint (0: the
-    untrained blend and every epoch may be picked)."""
+    untrained blend and every epoch may be picked; capped at ``epochs_per_round``, so the first
+    round's last epoch can always be picked). A member stopped on the untrained blend or after
+    one epoch is an under-trained outlier the ensemble's median cannot always absorb: 3 was
+    measured on the rotations (reports/cnn-ppo-cross-region.md)."""
     mirror: bool = True
     """Random mirror images per batch."""
     max_steps_per_epoch: int | None = None
@@ -346,7 +349,8 @@ def train_supervised_gated(
     best_state = copy.deepcopy(actor.state_dict())
     best = score(actor)
     curve: list[dict[str, float]] = [{"round": 0.0, "epoch": 0.0, "val_score_km": best}]
-    if config.min_epochs > 0:
+    min_epochs = min(config.min_epochs, config.epochs_per_round)
+    if min_epochs > 0:
         best = float("inf")
     for rnd in range(1, config.rounds + 1):
         samples = rollout_samples(actor, fit, fit_states, feature_config, fit_patches)
@@ -400,7 +404,7 @@ def train_supervised_gated(
                     "wall_s": time.perf_counter() - start,
                 }
             )
-            early = rnd == 1 and epoch < config.min_epochs
+            early = rnd == 1 and epoch < min_epochs
             if val_score < best and not early:
                 best, stale = val_score, 0
                 best_state = copy.deepcopy(actor.state_dict())
