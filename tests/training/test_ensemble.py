@@ -32,6 +32,7 @@ from training.model.ensemble import (
     combine_key,
     ensemble_spec,
     load_ensemble,
+    load_onnx_members,
 )
 from training.model.export import (
     OPSET,
@@ -360,3 +361,87 @@ def test_vts_train_ensemble_with_shared_member_validation(
         assert m["split"]["validation_seed"] == 4 and "member_validation" not in m["split"]
         assert m["dataset"]["n_fit_windows"] == dataset["n_fit_windows"]
         assert m["dataset"]["n_val_windows"] == dataset["n_val_windows"]
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_load_onnx_members_gives_back_the_exported_actors(tmp_path: Path, k: int) -> None:
+    """``vts train --init``'s loader: the torch actors inside an exported graph, the same moves
+    as the members exported and as the graph, from the graph and its sidecar alone."""
+    members = [_member(s) for s in range(k)]
+    network = {"network_config": members[0].config.to_dict()}
+    path = tmp_path / "m" / "cnn_ppo_actor.onnx"
+    actor = members[0] if k == 1 else EnsembleActor(members, "median")
+    export_gated_actor(
+        actor,
+        path,
+        feature_config=CONFIG,
+        delta_km=2.0,
+        dataset_manifest_hash="a" * 64,
+        training={"preset": "test", **network},
+        metrics={},
+    )
+    loaded, card = load_onnx_members(path)
+    assert len(loaded) == k and card.training["network_config"] == network["network_config"]
+    maps, state, priors = random_valid_inputs(CONFIG, 16, seed=3)
+    inputs = [torch.from_numpy(a) for a in (maps, state, priors)]
+    with torch.no_grad():
+        for want, got in zip(members, loaded, strict=True):
+            assert got.config == want.config
+            np.testing.assert_allclose(got(*inputs).numpy(), want(*inputs).numpy(), atol=1e-5)
+            # PPO's exploration is not in the graph: it starts from the config again
+            assert torch.equal(got.log_std, torch.zeros(2))
+        again = loaded[0] if k == 1 else EnsembleActor(loaded, "median")
+        np.testing.assert_allclose(
+            again.move(*inputs).numpy(), gated_onnx_outputs(path, maps, state, priors), atol=1e-4
+        )
+
+
+def test_load_onnx_members_refuses_what_it_cannot_fine_tune(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="needs an exported graph and its sidecar"):
+        load_onnx_members(tmp_path / "missing.onnx")
+    path = tmp_path / "m" / "cnn_ppo_actor.onnx"
+    _export(_member(0), path)  # a sidecar without the network sizes
+    with pytest.raises(SystemExit, match="not a gated CNN-PPO export"):
+        load_onnx_members(path)
+    card = json.loads(sidecar_path(path).read_text())
+    wrong = {**_member(0).config.to_dict(), "hidden": 32}
+    card["training"]["network_config"] = wrong
+    sidecar_path(path).write_text(json.dumps(card))
+    with pytest.raises(SystemExit, match="shape"):
+        load_onnx_members(path)
+
+
+def test_vts_train_init_fine_tunes_an_exported_ensemble(
+    ensemble_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """``vts train --init MODEL.onnx``: each member starts from the model's member, the starting
+    weights are a checkpoint early stopping may keep (so no member is worse on its own
+    validation voyages than where it started), and the log compares with that model."""
+    ds_root, run = ensemble_run
+    start = _export_cli(tmp_path / "start", run)
+    init = tmp_path / "start" / "cnn_ppo_actor.onnx"
+    out = tmp_path / "tuned"
+    log = _train_smoke(ds_root, out, "--ensemble", "2", "--seed", "7", "--init", str(init))
+    assert log["init_from"] == str(init)
+    assert log["test"]["shipped_generic"]["version"] == start.version
+    assert len(log["retraining_vs_shipped_generic"]) == 4
+    for i in (0, 1):
+        member = json.loads((out / f"member-{i}" / "train_log.json").read_text())
+        assert member["init_from"] == str(init)
+        assert member["gated_config"] == start.card.training["network_config"]
+        curve = member["supervised"]["curve"]
+        assert member["supervised"]["val_score_km"] <= curve[0]["val_score_km"]
+    # a model of other features is refused before any training
+    card = json.loads(sidecar_path(init).read_text())
+    card["features"]["span_km"] = 99.0
+    sidecar_path(init).write_text(json.dumps(card))
+    cmd = [*VTS, "train", "--data", str(ds_root), "--out", str(tmp_path / "x"), "--init", str(init)]
+    bad = subprocess.run(
+        [*cmd, "--preset", "smoke"],
+        cwd=REPO,
+        env=ENV,
+        timeout=240,
+        capture_output=True,
+        text=True,
+    )
+    assert bad.returncode != 0 and "features" in bad.stderr

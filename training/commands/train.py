@@ -338,6 +338,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "each member then fits on every training voyage)",
     )
     parser.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        metavar="MODEL.onnx",
+        help="fine-tune an exported model (e.g. the shipped models/cnn_ppo_actor.onnx) instead of "
+        "training from scratch: member i starts from its member i, the starting weights stay a "
+        "checkpoint early stopping may keep, and the log compares the result with that model",
+    )
+    parser.add_argument(
         "--skip-ablations", action="store_true", help="train the main model only (development)"
     )
     parser.add_argument(
@@ -983,15 +992,19 @@ def _ratios(model: dict[str, Any], baselines: dict[str, Any]) -> list[float]:
     return [float(x) for x in np.asarray(model["rmse_km"]) / best]
 
 
+#: The committed generic model: what a retraining is compared with unless it fine-tunes another.
+SHIPPED_MODEL = Path(__file__).resolve().parents[2] / "models" / "cnn_ppo_actor.onnx"
+
+
 def _shipped_generic(
-    windows: Windows, states: StateBatch, feature: FeatureConfig
+    windows: Windows, states: StateBatch, feature: FeatureConfig, path: Path = SHIPPED_MODEL
 ) -> dict[str, Any] | None:
-    """The committed generic model (``models/``) on ``windows``, if it is a gated actor with the
-    same features; None otherwise (what retraining is compared with)."""
+    """The generic model at ``path`` (default the committed one, ``models/``; ``vts train
+    --init``'s model when given) on ``windows``, if it is a gated actor with the same features;
+    None otherwise (what retraining is compared with)."""
     from service.core.model_card import sidecar_path
     from service.predictor import OnnxPolicy
 
-    path = Path(__file__).resolve().parents[2] / "models" / "cnn_ppo_actor.onnx"
     if not path.is_file() or not sidecar_path(path).is_file():
         return None
     try:
@@ -1051,14 +1064,20 @@ def run_gated_training(
     traffic_map: bool = False,
     prepared: GatedData | None = None,
     compare_generic: bool = True,
+    init: GatedActor | None = None,
+    init_from: Path | None = None,
 ) -> dict[str, Any]:
     """``vts train`` for the gated actor: windows and states, the supervised warm start (delta),
     PPO fine-tuning with the paper's reward, scores on validation and test; writes
     ``actor.pt``, ``supervised.pt`` and ``train_log.json`` in ``out``. ``traffic_map``: the
     map's patches as extra raster channels (:mod:`training.data.traffic_windows`).
     ``prepared``: windows and states built already (an ensemble member: the ensemble's split,
-    whatever ``preset.seed``); ``compare_generic``: score the committed model on the test set."""
+    whatever ``preset.seed``); ``compare_generic``: score the committed model (``init_from``
+    when given) on the test set. ``init``: the warm start fine-tunes this actor (a member of the
+    graph ``init_from``, :func:`training.model.ensemble.load_onnx_members`) instead of a new one,
+    with its network sizes."""
     assert preset.gated is not None and preset.gated_supervised is not None
+    assert init is None or not (ablate or traffic_map), "a fine-tuned actor keeps its inputs"
     t_start = time.perf_counter()
     torch.set_num_threads(threads)
     torch.manual_seed(preset.seed)
@@ -1077,6 +1096,8 @@ def run_gated_training(
     gated = dataclasses.replace(
         gated, in_channels=feature.channels, grid_n=feature.grid_n, span_km=feature.span_km
     )
+    if init is not None:
+        gated = init.config
     sup_config = dataclasses.replace(preset.gated_supervised, seed=preset.seed)
     tm = None
     if traffic_map:
@@ -1132,6 +1153,7 @@ def run_gated_training(
         "network_params": count_parameters(GatedActor(gated)),
         "supervised_config": preset.gated_supervised.to_dict(),
         "ppo_config": preset.ppo.to_dict(),
+        "init_from": None if init_from is None else str(init_from),
         "env": {
             "num_envs": preset.num_envs,
             "reward": preset.reward,
@@ -1157,6 +1179,7 @@ def run_gated_training(
         log=_log,
         fit_patches=None if tm is None else tm.fit,
         val_patches=None if tm is None else tm.val,
+        init=init,
     )
     delta = sup.delta_km
     _log(
@@ -1258,7 +1281,11 @@ def run_gated_training(
         )
     if preset.notes:
         log["notes"] = dict(preset.notes)
-    generic = _shipped_generic(test, test_s, feature) if compare_generic else None
+    generic = (
+        _shipped_generic(test, test_s, feature, init_from or SHIPPED_MODEL)
+        if compare_generic
+        else None
+    )
     if generic is not None:
         base = {k: log["test"][k] for k in ("constant_velocity", "dead_reckoning", "stay_put")}
         generic["over_best_baseline"] = _ratios(generic, base)
@@ -1330,6 +1357,7 @@ def run_gated_ensemble(
     split: str = "voyage",
     ablate: Sequence[str] = (),
     member_validation: str = "own",
+    init_from: Path | None = None,
 ) -> dict[str, Any]:
     """``vts train --ensemble K``: ``k`` gated CNN-PPO members (seeds ``preset.seed`` ..
     ``preset.seed + k - 1``, each a full warm start + PPO run into ``out/member-<i>/``, each
@@ -1338,8 +1366,16 @@ def run_gated_ensemble(
     (drawn with ``preset.seed``, held out by every member) and on test; writes
     ``out/train_log.json`` (the module docstring). ``member_validation="shared"``: every member
     early-stops on the common validation voyages and fits on all of ``prepared.fit`` (the
-    ensembles before per-member splits; kept to measure what the split buys)."""
-    from training.model.ensemble import COMBINES, DEFAULT_COMBINE, MEMBER_DIR, EnsembleActor
+    ensembles before per-member splits; kept to measure what the split buys). ``init_from``:
+    an exported graph (``vts train --init``); member ``i`` fine-tunes its member ``i`` (modulo
+    its size), and the retrained ensemble is compared with it on test."""
+    from training.model.ensemble import (
+        COMBINES,
+        DEFAULT_COMBINE,
+        MEMBER_DIR,
+        EnsembleActor,
+        load_onnx_members,
+    )
     from training.model.networks import load_gated_actor
 
     assert k >= 2, "an ensemble has at least two members (k = 1 is run_gated_training)"
@@ -1351,6 +1387,7 @@ def run_gated_ensemble(
     feature = preset.feature
     prepared = prepare_gated_data(data, preset, holdout_source, split)
     t_data = time.perf_counter() - t_start
+    inits = [] if init_from is None else load_onnx_members(init_from)[0]
     names = [MEMBER_DIR.format(i=i) for i in range(k)]
     logs: list[dict[str, Any]] = []
     for i, name in enumerate(names):
@@ -1371,6 +1408,8 @@ def run_gated_ensemble(
                 ablate=ablate,
                 prepared=own,
                 compare_generic=False,
+                init=inits[i % len(inits)] if inits else None,
+                init_from=init_from,
             )
         )
         _log(
@@ -1416,6 +1455,7 @@ def run_gated_ensemble(
         "network_params_per_member": first["network_params"],
         "supervised_config": first["supervised_config"],
         "ppo_config": first["ppo_config"],
+        "init_from": first["init_from"],
         "env": first["env"],
         "delta_km": float(np.mean([lg["delta_km"] for lg in logs])),
         "delta_km_members": [lg["delta_km"] for lg in logs],
@@ -1492,7 +1532,7 @@ def run_gated_ensemble(
             f"(members {[[round(x, 2) for x in m['rmse_km']] for m in block['members']]}); "
             f"/ best baseline {[round(r, 3) for r in block['cnn_ppo_over_best_baseline']]}"
         )
-    generic = _shipped_generic(prepared.test, prepared.test_s, feature)
+    generic = _shipped_generic(prepared.test, prepared.test_s, feature, init_from or SHIPPED_MODEL)
     if generic is not None:
         base = {b: log["test"][b] for b in ("constant_velocity", "dead_reckoning", "stay_put")}
         generic["over_best_baseline"] = _ratios(generic, base)
@@ -1512,6 +1552,30 @@ def run_gated_ensemble(
     return log
 
 
+def check_init(path: Path, preset: Preset, args: argparse.Namespace) -> GatedActor:
+    """``vts train --init``: the exported graph's first actor, once the graph is known to fit
+    this run (a gated preset, its features and state columns, no ablation or traffic map).
+
+    Raises:
+        SystemExit: with what does not fit.
+    """
+    from training.model.ensemble import load_onnx_members
+
+    where = f"vts train --init {path}"
+    if preset.gated is None or args.ablate or getattr(args, "traffic_map", False):
+        raise SystemExit(f"{where}: needs the gated preset, and no --ablate or --traffic-map")
+    actors, card = load_onnx_members(path)
+    if card.feature_config != preset.feature:
+        raise SystemExit(
+            f"{where}: the model's features {card.features} are not this preset's "
+            f"{preset.feature.to_dict()}"
+        )
+    columns = None if card.state_input is None else [c.name for c in card.state_input.columns]
+    if columns != list(INPUT_NAMES):
+        raise SystemExit(f"{where}: the model's state columns {columns} are not {INPUT_NAMES}")
+    return actors[0]
+
+
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts train``."""
     preset = apply_overrides(make_preset(args.preset), args)
@@ -1526,6 +1590,8 @@ def run(args: argparse.Namespace) -> int:
     k = preset.ensemble if args.ensemble is None else args.ensemble
     if k < 1:
         raise SystemExit(f"vts train: --ensemble must be at least 1, got {k}")
+    init_from: Path | None = getattr(args, "init", None)
+    init = check_init(init_from, preset, args) if init_from is not None else None
     if k > 1:
         if preset.gated is None or getattr(args, "traffic_map", False):
             raise SystemExit("vts train: --ensemble needs the gated preset and no --traffic-map")
@@ -1539,6 +1605,7 @@ def run(args: argparse.Namespace) -> int:
             split=args.split,
             ablate=args.ablate,
             member_validation=args.member_validation,
+            init_from=init_from,
         )
         _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
         return 0
@@ -1552,6 +1619,8 @@ def run(args: argparse.Namespace) -> int:
             split=args.split,
             ablate=args.ablate,
             traffic_map=getattr(args, "traffic_map", False),
+            init=init,
+            init_from=init_from,
         )
         _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
         return 0

@@ -27,7 +27,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from service.core.model_card import EnsembleMember, EnsembleSpec, sha256_file
+from service.core.model_card import EnsembleMember, EnsembleSpec, ModelCard, sha256_file
 from training.model.networks import GatedActor, GatedConfig, load_gated_actor
 
 #: Folder name of member ``i`` inside a ``vts train --ensemble K`` run folder.
@@ -194,3 +194,72 @@ def ensemble_spec(
 ) -> EnsembleSpec:
     """The sidecar's ``ensemble`` block."""
     return EnsembleSpec(combine=COMBINES[combine], members=[m.spec for m in members], source=source)
+
+
+def load_onnx_members(path: Path) -> tuple[list[GatedActor], ModelCard]:
+    """The gated actors inside an exported graph (``vts export``'s ``cnn_ppo_actor.onnx`` and
+    its sidecar), as trainable torch modules: the members of an ensemble in the graph's order,
+    or the one actor of a single model. What ``vts train --init`` fine-tunes from: a clone of
+    the repository has the shipped graph, not the run folders it was exported from.
+
+    The network sizes come from the sidecar's ``training.network_config``; every weight from
+    the graph's initializers (named after the torch parameters by the export; where the export
+    kept one copy of equal tensors, that copy). The buffers (the config's masks and scales) are
+    rebuilt from the config and checked against the graph where it kept them; the policy's
+    ``log_std`` (PPO's exploration, not part of the deterministic graph) starts at the config's
+    ``init_log_std``.
+
+    Raises:
+        SystemExit: no sidecar, not a gated model, a traffic-map model, or a weight missing or
+            of the wrong shape (a graph this code did not export).
+    """
+    import numpy as np
+    import onnx
+    from onnx import numpy_helper
+
+    from service.core.model_card import sidecar_path
+
+    where = f"vts train --init {path}"
+    if not path.is_file() or not sidecar_path(path).is_file():
+        raise SystemExit(f"{where}: needs an exported graph and its sidecar ({sidecar_path(path)})")
+    card = ModelCard.load(sidecar_path(path))
+    network = card.training.get("network_config")
+    if card.state_input is None or not isinstance(network, dict):
+        raise SystemExit(f"{where}: not a gated CNN-PPO export (no state input or network_config)")
+    if card.traffic_map is not None:
+        raise SystemExit(f"{where}: a model with a traffic map cannot be fine-tuned (yet)")
+    config = GatedConfig.from_dict(network)
+    weights = {
+        init.name: numpy_helper.to_array(init) for init in onnx.load(str(path)).graph.initializer
+    }
+    # an ensemble's members are actor.members.<i>.*, in the graph's order; one actor is actor.*
+    indices = {int(n.split(".")[2]) for n in weights if n.startswith("actor.members.")}
+    prefixes = [f"actor.members.{i}." for i in sorted(indices)] or ["actor."]
+    actors: list[GatedActor] = []
+    for prefix in prefixes:
+        actor = GatedActor(config)
+        state = actor.state_dict()
+        params = {name for name, _ in actor.named_parameters()}
+        for name, value in state.items():
+            found = weights.get(prefix + name)
+            if found is None and name != "log_std":
+                # the export keeps one copy of equal tensors (another member's, or one of the
+                # config's buffers): take it where every copy left agrees
+                kept = [v for n, v in weights.items() if n.endswith("." + name)]
+                if kept and all(np.array_equal(v, kept[0]) for v in kept):
+                    found = kept[0]
+                elif name in params or kept:
+                    raise SystemExit(f"{where}: the graph has no weight {prefix + name}")
+            if found is None:
+                continue  # log_std, or a buffer the graph folded away: the config's
+            if found.shape != tuple(value.shape):
+                raise SystemExit(
+                    f"{where}: weight {prefix + name} has shape {found.shape}, the sidecar's "
+                    f"network_config gives {tuple(value.shape)}"
+                )
+            if name not in params and not np.allclose(found, value.numpy()):
+                raise SystemExit(f"{where}: {prefix + name} is not the sidecar's network_config's")
+            state[name] = torch.from_numpy(found.copy())
+        actor.load_state_dict(state)
+        actors.append(actor.eval())
+    return actors, card

@@ -313,12 +313,18 @@ def train_supervised_gated(
     log: Callable[[str], None] | None = None,
     fit_patches: MapPatches | None = None,
     val_patches: MapPatches | None = None,
+    init: GatedActor | None = None,
 ) -> GatedSupervisedResult:
     """Fit the gated actor by rounds of roll-out and regression; keep the best on validation.
-    ``fit_patches`` / ``val_patches``: traffic-map channels of the windows (``--traffic-map``)."""
+    ``fit_patches`` / ``val_patches``: traffic-map channels of the windows (``--traffic-map``).
+    ``init``: fine-tune a copy of this actor (of config ``gated``) instead of a new one; it is
+    then a checkpoint like any other (``min_epochs`` does not apply), so the result is never
+    worse on ``val`` than the model it started from."""
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
-    actor = GatedActor(gated)
+    if init is not None and init.config != gated:
+        raise ValueError(f"init actor's config {init.config} is not {gated}")
+    actor = GatedActor(gated) if init is None else copy.deepcopy(init)
     optimizer = torch.optim.AdamW(
         actor.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay
     )
@@ -349,7 +355,7 @@ def train_supervised_gated(
     best_state = copy.deepcopy(actor.state_dict())
     best = score(actor)
     curve: list[dict[str, float]] = [{"round": 0.0, "epoch": 0.0, "val_score_km": best}]
-    min_epochs = min(config.min_epochs, config.epochs_per_round)
+    min_epochs = 0 if init is not None else min(config.min_epochs, config.epochs_per_round)
     if min_epochs > 0:
         best = float("inf")
     for rnd in range(1, config.rounds + 1):
