@@ -4,6 +4,7 @@ shared 2-core machine.
 
     python -m training.evaluation.rotation_train train --data D --out R --seed S
         [--ablate NAME ...] [--budget full|reduced] [--threads 1] [--ensemble K]
+        [--init MODEL.onnx]
     python -m training.evaluation.rotation_train export --run R --out M      (= vts export)
     python -m training.evaluation.rotation_train export --run R0 --run R1 --run R2 --out M
 
@@ -12,6 +13,10 @@ decides the model (inputs, architecture, priors, reward, stride, validation spli
 the optimisation budget (:data:`REDUCED`): fewer warm-start rounds and epochs, fewer PPO updates
 and at most :data:`REDUCED_MAX_FIT_WINDOWS` fit windows. The cross-region report names the budget.
 Pass it to the harness as ``--vts "python -m training.evaluation.rotation_train"``.
+
+``--init MODEL.onnx`` fine-tunes an exported model as ``vts train --init`` does (the
+retraining-on-one's-own-waters arm of the time split: the model of the rotation that held the
+same file out, fine-tuned on the file's earlier part).
 
 ``--ensemble K`` (default 1: one model, as before) trains a seed ensemble as ``vts train
 --ensemble K`` does (members seeds S..S+K-1 in ``R/member-<i>/`` on one validation split, each
@@ -84,6 +89,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--member-validation", choices=("own", "shared"), default="own")
     parser.add_argument("--member-val-fraction", type=float, default=None)
     parser.add_argument("--min-warm-epochs", type=int, default=None)
+    parser.add_argument("--init", type=Path, default=None, metavar="MODEL.onnx")
     ns = parser.parse_args(args)
     from training.commands.train import run_gated_ensemble, run_gated_training
 
@@ -103,9 +109,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             threads=ns.threads,
             ablate=ns.ablate,
             member_validation=ns.member_validation,
+            init_from=ns.init,
         )
     else:
-        run_gated_training(ns.data, ns.out, preset, threads=ns.threads, ablate=ns.ablate)
+        init = None
+        if ns.init is not None:
+            from training.model.ensemble import load_onnx_members
+
+            init = load_onnx_members(ns.init)[0][0]
+        run_gated_training(
+            ns.data,
+            ns.out,
+            preset,
+            threads=ns.threads,
+            ablate=ns.ablate,
+            init=init,
+            init_from=ns.init,
+        )
     return 0
 
 
