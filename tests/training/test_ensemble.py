@@ -445,3 +445,32 @@ def test_vts_train_init_fine_tunes_an_exported_ensemble(
         text=True,
     )
     assert bad.returncode != 0 and "features" in bad.stderr
+
+
+def test_the_readme_retraining_recipe_fine_tunes_the_shipped_model(tmp_path: Path) -> None:
+    """As a centre would (README, "To retrain on your own waters"): ``vts train --init
+    models/cnn_ppo_actor.onnx`` on its own prepared data, ``vts export``, then the service
+    serves the result; the log says what it bought over the shipped model (smoke budget)."""
+    shipped = REPO / "models" / "cnn_ppo_actor.onnx"
+    ds = build_dataset(tmp_path)
+    out = tmp_path / "mine"
+    log = _train_smoke(ds.root, out, "--ensemble", "3", "--init", str(shipped))
+    generic = OnnxPolicy(shipped)
+    assert log["init_from"] == str(shipped)
+    assert log["test"]["shipped_generic"]["version"] == generic.version
+    assert all(np.isfinite(log["retraining_vs_shipped_generic"]))
+    assert log["gated_config"] == generic.card.training["network_config"]
+    mine = _export_cli(tmp_path / "model", out)
+    assert mine.card.ensemble is not None and len(mine.card.ensemble.members) == 3
+    assert mine.version != generic.version
+    settings = Settings(
+        model_path=tmp_path / "model" / "cnn_ppo_actor.onnx",
+        redis_url=None,
+        database_url=f"sqlite:///{tmp_path / 'vts.sqlite3'}",
+    )
+    with TestClient(create_app(settings), raise_server_exceptions=True) as client:
+        ingest(client, reports(MMSI, 11 * 60, every_min=3, sog=9.0, cog=40.0))
+        body = client.get(f"/v1/vessels/{MMSI}/forecast").json()
+    assert body["method"] == "cnn-ppo" and body["model_version"] == mine.version
+    assert len(body["points"]) == 4
+    assert all(np.isfinite([p["lat"], p["lon"], p["radius90_km"]]).all() for p in body["points"])
