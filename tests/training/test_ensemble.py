@@ -409,6 +409,18 @@ def test_load_onnx_members_refuses_what_it_cannot_fine_tune(tmp_path: Path) -> N
     sidecar_path(path).write_text(json.dumps(card))
     with pytest.raises(SystemExit, match="shape"):
         load_onnx_members(path)
+    card["training"]["network_config"] = {**wrong, "no_such_size": 1}
+    sidecar_path(path).write_text(json.dumps(card))
+    with pytest.raises(SystemExit, match="network_config is not valid"):
+        load_onnx_members(path)
+    card["training"]["network_config"] = _member(0).config.to_dict()
+    sidecar_path(path).write_text(json.dumps(card))
+    path.write_bytes(b"not a graph")
+    with pytest.raises(SystemExit, match="not an ONNX graph"):
+        load_onnx_members(path)
+    sidecar_path(path).write_text("{")
+    with pytest.raises(SystemExit, match=r"sidecar .* is not valid"):
+        load_onnx_members(path)
 
 
 def test_vts_train_init_fine_tunes_an_exported_ensemble(

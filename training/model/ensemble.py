@@ -222,16 +222,24 @@ def load_onnx_members(path: Path) -> tuple[list[GatedActor], ModelCard]:
     where = f"vts train --init {path}"
     if not path.is_file() or not sidecar_path(path).is_file():
         raise SystemExit(f"{where}: needs an exported graph and its sidecar ({sidecar_path(path)})")
-    card = ModelCard.load(sidecar_path(path))
+    try:
+        card = ModelCard.load(sidecar_path(path))
+    except ValueError as err:  # pydantic's ValidationError, or JSON that does not parse
+        raise SystemExit(f"{where}: the sidecar {sidecar_path(path)} is not valid: {err}") from err
     network = card.training.get("network_config")
     if card.state_input is None or not isinstance(network, dict):
         raise SystemExit(f"{where}: not a gated CNN-PPO export (no state input or network_config)")
     if card.traffic_map is not None:
         raise SystemExit(f"{where}: a model with a traffic map cannot be fine-tuned (yet)")
-    config = GatedConfig.from_dict(network)
-    weights = {
-        init.name: numpy_helper.to_array(init) for init in onnx.load(str(path)).graph.initializer
-    }
+    try:
+        config = GatedConfig.from_dict(network)
+    except (TypeError, ValueError) as err:
+        raise SystemExit(f"{where}: the sidecar's network_config is not valid: {err}") from err
+    try:
+        graph = onnx.load(str(path)).graph
+    except Exception as err:  # protobuf's DecodeError and friends: not an ONNX file
+        raise SystemExit(f"{where}: not an ONNX graph ({err})") from err
+    weights = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
     # an ensemble's members are actor.members.<i>.*, in the graph's order; one actor is actor.*
     indices = {int(n.split(".")[2]) for n in weights if n.startswith("actor.members.")}
     prefixes = [f"actor.members.{i}." for i in sorted(indices)] or ["actor."]
