@@ -443,6 +443,9 @@ def test_vts_train_init_fine_tunes_an_exported_ensemble(
         assert member["gated_config"] == start.card.training["network_config"]
         curve = member["supervised"]["curve"]
         assert member["supervised"]["val_score_km"] <= curve[0]["val_score_km"]
+        kept = member["supervised"]["val_score_km"] == curve[0]["val_score_km"]
+        assert member["kept_init"] == (kept and member["ppo"]["best_update"] == 0)
+        assert log["kept_init"][i] == member["kept_init"]
     # a model of other features is refused before any training
     card = json.loads(sidecar_path(init).read_text())
     card["features"]["span_km"] = 99.0

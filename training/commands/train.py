@@ -1243,6 +1243,13 @@ def run_gated_training(
         "reward_curve": ppo.curve,
         "validation": ppo.validation,
     }
+    if init is not None:
+        # neither the warm start nor PPO found better weights on validation than the start's
+        log["kept_init"] = bool(
+            sup.val_score_km == sup.curve[0]["val_score_km"] and ppo.best_update == 0
+        )
+        moved = "kept" if log["kept_init"] else "moved off"
+        _log(f"fine-tuning: {moved} the starting weights on validation")
     log["training_time_s"] = {
         "supervised": sup.train_time_s,
         "cnn_ppo": ppo.train_time_s,
@@ -1456,6 +1463,7 @@ def run_gated_ensemble(
         "supervised_config": first["supervised_config"],
         "ppo_config": first["ppo_config"],
         "init_from": first["init_from"],
+        "kept_init": [lg.get("kept_init") for lg in logs] if init_from is not None else None,
         "env": first["env"],
         "delta_km": float(np.mean([lg["delta_km"] for lg in logs])),
         "delta_km_members": [lg["delta_km"] for lg in logs],
