@@ -29,6 +29,7 @@ from contextlib import AsyncExitStack, asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from service.background import stop_background
 from service.config import Settings
 from service.errors import ModelError, StoreUnavailableError
 from service.forecast_batcher import ForecastBatcher
@@ -133,8 +134,8 @@ async def refresh_vessel_gauge(resources: Resources) -> None:
         resources.metrics.vessels_tracked.set(count)
 
 
-async def _gauge_loop(resources: Resources) -> None:
-    while True:
+async def _gauge_loop(resources: Resources, stopping: asyncio.Event) -> None:
+    while not stopping.is_set():
         await refresh_vessel_gauge(resources)
         await asyncio.sleep(GAUGE_REFRESH_S)
 
@@ -172,12 +173,12 @@ async def open_resources(settings: Settings) -> AsyncIterator[Resources]:
             return "model", resources.policy is not None
 
         resources.readiness_checks.extend([store_ready, model_ready])
-        task = asyncio.create_task(_gauge_loop(resources), name="vts-vessel-gauge")
+        stopping = asyncio.Event()
+        task = asyncio.create_task(_gauge_loop(resources, stopping), name="vts-vessel-gauge")
 
         async def stop_task() -> None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            stopping.set()
+            await stop_background(task)
 
         stack.push_async_callback(stop_task)
         yield resources

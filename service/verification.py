@@ -26,7 +26,6 @@ survive restarts.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from service.background import stop_background
 from service.core.ais import VOYAGE_GAP_S
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
@@ -188,6 +188,7 @@ class ForecastVerifier:
         self.lost_claims_total = 0
         """Forecasts another verifier claimed first."""
         self._failing = False
+        self._stopping = False
         self._cycle = asyncio.Lock()
 
     def notify(self, mmsis: Iterable[int]) -> None:
@@ -277,16 +278,18 @@ class ForecastVerifier:
             self._task = asyncio.create_task(self._loop(), name="vts-verification")
 
     async def stop(self) -> None:
-        """Stop the background cycle."""
+        """Stop the background cycle (bounded: :func:`service.background.stop_background`)."""
         task, self._task = self._task, None
         if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            self._stopping = True
+            await stop_background(task)
 
     async def _loop(self) -> None:
-        while True:
+        self._stopping = False
+        while not self._stopping:
             await asyncio.sleep(self.interval_s)
+            if self._stopping:
+                return
             await self.run_once()
 
 
