@@ -1364,6 +1364,7 @@ def run_gated_ensemble(
     split: str = "voyage",
     ablate: Sequence[str] = (),
     member_validation: str = "own",
+    init: Sequence[GatedActor] = (),
     init_from: Path | None = None,
 ) -> dict[str, Any]:
     """``vts train --ensemble K``: ``k`` gated CNN-PPO members (seeds ``preset.seed`` ..
@@ -1373,15 +1374,15 @@ def run_gated_ensemble(
     (drawn with ``preset.seed``, held out by every member) and on test; writes
     ``out/train_log.json`` (the module docstring). ``member_validation="shared"``: every member
     early-stops on the common validation voyages and fits on all of ``prepared.fit`` (the
-    ensembles before per-member splits; kept to measure what the split buys). ``init_from``:
-    an exported graph (``vts train --init``); member ``i`` fine-tunes its member ``i`` (modulo
-    its size), and the retrained ensemble is compared with it on test."""
+    ensembles before per-member splits; kept to measure what the split buys). ``init``: the
+    actors of the exported graph ``init_from`` (``vts train --init``,
+    :func:`training.model.ensemble.load_onnx_members`); member ``i`` fine-tunes ``init[i]``
+    (modulo its size), and the retrained ensemble is compared with that graph on test."""
     from training.model.ensemble import (
         COMBINES,
         DEFAULT_COMBINE,
         MEMBER_DIR,
         EnsembleActor,
-        load_onnx_members,
     )
     from training.model.networks import load_gated_actor
 
@@ -1394,7 +1395,7 @@ def run_gated_ensemble(
     feature = preset.feature
     prepared = prepare_gated_data(data, preset, holdout_source, split)
     t_data = time.perf_counter() - t_start
-    inits = [] if init_from is None else load_onnx_members(init_from)[0]
+    assert bool(init) == (init_from is not None), "init and init_from go together"
     names = [MEMBER_DIR.format(i=i) for i in range(k)]
     logs: list[dict[str, Any]] = []
     for i, name in enumerate(names):
@@ -1415,7 +1416,7 @@ def run_gated_ensemble(
                 ablate=ablate,
                 prepared=own,
                 compare_generic=False,
-                init=inits[i % len(inits)] if inits else None,
+                init=init[i % len(init)] if init else None,
                 init_from=init_from,
             )
         )
@@ -1560,8 +1561,8 @@ def run_gated_ensemble(
     return log
 
 
-def check_init(path: Path, preset: Preset, args: argparse.Namespace) -> GatedActor:
-    """``vts train --init``: the exported graph's first actor, once the graph is known to fit
+def check_init(path: Path, preset: Preset, args: argparse.Namespace) -> list[GatedActor]:
+    """``vts train --init``: the exported graph's actors, once the graph is known to fit
     this run (a gated preset, its features and state columns, no ablation or traffic map).
 
     Raises:
@@ -1581,7 +1582,7 @@ def check_init(path: Path, preset: Preset, args: argparse.Namespace) -> GatedAct
     columns = None if card.state_input is None else [c.name for c in card.state_input.columns]
     if columns != list(INPUT_NAMES):
         raise SystemExit(f"{where}: the model's state columns {columns} are not {INPUT_NAMES}")
-    return actors[0]
+    return actors
 
 
 def run(args: argparse.Namespace) -> int:
@@ -1613,6 +1614,7 @@ def run(args: argparse.Namespace) -> int:
             split=args.split,
             ablate=args.ablate,
             member_validation=args.member_validation,
+            init=init or (),
             init_from=init_from,
         )
         _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")
@@ -1627,7 +1629,7 @@ def run(args: argparse.Namespace) -> int:
             split=args.split,
             ablate=args.ablate,
             traffic_map=getattr(args, "traffic_map", False),
-            init=init,
+            init=init[0] if init else None,
             init_from=init_from,
         )
         _log(f"wrote {args.out / 'train_log.json'} in {log['training_time_s']['total']:.0f} s")

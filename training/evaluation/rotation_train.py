@@ -100,6 +100,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset = dataclasses.replace(preset, gated_supervised=warm)
     if ns.member_val_fraction is not None:
         preset = dataclasses.replace(preset, member_val_fraction=ns.member_val_fraction)
+    init = []
+    if ns.init is not None:
+        from training.model.ensemble import load_onnx_members
+
+        init = load_onnx_members(ns.init)[0]
     if ns.ensemble > 1:
         run_gated_ensemble(
             ns.data,
@@ -109,21 +114,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             threads=ns.threads,
             ablate=ns.ablate,
             member_validation=ns.member_validation,
+            init=init,
             init_from=ns.init,
         )
     else:
-        init = None
-        if ns.init is not None:
-            from training.model.ensemble import load_onnx_members
-
-            init = load_onnx_members(ns.init)[0][0]
         run_gated_training(
             ns.data,
             ns.out,
             preset,
             threads=ns.threads,
             ablate=ns.ablate,
-            init=init,
+            init=init[0] if init else None,
             init_from=ns.init,
         )
     return 0
