@@ -80,6 +80,9 @@ class StateInputSpec(BaseModel):
     """Spacing of the fine track the state is computed from (s)."""
     fine_points: int
     """Points of the fine track (10 h and the origin)."""
+    unused: list[str] = Field(default_factory=list)
+    """Columns the network does not read (held at zero inside the graph; chosen by validation,
+    ``training.commands.train.UNUSED_INPUTS``): the service still computes and feeds them."""
 
 
 class EnsembleMember(BaseModel):

@@ -4,6 +4,7 @@ on its own), ``vts export`` with several ``--run``, and the service."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -489,3 +490,46 @@ def test_the_readme_retraining_recipe_fine_tunes_the_shipped_model(tmp_path: Pat
     assert body["method"] == "cnn-ppo" and body["model_version"] == mine.version
     assert len(body["points"]) == 4
     assert all(np.isfinite([p["lat"], p["lon"], p["radius90_km"]]).all() for p in body["points"])
+
+
+def test_unused_inputs_are_named_in_the_sidecar_and_survive_fine_tuning_loads(
+    tmp_path: Path,
+) -> None:
+    """A network that does not read the turn rate (the full preset's ``UNUSED_INPUTS``): the
+    sidecar names the column, the graph ignores it, and ``--init``'s loader keeps it unread."""
+    turn = INPUT_NAMES.index("turn_rate_right")
+    members = []
+    for seed in range(3):
+        member = _member(seed)
+        config = dataclasses.replace(member.config, ablate_state=(turn,))
+        masked = GatedActor(config)
+        masked.load_state_dict(
+            {k: v for k, v in member.state_dict().items() if k != "encoder.state_mask"},
+            strict=False,
+        )
+        members.append(masked.eval())
+    path = tmp_path / "m" / "cnn_ppo_actor.onnx"
+    card = export_gated_actor(
+        EnsembleActor(members, "median"),
+        path,
+        feature_config=CONFIG,
+        delta_km=2.0,
+        dataset_manifest_hash="a" * 64,
+        training={"preset": "test", "network_config": members[0].config.to_dict()},
+        metrics={},
+    )
+    assert card.state_input is not None and card.state_input.unused == ["turn_rate_right"]
+    maps, state, priors = random_valid_inputs(CONFIG, 16, seed=4)
+    other = state.copy()
+    other[:, turn] += 5.0
+    np.testing.assert_array_equal(
+        gated_onnx_outputs(path, maps, state, priors), gated_onnx_outputs(path, maps, other, priors)
+    )
+    loaded, _ = load_onnx_members(path)
+    assert all(m.config.ablate_state == (turn,) for m in loaded)
+    with torch.no_grad():
+        a, b = (
+            loaded[0](*(torch.from_numpy(x) for x in (maps, s, priors))).numpy()
+            for s in (state, other)
+        )
+    np.testing.assert_array_equal(a, b)

@@ -232,7 +232,7 @@ def make_preset(name: str) -> Preset:
             name=name,
             # The gated actor (issue 8): every start offset at a 15-minute stride.
             feature=gated_feature if gated else feature,
-            gated=GatedConfig() if gated else None,
+            gated=ablated(GatedConfig(), UNUSED_INPUTS) if gated else None,
             gated_supervised=GatedSupervisedConfig() if gated else None,
             # No source balancing: it helped with US coastal held out (test RMSE / best baseline
             # 1.04 / 0.98 / 0.99 / 0.99 -> 0.85 / 0.90 / 0.92 / 0.94) but wrecked New York held
@@ -876,6 +876,15 @@ def _write(out: Path, log: dict[str, Any], t_start: float) -> None:
     (out / "train_log.json").write_text(text + "\n")
 
 
+#: State inputs the full preset's network does not read (held at zero in training and in the
+#: exported graph; the service still computes them, the graph's ``state`` input is unchanged).
+#: Chosen out of region, by leave-one-file-out validation over the three tracktable files
+#: (``python -m training.evaluation.input_selection``, reports/input-selection.md): without the
+#: turn rate every fold was better (New York, US coastal and Virginia Beach held out: -2.8 to
+#: -4.5 % mean RMSE), the other candidates were not better on every fold. The rotations of the
+#: cross-region report get the choice nested inside them (``rotation_train --inputs``).
+UNUSED_INPUTS: tuple[str, ...] = ("turn_rate",)
+
 #: ``--ablate`` groups: one name for several state columns.
 ABLATION_GROUPS: dict[str, tuple[str, ...]] = {
     "velocity": ("velocity_right", "velocity_forward"),
@@ -1132,6 +1141,7 @@ def run_gated_training(
         "holdout_source": holdout_source,
         "split": split_info,
         "ablate": list(ablate),
+        "unused_inputs": [INPUT_NAMES[c] for c in gated.ablate_state],
         "dataset": {
             "root": str(data),
             "manifest_sha256": sha256_file(data / "manifest.json"),

@@ -4,7 +4,7 @@ shared 2-core machine.
 
     python -m training.evaluation.rotation_train train --data D --out R --seed S
         [--ablate NAME ...] [--budget full|reduced] [--threads 1] [--ensemble K]
-        [--init MODEL.onnx]
+        [--init MODEL.onnx] [--inputs preset|all]
     python -m training.evaluation.rotation_train export --run R --out M      (= vts export)
     python -m training.evaluation.rotation_train export --run R0 --run R1 --run R2 --out M
 
@@ -17,6 +17,10 @@ Pass it to the harness as ``--vts "python -m training.evaluation.rotation_train"
 ``--init MODEL.onnx`` fine-tunes an exported model as ``vts train --init`` does (the
 retraining-on-one's-own-waters arm of the time split: the model of the rotation that held the
 same file out, fine-tuned on the file's earlier part).
+
+``--inputs all`` trains on every state input, ``preset`` (default) leaves out the full preset's
+``UNUSED_INPUTS`` as ``vts train`` does: a rotation gets the input set chosen by the
+leave-one-file-out validation nested inside it (:mod:`training.evaluation.input_selection`).
 
 ``--ensemble K`` (default 1: one model, as before) trains a seed ensemble as ``vts train
 --ensemble K`` does (members seeds S..S+K-1 in ``R/member-<i>/`` on one validation split, each
@@ -45,11 +49,19 @@ REDUCED: dict[str, Any] = {
 REDUCED_MAX_FIT_WINDOWS = REDUCED["max_fit_windows"]
 
 
-def preset_for(budget: str, seed: int) -> Any:
-    """The full preset, or the full preset with :data:`REDUCED`'s budget, with ``seed``."""
+def preset_for(budget: str, seed: int, inputs: str = "preset") -> Any:
+    """The full preset, or the full preset with :data:`REDUCED`'s budget, with ``seed``; with
+    ``inputs="all"`` its network reads every state input (no ``UNUSED_INPUTS``)."""
     from training.commands.train import make_preset
 
     preset = make_preset("full")
+    assert preset.gated is not None
+    if inputs == "all":
+        preset = dataclasses.replace(
+            preset, gated=dataclasses.replace(preset.gated, ablate_state=())
+        )
+    else:
+        assert inputs == "preset", f"unknown inputs {inputs!r}"
     if budget == "reduced":
         assert preset.gated_supervised is not None, "the reduced budget is for the gated actor"
         preset = dataclasses.replace(
@@ -90,10 +102,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--member-val-fraction", type=float, default=None)
     parser.add_argument("--min-warm-epochs", type=int, default=None)
     parser.add_argument("--init", type=Path, default=None, metavar="MODEL.onnx")
+    parser.add_argument(
+        "--inputs",
+        choices=("preset", "all"),
+        default="preset",
+        help="preset: the full preset's inputs (train.UNUSED_INPUTS not read); all: every input "
+        "(a rotation whose nested input selection kept the full set)",
+    )
     ns = parser.parse_args(args)
     from training.commands.train import run_gated_ensemble, run_gated_training
 
-    preset = preset_for(ns.budget, ns.seed)
+    preset = preset_for(ns.budget, ns.seed, ns.inputs)
     if ns.min_warm_epochs is not None:
         assert preset.gated_supervised is not None
         warm = dataclasses.replace(preset.gated_supervised, min_epochs=ns.min_warm_epochs)

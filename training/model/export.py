@@ -36,6 +36,7 @@ from service.core.model_card import (
 from service.core.state import (
     FINE_PER_HOUR,
     FINE_POINTS,
+    INPUT_NAMES,
     STATE_COLUMNS,
     STEP_NAMES,
     input_spec,
@@ -291,6 +292,16 @@ def gated_onnx_outputs(
     return np.asarray(got, np.float32)
 
 
+def unused_inputs(actor: GatedActor | EnsembleActor) -> list[str]:
+    """State columns no member of ``actor`` reads (held at zero in every member's graph)."""
+    from training.model.ensemble import EnsembleActor
+
+    members = list(actor.members) if isinstance(actor, EnsembleActor) else [actor]
+    configs = [m.config for m in members if isinstance(m, GatedActor)]
+    common = set.intersection(*(set(c.ablate_state) for c in configs))
+    return [INPUT_NAMES[i] for i in sorted(common)]
+
+
 def export_gated_actor(
     actor: GatedActor | EnsembleActor,
     onnx_path: Path,
@@ -342,7 +353,9 @@ def export_gated_actor(
         action=ActionSpec(
             units="km", components=("right", "forward"), scale_km=feature_config.max_step_km
         ),
-        state_input=input_spec(STATE_INPUT_NAME, PRIORS_INPUT_NAME),
+        state_input=input_spec(STATE_INPUT_NAME, PRIORS_INPUT_NAME).model_copy(
+            update={"unused": unused_inputs(actor)}
+        ),
         traffic_map=traffic_map,
         ensemble=ensemble,
         delta_km=delta_km,
