@@ -208,6 +208,8 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
                 cells = " / ".join(f"{v:.2f}" for v in values)
                 ratio = " / ".join(f"{v / b:.2f}" for v, b in zip(values, best, strict=True))
                 lines.append(f"| {source} | {arm} | {cells} | {ratio} |")
+    if doc.get("conclusion"):
+        lines += ["", "## What this says", "", doc["conclusion"]]
     path.write_text("\n".join(lines) + "\n")
 
 
@@ -229,6 +231,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         default=f"{sys.executable} -m training.evaluation.rotation_train",
         help=argparse.SUPPRESS,
     )
+    parser.add_argument("--conclusion", default="", help="text of the report's last section")
     args = parser.parse_args(argv)
     from training.commands.train import json_ready
     from training.evaluation.cross_region import NEW_YORK
@@ -268,6 +271,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "time_split_file": NEW_YORK,
         "uses": {u: scope_name(s) for u, s in uses.items() if scope_name(s) in scopes},
         "scopes": scopes,
+        "conclusion": args.conclusion,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(json_ready(doc), indent=1) + "\n")
