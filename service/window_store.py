@@ -8,7 +8,13 @@ Both stores behave the same (one contract test suite runs against both):
   vessel tracked for the whole window has its full history).
 - Memory per vessel is bounded: the window keeps the latest fix of each ``resolution_s`` slot of
   time (``floor(t / resolution_s)``), so the vessel's latest fix is always kept exactly and at most
-  ``window_s / resolution_s + 2`` fixes are held. The result does not depend on arrival order.
+  ``window_s / resolution_s + 2`` fixes are held. The fixes after ``latest - window_s`` do not
+  depend on arrival order. The one at or before it can: a late report older than the window
+  start is kept as that fix when no stored fix lies between it and the start, and a later
+  report of its own slot can then supersede it, so out of order the window may start from an
+  earlier fix than in time order, or up to one slot after ``latest - window_s`` (found by the
+  property test, about 1 in 6,000 random shuffles; bounded memory cannot keep every candidate
+  for a slot that may still fill).
 - Fixes are applied in the order given. Per fix, in this order: ``too_old`` (before the window
   and not needed for its start), ``duplicate`` (same second, same position: several receivers
   heard one message; harmless), ``conflict`` (same second, another position), ``jump`` (implies
