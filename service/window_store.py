@@ -13,8 +13,8 @@ Both stores behave the same (one contract test suite runs against both):
   start is kept as that fix when no stored fix lies between it and the start, and a later
   report of its own slot can then supersede it, so out of order the window may start from an
   earlier fix than in time order, or up to one slot after ``latest - window_s`` (found by the
-  property test, about 1 in 6,000 random shuffles; bounded memory cannot keep every candidate
-  for a slot that may still fill).
+  property test: about 1 in 150 random shuffles of up to 80 reports; bounded memory cannot
+  keep every candidate for a slot that may still fill).
 - Fixes are applied in the order given. Per fix, in this order: ``too_old`` (before the window
   and not needed for its start), ``duplicate`` (same second, same position: several receivers
   heard one message; harmless), ``conflict`` (same second, another position), ``jump`` (implies

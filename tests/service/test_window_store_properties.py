@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from service.report_validation import Fix
-from service.window_store import InProcessWindowStore, IngestResult, WindowPolicy
+from service.window_store import IngestResult, InProcessWindowStore, WindowPolicy
 
 POLICY = WindowPolicy(window_s=7_200, resolution_s=300, ttl_s=86_400)
 T0 = 1_593_475_200
@@ -56,7 +56,7 @@ def test_arrival_order_does_not_change_the_window(gaps: list[int], speed: float,
     got = window(shuffled, late_old_refused=True)
     # Every fix after the window's start is the same whatever the arrival order; the one fix
     # at or before the start may be another (earlier) one or missing when late reports around
-    # the start met the slot rule (service/window_store.py docstring; about 1 in 6,000 random
+    # the start met the slot rule (service/window_store.py docstring; about 1 in 150 random
     # shuffles here).
     assert [t for t in got if t > start] == [t for t in in_order if t > start]
     assert sum(t <= start for t in got) <= 1
