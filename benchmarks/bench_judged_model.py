@@ -74,11 +74,23 @@ def main() -> None:
     parser.add_argument("--model", type=Path, default=REPO / "models" / "cnn_ppo_actor.onnx")
     parser.add_argument("--split", default="test")
     parser.add_argument("--out", type=Path, default=REPO / "reports" / "judged-model")
+    parser.add_argument(
+        "--report-interval-s",
+        type=int,
+        default=0,
+        help="replay one raw report per this many seconds (0: every report)",
+    )
     args = parser.parse_args()
     policy = OnnxPolicy(args.model, threads=1)
     voyages = pl.read_parquet(args.data / "voyages.parquet")
     files = {p.stem: p for p in tracktable_paths()}
-    rep = replay_samples(voyages, files, split=args.split, keep_tracks=True)
+    rep = replay_samples(
+        voyages,
+        files,
+        split=args.split,
+        keep_tracks=True,
+        report_interval_s=args.report_interval_s,
+    )
     tracks = rep.tracks or []
     s = rep.samples
     answers = forecast_tracks(tracks=tracks, policy=policy)
@@ -103,6 +115,8 @@ def main() -> None:
         "version": policy.version,
         "data": str(args.data),
         "split": args.split,
+        "report_interval_s": args.report_interval_s,
+        "raw_reports_replayed": rep.stats.raw_reports,
         "samples": len(full),
         "api_methods": methods,
         "rmse_km": rows,
@@ -114,7 +128,13 @@ def main() -> None:
         "# Served model on the judged replay",
         "",
         f"`{doc['command']}`; model {policy.version}; {len(full)} forecasts of the model "
-        f"(API methods {methods}); split `{args.split}` of {args.data}.",
+        f"(API methods {methods}); split `{args.split}` of {args.data}; "
+        + (
+            f"one raw report per {args.report_interval_s} s replayed "
+            if args.report_interval_s
+            else "every raw report replayed "
+        )
+        + f"({rep.stats.raw_reports}).",
         "",
         "| method | 1 h | 2 h | 3 h | 4 h |",
         "| --- | --- | --- | --- | --- |",

@@ -283,3 +283,16 @@ def test_replay_records_the_api_answer_under_the_deployed_window_rules() -> None
         cv_lat, cv_lon = constant_velocity(r.hist_lat[None, :], r.hist_lon[None, :], 4)
         assert r.api_lat is not None and r.api_lon is not None
         assert np.allclose(r.api_lat, cv_lat[0]) and np.allclose(r.api_lon, cv_lon[0])
+
+
+def test_thinned_replay_keeps_the_first_report_of_every_interval() -> None:
+    """``replay_samples(report_interval_s=...)``: a feed that reports less often (12-minute
+    positions), from the same raw reports."""
+    from training.evaluation.replay import thin_reports
+
+    t = np.array([0, 60, 119, 700, 719, 720, 1500, 1439, 2200], np.int64)
+    raw = pl.DataFrame({"mmsi": [1] * len(t), "t_s": np.sort(t), "lat": 0.0, "lon": 0.0})
+    kept = thin_reports(raw, 720).get_column("t_s").to_list()
+    assert kept == [0, 720, 1500, 2200]
+    assert thin_reports(raw.head(0), 720).height == 0
+    assert thin_reports(raw, 1).height == raw.height

@@ -192,6 +192,20 @@ async def replay_track(
     return samples
 
 
+def thin_reports(raw: pl.DataFrame, interval_s: int) -> pl.DataFrame:
+    """The first report of every ``interval_s`` slot since the first report (``raw`` sorted by
+    time, one vessel)."""
+    if raw.height == 0:
+        return raw
+    t0 = int(raw.get_column("t_s").min())  # type: ignore[arg-type]
+    slot = (pl.col("t_s") - t0) // interval_s
+    return (
+        raw.with_columns(slot.alias("_slot"))
+        .unique("_slot", keep="first", maintain_order=True)
+        .drop("_slot")
+    )
+
+
 @dataclass(frozen=True)
 class Replay:
     """What :func:`replay_samples` returns."""
@@ -219,13 +233,17 @@ def replay_samples(
     api_policy: ServingPolicy | None = None,
     window: WindowPolicy | None = None,
     keep_tracks: bool = False,
+    report_interval_s: int = 0,
 ) -> Replay:
     """The judged protocol's samples for the voyages of ``split``.
 
     ``voyages`` is the dataset's ``voyages.parquet`` (source, mmsi, start_s, end_s, split);
     ``files`` maps a source (file stem) to its tracktable file; with ``api_policy`` every sample
     also carries the answer of the API's forecasting under the deployed window rules (or under
-    ``window``, to measure what another window setting costs).
+    ``window``, to measure what another window setting costs). ``report_interval_s > 0`` replays
+    only the first raw report of every such interval of a voyage (a transponder or a feed that
+    reports less often, e.g. 720 s for 12-minute positions); continuity and truth still come from
+    the full cleaned track.
     """
     stats = ReplayStats()
     rows: list[ReplaySample] = []
@@ -245,6 +263,8 @@ def replay_samples(
             raw = raw_all.filter(
                 (pl.col("mmsi") == mmsi) & (pl.col("t_s") >= lo - 60) & (pl.col("t_s") <= hi + 60)
             )
+            if report_interval_s > 0:
+                raw = thin_reports(raw, report_interval_s)
             stats.raw_reports += raw.height
             keep = (fixes.mmsi == mmsi) & (fixes.t_s >= lo - 60) & (fixes.t_s <= hi + 60)
             got = asyncio.run(
