@@ -239,3 +239,31 @@ def test_min_epochs_keeps_the_early_epochs_from_being_picked(dataset: Dataset) -
     scores = [c["val_score_km"] for c in result.curve]
     assert len(scores) == 4  # the untrained blend and three epochs (no early stop before 3)
     assert result.val_score_km == scores[3]  # the only epoch that may be picked
+
+
+def test_thinned_fine_tracks_are_what_the_service_builds_from_sparser_reports() -> None:
+    """``thin_fine_tracks``: a share of the rows keeps every k-th point back from the origin and
+    interpolates the rest, which is ``fine_track`` of only those reports."""
+    from training.model.gated import thin_fine_tracks
+
+    rng = np.random.default_rng(3)
+    t = 300.0 * np.arange(FINE_POINTS)
+    lat = 40.0 + 0.01 * np.sin(t / 3000.0)[None, :].repeat(200, axis=0)
+    lon = -179.99 + 0.002 * t[None, :].repeat(200, axis=0) / 300.0  # crosses 180 deg
+    lon = (lon + 180.0) % 360.0 - 180.0
+    got_lat, got_lon = thin_fine_tracks(lat, lon, rng, share=0.5, steps=(3,))
+    changed = np.flatnonzero(np.any(got_lat != lat, axis=1))
+    assert 70 < changed.size < 130, "about half of the rows are thinned"
+    untouched = np.setdiff1d(np.arange(200), changed)
+    assert np.array_equal(got_lat[untouched], lat[untouched])
+    kept = np.unique(np.r_[0, np.arange(FINE_POINTS - 1, -1, -3)])
+    row = changed[0]
+    want_lat, want_lon = fine_track(t[kept], lat[row, kept], lon[row, kept])
+    np.testing.assert_allclose(got_lat[row], want_lat, atol=1e-9)
+    np.testing.assert_allclose(got_lon[row], want_lon, atol=1e-9)
+    assert np.array_equal(got_lat[row, kept], lat[row, kept])
+    assert np.all(np.abs(got_lon) <= 180.0)
+    # a straight, steady track is its own thinning
+    straight = 40.0 + 1e-4 * t[None, :].repeat(4, axis=0)
+    same, _ = thin_fine_tracks(straight, straight * 0 - 70.0, rng, share=1.0)
+    np.testing.assert_allclose(same, straight, atol=1e-9)

@@ -184,6 +184,9 @@ class Preset:
     member_val_fraction: float | None = None
     """Share of the fit voyages an ensemble member keeps for its own early stopping (None:
     ``val_fraction``)."""
+    thin_reports: float = 0.0
+    """Share of the fit windows whose fine track is thinned to 10- or 15-minute reports before
+    the state is computed (:func:`training.model.gated.thin_fine_tracks`; 0: none)."""
 
 
 def make_preset(name: str) -> Preset:
@@ -1057,7 +1060,9 @@ def prepare_gated_data(
             "(a window needs 10 h of track behind its origin and 1 h ahead; vts prepare keeps "
             "voyages of 12 h or more): prepare more or longer tracks"
         )
-    fit_s, val_s, test_s = (window_states(ds.points, w, preset.feature) for w in (fit, val, test))
+    thin = (np.random.default_rng(preset.seed + 7919), preset.thin_reports)
+    fit_s = window_states(ds.points, fit, preset.feature, thin=thin)
+    val_s, test_s = (window_states(ds.points, w, preset.feature) for w in (val, test))
     return GatedData(ds, fit, val, test, fit_s, val_s, test_s, split_info, preset.seed)
 
 

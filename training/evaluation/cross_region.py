@@ -266,7 +266,7 @@ def load_judged(path: Path) -> Judged:
     return judged
 
 
-def judged_samples(path: Path, split: RotationSplit) -> Judged:
+def judged_samples(path: Path, split: RotationSplit, report_interval_s: int = 0) -> Judged:
     """The judged replay of ``split.replay_voyages`` (cached in ``path``); for a time split only
     the forecasts whose origin is at or after the cut."""
     if path.is_file():
@@ -275,7 +275,9 @@ def judged_samples(path: Path, split: RotationSplit) -> Judged:
     from training.evaluation.replay import replay_samples
 
     files = {p.stem: p for p in tracktable_paths()}
-    rep = replay_samples(split.replay_voyages, files, keep_tracks=True)
+    rep = replay_samples(
+        split.replay_voyages, files, keep_tracks=True, report_interval_s=report_interval_s
+    )
     keep = np.ones(len(rep.samples), np.bool_)
     if split.cut_s is not None:
         keep = rep.origin_t_s >= split.cut_s
@@ -628,12 +630,14 @@ def evaluate_rotation(
     extra_models: dict[str, Path],
     test_fraction: float = TIME_TEST_FRACTION,
     seed_flag: str = "--seed",
+    report_interval_s: int = 0,
 ) -> dict[str, Any]:
-    """Everything for one rotation (resumable); its summary."""
+    """Everything for one rotation (resumable); its summary. ``report_interval_s``: the judged
+    replay feeds one raw report per that many seconds (0: every report; a root holds one)."""
     rot_dir = root / rotation.name
     _log(f"rotation {rotation.name}")
     split = write_rotation_dataset(base, rotation, rot_dir / "dataset", test_fraction)
-    judged = judged_samples(rot_dir / "judged.pkl", split)
+    judged = judged_samples(rot_dir / "judged.pkl", split, report_interval_s)
     _log(f"  judged: {len(judged.samples)} samples from {judged.stats.get('voyages')} voyages")
     fitted = fit_baselines(rot_dir, judged)
     train_info = fitted.pop("_train")
@@ -872,6 +876,13 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     parser.add_argument("--rotations", default="", help="comma-separated subset of rotations")
     parser.add_argument("--test-fraction", type=float, default=TIME_TEST_FRACTION)
+    parser.add_argument(
+        "--report-interval-s",
+        type=int,
+        default=0,
+        help="judged replay of one raw report per this many seconds (0: every report); use a "
+        "root of its own",
+    )
     parser.add_argument("--conclusion", default="", help="text of the report's last section")
     parser.add_argument(
         "--ablation-doc",
@@ -915,6 +926,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             extra_models=extra,
             test_fraction=args.test_fraction,
             seed_flag=args.seed_flag,
+            report_interval_s=args.report_interval_s,
         )
         summary["bar"] = rotation.bar
         summaries.append(summary)

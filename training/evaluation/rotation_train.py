@@ -109,6 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="preset: the full preset's inputs (train.UNUSED_INPUTS not read); all: every input "
         "(a rotation whose nested input selection kept the full set)",
     )
+    parser.add_argument("--thin-reports", type=float, default=None, metavar="SHARE")
     ns = parser.parse_args(args)
     from training.commands.train import run_gated_ensemble, run_gated_training
 
@@ -117,6 +118,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         assert preset.gated_supervised is not None
         warm = dataclasses.replace(preset.gated_supervised, min_epochs=ns.min_warm_epochs)
         preset = dataclasses.replace(preset, gated_supervised=warm)
+    if ns.thin_reports is not None:
+        preset = dataclasses.replace(preset, thin_reports=ns.thin_reports)
     if ns.member_val_fraction is not None:
         preset = dataclasses.replace(preset, member_val_fraction=ns.member_val_fraction)
     init = []

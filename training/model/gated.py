@@ -70,8 +70,57 @@ class WindowRows(Protocol):
 RIGHT_COLUMNS = [INPUT_NAMES.index(n) for n in RIGHT_HANDED]
 
 
-def window_states(points: pl.DataFrame, windows: Windows, config: FeatureConfig) -> StateBatch:
-    """The state vector and priors of every window at its origin."""
+#: Report intervals a thinned fine track emulates, in 5-minute fine steps (10 and 15 minutes).
+THIN_STEPS: tuple[int, ...] = (2, 3)
+
+
+def thin_fine_tracks(
+    lat: npt.NDArray[np.float64],
+    lon: npt.NDArray[np.float64],
+    rng: np.random.Generator,
+    share: float,
+    steps: tuple[int, ...] = THIN_STEPS,
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """Fine tracks ``[S, FINE_POINTS]`` as a sparser feed would give them, for a random
+    ``share`` of the rows: only every ``k``-th point back from the origin (``k`` drawn from
+    ``steps``; the origin, the latest report, and the oldest point are always kept) survives,
+    and the points between are interpolated linearly in time, as the service's
+    :func:`service.core.state.fine_track` interpolates between stored reports. Training on a
+    mix of cadences is meant to keep the model's state inputs (velocity chord, straightness,
+    back-tests) in the range sparse waters give them."""
+    lat, lon = lat.copy(), lon.copy()
+    n = lat.shape[1]
+    rows = np.flatnonzero(rng.random(lat.shape[0]) < share)
+    ks = rng.choice(np.asarray(steps), size=rows.size)
+    for k in steps:
+        sel = rows[ks == k]
+        if sel.size == 0:
+            continue
+        kept = np.unique(np.r_[0, np.arange(n - 1, -1, -k)])
+        b = np.searchsorted(kept, np.arange(n))
+        b = np.clip(b, 1, kept.size - 1)
+        lo, hi = kept[b - 1], kept[b]
+        w = (np.arange(n) - lo) / (hi - lo)
+        w = np.where(np.isin(np.arange(n), kept), np.round(w), w)
+        for arr in (lat, lon):
+            part = arr[sel]
+            if arr is lon:  # unwrap around the origin so the interpolation never crosses 180
+                part = part[:, -1:] + (part - part[:, -1:] + 180.0) % 360.0 - 180.0
+            out = part[:, lo] * (1.0 - w) + part[:, hi] * w
+            if arr is lon:
+                out = (out + 180.0) % 360.0 - 180.0
+            arr[sel] = out
+    return lat, lon
+
+
+def window_states(
+    points: pl.DataFrame,
+    windows: Windows,
+    config: FeatureConfig,
+    thin: tuple[np.random.Generator, float] | None = None,
+) -> StateBatch:
+    """The state vector and priors of every window at its origin (``thin``: ``(rng, share)``
+    of :func:`thin_fine_tracks`, for training windows)."""
     from training.data.dataset import window_fine_tracks
 
     if len(windows) == 0:
@@ -79,6 +128,8 @@ def window_states(points: pl.DataFrame, windows: Windows, config: FeatureConfig)
             np.zeros((0, 121)), np.zeros((0, 121)), np.zeros(0), np.zeros(0), np.zeros((0, 2))
         )
     lat, lon = window_fine_tracks(points, windows)
+    if thin is not None and thin[1] > 0.0:
+        lat, lon = thin_fine_tracks(lat, lon, thin[0], thin[1])
     h = ORIGIN + 1
     heading = build_features(windows.lat[:, :h], windows.lon[:, :h], config).heading
     return state_vector(lat, lon, windows.sog_kn, windows.cog_deg, heading)
