@@ -71,3 +71,13 @@ def test_full_preset_does_not_read_the_unused_inputs_and_inputs_all_does() -> No
     # the rotation harness follows the preset unless told to read every input
     assert rotation_train.preset_for("full", 0).gated.ablate_state == preset.gated.ablate_state
     assert rotation_train.preset_for("reduced", 0, "all").gated.ablate_state == ()
+
+
+def test_rotation_train_overrides_number_fields_of_the_gated_config_only() -> None:
+    config = rotation_train.preset_for("reduced", 0).gated
+    got = rotation_train.gated_overrides(config, ["dropout=0.3", "state_hidden=32"])
+    assert (got.dropout, got.state_hidden) == (0.3, 32)
+    assert got.ablate_state == config.ablate_state  # the preset's inputs stay
+    for bad in ("dropout", "nonsense=1", "ablate_rasters=1", "ablate_state=1"):
+        with pytest.raises(SystemExit, match="--gated"):
+            rotation_train.gated_overrides(config, [bad])

@@ -81,6 +81,21 @@ def preset_for(budget: str, seed: int, inputs: str = "preset") -> Any:
     return dataclasses.replace(preset, seed=seed)
 
 
+def gated_overrides(config: Any, items: Sequence[str]) -> Any:
+    """``config`` (a GatedConfig) with ``FIELD=VALUE`` items applied (numbers only)."""
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    changes: dict[str, Any] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or name not in fields:
+            raise SystemExit(f"rotation_train: --gated {item!r}: not FIELD=VALUE of GatedConfig")
+        current = getattr(config, name)
+        if isinstance(current, bool) or not isinstance(current, int | float):
+            raise SystemExit(f"rotation_train: --gated {name} is not a number field")
+        changes[name] = type(current)(value)
+    return dataclasses.replace(config, **changes)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Command line (see the module docstring)."""
     args = list(sys.argv[1:] if argv is None else argv)
@@ -110,6 +125,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(a rotation whose nested input selection kept the full set)",
     )
     parser.add_argument("--thin-reports", type=float, default=None, metavar="SHARE")
+    parser.add_argument(
+        "--gated",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a GatedConfig field of the preset (a float or int), e.g. dropout=0.3",
+    )
     ns = parser.parse_args(args)
     from training.commands.train import run_gated_ensemble, run_gated_training
 
@@ -118,6 +140,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         assert preset.gated_supervised is not None
         warm = dataclasses.replace(preset.gated_supervised, min_epochs=ns.min_warm_epochs)
         preset = dataclasses.replace(preset, gated_supervised=warm)
+    if ns.gated:
+        preset = dataclasses.replace(preset, gated=gated_overrides(preset.gated, ns.gated))
     if ns.thin_reports is not None:
         preset = dataclasses.replace(preset, thin_reports=ns.thin_reports)
     if ns.member_val_fraction is not None:
