@@ -1,0 +1,159 @@
+"""Out-of-region screen of network settings: leave one tracktable file out, each setting against
+the full preset, scored by the rule of :mod:`training.evaluation.input_selection`.
+
+    python -m training.evaluation.setting_screen --data var/dataset --reference TEMPLATE \\
+        --arm dropout03=dropout=0.3 --arm corr1=correction_km=1.0 [--train] \\
+        [--root var/hp] [--out reports/setting-screen]
+
+Each ``--arm NAME=FIELD=VALUE[,FIELD=VALUE]`` is one reduced-budget model per fold (seed 0,
+``rotation_train train --budget reduced --gated FIELD=VALUE ...``: the full preset with those
+:class:`training.model.networks.GatedConfig` fields changed), trained by
+:mod:`training.evaluation.cross_region` in ``ROOT-NAME/`` and scored on the held-out file's judged
+replay. ``--reference`` names the preset's own model per fold (``{rotation}`` in the path is the
+fold), e.g. the input-selection run's model without the turn rate, which is the full preset at the
+same budget and seed. Score = mean over folds and horizons of ``log(RMSE_arm / RMSE_reference)``;
+a setting would be adopted only below ``-MARGIN`` (2 %), and then chosen again nested inside each
+rotation as the inputs are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import shlex
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from training.evaluation.input_selection import FULL, MARGIN, arm_scores, choose
+
+ROTATIONS = (
+    "holdout-NYHarbor_2020_12_first_week",
+    "holdout-US_coastal_2020_06_30",
+    "holdout-VirginiaBeach_2020_06_04_to_06_filtered",
+)
+
+
+def run_arm(
+    name: str, overrides: str, *, data: Path, root: Path, reference: str, train: bool, vts: str
+) -> dict[str, dict[str, list[float]]]:
+    """The arm's folds: fold -> {``full``: the reference's RMSE, name: the arm's}."""
+    from training.evaluation import cross_region
+
+    arm_root = Path(f"{root}-{name}")
+    gated = " ".join(f"--gated {o}" for o in overrides.split(",") if o)
+    argv = [
+        "--data",
+        str(data),
+        "--root",
+        str(arm_root),
+        "--out",
+        str(arm_root / "report"),
+        "--seeds",
+        "0",
+        "--vts",
+        vts,
+        "--train-args",
+        f"--budget reduced {gated}",
+        "--model",
+        f"preset={reference}",
+        "--rotations",
+        ",".join(ROTATIONS),
+        "--model-status",
+        f"setting screen, {name}: {overrides}",
+    ]
+    if train:
+        argv.append("--train")
+    cross_region.main(argv)
+    doc = json.loads((arm_root / "report.json").read_text())
+    folds: dict[str, dict[str, list[float]]] = {}
+    for rotation in doc["rotations"]:
+        rmse = rotation["rmse_km"]
+        label = f"{cross_region.MODEL} seed 0"
+        if label in rmse and "preset" in rmse:
+            folds[rotation["source"]] = {FULL: rmse["preset"], name: rmse[label]}
+    return folds
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Command line (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--data", type=Path, default=Path("var/dataset"))
+    parser.add_argument("--root", type=Path, default=Path("var/hp"))
+    parser.add_argument("--out", type=Path, default=Path("reports/setting-screen"))
+    parser.add_argument("--reference", required=True, help="the preset's model per {rotation}")
+    parser.add_argument("--arm", action="append", default=[], help="NAME=FIELD=VALUE[,...]")
+    parser.add_argument("--train", action="store_true")
+    parser.add_argument("--conclusion", default="")
+    parser.add_argument(
+        "--vts",
+        default=f"{sys.executable} -m training.evaluation.rotation_train",
+        help=argparse.SUPPRESS,
+    )
+    args = parser.parse_args(argv)
+    from training.commands.train import json_ready
+    from training.provenance import code_revision
+
+    arms: dict[str, Any] = {}
+    for item in args.arm:
+        name, _, overrides = item.partition("=")
+        folds = run_arm(
+            name,
+            overrides,
+            data=args.data,
+            root=args.root,
+            reference=args.reference,
+            train=args.train,
+            vts=args.vts,
+        )
+        scores = arm_scores(folds, [name])
+        arms[name] = {
+            "overrides": overrides,
+            "folds": folds,
+            "score": scores.get(name),
+            "adopted": choose(scores) == name,
+        }
+    doc = {
+        "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": "python -m training.evaluation.setting_screen "
+        + shlex.join(list(argv) if argv is not None else sys.argv[1:]),
+        "code_revision": code_revision(),
+        "margin": MARGIN,
+        "arms": arms,
+        "conclusion": args.conclusion,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(json_ready(doc), indent=1) + "\n")
+    lines = [
+        "# Out-of-region screen of network settings (leave one tracktable file out)",
+        "",
+        f"Command: `{doc['command']}` (code revision {doc['code_revision']}, {doc['created_at']}).",
+        "",
+        (__doc__ or "").split("\n\n", 2)[2].strip(),
+        "",
+        "| setting | score | adopted (below "
+        f"-{1 - math.exp(-MARGIN):.0%}) | held-out file: RMSE km 1 / 2 / 3 / 4 h (reference) |",
+        "| --- | --- | --- | --- |",
+    ]
+    for name, arm in arms.items():
+        cells = "; ".join(
+            f"{src.split('_')[0]} {' / '.join(f'{v:.2f}' for v in per[name])} "
+            f"({' / '.join(f'{v:.2f}' for v in per[FULL])})"
+            for src, per in arm["folds"].items()
+        )
+        score = "n/a" if arm["score"] is None else f"{arm['score']:+.3f}"
+        lines.append(
+            f"| {name} (`{arm['overrides']}`) | {score} | "
+            f"{'**yes**' if arm['adopted'] else 'no'} | {cells} |"
+        )
+    if args.conclusion:
+        lines += ["", "## What this says", "", args.conclusion]
+    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
+    print(args.out.with_suffix(".md").read_text())
+
+
+if __name__ == "__main__":
+    main()
