@@ -80,6 +80,11 @@ def main() -> None:
         default=0,
         help="replay one raw report per this many seconds (0: every report)",
     )
+    parser.add_argument(
+        "--emulate-sog",
+        action="store_true",
+        help="give every replayed report the SOG/COG of its chord from the previous one",
+    )
     args = parser.parse_args()
     policy = OnnxPolicy(args.model, threads=1)
     voyages = pl.read_parquet(args.data / "voyages.parquet")
@@ -90,6 +95,7 @@ def main() -> None:
         split=args.split,
         keep_tracks=True,
         report_interval_s=args.report_interval_s,
+        emulate_sog=args.emulate_sog,
     )
     tracks = rep.tracks or []
     s = rep.samples
@@ -116,6 +122,7 @@ def main() -> None:
         "data": str(args.data),
         "split": args.split,
         "report_interval_s": args.report_interval_s,
+        "emulate_sog": args.emulate_sog,
         "raw_reports_replayed": rep.stats.raw_reports,
         "samples": len(full),
         "api_methods": methods,
@@ -134,7 +141,10 @@ def main() -> None:
             if args.report_interval_s
             else "every raw report replayed "
         )
-        + f"({rep.stats.raw_reports}).",
+        + f"({rep.stats.raw_reports})"
+        + (
+            "; SOG/COG emulated from the chord to the previous report." if args.emulate_sog else "."
+        ),
         "",
         "| method | 1 h | 2 h | 3 h | 4 h |",
         "| --- | --- | --- | --- | --- |",

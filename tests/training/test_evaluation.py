@@ -296,3 +296,21 @@ def test_thinned_replay_keeps_the_first_report_of_every_interval() -> None:
     assert kept == [0, 720, 1500, 2200]
     assert thin_reports(raw.head(0), 720).height == 0
     assert thin_reports(raw, 1).height == raw.height
+
+
+def test_emulated_sog_is_the_chord_from_the_previous_report() -> None:
+    """``replay_samples(emulate_sog=True)``: a class A feed's reported velocity, from the reports
+    (tracktable has none); a chord the service would refuse as a SOG (over 30 kn) stays absent."""
+    from service.core.geodesy import destination
+    from training.evaluation.replay import chord_velocity
+
+    t = np.array([0, 60, 120, 120, 180], np.int64)
+    km = np.array([0.0, 0.5, 1.0, 1.0, 3.0])  # 15 kn east, then a 120 kn jump
+    lat, lon = destination(40.0, -70.0, 90.0, km)
+    raw = pl.DataFrame({"mmsi": [1] * 5, "t_s": t, "lat": lat, "lon": lon})
+    got = chord_velocity(raw)
+    sog = got.get_column("sog_kn").to_numpy()
+    cog = got.get_column("cog_deg").to_numpy()
+    assert np.isnan(sog[0]) and np.isnan(sog[3]) and np.isnan(sog[4])
+    np.testing.assert_allclose(sog[1:3], 0.5 / 1.852 * 60.0, rtol=1e-3)
+    np.testing.assert_allclose(cog[1:3], 90.0, atol=0.1)

@@ -25,7 +25,7 @@ import numpy as np
 import polars as pl
 
 from service.config import Settings
-from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
+from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, MAX_SOG_KN, STEP_S, VOYAGE_GAP_S
 from service.core.resample import hourly_history, interp_track
 from service.core.state import FINE_POINTS, fine_track, lead_positions
 from service.forecasting import ServingPolicy, forecast_tracks
@@ -139,6 +139,8 @@ async def replay_track(
     t = raw.get_column("t_s").to_numpy()
     lat = raw.get_column("lat").to_numpy()
     lon = raw.get_column("lon").to_numpy()
+    sog = raw.get_column("sog_kn").to_numpy() if "sog_kn" in raw.columns else None
+    cog = raw.get_column("cog_deg").to_numpy() if "cog_deg" in raw.columns else None
     samples: list[ReplaySample] = []
     if len(t) == 0 or len(clean_t) == 0:
         return samples
@@ -149,7 +151,14 @@ async def replay_track(
         stats.grid_hours += 1
         upto = int(np.searchsorted(t, g, side="right"))
         fixes = [
-            Fix(mmsi=mmsi, t_s=int(t[i]), lat_deg=float(lat[i]), lon_deg=float(lon[i]))
+            Fix(
+                mmsi=mmsi,
+                t_s=int(t[i]),
+                lat_deg=float(lat[i]),
+                lon_deg=float(lon[i]),
+                sog_kn=None if sog is None or not np.isfinite(sog[i]) else float(sog[i]),
+                cog_deg=None if cog is None or not np.isfinite(cog[i]) else float(cog[i]),
+            )
             for i in range(cursor, upto)
         ]
         cursor = upto
@@ -206,6 +215,25 @@ def thin_reports(raw: pl.DataFrame, interval_s: int) -> pl.DataFrame:
     )
 
 
+def chord_velocity(raw: pl.DataFrame) -> pl.DataFrame:
+    """``raw`` (one vessel, sorted by time) with ``sog_kn`` / ``cog_deg`` of the chord from the
+    previous report (NaN for the first one, a repeated second and a chord over the 30 kn the
+    service accepts as a SOG)."""
+    from service.core.geodesy import bearing_deg, implied_speed_kn
+
+    t = raw.get_column("t_s").to_numpy().astype(np.float64)
+    lat = raw.get_column("lat").to_numpy()
+    lon = raw.get_column("lon").to_numpy()
+    sog = np.full(t.size, np.nan)
+    cog = np.full(t.size, np.nan)
+    if t.size > 1:
+        moved = np.diff(t) > 0
+        speed = implied_speed_kn(t[:-1], lat[:-1], lon[:-1], t[1:], lat[1:], lon[1:])
+        sog[1:] = np.where(moved & (speed <= MAX_SOG_KN), speed, np.nan)
+        cog[1:] = np.where(moved, bearing_deg(lat[:-1], lon[:-1], lat[1:], lon[1:]) % 360.0, np.nan)
+    return raw.with_columns(pl.Series("sog_kn", sog), pl.Series("cog_deg", cog))
+
+
 @dataclass(frozen=True)
 class Replay:
     """What :func:`replay_samples` returns."""
@@ -234,6 +262,7 @@ def replay_samples(
     window: WindowPolicy | None = None,
     keep_tracks: bool = False,
     report_interval_s: int = 0,
+    emulate_sog: bool = False,
 ) -> Replay:
     """The judged protocol's samples for the voyages of ``split``.
 
@@ -243,7 +272,9 @@ def replay_samples(
     ``window``, to measure what another window setting costs). ``report_interval_s > 0`` replays
     only the first raw report of every such interval of a voyage (a transponder or a feed that
     reports less often, e.g. 720 s for 12-minute positions); continuity and truth still come from
-    the full cleaned track.
+    the full cleaned track. ``emulate_sog`` gives every replayed report a SOG/COG (tracktable
+    has none): the chord from the vessel's previous replayed report, as a class A transponder's
+    reported velocity stands in for the fixes' in the service (a proxy: a GPS's SOG is smoother).
     """
     stats = ReplayStats()
     rows: list[ReplaySample] = []
@@ -265,6 +296,8 @@ def replay_samples(
             )
             if report_interval_s > 0:
                 raw = thin_reports(raw, report_interval_s)
+            if emulate_sog:
+                raw = chord_velocity(raw)
             stats.raw_reports += raw.height
             keep = (fixes.mmsi == mmsi) & (fixes.t_s >= lo - 60) & (fixes.t_s <= hi + 60)
             got = asyncio.run(
