@@ -187,6 +187,9 @@ class Preset:
     thin_reports: float = 0.0
     """Share of the fit windows whose fine track is thinned to 10- or 15-minute reports before
     the state is computed (:func:`training.model.gated.thin_fine_tracks`; 0: none)."""
+    reverse_voyages: bool = False
+    """Add the time-reversed copy of every fit voyage's windows to the fit windows
+    (:func:`training.model.augment.reversed_points`; validation and test stay as recorded)."""
 
 
 def make_preset(name: str) -> Preset:
@@ -1045,6 +1048,29 @@ class GatedData:
     """The seed of the validation split and of the window subsets."""
 
 
+def with_reversed_voyages(
+    points: Any, fit: Windows, fit_s: StateBatch, preset: Preset
+) -> tuple[Windows, StateBatch]:
+    """``fit`` and its states followed by the windows and states of its voyages reversed in time
+    (``Preset.reverse_voyages``)."""
+    from training.model.augment import concat_windows, offset_windows, reversed_points
+    from training.model.gated import window_states
+
+    rev_points = reversed_points(points, fit.voyage_idx)
+    rev = offset_windows(rev_points, preset.offsets_min)
+    if len(rev) == 0:
+        return fit, fit_s
+    rev_s = window_states(rev_points, rev, preset.feature)
+    both = concat_windows([fit, rev])
+    states = StateBatch(
+        np.concatenate([fit_s.values, rev_s.values]),
+        np.concatenate([fit_s.cv_move_en_km, rev_s.cv_move_en_km]),
+        np.concatenate([fit_s.dr_move_en_km, rev_s.dr_move_en_km]),
+        np.concatenate([fit_s.from_sog, rev_s.from_sog]),
+    )
+    return both, states
+
+
 def prepare_gated_data(
     data: Path, preset: Preset, holdout_source: str | None, split: str
 ) -> GatedData:
@@ -1106,6 +1132,9 @@ def run_gated_training(
     fit_s, val_s, test_s = prepared.fit_s, prepared.val_s, prepared.test_s
     if shared:
         split_info["validation_seed"] = prepared.split_seed
+    if preset.reverse_voyages and len(fit) and not traffic_map:
+        fit, fit_s = with_reversed_voyages(ds.points, fit, fit_s, preset)
+        split_info["reversed_fit_windows"] = len(fit) - len(prepared.fit)
     gated = ablated(preset.gated, ablate)
     gated = dataclasses.replace(
         gated, in_channels=feature.channels, grid_n=feature.grid_n, span_km=feature.span_km

@@ -125,6 +125,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "(a rotation whose nested input selection kept the full set)",
     )
     parser.add_argument("--thin-reports", type=float, default=None, metavar="SHARE")
+    parser.add_argument("--reverse-voyages", action="store_true")
     parser.add_argument(
         "--gated",
         action="append",
@@ -142,6 +143,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset = dataclasses.replace(preset, gated_supervised=warm)
     if ns.gated:
         preset = dataclasses.replace(preset, gated=gated_overrides(preset.gated, ns.gated))
+    if ns.reverse_voyages:
+        preset = dataclasses.replace(preset, reverse_voyages=True)
     if ns.thin_reports is not None:
         preset = dataclasses.replace(preset, thin_reports=ns.thin_reports)
     if ns.member_val_fraction is not None:

@@ -7,7 +7,8 @@ the full preset, scored by the rule of :mod:`training.evaluation.input_selection
 
 Each ``--arm NAME=FIELD=VALUE[,FIELD=VALUE]`` is one reduced-budget model per fold (seed 0,
 ``rotation_train train --budget reduced --gated FIELD=VALUE ...``: the full preset with those
-:class:`training.model.networks.GatedConfig` fields changed), trained by
+:class:`training.model.networks.GatedConfig` fields changed; ``--arm NAME=--OPTION ...`` passes
+rotation_train options instead, e.g. ``--reverse-voyages``), trained by
 :mod:`training.evaluation.cross_region` in ``ROOT-NAME/`` and scored on the held-out file's judged
 replay. ``--reference`` names the preset's own model per fold (``{rotation}`` in the path is the
 fold), e.g. the input-selection run's model without the turn rate, which is the full preset at the
@@ -44,7 +45,10 @@ def run_arm(
     from training.evaluation import cross_region
 
     arm_root = Path(f"{root}-{name}")
-    gated = " ".join(f"--gated {o}" for o in overrides.split(",") if o)
+    if overrides.startswith("--"):
+        gated = overrides  # rotation_train options as given, e.g. --reverse-voyages
+    else:
+        gated = " ".join(f"--gated {o}" for o in overrides.split(",") if o)
     argv = [
         "--data",
         str(data),

@@ -138,3 +138,30 @@ def concat_windows(parts: Sequence[Windows]) -> Windows:
     from training.data.dataset import Windows
 
     return Windows.concat(list(parts))
+
+
+#: Added to a voyage's index for its time-reversed copy (:func:`reversed_points`).
+REVERSED_VOYAGE_OFFSET = 1 << 30
+
+
+def reversed_points(points: pl.DataFrame, voyage_idx: npt.ArrayLike) -> pl.DataFrame:
+    """The per-minute points of the voyages ``voyage_idx`` sailed backwards in time: the point
+    at ``t`` moves to ``t_first + t_last - t`` (whole minutes stay whole minutes), each voyage
+    gets index ``+ REVERSED_VOYAGE_OFFSET``, and a reported COG turns by 180 degrees. A vessel
+    that slowed into an anchorage becomes one that leaves it, a turn to port stays a turn to port
+    seen from the other end: the same waters, other motions, for training windows only."""
+    import polars as pl
+
+    keep = pl.col("voyage_idx").is_in(np.unique(np.asarray(voyage_idx)).tolist())
+    sel = points.filter(keep)
+    span = pl.col("t_s").min().over("voyage_idx") + pl.col("t_s").max().over("voyage_idx")
+    out = sel.with_columns(
+        (span - pl.col("t_s")).alias("t_s"),
+        (pl.col("voyage_idx").cast(pl.Int64) + REVERSED_VOYAGE_OFFSET)
+        .cast(points.schema["voyage_idx"])
+        .alias("voyage_idx"),
+        (pl.col("cog_deg") + 180.0) % 360.0,
+    )
+    if "voyage_id" in out.columns:
+        out = out.with_columns(pl.col("voyage_id") + "/reversed")
+    return out.sort(["voyage_idx", "t_s"])
