@@ -267,3 +267,29 @@ def test_thinned_fine_tracks_are_what_the_service_builds_from_sparser_reports() 
     straight = 40.0 + 1e-4 * t[None, :].repeat(4, axis=0)
     same, _ = thin_fine_tracks(straight, straight * 0 - 70.0, rng, share=1.0)
     np.testing.assert_allclose(same, straight, atol=1e-9)
+
+
+def test_reversed_voyages_sail_the_same_points_backwards_on_whole_minutes() -> None:
+    from training.model.augment import REVERSED_VOYAGE_OFFSET, reversed_points
+
+    t = np.arange(0, 13 * 3600 + 1, 60, dtype=np.int64) + 1_593_475_200
+    points = pl.DataFrame(
+        {
+            "voyage_idx": np.full(t.size, 7, np.int32),
+            "voyage_id": ["f/7"] * t.size,
+            "t_s": t,
+            "lat": 40.0 + np.arange(t.size) * 1e-3,
+            "lon": np.full(t.size, -70.0),
+            "sog_kn": np.full(t.size, 10.0),
+            "cog_deg": np.full(t.size, 10.0),
+        }
+    )
+    other = points.with_columns(pl.lit(8, pl.Int32).alias("voyage_idx"))
+    rev = reversed_points(pl.concat([points, other]), [7])
+    assert rev.height == points.height and rev["voyage_idx"].unique().to_list() == [
+        7 + REVERSED_VOYAGE_OFFSET
+    ]
+    assert rev["voyage_idx"].dtype == pl.Int32 and rev["voyage_id"][0] == "f/7/reversed"
+    np.testing.assert_array_equal(rev["t_s"].to_numpy(), t)  # the same whole minutes
+    np.testing.assert_array_equal(rev["lat"].to_numpy(), points["lat"].to_numpy()[::-1])
+    np.testing.assert_allclose(rev["cog_deg"].to_numpy(), 190.0)
