@@ -33,9 +33,9 @@ def test_windows_over_the_cap_are_dropped_before_their_states_are_built(
     built: list[int] = []
     real = train_cmd.window_states
 
-    def counting(points: Any, windows: Any, config: Any) -> Any:
+    def counting(points: Any, windows: Any, config: Any, **kw: Any) -> Any:
         built.append(len(windows))
-        return real(points, windows, config)
+        return real(points, windows, config, **kw)
 
     monkeypatch.setattr(train_cmd, "window_states", counting)
     data = prepare_gated_data(ds.root, preset, None, "voyage")
