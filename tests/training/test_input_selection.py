@@ -81,3 +81,19 @@ def test_rotation_train_overrides_number_fields_of_the_gated_config_only() -> No
     for bad in ("dropout", "nonsense=1", "ablate_rasters=1", "ablate_state=1"):
         with pytest.raises(SystemExit, match="--gated"):
             rotation_train.gated_overrides(config, [bad])
+
+
+def test_vts_train_inputs_all_reads_every_input_and_refuses_to_fine_tune_with_it() -> None:
+    import argparse
+    from pathlib import Path
+
+    from training.commands.train import check_init, with_inputs
+
+    full = make_preset("full")
+    assert with_inputs(full, "preset") is full
+    assert with_inputs(full, "all").gated.ablate_state == ()
+    with pytest.raises(SystemExit, match="--inputs"):
+        with_inputs(full, "some")
+    args = argparse.Namespace(ablate=[], traffic_map=False, inputs="all")
+    with pytest.raises(SystemExit, match="keeps the inputs of the model it starts from"):
+        check_init(Path("models/cnn_ppo_actor.onnx"), full, args)

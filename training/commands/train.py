@@ -310,6 +310,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="hold a state input (service.core.state.STATE_NAMES, a group: velocity, speeds, "
         "turn_rate, straightness, backtest) or 'rasters' at zero; repeatable",
     )
+    parser.add_argument(
+        "--inputs",
+        choices=("preset", "all"),
+        default="preset",
+        help="preset: the preset's network leaves out UNUSED_INPUTS (the turn rate, chosen by "
+        "leave-one-file-out validation); all: it reads every state input",
+    )
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument(
         "--max-fit-windows",
@@ -397,6 +404,16 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--balance-sources", action="store_true", help="oversample fit windows per source file"
     )
+
+
+def with_inputs(preset: Preset, inputs: str) -> Preset:
+    """``preset`` whose network reads every state input (``inputs="all"``) or the preset's own
+    (``"preset"``: without :data:`UNUSED_INPUTS`)."""
+    if inputs == "preset" or preset.gated is None:
+        return preset
+    if inputs != "all":
+        raise SystemExit(f"vts train: unknown --inputs {inputs!r}; use preset or all")
+    return dataclasses.replace(preset, gated=dataclasses.replace(preset.gated, ablate_state=()))
 
 
 def apply_overrides(preset: Preset, args: argparse.Namespace) -> Preset:
@@ -1615,8 +1632,16 @@ def check_init(path: Path, preset: Preset, args: argparse.Namespace) -> list[Gat
     from training.model.ensemble import load_onnx_members
 
     where = f"vts train --init {path}"
-    if preset.gated is None or args.ablate or getattr(args, "traffic_map", False):
-        raise SystemExit(f"{where}: needs the gated preset, and no --ablate or --traffic-map")
+    if (
+        preset.gated is None
+        or args.ablate
+        or getattr(args, "traffic_map", False)
+        or getattr(args, "inputs", "preset") != "preset"
+    ):
+        raise SystemExit(
+            f"{where}: needs the gated preset, and no --ablate, --inputs or --traffic-map "
+            "(a fine-tuned model keeps the inputs of the model it starts from)"
+        )
     actors, card = load_onnx_members(path)
     if card.feature_config != preset.feature:
         raise SystemExit(
@@ -1631,7 +1656,8 @@ def check_init(path: Path, preset: Preset, args: argparse.Namespace) -> list[Gat
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``vts train``."""
-    preset = apply_overrides(make_preset(args.preset), args)
+    inputs = getattr(args, "inputs", "preset")
+    preset = with_inputs(apply_overrides(make_preset(args.preset), args), inputs)
     if args.seed is not None:
         preset = dataclasses.replace(preset, seed=args.seed)
     for name in ("max_fit_windows", "max_test_windows"):

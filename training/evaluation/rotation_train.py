@@ -52,16 +52,10 @@ REDUCED_MAX_FIT_WINDOWS = REDUCED["max_fit_windows"]
 def preset_for(budget: str, seed: int, inputs: str = "preset") -> Any:
     """The full preset, or the full preset with :data:`REDUCED`'s budget, with ``seed``; with
     ``inputs="all"`` its network reads every state input (no ``UNUSED_INPUTS``)."""
-    from training.commands.train import make_preset
+    from training.commands.train import make_preset, with_inputs
 
-    preset = make_preset("full")
+    preset = with_inputs(make_preset("full"), inputs)
     assert preset.gated is not None
-    if inputs == "all":
-        preset = dataclasses.replace(
-            preset, gated=dataclasses.replace(preset.gated, ablate_state=())
-        )
-    else:
-        assert inputs == "preset", f"unknown inputs {inputs!r}"
     if budget == "reduced":
         assert preset.gated_supervised is not None, "the reduced budget is for the gated actor"
         preset = dataclasses.replace(
