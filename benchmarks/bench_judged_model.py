@@ -112,6 +112,10 @@ def main() -> None:
         b_lat[full], b_lon[full] = lat, lon
         rows[name] = rmse(b_lat[full], b_lon[full], s.true_lat[full], s.true_lon[full])
     rows["cnn_ppo (API)"] = rmse(m_lat[full], m_lon[full], s.true_lat[full], s.true_lon[full])
+    radius = np.array([[p.radius90_km for p in a.points] for a in answers])
+    err = haversine_km(m_lat, m_lon, s.true_lat, s.true_lon)
+    inside = (err <= radius) & np.isfinite(err)
+    coverage = [float(inside[:, k][np.isfinite(err[:, k])].mean()) for k in range(err.shape[1])]
     best = np.min([rows[n] for n in BASELINES], axis=0)
     ratio = [float(x) for x in np.asarray(rows["cnn_ppo (API)"]) / best]
     doc = {
@@ -128,6 +132,8 @@ def main() -> None:
         "api_methods": methods,
         "rmse_km": rows,
         "ratio_to_best_baseline": ratio,
+        "radius90_coverage_all_answers": coverage,
+        "radius90_mean_km": [float(np.nanmean(radius[:, k])) for k in range(radius.shape[1])],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.with_suffix(".json").write_text(json.dumps(doc, indent=1) + "\n")
@@ -152,6 +158,11 @@ def main() -> None:
     for name, vals in rows.items():
         lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
     lines.append("| CNN-PPO / best baseline | " + " | ".join(f"{v:.3f}" for v in ratio) + " |")
+    lines.append(
+        "| radius90_km coverage (every API answer) | "
+        + " | ".join(f"{100 * v:.1f} %" for v in coverage)
+        + " |"
+    )
     lines.append("")
     args.out.with_suffix(".md").write_text("\n".join(lines))
     print("\n".join(lines))
