@@ -39,47 +39,109 @@ ROTATIONS = (
 
 
 def run_arm(
-    name: str, overrides: str, *, data: Path, root: Path, reference: str, train: bool, vts: str
+    name: str,
+    overrides: str,
+    *,
+    data: Path,
+    root: Path,
+    reference: str,
+    train: bool,
+    vts: str,
+    rotations: Sequence[str] = ROTATIONS,
+    base_args: str = "",
+    seeds: Sequence[int] = (0,),
 ) -> dict[str, dict[str, list[float]]]:
-    """The arm's folds: fold -> {``full``: the reference's RMSE, name: the arm's}."""
-    from training.evaluation import cross_region
+    """The arm's folds: ``<file>@<seed>`` -> {``full``: the reference's RMSE, name: the arm's}.
 
-    arm_root = Path(f"{root}-{name}")
+    Seed 0's reference is ``reference`` (a model per fold); every other seed's is trained with
+    ``base_args`` alone in ``ROOT-reference/`` (the same harness, the same seed as the arm's).
+    """
     if overrides.startswith("--"):
         gated = overrides  # rotation_train options as given, e.g. --reverse-voyages
     else:
         gated = " ".join(f"--gated {o}" for o in overrides.split(",") if o)
+    arm = _harness(
+        Path(f"{root}-{name}"),
+        f"--budget reduced {base_args} {gated}",
+        seeds,
+        data=data,
+        rotations=rotations,
+        train=train,
+        vts=vts,
+        status=f"setting screen, {name}: {overrides}",
+        reference=reference,
+    )
+    extra = [s for s in seeds if s != 0]
+    ref = (
+        _harness(
+            Path(f"{root}-reference"),
+            f"--budget reduced {base_args}",
+            extra,
+            data=data,
+            rotations=rotations,
+            train=train,
+            vts=vts,
+            status="setting screen, the reference at more seeds",
+        )
+        if extra
+        else {}
+    )
+    folds: dict[str, dict[str, list[float]]] = {}
+    for source, rmse in arm.items():
+        for seed in seeds:
+            mine = rmse.get(f"{MODEL} seed {seed}")
+            theirs = (
+                rmse.get("preset") if seed == 0 else ref.get(source, {}).get(f"{MODEL} seed {seed}")
+            )
+            if mine is not None and theirs is not None:
+                folds[f"{source}@{seed}"] = {FULL: theirs, name: mine}
+    return folds
+
+
+MODEL = "CNN-PPO"
+
+
+def _harness(
+    root: Path,
+    train_args: str,
+    seeds: Sequence[int],
+    *,
+    data: Path,
+    rotations: Sequence[str],
+    train: bool,
+    vts: str,
+    status: str,
+    reference: str | None = None,
+) -> dict[str, dict[str, list[float]]]:
+    """``cross_region`` over ``rotations`` with ``train_args`` at ``seeds``: per held-out file
+    the RMSE of every method it scored."""
+    from training.evaluation import cross_region
+
     argv = [
         "--data",
         str(data),
         "--root",
-        str(arm_root),
+        str(root),
         "--out",
-        str(arm_root / "report"),
+        str(root / "report"),
         "--seeds",
-        "0",
+        ",".join(str(s) for s in seeds),
         "--vts",
         vts,
         "--train-args",
-        f"--budget reduced {gated}",
-        "--model",
-        f"preset={reference}",
+        " ".join(train_args.split()),
         "--rotations",
-        ",".join(ROTATIONS),
+        ",".join(rotations),
         "--model-status",
-        f"setting screen, {name}: {overrides}",
+        status,
     ]
+    if reference is not None:
+        argv += ["--model", f"preset={reference}"]
     if train:
         argv.append("--train")
     cross_region.main(argv)
-    doc = json.loads((arm_root / "report.json").read_text())
-    folds: dict[str, dict[str, list[float]]] = {}
-    for rotation in doc["rotations"]:
-        rmse = rotation["rmse_km"]
-        label = f"{cross_region.MODEL} seed 0"
-        if label in rmse and "preset" in rmse:
-            folds[rotation["source"]] = {FULL: rmse["preset"], name: rmse[label]}
-    return folds
+    doc = json.loads((root / "report.json").read_text())
+    return {r["source"]: r["rmse_km"] for r in doc["rotations"]}
 
 
 def main(argv: Sequence[str] | None = None) -> None:
@@ -91,6 +153,20 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--reference", required=True, help="the preset's model per {rotation}")
     parser.add_argument("--arm", action="append", default=[], help="NAME=FIELD=VALUE[,...]")
     parser.add_argument("--train", action="store_true")
+    parser.add_argument(
+        "--seeds", default="0", help="seeds per arm (and of the reference beyond seed 0)"
+    )
+    parser.add_argument(
+        "--base-args",
+        default="",
+        help="rotation_train options before every arm's (what the reference was trained with, "
+        "e.g. the CNN widths of an earlier preset)",
+    )
+    parser.add_argument(
+        "--rotations",
+        default=",".join(ROTATIONS),
+        help="the folds (a scope's holdout rotations, e.g. of a two-file base for a nested choice)",
+    )
     parser.add_argument("--conclusion", default="")
     parser.add_argument(
         "--vts",
@@ -112,6 +188,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             reference=args.reference,
             train=args.train,
             vts=args.vts,
+            rotations=[r for r in args.rotations.split(",") if r],
+            base_args=args.base_args,
+            seeds=[int(x) for x in args.seeds.split(",") if x != ""],
         )
         scores = arm_scores(folds, [name])
         arms[name] = {
@@ -144,7 +223,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     ]
     for name, arm in arms.items():
         cells = "; ".join(
-            f"{src.split('_')[0]} {' / '.join(f'{v:.2f}' for v in per[name])} "
+            f"{src.split('_')[0]}@{src.split('@')[-1]} {' / '.join(f'{v:.2f}' for v in per[name])} "
             f"({' / '.join(f'{v:.2f}' for v in per[FULL])})"
             for src, per in arm["folds"].items()
         )
