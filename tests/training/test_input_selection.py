@@ -62,12 +62,17 @@ def test_scope_base_keeps_only_its_files_and_splits_like_any_base(tmp_path) -> N
         write_scope_base(base, ["nowhere"], tmp_path / "other")
 
 
-def test_full_preset_does_not_read_the_unused_inputs_and_inputs_all_does() -> None:
+def test_full_preset_leaves_out_exactly_the_unused_inputs() -> None:
+    """Three seeds found no removal that pays (reports/input-selection-seeds.md): the full
+    preset reads every input; the mechanism stays for a choice that does."""
     preset = make_preset("full")
     assert preset.gated is not None
     unused = [INPUT_NAMES[i] for i in preset.gated.ablate_state]
-    assert UNUSED_INPUTS == ("turn_rate",) and unused == ["turn_rate_right"]
+    assert UNUSED_INPUTS == () and unused == []
     assert ablated(GatedConfig(), UNUSED_INPUTS).ablate_state == preset.gated.ablate_state
+    assert ablated(GatedConfig(), ("turn_rate",)).ablate_state == (
+        INPUT_NAMES.index("turn_rate_right"),
+    )
     # the rotation harness follows the preset unless told to read every input
     assert rotation_train.preset_for("full", 0).gated.ablate_state == preset.gated.ablate_state
     assert rotation_train.preset_for("reduced", 0, "all").gated.ablate_state == ()

@@ -314,8 +314,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--inputs",
         choices=("preset", "all"),
         default="preset",
-        help="preset: the preset's network leaves out UNUSED_INPUTS (the turn rate, chosen by "
-        "leave-one-file-out validation); all: it reads every state input",
+        help="preset: the preset's network leaves out UNUSED_INPUTS (chosen by "
+        "leave-one-file-out validation; none in the full preset); all: every state input",
     )
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
     parser.add_argument(
@@ -901,12 +901,11 @@ def _write(out: Path, log: dict[str, Any], t_start: float) -> None:
 
 #: State inputs the full preset's network does not read (held at zero in training and in the
 #: exported graph; the service still computes them, the graph's ``state`` input is unchanged).
-#: Chosen out of region, by leave-one-file-out validation over the three tracktable files
-#: (``python -m training.evaluation.input_selection``, reports/input-selection.md): without the
-#: turn rate every fold was better (New York, US coastal and Virginia Beach held out: -2.8 to
-#: -4.5 % mean RMSE), the other candidates were not better on every fold. The rotations of the
-#: cross-region report get the choice nested inside them (``rotation_train --inputs``).
-UNUSED_INPUTS: tuple[str, ...] = ("turn_rate",)
+#: None: by leave-one-file-out validation over the three tracktable files at three seeds
+#: (reports/input-selection-seeds.md) no candidate removal pays (the turn rate +0.2 %, the speeds
+#: +1.0 %, both +2.6 %, with the straightness +2.8 % mean RMSE). A one-seed selection had left
+#: the turn rate out (reports/input-selection.md); three seeds showed that choice was noise.
+UNUSED_INPUTS: tuple[str, ...] = ()
 
 #: ``--ablate`` groups: one name for several state columns.
 ABLATION_GROUPS: dict[str, tuple[str, ...]] = {
