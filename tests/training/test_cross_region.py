@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -121,13 +122,19 @@ def test_time_split_cuts_new_york_at_the_cut_and_renumbers_the_part_after_it() -
     assert split.replay_voyages.get_column("voyage_idx").to_list() == [2]
 
 
-def test_rotation_dataset_loads_as_a_prepared_dataset(tmp_path) -> None:
+def write_base(root: Path) -> Path:
+    """:func:`_dataset` written as a base dataset (points, voyages, manifest) in ``root/base``."""
     points, voyages = _dataset()
-    base = tmp_path / "base"
+    base = root / "base"
     base.mkdir()
     points.write_parquet(base / "points.parquet")
     voyages.write_parquet(base / "voyages.parquet")
     (base / "manifest.json").write_text(json.dumps({"format": 1}))
+    return base
+
+
+def test_rotation_dataset_loads_as_a_prepared_dataset(tmp_path) -> None:
+    base = write_base(tmp_path)
     rot = Rotation("t", "time", NEW_YORK)
     write_rotation_dataset(base, rot, tmp_path / "rot")
     ds = load_dataset(tmp_path / "rot")

@@ -22,7 +22,7 @@ from training.evaluation.input_selection import (
 )
 from training.model.networks import GatedConfig
 
-from .test_cross_region import SOURCES, _dataset
+from .test_cross_region import SOURCES, write_base
 
 
 def test_score_is_the_mean_log_ratio_over_folds_and_horizons() -> None:
@@ -43,12 +43,7 @@ def test_an_input_stays_unless_dropping_it_pays_by_the_margin() -> None:
 
 
 def test_scope_base_keeps_only_its_files_and_splits_like_any_base(tmp_path) -> None:
-    points, voyages = _dataset()
-    base = tmp_path / "base"
-    base.mkdir()
-    points.write_parquet(base / "points.parquet")
-    voyages.write_parquet(base / "voyages.parquet")
-    (base / "manifest.json").write_text(json.dumps({"format": 1}))
+    base = write_base(tmp_path)
     keep = [NEW_YORK, SOURCES[2]]
     out = write_scope_base(base, keep, tmp_path / scope_name(keep) / "base")
     import polars as pl

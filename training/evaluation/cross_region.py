@@ -847,6 +847,41 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
     path.write_text("\n".join(lines))
 
 
+def dataset_sources(data: Path) -> list[str]:
+    """The source files of a prepared dataset's points, sorted."""
+    return sorted(
+        pl.read_parquet(data / "points.parquet", columns=["source"])
+        .get_column("source")
+        .unique()
+        .to_list()
+    )
+
+
+def report_head(module: str, argv: Sequence[str] | None) -> dict[str, Any]:
+    """The fields every study report starts with: when, the command that wrote it, the code."""
+    from training.provenance import code_revision
+
+    return {
+        "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": f"python -m {module} "
+        + shlex.join(list(argv) if argv is not None else sys.argv[1:]),
+        "code_revision": code_revision(),
+    }
+
+
+def write_report(
+    doc: dict[str, Any], out: Path, write_md: Callable[[dict[str, Any], Path], None]
+) -> None:
+    """``OUT.json`` and ``OUT.md`` (by ``write_md``) of a study report; the markdown printed."""
+    from training.commands.train import json_ready
+
+    ready = json_ready(doc)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".json").write_text(json.dumps(ready, indent=1) + "\n")
+    write_md(ready, out.with_suffix(".md"))
+    print(out.with_suffix(".md").read_text())
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     """Command line (see the module docstring)."""
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
@@ -894,15 +929,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--model-status", default="", help="a line on what the CNN-PPO rows are")
     args = parser.parse_args(argv)
     VTS_COMMAND[:] = shlex.split(args.vts)
-    from training.commands.train import json_ready
-    from training.provenance import code_revision
 
-    sources = sorted(
-        pl.read_parquet(args.data / "points.parquet", columns=["source"])
-        .get_column("source")
-        .unique()
-        .to_list()
-    )
+    sources = dataset_sources(args.data)
     rotations = rotation_specs(sources)
     if args.rotations:
         wanted = set(args.rotations.split(","))
@@ -942,10 +970,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                     other[summary["rotation"]], args.ablation_note
                 )
     doc = {
-        "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "command": "python -m training.evaluation.cross_region "
-        + shlex.join(list(argv) if argv is not None else sys.argv[1:]),
-        "code_revision": code_revision(),
+        **report_head("training.evaluation.cross_region", argv),
         "bar": {
             "default": BAR_DEFAULT,
             "new_york_held_out": BAR_NEW_YORK_HELD_OUT,
@@ -956,10 +981,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "rotations": summaries,
         "conclusion": args.conclusion,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps(json_ready(doc), indent=1) + "\n")
-    write_markdown(json_ready(doc), args.out.with_suffix(".md"))
-    print(args.out.with_suffix(".md").read_text())
+    write_report(doc, args.out, write_markdown)
 
 
 if __name__ == "__main__":

@@ -31,10 +31,8 @@ per scope and fold the RMSE of every arm, the scores and the choice.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import math
-import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -233,16 +231,14 @@ def main(argv: Sequence[str] | None = None) -> None:
     )
     parser.add_argument("--conclusion", default="", help="text of the report's last section")
     args = parser.parse_args(argv)
-    from training.commands.train import json_ready
-    from training.evaluation.cross_region import NEW_YORK
-    from training.provenance import code_revision
-
-    sources = sorted(
-        pl.read_parquet(args.data / "points.parquet", columns=["source"])
-        .get_column("source")
-        .unique()
-        .to_list()
+    from training.evaluation.cross_region import (
+        NEW_YORK,
+        dataset_sources,
+        report_head,
+        write_report,
     )
+
+    sources = dataset_sources(args.data)
     arms = [a for a in args.arms.split(",") if a]
     uses: dict[str, list[str]] = {"shipped model, time split": sources}
     for held in sources:
@@ -262,10 +258,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                 args.data, scope_sources, args.root, arms, train=args.train, vts=args.vts
             )
     doc = {
-        "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "command": "python -m training.evaluation.input_selection "
-        + shlex.join(list(argv) if argv is not None else sys.argv[1:]),
-        "code_revision": code_revision(),
+        **report_head("training.evaluation.input_selection", argv),
         "arms": arms,
         "margin": MARGIN,
         "time_split_file": NEW_YORK,
@@ -273,10 +266,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         "scopes": scopes,
         "conclusion": args.conclusion,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps(json_ready(doc), indent=1) + "\n")
-    write_markdown(json_ready(doc), args.out.with_suffix(".md"))
-    print(args.out.with_suffix(".md").read_text())
+    write_report(doc, args.out, write_markdown)
 
 
 if __name__ == "__main__":

@@ -20,15 +20,14 @@ rotation as the inputs are.
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import json
 import math
-import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from training.evaluation.cross_region import MODEL
 from training.evaluation.input_selection import FULL, MARGIN, arm_scores, choose
 
 ROTATIONS = (
@@ -96,9 +95,6 @@ def run_arm(
             if mine is not None and theirs is not None:
                 folds[f"{source}@{seed}"] = {FULL: theirs, name: mine}
     return folds
-
-
-MODEL = "CNN-PPO"
 
 
 def _harness(
@@ -174,8 +170,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         help=argparse.SUPPRESS,
     )
     args = parser.parse_args(argv)
-    from training.commands.train import json_ready
-    from training.provenance import code_revision
+    from training.evaluation.cross_region import report_head, write_report
 
     arms: dict[str, Any] = {}
     for item in args.arm:
@@ -200,16 +195,16 @@ def main(argv: Sequence[str] | None = None) -> None:
             "adopted": choose(scores) == name,
         }
     doc = {
-        "created_at": dt.datetime.now(dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "command": "python -m training.evaluation.setting_screen "
-        + shlex.join(list(argv) if argv is not None else sys.argv[1:]),
-        "code_revision": code_revision(),
+        **report_head("training.evaluation.setting_screen", argv),
         "margin": MARGIN,
         "arms": arms,
         "conclusion": args.conclusion,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.with_suffix(".json").write_text(json.dumps(json_ready(doc), indent=1) + "\n")
+    write_report(doc, args.out, write_markdown)
+
+
+def write_markdown(doc: dict[str, Any], path: Path) -> None:
+    """The report: per arm its score, whether it is adopted, its and the reference's RMSE."""
     lines = [
         "# Out-of-region screen of network settings (leave one tracktable file out)",
         "",
@@ -221,7 +216,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"-{1 - math.exp(-MARGIN):.0%}) | held-out file: RMSE km 1 / 2 / 3 / 4 h (reference) |",
         "| --- | --- | --- | --- |",
     ]
-    for name, arm in arms.items():
+    for name, arm in doc["arms"].items():
         cells = "; ".join(
             f"{src.split('_')[0]}@{src.split('@')[-1]} {' / '.join(f'{v:.2f}' for v in per[name])} "
             f"({' / '.join(f'{v:.2f}' for v in per[FULL])})"
@@ -232,10 +227,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             f"| {name} (`{arm['overrides']}`) | {score} | "
             f"{'**yes**' if arm['adopted'] else 'no'} | {cells} |"
         )
-    if args.conclusion:
-        lines += ["", "## What this says", "", args.conclusion]
-    args.out.with_suffix(".md").write_text("\n".join(lines) + "\n")
-    print(args.out.with_suffix(".md").read_text())
+    if doc.get("conclusion"):
+        lines += ["", "## What this says", "", doc["conclusion"]]
+    path.write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":
