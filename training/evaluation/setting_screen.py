@@ -27,7 +27,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from training.evaluation.cross_region import MODEL
+from training.evaluation import cross_region
+from training.evaluation.cross_region import MODEL, report_head, write_report
 from training.evaluation.input_selection import FULL, MARGIN, arm_scores, choose
 
 ROTATIONS = (
@@ -111,8 +112,6 @@ def _harness(
 ) -> dict[str, dict[str, list[float]]]:
     """``cross_region`` over ``rotations`` with ``train_args`` at ``seeds``: per held-out file
     the RMSE of every method it scored."""
-    from training.evaluation import cross_region
-
     argv = [
         "--data",
         str(data),
@@ -170,8 +169,6 @@ def main(argv: Sequence[str] | None = None) -> None:
         help=argparse.SUPPRESS,
     )
     args = parser.parse_args(argv)
-    from training.evaluation.cross_region import report_head, write_report
-
     arms: dict[str, Any] = {}
     for item in args.arm:
         name, _, overrides = item.partition("=")
