@@ -8,6 +8,8 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.core.uncertainty import RECALIBRATION_GAMMA
+
 #: Repository root when running from a checkout (the committed model lives under it).
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_MODEL_PATH = PROJECT_ROOT / "models" / "cnn_ppo_actor.onnx"
@@ -57,6 +59,9 @@ class Settings(BaseSettings):
     verification_interval_s: float = Field(default=1.0, ge=0)
     """Seconds between live-verification cycles (:mod:`service.verification`); 0 turns the
     scoring of logged forecasts off on this replica."""
+    radius_recalibration_gamma: float = Field(default=RECALIBRATION_GAMMA, ge=0, le=1)
+    """Step of the live recalibration of ``radius90_km`` from the verification
+    (:mod:`service.recalibration`); 0 serves the model sidecar's radii unchanged."""
     log_level: str = "INFO"
 
 

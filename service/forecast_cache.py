@@ -47,6 +47,7 @@ import orjson
 from redis.exceptions import NoScriptError, RedisError
 
 from service.core.ais import STEP_S
+from service.core.geodesy import FloatArray
 from service.errors import StoreUnavailableError
 from service.forecasting import ForecastArrays, Method, ServingPolicy, forecast_arrays
 from service.metrics import Metrics
@@ -331,6 +332,9 @@ class ForecastCache:
 
     backend: CacheBackend
     metrics: Metrics | None = None
+    radius_multiplier: Callable[[], FloatArray | None] | None = None
+    """The live recalibration's per-horizon factor of ``radius90_km`` for forecasts computed
+    now (:meth:`service.recalibration.LiveRecalibration.multiplier`); None: as calibrated."""
     _model_keys: dict[int, tuple[object, str]] = field(default_factory=dict)
 
     def model_key(self, policy: ServingPolicy | None) -> str:
@@ -377,12 +381,13 @@ class ForecastCache:
         computed: list[dict[str, Any]] = []
         for horizon_h, items in todo.items():
             tracks = [lookup.track for _, lookup in items if lookup.track is not None]
+            scale = self.radius_multiplier() if self.radius_multiplier is not None else None
             if in_thread and len(tracks) > THREAD_MIN_VESSELS:
                 bodies = await asyncio.to_thread(
-                    _compute, tracks, policy, horizon_h, observe_inference_s
+                    _compute, tracks, policy, horizon_h, observe_inference_s, scale
                 )
             else:
-                bodies = _compute(tracks, policy, horizon_h, observe_inference_s)
+                bodies = _compute(tracks, policy, horizon_h, observe_inference_s, scale)
             for (mmsi, lookup), (out, served) in zip(items, bodies, strict=True):
                 answers[(mmsi, horizon_h)] = served
                 computed.append(out)
@@ -412,9 +417,14 @@ def _compute(
     policy: ServingPolicy | None,
     horizon_h: int,
     observe_inference_s: Callable[[float], None] | None,
+    radius_multiplier: FloatArray | None = None,
 ) -> list[tuple[dict[str, Any], Served]]:
     arrays = forecast_arrays(
-        tracks=tracks, policy=policy, horizon_h=horizon_h, observe_inference_s=observe_inference_s
+        tracks=tracks,
+        policy=policy,
+        horizon_h=horizon_h,
+        observe_inference_s=observe_inference_s,
+        radius_multiplier=radius_multiplier,
     )
     return [(body, Served(body["method"], orjson.dumps(body))) for body in bodies_of(arrays)]
 

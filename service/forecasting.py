@@ -427,6 +427,7 @@ def forecast_arrays(
     horizon_h: int = MAX_HORIZON_H,
     observe_inference_s: Callable[[float], None] | None = None,
     calibration: RadiusCalibration | None = None,
+    radius_multiplier: FloatArray | None = None,
 ) -> ForecastArrays:
     """:func:`forecast_tracks` as arrays (:class:`ForecastArrays`), in the order given.
 
@@ -437,6 +438,8 @@ def forecast_arrays(
         observe_inference_s: called with the seconds of each batched policy call (metrics).
         calibration: the ``radius90_km`` table; default: the policy sidecar's
             (:func:`calibration_of`).
+        radius_multiplier: per horizon, what the live recalibration
+            (:mod:`service.recalibration`) scales the table's radii by; None: as calibrated.
     """
     validate_horizon(horizon_h)
     steps = policy.feature_config.history_steps if policy is not None else HISTORY_STEPS
@@ -498,7 +501,14 @@ def forecast_arrays(
             np.array([speed_hint_kn(tracks[i]) if history_h[i] < 1 else np.nan for i in idx]),
         )
         radius_out[idx] = radius90_km(
-            table, method.value, situation, lat_k, lon_k, lat_h[:, -1], lon_h[:, -1]
+            table,
+            method.value,
+            situation,
+            lat_k,
+            lon_k,
+            lat_h[:, -1],
+            lon_h[:, -1],
+            multiplier=radius_multiplier,
         )
     return ForecastArrays(
         tracks=tracks,

@@ -152,6 +152,15 @@ class Metrics:
             registry=r,
         )
 
+        self.radius_multiplier = Gauge(
+            "vts_radius_multiplier",
+            "What the live recalibration (adaptive conformal inference on the verification) "
+            "scales the model sidecar's radius90_km by, per horizon; 1 = as calibrated.",
+            ["horizon_h"],
+            registry=r,
+            multiprocess_mode="livemax",  # every worker reads the same database rows
+        )
+
     def render(self) -> bytes:
         """The exposition text of every metric on this registry, or of every worker's where
         several share ``PROMETHEUS_MULTIPROC_DIR`` (the module docstring)."""

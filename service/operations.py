@@ -34,6 +34,7 @@ from service.db.forecast_log import ForecastLogCollector, ForecastLogWriter
 from service.db.migrate import open_database
 from service.db.repository import record_model_load, verify_model_file
 from service.errors import DatabaseUnavailableError, ModelError
+from service.recalibration import LiveRecalibration
 from service.resources import Resources
 from service.verification import ForecastVerifier
 
@@ -53,6 +54,8 @@ class Operations:
         self.writer: ForecastLogWriter | None = None
         self.verifier: ForecastVerifier | None = None
         """Live verification of the logged forecasts (:mod:`service.verification`)."""
+        self.recalibration: LiveRecalibration | None = None
+        """The live recalibration of ``radius90_km`` (:mod:`service.recalibration`)."""
         self.model_id: int | None = None
         self.guard = KeyGuard(self._load_keys, refresh_s=5.0)
         self._collector: ForecastLogCollector | None = None
@@ -97,6 +100,17 @@ class Operations:
         )
         self.writer.start()
         writer = self.writer
+        calibration = card.calibration if card is not None else None
+        self.recalibration = LiveRecalibration(
+            self.database,
+            model_id=self.model_id if resources.policy is not None else None,
+            calibrated_methods=calibration.methods if calibration is not None else (),
+            gamma=self.settings.radius_recalibration_gamma,
+            metrics=resources.metrics,
+        )
+        await asyncio.to_thread(self.recalibration.prime)
+        if resources.forecast_cache is not None and self.recalibration.enabled:
+            resources.forecast_cache.radius_multiplier = self.recalibration.multiplier
         self.verifier = ForecastVerifier(
             self.database,
             resources.store,
@@ -104,6 +118,7 @@ class Operations:
             interval_s=self.settings.verification_interval_s or 1.0,
             settle_s=2.0 * self.settings.window_resolution_s,
             before_cycle=lambda: writer.flush(timeout_s=1.0),
+            recalibration=self.recalibration,
         )
         if self.settings.verification_interval_s > 0:
             self.verifier.start()

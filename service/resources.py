@@ -92,7 +92,8 @@ class Resources:
         in through ``dependency_overrides``) one built for it."""
         if self.forecast_cache is not None and store is self.store:
             return self.forecast_cache
-        return ForecastCache(backend_for(store), metrics=self.metrics)
+        scale = self.forecast_cache.radius_multiplier if self.forecast_cache is not None else None
+        return ForecastCache(backend_for(store), metrics=self.metrics, radius_multiplier=scale)
 
 
 def window_policy(settings: Settings) -> WindowPolicy:

@@ -20,7 +20,8 @@ a forecast with an atomic compare-and-set on ``forecast_log.scored_h``
 replica that loses the race writes nothing. The Prometheus series (``vts_forecast_error_km``,
 ``vts_forecast_scored_total``, ``vts_forecast_within_radius_total``) are counted by the replica
 that committed, after the commit. ``GET /v1/verification`` aggregates the scores in SQL, so they
-survive restarts.
+survive restarts. In the same transaction the scored points move the live recalibration of
+``radius90_km`` (:mod:`service.recalibration`), which every replica reads back after each cycle.
 """
 
 from __future__ import annotations
@@ -49,6 +50,7 @@ from service.db.repository import (
     vessels_with_pending,
 )
 from service.metrics import Metrics
+from service.recalibration import LiveRecalibration
 from service.window_store import Track, WindowStore
 
 log = logging.getLogger("vts.verification")
@@ -170,10 +172,12 @@ class ForecastVerifier:
         settle_s: float = 600.0,
         before_cycle: Callable[[], object] | None = None,
         clock: Callable[[], datetime] = lambda: datetime.now(UTC),
+        recalibration: LiveRecalibration | None = None,
     ) -> None:
         """``before_cycle`` runs in the worker thread before each cycle (the app flushes its
         own forecast log there, so its latest forecasts are in the database); ``settle_s``: how
-        far the latest report must be past a point before it is scored (two window slots)."""
+        far the latest report must be past a point before it is scored (two window slots);
+        ``recalibration``: moved by the scored points, read back after every cycle."""
         self.database = database
         self.store = store
         self.metrics = metrics
@@ -181,6 +185,7 @@ class ForecastVerifier:
         self.settle_s = settle_s
         self.before_cycle = before_cycle
         self.clock = clock
+        self.recalibration = recalibration
         self._dirty: set[int] = set()
         self._task: asyncio.Task[None] | None = None
         self.scored_total = 0
@@ -243,15 +248,22 @@ class ForecastVerifier:
         now = self.clock()
         with self.database.session() as session:
             results = {}
+            model_of: dict[int, int | None] = {}
             for entry in pending_forecasts(session, mmsis=list(tracks)):
                 result = score_entry(entry, tracks[entry.mmsi], now=now, settle_s=self.settle_s)
                 if result.through_h > entry.scored_h:
                     results[entry.id] = (entry.scored_h, result)
+                    model_of[entry.id] = entry.model_id
             claims = [(i, k, r.through_h) for i, (k, r) in results.items()]
             won = claim_many(session, claims=claims)
             self.lost_claims_total += len(results) - len(won)
             written = [row for i in sorted(won) for row in results[i][1].rows]
             insert_scores(session, rows=written)
+            if self.recalibration is not None:
+                self.recalibration.record(
+                    session,
+                    ((model_of[i], row) for i in sorted(won) for row in results[i][1].rows),
+                )
         self.scored_total += len(written)
         if self.metrics is not None:
             m = self.metrics
@@ -265,11 +277,13 @@ class ForecastVerifier:
         return len(written)
 
     async def drain(self, *, timeout_s: float = 10.0) -> None:
-        """Run cycles until nothing is queued and no cycle is in flight (tests, shutdown)."""
+        """Run cycles until nothing is queued and no cycle is in flight, then read the
+        recalibration back (tests, shutdown)."""
         deadline = asyncio.get_running_loop().time() + timeout_s
         while True:
             await self.run_once()
             if not self._dirty or asyncio.get_running_loop().time() >= deadline:
+                await self.refresh_recalibration()
                 return
 
     def start(self) -> None:
@@ -291,6 +305,18 @@ class ForecastVerifier:
             if self._stopping:
                 return
             await self.run_once()
+            await self.refresh_recalibration()
+
+    async def refresh_recalibration(self) -> None:
+        """Read the live recalibration back (what this and the other replicas' cycles moved);
+        a database failure keeps the multipliers it had."""
+        if self.recalibration is None or not self.recalibration.enabled:
+            return
+        try:
+            await asyncio.to_thread(self.recalibration.refresh)
+        except Exception as exc:
+            if not self._failing:
+                log.warning("recalibration read failed, keeping the last multipliers: %s", exc)
 
 
 @dataclass(frozen=True)

@@ -82,6 +82,29 @@ DEFAULT_EVIDENCE: Final[tuple[Evidence, ...]] = ("reach",)
 SCALE_FLOOR_KM: Final = 0.5
 #: Fewest whole hours of continuous track the normalised radius needs (else the table).
 MIN_EVIDENCE_H: Final = MAX_HORIZON_H + 1
+#: Step (log scale, per verified point) of the live recalibration's multiplier: adaptive
+#: conformal inference (Gibbs & Candes 2021); the value the calibration report simulated.
+RECALIBRATION_GAMMA: Final = 0.05
+#: Bounds of the live recalibration's multiplier of ``radius90_km``.
+RECALIBRATION_BOUNDS: Final = (0.5, 3.0)
+
+
+def recalibration_step(
+    misses: int, scored: int, *, gamma: float = RECALIBRATION_GAMMA, coverage: float = COVERAGE
+) -> float:
+    """The change of ``log m`` (adaptive conformal inference, Gibbs & Candes 2021) after
+    ``scored`` verified points of which ``misses`` fell outside the radius they were served
+    with: ``gamma * (misses - (1 - coverage) * scored)``. It is zero on average exactly when the
+    served radii cover ``coverage`` of the points, grows the radius after misses and shrinks it
+    after hits; bounded by :data:`RECALIBRATION_BOUNDS` (:func:`bounded_log_multiplier`)."""
+    return gamma * (misses - (1.0 - coverage) * scored)
+
+
+def bounded_log_multiplier(
+    log_m: float, bounds: tuple[float, float] = RECALIBRATION_BOUNDS
+) -> float:
+    """``log_m`` held within ``log(bounds)``."""
+    return float(np.clip(log_m, np.log(bounds[0]), np.log(bounds[1])))
 
 
 class MethodCalibration(BaseModel):
@@ -288,36 +311,41 @@ def radius90_km(
     lon_deg: FloatArray,
     origin_lat_deg: FloatArray,
     origin_lon_deg: FloatArray,
+    multiplier: FloatArray | None = None,
 ) -> FloatArray:
     """``[B, H]`` radii for forecasts ``lat_deg``/``lon_deg`` ``[B, H]`` of one ``method``.
 
     The normalised radius (format 2, at most the 30 kn bound) where the method has one and the
     vessel has its evidence; else cell, then speed row, then the method's overall radius; the
     conservative bound where the table has no such method, no table is given, or H exceeds the
-    table's horizons. Each row is made non-decreasing in the horizon.
+    table's horizons. ``multiplier`` (``[>= H]``, per horizon: the live recalibration's,
+    :mod:`service.recalibration`) scales the sidecar's radii, never past the 30 kn bound; the
+    conservative bound itself is not scaled. Each row is made non-decreasing in the horizon.
     """
     h = lat_deg.shape[1]
     table = None if calibration is None else calibration.methods.get(method)
     if calibration is None or h > calibration.horizons_h:
         return conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
+    bound = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
     if table is None:
-        out = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
+        out = bound.copy()
+        calibrated = np.zeros(out.shape[0], bool)
     else:
         s_bin = bin_index(situation.speed_km_h, calibration.speed_edges_km_h)
         b_bin = bin_index(situation.backtest_km, calibration.backtest_edges_km)
         out = resolved_table(table, h)[s_bin, b_bin]
-        unresolved = ~np.isfinite(out[:, 0])
-        if unresolved.any():
-            bound = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
-            out[unresolved] = bound[unresolved]
+        calibrated = np.isfinite(out[:, 0])
+        out[~calibrated] = bound[~calibrated]
     norm = calibration.normalised.get(method)
     if norm is not None:
         scaled = normalised_radius_km(norm, situation, h)
         ok = np.all(np.isfinite(scaled), axis=1)
-        if ok.any():
-            # Never wider than the 30 kn bound: a vessel within the limit cannot be farther.
-            bound = conservative_radius_km(lat_deg, lon_deg, origin_lat_deg, origin_lon_deg)
-            out[ok] = np.minimum(scaled[ok], bound[ok])
+        # Never wider than the 30 kn bound: a vessel within the limit cannot be farther.
+        out[ok] = np.minimum(scaled[ok], bound[ok])
+        calibrated |= ok
+    if multiplier is not None and calibrated.any():
+        m = np.asarray(multiplier[:h], np.float64)[None, :]
+        out[calibrated] = np.minimum(out[calibrated] * m, bound[calibrated])
     return np.asarray(np.maximum.accumulate(out, axis=1), np.float64)
 
 

@@ -160,6 +160,27 @@ class ForecastScore(Base):
     """Server clock when it was scored."""
 
 
+class RadiusRecalibration(Base):
+    """The live recalibration of one model's ``radius90_km`` at one horizon
+    (:mod:`service.recalibration`): the log of the multiplier its radii are served with."""
+
+    __tablename__ = "radius_recalibration"
+
+    model_id: Mapped[int] = mapped_column(
+        ForeignKey("model_registry.id", ondelete="CASCADE"), primary_key=True
+    )
+    """The registry record of the model whose sidecar radii are scaled."""
+    horizon_h: Mapped[int] = mapped_column(Integer, primary_key=True)
+    log_multiplier: Mapped[float] = mapped_column(Float, default=0.0)
+    """``log m``, within the bounds of ``service.core.uncertainty.RECALIBRATION_BOUNDS``."""
+    scored: Mapped[int] = mapped_column(BigInteger, default=0)
+    """Verified points (with a radius) behind it."""
+    missed: Mapped[int] = mapped_column(BigInteger, default=0)
+    """Of those, the points outside the radius they were served with."""
+    updated_at: Mapped[datetime]
+    """Server clock of the last update."""
+
+
 class ApiKey(Base):
     """An API key: only the sha256 of the token is stored, never the token."""
 

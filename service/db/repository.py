@@ -16,7 +16,15 @@ from sqlalchemy import case, delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from service.core.model_card import ModelCard, sha256_file
-from service.db.models import SCOPES, ApiKey, Base, ForecastLogEntry, ForecastScore, ModelRecord
+from service.db.models import (
+    SCOPES,
+    ApiKey,
+    Base,
+    ForecastLogEntry,
+    ForecastScore,
+    ModelRecord,
+    RadiusRecalibration,
+)
 from service.errors import ModelError
 
 # --- model registry -------------------------------------------------------------------------
@@ -219,6 +227,77 @@ def insert_scores(session: Session, *, rows: Sequence[dict[str, Any]]) -> int:
     if rows:
         session.execute(insert(Base.metadata.tables[ForecastScore.__tablename__]), list(rows))
     return len(rows)
+
+
+# --- live recalibration of radius90_km ------------------------------------------------------
+
+
+def ensure_recalibration(
+    session: Session, *, model_id: int, horizons_h: int, now: datetime
+) -> None:
+    """Create the multiplier rows (log 0) of a model's horizons ``1..horizons_h`` that do not
+    exist yet; two replicas doing it at once both succeed (insert ... on conflict do nothing)."""
+    table = Base.metadata.tables[RadiusRecalibration.__tablename__]
+    rows = [
+        {
+            "model_id": model_id,
+            "horizon_h": k,
+            "log_multiplier": 0.0,
+            "scored": 0,
+            "missed": 0,
+            "updated_at": now,
+        }
+        for k in range(1, horizons_h + 1)
+    ]
+    dialect = session.get_bind().dialect.name
+    if dialect == "postgresql":
+        from sqlalchemy.dialects import postgresql
+
+        session.execute(postgresql.insert(table).values(rows).on_conflict_do_nothing())
+    elif dialect == "sqlite":
+        from sqlalchemy.dialects import sqlite
+
+        session.execute(sqlite.insert(table).values(rows).on_conflict_do_nothing())
+    else:  # pragma: no cover - the service supports SQLite and PostgreSQL
+        raise ValueError(f"unsupported database dialect {dialect!r}")
+
+
+def step_recalibration(
+    session: Session,
+    *,
+    model_id: int,
+    steps: dict[int, tuple[float, int, int]],
+    log_bounds: tuple[float, float],
+    now: datetime,
+) -> None:
+    """Move the multipliers of ``model_id``: per horizon ``(change of log m, points scored,
+    points missed)``, each in one atomic ``UPDATE`` (``log m`` = the bounded sum), so
+    concurrent verifiers never lose one another's steps. The rows must exist
+    (:func:`ensure_recalibration`)."""
+    table = Base.metadata.tables[RadiusRecalibration.__tablename__]
+    lo, hi = log_bounds
+    for horizon_h, (delta, scored, missed) in sorted(steps.items()):
+        moved = table.c.log_multiplier + delta
+        session.execute(
+            update(table)
+            .where(table.c.model_id == model_id, table.c.horizon_h == horizon_h)
+            .values(
+                log_multiplier=case((moved > hi, hi), (moved < lo, lo), else_=moved),
+                scored=table.c.scored + scored,
+                missed=table.c.missed + missed,
+                updated_at=now,
+            )
+        )
+
+
+def recalibration_rows(session: Session, *, model_id: int) -> list[RadiusRecalibration]:
+    """The multiplier rows of ``model_id``, by horizon."""
+    query = (
+        select(RadiusRecalibration)
+        .where(RadiusRecalibration.model_id == model_id)
+        .order_by(RadiusRecalibration.horizon_h)
+    )
+    return list(session.scalars(query))
 
 
 @dataclass(frozen=True)

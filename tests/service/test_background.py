@@ -59,6 +59,7 @@ def test_the_verifier_stops_when_its_cycle_swallows_the_cancellation() -> None:
     verifier.interval_s = 0.05
     verifier._task = None
     verifier._stopping = False
+    verifier.recalibration = None
     cycles = 0
 
     async def run_once() -> int:

@@ -15,6 +15,7 @@ from fastapi.testclient import TestClient
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
 from service.core.resample import hourly_history, interp_track
+from service.core.uncertainty import recalibration_step
 from service.verification import REFERENCE_METHOD
 from tests.service.test_api_forecasts import MMSI, T0, ingest, reports
 
@@ -61,7 +62,7 @@ def test_forecast_points_are_scored_once_against_the_later_track(
     t, lat, lon = track_of(client, MMSI)
     interval = {"since": since.isoformat(), "until": (since + timedelta(hours=1)).isoformat()}
     answer = client.get("/v1/verification", params=interval).json()
-    assert set(answer) == {"since", "until", "by_method"}
+    assert set(answer) == {"since", "until", "by_method", "radius_recalibration"}
     assert set(answer["by_method"]) == {"cnn-ppo", REFERENCE_METHOD}
     for k, p in enumerate(forecast["points"]):
         tp = T0 + 660 * 60 + 3600 * (k + 1)
@@ -136,3 +137,47 @@ def test_interval_zero_turns_verification_off(make_client: Callable[..., TestCli
     drain(client)
     answer = client.get("/v1/verification", params={"since": since.isoformat()}).json()
     assert answer["by_method"] == {}
+
+
+def test_verified_points_recalibrate_the_radii_of_later_forecasts(
+    make_client: Callable[..., TestClient], serving_model_path: Path
+) -> None:
+    """Each verified point moves its horizon's multiplier by the adaptive-conformal step; the
+    next forecast computed is served with the sidecar's radius times it; gamma 0 turns it off.
+    The shipped model (its sidecar calibrates the radii)."""
+    client = make_client(model_path=serving_model_path)
+    off = make_client(model_path=serving_model_path, radius_recalibration_gamma=0)
+    since = datetime.now(UTC) - timedelta(seconds=5)
+    served = []
+    for c in (client, off):
+        ingest(c, reports(MMSI, 660))
+        served.append(c.get(f"/v1/vessels/{MMSI}/forecast").json())
+    # Nothing verified yet: the sidecar's radii on both.
+    assert [p["radius90_km"] for p in served[0]["points"]] == [
+        p["radius90_km"] for p in served[1]["points"]
+    ]
+    for c in (client, off):
+        ingest(c, later(MMSI, 660, 960))
+        drain(c)
+    answer = client.get("/v1/verification", params={"since": since.isoformat()}).json()
+    state = answer["radius_recalibration"]
+    assert state["enabled"] and state["gamma"] == 0.05
+    multiplier = []
+    for k in range(1, 5):
+        row = state["by_horizon"][str(k)]
+        missed = round(1.0 - answer["by_method"]["cnn-ppo"][str(k)]["coverage90"])
+        assert (row["scored"], row["missed"]) == (1, missed)
+        assert row["multiplier"] == pytest.approx(np.exp(recalibration_step(missed, 1)))
+        multiplier.append(row["multiplier"])
+    metrics = client.get("/metrics").text
+    assert f'vts_radius_multiplier{{horizon_h="1"}} {multiplier[0]!r}' in metrics
+    assert off.get("/v1/verification", params={"since": since.isoformat()}).json()[
+        "radius_recalibration"
+    ] == {"enabled": False, "gamma": 0.0, "by_horizon": {}}
+    # The windows have changed: both compute anew, one with the multipliers, one without.
+    again, base = (c.get(f"/v1/vessels/{MMSI}/forecast").json() for c in (client, off))
+    assert again["origin"] == base["origin"]
+    want = np.maximum.accumulate(
+        np.array([p["radius90_km"] for p in base["points"]]) * np.array(multiplier)
+    )
+    assert [p["radius90_km"] for p in again["points"]] == pytest.approx(want.tolist(), rel=1e-9)

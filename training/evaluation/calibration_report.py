@@ -46,9 +46,13 @@ from service.core.model_card import ModelCard, sidecar_path
 from service.core.uncertainty import (
     DEFAULT_EVIDENCE,
     EVIDENCE,
+    RECALIBRATION_BOUNDS,
+    RECALIBRATION_GAMMA,
     Evidence,
     RadiusCalibration,
+    bounded_log_multiplier,
     radius90_km,
+    recalibration_step,
     situation_of,
 )
 from service.forecasting import forecast_tracks, speed_hint_kn
@@ -67,10 +71,11 @@ from training.provenance import code_revision
 BAR = (0.85, 0.95)
 #: Verified points of a horizon a deployment needs before it rescales its radii (simulation).
 LIVE_MIN_N = 50
-#: Step (log scale, per scored point) of the adaptive conformal multiplier (simulation).
-ACI_GAMMA = 0.05
-#: Bounds of the adaptive conformal multiplier.
-ACI_BOUNDS = (0.5, 3.0)
+#: Step (log scale, per scored point) of the adaptive conformal multiplier: the service's live
+#: recalibration's (service.recalibration), simulated here.
+ACI_GAMMA = RECALIBRATION_GAMMA
+#: Bounds of the adaptive conformal multiplier (the service's).
+ACI_BOUNDS = RECALIBRATION_BOUNDS
 #: ACI steps the report also shows (sensitivity).
 ACI_GAMMAS_TRIED = (0.01, 0.02, 0.05, 0.1)
 
@@ -251,9 +256,10 @@ def aci_multiplier(
     one per horizon: at every point scored, in the order of its due time, ``log m += gamma *
     (miss - (1 - coverage))`` (bounded), ``miss`` saying the true position fell outside the
     radius times the multiplier that forecast was served with; a forecast issued at ``t`` gets
-    the multiplier after every point due by ``t``. ``gamma = 0`` serves the radius unchanged."""
+    the multiplier after every point due by ``t``. ``gamma = 0`` serves the radius unchanged.
+    The step and bounds are the service's live recalibration's (:mod:`service.recalibration`,
+    which sums the steps of each verification cycle's points)."""
     out = np.ones_like(radius)
-    lo, hi = np.log(bounds[0]), np.log(bounds[1])
     issue = np.argsort(origin_t_s, kind="stable")
     for k in range(radius.shape[1]):
         due = origin_t_s + 3600.0 * (k + 1)
@@ -263,8 +269,9 @@ def aci_multiplier(
             while j < scored.size and due[scored[j]] <= origin_t_s[i]:
                 d = scored[j]
                 if np.isfinite(errors[d, k]):
-                    miss = float(errors[d, k] > radius[d, k] * out[d, k])
-                    log_m = float(np.clip(log_m + gamma * (miss - (1.0 - coverage)), lo, hi))
+                    miss = int(errors[d, k] > radius[d, k] * out[d, k])
+                    step = recalibration_step(miss, 1, gamma=gamma, coverage=coverage)
+                    log_m = bounded_log_multiplier(log_m + step, bounds)
                 j += 1
             out[i, k] = np.exp(log_m)
     return out

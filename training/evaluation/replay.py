@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -253,6 +254,31 @@ class Replay:
     serving policy through :func:`service.forecasting.forecast_tracks`."""
 
 
+def voyage_reports(
+    voyages: pl.DataFrame, files: dict[str, Path], *, split: str
+) -> Iterator[tuple[dict[str, Any], pl.DataFrame, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per voyage of ``split`` (by voyage index; sources without a file skipped): its row of
+    ``voyages``, its raw reports as the file holds them (a minute either side of the voyage's
+    span; rows without a position or time dropped) and its cleaned fixes (t_s, lat, lon), the
+    judged replay's truth."""
+    chosen = voyages.filter(pl.col("split") == split).sort("voyage_idx")
+    for source in chosen.get_column("source").unique().sort().to_list():
+        if source not in files:
+            continue
+        raw_all = read_traj(files[source])
+        raw_all = raw_all.filter(
+            pl.col("lat").is_not_null() & pl.col("lon").is_not_null() & pl.col("t_s").is_not_null()
+        ).sort(["mmsi", "t_s"])
+        fixes = clean(raw_all).fixes
+        for voy in chosen.filter(pl.col("source") == source).iter_rows(named=True):
+            mmsi, lo, hi = int(voy["mmsi"]), int(voy["start_s"]), int(voy["end_s"])
+            raw = raw_all.filter(
+                (pl.col("mmsi") == mmsi) & (pl.col("t_s") >= lo - 60) & (pl.col("t_s") <= hi + 60)
+            )
+            keep = (fixes.mmsi == mmsi) & (fixes.t_s >= lo - 60) & (fixes.t_s <= hi + 60)
+            yield voy, raw, fixes.t_s[keep].astype(np.float64), fixes.lat[keep], fixes.lon[keep]
+
+
 def replay_samples(
     voyages: pl.DataFrame,
     files: dict[str, Path],
@@ -279,44 +305,30 @@ def replay_samples(
     stats = ReplayStats()
     rows: list[ReplaySample] = []
     groups: list[int] = []
-    chosen = voyages.filter(pl.col("split") == split).sort("voyage_idx")
-    for source in chosen.get_column("source").unique().sort().to_list():
-        if source not in files:
-            continue
-        raw_all = read_traj(files[source])
-        raw_all = raw_all.filter(
-            pl.col("lat").is_not_null() & pl.col("lon").is_not_null() & pl.col("t_s").is_not_null()
-        ).sort(["mmsi", "t_s"])
-        fixes = clean(raw_all).fixes
-        for voy in chosen.filter(pl.col("source") == source).iter_rows(named=True):
-            stats.voyages += 1
-            mmsi, lo, hi = int(voy["mmsi"]), int(voy["start_s"]), int(voy["end_s"])
-            raw = raw_all.filter(
-                (pl.col("mmsi") == mmsi) & (pl.col("t_s") >= lo - 60) & (pl.col("t_s") <= hi + 60)
+    for voy, raw, clean_t, clean_lat, clean_lon in voyage_reports(voyages, files, split=split):
+        stats.voyages += 1
+        if report_interval_s > 0:
+            raw = thin_reports(raw, report_interval_s)
+        if emulate_sog:
+            raw = chord_velocity(raw)
+        stats.raw_reports += raw.height
+        got = asyncio.run(
+            replay_track(
+                int(voy["mmsi"]),
+                raw,
+                clean_t,
+                clean_lat,
+                clean_lon,
+                stats,
+                api_policy=api_policy,
+                window=window,
+                keep_tracks=keep_tracks,
             )
-            if report_interval_s > 0:
-                raw = thin_reports(raw, report_interval_s)
-            if emulate_sog:
-                raw = chord_velocity(raw)
-            stats.raw_reports += raw.height
-            keep = (fixes.mmsi == mmsi) & (fixes.t_s >= lo - 60) & (fixes.t_s <= hi + 60)
-            got = asyncio.run(
-                replay_track(
-                    mmsi,
-                    raw,
-                    fixes.t_s[keep].astype(np.float64),
-                    fixes.lat[keep],
-                    fixes.lon[keep],
-                    stats,
-                    api_policy=api_policy,
-                    window=window,
-                    keep_tracks=keep_tracks,
-                )
-            )
-            if got:
-                stats.voyages_with_samples += 1
-            rows.extend(got)
-            groups.extend([int(voy["voyage_idx"])] * len(got))
+        )
+        if got:
+            stats.voyages_with_samples += 1
+        rows.extend(got)
+        groups.extend([int(voy["voyage_idx"])] * len(got))
     stats.samples = len(rows)
     n = len(rows)
 

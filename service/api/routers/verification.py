@@ -34,6 +34,22 @@ class HorizonVerification(BaseModel):
     )
 
 
+class HorizonRecalibration(BaseModel):
+    """The live recalibration of one horizon's radius90_km."""
+
+    multiplier: float = Field(description="Factor new forecasts' sidecar radii are served with.")
+    scored: int = Field(description="Verified points with a radius behind it (all time).")
+    missed: int = Field(description="Of those, the points outside their served radius.")
+
+
+class RecalibrationOut(BaseModel):
+    """The live recalibration of radius90_km on these waters (service.recalibration)."""
+
+    enabled: bool
+    gamma: float = Field(description="Step of log(multiplier) per verified point.")
+    by_horizon: dict[str, HorizonRecalibration] = Field(description='{"<horizon_h>": {...}}')
+
+
 class VerificationOut(BaseModel):
     """Scores of the forecasts issued in ``[since, until)``."""
 
@@ -42,6 +58,11 @@ class VerificationOut(BaseModel):
     by_method: dict[str, dict[str, HorizonVerification]] = Field(
         description='{"<method>": {"<horizon_h>": {...}}}; constant-velocity-reference is '
         "constant velocity from the same origins."
+    )
+    radius_recalibration: RecalibrationOut | None = Field(
+        default=None,
+        description="The multipliers the served model's radius90_km is scaled by now, as this "
+        "replica last read them (null without a model).",
     )
 
 
@@ -84,4 +105,9 @@ async def get_verification(
             }
             for method, horizons in summary.items()
         },
+        radius_recalibration=(
+            None
+            if operations.recalibration is None or operations.recalibration.model_id is None
+            else RecalibrationOut.model_validate(operations.recalibration.state())
+        ),
     )
