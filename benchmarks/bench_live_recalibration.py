@@ -1,7 +1,7 @@
 """Live recalibration of ``radius90_km`` through the running service, on waters the model never saw.
 
     python benchmarks/bench_live_recalibration.py --data DATASET --model MODEL.onnx --label NAME
-        [--split test] [--gamma 0.05] [--out reports/live-recalibration]
+        [--split test] [--window 1000] [--out reports/live-recalibration]
 
 The raw tracktable reports of the dataset's ``--split`` voyages (for a leave-one-region-out
 rotation's dataset: every voyage of the held-out file) are replayed in time order through the
@@ -10,12 +10,12 @@ the judged protocol (DESIGN, "How forecasts are judged": 10 h of continuous trac
 ahead) the vessels due then are forecast with ``POST /v1/forecasts``; after each hour the app's
 live verifier scores whatever has come true (:mod:`service.verification`), which moves the live
 recalibration (:mod:`service.recalibration`). The replay runs twice on fresh databases: with the
-recalibration off (``VTS_RADIUS_RECALIBRATION_GAMMA=0``: the sidecar's radii) and on
-(``--gamma``). Coverage = share of the true positions (the cleaned track interpolated at each
+recalibration off (``VTS_RADIUS_RECALIBRATION_WINDOW=0``: the sidecar's radii) and on
+(``--window``). Coverage = share of the true positions (the cleaned track interpolated at each
 point's time, as the judged replay scores) within the served ``radius90_km``, per horizon; bar
-85-95 %. Beside them, what ``training.evaluation.calibration_report``'s simulation of the same rule
-(``aci_multiplier``) gives on the first run's radii, so the served rule can be checked against
-the simulated one. The app runs in process (in-process window store, SQLite), its verifier
+85-95 %. Beside them, what ``training.evaluation.calibration_report``'s replay of the same rule
+(``live_scale``) gives on the first run's radii, so the served rule can be checked against the
+offline one. The app runs in process (in-process window store, SQLite), its verifier
 driven by the benchmark after every hour, not by its 1 s timer.
 """
 
@@ -23,7 +23,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import shlex
 import sys
 import tempfile
 import time
@@ -43,10 +45,10 @@ from service.config import Settings  # noqa: E402
 from service.core.ais import MAX_HORIZON_H, STEP_S  # noqa: E402
 from service.core.geodesy import haversine_km  # noqa: E402
 from service.core.model_card import ModelCard, sidecar_path  # noqa: E402
-from service.core.uncertainty import RECALIBRATION_GAMMA  # noqa: E402
+from service.core.uncertainty import RECALIBRATION_WINDOW  # noqa: E402
 from service.report_validation import format_timestamp  # noqa: E402
 from training.data.readers import tracktable_paths  # noqa: E402
-from training.evaluation.calibration_report import BAR, aci_multiplier  # noqa: E402
+from training.evaluation.calibration_report import BAR, live_scale  # noqa: E402
 from training.evaluation.replay import replay_samples, voyage_reports  # noqa: E402
 from training.provenance import code_revision  # noqa: E402
 
@@ -68,7 +70,7 @@ def live_run(
     reports: pl.DataFrame,
     due: dict[int, list[int]],
     *,
-    gamma: float,
+    window: int,
 ) -> dict[str, Any]:
     """Replay ``reports`` through a fresh app; at each grid hour of ``due`` forecast its MMSIs.
     Returns the served forecasts by (mmsi, origin) and what the app's verification says."""
@@ -80,7 +82,7 @@ def live_run(
             redis_url=None,
             database_url=f"sqlite:///{Path(tmp) / 'vts.sqlite3'}",
             verification_interval_s=3600.0,  # the benchmark drives the verifier itself
-            radius_recalibration_gamma=gamma,
+            radius_recalibration_window=window,
             max_batch_reports=INGEST_BATCH,
         )
         served: dict[tuple[int, float], dict[str, Any]] = {}
@@ -152,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--model", type=Path, required=True, help="an ONNX model with sidecar")
     parser.add_argument("--label", required=True, help="what the test is (e.g. 'NY held out')")
     parser.add_argument("--split", default="test")
-    parser.add_argument("--gamma", type=float, default=RECALIBRATION_GAMMA)
+    parser.add_argument("--window", type=int, default=RECALIBRATION_WINDOW)
     parser.add_argument("--out", type=Path, default=REPO / "reports" / "live-recalibration")
     args = parser.parse_args(argv)
 
@@ -170,8 +172,8 @@ def main(argv: list[str] | None = None) -> None:
     print(f"{args.label}: {len(origin)} judged origins, {reports.height} reports, {len(due)} hours")
 
     runs = {}
-    for name, gamma in (("off", 0.0), ("on", args.gamma)):
-        run = live_run(args.model, reports, due, gamma=gamma)
+    for name, window in (("off", 0), ("on", args.window)):
+        run = live_run(args.model, reports, due, window=window)
         lat = np.full((len(origin), MAX_HORIZON_H), np.nan)
         lon, radius = lat.copy(), lat.copy()
         matched = 0
@@ -185,7 +187,7 @@ def main(argv: list[str] | None = None) -> None:
             radius[i] = [p["radius90_km"] for p in f["points"]]
         errors = haversine_km(lat, lon, rep.samples.true_lat, rep.samples.true_lon)
         runs[name] = {
-            "gamma": gamma,
+            "window": window,
             "matched": matched,
             "wall_s": run["wall_s"],
             **coverage(errors, radius),
@@ -196,14 +198,14 @@ def main(argv: list[str] | None = None) -> None:
         }
         print(f"  {name}: {runs[name]['coverage']} ({matched} matched, {run['wall_s']:.0f} s)")
     off = runs["off"]
-    scale = aci_multiplier(off["errors"], off["radius"], origin, args.gamma)
+    scale = live_scale(off["errors"], off["radius"], origin, window=args.window)
     simulated = coverage(off["errors"], off["radius"] * scale)
     card = ModelCard.load(sidecar_path(args.model))
     doc = {
         "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        "command": "python benchmarks/bench_live_recalibration.py " + " ".join(sys.argv[1:]),
+        "command": "python benchmarks/bench_live_recalibration.py " + shlex.join(sys.argv[1:]),
         "code_revision": code_revision(),
-        "machine": f"{platform.machine()}, {len(__import__('os').sched_getaffinity(0))} CPUs",
+        "machine": f"{platform.machine()}, {len(os.sched_getaffinity(0))} CPUs",
         "label": args.label,
         "model": {"path": str(args.model), "version": card.version},
         "judged_origins": len(origin),
@@ -250,7 +252,7 @@ def write(doc: dict[str, Any], out: Path) -> None:
     ]
     for label, t in tests.items():
         for name, r in t["runs"].items():
-            what = "off (sidecar)" if name == "off" else f"on (gamma {r['gamma']})"
+            what = "off (sidecar)" if name == "off" else f"on (window {r['window']})"
             lines.append(
                 f"| {label} | {t['model']['version']} | {r['matched']} of {t['judged_origins']} "
                 f"| {what} | {_pct(r['coverage'])} | {_km(r['mean_radius_km'])} "
@@ -258,8 +260,8 @@ def write(doc: dict[str, Any], out: Path) -> None:
             )
         s = t["simulated_on_off_radii"]
         lines.append(
-            f"| {label} | {t['model']['version']} | {t['judged_origins']} | simulated "
-            f"(calibration_report's aci_multiplier on the off radii) | {_pct(s['coverage'])} "
+            f"| {label} | {t['model']['version']} | {t['judged_origins']} | offline replay "
+            f"(calibration_report's live_scale on the off radii) | {_pct(s['coverage'])} "
             f"| {_km(s['mean_radius_km'])} | {_km(s['rmse_km'])} | {_met(s['coverage'])} |"
         )
     lines += ["", "Commands, code and multipliers at the end of each replay:", ""]

@@ -8,7 +8,7 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from service.core.uncertainty import RECALIBRATION_GAMMA
+from service.core.uncertainty import RECALIBRATION_WINDOW
 
 #: Repository root when running from a checkout (the committed model lives under it).
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
@@ -59,8 +59,8 @@ class Settings(BaseSettings):
     verification_interval_s: float = Field(default=1.0, ge=0)
     """Seconds between live-verification cycles (:mod:`service.verification`); 0 turns the
     scoring of logged forecasts off on this replica."""
-    radius_recalibration_gamma: float = Field(default=RECALIBRATION_GAMMA, ge=0, le=1)
-    """Step of the live recalibration of ``radius90_km`` from the verification
+    radius_recalibration_window: int = Field(default=RECALIBRATION_WINDOW, ge=0)
+    """Most recent verified points per horizon the live recalibration of ``radius90_km`` reads
     (:mod:`service.recalibration`); 0 serves the model sidecar's radii unchanged."""
     log_level: str = "INFO"
 

@@ -426,7 +426,16 @@ def _compute(
         observe_inference_s=observe_inference_s,
         radius_multiplier=radius_multiplier,
     )
-    return [(body, Served(body["method"], orjson.dumps(body))) for body in bodies_of(arrays)]
+    out = []
+    factors = None if radius_multiplier is None else radius_multiplier[:horizon_h].tolist()
+    for body in bodies_of(arrays):
+        served = Served(body["method"], orjson.dumps(body))
+        if factors is not None:
+            # For the forecast log only (after the answer is serialised): what the verifier
+            # divides out to score the sidecar's own radius (service.recalibration).
+            body["radius_multiplier"] = factors
+        out.append((body, served))
+    return out
 
 
 #: From this many distinct times on, whole-second timestamps are formatted in one numpy call.

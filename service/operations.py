@@ -105,10 +105,10 @@ class Operations:
             self.database,
             model_id=self.model_id if resources.policy is not None else None,
             calibrated_methods=calibration.methods if calibration is not None else (),
-            gamma=self.settings.radius_recalibration_gamma,
+            window=self.settings.radius_recalibration_window,
             metrics=resources.metrics,
         )
-        await asyncio.to_thread(self.recalibration.prime)
+        await asyncio.to_thread(self.recalibration.refresh)
         if resources.forecast_cache is not None and self.recalibration.enabled:
             resources.forecast_cache.radius_multiplier = self.recalibration.multiplier
         self.verifier = ForecastVerifier(

@@ -1,34 +1,44 @@
 """Live recalibration of ``radius90_km``: the radii follow the coverage verified on these waters.
 
 The sidecar's radii are calibrated on the training data's waters (:mod:`service.core.uncertainty`).
-In other waters they can cover less or more than 90 % (``reports/calibration.md``: 72.8 % at 4 h
+In other waters they cover less or more than 90 % (``reports/calibration.md``: 72.8 % at 4 h
 with US coastal held out, 83.6 % at 1 h with New York held out). The live verification
-(:mod:`service.verification`) learns, as each forecast comes true, whether its point fell within
-the radius it was served with; this module turns that into one multiplier per horizon by adaptive
-conformal inference (Gibbs & Candes 2021, "Adaptive conformal inference under distribution
-shift"):
+(:mod:`service.verification`) scores every served point as it comes true; for the points of
+methods the sidecar calibrates it also keeps the *ratio* of the error to the sidecar's own radius
+(the served radius divided by the factor it was served with, which the forecast log records).
+Per served model and horizon ``k`` the factor new forecasts are served with is
 
-    log m_k  +=  gamma * (misses - 0.1 * scored)      (bounded to RECALIBRATION_BOUNDS)
+    m_k = the conformal quantile (ceil((n + 1) 0.9)-th smallest) of those ratios over the
+          n most recent verified points (n <= VTS_RADIUS_RECALIBRATION_WINDOW, default 1,000)
 
-over the points of horizon ``k`` that a verification cycle scored (:func:`recalibration_step`).
-Over any long stretch the served radii then cover 90 % of the points whatever the waters, without
-a fitted model of the shift: too many misses grow the radii, too many hits shrink them. The
-served radius is the sidecar's times ``m_k``, never wider than the 30 kn bound
-(:func:`service.core.uncertainty.radius90_km`); points whose radius is the conservative bound
-(a method the sidecar does not calibrate) neither move ``m`` nor are scaled.
+(:func:`service.core.uncertainty.recalibration_multiplier`): split conformal calibration on the
+deployment's own recent forecasts, with the sidecar's radius as the score's scale (so the
+situation-dependence of the radius is kept and only its level is re-fitted), 1 until 50 points
+have come true, within 0.25-5. The served radius is the sidecar's times ``m_k``, never wider
+than the 30 kn bound (:func:`service.core.uncertainty.radius90_km`); points whose radius is the
+conservative bound (a method the sidecar does not calibrate) are neither scored into it nor
+scaled.
+
+Why not adaptive conformal inference (ACI, Gibbs & Candes 2021, ``log m += gamma (miss -
+0.1)``), which ``reports/calibration.md`` also simulates: its feedback is the served radius's own
+hits and misses, and here each arrives 1-4 h after the forecast. A centre serving thousands of
+forecasts an hour would step ``m`` thousands of times on misses of forecasts that were served
+before the first step took effect, overshoot to a bound, then swing back: the steps depend on the
+traffic. The quantile of ratios to the *unscaled* radius is open loop: it estimates the factor
+directly, whatever the traffic and the delay.
 
 Where the state lives: ``radius_recalibration`` (one row per loaded model, by its registry id, and
-horizon). The verifier that claims a forecast's points moves the rows in the same transaction
-with one atomic ``UPDATE`` per horizon (:func:`service.db.repository.step_recalibration`), so each
-point moves ``m`` once however many replicas verify, and the state survives restarts. Every
-replica reads the rows after each verification cycle (one small query a second) and serves new
-forecasts with them; a forecast already in the forecast cache keeps the radius it was computed
-with until the vessel's next report. A new model file starts again from ``m = 1``.
-``VTS_RADIUS_RECALIBRATION_GAMMA=0`` serves the sidecar's radii unchanged.
+horizon). The verifier that claims and scores points recomputes the rows of the horizons it
+scored from ``forecast_scores`` in the same transaction, holding the row meanwhile
+(:func:`service.db.repository.lock_recalibration`), so replicas recompute it one at a time, the
+last one reads every committed score, and the state survives restarts. Every replica reads the
+rows after each verification cycle (one small query a second) and serves new forecasts with
+them; a forecast already in the forecast cache keeps the radius it was computed with until the
+vessel's next report. A new model file starts again from the sidecar (``m = 1``).
+``VTS_RADIUS_RECALIBRATION_WINDOW=0`` serves the sidecar's radii unchanged.
 
-What it buys, simulated on every held-out rotation with this rule (``reports/calibration.md``,
-"Simulation: live recalibration from verification"), and through the running service
-(``benchmarks/bench_live_recalibration.py``).
+Measured through the running service on held-out waters: ``benchmarks/bench_live_recalibration.py``
+(``reports/live-recalibration.md``).
 """
 
 from __future__ import annotations
@@ -46,18 +56,25 @@ from service.core.geodesy import FloatArray
 from service.core.uncertainty import (
     COVERAGE,
     RECALIBRATION_BOUNDS,
-    RECALIBRATION_GAMMA,
-    recalibration_step,
+    RECALIBRATION_MIN_N,
+    RECALIBRATION_WINDOW,
+    recalibration_multiplier,
 )
 from service.db.engine import Database
-from service.db.repository import ensure_recalibration, recalibration_rows, step_recalibration
+from service.db.repository import (
+    lock_recalibration,
+    recalibration_rows,
+    recent_ratios,
+    save_recalibration,
+)
 from service.metrics import Metrics
 
 log = logging.getLogger("vts.recalibration")
 
 
 class LiveRecalibration:
-    """The multipliers of one replica's model: moved by its verifier, read by its forecasts."""
+    """The multipliers of one replica's model: recomputed by its verifier, read by its
+    forecasts."""
 
     def __init__(
         self,
@@ -65,7 +82,8 @@ class LiveRecalibration:
         *,
         model_id: int | None,
         calibrated_methods: Collection[str],
-        gamma: float = RECALIBRATION_GAMMA,
+        window: int = RECALIBRATION_WINDOW,
+        min_n: int = RECALIBRATION_MIN_N,
         bounds: tuple[float, float] = RECALIBRATION_BOUNDS,
         coverage: float = COVERAGE,
         horizons_h: int = MAX_HORIZON_H,
@@ -74,17 +92,16 @@ class LiveRecalibration:
     ) -> None:
         """``model_id``: the registry id of the served model (None: no model, nothing to
         recalibrate); ``calibrated_methods``: the methods the sidecar's table calibrates (the
-        only points that move ``m``)."""
-        if gamma < 0:
-            raise ValueError("gamma must be >= 0")
-        if not 0 < bounds[0] <= 1 <= bounds[1]:
-            raise ValueError("bounds must hold 1")
+        only points it reads); ``window``: the most recent verified points per horizon it
+        reads (0: off)."""
+        if window < 0 or min_n < 1:
+            raise ValueError("window must be >= 0 and min_n >= 1")
         self.database = database
         self.model_id = model_id
-        self.calibrated_methods = frozenset(calibrated_methods)
-        self.gamma = gamma
+        self.calibrated_methods = tuple(sorted(calibrated_methods))
+        self.window = window
+        self.min_n = min_n
         self.bounds = bounds
-        self.log_bounds = (float(np.log(bounds[0])), float(np.log(bounds[1])))
         self.coverage = coverage
         self.horizons_h = horizons_h
         self.metrics = metrics
@@ -95,66 +112,59 @@ class LiveRecalibration:
 
     @property
     def enabled(self) -> bool:
-        """Whether radii are recalibrated at all (a model is loaded and gamma > 0)."""
-        return self.model_id is not None and self.gamma > 0 and bool(self.calibrated_methods)
-
-    def prime(self) -> None:
-        """Create this model's rows if needed and read them (blocking: a worker thread)."""
-        if not self.enabled:
-            return
-        assert self.model_id is not None
-        with self.database.session() as session:
-            ensure_recalibration(
-                session, model_id=self.model_id, horizons_h=self.horizons_h, now=self.clock()
-            )
-        self.refresh()
+        """Whether radii are recalibrated at all (a model is loaded, its sidecar calibrates some
+        method, and the window is not 0)."""
+        return self.model_id is not None and self.window > 0 and bool(self.calibrated_methods)
 
     def multiplier(self) -> FloatArray | None:
         """Per horizon 1..H the factor new forecasts' radii are served with; None when off or
         before the first read (the sidecar's radii)."""
         return self._multiplier
 
-    def record(self, session: Any, scored: Iterable[tuple[int | None, Mapping[str, Any]]]) -> None:
-        """Move the multipliers by freshly verified points, inside the verifier's transaction:
-        ``scored`` holds ``(model_id of the forecast, score row)``; rows without a radius (the
-        constant-velocity reference), of methods the sidecar does not calibrate, or of a
-        forecast issued without a model are skipped."""
+    def record(self, session: Any, rows: Iterable[Mapping[str, Any]]) -> None:
+        """Recompute the multipliers of the (model, horizon) pairs that ``rows`` (score rows
+        just inserted in ``session``'s transaction) scored; rows without a ratio (the
+        reference), of methods the sidecar does not calibrate, or of a forecast issued without
+        a model change nothing."""
         if not self.enabled:
             return
-        counts: dict[int, dict[int, list[int]]] = {}
-        for model_id, row in scored:
-            if model_id is None or row.get("within_radius") is None:
-                continue
-            if row["method"] not in self.calibrated_methods:
-                continue
-            k = int(row["horizon_h"])
-            n = counts.setdefault(model_id, {}).setdefault(k, [0, 0])
-            n[0] += 1
-            n[1] += 0 if row["within_radius"] else 1
-        now = self.clock()
-        for model_id, by_h in counts.items():
-            steps = {
-                k: (
-                    recalibration_step(missed, n, gamma=self.gamma, coverage=self.coverage),
-                    n,
-                    missed,
-                )
-                for k, (n, missed) in by_h.items()
+        touched = sorted(
+            {
+                (int(r["model_id"]), int(r["horizon_h"]))
+                for r in rows
+                if r.get("model_id") is not None
+                and r.get("radius_ratio") is not None
+                and r["method"] in self.calibrated_methods
             }
-            ensure_recalibration(
-                session, model_id=model_id, horizons_h=max(self.horizons_h, *by_h), now=now
+        )
+        now = self.clock()
+        for model_id, horizon_h in touched:
+            lock_recalibration(session, model_id=model_id, horizon_h=horizon_h, now=now)
+            ratios = np.asarray(
+                recent_ratios(
+                    session,
+                    model_id=model_id,
+                    horizon_h=horizon_h,
+                    methods=self.calibrated_methods,
+                    limit=self.window,
+                ),
+                np.float64,
             )
-            step_recalibration(
-                session, model_id=model_id, steps=steps, log_bounds=self.log_bounds, now=now
+            m = recalibration_multiplier(
+                ratios, coverage=self.coverage, min_n=self.min_n, bounds=self.bounds
             )
-
-    def step(self, missed: int, scored: int) -> float:
-        """The change of ``log m`` after ``scored`` points of which ``missed`` fell outside."""
-        return recalibration_step(missed, scored, gamma=self.gamma, coverage=self.coverage)
+            save_recalibration(
+                session,
+                model_id=model_id,
+                horizon_h=horizon_h,
+                multiplier=m,
+                window_n=int(ratios.size),
+                sidecar_coverage=float(np.mean(ratios <= 1.0)) if ratios.size else None,
+                now=now,
+            )
 
     def refresh(self) -> None:
-        """Read this model's multipliers (blocking: a worker thread); failures keep the last
-        ones (the verifier logs database trouble)."""
+        """Read this model's multipliers (blocking: a worker thread)."""
         if not self.enabled:
             return
         assert self.model_id is not None
@@ -162,9 +172,9 @@ class LiveRecalibration:
             rows: list[dict[str, Any]] = [
                 {
                     "horizon_h": int(r.horizon_h),
-                    "multiplier": float(np.exp(r.log_multiplier)),
-                    "scored": int(r.scored),
-                    "missed": int(r.missed),
+                    "multiplier": float(r.multiplier),
+                    "points": int(r.window_n),
+                    "sidecar_coverage": r.sidecar_coverage,
                 }
                 for r in recalibration_rows(session, model_id=self.model_id)
             ]
@@ -181,18 +191,18 @@ class LiveRecalibration:
                 self.metrics.radius_multiplier.labels(str(k)).set(value)
 
     def state(self) -> dict[str, Any]:
-        """What ``GET /v1/verification`` shows: whether it is on, gamma, and per horizon the
-        multiplier with the verified points behind it."""
+        """What ``GET /v1/verification`` shows: whether it is on, its window, and per horizon
+        the multiplier with the points behind it and the sidecar radius's coverage on them."""
         with self._lock:
             rows = list(self._rows)
         return {
             "enabled": self.enabled,
-            "gamma": self.gamma,
+            "window": self.window,
             "by_horizon": {
                 str(r["horizon_h"]): {
                     "multiplier": r["multiplier"],
-                    "scored": r["scored"],
-                    "missed": r["missed"],
+                    "points": r["points"],
+                    "sidecar_coverage": r["sidecar_coverage"],
                 }
                 for r in rows
             },

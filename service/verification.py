@@ -130,7 +130,17 @@ def score_entry(
         k = int(point["horizon_h"])
         error = float(haversine_km(point["lat"], point["lon"], truth[0], truth[1]))
         radius = point.get("radius90_km")
-        base = {"forecast_id": entry.id, "issued_at": entry.issued_at, "scored_at": now}
+        base = {
+            "forecast_id": entry.id,
+            "issued_at": entry.issued_at,
+            "scored_at": now,
+            "model_id": entry.model_id,
+        }
+        ratio = None
+        if radius is not None and float(radius) > 0:
+            factors = entry.radius_multiplier
+            scale = float(factors[k - 1]) if factors and len(factors) >= k else 1.0
+            ratio = error * scale / float(radius)  # error / the sidecar's own radius
         rows.append(
             {
                 **base,
@@ -139,6 +149,7 @@ def score_entry(
                 "error_km": error,
                 "radius90_km": None if radius is None else float(radius),
                 "within_radius": None if radius is None else bool(error <= float(radius)),
+                "radius_ratio": ratio,
             }
         )
         if reference is False:
@@ -154,6 +165,7 @@ def score_entry(
                     "error_km": float(ref_error),
                     "radius90_km": None,
                     "within_radius": None,
+                    "radius_ratio": None,
                 }
             )
     return PointScores(through_h=through, rows=rows)
@@ -248,22 +260,17 @@ class ForecastVerifier:
         now = self.clock()
         with self.database.session() as session:
             results = {}
-            model_of: dict[int, int | None] = {}
             for entry in pending_forecasts(session, mmsis=list(tracks)):
                 result = score_entry(entry, tracks[entry.mmsi], now=now, settle_s=self.settle_s)
                 if result.through_h > entry.scored_h:
                     results[entry.id] = (entry.scored_h, result)
-                    model_of[entry.id] = entry.model_id
             claims = [(i, k, r.through_h) for i, (k, r) in results.items()]
             won = claim_many(session, claims=claims)
             self.lost_claims_total += len(results) - len(won)
             written = [row for i in sorted(won) for row in results[i][1].rows]
             insert_scores(session, rows=written)
             if self.recalibration is not None:
-                self.recalibration.record(
-                    session,
-                    ((model_of[i], row) for i in sorted(won) for row in results[i][1].rows),
-                )
+                self.recalibration.record(session, written)
         self.scored_total += len(written)
         if self.metrics is not None:
             m = self.metrics

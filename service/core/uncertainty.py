@@ -45,6 +45,7 @@ horizon.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
@@ -82,29 +83,39 @@ DEFAULT_EVIDENCE: Final[tuple[Evidence, ...]] = ("reach",)
 SCALE_FLOOR_KM: Final = 0.5
 #: Fewest whole hours of continuous track the normalised radius needs (else the table).
 MIN_EVIDENCE_H: Final = MAX_HORIZON_H + 1
-#: Step (log scale, per verified point) of the live recalibration's multiplier: adaptive
-#: conformal inference (Gibbs & Candes 2021); the value the calibration report simulated.
-RECALIBRATION_GAMMA: Final = 0.05
-#: Bounds of the live recalibration's multiplier of ``radius90_km``.
-RECALIBRATION_BOUNDS: Final = (0.5, 3.0)
+#: Verified points per horizon the live recalibration reads (the most recent ones).
+RECALIBRATION_WINDOW: Final = 1000
+#: Fewest verified points of a horizon before the live recalibration scales its radii.
+RECALIBRATION_MIN_N: Final = 50
+#: Bounds of the live recalibration's multiplier (a guard: what the data asks for is served
+#: within them).
+RECALIBRATION_BOUNDS: Final = (0.25, 5.0)
 
 
-def recalibration_step(
-    misses: int, scored: int, *, gamma: float = RECALIBRATION_GAMMA, coverage: float = COVERAGE
+def conformal_quantile(errors_km: npt.ArrayLike, coverage: float = COVERAGE) -> float | None:
+    """The ``ceil((n + 1) * coverage)``-th smallest of ``n`` finite errors (None when that rank
+    exceeds ``n``: too few errors for a finite radius at this coverage)."""
+    e = np.sort(np.asarray(errors_km, np.float64))
+    e = e[np.isfinite(e)]
+    rank = math.ceil((e.size + 1) * coverage)
+    return float(e[rank - 1]) if 1 <= rank <= e.size else None
+
+
+def recalibration_multiplier(
+    ratios: npt.ArrayLike,
+    *,
+    coverage: float = COVERAGE,
+    min_n: int = RECALIBRATION_MIN_N,
+    bounds: tuple[float, float] = RECALIBRATION_BOUNDS,
 ) -> float:
-    """The change of ``log m`` (adaptive conformal inference, Gibbs & Candes 2021) after
-    ``scored`` verified points of which ``misses`` fell outside the radius they were served
-    with: ``gamma * (misses - (1 - coverage) * scored)``. It is zero on average exactly when the
-    served radii cover ``coverage`` of the points, grows the radius after misses and shrinks it
-    after hits; bounded by :data:`RECALIBRATION_BOUNDS` (:func:`bounded_log_multiplier`)."""
-    return gamma * (misses - (1.0 - coverage) * scored)
-
-
-def bounded_log_multiplier(
-    log_m: float, bounds: tuple[float, float] = RECALIBRATION_BOUNDS
-) -> float:
-    """``log_m`` held within ``log(bounds)``."""
-    return float(np.clip(log_m, np.log(bounds[0]), np.log(bounds[1])))
+    """What the sidecar's radii of one horizon are scaled by on these waters: the conformal
+    quantile of ``error / sidecar radius`` over the verified points given (split conformal on
+    the deployment's own recent forecasts, the sidecar's radius as the score's scale), within
+    ``bounds``; 1 (the sidecar) with fewer than ``min_n`` finite ratios."""
+    r = np.asarray(ratios, np.float64)
+    r = r[np.isfinite(r)]
+    q = conformal_quantile(r, coverage) if r.size >= min_n else None
+    return 1.0 if q is None else float(np.clip(q, bounds[0], bounds[1]))
 
 
 class MethodCalibration(BaseModel):

@@ -62,7 +62,8 @@ def record_from_forecast(
     """Build the log row of one served forecast.
 
     Takes the service's internal forecast (``service.forecasting.Forecast``: epoch-second and
-    ``*_deg`` fields), the API's forecast model, or its JSON dict.
+    ``*_deg`` fields), the API's forecast model, or its JSON dict (which may carry
+    ``radius_multiplier``, the live recalibration's factor per point, not part of the answer).
     """
     if hasattr(forecast, "origin_t_s"):
         return ForecastRecord(
@@ -109,7 +110,17 @@ def record_from_forecast(
         history_h=float(data.get("history_h") or 0.0),
         issued_at=issued_at,
         model_id=model_id,
+        radius_multiplier=_multiplier(data.get("radius_multiplier"), len(points)),
     )
+
+
+def _multiplier(value: Any, n: int) -> tuple[float, ...] | None:
+    """The per-point recalibration factors a computed forecast carries to the log (the forecast
+    cache adds them beside the served body), one per point; None when unscaled."""
+    if value is None:
+        return None
+    factors = tuple(float(x) for x in value)[:n]
+    return factors if len(factors) == n else None
 
 
 class ForecastLogWriter:

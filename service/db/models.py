@@ -130,6 +130,9 @@ class ForecastLogEntry(Base):
     """Server clock when the forecast was computed; retention is measured on it."""
     scored_h: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     """Leading points already verified (0..horizon_h); claimed atomically by the verifier."""
+    radius_multiplier: Mapped[list[float] | None] = mapped_column(JSON)
+    """Per point, the live recalibration's factor its ``radius90_km`` was served with (None:
+    the sidecar's radii)."""
 
 
 class ForecastScore(Base):
@@ -139,6 +142,7 @@ class ForecastScore(Base):
     __table_args__ = (
         UniqueConstraint("forecast_id", "horizon_h", "method"),
         Index("ix_forecast_scores_issued_at", "issued_at"),
+        Index("ix_forecast_scores_model_id_horizon_h_id", "model_id", "horizon_h", "id"),
     )
 
     id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)
@@ -156,13 +160,18 @@ class ForecastScore(Base):
     """As served (None for the reference and for entries logged without one)."""
     within_radius: Mapped[bool | None] = mapped_column(Boolean)
     """``error_km <= radius90_km`` (None without a radius)."""
+    radius_ratio: Mapped[float | None] = mapped_column(Float)
+    """``error_km`` over the sidecar's radius (the served one divided by its multiplier): the
+    live recalibration's score (None without a radius)."""
+    model_id: Mapped[int | None] = mapped_column(Integer)
+    """The forecast's ``model_id`` (copied for the recalibration's window query)."""
     scored_at: Mapped[datetime]
     """Server clock when it was scored."""
 
 
 class RadiusRecalibration(Base):
     """The live recalibration of one model's ``radius90_km`` at one horizon
-    (:mod:`service.recalibration`): the log of the multiplier its radii are served with."""
+    (:mod:`service.recalibration`): the multiplier its sidecar radii are served with."""
 
     __tablename__ = "radius_recalibration"
 
@@ -171,14 +180,14 @@ class RadiusRecalibration(Base):
     )
     """The registry record of the model whose sidecar radii are scaled."""
     horizon_h: Mapped[int] = mapped_column(Integer, primary_key=True)
-    log_multiplier: Mapped[float] = mapped_column(Float, default=0.0)
-    """``log m``, within the bounds of ``service.core.uncertainty.RECALIBRATION_BOUNDS``."""
-    scored: Mapped[int] = mapped_column(BigInteger, default=0)
-    """Verified points (with a radius) behind it."""
-    missed: Mapped[int] = mapped_column(BigInteger, default=0)
-    """Of those, the points outside the radius they were served with."""
+    multiplier: Mapped[float] = mapped_column(Float)
+    """The conformal quantile of error / sidecar radius over the window (1: too few points)."""
+    window_n: Mapped[int] = mapped_column(Integer)
+    """Verified points it was computed from (the most recent, up to the window)."""
+    sidecar_coverage: Mapped[float | None] = mapped_column(Float)
+    """Share of those points within the sidecar's own radius (None without points)."""
     updated_at: Mapped[datetime]
-    """Server clock of the last update."""
+    """Server clock when it was computed."""
 
 
 class ApiKey(Base):

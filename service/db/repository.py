@@ -102,6 +102,8 @@ class ForecastRecord:
     issued_at: datetime
     """Server clock when it was computed."""
     model_id: int | None = None
+    radius_multiplier: tuple[float, ...] | None = None
+    """Per point, the live recalibration's factor of its ``radius90_km`` (None: unscaled)."""
 
 
 def insert_forecasts(session: Session, *, records: Sequence[ForecastRecord]) -> int:
@@ -119,6 +121,7 @@ def insert_forecasts(session: Session, *, records: Sequence[ForecastRecord]) -> 
             "method": r.method,
             "model_version": r.model_version,
             "model_id": r.model_id,
+            "radius_multiplier": None if r.radius_multiplier is None else list(r.radius_multiplier),
             "history_h": r.history_h,
             "issued_at": r.issued_at,
         }
@@ -232,62 +235,80 @@ def insert_scores(session: Session, *, rows: Sequence[dict[str, Any]]) -> int:
 # --- live recalibration of radius90_km ------------------------------------------------------
 
 
-def ensure_recalibration(
-    session: Session, *, model_id: int, horizons_h: int, now: datetime
-) -> None:
-    """Create the multiplier rows (log 0) of a model's horizons ``1..horizons_h`` that do not
-    exist yet; two replicas doing it at once both succeed (insert ... on conflict do nothing)."""
+def recent_ratios(
+    session: Session, *, model_id: int, horizon_h: int, methods: Sequence[str], limit: int
+) -> list[float]:
+    """The ``radius_ratio`` of the ``limit`` most recently scored points of ``model_id``'s
+    forecasts at ``horizon_h`` by one of ``methods`` (the (model_id, horizon_h, id) index)."""
+    query = (
+        select(ForecastScore.radius_ratio)
+        .where(
+            ForecastScore.model_id == model_id,
+            ForecastScore.horizon_h == horizon_h,
+            ForecastScore.method.in_(list(methods)),
+            ForecastScore.radius_ratio.is_not(None),
+        )
+        .order_by(ForecastScore.id.desc())
+        .limit(limit)
+    )
+    return [float(r) for r in session.scalars(query) if r is not None]
+
+
+def lock_recalibration(session: Session, *, model_id: int, horizon_h: int, now: datetime) -> None:
+    """Hold the multiplier row of ``(model_id, horizon_h)`` until the transaction ends (created
+    at 1 if missing), so that verifiers recompute it one at a time and the last one reads every
+    score committed before it (PostgreSQL ``SELECT ... FOR UPDATE``; SQLite serialises writers
+    anyway). Take the rows in a fixed order (by horizon) to rule out deadlocks."""
     table = Base.metadata.tables[RadiusRecalibration.__tablename__]
-    rows = [
-        {
-            "model_id": model_id,
-            "horizon_h": k,
-            "log_multiplier": 0.0,
-            "scored": 0,
-            "missed": 0,
-            "updated_at": now,
-        }
-        for k in range(1, horizons_h + 1)
-    ]
+    row = {
+        "model_id": model_id,
+        "horizon_h": horizon_h,
+        "multiplier": 1.0,
+        "window_n": 0,
+        "sidecar_coverage": None,
+        "updated_at": now,
+    }
     dialect = session.get_bind().dialect.name
     if dialect == "postgresql":
         from sqlalchemy.dialects import postgresql
 
-        session.execute(postgresql.insert(table).values(rows).on_conflict_do_nothing())
+        session.execute(postgresql.insert(table).values(row).on_conflict_do_nothing())
     elif dialect == "sqlite":
         from sqlalchemy.dialects import sqlite
 
-        session.execute(sqlite.insert(table).values(rows).on_conflict_do_nothing())
+        session.execute(sqlite.insert(table).values(row).on_conflict_do_nothing())
     else:  # pragma: no cover - the service supports SQLite and PostgreSQL
         raise ValueError(f"unsupported database dialect {dialect!r}")
+    session.execute(
+        select(table.c.multiplier)
+        .where(table.c.model_id == model_id, table.c.horizon_h == horizon_h)
+        .with_for_update()
+    )
 
 
-def step_recalibration(
+def save_recalibration(
     session: Session,
     *,
     model_id: int,
-    steps: dict[int, tuple[float, int, int]],
-    log_bounds: tuple[float, float],
+    horizon_h: int,
+    multiplier: float,
+    window_n: int,
+    sidecar_coverage: float | None,
     now: datetime,
 ) -> None:
-    """Move the multipliers of ``model_id``: per horizon ``(change of log m, points scored,
-    points missed)``, each in one atomic ``UPDATE`` (``log m`` = the bounded sum), so
-    concurrent verifiers never lose one another's steps. The rows must exist
-    (:func:`ensure_recalibration`)."""
+    """Write the multiplier row of ``(model_id, horizon_h)`` (held by
+    :func:`lock_recalibration`)."""
     table = Base.metadata.tables[RadiusRecalibration.__tablename__]
-    lo, hi = log_bounds
-    for horizon_h, (delta, scored, missed) in sorted(steps.items()):
-        moved = table.c.log_multiplier + delta
-        session.execute(
-            update(table)
-            .where(table.c.model_id == model_id, table.c.horizon_h == horizon_h)
-            .values(
-                log_multiplier=case((moved > hi, hi), (moved < lo, lo), else_=moved),
-                scored=table.c.scored + scored,
-                missed=table.c.missed + missed,
-                updated_at=now,
-            )
+    session.execute(
+        update(table)
+        .where(table.c.model_id == model_id, table.c.horizon_h == horizon_h)
+        .values(
+            multiplier=multiplier,
+            window_n=window_n,
+            sidecar_coverage=sidecar_coverage,
+            updated_at=now,
         )
+    )
 
 
 def recalibration_rows(session: Session, *, model_id: int) -> list[RadiusRecalibration]:

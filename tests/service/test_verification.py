@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from service.core.ais import MAX_STEP_KM
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
 from service.core.resample import hourly_history, interp_track
-from service.core.uncertainty import recalibration_step
 from service.verification import REFERENCE_METHOD
 from tests.service.test_api_forecasts import MMSI, T0, ingest, reports
 
@@ -140,44 +140,59 @@ def test_interval_zero_turns_verification_off(make_client: Callable[..., TestCli
 
 
 def test_verified_points_recalibrate_the_radii_of_later_forecasts(
-    make_client: Callable[..., TestClient], serving_model_path: Path
+    make_client: Callable[..., TestClient], serving_model_path: Path, tmp_path: Path
 ) -> None:
-    """Each verified point moves its horizon's multiplier by the adaptive-conformal step; the
-    next forecast computed is served with the sidecar's radius times it; gamma 0 turns it off.
-    The shipped model (its sidecar calibrates the radii)."""
-    client = make_client(model_path=serving_model_path)
-    off = make_client(model_path=serving_model_path, radius_recalibration_gamma=0)
+    """Once 50 points of a horizon have come true, new forecasts are served with the sidecar's
+    radius times the conformal quantile of error / radius over them; window 0 turns it off.
+    The shipped model (its sidecar calibrates the radii); 55 vessels on the same track."""
+    fleet = [MMSI + i for i in range(55)]
+    url = f"sqlite:///{tmp_path / 'recalibrate.sqlite3'}"
+    client = make_client(model_path=serving_model_path, database_url=url)
+    off = make_client(model_path=serving_model_path, radius_recalibration_window=0)
     since = datetime.now(UTC) - timedelta(seconds=5)
-    served = []
+    first = []
     for c in (client, off):
-        ingest(c, reports(MMSI, 660))
-        served.append(c.get(f"/v1/vessels/{MMSI}/forecast").json())
-    # Nothing verified yet: the sidecar's radii on both.
-    assert [p["radius90_km"] for p in served[0]["points"]] == [
-        p["radius90_km"] for p in served[1]["points"]
-    ]
+        ingest(c, [r for m in fleet[:30] for r in reports(m, 660)])
+        ingest(c, [r for m in fleet[30:] for r in reports(m, 660)])
+        body = c.post("/v1/forecasts", json={"mmsis": fleet, "horizon_h": 4}).json()
+        first.append(body["forecasts"][0])
+    assert first[0] == first[1]  # nothing verified yet: the sidecar's radii on both
+    t, lat, lon = track_of(client, MMSI)
     for c in (client, off):
-        ingest(c, later(MMSI, 660, 960))
+        ingest(c, [r for m in fleet for r in later(m, 660, 960)])
         drain(c)
-    answer = client.get("/v1/verification", params={"since": since.isoformat()}).json()
-    state = answer["radius_recalibration"]
-    assert state["enabled"] and state["gamma"] == 0.05
+    t, lat, lon = track_of(client, MMSI)
+    state = client.get("/v1/verification", params={"since": since.isoformat()}).json()
+    recal = state["radius_recalibration"]
+    assert recal["enabled"] and recal["window"] == 1000
     multiplier = []
-    for k in range(1, 5):
-        row = state["by_horizon"][str(k)]
-        missed = round(1.0 - answer["by_method"]["cnn-ppo"][str(k)]["coverage90"])
-        assert (row["scored"], row["missed"]) == (1, missed)
-        assert row["multiplier"] == pytest.approx(np.exp(recalibration_step(missed, 1)))
+    for k, p in enumerate(first[0]["points"]):
+        true_lat, true_lon = interp_track(t, lat, lon, [T0 + 660 * 60 + 3600 * (k + 1)])
+        ratio = float(haversine_km(p["lat"], p["lon"], true_lat[0], true_lon[0])) / p["radius90_km"]
+        row = recal["by_horizon"][str(k + 1)]
+        assert row["points"] == len(fleet)
+        assert row["multiplier"] == pytest.approx(min(max(ratio, 0.25), 5.0), rel=1e-9)
+        assert row["sidecar_coverage"] == (1.0 if ratio <= 1.0 else 0.0)
         multiplier.append(row["multiplier"])
     metrics = client.get("/metrics").text
     assert f'vts_radius_multiplier{{horizon_h="1"}} {multiplier[0]!r}' in metrics
     assert off.get("/v1/verification", params={"since": since.isoformat()}).json()[
         "radius_recalibration"
-    ] == {"enabled": False, "gamma": 0.0, "by_horizon": {}}
+    ] == {"enabled": False, "window": 0, "by_horizon": {}}
     # The windows have changed: both compute anew, one with the multipliers, one without.
     again, base = (c.get(f"/v1/vessels/{MMSI}/forecast").json() for c in (client, off))
     assert again["origin"] == base["origin"]
-    want = np.maximum.accumulate(
-        np.array([p["radius90_km"] for p in base["points"]]) * np.array(multiplier)
+    sidecar = np.array([p["radius90_km"] for p in base["points"]])
+    bound = MAX_STEP_KM * np.arange(1, 5) + haversine_km(
+        base["origin"]["lat"],
+        base["origin"]["lon"],
+        np.array([p["lat"] for p in base["points"]]),
+        np.array([p["lon"] for p in base["points"]]),
     )
+    want = np.maximum.accumulate(np.minimum(sidecar * np.array(multiplier), bound))
     assert [p["radius90_km"] for p in again["points"]] == pytest.approx(want.tolist(), rel=1e-9)
+    # A restart keeps the multipliers (they live in the database).
+    client.__exit__(None, None, None)
+    again_client = make_client(model_path=serving_model_path, database_url=url)
+    restarted = again_client.get("/v1/verification", params={"since": since.isoformat()}).json()
+    assert restarted["radius_recalibration"] == recal

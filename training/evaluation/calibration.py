@@ -20,7 +20,6 @@ file and its sha256 do not change).
 from __future__ import annotations
 
 import argparse
-import math
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,6 +46,7 @@ from service.core.uncertainty import (
     RadiusCalibration,
     Situation,
     bin_index,
+    conformal_quantile,
     situation_of,
 )
 from service.forecasting import Method, ServingPolicy, forecast_tracks
@@ -61,15 +61,6 @@ ORIGIN = HISTORY_STEPS
 MAX_CALIBRATION_WINDOWS = 20_000
 #: Forecasts ``(lat, lon)`` ``[S, H]`` (deg) from the origin of each window.
 Forecaster = Callable[["Windows"], tuple[FloatArray, FloatArray]]
-
-
-def conformal_quantile(errors_km: npt.ArrayLike, coverage: float = COVERAGE) -> float | None:
-    """The ``ceil((n + 1) * coverage)``-th smallest of ``n`` finite errors (None when that rank
-    exceeds ``n``: too few errors for a finite radius at this coverage)."""
-    e = np.sort(np.asarray(errors_km, np.float64))
-    e = e[np.isfinite(e)]
-    rank = math.ceil((e.size + 1) * coverage)
-    return float(e[rank - 1]) if 1 <= rank <= e.size else None
 
 
 def _radii(errors_km: FloatArray, coverage: float, min_n: int) -> list[float] | None:

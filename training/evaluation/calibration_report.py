@@ -46,13 +46,12 @@ from service.core.model_card import ModelCard, sidecar_path
 from service.core.uncertainty import (
     DEFAULT_EVIDENCE,
     EVIDENCE,
-    RECALIBRATION_BOUNDS,
-    RECALIBRATION_GAMMA,
+    RECALIBRATION_MIN_N,
+    RECALIBRATION_WINDOW,
     Evidence,
     RadiusCalibration,
-    bounded_log_multiplier,
     radius90_km,
-    recalibration_step,
+    recalibration_multiplier,
     situation_of,
 )
 from service.forecasting import forecast_tracks, speed_hint_kn
@@ -69,13 +68,11 @@ from training.provenance import code_revision
 
 #: The coverage bar of the issue, per horizon.
 BAR = (0.85, 0.95)
-#: Verified points of a horizon a deployment needs before it rescales its radii (simulation).
-LIVE_MIN_N = 50
-#: Step (log scale, per scored point) of the adaptive conformal multiplier: the service's live
-#: recalibration's (service.recalibration), simulated here.
-ACI_GAMMA = RECALIBRATION_GAMMA
-#: Bounds of the adaptive conformal multiplier (the service's).
-ACI_BOUNDS = RECALIBRATION_BOUNDS
+#: Step (log scale, per scored point) of the adaptive conformal multiplier (simulation only:
+#: service.recalibration says why the service does not step a multiplier on its misses).
+ACI_GAMMA = 0.05
+#: Bounds of the adaptive conformal multiplier.
+ACI_BOUNDS = (0.5, 3.0)
 #: ACI steps the report also shows (sensitivity).
 ACI_GAMMAS_TRIED = (0.01, 0.02, 0.05, 0.1)
 
@@ -217,28 +214,29 @@ def live_scale(
     errors: np.ndarray,
     radius: np.ndarray,
     origin_t_s: np.ndarray,
-    groups: np.ndarray,
+    groups: np.ndarray | None = None,
     *,
-    min_n: int = LIVE_MIN_N,
+    window: int = RECALIBRATION_WINDOW,
+    min_n: int = RECALIBRATION_MIN_N,
     coverage: float = 0.9,
 ) -> np.ndarray:
-    """``[S, H]`` multipliers of the radius a deployment could learn from its own verification:
-    for each forecast, the conformal quantile of error / radius over the points of the same
-    horizon and group (``groups``: stopped or moving) that had come true before its origin,
-    once there are ``min_n``; 1 before that. A simulation of recalibrating on live scores in
-    time order; the service does not do this (yet)."""
-    from training.evaluation.calibration import conformal_quantile
-
+    """``[S, H]`` the multiplier of the (sidecar) radius each forecast is served with under the
+    service's live recalibration (:mod:`service.recalibration`), replayed in time order: for
+    each forecast, :func:`service.core.uncertainty.recalibration_multiplier` of error / radius
+    over the ``window`` most recent points of its horizon (and of its group, when ``groups``
+    is given: e.g. stopped or moving; the service has none) that had come true before its
+    origin (1 until there are ``min_n``)."""
     scale = np.ones_like(radius)
     order = np.argsort(origin_t_s, kind="stable")
+    same = np.zeros(len(origin_t_s), np.int64) if groups is None else groups
     for k in range(radius.shape[1]):
         due = origin_t_s + 3600.0 * (k + 1)
         ratio = errors[:, k] / radius[:, k]
+        by_due = np.argsort(due, kind="stable")
         for i in order:
-            known = np.isfinite(ratio) & (due <= origin_t_s[i]) & (groups == groups[i])
-            if int(known.sum()) >= min_n:
-                q = conformal_quantile(ratio[known], coverage)
-                scale[i, k] = q if q is not None else 1.0
+            known = by_due[(due[by_due] <= origin_t_s[i])]
+            known = known[np.isfinite(ratio[known]) & (same[known] == same[i])][-window:]
+            scale[i, k] = recalibration_multiplier(ratio[known], coverage=coverage, min_n=min_n)
     return scale
 
 
@@ -257,8 +255,7 @@ def aci_multiplier(
     (miss - (1 - coverage))`` (bounded), ``miss`` saying the true position fell outside the
     radius times the multiplier that forecast was served with; a forecast issued at ``t`` gets
     the multiplier after every point due by ``t``. ``gamma = 0`` serves the radius unchanged.
-    The step and bounds are the service's live recalibration's (:mod:`service.recalibration`,
-    which sums the steps of each verification cycle's points)."""
+    Simulated only (:mod:`service.recalibration` says why the service does not serve it)."""
     out = np.ones_like(radius)
     issue = np.argsort(origin_t_s, kind="stable")
     for k in range(radius.shape[1]):
@@ -269,9 +266,10 @@ def aci_multiplier(
             while j < scored.size and due[scored[j]] <= origin_t_s[i]:
                 d = scored[j]
                 if np.isfinite(errors[d, k]):
-                    miss = int(errors[d, k] > radius[d, k] * out[d, k])
-                    step = recalibration_step(miss, 1, gamma=gamma, coverage=coverage)
-                    log_m = bounded_log_multiplier(log_m + step, bounds)
+                    miss = float(errors[d, k] > radius[d, k] * out[d, k])
+                    log_m = float(
+                        np.clip(log_m + gamma * (miss - (1.0 - coverage)), *np.log(bounds))
+                    )
                 j += 1
             out[i, k] = np.exp(log_m)
     return out
@@ -332,7 +330,10 @@ def _score(
         r = radius90_km(table, name, situation, f_lat, f_lon, o_lat, o_lon)
         fallbacks[name] = _coverage(haversine_km(f_lat, f_lon, s.true_lat, s.true_lon), r)
     stopped = situation.speed_km_h < 1.0
-    online = _coverage(errors, radius * live_scale(errors, radius, rep.origin_t_s, stopped))
+    online = _coverage(errors, radius * live_scale(errors, radius, rep.origin_t_s))
+    online_by_motion = _coverage(
+        errors, radius * live_scale(errors, radius, rep.origin_t_s, stopped.astype(np.int64))
+    )
     aci = _coverage(errors, radius * aci_multiplier(errors, radius, rep.origin_t_s, aci_gamma))
     aci_tried = {
         str(g): _coverage(errors, radius * aci_multiplier(errors, radius, rep.origin_t_s, g))[
@@ -352,6 +353,7 @@ def _score(
         "samples": len(answers),
         "served": served,
         "live_rescaled": online,
+        "live_rescaled_by_motion": online_by_motion,
         "aci": aci,
         "aci_tried": aci_tried,
         "by_motion": by_motion,
@@ -488,24 +490,29 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
     gamma = doc.get("aci_gamma", ACI_GAMMA)
     lines += [
         "",
-        "## Simulation: live recalibration from verification (not served)",
+        "## Live recalibration from the verification, replayed in time order",
         "",
-        "What recalibrating on the deployment's own verification could add, replayed in time "
-        "order on each test: **ACI** (adaptive conformal inference, Gibbs & Candes 2021) on the "
-        "new radius, one multiplier per horizon, `log m += gamma * (miss - 0.1)` at every "
-        f"point as it comes true (gamma = {gamma}, m bounded to {ACI_BOUNDS[0]}-{ACI_BOUNDS[1]}), "
-        "each forecast served with the multiplier of its issue time; and **rescaled**, the "
-        "earlier simulation: the radius times the conformal quantile of error / radius over the "
-        f"points of its horizon and motion group already come true, once there are {LIVE_MIN_N}.",
+        "What recalibrating on the deployment's own verification adds, replayed in time order on "
+        "each test (each forecast served with what was known at its origin). **live "
+        "recalibration (served)**: what the service does (`service.recalibration`, "
+        "`live_scale`): per horizon, the radius times the conformal quantile of error / radius "
+        f"over the {RECALIBRATION_WINDOW} most recent points already come true, once there are "
+        f"{RECALIBRATION_MIN_N}; the same **by motion** (stopped or moving, a quantile each; not "
+        "served); **ACI** (adaptive conformal inference, Gibbs & Candes 2021, simulated, not "
+        "served: its steps depend on the traffic, `service/recalibration.py`), one multiplier per "
+        "horizon, `log m += gamma * (miss - 0.1)` at every "
+        f"point as it comes true (gamma = {gamma}, m bounded to {ACI_BOUNDS[0]}-{ACI_BOUNDS[1]}). "
+        "Through the running service: `reports/live-recalibration.md`.",
         "",
         "| test | variant | coverage | mean radius km | bar |",
         "| --- | --- | --- | --- | --- |",
     ]
     for label, _, r in _tests(doc):
         for name, c in (
-            ("new, as served", r["served"]),
+            ("new, sidecar only", r["served"]),
+            ("new + live recalibration (served)", r["live_rescaled"]),
+            ("new + live recalibration by motion", r["live_rescaled_by_motion"]),
             ("new + ACI", r["aci"]),
-            ("new + rescaled", r["live_rescaled"]),
             ("old + ACI", r["table_only"]["aci"]),
         ):
             lines.append(

@@ -38,15 +38,17 @@ class HorizonRecalibration(BaseModel):
     """The live recalibration of one horizon's radius90_km."""
 
     multiplier: float = Field(description="Factor new forecasts' sidecar radii are served with.")
-    scored: int = Field(description="Verified points with a radius behind it (all time).")
-    missed: int = Field(description="Of those, the points outside their served radius.")
+    points: int = Field(description="Most recent verified points it was computed from.")
+    sidecar_coverage: float | None = Field(
+        description="Share of those points within the sidecar's own (unscaled) radius."
+    )
 
 
 class RecalibrationOut(BaseModel):
     """The live recalibration of radius90_km on these waters (service.recalibration)."""
 
     enabled: bool
-    gamma: float = Field(description="Step of log(multiplier) per verified point.")
+    window: int = Field(description="Most recent verified points per horizon it reads.")
     by_horizon: dict[str, HorizonRecalibration] = Field(description='{"<horizon_h>": {...}}')
 
 

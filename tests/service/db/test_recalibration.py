@@ -1,9 +1,9 @@
-"""The live recalibration of radius90_km on SQLite and a real PostgreSQL: each verified point moves
-the multiplier once however many replicas verify, by the adaptive-conformal step, within bounds."""
+"""The live recalibration of radius90_km on SQLite and a real PostgreSQL: the multiplier is the
+conformal quantile of error / sidecar radius over the most recent verified points, whatever
+multiplier a forecast was served with, however many replicas verify."""
 
 from __future__ import annotations
 
-import math
 import threading
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from service.core.uncertainty import RECALIBRATION_BOUNDS, recalibration_step
+from service.core.geodesy import haversine_km
+from service.core.uncertainty import RECALIBRATION_BOUNDS, recalibration_multiplier
 from service.db.migrate import open_database
 from service.db.models import ModelRecord
 from service.db.repository import ForecastRecord, insert_forecasts
@@ -62,7 +63,19 @@ def _track(mmsi: int) -> Track:
     )
 
 
-def _log(url: str, count: int, model_id: int | None, method: str = "cnn-ppo") -> None:
+def _log(
+    url: str,
+    count: int,
+    model_id: int | None,
+    method: str = "cnn-ppo",
+    *,
+    multiplier: float | None = None,
+    served_km: float | None = None,
+) -> None:
+    """``count`` forecasts of 5 vessels from EPOCH + 2 h, served with the radius ``served_km``
+    (default: ``multiplier`` times RADIUS_KM) and logged as scaled by ``multiplier`` (None:
+    unscaled, nothing logged)."""
+    served = served_km if served_km is not None else RADIUS_KM * (multiplier or 1.0)
     db = open_database(url)
     origin = EPOCH + timedelta(hours=2)
     records = [
@@ -77,7 +90,7 @@ def _log(url: str, count: int, model_id: int | None, method: str = "cnn-ppo") ->
                     "timestamp": (origin + timedelta(hours=k)).strftime("%Y-%m-%dT%H:%M:%SZ"),
                     "lat": 50.0 + 0.01 * k,
                     "lon": 1.0,
-                    "radius90_km": RADIUS_KM,
+                    "radius90_km": served,
                 }
                 for k in range(1, 5)
             ),
@@ -86,6 +99,7 @@ def _log(url: str, count: int, model_id: int | None, method: str = "cnn-ppo") ->
             history_h=10.0,
             issued_at=datetime.now(UTC),
             model_id=model_id,
+            radius_multiplier=None if multiplier is None else (multiplier,) * 4,
         )
         for i in range(count)
     ]
@@ -98,42 +112,52 @@ def _recalibration(url: str, model_id: int, **kw: Any) -> LiveRecalibration:
     recal = LiveRecalibration(
         open_database(url), model_id=model_id, calibrated_methods={"cnn-ppo"}, **kw
     )
-    recal.prime()
+    recal.refresh()
     return recal
 
 
-def test_the_step_is_zero_on_average_at_90_percent_coverage() -> None:
-    assert recalibration_step(10, 100) == pytest.approx(0.0)
-    assert recalibration_step(0, 10) == pytest.approx(-0.05)
-    assert recalibration_step(1, 1) == pytest.approx(0.05 * 0.9)
+def _error_km(k: int) -> float:
+    """What a logged point at horizon k errs by against :func:`_track`."""
+    return float(haversine_km(50.0 + 0.01 * k, 1.0, 50.0 + 0.015 * k, 1.0))
 
 
-def test_a_new_model_starts_at_one_and_the_off_switch_serves_the_sidecar(any_url: str) -> None:
+def test_the_multiplier_is_the_conformal_quantile_of_the_ratios() -> None:
+    ratios = np.arange(1, 101) / 100.0  # 0.01 .. 1.00
+    assert recalibration_multiplier(ratios) == pytest.approx(0.91)  # ceil(101 * 0.9) = 91st
+    assert recalibration_multiplier(ratios[:49]) == 1.0  # under 50 points: the sidecar
+    assert recalibration_multiplier(np.full(60, 100.0)) == RECALIBRATION_BOUNDS[1]
+    assert recalibration_multiplier(np.full(60, 0.01)) == RECALIBRATION_BOUNDS[0]
+    assert recalibration_multiplier([np.nan] * 100) == 1.0
+
+
+def test_a_new_model_serves_the_sidecar_and_window_0_turns_it_off(any_url: str) -> None:
     model_id = _model(any_url)
     recal = _recalibration(any_url, model_id)
     assert recal.enabled
     assert recal.multiplier() == pytest.approx(np.ones(4))
-    assert recal.state()["by_horizon"]["1"] == {"multiplier": 1.0, "scored": 0, "missed": 0}
-    off = _recalibration(any_url, model_id, gamma=0.0)
+    assert recal.state() == {"enabled": True, "window": 1000, "by_horizon": {}}
+    off = _recalibration(any_url, model_id, window=0)
     assert not off.enabled and off.multiplier() is None
     assert not LiveRecalibration(
         open_database(any_url), model_id=None, calibrated_methods={"cnn-ppo"}
     ).enabled
 
 
-def test_racing_verifiers_move_the_multiplier_once_per_point(any_url: str) -> None:
-    """Four replicas score 300 forecasts at once: the multiplier moved by exactly what one
-    scorer of every point would have moved it by (no step lost, none counted twice)."""
+def test_racing_verifiers_recompute_the_multiplier_from_every_point(any_url: str) -> None:
+    """Four replicas score 400 forecasts at once, 100 of them served already scaled by 2: the
+    multiplier of each horizon is the quantile of error / sidecar radius over all 400 points
+    (every ratio is error_k / 1.5 km), and uncalibrated methods count for nothing."""
     model_id = _model(any_url)
     _log(any_url, 300, model_id)
-    _log(any_url, 20, model_id, method="dead-reckoning")  # not calibrated: moves nothing
+    _log(any_url, 100, model_id, multiplier=2.0)
+    _log(any_url, 20, model_id, method="dead-reckoning")  # not calibrated: read by nobody
     tracks = {200_000_000 + i: _track(200_000_000 + i) for i in range(5)}
     verifiers = [
         ForecastVerifier(
             open_database(any_url),
             store=None,  # type: ignore[arg-type]
             settle_s=0.0,
-            recalibration=_recalibration(any_url, model_id, gamma=0.001),
+            recalibration=_recalibration(any_url, model_id),
         )
         for _ in range(4)
     ]
@@ -156,11 +180,10 @@ def test_racing_verifiers_move_the_multiplier_once_per_point(any_url: str) -> No
     reader = _recalibration(any_url, model_id)
     state = reader.state()["by_horizon"]
     for k in range(1, 5):
-        missed = 0 if k <= 2 else 300
-        assert state[str(k)]["scored"] == 300
-        assert state[str(k)]["missed"] == missed
-        want = math.exp(recalibration_step(missed, 300, gamma=0.001))
-        assert state[str(k)]["multiplier"] == pytest.approx(want, rel=1e-9)
+        row = state[str(k)]
+        assert row["points"] == 400
+        assert row["multiplier"] == pytest.approx(_error_km(k) / RADIUS_KM, rel=1e-9)
+        assert row["sidecar_coverage"] == (1.0 if k <= 2 else 0.0)
     assert reader.multiplier() == pytest.approx([state[str(k)]["multiplier"] for k in range(1, 5)])
     for v in verifiers:
         assert v.recalibration is not None
@@ -169,19 +192,25 @@ def test_racing_verifiers_move_the_multiplier_once_per_point(any_url: str) -> No
         v.database.dispose()
 
 
-def test_the_multiplier_stays_within_its_bounds(any_url: str) -> None:
+def test_the_window_keeps_the_most_recent_points(any_url: str) -> None:
+    """Window 60: the 60 newest points only; the newer forecasts were served with 1.5 km scaled
+    by 4 (a sidecar radius of 0.375 km), so their ratios are 4 x the older ones'."""
     model_id = _model(any_url)
     _log(any_url, 100, model_id)
-    recal = _recalibration(any_url, model_id, gamma=1.0)
+    recal = _recalibration(any_url, model_id, window=60)
     verifier = ForecastVerifier(
         recal.database,
         store=None,  # type: ignore[arg-type]
         settle_s=0.0,
         recalibration=recal,
     )
-    verifier.score_tracks({200_000_000 + i: _track(200_000_000 + i) for i in range(5)})
+    tracks = {200_000_000 + i: _track(200_000_000 + i) for i in range(5)}
+    verifier.score_tracks(tracks)
     recal.refresh()
-    m = recal.multiplier()
-    assert m is not None
-    # 100 hits at 1-2 h: log m = -10 -> the lower bound; 100 misses at 3-4 h: the upper.
-    assert m == pytest.approx([*[RECALIBRATION_BOUNDS[0]] * 2, *[RECALIBRATION_BOUNDS[1]] * 2])
+    old = recal.multiplier()
+    assert old == pytest.approx([_error_km(k) / RADIUS_KM for k in range(1, 5)])
+    _log(any_url, 100, model_id, multiplier=4.0, served_km=RADIUS_KM)
+    verifier.score_tracks(tracks)
+    recal.refresh()
+    assert recal.state()["by_horizon"]["1"]["points"] == 60
+    assert recal.multiplier() == pytest.approx(np.minimum(4 * np.asarray(old), 5.0))
