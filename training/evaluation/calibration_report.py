@@ -24,9 +24,9 @@ judged replay of the test voyages. For each tracktable source file S (the rotati
 Reported per test and horizon, new and old (``RadiusCalibration.table_only``) from the same
 forecasts: coverage (share of true positions within ``radius90_km``) as served, the mean radius,
 the fallbacks' radii on every sample, stopped and moving vessels; the normalised fits; ``--seeds``
-the other seeds' rotation models; the variants of the fit that were tried (:data:`VARIANTS`); a
-simulation of live recalibration (:func:`aci_multiplier`, :func:`live_scale`); and a centre
-recalibrating on its own earlier voyages. The bar is 85-95 % at every horizon.
+the other seeds' rotation models; the variants of the fit that were tried (:data:`VARIANTS`); the
+service's live recalibration replayed in time order (:func:`live_scale`) beside ACI, simulated
+(:func:`aci_multiplier`); and a centre recalibrating on its own earlier voyages. The bar is 85-95 % at every horizon.
 """
 
 from __future__ import annotations
@@ -540,25 +540,31 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
             "radius.",
             "",
             "| held out | seed | model | cnn-ppo evidence | new coverage | new mean radius km | "
-            "old coverage | new bar |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+            "old coverage | new + live recalibration (served) | new bar | with live "
+            "recalibration |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
         ]
-        in_bar = {"new": 0, "old": 0, "all": 0}
+        in_bar = {"new": 0, "old": 0, "live": 0, "all": 0}
         for source, by_seed in doc["seeds"].items():
             for seed, r in by_seed.items():
                 c, o = r["served"]["coverage"], r["table_only"]["coverage"]
+                live = r.get("live_rescaled", {}).get("coverage", [])
                 in_bar["new"] += sum(BAR[0] <= x <= BAR[1] for x in c)
                 in_bar["old"] += sum(BAR[0] <= x <= BAR[1] for x in o)
+                in_bar["live"] += sum(BAR[0] <= x <= BAR[1] for x in live)
                 in_bar["all"] += len(c)
                 lines.append(
                     f"| {source} | {seed} | {r['model_version']} | {r['cnn-ppo evidence']} | "
                     f"{row(c, True)} | {row(r['served']['mean_radius_km'], False)} | "
-                    f"{row(o, True)} | {_met(c)} |"
+                    f"{row(o, True)} | {row(live, True)} | {_met(c)} | "
+                    f"{_met(live) if live else '-'} |"
                 )
         lines += [
             "",
             f"Horizons within the bar over these rotation x seed tests: new {in_bar['new']} of "
-            f"{in_bar['all']}, old {in_bar['old']} of {in_bar['all']}.",
+            f"{in_bar['all']}, old {in_bar['old']} of {in_bar['all']}, new with the live "
+            f"recalibration (as the service serves it, replayed in time order) {in_bar['live']} "
+            f"of {in_bar['all']}.",
         ]
     if doc.get("variants"):
         lines += [
@@ -631,6 +637,7 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
     lines += ["", "## Verdict", ""]
     for label, _, r in _tests(doc):
         new_m, old_m = misses(r), misses(r["table_only"])
+        live_m = misses({"served": r["live_rescaled"]})
         lines.append(
             f"- {label}: new "
             + (
@@ -640,6 +647,8 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
             )
             + "; old "
             + ("met it" if not old_m else "missed at " + ", ".join(old_m))
+            + "; new with the live recalibration "
+            + ("meets it" if not live_m else "misses at " + ", ".join(live_m))
             + "."
         )
     for note in doc.get("notes", []):
