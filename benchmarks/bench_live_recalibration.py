@@ -264,6 +264,18 @@ def write(doc: dict[str, Any], out: Path) -> None:
             f"(calibration_report's live_scale on the off radii) | {_pct(s['coverage'])} "
             f"| {_km(s['mean_radius_km'])} | {_km(s['rmse_km'])} | {_met(s['coverage'])} |"
         )
+    held_out = [t for label, t in tests.items() if "held out" in label]
+    if held_out:
+        counts = {
+            name: sum(BAR[0] <= c <= BAR[1] for t in held_out for c in t["runs"][name]["coverage"])
+            for name in ("off", "on")
+        }
+        total = sum(len(t["runs"]["off"]["coverage"]) for t in held_out)
+        lines += [
+            "",
+            f"Horizons within the bar over the {len(held_out)} held-out tests: sidecar radii "
+            f"{counts['off']} of {total}, with the live recalibration {counts['on']} of {total}.",
+        ]
     lines += ["", "Commands, code and multipliers at the end of each replay:", ""]
     for label, t in tests.items():
         on = t["runs"].get("on", {})
