@@ -26,7 +26,8 @@ forecasts: coverage (share of true positions within ``radius90_km``) as served, 
 the fallbacks' radii on every sample, stopped and moving vessels; the normalised fits; ``--seeds``
 the other seeds' rotation models; the variants of the fit that were tried (:data:`VARIANTS`); the
 service's live recalibration replayed in time order (:func:`live_scale`) beside ACI, simulated
-(:func:`aci_multiplier`); and a centre recalibrating on its own earlier voyages. The bar is 85-95 % at every horizon.
+(:func:`aci_multiplier`); and a centre recalibrating on its own earlier voyages. The bar is
+85-95 % at every horizon.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ from service.core.uncertainty import (
     RECALIBRATION_WINDOW,
     Evidence,
     RadiusCalibration,
+    conservative_radius_km,
     radius90_km,
     recalibration_multiplier,
     situation_of,
@@ -330,9 +332,16 @@ def _score(
         r = radius90_km(table, name, situation, f_lat, f_lon, o_lat, o_lon)
         fallbacks[name] = _coverage(haversine_km(f_lat, f_lon, s.true_lat, s.true_lon), r)
     stopped = situation.speed_km_h < 1.0
-    online = _coverage(errors, radius * live_scale(errors, radius, rep.origin_t_s))
+    # As the service serves it: never past the 30 kn bound (service.core.uncertainty).
+    bound = conservative_radius_km(lat, lon, o_lat, o_lon)
+    online = _coverage(
+        errors, np.minimum(radius * live_scale(errors, radius, rep.origin_t_s), bound)
+    )
     online_by_motion = _coverage(
-        errors, radius * live_scale(errors, radius, rep.origin_t_s, stopped.astype(np.int64))
+        errors,
+        np.minimum(
+            radius * live_scale(errors, radius, rep.origin_t_s, stopped.astype(np.int64)), bound
+        ),
     )
     aci = _coverage(errors, radius * aci_multiplier(errors, radius, rep.origin_t_s, aci_gamma))
     aci_tried = {
@@ -793,6 +802,7 @@ def main(argv: list[str] | None = None) -> int:
                 "model_version": r["model_version"],
                 "served": r["served"],
                 "table_only": r["table_only"]["served"],
+                "live_rescaled": r["live_rescaled"],
                 "cnn-ppo evidence": _evidence_of(r),
             }
         print(f"seed {seed} done")
