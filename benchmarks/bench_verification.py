@@ -36,6 +36,8 @@ from service.core.kinematics import constant_velocity  # noqa: E402
 from service.core.resample import hourly_history  # noqa: E402
 from service.db import repository as repo  # noqa: E402
 from service.db.migrate import open_database  # noqa: E402
+from service.db.models import ModelRecord  # noqa: E402
+from service.recalibration import LiveRecalibration  # noqa: E402
 from service.verification import MAX_VESSELS_PER_CYCLE, ForecastVerifier  # noqa: E402
 from service.window_store import Track  # noqa: E402
 from training.data.readers.tracktable import read_traj  # noqa: E402
@@ -76,7 +78,9 @@ def real_windows(count: int) -> list[Track]:
     ]
 
 
-def records(tracks: list[Track], per_vessel: int) -> list[repo.ForecastRecord]:
+def records(
+    tracks: list[Track], per_vessel: int, model_id: int | None = None
+) -> list[repo.ForecastRecord]:
     """``per_vessel`` constant-velocity forecasts per vessel from origins 5..8 h back."""
     out = []
     issued = datetime.now(UTC)
@@ -108,18 +112,48 @@ def records(tracks: list[Track], per_vessel: int) -> list[repo.ForecastRecord]:
                     model_version=None,
                     history_h=1.0,
                     issued_at=issued,
+                    model_id=model_id,
                 )
             )
     return out
 
 
-def run(url: str, tracks: list[Track], per_vessel: int) -> dict[str, Any]:
+def _model_record(db: Any) -> int:
+    """A model registry row for the forecasts to belong to (the live recalibration's key)."""
+    now = datetime.now(UTC)
+    with db.session() as session:
+        record = ModelRecord(
+            name="bench",
+            version="bench",
+            onnx_sha256=secrets.token_hex(32),
+            card={},
+            metrics={},
+            first_loaded_at=now,
+            last_loaded_at=now,
+        )
+        session.add(record)
+        session.flush()
+        return int(record.id)
+
+
+def run(url: str, tracks: list[Track], per_vessel: int, *, recalibrate: bool) -> dict[str, Any]:
     db = open_database(url)
-    rows = records(tracks, per_vessel)
+    model_id = _model_record(db)
+    rows = records(tracks, per_vessel, model_id)
     with db.session() as session:
         for lo in range(0, len(rows), 1000):
             repo.insert_forecasts(session, records=rows[lo : lo + 1000])
-    verifier = ForecastVerifier(db, store=None, settle_s=600.0)  # type: ignore[arg-type]
+    recalibration = (
+        LiveRecalibration(db, model_id=model_id, calibrated_methods={"constant-velocity"})
+        if recalibrate
+        else None
+    )
+    verifier = ForecastVerifier(
+        db,
+        store=None,  # type: ignore[arg-type]
+        settle_s=600.0,
+        recalibration=recalibration,
+    )
     by_mmsi = {t.mmsi: t for t in tracks}
     mmsis = sorted(by_mmsi)
     query_s = score_s = 0.0
@@ -135,6 +169,7 @@ def run(url: str, tracks: list[Track], per_vessel: int) -> dict[str, Any]:
         cycles += 1
     db.dispose()
     return {
+        "recalibration": recalibrate,
         "vessels": len(tracks),
         "forecasts": len(rows),
         "score_rows": verifier.scored_total,
@@ -154,23 +189,29 @@ def main() -> int:
     args = parser.parse_args()
     tracks = real_windows(args.vessels)
     results: dict[str, Any] = {}
-    with tempfile.TemporaryDirectory() as tmp:
-        results["sqlite"] = run(f"sqlite:///{tmp}/bench.sqlite3", tracks, args.forecasts)
+    for recalibrate in (False, True):
+        key = "sqlite" + (" + live recalibration" if recalibrate else "")
+        with tempfile.TemporaryDirectory() as tmp:
+            results[key] = run(
+                f"sqlite:///{tmp}/bench.sqlite3", tracks, args.forecasts, recalibrate=recalibrate
+            )
     import psycopg
     from psycopg import sql
 
     admin = "host=127.0.0.1 port=5432 user=postgres dbname=postgres connect_timeout=5"
-    name = f"vts_bench_{secrets.token_hex(4)}"
-    with psycopg.connect(admin, autocommit=True) as conn:
-        conn.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(name)))
-    try:
-        url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
-        results["postgresql"] = run(url, tracks, args.forecasts)
-    finally:
+    for recalibrate in (False, True):
+        name = f"vts_bench_{secrets.token_hex(4)}"
         with psycopg.connect(admin, autocommit=True) as conn:
-            conn.execute(
-                sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name))
-            )
+            conn.execute(sql.SQL("CREATE DATABASE {}").format(sql.Identifier(name)))
+        try:
+            url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+            key = "postgresql" + (" + live recalibration" if recalibrate else "")
+            results[key] = run(url, tracks, args.forecasts, recalibrate=recalibrate)
+        finally:
+            with psycopg.connect(admin, autocommit=True) as conn:
+                conn.execute(
+                    sql.SQL("DROP DATABASE IF EXISTS {} WITH (FORCE)").format(sql.Identifier(name))
+                )
     doc = {
         "command": "python benchmarks/bench_verification.py "
         f"--vessels {args.vessels} --forecasts {args.forecasts}",
@@ -184,7 +225,9 @@ def main() -> int:
         "",
         f"Command: `{doc['command']}` ({doc['machine']}). Real Virginia Beach windows (300 s "
         "slots), each vessel with its pending 4 h forecasts, all points due; cycles of 2,000 "
-        "vessels; the store read is not included.",
+        "vessels; the store read is not included. `+ live recalibration`: the verifier also "
+        "recomputes the radius90_km multiplier of every horizon it scored in the same "
+        "transaction (service.recalibration; the bench's forecasts count as calibrated).",
         "",
         "| database | vessels | forecasts | score rows | pending query s | scoring s | "
         "ms per vessel | score rows / s |",
