@@ -270,7 +270,12 @@ class ForecastLogWriter:
                 log.warning("forecast log: database write failed, will retry: %s", exc)
             self.database_ok = False
             return False
+        if not self.database_ok:
+            log.info("forecast log: database back, writing again")
         with self._cond:
+            # Before the buffer empties: flush() returns on an empty buffer, and whoever it
+            # returns to must see the database as up.
+            self.database_ok = True
             if self._discarded:
                 self.dropped_total -= len(batch)  # stop() had already counted them as lost
             else:
@@ -278,9 +283,6 @@ class ForecastLogWriter:
                     self._buffer.popleft()
             self.written_total += len(records)
             self.dropped_total += bad
-        if not self.database_ok:
-            log.info("forecast log: database back, writing again")
-        self.database_ok = True
         return True
 
     def _maybe_cleanup(self) -> None:
