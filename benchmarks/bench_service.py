@@ -278,6 +278,10 @@ def _wait_ready(port: int, proc: subprocess.Popen[bytes], log: Path, path: str) 
     raise RuntimeError(f"the server did not become ready; see {log}")
 
 
+#: Extra ``VTS_*`` settings of the measured server (``--server-env``).
+SERVER_ENV: dict[str, str] = {}
+
+
 @contextmanager
 def service(redis_port: int, model: Path, workdir: Path, workers: int) -> Iterator[tuple[int, int]]:
     """``vts serve --workers N`` on a spare loopback port; its log goes to a file."""
@@ -289,6 +293,7 @@ def service(redis_port: int, model: Path, workdir: Path, workers: int) -> Iterat
         "VTS_DATABASE_URL": f"sqlite:///{workdir / f'bench-{workers}.sqlite3'}",
         "VTS_LOG_LEVEL": "WARNING",
         "PYTHONPATH": str(ROOT),
+        **SERVER_ENV,
     }
     log_path = workdir / f"server-{workers}.log"
     log = log_path.open("wb")
@@ -1157,6 +1162,13 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=3, help="runs of each load")
     parser.add_argument("--seconds", type=float, default=6.0, help="length of one load run")
     parser.add_argument("--batch-cold", type=int, default=5)
+    parser.add_argument(
+        "--server-env",
+        action="append",
+        default=[],
+        metavar="VTS_NAME=VALUE",
+        help="a setting of the measured server (the benchmark's own VTS_* are not passed)",
+    )
     parser.add_argument("--batch-warm", type=int, default=10)
     parser.add_argument("--out", type=Path, default=ROOT / "reports")
     parser.add_argument(
@@ -1169,6 +1181,11 @@ def main() -> int:
         write_report(result, args.out)
         return 0
     args.workers = [int(w) for w in str(args.workers).split(",")]
+    for item in args.server_env:
+        name, sep, value = item.partition("=")
+        if not sep or not name.startswith("VTS_"):
+            parser.error(f"--server-env wants VTS_NAME=VALUE, got {item!r}")
+        SERVER_ENV[name] = value
     try:
         import uvloop
 

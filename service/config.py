@@ -48,6 +48,9 @@ class Settings(BaseSettings):
     """Worker processes of ``vts serve`` (they share Redis; the in-process store allows 1)."""
     onnx_threads: int = 1
     """ONNX Runtime intra-op threads (one worker per process; scale by replicas)."""
+    onnx_batch_threads: int = Field(default=0, ge=0)
+    """Intra-op threads for model calls of 64 vessels or more (batch forecasts); 0: the CPUs
+    this process may use, at most 4."""
     retry_after_s: int = 5
     """Retry-After sent with a 503 when the store is down."""
     cors_origins: list[str] = Field(default_factory=list)

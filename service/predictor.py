@@ -24,6 +24,8 @@ from service.errors import ModelError
 
 #: The only execution provider the service uses (one worker per process, scaled by replicas).
 EXECUTION_PROVIDER = "CPUExecutionProvider"
+#: Calls of at least this many vessels run on the batch session (``batch_threads``).
+BATCH_MIN_VESSELS = 64
 
 
 def _dim_matches(dim: Any, expected: int) -> bool:
@@ -72,16 +74,19 @@ class OnnxPolicy:
     traffic_map: TrafficMap | None
     state_input: StateInputSpec | None
 
-    def __init__(self, model_path: Path, *, threads: int = 1) -> None:
-        """Load ``model_path`` and its sidecar; ``threads`` is ONNX Runtime's intra-op threads.
+    def __init__(self, model_path: Path, *, threads: int = 1, batch_threads: int = 1) -> None:
+        """Load ``model_path`` and its sidecar; ``threads`` is ONNX Runtime's intra-op threads,
+        ``batch_threads`` those of a second session for calls of :data:`BATCH_MIN_VESSELS` or
+        more vessels (a console's whole-picture batch, where the machine's other cores are idle;
+        single forecasts keep the one-thread session and never wait on a thread pool).
 
         Raises:
             ModelError: the ONNX file or its sidecar is missing or unreadable, the file's sha256
                 differs from the sidecar's, or the graph's I/O disagree with the sidecar.
         """
         model_path = Path(model_path)
-        if threads < 1:
-            raise ModelError(f"threads must be at least 1, got {threads}")
+        if threads < 1 or batch_threads < 1:
+            raise ModelError(f"threads must be at least 1, got {threads} / {batch_threads}")
         if not model_path.is_file():
             raise ModelError(f"model file not found: {model_path}")
         card_path = sidecar_path(model_path)
@@ -98,18 +103,11 @@ class OnnxPolicy:
                 f"{model_path} has sha256 {digest} but its sidecar {card_path} records "
                 f"{card.onnx_sha256}: the model and its sidecar do not belong together"
             )
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = threads
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        try:
-            session = ort.InferenceSession(
-                str(model_path), sess_options=options, providers=[EXECUTION_PROVIDER]
-            )
-        except Exception as exc:  # ONNX Runtime raises its own non-exported exception types
-            raise ModelError(f"ONNX Runtime cannot load {model_path}: {exc}") from exc
+        session = _session(model_path, threads)
         self._check_io(session, card, feature_config)
+        self._batch_session = (
+            _session(model_path, batch_threads, spin=False) if batch_threads > threads else session
+        )
         self.traffic_map = self._load_traffic_map(model_path, card)
         self._session = session
         self._input_name = card.input_name
@@ -231,7 +229,7 @@ class OnnxPolicy:
             )
         if x.shape[0] == 0:
             return np.zeros((0, 2), dtype=np.float32)
-        (out,) = self._session.run(self._output_names, {self._input_name: x})
+        (out,) = self._for(x.shape[0]).run(self._output_names, {self._input_name: x})
         return np.asarray(out, dtype=np.float32)
 
     def act(
@@ -261,8 +259,31 @@ class OnnxPolicy:
         if x.shape[0] == 0:
             return np.zeros((0, 2), dtype=np.float32)
         feeds = {self._input_name: x, spec.state_name: s, spec.priors_name: p}
-        (out,) = self._session.run(self._output_names, feeds)
+        (out,) = self._for(x.shape[0]).run(self._output_names, feeds)
         return np.asarray(out, dtype=np.float32)
+
+    def _for(self, vessels: int) -> ort.InferenceSession:
+        """The session for a call of ``vessels`` windows."""
+        return self._batch_session if vessels >= BATCH_MIN_VESSELS else self._session
 
     def __repr__(self) -> str:
         return f"OnnxPolicy({str(self.model_path)!r}, version={self.version!r})"
+
+
+def _session(model_path: Path, threads: int, *, spin: bool = True) -> ort.InferenceSession:
+    """An ONNX Runtime session of ``model_path`` on ``threads`` intra-op threads (ModelError when
+    it cannot load); ``spin=False``: its worker threads sleep between calls instead of spinning,
+    so a batch session's pool takes no CPU from ingest and single forecasts while idle."""
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    if not spin:
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    try:
+        return ort.InferenceSession(
+            str(model_path), sess_options=options, providers=[EXECUTION_PROVIDER]
+        )
+    except Exception as exc:  # ONNX Runtime raises its own non-exported exception types
+        raise ModelError(f"ONNX Runtime cannot load {model_path}: {exc}") from exc

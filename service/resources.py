@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from contextlib import AsyncExitStack, asynccontextmanager
@@ -115,10 +116,23 @@ def build_store(settings: Settings) -> WindowStore:
     return InProcessWindowStore(policy)
 
 
+def batch_threads(settings: Settings) -> int:
+    """ONNX Runtime threads of the batch session: the setting, or (0) the CPUs this process may
+    use, at most 4, never fewer than the single-forecast session's."""
+    affinity = getattr(os, "sched_getaffinity", None)  # Linux; elsewhere all CPUs
+    cpus = len(affinity(0)) if affinity is not None else (os.cpu_count() or 1)
+    wanted = settings.onnx_batch_threads or min(4, cpus)
+    return max(wanted, settings.onnx_threads)
+
+
 def load_policy(settings: Settings) -> tuple[OnnxPolicy | None, str | None]:
     """The ONNX policy, or None and the reason (a missing or corrupt model is not fatal)."""
     try:
-        policy = OnnxPolicy(settings.model_path, threads=settings.onnx_threads)
+        policy = OnnxPolicy(
+            settings.model_path,
+            threads=settings.onnx_threads,
+            batch_threads=batch_threads(settings),
+        )
     except ModelError as exc:
         log.warning("model not loaded, serving fallbacks only: %s", exc)
         return None, str(exc)

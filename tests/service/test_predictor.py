@@ -55,6 +55,31 @@ def test_batched_call_equals_single_calls(actor_path: Path) -> None:
     assert policy(maps[:0]).shape == (0, 2)
 
 
+def test_big_batches_run_on_the_batch_session_with_the_same_answers() -> None:
+    """``batch_threads``: calls of BATCH_MIN_VESSELS or more run on a second, multi-threaded
+    session; smaller calls stay on the one-thread session; the moves agree (the shipped model)."""
+    from service.predictor import BATCH_MIN_VESSELS
+
+    one = OnnxPolicy(DEFAULT_MODEL_PATH, threads=1)
+    two = OnnxPolicy(DEFAULT_MODEL_PATH, threads=1, batch_threads=2)
+    assert one._batch_session is one._session
+    assert two._batch_session is not two._session
+    assert two._for(BATCH_MIN_VESSELS - 1) is two._session
+    assert two._for(BATCH_MIN_VESSELS) is two._batch_session
+    spec = two.state_input
+    assert spec is not None
+    rng = np.random.default_rng(3)
+    b = BATCH_MIN_VESSELS + 36
+    maps = _maps(two.feature_config, b)
+    state = rng.normal(0.0, 1.0, (b, len(spec.columns))).astype(np.float32)
+    priors = rng.normal(0.0, 3.0, (b, len(spec.priors), 2)).astype(np.float32)
+    np.testing.assert_allclose(
+        two.act(maps, state, priors), one.act(maps, state, priors), rtol=1e-5, atol=1e-5
+    )
+    with pytest.raises(ModelError, match="at least 1"):
+        OnnxPolicy(DEFAULT_MODEL_PATH, batch_threads=0)
+
+
 def test_refuses_a_model_whose_hash_differs_from_its_sidecar(actor_path: Path) -> None:
     card_file = sidecar_path(actor_path)
     data = json.loads(card_file.read_text())
@@ -114,3 +139,12 @@ def test_committed_model_loads_and_answers() -> None:
         out = policy.act(maps, state, priors)
         assert np.all(np.abs(out[:, 1]) <= 12.0)  # a blend of the priors plus at most the bound
     assert out.shape == (3, 2) and np.all(np.isfinite(out))
+
+
+def test_batch_threads_come_from_the_settings_or_the_cpus() -> None:
+    from service.config import Settings
+    from service.resources import batch_threads
+
+    assert batch_threads(Settings(onnx_batch_threads=3)) == 3
+    assert batch_threads(Settings(onnx_threads=2, onnx_batch_threads=1)) == 2  # never fewer
+    assert 1 <= batch_threads(Settings()) <= 4
