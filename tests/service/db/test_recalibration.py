@@ -4,7 +4,6 @@ multiplier a forecast was served with, however many replicas verify."""
 
 from __future__ import annotations
 
-import threading
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -19,6 +18,7 @@ from service.db.repository import ForecastRecord, insert_forecasts
 from service.recalibration import LiveRecalibration
 from service.verification import ForecastVerifier
 from service.window_store import Track
+from tests.service.db.test_verification_race import race
 
 EPOCH = datetime(2000, 1, 1, tzinfo=UTC)
 #: Radii of the logged points: 1.5 km at every horizon, so points 1-2 fall inside, 3-4 outside.
@@ -161,22 +161,7 @@ def test_racing_verifiers_recompute_the_multiplier_from_every_point(any_url: str
         )
         for _ in range(4)
     ]
-    barrier = threading.Barrier(len(verifiers))
-    errors: list[BaseException] = []
-
-    def work(v: ForecastVerifier) -> None:
-        try:
-            barrier.wait()
-            v.score_tracks(tracks)
-        except BaseException as exc:  # pragma: no cover - reported below
-            errors.append(exc)
-
-    threads = [threading.Thread(target=work, args=(v,)) for v in verifiers]
-    for th in threads:
-        th.start()
-    for th in threads:
-        th.join()
-    assert not errors, errors
+    race(verifiers, tracks)
     reader = _recalibration(any_url, model_id)
     state = reader.state()["by_horizon"]
     for k in range(1, 5):

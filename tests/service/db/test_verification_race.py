@@ -66,14 +66,9 @@ def _log_forecasts(url: str, count: int) -> None:
     db.dispose()
 
 
-def test_two_verifiers_racing_on_one_database_score_each_point_once(any_url: str) -> None:
-    """Replicas share the database: whoever claims a forecast first scores it, the other none."""
-    _log_forecasts(any_url, 300)
-    tracks = {100_000_000 + i: _steady_track(100_000_000 + i, 8.0) for i in range(7)}
-    verifiers = [
-        ForecastVerifier(open_database(any_url), store=None, settle_s=0.0)  # type: ignore[arg-type]
-        for _ in range(4)
-    ]
+def race(verifiers: list[ForecastVerifier], tracks: dict[int, Track]) -> None:
+    """Every verifier scores ``tracks`` at once, each on its own thread (released together);
+    raises what any of them raised."""
     barrier = threading.Barrier(len(verifiers))
     errors: list[BaseException] = []
 
@@ -90,6 +85,17 @@ def test_two_verifiers_racing_on_one_database_score_each_point_once(any_url: str
     for th in threads:
         th.join()
     assert not errors, errors
+
+
+def test_two_verifiers_racing_on_one_database_score_each_point_once(any_url: str) -> None:
+    """Replicas share the database: whoever claims a forecast first scores it, the other none."""
+    _log_forecasts(any_url, 300)
+    tracks = {100_000_000 + i: _steady_track(100_000_000 + i, 8.0) for i in range(7)}
+    verifiers = [
+        ForecastVerifier(open_database(any_url), store=None, settle_s=0.0)  # type: ignore[arg-type]
+        for _ in range(4)
+    ]
+    race(verifiers, tracks)
     # 300 forecasts x 4 points, each with its reference: 2,400 rows, however the race went.
     assert sum(v.scored_total for v in verifiers) == 300 * 4 * 2
     summary = verification_summary(
