@@ -19,6 +19,7 @@ import onnxruntime as ort
 
 from service.core.features import FeatureConfig
 from service.core.model_card import ModelCard, StateInputSpec, sha256_file, sidecar_path
+from service.core.state import INPUT_NAMES
 from service.core.traffic_map import CHANNELS, TrafficMap, TrafficMapError
 from service.errors import ModelError
 
@@ -199,6 +200,18 @@ class OnnxPolicy:
         spec = card.state_input
         if spec is None:
             return
+        names = [c.name for c in spec.columns]
+        if names != list(INPUT_NAMES):
+            changed = [
+                f"{a!r} (model) / {b!r} (service)"
+                for a, b in zip(names, INPUT_NAMES, strict=False)
+                if a != b
+            ]
+            raise ModelError(
+                "the model's state columns are not the ones this service computes "
+                f"({', '.join(changed) or f'{len(names)} columns against {len(INPUT_NAMES)}'}): "
+                "it was exported by another version; retrain and export it with this one"
+            )
         want = {
             spec.state_name: [len(spec.columns)],
             spec.priors_name: [len(spec.priors), 2],

@@ -148,3 +148,18 @@ def test_batch_threads_come_from_the_settings_or_the_cpus() -> None:
     assert batch_threads(Settings(onnx_batch_threads=3)) == 3
     assert batch_threads(Settings(onnx_threads=2, onnx_batch_threads=1)) == 2  # never fewer
     assert 1 <= batch_threads(Settings()) <= 4
+
+
+@pytest.mark.skipif(not DEFAULT_MODEL_PATH.is_file(), reason="committed model not exported yet")
+def test_refuses_a_model_whose_state_columns_are_not_the_services(tmp_path: Path) -> None:
+    """A graph exported when a state column meant something else (renamed with its new
+    meaning) would be fed the new quantity in the old one's place: refused by name, not
+    served wrong."""
+    path = tmp_path / "cnn_ppo_actor.onnx"
+    path.write_bytes(DEFAULT_MODEL_PATH.read_bytes())
+    data = json.loads(sidecar_path(DEFAULT_MODEL_PATH).read_text())
+    assert data["state_input"] is not None
+    data["state_input"]["columns"][5]["name"] = "an_older_turn_column"
+    sidecar_path(path).write_text(json.dumps(data))
+    with pytest.raises(ModelError, match="state columns.*an_older_turn_column"):
+        OnnxPolicy(path)
