@@ -6,9 +6,10 @@ One representation is shared by training and the service (issue 8, item 1):
   (121 positions, oldest first, linear interpolation of the fixes), which the online window store
   (one fix per 300 s slot) and the dataset's per-minute points both provide;
 - the **state vector** computed from it (:func:`state_vector`), only quantities that mean the same
-  in any waters: the current velocity in the vessel's motion frame, speeds, turn rate, 3 h and 10 h
-  straightness, and the window's own back-test evidence (how constant velocity, dead reckoning and
-  stay-put would have done at 1-3 h from earlier origins inside this vessel's window);
+  in any waters: the current velocity in the vessel's motion frame, speeds, the turn (the last
+  half hour's cross-track speed), 3 h and 10 h straightness, and the window's own back-test
+  evidence (how constant velocity, dead reckoning and stay-put would have done at 1-3 h from
+  earlier origins inside this vessel's window);
 - the three **priors** the actor chooses among (:class:`StateBatch`): constant velocity (the last
   hour's displacement), dead reckoning from the current velocity, stay-put.
 
@@ -53,7 +54,7 @@ FINE_HOURS: Final = 10
 FINE_POINTS: Final = FINE_HOURS * FINE_PER_HOUR + 1
 #: Origins (the origin and the whole hours before it) whose back-test errors are pooled.
 BACKTEST_ORIGINS: Final = 4
-#: Moves shorter than this (km per 30 min) carry no direction for the turn rate.
+#: A previous half-hour move shorter than this (km) carries no course to turn from.
 MIN_TURN_MOVE_KM: Final = 0.3
 
 #: (name, units, scale): column ``i`` of the vector is the quantity in ``units`` divided by scale.
@@ -63,7 +64,7 @@ STATE_COLUMNS: Final[tuple[tuple[str, str, float], ...]] = (
     ("speed", "km/h", MAX_STEP_KM),
     ("cv_speed", "km/h", MAX_STEP_KM),
     ("velocity_cv_gap", "km/h", MAX_STEP_KM),
-    ("turn_rate_right", "deg/h", 90.0),
+    ("turn_right", "km/h", MAX_STEP_KM),
     ("straightness_3h", "1", 1.0),
     ("straightness_10h", "1", 1.0),
     *(
@@ -78,7 +79,7 @@ STEP_NAMES: Final = tuple(f"step_{k}" for k in range(1, MAX_HORIZON_H + 1))
 #: Every column of the actor's ``state`` input, in order.
 INPUT_NAMES: Final = STATE_NAMES + STEP_NAMES
 #: Columns whose sign flips when a track is mirrored across its forward axis.
-RIGHT_HANDED: Final = ("velocity_right", "turn_rate_right")
+RIGHT_HANDED: Final = ("velocity_right", "turn_right")
 #: Order of the priors in the actor's ``priors_km`` input.
 PRIOR_NAMES: Final = ("constant_velocity", "dead_reckoning", "stay_put")
 
@@ -311,16 +312,19 @@ def state_vector(
     cv_speed = np.linalg.norm(cv_move, axis=-1)
     gap = np.linalg.norm(velocity - cv_move, axis=-1)
 
-    # Turn rate: signed angle between the moves of the last two half hours, to starboard > 0.
+    # Turn: the last half hour's velocity across the course of the half hour before it, to
+    # starboard > 0 (km/h). A cross-track speed rather than an angle rate: an angle between two
+    # short moves of a slow or drifting vessel is noise (a quarter of the tracktable windows
+    # gave over 180 deg/h), while this is bounded by how fast the vessel goes and is smooth
+    # through a reversal. Zero where the earlier move is too short to have a course.
     xy = ev.turn_xy_km
     a = xy[:, 1] - xy[:, 0]
     c = xy[:, 2] - xy[:, 1]
     cross = a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]
-    dot = np.sum(a * c, axis=-1)
-    turning = (np.linalg.norm(a, axis=-1) >= MIN_TURN_MOVE_KM) & (
-        np.linalg.norm(c, axis=-1) >= MIN_TURN_MOVE_KM
+    a_len = np.linalg.norm(a, axis=-1)
+    turn_right = np.where(
+        a_len >= MIN_TURN_MOVE_KM, -cross / np.maximum(a_len, MIN_TURN_MOVE_KM) / 0.5, 0.0
     )
-    turn_right = np.where(turning, -np.degrees(np.arctan2(cross, dot)) / 0.5, 0.0)
 
     # Straightness (service.core.priors.straightness): chord over path of 3 h and 10 h.
     s3 = ev.chord_3h_km / (ev.path_km[:, -3:].sum(axis=1) + STRAIGHTNESS_SLACK_KM)
@@ -333,7 +337,7 @@ def state_vector(
             speed[:, None],
             cv_speed[:, None],
             gap[:, None],
-            np.clip(turn_right, -360.0, 360.0)[:, None],
+            turn_right[:, None],
             s3[:, None],
             s10[:, None],
             bt,

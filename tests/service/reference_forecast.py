@@ -240,18 +240,17 @@ def state_vector(
     cv_speed = np.linalg.norm(cv_move, axis=-1)
     gap = np.linalg.norm(velocity - cv_move, axis=-1)
 
-    # Turn rate: signed angle between the moves of the last two half hours, to starboard > 0.
+    # Turn: the last half hour's velocity across the previous half hour's course, to starboard.
     east, north = to_local_km(lat[:, -1:], lon[:, -1:], lat, lon)
     xy = np.stack([east, north], axis=-1)
     half = FINE_PER_HOUR // 2
     a = xy[:, -1 - half] - xy[:, -1 - 2 * half]
     c = xy[:, -1] - xy[:, -1 - half]
     cross = a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]
-    dot = np.sum(a * c, axis=-1)
-    turning = (np.linalg.norm(a, axis=-1) >= MIN_TURN_MOVE_KM) & (
-        np.linalg.norm(c, axis=-1) >= MIN_TURN_MOVE_KM
+    a_len = np.linalg.norm(a, axis=-1)
+    turn_right = np.where(
+        a_len >= MIN_TURN_MOVE_KM, -cross / np.maximum(a_len, MIN_TURN_MOVE_KM) / 0.5, 0.0
     )
-    turn_right = np.where(turning, -np.degrees(np.arctan2(cross, dot)) / 0.5, 0.0)
 
     s3 = straightness(hist_lat, hist_lon, 3)
     s10 = straightness(hist_lat, hist_lon, FINE_HOURS)

@@ -65,7 +65,7 @@ def test_a_straight_steady_track_has_the_known_state() -> None:
     assert v["speed"] == pytest.approx(20.0, rel=1e-3)
     assert v["cv_speed"] == pytest.approx(20.0, rel=1e-3)
     assert v["velocity_cv_gap"] == pytest.approx(0.0, abs=1e-2)
-    assert v["turn_rate_right"] == pytest.approx(0.0, abs=1e-2)
+    assert v["turn_right"] == pytest.approx(0.0, abs=1e-2)
     assert v["straightness_3h"] > 0.99 and v["straightness_10h"] > 0.99
     for h in (1, 2, 3):
         assert v[f"backtest_cv_{h}h"] == pytest.approx(0.0, abs=1e-3)
@@ -103,15 +103,34 @@ def test_plausible_sog_cog_sets_the_current_velocity_and_bad_ones_are_ignored() 
         assert named(bad.values)["velocity_forward"] == pytest.approx(20.0, rel=1e-3)
 
 
-def test_a_starboard_turn_has_a_positive_turn_rate() -> None:
+def test_a_starboard_turn_has_a_positive_cross_track_turn() -> None:
     n = FINE_POINTS - 1
     step = 20.0 / FINE_PER_HOUR
     course = np.radians(np.linspace(0.0, 10.0 * 30.0, n))  # 30 deg per hour clockwise
     lat, lon = track_from_moves(step * np.sin(course), step * np.cos(course))
     v = named(state_of(lat, lon).values)
-    assert v["turn_rate_right"] == pytest.approx(30.0, rel=0.1)
+    # the last half hour's chord is 15 deg to starboard of the one before: 20 km/h x sin 15 deg
+    want = 20.0 * np.sin(np.radians(15.0))
+    assert v["turn_right"] == pytest.approx(want, rel=0.05)
     mirrored = track_from_moves(-step * np.sin(course), step * np.cos(course))
-    assert named(state_of(*mirrored).values)["turn_rate_right"] == pytest.approx(-30.0, rel=0.1)
+    assert named(state_of(*mirrored).values)["turn_right"] == pytest.approx(-want, rel=0.05)
+
+
+def test_the_turn_of_a_slow_or_reversing_vessel_stays_within_its_speed() -> None:
+    """An angle rate between two short moves is noise (a drifting vessel's 0.3 km moves gave
+    hundreds of deg/h); the cross-track speed is bounded by the speed of the last half hour and
+    a reversal, which has no side, gives about zero."""
+    n = FINE_POINTS - 1
+    rng = np.random.default_rng(3)
+    heading = rng.uniform(0.0, 2.0 * np.pi, n)  # a new random course every 5 minutes
+    step = 0.1  # km per 5 minutes: 1.2 km/h
+    lat, lon = track_from_moves(step * np.sin(heading), step * np.cos(heading))
+    v = named(state_of(lat, lon).values)
+    assert abs(v["turn_right"]) <= 2.0 * 1.2 + 1e-6
+    east = np.r_[np.full(n - FINE_PER_HOUR // 2, 0.0), np.full(FINE_PER_HOUR // 2, 0.0)]
+    north = np.r_[np.full(n - FINE_PER_HOUR // 2, 1.0), np.full(FINE_PER_HOUR // 2, -1.0)]
+    v = named(state_of(*track_from_moves(east, north)).values)
+    assert v["turn_right"] == pytest.approx(0.0, abs=1e-2)
 
 
 @settings(max_examples=25, deadline=None)

@@ -497,7 +497,7 @@ def test_unused_inputs_are_named_in_the_sidecar_and_survive_fine_tuning_loads(
 ) -> None:
     """A network that does not read the turn rate (the full preset's ``UNUSED_INPUTS``): the
     sidecar names the column, the graph ignores it, and ``--init``'s loader keeps it unread."""
-    turn = INPUT_NAMES.index("turn_rate_right")
+    turn = INPUT_NAMES.index("turn_right")
     members = []
     for seed in range(3):
         member = _member(seed)
@@ -518,7 +518,7 @@ def test_unused_inputs_are_named_in_the_sidecar_and_survive_fine_tuning_loads(
         training={"preset": "test", "network_config": members[0].config.to_dict()},
         metrics={},
     )
-    assert card.state_input is not None and card.state_input.unused == ["turn_rate_right"]
+    assert card.state_input is not None and card.state_input.unused == ["turn_right"]
     maps, state, priors = random_valid_inputs(CONFIG, 16, seed=4)
     other = state.copy()
     other[:, turn] += 5.0

@@ -911,7 +911,7 @@ UNUSED_INPUTS: tuple[str, ...] = ()
 ABLATION_GROUPS: dict[str, tuple[str, ...]] = {
     "velocity": ("velocity_right", "velocity_forward"),
     "speeds": ("speed", "cv_speed", "velocity_cv_gap"),
-    "turn_rate": ("turn_rate_right",),
+    "turn_rate": ("turn_right",),
     "straightness": ("straightness_3h", "straightness_10h"),
     "backtest": tuple(n for n in STATE_NAMES if n.startswith("backtest_")),
     "step": STEP_NAMES,
