@@ -152,7 +152,7 @@ _BT_PREV: Final = _BT_START + FINE_PER_HOUR
 _BT_LEAD: Final = _BT_START + LEAD_S // FINE_STEP_S
 _BT_END: Final = FINE_PER_HOUR * _BT_ORIGIN
 _BT_ROWS: Final = len(_BT_BACK)
-#: Half an hour of fine steps (the turn rate's moves).
+#: Half an hour of fine steps (the turn's moves).
 _HALF: Final = FINE_PER_HOUR // 2
 
 

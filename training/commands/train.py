@@ -1040,7 +1040,8 @@ def _shipped_generic(
         return None
     try:
         policy = OnnxPolicy(path)
-    except Exception:  # a model the service cannot load says nothing about retraining
+    except Exception as exc:  # a model the service cannot load says nothing about retraining
+        _log(f"not compared with {path}: the service cannot load it ({exc})")
         return None
     if policy.state_input is None or policy.feature_config != feature:
         return None

@@ -26,7 +26,7 @@ stay-put plus a correction, in the vessel's motion frame; not an autoregressive 
 
 The patch span (55.56 km = the rasters', or 20 km) is chosen on validation; the dropout and leaky
 arms use the chosen one. ``--state`` gives every arm the gated model's evidence as well: the state
-vector of :func:`service.core.state.state_vector` (current velocity, turn rate, straightness,
+vector of :func:`service.core.state.state_vector` (current velocity, turn, straightness,
 back-test errors) beside the rasters and dead reckoning from the current velocity as a second
 prior (the leaky arms are skipped).
 
