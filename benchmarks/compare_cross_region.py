@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import re
+import shlex
 import sys
 from pathlib import Path
 from typing import Any
@@ -53,6 +54,15 @@ def load_judged(folder: Path) -> dict[str, dict[int, dict[str, Any]]]:
         if m:
             out.setdefault(m.group("file"), {})[int(m.group("seed"))] = json.loads(path.read_text())
     return out
+
+
+def _command_args(argv: list[str]) -> str:
+    """The command line as a shell would take it, the ``--intro`` text (the report's opening,
+    printed above it) shown as ``TEXT``."""
+    out: list[str] = []
+    for i, arg in enumerate(argv):
+        out.append("TEXT" if i > 0 and argv[i - 1] == "--intro" else shlex.quote(arg))
+    return " ".join(out)
 
 
 def fmt(values: Any, digits: int = 2) -> str:
@@ -132,7 +142,7 @@ def main() -> None:
             )
     mean_change = float(np.mean([r["relative_change"] for r in rows])) if rows else float("nan")
     doc = {
-        "command": "python benchmarks/compare_cross_region.py " + " ".join(sys.argv[1:]),
+        "command": "python benchmarks/compare_cross_region.py " + _command_args(sys.argv[1:]),
         "before": args.before,
         "after": args.after,
         "rotations": rows,
