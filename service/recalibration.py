@@ -14,10 +14,13 @@ Per served model and horizon ``k`` the factor new forecasts are served with is
 (:func:`service.core.uncertainty.recalibration_multiplier`): split conformal calibration on the
 deployment's own recent forecasts, with the sidecar's radius as the score's scale (so the
 situation-dependence of the radius is kept and only its level is re-fitted), 1 until 50 points
-have come true, within 0.25-5. The served radius is the sidecar's times ``m_k``, never wider
-than the 30 kn bound (:func:`service.core.uncertainty.radius90_km`); points whose radius is the
-conservative bound (a method the sidecar does not calibrate) are neither scored into it nor
-scaled.
+have come true, within 0.25-5. Until a horizon has its 50 points it is served with the widening
+(never a narrowing) of the nearest shorter horizon that has them
+(:func:`service.core.uncertainty.served_multipliers`): 1 h points come true first, and on new
+waters the sidecar's radii are off at every horizon alike. The served radius is the sidecar's
+times ``m_k``, never wider than the 30 kn bound (:func:`service.core.uncertainty.radius90_km`);
+points whose radius is the conservative bound (a method the sidecar does not calibrate) are
+neither scored into it nor scaled.
 
 Why not adaptive conformal inference (ACI, Gibbs & Candes 2021, ``log m += gamma (miss -
 0.1)``), which ``reports/calibration.md`` also simulates: its feedback is the served radius's own
@@ -59,6 +62,7 @@ from service.core.uncertainty import (
     RECALIBRATION_MIN_N,
     RECALIBRATION_WINDOW,
     recalibration_multiplier,
+    served_multipliers,
 )
 from service.db.engine import Database
 from service.db.repository import (
@@ -178,11 +182,18 @@ class LiveRecalibration:
                 }
                 for r in recalibration_rows(session, model_id=self.model_id)
             ]
-        m = np.ones(self.horizons_h)
+        own = np.ones(self.horizons_h)
+        points = np.zeros(self.horizons_h, np.int64)
         for row in rows:
             k = int(row["horizon_h"])
             if 1 <= k <= self.horizons_h:
-                m[k - 1] = float(row["multiplier"])
+                own[k - 1] = float(row["multiplier"])
+                points[k - 1] = int(row["points"])
+        m = served_multipliers(own, points, min_n=self.min_n)
+        for row in rows:
+            k = int(row["horizon_h"])
+            if 1 <= k <= self.horizons_h:
+                row["served_multiplier"] = float(m[k - 1])
         with self._lock:
             self._rows = rows
             self._multiplier = m
@@ -201,6 +212,7 @@ class LiveRecalibration:
             "by_horizon": {
                 str(r["horizon_h"]): {
                     "multiplier": r["multiplier"],
+                    "served_multiplier": r.get("served_multiplier", r["multiplier"]),
                     "points": r["points"],
                     "sidecar_coverage": r["sidecar_coverage"],
                 }

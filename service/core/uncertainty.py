@@ -118,6 +118,29 @@ def recalibration_multiplier(
     return 1.0 if q is None else float(np.clip(q, bounds[0], bounds[1]))
 
 
+def served_multipliers(
+    multipliers: npt.ArrayLike, points: npt.ArrayLike, *, min_n: int = RECALIBRATION_MIN_N
+) -> FloatArray:
+    """``[H]`` the factors new forecasts' radii are served with, from each horizon's own
+    :func:`recalibration_multiplier` and the verified points behind it: a horizon with
+    ``min_n`` points keeps its own; one with fewer takes the widening of the nearest shorter
+    horizon that has them (``max(1, m_j)``), never a narrowing. Points of a longer horizon come
+    true later (a 4 h point four hours after the forecast, a 1 h point after one), and the
+    sidecar's error on new waters shows at every horizon alike (``reports/calibration.md``: with
+    US coastal held out it covers 90 % at 1 h and 72-83 % at 2-4 h), so a deployment whose 1-2 h
+    points already show the radii too narrow widens its 3-4 h radii the same hours instead of
+    waiting for their own; radii are only shrunk on a horizon's own evidence."""
+    m = np.asarray(multipliers, np.float64).copy()
+    n = np.asarray(points)
+    widen = 1.0
+    for k in range(m.size):
+        if n[k] >= min_n:
+            widen = max(1.0, float(m[k]))
+        else:
+            m[k] = widen
+    return m
+
+
 class MethodCalibration(BaseModel):
     """The radii of one method: overall, per speed bin and per (speed, back-test) cell.
 

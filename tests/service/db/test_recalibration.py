@@ -11,7 +11,11 @@ import numpy as np
 import pytest
 
 from service.core.geodesy import haversine_km
-from service.core.uncertainty import RECALIBRATION_BOUNDS, recalibration_multiplier
+from service.core.uncertainty import (
+    RECALIBRATION_BOUNDS,
+    recalibration_multiplier,
+    served_multipliers,
+)
 from service.db.migrate import open_database
 from service.db.models import ModelRecord
 from service.db.repository import ForecastRecord, insert_forecasts
@@ -199,3 +203,55 @@ def test_the_window_keeps_the_most_recent_points(any_url: str) -> None:
     recal.refresh()
     assert recal.state()["by_horizon"]["1"]["points"] == 60
     assert recal.multiplier() == pytest.approx(np.minimum(4 * np.asarray(old), 5.0))
+
+
+def test_a_horizon_short_of_points_takes_the_widening_of_a_shorter_one() -> None:
+    m = served_multipliers([1.3, 0.8, 2.0, 1.1], [60, 60, 10, 0], min_n=50)
+    assert m == pytest.approx([1.3, 0.8, 1.0, 1.0])  # 0.8 is 2 h's own; a narrowing is not lent
+    m = served_multipliers([1.3, 1.6, 1.0, 1.0], [400, 120, 49, 0], min_n=50)
+    assert m == pytest.approx([1.3, 1.6, 1.6, 1.6])
+    assert served_multipliers([0.5, 1.0, 1.0, 1.0], [0, 0, 0, 0]) == pytest.approx(np.ones(4))
+
+
+@pytest.mark.parametrize(("served_km", "want"), [(0.5, "wider"), (3.0, "narrower")])
+def test_the_radii_of_horizons_not_yet_verified_follow_the_verified_ones(
+    any_url: str, served_km: float, want: str
+) -> None:
+    """The track ends 2 h after the forecasts' origin: their 1 and 2 h points come true, the 3
+    and 4 h points cannot yet. Radii that proved too narrow at 1-2 h are widened at 3-4 h by 2
+    h's factor at once; radii that proved too wide are narrowed only where verified."""
+    model_id = _model(any_url)
+    _log(any_url, 100, model_id, served_km=served_km)
+    recal = _recalibration(any_url, model_id)
+    verifier = ForecastVerifier(
+        recal.database,
+        store=None,  # type: ignore[arg-type]
+        settle_s=0.0,
+        recalibration=recal,
+    )
+    full = _track(200_000_000)
+    keep = full.t_s <= EPOCH.timestamp() + 4 * 3600
+    tracks = {
+        200_000_000 + i: Track(
+            mmsi=200_000_000 + i,
+            t_s=full.t_s[keep],
+            lat_deg=full.lat_deg[keep],
+            lon_deg=full.lon_deg[keep],
+            sog_kn=full.sog_kn[keep],
+            cog_deg=full.cog_deg[keep],
+            heading_deg=full.heading_deg[keep],
+            vessel_type=None,
+            nav_status=None,
+        )
+        for i in range(5)
+    }
+    verifier.score_tracks(tracks)
+    recal.refresh()
+    own = [max(_error_km(k) / served_km, RECALIBRATION_BOUNDS[0]) for k in (1, 2)]
+    state = recal.state()["by_horizon"]
+    assert sorted(state) == ["1", "2"] and state["2"]["points"] == 100
+    assert [state[k]["multiplier"] for k in ("1", "2")] == pytest.approx(own)
+    lent = own[1] if want == "wider" else 1.0
+    assert recal.multiplier() == pytest.approx([*own, lent, lent])
+    assert state["2"]["served_multiplier"] == pytest.approx(own[1])
+    recal.database.dispose()
