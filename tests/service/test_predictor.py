@@ -161,5 +161,5 @@ def test_refuses_a_model_whose_state_columns_are_not_the_services(tmp_path: Path
     assert data["state_input"] is not None
     data["state_input"]["columns"][5]["name"] = "an_older_turn_column"
     sidecar_path(path).write_text(json.dumps(data))
-    with pytest.raises(ModelError, match="state columns.*an_older_turn_column"):
+    with pytest.raises(ModelError, match=r"state columns.*an_older_turn_column"):
         OnnxPolicy(path)

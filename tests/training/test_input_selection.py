@@ -65,9 +65,7 @@ def test_full_preset_leaves_out_exactly_the_unused_inputs() -> None:
     unused = [INPUT_NAMES[i] for i in preset.gated.ablate_state]
     assert UNUSED_INPUTS == () and unused == []
     assert ablated(GatedConfig(), UNUSED_INPUTS).ablate_state == preset.gated.ablate_state
-    assert ablated(GatedConfig(), ("turn_rate",)).ablate_state == (
-        INPUT_NAMES.index("turn_right"),
-    )
+    assert ablated(GatedConfig(), ("turn_rate",)).ablate_state == (INPUT_NAMES.index("turn_right"),)
     # the rotation harness follows the preset unless told to read every input
     assert rotation_train.preset_for("full", 0).gated.ablate_state == preset.gated.ablate_state
     assert rotation_train.preset_for("reduced", 0, "all").gated.ablate_state == ()
