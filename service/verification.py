@@ -34,10 +34,11 @@ from datetime import UTC, datetime, timedelta
 from typing import Any, Final
 
 import numpy as np
+import numpy.typing as npt
 
 from service.background import stop_background
 from service.core.ais import VOYAGE_GAP_S
-from service.core.geodesy import haversine_km
+from service.core.geodesy import FloatArray, delta_lon_deg, haversine_km, wrap_lon_deg
 from service.core.kinematics import constant_velocity
 from service.core.resample import hourly_history, interp_track
 from service.db.engine import Database
@@ -78,6 +79,29 @@ def truth_at(track: Track, t_s: float) -> tuple[float, float] | None:
     return float(lat[0]), float(lon[0])
 
 
+def truths_at(
+    track: Track, t_s: npt.ArrayLike
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
+    """:func:`truth_at` at many times at once: ``(lat, lon, ok)``, ``ok`` False (and the
+    position NaN) where :func:`truth_at` gives None. The same interpolation between the two
+    fixes around each time, in a few array operations instead of a call per point (a centre's
+    verifier scores thousands of points a second)."""
+    t = track.t_s
+    tq = np.asarray(t_s, np.float64)
+    hi = np.searchsorted(t, tq, side="left").clip(0, t.size - 1)  # first fix at or after
+    lo = np.maximum(hi - 1, 0)
+    hit = t[hi] == tq
+    ok = (tq >= t[0]) & (tq <= t[-1]) & (hit | (t[hi] - t[lo] <= VOYAGE_GAP_S))
+    span = t[hi] - t[lo]
+    w = np.divide(tq - t[lo], span, out=np.zeros_like(tq), where=span > 0)
+    lat0, lon0 = track.lat_deg[lo], track.lon_deg[lo]
+    lat = np.where(hit, track.lat_deg[hi], lat0 + w * (track.lat_deg[hi] - lat0))
+    lon = np.where(
+        hit, track.lon_deg[hi], wrap_lon_deg(lon0 + w * delta_lon_deg(lon0, track.lon_deg[hi]))
+    )
+    return np.where(ok, lat, np.nan), np.where(ok, lon, np.nan), ok
+
+
 def reference_forecast(
     track: Track, origin: tuple[float, float, float], steps: int
 ) -> tuple[np.ndarray, np.ndarray] | None:
@@ -115,30 +139,48 @@ def score_entry(
     """Score the points of ``entry`` after its ``scored_h`` that ``track``'s latest fix is at
     least ``settle_s`` past."""
     latest = float(track.t_s[-1]) - settle_s
-    through = entry.scored_h
+    pending = entry.points[entry.scored_h :]
+    t_p = np.array([parse_time(p["timestamp"]).timestamp() for p in pending], np.float64)
+    due = int(np.argmax(t_p > latest)) if np.any(t_p > latest) else len(pending)
+    through = entry.scored_h + due
     rows: list[dict[str, Any]] = []
-    reference: tuple[np.ndarray, np.ndarray] | bool | None = False  # False: not computed yet
+    if due == 0:
+        return PointScores(through_h=through, rows=rows)
+    points = pending[:due]
+    true_lat, true_lon, ok = truths_at(track, t_p[:due])
+    if not ok.any():
+        return PointScores(through_h=through, rows=rows)
+    errors = haversine_km(
+        np.array([float(p["lat"]) for p in points]),
+        np.array([float(p["lon"]) for p in points]),
+        true_lat,
+        true_lon,
+    )
     origin_s = parse_time(entry.origin_time).timestamp()
-    for point in entry.points[entry.scored_h :]:
-        t_p = parse_time(point["timestamp"]).timestamp()
-        if t_p > latest:
-            break
-        through += 1
-        truth = truth_at(track, t_p)
-        if truth is None:
+    reference = reference_forecast(
+        track, (origin_s, entry.origin_lat, entry.origin_lon), len(entry.points)
+    )
+    ks = np.array([int(p["horizon_h"]) for p in points])
+    ref_errors = (
+        haversine_km(reference[0][ks - 1], reference[1][ks - 1], true_lat, true_lon)
+        if reference is not None
+        else None
+    )
+    base = {
+        "forecast_id": entry.id,
+        "issued_at": entry.issued_at,
+        "scored_at": now,
+        "model_id": entry.model_id,
+    }
+    factors = entry.radius_multiplier
+    for j, point in enumerate(points):
+        if not ok[j]:
             continue
-        k = int(point["horizon_h"])
-        error = float(haversine_km(point["lat"], point["lon"], truth[0], truth[1]))
+        k = int(ks[j])
+        error = float(errors[j])
         radius = point.get("radius90_km")
-        base = {
-            "forecast_id": entry.id,
-            "issued_at": entry.issued_at,
-            "scored_at": now,
-            "model_id": entry.model_id,
-        }
         ratio = None
         if radius is not None and float(radius) > 0:
-            factors = entry.radius_multiplier
             scale = float(factors[k - 1]) if factors and len(factors) >= k else 1.0
             ratio = error * scale / float(radius)  # error / the sidecar's own radius
         rows.append(
@@ -152,17 +194,13 @@ def score_entry(
                 "radius_ratio": ratio,
             }
         )
-        if reference is False:
-            origin = (origin_s, entry.origin_lat, entry.origin_lon)
-            reference = reference_forecast(track, origin, len(entry.points))
-        if isinstance(reference, tuple):
-            ref_error = haversine_km(reference[0][k - 1], reference[1][k - 1], truth[0], truth[1])
+        if ref_errors is not None:
             rows.append(
                 {
                     **base,
                     "method": REFERENCE_METHOD,
                     "horizon_h": k,
-                    "error_km": float(ref_error),
+                    "error_km": float(ref_errors[j]),
                     "radius90_km": None,
                     "within_radius": None,
                     "radius_ratio": None,

@@ -16,7 +16,8 @@ from service.core.ais import MAX_STEP_KM
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
 from service.core.resample import hourly_history, interp_track
-from service.verification import REFERENCE_METHOD
+from service.verification import REFERENCE_METHOD, truth_at, truths_at
+from service.window_store import Track
 from tests.service.test_api_forecasts import MMSI, T0, ingest, reports
 
 
@@ -196,3 +197,32 @@ def test_verified_points_recalibrate_the_radii_of_later_forecasts(
     again_client = make_client(model_path=serving_model_path, database_url=url)
     restarted = again_client.get("/v1/verification", params={"since": since.isoformat()}).json()
     assert restarted["radius_recalibration"] == recal
+
+
+def test_truths_at_is_truth_at_for_every_time_at_once() -> None:
+    """The verifier's vectorised truth (one call per forecast) against the scalar rule: exact
+    fixes, interpolation, the antimeridian, gaps over 1 h, times outside the window."""
+    rng = np.random.default_rng(7)
+    t = np.cumsum(rng.choice([60.0, 300.0, 900.0, 4000.0], size=60, p=[0.4, 0.4, 0.15, 0.05]))
+    n = t.size
+    track = Track(
+        mmsi=1,
+        t_s=t,
+        lat_deg=50.0 + np.cumsum(rng.normal(0.0, 0.01, n)),
+        lon_deg=(179.9 + np.cumsum(rng.normal(0.0, 0.02, n)) + 180.0) % 360.0 - 180.0,
+        sog_kn=np.full(n, np.nan),
+        cog_deg=np.full(n, np.nan),
+        heading_deg=np.full(n, np.nan),
+        vessel_type=None,
+        nav_status=None,
+    )
+    tq = np.concatenate([t[::3], rng.uniform(t[0] - 500.0, t[-1] + 500.0, 400)])
+    lat, lon, ok = truths_at(track, tq)
+    for j, q in enumerate(tq):
+        want = truth_at(track, float(q))
+        assert ok[j] == (want is not None), q
+        if want is not None:
+            assert lat[j] == pytest.approx(want[0], abs=1e-9)
+            assert abs(((lon[j] - want[1]) + 180.0) % 360.0 - 180.0) < 1e-9
+        else:
+            assert np.isnan(lat[j]) and np.isnan(lon[j])
