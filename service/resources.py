@@ -14,8 +14,9 @@ Hooks for extensions (persistence, API keys):
   the default drops them. A sink must not
   block or raise.
 - ``readiness_checks``: async callables returning ``(name, ok)``; ``/readyz`` runs them all.
-- ``report_listeners``: called with the MMSIs of every ingest request's stored reports (the live
-  verification queues those vessels); must not block or raise.
+- ``report_listeners``: called with ``{mmsi: time of its latest stored report}`` for every
+  ingest request's stored reports (the live verification queues those vessels); must not block
+  or raise.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ import contextlib
 import logging
 import os
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
 from contextlib import AsyncExitStack, asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -85,7 +86,7 @@ class Resources:
     """Forecasts cached per window generation beside the store (:mod:`service.forecast_cache`)."""
     forecast_sink: ForecastSink = field(default_factory=NullForecastSink)
     readiness_checks: list[ReadinessCheck] = field(default_factory=list)
-    report_listeners: list[Callable[[Sequence[int]], None]] = field(default_factory=list)
+    report_listeners: list[Callable[[Mapping[int, float]], None]] = field(default_factory=list)
     started_s: float = field(default_factory=time.time)
 
     def cache_for(self, store: WindowStore) -> ForecastCache:

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
@@ -47,8 +48,8 @@ from service.db.models import ForecastLogEntry
 from service.db.repository import (
     claim_many,
     insert_scores,
+    next_due_by_vessel,
     pending_forecasts,
-    vessels_with_pending,
 )
 from service.metrics import Metrics
 from service.recalibration import LiveRecalibration
@@ -237,6 +238,8 @@ class ForecastVerifier:
         self.clock = clock
         self.recalibration = recalibration
         self._dirty: set[int] = set()
+        self._latest: dict[int, float] = {}
+        """The newest report time notified per queued vessel (inf: unknown)."""
         self._task: asyncio.Task[None] | None = None
         self.scored_total = 0
         """Score rows this verifier committed (served points and references)."""
@@ -246,9 +249,19 @@ class ForecastVerifier:
         self._stopping = False
         self._cycle = asyncio.Lock()
 
-    def notify(self, mmsis: Iterable[int]) -> None:
-        """Queue vessels that have new reports (never blocks, never raises)."""
-        self._dirty.update(mmsis)
+    def notify(self, latest: Mapping[int, float] | Iterable[int]) -> None:
+        """Queue vessels that have new reports, given as ``{mmsi: time of the latest report
+        stored}`` (or bare MMSIs, whose times are unknown: always looked at). Never blocks,
+        never raises."""
+        if isinstance(latest, Mapping):
+            for mmsi, t_s in latest.items():
+                if t_s > self._latest.get(mmsi, -math.inf):
+                    self._latest[mmsi] = t_s
+            self._dirty.update(latest.keys())
+        else:
+            for mmsi in latest:
+                self._latest[mmsi] = math.inf
+                self._dirty.add(mmsi)
 
     @property
     def queued(self) -> int:
@@ -266,16 +279,17 @@ class ForecastVerifier:
             return 0
         mmsis = sorted(self._dirty)[:MAX_VESSELS_PER_CYCLE]
         self._dirty.difference_update(mmsis)
+        latest = {m: self._latest.pop(m, math.inf) for m in mmsis}
         try:
             if self.before_cycle is not None:
                 await asyncio.to_thread(self.before_cycle)
-            waiting = await asyncio.to_thread(self._waiting, mmsis)
+            waiting = await asyncio.to_thread(self._waiting, latest)
             written = 0
             if waiting:
                 tracks = await self.store.windows(waiting)
                 written = await asyncio.to_thread(self.score_tracks, tracks)
         except Exception as exc:  # store or database down: keep them queued
-            self._dirty.update(mmsis)
+            self.notify(latest)
             if not self._failing:
                 log.warning("verification cycle failed, will retry: %s", exc)
             self._failing = True
@@ -285,9 +299,15 @@ class ForecastVerifier:
         self._failing = False
         return written
 
-    def _waiting(self, mmsis: list[int]) -> list[int]:
+    def _waiting(self, latest: Mapping[int, float]) -> list[int]:
+        """The vessels with a logged point that their latest report has made scorable (at
+        least ``settle_s`` past it): a vessel reporting every few seconds is queued every
+        cycle, but its points fall due once an hour, and reading its window and its pending
+        forecasts in between would find nothing to score. A vessel passed over here is queued
+        again by its next report."""
         with self.database.session() as session:
-            return vessels_with_pending(session, mmsis=mmsis)
+            due = next_due_by_vessel(session, mmsis=list(latest))
+        return sorted(m for m, t_due in due.items() if t_due <= latest[m] - self.settle_s)
 
     def score_tracks(self, tracks: Mapping[int, Track]) -> int:
         """Score every pending forecast of these vessels against their tracks (one

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -187,19 +187,25 @@ def pending_forecasts(
     return list(session.scalars(query))
 
 
-def vessels_with_pending(session: Session, *, mmsis: Sequence[int]) -> list[int]:
-    """Those of ``mmsis`` with at least one logged forecast not yet fully verified."""
+def next_due_by_vessel(session: Session, *, mmsis: Sequence[int]) -> dict[int, float]:
+    """Per vessel of ``mmsis`` with a forecast not yet fully verified, the earliest time (epoch
+    s) at which one of its forecasts' next points falls due (point ``k`` of a forecast is ``k``
+    hours after its origin)."""
     if not mmsis:
-        return []
-    query = (
-        select(ForecastLogEntry.mmsi)
-        .where(
-            ForecastLogEntry.mmsi.in_(list(mmsis)),
-            ForecastLogEntry.scored_h < ForecastLogEntry.horizon_h,
-        )
-        .distinct()
+        return {}
+    query = select(
+        ForecastLogEntry.mmsi, ForecastLogEntry.origin_time, ForecastLogEntry.scored_h
+    ).where(
+        ForecastLogEntry.mmsi.in_(list(mmsis)),
+        ForecastLogEntry.scored_h < ForecastLogEntry.horizon_h,
     )
-    return sorted(int(m) for m in session.scalars(query))
+    out: dict[int, float] = {}
+    for mmsi, origin, scored_h in session.execute(query):
+        aware = origin if origin.tzinfo is not None else origin.replace(tzinfo=UTC)
+        due = aware.timestamp() + 3600.0 * (int(scored_h) + 1)
+        m = int(mmsi)
+        out[m] = min(due, out.get(m, due))
+    return out
 
 
 def claim_many(session: Session, *, claims: Sequence[tuple[int, int, int]]) -> set[int]:

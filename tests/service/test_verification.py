@@ -226,3 +226,22 @@ def test_truths_at_is_truth_at_for_every_time_at_once() -> None:
             assert abs(((lon[j] - want[1]) + 180.0) % 360.0 - 180.0) < 1e-9
         else:
             assert np.isnan(lat[j]) and np.isnan(lon[j])
+
+
+def test_times_outside_years_1_to_9999_in_utc_are_a_clear_422(
+    make_client: Callable[..., TestClient],
+) -> None:
+    """Valid RFC 3339 that no database can hold once in UTC (found by the schema fuzz): a 422
+    naming the parameter, not a 503 'database unavailable'; year 1 itself is answered, padded."""
+    client = make_client()
+    for path in ("/v1/verification", f"/v1/vessels/{MMSI}/forecasts"):
+        for name, value in (
+            ("since", "0001-01-01T00:00:00+01:00"),
+            ("until", "9999-12-31T23:59:59-01:00"),
+        ):
+            params = {"since": "2020-01-01T00:00:00Z", name: value}
+            response = client.get(path, params=params)
+            assert response.status_code == 422, (path, name, response.text)
+            assert name in response.json()["detail"] and "1-9999" in response.json()["detail"]
+        ok = client.get(path, params={"since": "0001-01-01T00:00:00Z"})
+        assert ok.status_code == 200 and ok.json()["since"] == "0001-01-01T00:00:00Z"

@@ -14,7 +14,7 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request
 from pydantic import BaseModel, Field
 from sqlalchemy.exc import SQLAlchemyError
 
-from service.api.times import aware, rfc3339
+from service.api.times import query_time_utc, rfc3339
 from service.db.models import ForecastLogEntry
 from service.db.repository import forecasts_for_vessel
 
@@ -94,7 +94,8 @@ def vessel_forecast_log(
     retry = {"Retry-After": str(operations.settings.retry_after_s)}
     if database is None:
         raise HTTPException(503, "database unavailable", headers=retry)
-    since_utc, until_utc = aware(since), None if until is None else aware(until)
+    since_utc = query_time_utc(since, "since")
+    until_utc = None if until is None else query_time_utc(until, "until")
     try:
         with database.session() as session:
             rows = forecasts_for_vessel(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import time
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -87,7 +88,7 @@ async def post_position(
     if not outcome.result.accepted:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, outcome.reason)
     for listener in resources.report_listeners:
-        listener([fix.mmsi])
+        listener({fix.mmsi: float(fix.t_s)})
     return PositionAccepted(mmsi=fix.mmsi, result=outcome.result.value)
 
 
@@ -193,11 +194,12 @@ async def post_batch(request: Request, store: StoreDep, resources: ResourcesDep)
             ) from None
         applied += len(batch)
         if resources.report_listeners:
-            mmsis = list(
-                {f.mmsi for f, o in zip(batch, outcomes, strict=True) if o.result.accepted}
-            )
+            latest: dict[int, float] = {}
+            for f, o in zip(batch, outcomes, strict=True):
+                if o.result.accepted and f.t_s > latest.get(f.mmsi, -math.inf):
+                    latest[f.mmsi] = float(f.t_s)
             for listener in resources.report_listeners:
-                listener(mmsis)
+                listener(latest)
         for k, outcome in zip(part, outcomes, strict=True):
             counts[outcome.result.value] += 1
             if outcome.result.accepted:

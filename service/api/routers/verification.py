@@ -16,7 +16,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 
-from service.api.times import aware, rfc3339
+from service.api.times import query_time_utc, rfc3339
 from service.verification import default_until, verification_summary
 
 router = APIRouter(prefix="/v1/verification", tags=["verification"])
@@ -87,8 +87,8 @@ async def get_verification(
     retry = {"Retry-After": str(operations.settings.retry_after_s)}
     if database is None:
         raise HTTPException(503, "database unavailable", headers=retry)
-    since_utc = aware(since)
-    until_utc = default_until() if until is None else aware(until)
+    since_utc = query_time_utc(since, "since")
+    until_utc = default_until() if until is None else query_time_utc(until, "until")
     try:
         summary = await run_in_threadpool(
             verification_summary, database, since=since_utc, until=until_utc

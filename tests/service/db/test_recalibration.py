@@ -4,6 +4,7 @@ multiplier a forecast was served with, however many replicas verify."""
 
 from __future__ import annotations
 
+import math
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -255,3 +256,29 @@ def test_the_radii_of_horizons_not_yet_verified_follow_the_verified_ones(
     assert recal.multiplier() == pytest.approx([*own, lent, lent])
     assert state["2"]["served_multiplier"] == pytest.approx(own[1])
     recal.database.dispose()
+
+
+def test_the_verifier_reads_a_vessel_only_once_a_report_makes_a_point_scorable(
+    any_url: str,
+) -> None:
+    """Forecasts from EPOCH + 2 h: their first point falls due at EPOCH + 3 h. A vessel whose
+    latest report is earlier (plus the settling) is passed over without its window being read;
+    one whose report time is unknown (bare MMSIs) is always looked at."""
+    model_id = _model(any_url)
+    _log(any_url, 10, model_id)
+    verifier = ForecastVerifier(
+        open_database(any_url),
+        store=None,  # type: ignore[arg-type]
+        settle_s=600.0,
+    )
+    first_due = EPOCH.timestamp() + 3 * 3600
+    vessels = [200_000_000 + i for i in range(5)]
+    assert verifier._waiting({m: first_due + 599.0 for m in vessels}) == []
+    assert verifier._waiting({vessels[0]: first_due + 600.0, vessels[1]: 0.0}) == [vessels[0]]
+    assert verifier._waiting({vessels[2]: math.inf, 123: math.inf}) == [vessels[2]]
+    verifier.notify([vessels[3]])
+    verifier.notify({vessels[4]: 1.0})
+    verifier.notify({vessels[4]: 5.0})
+    verifier.notify({vessels[4]: 2.0})
+    assert verifier._latest == {vessels[3]: math.inf, vessels[4]: 5.0}
+    verifier.database.dispose()
