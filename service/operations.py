@@ -42,6 +42,9 @@ log = logging.getLogger("vts.operations")
 
 #: Seconds a readiness probe waits for the database before calling it down.
 READINESS_TIMEOUT_S = 2.0
+#: Seconds between reads of the live recalibration on a replica that does not verify
+#: (``VTS_VERIFICATION_INTERVAL_S=0``): it serves what the verifying replicas compute.
+RECALIBRATION_REFRESH_S = 5.0
 
 
 class Operations:
@@ -123,6 +126,8 @@ class Operations:
         if self.settings.verification_interval_s > 0:
             self.verifier.start()
             resources.report_listeners.append(self.verifier.notify)
+        elif self.recalibration.enabled:
+            self.verifier.start_refresh(RECALIBRATION_REFRESH_S)
         self.registry = resources.metrics.registry
         self._collector = ForecastLogCollector(self.writer)
         self.registry.register(self._collector)

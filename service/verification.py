@@ -356,6 +356,23 @@ class ForecastVerifier:
         if self._task is None:
             self._task = asyncio.create_task(self._loop(), name="vts-verification")
 
+    def start_refresh(self, period_s: float) -> None:
+        """Only read the live recalibration back, every ``period_s`` (a replica started with
+        ``VTS_VERIFICATION_INTERVAL_S=0`` serves the multipliers the verifying replicas
+        compute, rather than those it read at start)."""
+        if self._task is None:
+            self._task = asyncio.create_task(
+                self._refresh_loop(period_s), name="vts-recalibration-refresh"
+            )
+
+    async def _refresh_loop(self, period_s: float) -> None:
+        self._stopping = False
+        while not self._stopping:
+            await asyncio.sleep(period_s)
+            if self._stopping:
+                return
+            await self.refresh_recalibration()
+
     async def stop(self) -> None:
         """Stop the background cycle (bounded: :func:`service.background.stop_background`)."""
         task, self._task = self._task, None

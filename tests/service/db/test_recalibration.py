@@ -282,3 +282,42 @@ def test_the_verifier_reads_a_vessel_only_once_a_report_makes_a_point_scorable(
     verifier.notify({vessels[4]: 2.0})
     assert verifier._latest == {vessels[3]: math.inf, vessels[4]: 5.0}
     verifier.database.dispose()
+
+
+def test_a_replica_that_does_not_verify_serves_the_verifying_replicas_multipliers(
+    any_url: str,
+) -> None:
+    """``VTS_VERIFICATION_INTERVAL_S=0`` on a console replica: it scores nothing, but reads the
+    multipliers another replica's verifier moved (start_refresh), not only those it read at
+    start."""
+    import asyncio
+
+    model_id = _model(any_url)
+    _log(any_url, 100, model_id, served_km=0.5)
+    scoring = ForecastVerifier(
+        open_database(any_url),
+        store=None,  # type: ignore[arg-type]
+        settle_s=0.0,
+        recalibration=_recalibration(any_url, model_id),
+    )
+    console = ForecastVerifier(
+        open_database(any_url),
+        store=None,  # type: ignore[arg-type]
+        recalibration=_recalibration(any_url, model_id),
+    )
+    assert console.recalibration is not None
+    assert console.recalibration.multiplier() == pytest.approx(np.ones(4))
+    tracks = {200_000_000 + i: _track(200_000_000 + i) for i in range(5)}
+
+    async def run() -> None:
+        console.start_refresh(0.05)
+        await asyncio.to_thread(scoring.score_tracks, tracks)
+        await asyncio.sleep(0.5)
+        await console.stop()
+
+    asyncio.run(run())
+    assert console.scored_total == 0
+    want = [min(_error_km(k) / 0.5, RECALIBRATION_BOUNDS[1]) for k in range(1, 5)]
+    assert console.recalibration.multiplier() == pytest.approx(want)
+    scoring.database.dispose()
+    console.database.dispose()
