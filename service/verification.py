@@ -8,7 +8,7 @@ have logged forecasts with points not yet scored, reads only those vessels' wind
 is ``settle_s`` past it (two window slots by default, so the stored fixes around the point are
 final: a later report in the same slot can no longer replace them); it is then scored against the
 stored track linearly interpolated at the point's time
-(:func:`service.core.resample.interp_track`, between fixes at most 1 h apart; a point the window
+(:func:`truths_at`, between fixes at most 1 h apart; a point the window
 no longer covers, or that falls in a gap, is passed over unscored). Beside each served point the
 constant-velocity forecast from the same origin (the last hour's move before the origin, the
 service's own fallback) is scored as method ``constant-velocity-reference``, so the model is
@@ -29,7 +29,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any, Final
@@ -41,7 +41,7 @@ from service.background import stop_background
 from service.core.ais import VOYAGE_GAP_S
 from service.core.geodesy import FloatArray, delta_lon_deg, haversine_km, wrap_lon_deg
 from service.core.kinematics import constant_velocity
-from service.core.resample import hourly_history, interp_track
+from service.core.resample import hourly_history
 from service.db.engine import Database
 from service.db.forecast_log import parse_time
 from service.db.models import ForecastLogEntry
@@ -63,30 +63,13 @@ REFERENCE_METHOD: Final = "constant-velocity-reference"
 MAX_VESSELS_PER_CYCLE: Final = 2_000
 
 
-def truth_at(track: Track, t_s: float) -> tuple[float, float] | None:
-    """The stored track at ``t_s`` by linear interpolation between the fixes around it, or None
-    when ``t_s`` lies outside the window or inside a gap over 1 h."""
-    t = track.t_s
-    if t_s < t[0] or t_s > t[-1]:
-        return None
-    i = int(np.searchsorted(t, t_s, side="left"))
-    if t[i] == t_s:
-        return float(track.lat_deg[i]), float(track.lon_deg[i])
-    if t[i] - t[i - 1] > VOYAGE_GAP_S:
-        return None
-    lat, lon = interp_track(
-        t[i - 1 : i + 1], track.lat_deg[i - 1 : i + 1], track.lon_deg[i - 1 : i + 1], [t_s]
-    )
-    return float(lat[0]), float(lon[0])
-
-
 def truths_at(
     track: Track, t_s: npt.ArrayLike
 ) -> tuple[FloatArray, FloatArray, npt.NDArray[np.bool_]]:
-    """:func:`truth_at` at many times at once: ``(lat, lon, ok)``, ``ok`` False (and the
-    position NaN) where :func:`truth_at` gives None. The same interpolation between the two
-    fixes around each time, in a few array operations instead of a call per point (a centre's
-    verifier scores thousands of points a second)."""
+    """The stored track at times ``t_s``: ``(lat, lon, ok)``, linear interpolation between
+    the two fixes around each time; ``ok`` False (and the position NaN) outside the window or
+    inside a gap over 1 h. A few array operations per forecast, not a call per point (a
+    centre's verifier scores thousands of points a second)."""
     t = track.t_s
     tq = np.asarray(t_s, np.float64)
     hi = np.searchsorted(t, tq, side="left").clip(0, t.size - 1)  # first fix at or after
@@ -239,7 +222,7 @@ class ForecastVerifier:
         self.recalibration = recalibration
         self._dirty: set[int] = set()
         self._latest: dict[int, float] = {}
-        """The newest report time notified per queued vessel (inf: unknown)."""
+        """The newest report time notified per queued vessel."""
         self._task: asyncio.Task[None] | None = None
         self.scored_total = 0
         """Score rows this verifier committed (served points and references)."""
@@ -249,19 +232,13 @@ class ForecastVerifier:
         self._stopping = False
         self._cycle = asyncio.Lock()
 
-    def notify(self, latest: Mapping[int, float] | Iterable[int]) -> None:
+    def notify(self, latest: Mapping[int, float]) -> None:
         """Queue vessels that have new reports, given as ``{mmsi: time of the latest report
-        stored}`` (or bare MMSIs, whose times are unknown: always looked at). Never blocks,
-        never raises."""
-        if isinstance(latest, Mapping):
-            for mmsi, t_s in latest.items():
-                if t_s > self._latest.get(mmsi, -math.inf):
-                    self._latest[mmsi] = t_s
-            self._dirty.update(latest.keys())
-        else:
-            for mmsi in latest:
-                self._latest[mmsi] = math.inf
-                self._dirty.add(mmsi)
+        stored}`` (never blocks, never raises)."""
+        for mmsi, t_s in latest.items():
+            if t_s > self._latest.get(mmsi, -math.inf):
+                self._latest[mmsi] = t_s
+        self._dirty.update(latest.keys())
 
     @property
     def queued(self) -> int:

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.core.ais import MAX_STEP_KM
+from service.core.ais import MAX_STEP_KM, VOYAGE_GAP_S
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
 from service.core.resample import hourly_history, interp_track
-from service.verification import REFERENCE_METHOD, truth_at, truths_at
+from service.verification import REFERENCE_METHOD, truths_at
 from service.window_store import Track
 from tests.service.test_api_forecasts import MMSI, T0, ingest, reports
 
@@ -199,7 +199,25 @@ def test_verified_points_recalibrate_the_radii_of_later_forecasts(
     assert restarted["radius_recalibration"] == recal
 
 
-def test_truths_at_is_truth_at_for_every_time_at_once() -> None:
+def truth_at(track: Track, t_s: float) -> tuple[float, float] | None:
+    """The rule, one time at a time (the verifier's before it scored in arrays): the stored
+    track at ``t_s`` by :func:`interp_track` between the fixes around it, None outside the
+    window or inside a gap over 1 h."""
+    t = track.t_s
+    if t_s < t[0] or t_s > t[-1]:
+        return None
+    i = int(np.searchsorted(t, t_s, side="left"))
+    if t[i] == t_s:
+        return float(track.lat_deg[i]), float(track.lon_deg[i])
+    if t[i] - t[i - 1] > VOYAGE_GAP_S:
+        return None
+    lat, lon = interp_track(
+        t[i - 1 : i + 1], track.lat_deg[i - 1 : i + 1], track.lon_deg[i - 1 : i + 1], [t_s]
+    )
+    return float(lat[0]), float(lon[0])
+
+
+def test_truths_at_is_the_scalar_rule_for_every_time_at_once() -> None:
     """The verifier's vectorised truth (one call per forecast) against the scalar rule: exact
     fixes, interpolation, the antimeridian, gaps over 1 h, times outside the window."""
     rng = np.random.default_rng(7)

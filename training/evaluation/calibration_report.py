@@ -222,14 +222,13 @@ def live_scale(
     window: int = RECALIBRATION_WINDOW,
     min_n: int = RECALIBRATION_MIN_N,
     coverage: float = 0.9,
-    borrow: bool = True,
 ) -> np.ndarray:
     """``[S, H]`` the multiplier of the (sidecar) radius each forecast is served with under the
     service's live recalibration (:mod:`service.recalibration`), replayed in time order: for
     each forecast, :func:`service.core.uncertainty.recalibration_multiplier` of error / radius
     over the ``window`` most recent points of its horizon (and of its group, when ``groups``
     is given: e.g. stopped or moving; the service has none) that had come true before its
-    origin (1 until there are ``min_n``), then (``borrow``, as served)
+    origin (1 until there are ``min_n``), then, as served,
     :func:`service.core.uncertainty.served_multipliers`: a horizon short of ``min_n`` points
     takes the widening of the nearest shorter one that has them."""
     own = np.ones_like(radius)
@@ -245,8 +244,6 @@ def live_scale(
             known = known[np.isfinite(ratio[known]) & (same[known] == same[i])][-window:]
             own[i, k] = recalibration_multiplier(ratio[known], coverage=coverage, min_n=min_n)
             points[i, k] = known.size
-    if not borrow:
-        return own
     return np.stack([served_multipliers(own[i], points[i], min_n=min_n) for i in range(len(own))])
 
 

@@ -49,10 +49,11 @@ def _model(url: str) -> int:
     return model_id
 
 
-def _track(mmsi: int) -> Track:
-    """Due north at 0.015 deg an hour from EPOCH + 2 h on; the logged points go 0.01 deg an
-    hour, so they err by 0.56, 1.11, 1.67, 2.22 km at 1-4 h (within 1.5 km at 1 and 2 h)."""
-    t = np.arange(0.0, 8 * 3600 + 1, 300.0) + EPOCH.timestamp()
+def _track(mmsi: int, end_h: float = 8.0) -> Track:
+    """Due north at 0.015 deg an hour from EPOCH + 2 h on, until EPOCH + ``end_h``; the logged
+    points go 0.01 deg an hour, so they err by 0.56, 1.11, 1.67, 2.22 km at 1-4 h (within 1.5
+    km at 1 and 2 h)."""
+    t = np.arange(0.0, end_h * 3600 + 1, 300.0) + EPOCH.timestamp()
     hours = (t - EPOCH.timestamp()) / 3600.0
     n = t.size
     return Track(
@@ -230,22 +231,7 @@ def test_the_radii_of_horizons_not_yet_verified_follow_the_verified_ones(
         settle_s=0.0,
         recalibration=recal,
     )
-    full = _track(200_000_000)
-    keep = full.t_s <= EPOCH.timestamp() + 4 * 3600
-    tracks = {
-        200_000_000 + i: Track(
-            mmsi=200_000_000 + i,
-            t_s=full.t_s[keep],
-            lat_deg=full.lat_deg[keep],
-            lon_deg=full.lon_deg[keep],
-            sog_kn=full.sog_kn[keep],
-            cog_deg=full.cog_deg[keep],
-            heading_deg=full.heading_deg[keep],
-            vessel_type=None,
-            nav_status=None,
-        )
-        for i in range(5)
-    }
+    tracks = {200_000_000 + i: _track(200_000_000 + i, end_h=4.0) for i in range(5)}
     verifier.score_tracks(tracks)
     recal.refresh()
     own = [max(_error_km(k) / served_km, RECALIBRATION_BOUNDS[0]) for k in (1, 2)]
@@ -263,7 +249,7 @@ def test_the_verifier_reads_a_vessel_only_once_a_report_makes_a_point_scorable(
 ) -> None:
     """Forecasts from EPOCH + 2 h: their first point falls due at EPOCH + 3 h. A vessel whose
     latest report is earlier (plus the settling) is passed over without its window being read;
-    one whose report time is unknown (bare MMSIs) is always looked at."""
+    one whose report time is unknown is always looked at."""
     model_id = _model(any_url)
     _log(any_url, 10, model_id)
     verifier = ForecastVerifier(
@@ -276,11 +262,10 @@ def test_the_verifier_reads_a_vessel_only_once_a_report_makes_a_point_scorable(
     assert verifier._waiting({m: first_due + 599.0 for m in vessels}) == []
     assert verifier._waiting({vessels[0]: first_due + 600.0, vessels[1]: 0.0}) == [vessels[0]]
     assert verifier._waiting({vessels[2]: math.inf, 123: math.inf}) == [vessels[2]]
-    verifier.notify([vessels[3]])
-    verifier.notify({vessels[4]: 1.0})
+    verifier.notify({vessels[3]: 7.0, vessels[4]: 1.0})
     verifier.notify({vessels[4]: 5.0})
     verifier.notify({vessels[4]: 2.0})
-    assert verifier._latest == {vessels[3]: math.inf, vessels[4]: 5.0}
+    assert verifier._latest == {vessels[3]: 7.0, vessels[4]: 5.0}
     verifier.database.dispose()
 
 
