@@ -131,17 +131,20 @@ class _TileTable:
     neighbours' cells (``APRON`` = ``TILE + 1`` per side), so the four corners of a bilinear sample
     share one slot: rows ``r``, ``r + 1``, ``r + APRON``, ``r + APRON + 1``. Tiles that hold no
     traffic but whose apron does get a slot too. The grid keeps an empty margin of at least one
-    cell on every side at every level, so an index clipped onto the box's edge reads zeros: no
-    mask is needed for positions outside the map.
+    cell on every side at every level, and the table holds one more empty column and row below
+    the level's box (its cell ``(ix, iy)`` is table cell ``(ix + 1, iy + 1)``), so an index
+    clipped onto the table's edge reads zeros at all four corners of its sample: no mask is
+    needed for positions outside the map. (Without the extra row, a sample just below the box,
+    cell -1, clipped to cell 0 would read its upper neighbour from cell 1, one row off.)
     """
 
     def __init__(self, level: _Level) -> None:
-        self.width = level.width
-        self.height = level.height
-        self.tiles_x = -(-level.width // TILE)
-        self.tiles_y = -(-level.height // TILE)
-        ix = level.keys % level.width
-        iy = level.keys // level.width
+        self.width = level.width + 1
+        self.height = level.height + 1
+        self.tiles_x = -(-self.width // TILE)
+        self.tiles_y = -(-self.height // TILE)
+        ix = level.keys % level.width + 1
+        iy = level.keys // level.width + 1
         # Every cell lands in its own tile and in the aprons of the tiles left, below and
         # below-left of it when it sits on their shared edge.
         tx, ty, lx, ly = ix // TILE, iy // TILE, ix % TILE, iy % TILE
@@ -168,9 +171,10 @@ class _TileTable:
 
     def row_index(self, ix: npt.NDArray[np.int32], iy: npt.NDArray[np.int32]) -> npt.NDArray[Any]:
         """Rows of :attr:`values` of integer cells (any shape); neighbours at +1 and +APRON."""
-        # np.minimum/np.maximum, not np.clip: np.clip costs ~20 us of Python per call.
-        ixc = np.minimum(np.maximum(ix, 0), self.width - 1)
-        iyc = np.minimum(np.maximum(iy, 0), self.height - 1)
+        # np.minimum/np.maximum, not np.clip: np.clip costs ~20 us of Python per call. The +1
+        # is the table's empty row and column below the box; -1 there stays inside the table.
+        ixc = np.minimum(np.maximum(ix, -1), self.width - 2) + 1
+        iyc = np.minimum(np.maximum(iy, -1), self.height - 2) + 1
         slot = self.slot[(iyc // TILE) * self.tiles_x + ixc // TILE]
         rows: npt.NDArray[Any] = slot * (APRON * APRON) + (iyc % TILE) * APRON + ixc % TILE
         return rows

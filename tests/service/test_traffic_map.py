@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from service.core.geodesy import KM_PER_DEG, from_local_km
@@ -259,12 +259,16 @@ def _reference_patch(
     out = np.zeros((*u.shape, C_MAP))
     for di, wu in ((0, 1 - fu), (1, fu)):
         for dj, wv in ((0, 1 - fv), (1, fv)):
-            out += dense[j0 + dj, i0 + di] * (wu * wv)[..., None]
+            i, j = i0 + di, j0 + dj
+            inside = (i >= 0) & (i < lvl.width) & (j >= 0) & (j < lvl.height)
+            cell = dense[np.clip(j, 0, lvl.height - 1), np.clip(i, 0, lvl.width - 1)]
+            out += np.where(inside[..., None], cell, 0.0) * (wu * wv)[..., None]
     return out
 
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), bearing=st.floats(0.0, 360.0))
+@example(seed=676, bearing=128.27)  # a sample just below level 2's box (read one row off once)
 def test_tiled_lookup_equals_a_dense_reference(seed: int, bearing: float) -> None:
     """Scattered traffic: tile edges and aprons give what a dense level array gives."""
     rng = np.random.default_rng(seed)
