@@ -3,6 +3,7 @@ time split, the window stride, mirror augmentation, and the PPO environment's ob
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -293,3 +294,52 @@ def test_reversed_voyages_sail_the_same_points_backwards_on_whole_minutes() -> N
     np.testing.assert_array_equal(rev["t_s"].to_numpy(), t)  # the same whole minutes
     np.testing.assert_array_equal(rev["lat"].to_numpy(), points["lat"].to_numpy()[::-1])
     np.testing.assert_allclose(rev["cog_deg"].to_numpy(), 190.0)
+
+
+def test_warped_voyages_sail_the_same_path_at_another_speed() -> None:
+    """A voyage at factor 2 covers its path in half the minutes (every other point, exactly on a
+    per-minute track), SOG doubles, COG stays; factors come per voyage, reproducibly."""
+    from training.model.augment import WARPED_VOYAGE_OFFSET, warp_factors, warped_points
+
+    t = np.arange(0, 13 * 3600 + 1, 60, dtype=np.int64) + 1_593_475_200
+    points = pl.DataFrame(
+        {
+            "voyage_idx": np.full(t.size, 7, np.int32),
+            "mmsi": np.full(t.size, 366_000_001, np.int64),
+            "t_s": t,
+            "lat": 40.0 + np.arange(t.size) * 1e-3,
+            "lon": np.full(t.size, -70.0),
+            "sog_kn": np.full(t.size, 10.0),
+            "cog_deg": np.full(t.size, 10.0),
+        }
+    )
+    other = points.with_columns(pl.lit(8, pl.Int32).alias("voyage_idx"))
+    fast = warped_points(pl.concat([points, other]), [7], [2.0])
+    assert fast["voyage_idx"].unique().to_list() == [7 + WARPED_VOYAGE_OFFSET]
+    assert fast["voyage_idx"].dtype == pl.Int32 and fast.height == (t.size - 1) // 2 + 1
+    np.testing.assert_array_equal(fast["t_s"].to_numpy(), t[: fast.height])  # whole minutes
+    np.testing.assert_allclose(fast["lat"].to_numpy(), points["lat"].to_numpy()[::2], atol=1e-9)
+    np.testing.assert_allclose(fast["sog_kn"].to_numpy(), 20.0)
+    np.testing.assert_allclose(fast["cog_deg"].to_numpy(), 10.0)
+    slow = warped_points(points, [7], [0.5])
+    assert slow.height == 2 * (t.size - 1) + 1  # twice the minutes, halfway points between
+    np.testing.assert_allclose(slow["lat"].to_numpy()[1], 40.0 + 0.5e-3, atol=1e-9)
+    f = warp_factors(np.arange(200), 1.6, seed=3)
+    assert ((f >= 1 / 1.6) & (f <= 1.6)).all() and (f < 1).any() and (f > 1).any()
+    np.testing.assert_array_equal(f, warp_factors(np.arange(200), 1.6, seed=3))
+
+
+def test_raster_dropout_zeroes_some_samples_rasters_in_training_only() -> None:
+    """With raster_dropout 1 every training sample's rasters are held at zero (the features equal
+    those of zero maps); in eval mode (the served graph) the rasters are always read."""
+    torch.manual_seed(0)
+    config = GatedConfig(in_channels=10, grid_n=16, state_dim=len(INPUT_NAMES), dropout=0.0)
+    always = GatedActor(dataclasses.replace(config, raster_dropout=1.0))
+    maps = torch.rand(4, 10, 16, 16)
+    state = torch.rand(4, len(INPUT_NAMES))
+    always.train()
+    dropped = always.encoder(maps, state)
+    zero = always.encoder(torch.zeros_like(maps), state)
+    torch.testing.assert_close(dropped, zero)
+    always.eval()
+    assert not torch.allclose(always.encoder(maps, state), zero)

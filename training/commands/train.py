@@ -90,6 +90,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
@@ -190,6 +191,10 @@ class Preset:
     reverse_voyages: bool = False
     """Add the time-reversed copy of every fit voyage's windows to the fit windows
     (:func:`training.model.augment.reversed_points`; validation and test stay as recorded)."""
+    speed_warp: float = 0.0
+    """Above 1: add a copy of every fit voyage sailed at another speed along the same path, one
+    factor per voyage log-uniform in ``[1 / speed_warp, speed_warp]``
+    (:func:`training.model.augment.warped_points`; validation and test stay as recorded)."""
 
 
 def make_preset(name: str) -> Preset:
@@ -1070,20 +1075,56 @@ def with_reversed_voyages(
 ) -> tuple[Windows, StateBatch]:
     """``fit`` and its states followed by the windows and states of its voyages reversed in time
     (``Preset.reverse_voyages``)."""
-    from training.model.augment import concat_windows, offset_windows, reversed_points
+    from training.model.augment import reversed_points
+
+    return with_extra_voyages(reversed_points(points, fit.voyage_idx), fit, fit_s, preset)
+
+
+def with_warped_voyages(
+    points: Any, fit: Windows, fit_s: StateBatch, preset: Preset
+) -> tuple[Windows, StateBatch]:
+    """``fit`` and its states followed by the windows and states of its voyages sailed at another
+    speed (``Preset.speed_warp``: one log-uniform factor per voyage, drawn with the seed); warped
+    windows with an hourly move beyond 30 kn (what the service would reject) are left out."""
+    from service.core.ais import MAX_STEP_KM
+    from training.model.augment import warp_factors, warped_points
+
+    voyages = np.unique(fit.voyage_idx)
+    factors = warp_factors(voyages, preset.speed_warp, preset.seed)
+    extra = warped_points(points, voyages, factors)
+
+    def plausible(w: Windows) -> npt.NDArray[np.bool_]:
+        hop = haversine_km(w.lat[:, :-1], w.lon[:, :-1], w.lat[:, 1:], w.lon[:, 1:])
+        ok: npt.NDArray[np.bool_] = ~np.any(np.nan_to_num(hop, nan=0.0) > MAX_STEP_KM, axis=1)
+        return ok
+
+    return with_extra_voyages(extra, fit, fit_s, preset, keep=plausible)
+
+
+def with_extra_voyages(
+    extra_points: Any,
+    fit: Windows,
+    fit_s: StateBatch,
+    preset: Preset,
+    keep: Callable[[Windows], npt.NDArray[np.bool_]] | None = None,
+) -> tuple[Windows, StateBatch]:
+    """``fit`` and its states followed by the windows (``keep``: those it accepts) and states of
+    the per-minute ``extra_points`` (augmented copies of fit voyages)."""
+    from training.model.augment import concat_windows, offset_windows
     from training.model.gated import window_states
 
-    rev_points = reversed_points(points, fit.voyage_idx)
-    rev = offset_windows(rev_points, preset.offsets_min)
-    if len(rev) == 0:
+    more = offset_windows(extra_points, preset.offsets_min)
+    if keep is not None and len(more):
+        more = more.subset(keep(more))
+    if len(more) == 0:
         return fit, fit_s
-    rev_s = window_states(rev_points, rev, preset.feature)
-    both = concat_windows([fit, rev])
+    more_s = window_states(extra_points, more, preset.feature)
+    both = concat_windows([fit, more])
     states = StateBatch(
-        np.concatenate([fit_s.values, rev_s.values]),
-        np.concatenate([fit_s.cv_move_en_km, rev_s.cv_move_en_km]),
-        np.concatenate([fit_s.dr_move_en_km, rev_s.dr_move_en_km]),
-        np.concatenate([fit_s.from_sog, rev_s.from_sog]),
+        np.concatenate([fit_s.values, more_s.values]),
+        np.concatenate([fit_s.cv_move_en_km, more_s.cv_move_en_km]),
+        np.concatenate([fit_s.dr_move_en_km, more_s.dr_move_en_km]),
+        np.concatenate([fit_s.from_sog, more_s.from_sog]),
     )
     return both, states
 
@@ -1152,6 +1193,10 @@ def run_gated_training(
     if preset.reverse_voyages and len(fit) and not traffic_map:
         fit, fit_s = with_reversed_voyages(ds.points, fit, fit_s, preset)
         split_info["reversed_fit_windows"] = len(fit) - len(prepared.fit)
+    if preset.speed_warp > 1.0 and len(fit) and not traffic_map:
+        before = len(fit)
+        fit, fit_s = with_warped_voyages(ds.points, fit, fit_s, preset)
+        split_info["warped_fit_windows"] = len(fit) - before
     gated = ablated(preset.gated, ablate)
     gated = dataclasses.replace(
         gated, in_channels=feature.channels, grid_n=feature.grid_n, span_km=feature.span_km

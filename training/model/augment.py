@@ -165,3 +165,77 @@ def reversed_points(points: pl.DataFrame, voyage_idx: npt.ArrayLike) -> pl.DataF
     if "voyage_id" in out.columns:
         out = out.with_columns(pl.col("voyage_id") + "/reversed")
     return out.sort(["voyage_idx", "t_s"])
+
+
+#: Added to a voyage's index for its speed-warped copy (:func:`warped_points`); below
+#: :data:`REVERSED_VOYAGE_OFFSET`, so a voyage, its reversed and its warped copies never collide.
+WARPED_VOYAGE_OFFSET = 1 << 28
+
+
+def warp_factors(voyage_idx: npt.ArrayLike, max_factor: float, seed: int) -> FloatArray:
+    """One speed factor per voyage of ``voyage_idx``, log-uniform in ``[1 / max_factor,
+    max_factor]``, drawn with ``seed`` (the same voyages and seed give the same factors)."""
+    assert max_factor >= 1.0, f"max_factor must be >= 1, got {max_factor}"
+    n = np.asarray(voyage_idx).size
+    log_f = np.log(max_factor)
+    return np.asarray(np.exp(np.random.default_rng(seed).uniform(-log_f, log_f, n)), np.float64)
+
+
+def warped_points(
+    points: pl.DataFrame, voyage_idx: npt.ArrayLike, factors: npt.ArrayLike
+) -> pl.DataFrame:
+    """The per-minute points of the voyages ``voyage_idx`` sailed ``factors`` (one per voyage)
+    times as fast along the same path: minute ``m`` of a copy is its voyage's position at
+    ``factor * m`` minutes (linear between the per-minute points), a reported SOG scales by the
+    factor and COG is kept. Every turn, stop and lane stays where it was; only the timing
+    changes, so the model sees the same geometry at the speeds of other waters (harbour craft,
+    coasters, fast ferries). A copy is its voyage's index ``+ WARPED_VOYAGE_OFFSET``; a copy
+    shorter than a window yields none. For training windows only."""
+    import polars as pl
+
+    from service.core.resample import interp_track
+
+    ids = np.asarray(voyage_idx, np.int64).ravel()
+    fac = np.broadcast_to(np.asarray(factors, np.float64), ids.shape)
+    assert (fac > 0.0).all(), "speed factors must be positive"
+    factor_of = dict(zip(ids.tolist(), fac.tolist(), strict=True))
+    cols: list[str] = ["voyage_idx", "mmsi", "t_s", "lat", "lon"]
+    extra: list[str] = [c for c in ("sog_kn", "cog_deg") if c in points.columns]
+    sel = (
+        points.filter(pl.col("voyage_idx").is_in(ids.tolist()))
+        .select(cols + extra)
+        .sort(["voyage_idx", "t_s"])
+    )
+    voy = sel.get_column("voyage_idx").cast(pl.Int64).to_numpy()
+    t = sel.get_column("t_s").cast(pl.Int64).to_numpy()
+    lat = sel.get_column("lat").to_numpy()
+    lon = sel.get_column("lon").to_numpy()
+    mmsi = sel.get_column("mmsi").cast(pl.Int64).to_numpy()
+    sog = sel.get_column("sog_kn").to_numpy() if "sog_kn" in extra else None
+    cog = sel.get_column("cog_deg").to_numpy() if "cog_deg" in extra else None
+    first = np.concatenate(([True], voy[1:] != voy[:-1])) if voy.size else np.zeros(0, bool)
+    starts = np.flatnonzero(first).astype(np.int64)
+    stops = np.append(starts[1:], voy.size).astype(np.int64)
+    parts: dict[str, list[npt.NDArray[np.generic]]] = {c: [] for c in cols + extra}
+    for a, b in zip(starts, stops, strict=True):
+        factor = factor_of[int(voy[a])]
+        t0 = int(t[a])
+        minutes = int((t[b - 1] - t0) // (60.0 * factor)) + 1
+        t_new = t0 + 60 * np.arange(minutes, dtype=np.int64)
+        src = t0 + factor * (t_new - t0).astype(np.float64)
+        w_lat, w_lon = interp_track(t[a:b].astype(np.float64), lat[a:b], lon[a:b], src)
+        near = a + np.minimum(np.searchsorted(t[a:b], src), b - a - 1)
+        parts["voyage_idx"].append(np.full(minutes, voy[a] + WARPED_VOYAGE_OFFSET))
+        parts["mmsi"].append(np.full(minutes, mmsi[a]))
+        parts["t_s"].append(t_new)
+        parts["lat"].append(w_lat)
+        parts["lon"].append(w_lon)
+        if sog is not None:
+            parts["sog_kn"].append(sog[near] * factor)
+        if cog is not None:
+            parts["cog_deg"].append(cog[near])
+    data = {c: (np.concatenate(v) if v else np.zeros(0)) for c, v in parts.items()}
+    out = pl.DataFrame(data).with_columns(
+        pl.col(c).cast(points.schema[c]) for c in ("voyage_idx", "mmsi", "t_s")
+    )
+    return out.sort(["voyage_idx", "t_s"])

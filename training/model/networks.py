@@ -333,6 +333,10 @@ class GatedConfig:
     """State columns held at zero (the ablation of an input; also in the exported graph)."""
     ablate_rasters: bool = False
     """Hold the rasters at zero (the ablation of the CNN's input)."""
+    raster_dropout: float = 0.0
+    """Share of the training samples whose rasters are held at zero (modality dropout: the
+    network learns to forecast from the state alone and to use the rasters where they add
+    something). Training only; the served graph always reads the rasters."""
 
     def raster_config(self) -> NetworkConfig:
         """The paper's C1/C2/F1 backbone sizes for the rasters."""
@@ -408,6 +412,9 @@ class StateEncoder(nn.Module):
         """``[B, fuse_hidden]`` features."""
         smask: torch.Tensor = self.state_mask  # type: ignore[assignment]
         rmask: torch.Tensor = self.raster_mask  # type: ignore[assignment]
+        if self.training and self.config.raster_dropout > 0.0:
+            keep = torch.rand(maps.shape[0], 1, 1, 1, device=maps.device)
+            rmask = rmask * (keep >= self.config.raster_dropout).to(maps.dtype)
         h_map = self.backbone(maps * rmask)
         h_state = self.state_mlp(state * smask)
         out: torch.Tensor = self.fuse(self.drop(torch.cat([h_map, h_state], dim=1)))
