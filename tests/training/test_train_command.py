@@ -86,3 +86,7 @@ def test_override_options_change_only_what_is_given() -> None:
     assert changed.network["straightness_power"] == 4.0
     assert changed.correction_scale == 0.5 and changed.ppo.anchor_coef == 0.0
     assert changed.network["prior_gate"] == full.network["prior_gate"]
+    assert apply_overrides(full, parser.parse_args(["--speed-warp", "1.3"])).speed_warp == 1.3
+    assert apply_overrides(full, parser.parse_args(["--speed-warp", "0"])).speed_warp == 0.0
+    with pytest.raises(SystemExit, match="--speed-warp must be 0"):
+        apply_overrides(full, parser.parse_args(["--speed-warp", "0.8"]))

@@ -195,6 +195,9 @@ class Preset:
     """Above 1: add a copy of every fit voyage sailed at another speed along the same path, one
     factor per voyage log-uniform in ``[1 / speed_warp, speed_warp]``
     (:func:`training.model.augment.warped_points`; validation and test stay as recorded)."""
+    speed_warp_replace: bool = False
+    """With ``speed_warp``: train on the warped copies instead of the recorded fit voyages (as
+    many windows as before, so the same time), not on both."""
 
 
 def make_preset(name: str) -> Preset:
@@ -409,6 +412,13 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--balance-sources", action="store_true", help="oversample fit windows per source file"
     )
+    parser.add_argument(
+        "--speed-warp",
+        type=float,
+        default=None,
+        metavar="F",
+        help="train on the fit voyages sailed at speeds 1/F..F (Preset.speed_warp; 0: off)",
+    )
 
 
 def with_inputs(preset: Preset, inputs: str) -> Preset:
@@ -437,8 +447,16 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> Preset:
         ppo = dataclasses.replace(ppo, anchor_coef=args.anchor_coef)
     scale = preset.correction_scale if args.correction_scale is None else args.correction_scale
     balance = preset.balance_sources or args.balance_sources
+    warp = preset.speed_warp if args.speed_warp is None else args.speed_warp
+    if warp != 0.0 and warp <= 1.0:
+        raise SystemExit(f"vts train: --speed-warp must be 0 (off) or above 1, got {warp}")
     return dataclasses.replace(
-        preset, network=network, ppo=ppo, correction_scale=scale, balance_sources=balance
+        preset,
+        network=network,
+        ppo=ppo,
+        correction_scale=scale,
+        balance_sources=balance,
+        speed_warp=warp,
     )
 
 
@@ -1098,7 +1116,9 @@ def with_warped_voyages(
         ok: npt.NDArray[np.bool_] = ~np.any(np.nan_to_num(hop, nan=0.0) > MAX_STEP_KM, axis=1)
         return ok
 
-    return with_extra_voyages(extra, fit, fit_s, preset, keep=plausible)
+    return with_extra_voyages(
+        extra, fit, fit_s, preset, keep=plausible, replace=preset.speed_warp_replace
+    )
 
 
 def with_extra_voyages(
@@ -1107,9 +1127,12 @@ def with_extra_voyages(
     fit_s: StateBatch,
     preset: Preset,
     keep: Callable[[Windows], npt.NDArray[np.bool_]] | None = None,
+    replace: bool = False,
 ) -> tuple[Windows, StateBatch]:
     """``fit`` and its states followed by the windows (``keep``: those it accepts) and states of
-    the per-minute ``extra_points`` (augmented copies of fit voyages)."""
+    the per-minute ``extra_points`` (augmented copies of fit voyages); ``replace``: the copies'
+    windows instead of ``fit``, at most as many as ``fit`` holds (drawn with the seed), so the
+    training costs what it did."""
     from training.model.augment import concat_windows, offset_windows
     from training.model.gated import window_states
 
@@ -1118,7 +1141,12 @@ def with_extra_voyages(
         more = more.subset(keep(more))
     if len(more) == 0:
         return fit, fit_s
+    if replace and len(more) > len(fit):
+        pick = np.random.default_rng(preset.seed).choice(len(more), len(fit), replace=False)
+        more = more.subset(np.sort(pick))
     more_s = window_states(extra_points, more, preset.feature)
+    if replace:
+        return more, more_s
     both = concat_windows([fit, more])
     states = StateBatch(
         np.concatenate([fit_s.values, more_s.values]),
@@ -1196,7 +1224,9 @@ def run_gated_training(
     if preset.speed_warp > 1.0 and len(fit) and not traffic_map:
         before = len(fit)
         fit, fit_s = with_warped_voyages(ds.points, fit, fit_s, preset)
-        split_info["warped_fit_windows"] = len(fit) - before
+        split_info["warped_fit_windows"] = (
+            len(fit) if preset.speed_warp_replace else len(fit) - before
+        )
     gated = ablated(preset.gated, ablate)
     gated = dataclasses.replace(
         gated, in_channels=feature.channels, grid_n=feature.grid_n, span_km=feature.span_km
