@@ -84,6 +84,17 @@ def _export(actor: GatedActor | EnsembleActor, path: Path, **kw: object) -> Mode
 
 
 @pytest.mark.parametrize("combine", ["median", "mean"])
+def same_network(logged: dict[str, object], card: dict[str, object]) -> bool:
+    """A fine-tuned run's GatedConfig is the starting model's: every field the model's card
+    names is the same, and a field added to GatedConfig after that model was exported (absent
+    from its card) holds its default."""
+    defaults = dataclasses.asdict(GatedConfig())
+    newer = {k: v for k, v in logged.items() if k not in card}
+    return {k: logged.get(k) for k in card} == card and all(
+        json.loads(json.dumps(defaults[k])) == v for k, v in newer.items()
+    )
+
+
 def test_ensemble_onnx_is_the_median_or_mean_of_the_members_pytorch_moves(
     tmp_path: Path, combine: str
 ) -> None:
@@ -441,7 +452,7 @@ def test_vts_train_init_fine_tunes_an_exported_ensemble(
     for i in (0, 1):
         member = json.loads((out / f"member-{i}" / "train_log.json").read_text())
         assert member["init_from"] == str(init)
-        assert member["gated_config"] == start.card.training["network_config"]
+        assert same_network(member["gated_config"], start.card.training["network_config"])
         curve = member["supervised"]["curve"]
         assert member["supervised"]["val_score_km"] <= curve[0]["val_score_km"]
         kept = member["supervised"]["val_score_km"] == curve[0]["val_score_km"]
@@ -475,7 +486,7 @@ def test_the_readme_retraining_recipe_fine_tunes_the_shipped_model(tmp_path: Pat
     assert log["init_from"] == str(shipped)
     assert log["test"]["shipped_generic"]["version"] == generic.version
     assert all(np.isfinite(log["retraining_vs_shipped_generic"]))
-    assert log["gated_config"] == generic.card.training["network_config"]
+    assert same_network(log["gated_config"], generic.card.training["network_config"])
     mine = _export_cli(tmp_path / "model", out)
     assert mine.card.ensemble is not None and len(mine.card.ensemble.members) == 3
     assert mine.version != generic.version

@@ -327,6 +327,8 @@ def test_warped_voyages_sail_the_same_path_at_another_speed() -> None:
     f = warp_factors(np.arange(200), 1.6, seed=3)
     assert ((f >= 1 / 1.6) & (f <= 1.6)).all() and (f < 1).any() and (f > 1).any()
     np.testing.assert_array_equal(f, warp_factors(np.arange(200), 1.6, seed=3))
+    slower = warp_factors(np.arange(200), 1.6, seed=3, slower_only=True)
+    assert ((slower >= 1 / 1.6) & (slower <= 1.0)).all()
 
 
 def test_raster_dropout_zeroes_some_samples_rasters_in_training_only() -> None:

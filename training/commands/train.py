@@ -195,6 +195,8 @@ class Preset:
     """Above 1: add a copy of every fit voyage sailed at another speed along the same path, one
     factor per voyage log-uniform in ``[1 / speed_warp, speed_warp]``
     (:func:`training.model.augment.warped_points`; validation and test stay as recorded)."""
+    speed_warp_slower: bool = False
+    """With ``speed_warp``: factors in ``[1 / speed_warp, 1]`` only (the voyages slowed down)."""
     speed_warp_replace: bool = False
     """With ``speed_warp``: train on the warped copies instead of the recorded fit voyages (as
     many windows as before, so the same time), not on both."""
@@ -1108,7 +1110,9 @@ def with_warped_voyages(
     from training.model.augment import warp_factors, warped_points
 
     voyages = np.unique(fit.voyage_idx)
-    factors = warp_factors(voyages, preset.speed_warp, preset.seed)
+    factors = warp_factors(
+        voyages, preset.speed_warp, preset.seed, slower_only=preset.speed_warp_slower
+    )
     extra = warped_points(points, voyages, factors)
 
     def plausible(w: Windows) -> npt.NDArray[np.bool_]:
@@ -1218,6 +1222,8 @@ def run_gated_training(
     fit_s, val_s, test_s = prepared.fit_s, prepared.val_s, prepared.test_s
     if shared:
         split_info["validation_seed"] = prepared.split_seed
+    if (preset.reverse_voyages or preset.speed_warp > 1.0) and traffic_map:
+        _log("reversed and speed-warped voyages are not added with a traffic map (recorded only)")
     if preset.reverse_voyages and len(fit) and not traffic_map:
         fit, fit_s = with_reversed_voyages(ds.points, fit, fit_s, preset)
         split_info["reversed_fit_windows"] = len(fit) - len(prepared.fit)

@@ -122,6 +122,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--reverse-voyages", action="store_true")
     parser.add_argument("--speed-warp", type=float, default=None, metavar="MAX_FACTOR")
     parser.add_argument("--speed-warp-replace", action="store_true")
+    parser.add_argument("--speed-warp-slower", action="store_true")
     parser.add_argument(
         "--gated",
         action="append",
@@ -143,6 +144,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset = dataclasses.replace(preset, reverse_voyages=True)
     if ns.speed_warp is not None:
         preset = dataclasses.replace(preset, speed_warp=ns.speed_warp)
+    if ns.speed_warp_slower:
+        preset = dataclasses.replace(preset, speed_warp_slower=True)
     if ns.speed_warp_replace:
         preset = dataclasses.replace(preset, speed_warp_replace=True)
     if ns.thin_reports is not None:

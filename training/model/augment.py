@@ -172,13 +172,17 @@ def reversed_points(points: pl.DataFrame, voyage_idx: npt.ArrayLike) -> pl.DataF
 WARPED_VOYAGE_OFFSET = 1 << 28
 
 
-def warp_factors(voyage_idx: npt.ArrayLike, max_factor: float, seed: int) -> FloatArray:
+def warp_factors(
+    voyage_idx: npt.ArrayLike, max_factor: float, seed: int, *, slower_only: bool = False
+) -> FloatArray:
     """One speed factor per voyage of ``voyage_idx``, log-uniform in ``[1 / max_factor,
-    max_factor]``, drawn with ``seed`` (the same voyages and seed give the same factors)."""
+    max_factor]`` (``slower_only``: in ``[1 / max_factor, 1]``), drawn with ``seed`` (the same
+    voyages and seed give the same factors)."""
     assert max_factor >= 1.0, f"max_factor must be >= 1, got {max_factor}"
     n = np.asarray(voyage_idx).size
     log_f = np.log(max_factor)
-    return np.asarray(np.exp(np.random.default_rng(seed).uniform(-log_f, log_f, n)), np.float64)
+    hi = 0.0 if slower_only else log_f
+    return np.asarray(np.exp(np.random.default_rng(seed).uniform(-log_f, hi, n)), np.float64)
 
 
 def warped_points(
