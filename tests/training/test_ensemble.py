@@ -83,7 +83,6 @@ def _export(actor: GatedActor | EnsembleActor, path: Path, **kw: object) -> Mode
     )
 
 
-@pytest.mark.parametrize("combine", ["median", "mean"])
 def same_network(logged: dict[str, object], card: dict[str, object]) -> bool:
     """A fine-tuned run's GatedConfig is the starting model's: every field the model's card
     names is the same, and a field added to GatedConfig after that model was exported (absent
@@ -95,6 +94,7 @@ def same_network(logged: dict[str, object], card: dict[str, object]) -> bool:
     )
 
 
+@pytest.mark.parametrize("combine", ["median", "mean"])
 def test_ensemble_onnx_is_the_median_or_mean_of_the_members_pytorch_moves(
     tmp_path: Path, combine: str
 ) -> None:
