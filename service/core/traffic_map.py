@@ -130,21 +130,30 @@ class _TileTable:
     Each tile of ``TILE`` x ``TILE`` cells is stored with an apron of its right and upper
     neighbours' cells (``APRON`` = ``TILE + 1`` per side), so the four corners of a bilinear sample
     share one slot: rows ``r``, ``r + 1``, ``r + APRON``, ``r + APRON + 1``. Tiles that hold no
-    traffic but whose apron does get a slot too. The grid keeps an empty margin of at least one
-    cell on every side at every level, and the table holds one more empty column and row below
-    the level's box (its cell ``(ix, iy)`` is table cell ``(ix + 1, iy + 1)``), so an index
-    clipped onto the table's edge reads zeros at all four corners of its sample: no mask is
-    needed for positions outside the map. (Without the extra row, a sample just below the box,
-    cell -1, clipped to cell 0 would read its upper neighbour from cell 1, one row off.)
+    traffic but whose apron does get a slot too. The table holds :attr:`pad` empty columns and
+    rows below the level's box (level cell ``(ix, iy)`` is table cell ``(ix + pad, iy + pad)``)
+    and indices are clipped to ``[-pad, width - 1]``, so a sample anywhere below or left of the
+    box reads the empty rows wherever its true corners are outside, and the box's own cell 0
+    where a corner is inside. Above and right the grid itself keeps an empty margin of at least
+    one cell at every level (:meth:`TrafficMap._make_grid`), so an index clipped onto the last
+    cell reads zeros. No mask is needed for positions outside the map. Below and left that
+    margin can vanish at the top level (the box's edge is exactly one top cell below the lowest
+    point, which floating point may put in cell 0), hence the table's own empty rows: with one,
+    or none (``pad`` 0, the lookup before 2026-12-17), a sample below the box read its
+    upper corner one row off.
     """
 
+    pad: int = 2
+    """Empty table columns and rows below and left of the level's box."""
+
     def __init__(self, level: _Level) -> None:
-        self.width = level.width + 1
-        self.height = level.height + 1
+        pad = self.pad
+        self.width = level.width + pad
+        self.height = level.height + pad
         self.tiles_x = -(-self.width // TILE)
         self.tiles_y = -(-self.height // TILE)
-        ix = level.keys % level.width + 1
-        iy = level.keys // level.width + 1
+        ix = level.keys % level.width + pad
+        iy = level.keys // level.width + pad
         # Every cell lands in its own tile and in the aprons of the tiles left, below and
         # below-left of it when it sits on their shared edge.
         tx, ty, lx, ly = ix // TILE, iy // TILE, ix % TILE, iy % TILE
@@ -171,10 +180,10 @@ class _TileTable:
 
     def row_index(self, ix: npt.NDArray[np.int32], iy: npt.NDArray[np.int32]) -> npt.NDArray[Any]:
         """Rows of :attr:`values` of integer cells (any shape); neighbours at +1 and +APRON."""
-        # np.minimum/np.maximum, not np.clip: np.clip costs ~20 us of Python per call. The +1
-        # is the table's empty row and column below the box; -1 there stays inside the table.
-        ixc = np.minimum(np.maximum(ix, -1), self.width - 2) + 1
-        iyc = np.minimum(np.maximum(iy, -1), self.height - 2) + 1
+        # np.minimum/np.maximum, not np.clip: np.clip costs ~20 us of Python per call.
+        pad = self.pad
+        ixc = np.minimum(np.maximum(ix, -pad), self.width - 1 - pad) + pad
+        iyc = np.minimum(np.maximum(iy, -pad), self.height - 1 - pad) + pad
         slot = self.slot[(iyc // TILE) * self.tiles_x + ixc // TILE]
         rows: npt.NDArray[Any] = slot * (APRON * APRON) + (iyc % TILE) * APRON + ixc % TILE
         return rows

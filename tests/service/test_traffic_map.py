@@ -268,7 +268,7 @@ def _reference_patch(
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000), bearing=st.floats(0.0, 360.0))
-@example(seed=676, bearing=128.27)  # a sample just below level 2's box (read one row off once)
+@example(seed=676, bearing=128.27)  # a sample below level 2's box read one row off (a5bea35)
 def test_tiled_lookup_equals_a_dense_reference(seed: int, bearing: float) -> None:
     """Scattered traffic: tile edges and aprons give what a dense level array gives."""
     rng = np.random.default_rng(seed)
@@ -277,8 +277,8 @@ def test_tiled_lookup_equals_a_dense_reference(seed: int, bearing: float) -> Non
     ve, vn = rng.normal(0.0, 10.0, (2, e.size))
     tmap = TrafficMap.build(lat, lon, ve, vn)
     h = heading_of(bearing)[0]
-    vlat, vlon = from_local_km(50.0, 5.0, *rng.uniform(-10.0, 10.0, 2))
-    for k in (0, 1, 2):
+    vlat, vlon = from_local_km(50.0, 5.0, *rng.uniform(-25.0, 25.0, 2))  # to the box's edges
+    for k in (0, 1, 2, 3):
         got = tmap.patch([vlat], [vlon], h[None], grid_n=N, span_km=SPAN_KM, level=k)[0]
         ref = _reference_patch(tmap, float(vlat), float(vlon), h, k)
         np.testing.assert_allclose(got[DENSITY], ref[..., 0], atol=1e-4)
