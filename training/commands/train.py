@@ -1233,6 +1233,11 @@ def run_gated_training(
         split_info["warped_fit_windows"] = (
             len(fit) if preset.speed_warp_replace else len(fit) - before
         )
+        split_info["speed_warp"] = {
+            "max_factor": preset.speed_warp,
+            "slower_only": preset.speed_warp_slower,
+            "replace": preset.speed_warp_replace,
+        }
     gated = ablated(preset.gated, ablate)
     gated = dataclasses.replace(
         gated, in_channels=feature.channels, grid_n=feature.grid_n, span_km=feature.span_km
