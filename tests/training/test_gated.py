@@ -270,14 +270,15 @@ def test_thinned_fine_tracks_are_what_the_service_builds_from_sparser_reports() 
     np.testing.assert_allclose(same, straight, atol=1e-9)
 
 
-def test_reversed_voyages_sail_the_same_points_backwards_on_whole_minutes() -> None:
-    from training.model.augment import REVERSED_VOYAGE_OFFSET, reversed_points
-
+def _northbound_voyage() -> tuple[np.ndarray, pl.DataFrame, pl.DataFrame]:
+    """13 h of per-minute points of voyage 7 sailing north at 10 kn (reported SOG/COG), and the
+    same points as voyage 8 (which an augmentation of voyage 7 must leave alone)."""
     t = np.arange(0, 13 * 3600 + 1, 60, dtype=np.int64) + 1_593_475_200
     points = pl.DataFrame(
         {
             "voyage_idx": np.full(t.size, 7, np.int32),
             "voyage_id": ["f/7"] * t.size,
+            "mmsi": np.full(t.size, 366_000_001, np.int64),
             "t_s": t,
             "lat": 40.0 + np.arange(t.size) * 1e-3,
             "lon": np.full(t.size, -70.0),
@@ -285,7 +286,13 @@ def test_reversed_voyages_sail_the_same_points_backwards_on_whole_minutes() -> N
             "cog_deg": np.full(t.size, 10.0),
         }
     )
-    other = points.with_columns(pl.lit(8, pl.Int32).alias("voyage_idx"))
+    return t, points, points.with_columns(pl.lit(8, pl.Int32).alias("voyage_idx"))
+
+
+def test_reversed_voyages_sail_the_same_points_backwards_on_whole_minutes() -> None:
+    from training.model.augment import REVERSED_VOYAGE_OFFSET, reversed_points
+
+    t, points, other = _northbound_voyage()
     rev = reversed_points(pl.concat([points, other]), [7])
     assert rev.height == points.height and rev["voyage_idx"].unique().to_list() == [
         7 + REVERSED_VOYAGE_OFFSET
@@ -301,19 +308,7 @@ def test_warped_voyages_sail_the_same_path_at_another_speed() -> None:
     per-minute track), SOG doubles, COG stays; factors come per voyage, reproducibly."""
     from training.model.augment import WARPED_VOYAGE_OFFSET, warp_factors, warped_points
 
-    t = np.arange(0, 13 * 3600 + 1, 60, dtype=np.int64) + 1_593_475_200
-    points = pl.DataFrame(
-        {
-            "voyage_idx": np.full(t.size, 7, np.int32),
-            "mmsi": np.full(t.size, 366_000_001, np.int64),
-            "t_s": t,
-            "lat": 40.0 + np.arange(t.size) * 1e-3,
-            "lon": np.full(t.size, -70.0),
-            "sog_kn": np.full(t.size, 10.0),
-            "cog_deg": np.full(t.size, 10.0),
-        }
-    )
-    other = points.with_columns(pl.lit(8, pl.Int32).alias("voyage_idx"))
+    t, points, other = _northbound_voyage()
     fast = warped_points(pl.concat([points, other]), [7], [2.0])
     assert fast["voyage_idx"].unique().to_list() == [7 + WARPED_VOYAGE_OFFSET]
     assert fast["voyage_idx"].dtype == pl.Int32 and fast.height == (t.size - 1) // 2 + 1

@@ -143,6 +143,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if ns.reverse_voyages:
         preset = dataclasses.replace(preset, reverse_voyages=True)
     if ns.speed_warp is not None:
+        if ns.speed_warp != 0.0 and ns.speed_warp <= 1.0:
+            raise SystemExit(
+                f"rotation_train: --speed-warp must be 0 or above 1, got {ns.speed_warp}"
+            )
         preset = dataclasses.replace(preset, speed_warp=ns.speed_warp)
     if ns.speed_warp_slower:
         preset = dataclasses.replace(preset, speed_warp_slower=True)
