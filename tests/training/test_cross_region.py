@@ -164,6 +164,28 @@ def test_best_prior_and_verdict() -> None:
     assert not verdict([1.2, 0.5, 0.5, 0.5], [1, 1, 1, 1], [2, 2, 2, 2], 1.15)["bar_met"]
 
 
+def test_the_gate_is_compared_over_its_seeds_and_against_its_best_seed() -> None:
+    from training.evaluation.cross_region import GATE, gate_name, gate_summary
+
+    assert gate_name(0) == GATE and gate_name(3) == f"{GATE} seed 3"
+    rmse = {
+        "stay-put": [2.0, 4.0, 6.0, 8.0],
+        GATE: [1.0, 2.0, 3.0, 4.0],
+        gate_name(3): [3.0, 4.0, 5.0, 6.0],
+        "CNN-PPO seed 0": [1.5, 2.5, 3.5, 4.5],
+    }
+    gate = gate_summary(rmse, [2.0, 4.0, 6.0, 8.0])
+    assert gate is not None and gate["seeds"] == [0, 3]
+    assert gate["rmse_km_mean"] == [2.0, 3.0, 4.0, 5.0]
+    assert gate["rmse_km_min"] == [1.0, 2.0, 3.0, 4.0]
+    assert gate["ratio_mean"] == [1.0, 0.75, 4.0 / 6.0, 5.0 / 8.0]
+    v = verdict([0.9] * 4, rmse["CNN-PPO seed 0"], gate["rmse_km_mean"], 1.0, gate["rmse_km_min"])
+    # Below the mean of the gate's seeds, not below its best seed.
+    assert v["below_prior_gate"] and not v["below_best_gate_seed"]
+    assert "below_best_gate_seed" not in verdict([0.9] * 4, [1] * 4, [2] * 4, 1.0)
+    assert gate_summary({"stay-put": [1.0] * 4}, [1.0] * 4) is None
+
+
 def test_model_forecasts_are_cached_by_the_model_file_and_the_judged_samples(
     tmp_path, monkeypatch
 ) -> None:

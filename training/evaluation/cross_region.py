@@ -302,14 +302,24 @@ def judged_samples(path: Path, split: RotationSplit, report_interval_s: int = 0)
 TRAIN_OFFSETS_MIN = (0, 15, 30, 45)
 
 
+def gate_name(seed: int) -> str:
+    """The prior gate's row at ``seed`` (seed 0 keeps the plain name :data:`GATE`)."""
+    return GATE if seed == 0 else f"{GATE} seed {seed}"
+
+
 def fit_baselines(
-    rot_dir: Path, judged: Judged, log: Callable[[str], None] = _log
+    rot_dir: Path,
+    judged: Judged,
+    log: Callable[[str], None] = _log,
+    gate_seeds: Sequence[int] = (0,),
 ) -> dict[str, dict[str, Any]]:
     """Stay-put, constant velocity, dead reckoning (current velocity), Kalman and the prior gate
-    fitted on the rotation's training part; ``{name: {"lat", "lon", "fit_seconds", "info"}}``."""
+    (one fit per seed of ``gate_seeds``: its initial weights and validation voyages, named by
+    :func:`gate_name`) fitted on the rotation's training part;
+    ``{name: {"lat", "lon", "fit_seconds", "info"}}``."""
     from training.baselines.kalman import KalmanCV
     from training.baselines.kinematic import ConstantVelocity, StayPut
-    from training.baselines.prior_gate import DeadReckoningFixes, PriorGate
+    from training.baselines.prior_gate import DeadReckoningFixes, PriorGate, PriorGateConfig
     from training.data.dataset import Windows, load_dataset, make_windows
     from training.evaluation.comparison import FitCache, MethodSpec, run_method
 
@@ -334,14 +344,17 @@ def fit_baselines(
             "KalmanCV",
             modules=(*common, "training.baselines.kalman", "training.baselines.tuning"),
         ),
-        MethodSpec(
-            GATE,
-            PriorGate,
-            "PriorGate-default",
-            modules=(*common, "training.baselines.prior_gate"),
-            uses_leads=True,
-        ),
     ]
+    for seed in dict.fromkeys(gate_seeds):
+        specs.append(
+            MethodSpec(
+                gate_name(seed),
+                functools.partial(PriorGate, PriorGateConfig(seed=seed), gate_name(seed)),
+                "PriorGate-default" if seed == 0 else f"PriorGate-seed{seed}",
+                modules=(*common, "training.baselines.prior_gate"),
+                uses_leads=True,
+            )
+        )
     cache = FitCache(rot_dir / "fit-cache")
     out: dict[str, dict[str, Any]] = {}
     for spec in specs:
@@ -474,18 +487,44 @@ def verdict(
     model_rmse: Sequence[float],
     gate_rmse: Sequence[float],
     bar: float,
+    gate_best_rmse: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """Issue 8's checks for one rotation: the bar (``ratio <= bar`` at every horizon), below
-    the prior gate at every horizon, and the goal (``ratio <= 0.80`` at every horizon)."""
+    the prior gate at every horizon (``gate_rmse``: its mean over seeds where it was fitted at
+    several), and the goal (``ratio <= 0.80`` at every horizon); ``gate_best_rmse``: the gate's
+    best seed per horizon, for the stricter check beside it."""
     bar_met = all(r <= bar + 1e-12 for r in model_ratio)
     below_gate = all(m < g for m, g in zip(model_rmse, gate_rmse, strict=True))
     goal_met = all(r <= GOAL + 1e-12 for r in model_ratio)
-    return {
+    out = {
         "bar": bar,
         "bar_met": bar_met,
         "below_prior_gate": below_gate,
         "goal": GOAL,
         "goal_met": goal_met,
+    }
+    if gate_best_rmse is not None:
+        out["below_best_gate_seed"] = all(
+            m < g for m, g in zip(model_rmse, gate_best_rmse, strict=True)
+        )
+    return out
+
+
+def gate_summary(rmse_km: dict[str, list[float]], best: Sequence[float]) -> dict[str, Any] | None:
+    """The prior gate over its seeds (the rows :func:`gate_name` names): mean, best and worst
+    RMSE per horizon, and the mean's ratio to the best prior; None without a gate."""
+    names = [n for n in rmse_km if n == GATE or n.startswith(f"{GATE} seed ")]
+    if not names:
+        return None
+    arr = np.array([rmse_km[n] for n in names])
+    mean = arr.mean(axis=0)
+    return {
+        "rows": names,
+        "seeds": [0 if n == GATE else int(n.rsplit(" ", 1)[1]) for n in names],
+        "rmse_km_mean": mean.tolist(),
+        "rmse_km_min": arr.min(axis=0).tolist(),
+        "rmse_km_max": arr.max(axis=0).tolist(),
+        "ratio_mean": (mean / np.asarray(best, np.float64)).tolist(),
     }
 
 
@@ -531,24 +570,36 @@ def summarise_rotation(
             "ratio_mean": (mean / np.array(best)).tolist(),
             "ratio_worst_seed": (arr.max(axis=0) / np.array(best)).tolist(),
         }
-        if GATE in rmse_km:
-            out["verdict"] = verdict(
-                out["cnn_ppo"]["ratio_mean"], mean.tolist(), rmse_km[GATE], rotation.bar
-            )
-            out["verdict_worst_seed"] = verdict(
-                out["cnn_ppo"]["ratio_worst_seed"],
-                arr.max(axis=0).tolist(),
-                rmse_km[GATE],
-                rotation.bar,
-            )
+    gate = gate_summary(rmse_km, best)
+    if gate is not None:
+        out["prior_gate"] = gate
+    if seed_rows and gate is not None:
+        out["verdict"] = verdict(
+            out["cnn_ppo"]["ratio_mean"],
+            out["cnn_ppo"]["rmse_km_mean"],
+            gate["rmse_km_mean"],
+            rotation.bar,
+            gate["rmse_km_min"],
+        )
+        out["verdict_worst_seed"] = verdict(
+            out["cnn_ppo"]["ratio_worst_seed"],
+            out["cnn_ppo"]["rmse_km_max"],
+            gate["rmse_km_mean"],
+            rotation.bar,
+            gate["rmse_km_min"],
+        )
     out["versus"] = _versus(samples, forecasts, [*seeds.values(), *extra_labels], best_names)
     out["extra_verdicts"] = {
-        label: verdict(ratio[label], rmse_km[label], rmse_km[GATE], rotation.bar)
+        label: verdict(
+            ratio[label], rmse_km[label], gate["rmse_km_mean"], rotation.bar, gate["rmse_km_min"]
+        )
         for label in extra_labels
-        if label in rmse_km and GATE in rmse_km
+        if label in rmse_km and gate is not None
     }
-    if GATE in rmse_km:
-        out["prior_gate_verdict"] = verdict(ratio[GATE], rmse_km[GATE], rmse_km[GATE], rotation.bar)
+    if gate is not None:
+        out["prior_gate_verdict"] = verdict(
+            gate["ratio_mean"], gate["rmse_km_mean"], gate["rmse_km_mean"], rotation.bar
+        )
     out["ablations"] = {arm: name for arm, name in ablations.items() if name in rmse_km}
     return out
 
@@ -631,15 +682,17 @@ def evaluate_rotation(
     test_fraction: float = TIME_TEST_FRACTION,
     seed_flag: str = "--seed",
     report_interval_s: int = 0,
+    gate_seeds: Sequence[int] = (0,),
 ) -> dict[str, Any]:
     """Everything for one rotation (resumable); its summary. ``report_interval_s``: the judged
-    replay feeds one raw report per that many seconds (0: every report; a root holds one)."""
+    replay feeds one raw report per that many seconds (0: every report; a root holds one);
+    ``gate_seeds``: the prior gate's seeds (:func:`fit_baselines`)."""
     rot_dir = root / rotation.name
     _log(f"rotation {rotation.name}")
     split = write_rotation_dataset(base, rotation, rot_dir / "dataset", test_fraction)
     judged = judged_samples(rot_dir / "judged.pkl", split, report_interval_s)
     _log(f"  judged: {len(judged.samples)} samples from {judged.stats.get('voyages')} voyages")
-    fitted = fit_baselines(rot_dir, judged)
+    fitted = fit_baselines(rot_dir, judged, gate_seeds=gate_seeds)
     train_info = fitted.pop("_train")
     forecasts: dict[str, dict[str, Any]] = {}
     judged_key = judged.samples.fingerprint()[:16]
@@ -753,7 +806,10 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
         "**Bar (issue 8):** at every horizon ratio <= 1.00 on the US-coastal and Virginia Beach "
         "rotations and the New York time split, <= 1.15 with New York held out, and RMSE below "
         "the prior gate trained on the same data on every rotation. **Goal:** ratio <= 0.80 "
-        "everywhere.",
+        "everywhere. Both learnt methods vary with their seed (initial weights and validation "
+        "voyages), so the gate is fitted at the CNN-PPO's seeds and their means are compared; "
+        "*below its best seed* is the stricter check against the gate's best seed at each "
+        "horizon.",
         "",
     ]
     lines += ["## Verdict", ""]
@@ -762,17 +818,20 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
         lines += [status, ""]
     lines += [
         "| rotation | samples | CNN-PPO ratio (mean of seeds) | bar | bar met | below prior gate "
-        "| goal (0.80) met | prior gate ratio |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "(mean of seeds) | below its best seed | goal (0.80) met | prior gate ratio (mean of "
+        "seeds) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for r in doc["rotations"]:
         v = r.get("verdict", {})
         cp = r.get("cnn_ppo", {})
+        gate = r.get("prior_gate") or {}
         lines.append(
             f"| {r['rotation']} | {r['n_samples']} | {_cells(cp.get('ratio_mean'))} "
             f"| {r['bar'] if 'bar' in r else v.get('bar')} | {_yes(v.get('bar_met'))} "
-            f"| {_yes(v.get('below_prior_gate'))} | {_yes(v.get('goal_met'))} "
-            f"| {_cells(r['ratio_to_best_prior'].get(GATE))} |"
+            f"| {_yes(v.get('below_prior_gate'))} | {_yes(v.get('below_best_gate_seed'))} "
+            f"| {_yes(v.get('goal_met'))} "
+            f"| {_cells(gate.get('ratio_mean', r['ratio_to_best_prior'].get(GATE)))} |"
         )
     extra_rows = [
         (r, label, v) for r in doc["rotations"] for label, v in r.get("extra_verdicts", {}).items()
@@ -780,14 +839,15 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
     if extra_rows:
         lines += [
             "",
-            "| rotation | model | ratio | bar met | below prior gate | goal (0.80) met |",
-            "| --- | --- | --- | --- | --- | --- |",
+            "| rotation | model | ratio | bar met | below prior gate (mean of seeds) "
+            "| below its best seed | goal (0.80) met |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
         ]
         for r, label, v in extra_rows:
             lines.append(
                 f"| {r['rotation']} | {label} | {_cells(r['ratio_to_best_prior'][label])} "
                 f"| {_yes(v['bar_met'])} | {_yes(v['below_prior_gate'])} "
-                f"| {_yes(v['goal_met'])} |"
+                f"| {_yes(v.get('below_best_gate_seed'))} | {_yes(v['goal_met'])} |"
             )
     lines += [""]
     for r in doc["rotations"]:
@@ -814,6 +874,15 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
                 f"sd {_cells(sd) if sd else 'n/a (one seed)'}, range "
                 f"{_cells(cp['rmse_km_min'])} to {_cells(cp['rmse_km_max'])}; worst seed's "
                 f"ratio {_cells(cp['ratio_worst_seed'])}.",
+            ]
+        gate = r.get("prior_gate")
+        if gate:
+            lines += [
+                "",
+                f"Prior gate over seeds {gate['seeds']} (the row `{GATE}` is seed 0, and the "
+                f"differences below are against it): mean "
+                f"{_cells(gate['rmse_km_mean'])} km (ratio {_cells(gate['ratio_mean'])}), range "
+                f"{_cells(gate['rmse_km_min'])} to {_cells(gate['rmse_km_max'])}.",
             ]
         for model, row in r.get("versus", {}).items():
             parts = []
@@ -909,6 +978,12 @@ def main(argv: Sequence[str] | None = None) -> None:
         help="NAME=PATH.onnx: also score this exported model on every rotation ({rotation} in "
         "PATH is replaced by the rotation's name)",
     )
+    parser.add_argument(
+        "--gate-seeds",
+        default=None,
+        help="the prior gate's seeds (default: those of --seeds, or 0 without any); the verdict "
+        "compares the CNN-PPO's mean over its seeds with the gate's mean over these",
+    )
     parser.add_argument("--rotations", default="", help="comma-separated subset of rotations")
     parser.add_argument("--test-fraction", type=float, default=TIME_TEST_FRACTION)
     parser.add_argument(
@@ -936,6 +1011,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         wanted = set(args.rotations.split(","))
         rotations = [r for r in rotations if r.name in wanted]
     seeds = [int(s) for s in args.seeds.split(",") if s != ""]
+    gate_seeds = (
+        [int(s) for s in args.gate_seeds.split(",") if s != ""]
+        if args.gate_seeds is not None
+        else seeds
+    ) or [0]
     ablations = [a for a in args.ablations.split(",") if a]
     extra = {}
     for item in args.model:
@@ -955,6 +1035,7 @@ def main(argv: Sequence[str] | None = None) -> None:
             test_fraction=args.test_fraction,
             seed_flag=args.seed_flag,
             report_interval_s=args.report_interval_s,
+            gate_seeds=gate_seeds,
         )
         summary["bar"] = rotation.bar
         summaries.append(summary)
