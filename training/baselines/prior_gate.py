@@ -106,21 +106,29 @@ def prior_positions_km(samples: SampleSet, steps: int, reported: bool = False) -
 
 
 class PriorGate:
-    """Per-horizon softmax blend of the three kinematic priors from 13 scalars."""
+    """Per-horizon softmax blend of the three kinematic priors from 13 scalars.
+
+    A variant with other priors or inputs (``benchmarks/bench_gate_variants.py``) overrides
+    :attr:`n_priors` / :meth:`prior_positions` and :attr:`n_features` / :meth:`features`.
+    """
 
     name = "prior gate"
     family = "neural"
     uses_leads = True
+    n_features: int = N_GATE_FEATURES
+    """Columns of :meth:`features`."""
+    n_priors: int = len(PRIORS)
+    """Priors of :meth:`prior_positions`."""
 
     def __init__(self, config: PriorGateConfig | None = None, name: str | None = None) -> None:
         self.config = config or PriorGateConfig()
         if name is not None:
             self.name = name
-        self.mean = np.zeros(N_GATE_FEATURES)
-        self.std = np.ones(N_GATE_FEATURES)
+        self.mean = np.zeros(self.n_features)
+        self.std = np.ones(self.n_features)
         rng = np.random.default_rng(self.config.seed)
-        h, k = self.config.hidden, self.config.steps * len(PRIORS)
-        self.w1 = rng.normal(0, 1 / np.sqrt(N_GATE_FEATURES), (N_GATE_FEATURES, h))
+        h, k = self.config.hidden, self.config.steps * self.n_priors
+        self.w1 = rng.normal(0, 1 / np.sqrt(self.n_features), (self.n_features, h))
         self.b1 = np.zeros(h)
         self.w2 = np.zeros((h, k))
         self.b2 = np.zeros(k)
@@ -132,10 +140,15 @@ class PriorGate:
         """``[S, steps, 3]`` softmax weights of the priors."""
         x = (np.asarray(features, np.float64) - self.mean) / self.std
         logits = np.tanh(x @ self.w1 + self.b1) @ self.w2 + self.b2
-        logits = logits.reshape(len(x), self.config.steps, len(PRIORS))
+        logits = logits.reshape(len(x), self.config.steps, self.n_priors)
         logits -= logits.max(axis=-1, keepdims=True)
         e = np.exp(logits)
         return np.asarray(e / e.sum(axis=-1, keepdims=True), np.float64)
+
+    def prior_positions(self, samples: SampleSet, steps: int) -> FloatArray:
+        """``[S, n_priors, steps, 2]`` (east, north) km of the priors at each origin
+        (:func:`prior_positions_km`)."""
+        return prior_positions_km(samples, steps, self.config.use_reported_course)
 
     def features(self, samples: SampleSet) -> FloatArray:
         """:func:`service.core.priors.gate_features` of the samples."""
@@ -161,7 +174,7 @@ class PriorGate:
     def predict_samples(self, samples: SampleSet, steps: int) -> tuple[FloatArray, FloatArray]:
         """``(lat, lon)`` ``[S, steps]`` of the blended priors."""
         assert steps <= self.config.steps, f"the gate has {self.config.steps} horizons"
-        priors = prior_positions_km(samples, steps, self.config.use_reported_course)
+        priors = self.prior_positions(samples, steps)
         w = self.weights(self.features(samples))[:, :steps, :]
         blend = np.einsum("shp,sphc->shc", w, priors)
         lat0 = np.repeat(samples.hist_lat[:, -1:], steps, axis=1)
@@ -185,7 +198,7 @@ class PriorGate:
         start = time.perf_counter()
         assert train.steps >= cfg.steps, "training samples need every horizon of the gate"
         feats = self.features(train)
-        priors = prior_positions_km(train, cfg.steps, cfg.use_reported_course)
+        priors = self.prior_positions(train, cfg.steps)
         truth = local_km(
             train.hist_lat[:, -1],
             train.hist_lon[:, -1],
@@ -206,12 +219,12 @@ class PriorGate:
         x = torch.tensor((feats - self.mean) / self.std, dtype=torch.float32)
         p = torch.tensor(priors, dtype=torch.float32)
         y = torch.tensor(truth, dtype=torch.float32)
-        prior_mse = ((p - y[:, None]) ** 2).sum(-1).mean(0)  # [3, steps]
+        prior_mse = ((p - y[:, None]) ** 2).sum(-1).mean(0)  # [n_priors, steps]
         scale = prior_mse[:, :].min(dim=0).values.clamp_min(1e-6)  # [steps]
 
         torch.manual_seed(cfg.seed)
-        hidden = torch.nn.Linear(N_GATE_FEATURES, cfg.hidden)
-        head = torch.nn.Linear(cfg.hidden, cfg.steps * len(PRIORS))
+        hidden = torch.nn.Linear(self.n_features, cfg.hidden)
+        head = torch.nn.Linear(cfg.hidden, cfg.steps * self.n_priors)
         net = torch.nn.Sequential(hidden, torch.nn.Tanh(), head)
         torch.nn.init.zeros_(head.weight)
         torch.nn.init.zeros_(head.bias)
@@ -220,7 +233,7 @@ class PriorGate:
         )
 
         def sq_err(idx: torch.Tensor) -> torch.Tensor:
-            logits = net(x[idx]).reshape(len(idx), cfg.steps, len(PRIORS))
+            logits = net(x[idx]).reshape(len(idx), cfg.steps, self.n_priors)
             w = torch.softmax(logits, dim=-1)
             blend = torch.einsum("shp,sphc->shc", w, p[idx])
             return ((blend - y[idx]) ** 2).sum(-1)  # [n, steps]

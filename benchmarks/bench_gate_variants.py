@@ -1,0 +1,299 @@
+"""Cheap screens for issue 8's out-of-region gap, in the prior gate, and where the CNN-PPO loses.
+
+    python benchmarks/bench_gate_variants.py --root var/rot --seeds 0,3,6 \\
+        --out reports/gate-variants
+
+Reads the rotations that ``python -m training.evaluation.cross_region --root ROOT`` built (each
+rotation's ``dataset/``, ``judged.pkl`` and, where trained, ``forecasts/cnn-ppo-seed-S.npz``); no
+test data is used for a choice. Two parts, printed and written to ``OUT.{md,json}``:
+
+1. **Gate variants.** The prior gate (:class:`training.baselines.prior_gate.PriorGate`, fitted
+   as ``cross_region`` fits it, on the rotation's training part with its own voyage-level early
+   stopping) against variants that add one idea each, every one fitted at each seed:
+
+   - a fourth prior, the mean velocity of the last 2 or 3 hours (``mean2``, ``mean3``), or the
+     velocity of the constant-velocity Kalman filter over the hourly history with the process
+     noise :class:`training.baselines.kalman.KalmanCV` tunes on the training windows
+     (``kalman``), each with its own back-test (started 1, 2 and 3 h before the origin) as three
+     more inputs: a smoothed velocity for craft whose last hour or last 15 minutes mislead;
+   - the path length of the last 10 h and 3 h (km/h along the track) as two more inputs
+     (``path``): activity, which straightness (chord / path) cannot tell from rest.
+
+   Score: mean over seeds of the judged RMSE per horizon, and its change against the gate.
+2. **Where the CNN-PPO loses to stay-put.** The judged forecasts split by the last hour's move
+   and the last 15 minutes' fix speed, RMSE of stay-put, constant velocity, the gate (seed 0) and
+   each CNN-PPO seed found.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service.core.ais import MAX_HORIZON_H  # noqa: E402
+from service.core.geodesy import FloatArray, from_local_km, haversine_km, to_local_km  # noqa: E402
+from service.core.priors import LOOKBACKS_H, fix_velocity  # noqa: E402
+from training.baselines.base import local_history_km  # noqa: E402
+from training.baselines.kalman import KalmanCV, kalman_cv_forecast_km  # noqa: E402
+from training.baselines.prior_gate import PriorGate, PriorGateConfig  # noqa: E402
+from training.data.dataset import Windows, load_dataset, make_windows  # noqa: E402
+from training.evaluation.comparison import SampleSet  # noqa: E402
+from training.evaluation.cross_region import TRAIN_OFFSETS_MIN, load_judged  # noqa: E402
+
+VARIANTS = ("gate", "mean2", "mean3", "kalman", "path")
+#: Motion classes of part 2: (name, last-hour move km range, 15-minute fix speed km/h range).
+CLASSES = (
+    ("under 1 km in the last hour, fixes under 3 km/h", (0.0, 1.0), (0.0, 3.0)),
+    ("under 1 km in the last hour, fixes 3 km/h or more", (0.0, 1.0), (3.0, np.inf)),
+    ("1-5 km in the last hour", (1.0, 5.0), (0.0, np.inf)),
+    ("5 km or more in the last hour", (5.0, np.inf), (0.0, np.inf)),
+)
+
+
+class ExtraPriorGate(PriorGate):
+    """The gate with a fourth prior: a smoothed hourly velocity, and its back-test as inputs."""
+
+    def __init__(self, config: PriorGateConfig, kind: str, kalman_q: float = 1.0) -> None:
+        self.kind = kind
+        self.kalman_q = kalman_q
+        self.n_priors = PriorGate.n_priors + 1
+        self.n_features = PriorGate.n_features + len(LOOKBACKS_H)
+        super().__init__(config, name=f"prior gate + {kind}")
+
+    def move_en_km(self, lat: FloatArray, lon: FloatArray) -> FloatArray:
+        """``[S, 2]`` (east, north) km per hour of the smoothed velocity after histories
+        ``[S, T]``."""
+        if self.kind == "kalman":
+            east, north = local_history_km(lat, lon)
+            pe, pn = kalman_cv_forecast_km(east, north, 2, self.kalman_q)
+            return np.stack([pe[:, 1] - pe[:, 0], pn[:, 1] - pn[:, 0]], axis=-1)
+        hours = int(self.kind.removeprefix("mean"))
+        east, north = to_local_km(lat[:, -1], lon[:, -1], lat[:, -1 - hours], lon[:, -1 - hours])
+        return -np.stack([east, north], axis=-1) / hours
+
+    def prior_positions(self, samples: SampleSet, steps: int) -> FloatArray:
+        base = super().prior_positions(samples, steps)
+        move = self.move_en_km(samples.hist_lat, samples.hist_lon)
+        hours = np.arange(1, steps + 1, dtype=np.float64)[None, :, None]
+        return np.concatenate([base, (move[:, None, :] * hours)[:, None]], axis=1)
+
+    def features(self, samples: SampleSet) -> FloatArray:
+        lat, lon = samples.hist_lat, samples.hist_lon
+        cols = []
+        for back in LOOKBACKS_H:
+            past_lat, past_lon = lat[:, : lat.shape[1] - back], lon[:, : lon.shape[1] - back]
+            move = self.move_en_km(past_lat, past_lon) * back
+            end_lat, end_lon = from_local_km(
+                past_lat[:, -1], past_lon[:, -1], move[:, 0], move[:, 1]
+            )
+            cols.append(np.log1p(haversine_km(end_lat, end_lon, lat[:, -1], lon[:, -1])))
+        extra = np.nan_to_num(np.stack(cols, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
+        return np.concatenate([super().features(samples), extra], axis=1)
+
+
+class PathGate(PriorGate):
+    """The gate with the 10 h and 3 h path length (km/h along the hourly track) as inputs."""
+
+    n_features = PriorGate.n_features + 2
+
+    def features(self, samples: SampleSet) -> FloatArray:
+        lat, lon = samples.hist_lat, samples.hist_lon
+        seg = haversine_km(lat[:, :-1], lon[:, :-1], lat[:, 1:], lon[:, 1:])
+        extra = np.stack([np.log1p(seg.sum(1) / seg.shape[1]), np.log1p(seg[:, -3:].sum(1) / 3)], 1)
+        return np.concatenate([super().features(samples), extra], axis=1)
+
+
+def make_gate(variant: str, seed: int, kalman_q: float) -> PriorGate:
+    """The named variant (:data:`VARIANTS`) at ``seed``."""
+    config = PriorGateConfig(seed=seed)
+    if variant == "gate":
+        return PriorGate(config)
+    if variant == "path":
+        return PathGate(config, name="prior gate + path")
+    return ExtraPriorGate(config, variant, kalman_q)
+
+
+def rmse_km(lat: FloatArray, lon: FloatArray, samples: SampleSet) -> list[float]:
+    """Per-horizon RMSE (km) against the judged truth."""
+    d = haversine_km(lat, lon, samples.true_lat, samples.true_lon)
+    return [float(x) for x in np.sqrt(np.mean(d**2, axis=0))]
+
+
+def gate_variants(rot_dir: Path, seeds: list[int], variants: list[str]) -> dict[str, Any]:
+    """Part 1 for one rotation: per variant the RMSE at each seed and their mean."""
+    judged = load_judged(rot_dir / "judged.pkl")
+    ds = load_dataset(rot_dir / "dataset")
+    train_pts = ds.points.filter(pl.col("split") == "train")
+    train = Windows.concat([make_windows(train_pts, offset_min=o) for o in TRAIN_OFFSETS_MIN])
+    train_samples = SampleSet.from_windows("train", train, MAX_HORIZON_H, train_pts)
+    kalman = KalmanCV()
+    kalman.fit(train)
+    out: dict[str, Any] = {"n_samples": len(judged.samples), "kalman_q": kalman.q, "variants": {}}
+    for variant in variants:
+        rows = []
+        for seed in seeds:
+            gate = make_gate(variant, seed, kalman.q)
+            gate.fit_samples(train_samples)
+            rows.append(
+                rmse_km(*gate.predict_samples(judged.samples, MAX_HORIZON_H), judged.samples)
+            )
+        out["variants"][variant] = {"by_seed": rows, "mean": np.mean(rows, axis=0).tolist()}
+        print(f"  {variant}: mean {np.round(np.mean(rows, axis=0), 2).tolist()}", flush=True)
+    return out
+
+
+def breakdown(rot_dir: Path) -> dict[str, Any]:
+    """Part 2 for one rotation: RMSE per motion class of the methods whose forecasts are here."""
+    s = load_judged(rot_dir / "judged.pkl").samples
+    assert s.lead_lat is not None and s.lead_lon is not None
+    files = {
+        "stay-put": rot_dir / "forecasts-stay-put.npz",
+        "constant velocity": rot_dir / "forecasts-constant-velocity.npz",
+        "prior gate (seed 0)": rot_dir / "forecasts-prior-gate.npz",
+        **{
+            f"CNN-PPO seed {p.stem.rsplit('-', 1)[1]}": p
+            for p in sorted((rot_dir / "forecasts").glob("cnn-ppo-seed-*.npz"))
+        },
+    }
+    errors = {}
+    for name, path in files.items():
+        if path.is_file():
+            f = np.load(path)
+            errors[name] = haversine_km(f["lat"], f["lon"], s.true_lat, s.true_lon)
+    last = haversine_km(s.hist_lat[:, -2], s.hist_lon[:, -2], s.hist_lat[:, -1], s.hist_lon[:, -1])
+    fix_kn, _ = fix_velocity(
+        s.hist_lat[:, -1], s.hist_lon[:, -1], s.lead_lat[:, 0], s.lead_lon[:, 0]
+    )
+    fix_kmh = fix_kn * 1.852
+    classes = []
+    for label, (lo, hi), (vlo, vhi) in CLASSES:
+        m = (last >= lo) & (last < hi) & (fix_kmh >= vlo) & (fix_kmh < vhi)
+        classes.append(
+            {
+                "class": label,
+                "n": int(m.sum()),
+                "rmse_km": {
+                    n: np.sqrt(np.mean(e[m] ** 2, axis=0)).tolist() for n, e in errors.items()
+                }
+                if m.any()
+                else {},
+            }
+        )
+    return {"n_samples": len(s), "classes": classes}
+
+
+def _cells(values: list[float]) -> str:
+    return " / ".join(f"{v:.2f}" for v in values)
+
+
+def write_markdown(doc: dict[str, Any], path: Path) -> None:
+    """The report."""
+    lines = [
+        "# Prior-gate variants and where the CNN-PPO loses (issue 8)",
+        "",
+        f"`{doc['command']}` ({doc['created_at']}, {doc['seconds']:.0f} s). Every gate is "
+        "fitted as `training.evaluation.cross_region` fits the prior gate, on the rotation's "
+        "training part with its own voyage-level early stopping, and scored on the judged "
+        "replay of the rotation's test part; the variants are described in the program's "
+        "docstring.",
+        "",
+        "## Gate variants (judged RMSE km 1 / 2 / 3 / 4 h, mean over seeds "
+        f"{doc['seeds']}; change against the gate)",
+        "",
+        "| rotation | variant | mean RMSE km | change | per seed |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for rot, r in doc["rotations"].items():
+        base = np.array(r["variants"]["gate"]["mean"])
+        for variant, v in r["variants"].items():
+            change = (np.array(v["mean"]) / base - 1) * 100
+            seeds = "; ".join(_cells(row) for row in v["by_seed"])
+            lines.append(
+                f"| {rot} | {variant} | {_cells(v['mean'])} | "
+                + " / ".join(f"{c:+.1f} %" for c in change)
+                + f" | {seeds} |"
+            )
+    lines += [
+        "",
+        "Kalman process noise (km^2/h^3, tuned on each rotation's training windows): "
+        + ", ".join(f"{rot} {r['kalman_q']:.3g}" for rot, r in doc["rotations"].items())
+        + ".",
+        "",
+        "## Where the CNN-PPO loses to stay-put (judged RMSE km 1 / 2 / 3 / 4 h by motion class)",
+        "",
+        "| rotation | class | forecasts | " + " | ".join(doc["breakdown_methods"]) + " |",
+        "| --- | --- | --- | " + " | ".join("---" for _ in doc["breakdown_methods"]) + " |",
+    ]
+    for rot, b in doc["breakdown"].items():
+        for c in b["classes"]:
+            cells = [
+                _cells(c["rmse_km"][n]) if n in c["rmse_km"] else "-"
+                for n in doc["breakdown_methods"]
+            ]
+            lines.append(f"| {rot} | {c['class']} | {c['n']} | " + " | ".join(cells) + " |")
+    if doc.get("conclusion"):
+        lines += ["", "## What this says", "", doc["conclusion"]]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Command line (see the module docstring)."""
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--root", type=Path, default=ROOT / "var" / "rot")
+    parser.add_argument("--seeds", default="0,3,6")
+    parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument("--out", type=Path, default=ROOT / "reports" / "gate-variants")
+    parser.add_argument("--conclusion", default="")
+    args = parser.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",") if s]
+    variants = [v for v in args.variants.split(",") if v]
+    unknown = set(variants) - set(VARIANTS)
+    if unknown or "gate" not in variants:
+        raise SystemExit(f"--variants must include 'gate' and name only {VARIANTS}")
+    rotations = sorted(p for p in args.root.iterdir() if (p / "judged.pkl").is_file())
+    if not rotations:
+        raise SystemExit(f"no rotations under {args.root}: run training.evaluation.cross_region")
+    start = time.perf_counter()
+    doc: dict[str, Any] = {
+        "command": shlex.join(
+            [
+                "python",
+                "benchmarks/bench_gate_variants.py",
+                *(sys.argv[1:] if argv is None else argv),
+            ]
+        ),
+        "created_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "seeds": seeds,
+        "rotations": {},
+        "breakdown": {},
+    }
+    for rot_dir in rotations:
+        print(rot_dir.name, flush=True)
+        doc["rotations"][rot_dir.name] = gate_variants(rot_dir, seeds, variants)
+        doc["breakdown"][rot_dir.name] = breakdown(rot_dir)
+    methods: list[str] = []
+    for b in doc["breakdown"].values():
+        for c in b["classes"]:
+            methods += [n for n in c["rmse_km"] if n not in methods]
+    doc["breakdown_methods"] = methods
+    doc["seconds"] = time.perf_counter() - start
+    doc["conclusion"] = args.conclusion
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.with_suffix(".json").write_text(json.dumps(doc, indent=1))
+    write_markdown(doc, args.out.with_suffix(".md"))
+    print(f"wrote {args.out.with_suffix('.md')}")
+
+
+if __name__ == "__main__":
+    main()
