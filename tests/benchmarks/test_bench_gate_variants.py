@@ -1,0 +1,93 @@
+"""bench_gate_variants: the variant gates' extra priors and inputs on tracks with known answers."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.core.geodesy import from_local_km, haversine_km
+from service.core.priors import LEAD_S
+from training.baselines.prior_gate import PriorGate, PriorGateConfig
+from training.evaluation.comparison import SampleSet
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location(
+        "bench_gate_variants", REPO / "benchmarks" / "bench_gate_variants.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _straight(n: int, speed_km_h: float = 20.0) -> SampleSet:
+    """``n`` straight north-easterly runs at ``speed_km_h`` (the truth: they go on)."""
+    hours = np.arange(-10, 5, dtype=float)
+    lead_h = -np.array([0.0, 1.0, 2.0, 3.0]) - LEAD_S / 3600.0
+    step = speed_km_h / np.sqrt(2.0)
+    lat, lon = from_local_km(45.0, -70.0, step * hours, step * hours)
+    lead_lat, lead_lon = from_local_km(45.0, -70.0, step * lead_h, step * lead_h)
+
+    def rep(a: np.ndarray) -> np.ndarray:
+        return np.repeat(np.asarray(a, np.float64)[None, :], n, axis=0)
+
+    return SampleSet(
+        name="straight",
+        hist_lat=rep(lat[:11]),
+        hist_lon=rep(lon[:11]),
+        sog_kn=np.full(n, np.nan),
+        cog_deg=np.full(n, np.nan),
+        true_lat=rep(lat[11:]),
+        true_lon=rep(lon[11:]),
+        groups=np.arange(n),
+        lead_lat=rep(lead_lat),
+        lead_lon=rep(lead_lon),
+    )
+
+
+@pytest.mark.parametrize("kind", ["mean2", "mean3", "kalman"])
+def test_the_smoothed_velocity_prior_continues_a_straight_run(kind: str) -> None:
+    bench = _bench()
+    s = _straight(2)
+    gate = bench.make_gate(kind, 0, kalman_q=1.0)
+    assert gate.n_priors == 4 and gate.n_features == PriorGate.n_features + 3
+    priors = gate.prior_positions(s, 4)
+    assert priors.shape == (2, 4, 4, 2)
+    # The fourth prior is the run itself (20 km/h to the north-east), as constant velocity is
+    # (to 1 %: that one repeats the last hour in degrees, this one in the origin's plane).
+    assert np.allclose(priors[:, 3], priors[:, 0], rtol=0.01)
+    feats = gate.features(s)
+    assert feats.shape == (2, gate.n_features)
+    # Its back-test from 1, 2 and 3 h before the origin lands on the origin.
+    assert np.allclose(feats[:, -3:], 0.0, atol=0.01)
+
+
+def test_the_path_inputs_are_the_speed_along_the_track() -> None:
+    bench = _bench()
+    s = _straight(1, speed_km_h=20.0)
+    gate = bench.make_gate("path", 0, kalman_q=1.0)
+    feats = gate.features(s)
+    assert feats.shape == (1, PriorGate.n_features + 2)
+    assert feats[0, -2:] == pytest.approx([np.log1p(20.0), np.log1p(20.0)], rel=0.01)
+
+
+def test_a_variant_gate_fits_and_forecasts_like_the_gate() -> None:
+    bench = _bench()
+    s = _straight(40)
+    gate = bench.make_gate("mean3", 1, kalman_q=1.0)
+    gate.config = PriorGateConfig(seed=1, epochs=20, patience=5)
+    gate.fit_samples(s)
+    lat, lon = gate.predict_samples(s, 4)
+    assert lat.shape == (40, 4)
+    # Every prior but stay-put is right here, so the fitted blend is close to the truth.
+    assert haversine_km(lat, lon, s.true_lat, s.true_lon).max() < 20.0
+    with pytest.raises(SystemExit, match="--variants"):
+        bench.main(["--variants", "mean3"])
