@@ -105,6 +105,7 @@ from training.evaluation.scoring import (
     rollout_score_km,
     split_validation,
     summarise_errors,
+    window_sources,
 )
 from training.model.environment import RewardKind, VoyageEnv
 from training.model.gated import (
@@ -132,6 +133,8 @@ from training.model.supervised import SupervisedConfig, SupervisedResult, train_
 from training.provenance import code_revision
 
 if TYPE_CHECKING:
+    import polars as pl
+
     from training.data.dataset import Dataset, Windows
 
 ORIGIN = HISTORY_STEPS
@@ -185,6 +188,10 @@ class Preset:
     member_val_fraction: float | None = None
     """Share of the fit voyages an ensemble member keeps for its own early stopping (None:
     ``val_fraction``)."""
+    stratify_validation: bool = False
+    """Draw the validation voyages (the common ones and each member's) per source file, each
+    file's share of its own windows (:func:`training.evaluation.scoring.split_validation`'s
+    ``strata``), instead of a share of all voyages. No change on a dataset of one file."""
     thin_reports: float = 0.0
     """Share of the fit windows whose fine track is thinned to 10- or 15-minute reports before
     the state is computed (:func:`training.model.gated.thin_fine_tracks`; 0: none)."""
@@ -999,7 +1006,10 @@ def _gated_windows(
     else:
         train = offset_windows(ds.points.filter(pl.col("split") == "train"), preset.offsets_min)
         test = ds.test
-    fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed)
+    strata = validation_strata(train, ds.voyages, preset)
+    if strata is not None:
+        info["stratified_validation"] = sorted(set(strata.tolist()))
+    fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed, strata)
     fit, val = train.subset(fit_mask), train.subset(val_mask)
     rng = np.random.default_rng(preset.seed)
     if preset.balance_sources:
@@ -1019,6 +1029,17 @@ def _gated_windows(
         "after": {"fit": len(fit), "val": len(val), "test": len(test)},
     }
     return fit, val, test, info
+
+
+def validation_strata(
+    windows: Windows, voyages: pl.DataFrame, preset: Preset
+) -> npt.NDArray[np.str_] | None:
+    """The source file of each window where ``preset.stratify_validation`` and the windows come
+    from more than one file (else None: a plain draw of the voyages)."""
+    if not preset.stratify_validation:
+        return None
+    sources = window_sources(windows, voyages)
+    return sources if np.unique(sources).size > 1 else None
 
 
 def _prior_policy(k: int) -> Callable[..., np.ndarray]:
@@ -1471,7 +1492,8 @@ def member_data(prepared: GatedData, preset: Preset, seed: int) -> GatedData:
     test windows and the split description are ``prepared``'s. ``prepared.val`` (the common
     split) stays unseen."""
     fraction = preset.member_val_fraction or preset.val_fraction
-    fit_mask, val_mask = split_validation(prepared.fit, fraction, seed)
+    strata = validation_strata(prepared.fit, prepared.ds.voyages, preset)
+    fit_mask, val_mask = split_validation(prepared.fit, fraction, seed, strata)
     fit_idx, val_idx = np.flatnonzero(fit_mask), np.flatnonzero(val_mask)
     if val_idx.size > preset.max_val_windows:
         rng = np.random.default_rng(seed)
@@ -1485,6 +1507,7 @@ def member_data(prepared: GatedData, preset: Preset, seed: int) -> GatedData:
             "n_fit_windows": int(fit_idx.size),
             "n_val_windows": int(val_idx.size),
             "n_val_voyages": int(np.unique(prepared.fit.voyage_idx[val_idx]).size),
+            "stratified": strata is not None,
         },
     }
     return GatedData(

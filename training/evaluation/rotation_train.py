@@ -110,6 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--member-validation", choices=("own", "shared"), default="own")
     parser.add_argument("--member-val-fraction", type=float, default=None)
     parser.add_argument("--min-warm-epochs", type=int, default=None)
+    parser.add_argument("--stratify-validation", action="store_true")
     parser.add_argument("--init", type=Path, default=None, metavar="MODEL.onnx")
     parser.add_argument(
         "--inputs",
@@ -142,6 +143,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset = dataclasses.replace(preset, gated=gated_overrides(preset.gated, ns.gated))
     if ns.reverse_voyages:
         preset = dataclasses.replace(preset, reverse_voyages=True)
+    if ns.stratify_validation:
+        preset = dataclasses.replace(preset, stratify_validation=True)
     if ns.speed_warp is not None:
         if ns.speed_warp != 0.0 and ns.speed_warp <= 1.0:
             raise SystemExit(

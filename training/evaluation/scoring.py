@@ -20,6 +20,8 @@ from service.core.rollout import rollout, step_positions
 from training.model.networks import Actor
 
 if TYPE_CHECKING:
+    import polars as pl
+
     from training.data.dataset import Windows
 
 ORIGIN = HISTORY_STEPS
@@ -86,12 +88,59 @@ def rollout_score_km(errors_km: FloatArray) -> float:
 
 
 def split_validation(
-    windows: Windows, fraction: float, seed: int
+    windows: Windows,
+    fraction: float,
+    seed: int,
+    strata: npt.NDArray[np.str_] | None = None,
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
-    """Boolean masks ``(fit, validation)`` holding out ``fraction`` of the voyages (not windows)."""
-    voyages = np.unique(windows.voyage_idx)
+    """Boolean masks ``(fit, validation)`` holding out ``fraction`` of the voyages (not windows).
+
+    ``strata``: ``[S]`` a label per window (its source file, say; a voyage has one). Then each
+    stratum holds out whole voyages worth ``fraction`` of *its own windows*: its voyages in a
+    random order, up to the one whose windows bring the count nearest the share, never all of
+    them. Every stratum is then in the validation part in its share of the windows, whatever
+    the lengths of the voyages drawn (a plain draw of 20 % of the voyages gave one ensemble
+    member 5 % Virginia Beach windows and another 58 %, of a 42 % share).
+    """
     rng = np.random.default_rng(seed)
-    n_val = max(1, round(fraction * voyages.size)) if voyages.size > 1 else 0
-    held = rng.choice(voyages, size=n_val, replace=False) if n_val else np.array([], np.int64)
+    if strata is None:
+        voyages = np.unique(windows.voyage_idx)
+        n_val = max(1, round(fraction * voyages.size)) if voyages.size > 1 else 0
+        held = rng.choice(voyages, size=n_val, replace=False) if n_val else np.array([], np.int64)
+        val = np.isin(windows.voyage_idx, held)
+        return ~val, val
+    labels = np.asarray(strata)
+    assert labels.shape == (len(windows),), f"one stratum per window, got {labels.shape}"
+    held_parts = []
+    for label in np.unique(labels):
+        voyages, counts = np.unique(windows.voyage_idx[labels == label], return_counts=True)
+        if voyages.size < 2:
+            continue
+        order = rng.permutation(voyages.size)
+        target = fraction * counts.sum()
+        cum = np.cumsum(counts[order])
+        # Take the first k voyages of the order, k the count whose windows come nearest the share.
+        k = int(np.argmin(np.abs(cum - target))) + 1
+        held_parts.append(voyages[order[: min(k, voyages.size - 1)]])
+    held = np.concatenate(held_parts) if held_parts else np.array([], np.int64)
     val = np.isin(windows.voyage_idx, held)
     return ~val, val
+
+
+#: :func:`window_sources`' label of a window whose voyage the table does not list (an augmented
+#: copy of a fit voyage: reversed or speed-warped, with an offset voyage index).
+UNLISTED_SOURCE = "(augmented copies)"
+
+
+def window_sources(windows: Windows, voyages: pl.DataFrame) -> npt.NDArray[np.str_]:
+    """``[S]`` the source file of each window's voyage (``voyages``: ``voyage_idx``, ``source``),
+    :data:`UNLISTED_SOURCE` where the voyage is not in the table."""
+    index = voyages.get_column("voyage_idx").to_numpy()
+    if index.size == 0:
+        return np.full(len(windows), UNLISTED_SOURCE)
+    order = np.argsort(index)
+    sorted_index = index[order]
+    source = voyages.get_column("source").to_numpy().astype(str)[order]
+    pos = np.clip(np.searchsorted(sorted_index, windows.voyage_idx), 0, index.size - 1)
+    found = sorted_index[pos] == windows.voyage_idx
+    return np.asarray(np.where(found, source[pos], UNLISTED_SOURCE), dtype=str)
