@@ -31,13 +31,16 @@ JUDGED_FILE = re.compile(r"^(?P<file>.+)-s(?P<seed>\d+)\.json$")
 
 
 def load_cross_region(paths: list[Path]) -> dict[str, dict[str, Any]]:
-    """rotation -> {"seeds": {seed: rmse[4]}, "best": rmse[4], "gate": rmse[4], "n": samples}."""
+    """rotation -> {"seeds": {seed: rmse[4]}, "best": rmse[4], "gate": rmse[4], "n": samples};
+    ``gate`` is the prior gate's mean over its seeds where the document fitted it at several
+    (``prior_gate``), else its one row."""
     out: dict[str, dict[str, Any]] = {}
     for path in paths:
         for rot in json.loads(path.read_text())["rotations"]:
             entry = out.setdefault(rot["rotation"], {"seeds": {}})
             entry["best"] = np.asarray(rot["best_prior_km"], float)
-            entry["gate"] = np.asarray(rot["rmse_km"]["prior gate"], float)
+            gate = rot.get("prior_gate", {}).get("rmse_km_mean", rot["rmse_km"]["prior gate"])
+            entry["gate"] = np.asarray(gate, float)
             entry["n"] = int(rot["n_samples"])
             for key, rmse in rot["rmse_km"].items():
                 m = SEED_KEY.match(key)

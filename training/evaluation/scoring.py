@@ -100,7 +100,8 @@ def split_validation(
     random order, up to the one whose windows bring the count nearest the share, never all of
     them. Every stratum is then in the validation part in its share of the windows, whatever
     the lengths of the voyages drawn (a plain draw of 20 % of the voyages gave one ensemble
-    member 5 % Virginia Beach windows and another 58 %, of a 42 % share).
+    member 5 % Virginia Beach windows and another 54 %, of a 42 % share:
+    ``benchmarks/bench_validation_composition.py``).
     """
     rng = np.random.default_rng(seed)
     if strata is None:
