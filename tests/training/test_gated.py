@@ -32,7 +32,10 @@ from training.model.export import (
 from training.model.gated import (
     GatedSupervisedConfig,
     StateVoyageEnv,
+    ValidationScore,
+    gated_horizon_errors_km,
     mirror_batch,
+    prior_policy,
     prior_rmse_km,
     train_supervised_gated,
     window_states,
@@ -240,6 +243,41 @@ def test_min_epochs_keeps_the_early_epochs_from_being_picked(dataset: Dataset) -
     scores = [c["val_score_km"] for c in result.curve]
     assert len(scores) == 4  # the untrained blend and three epochs (no early stop before 3)
     assert result.val_score_km == scores[3]  # the only epoch that may be picked
+
+
+def test_the_worst_group_score_is_the_largest_ratio_of_any_group(dataset: Dataset) -> None:
+    """``worst_ratio`` scores each group of validation windows (e.g. each source file) by RMSE
+    over its own best prior and keeps the worst; ``ratio`` is the same over all windows."""
+    w = dataset.train.subset(np.arange(0, len(dataset.train), 5))
+    states = window_states(dataset.points, w, CONFIG)
+    groups = np.where(np.arange(len(w)) % 3 == 0, "a", "b")
+    cv = prior_policy(0)
+
+    def by_hand(mask: np.ndarray) -> float:
+        errs = gated_horizon_errors_km(cv, w.subset(mask), states.subset(mask), CONFIG)
+        best = np.min(
+            [
+                np.sqrt(np.nanmean(gated_horizon_errors_km(
+                    prior_policy(k), w.subset(mask), states.subset(mask), CONFIG
+                ) ** 2, axis=0))
+                for k in range(3)
+            ],
+            axis=0,
+        )  # fmt: skip
+        return float(np.nanmean(np.sqrt(np.nanmean(errs**2, axis=0)) / best))
+
+    worst = ValidationScore("worst_ratio", w, states, CONFIG, groups=groups)(cv)
+    per_group = [by_hand(groups == g) for g in ("a", "b")]
+    assert worst == pytest.approx(max(per_group), rel=1e-9)
+    everyone = np.ones(len(w), np.bool_)
+    assert ValidationScore("ratio", w, states, CONFIG, groups=groups)(cv) == pytest.approx(
+        by_hand(everyone), rel=1e-9
+    )
+    assert ValidationScore("worst_ratio", w, states, CONFIG)(cv) == pytest.approx(
+        by_hand(everyone), rel=1e-9
+    )  # no groups: one group
+    with pytest.raises(AssertionError, match="unknown validation metric"):
+        ValidationScore("median", w, states, CONFIG)
 
 
 def test_thinned_fine_tracks_are_what_the_service_builds_from_sparser_reports() -> None:

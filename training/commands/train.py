@@ -112,7 +112,9 @@ from training.model.gated import (
     GatedSupervisedConfig,
     GatedTorchPolicy,
     StateVoyageEnv,
+    ValidationScore,
     gated_horizon_errors_km,
+    prior_policy,
     train_supervised_gated,
     window_states,
 )
@@ -1042,15 +1044,6 @@ def validation_strata(
     return sources if np.unique(sources).size > 1 else None
 
 
-def _prior_policy(k: int) -> Callable[..., np.ndarray]:
-    """The gated rollout's policy that always takes prior ``k`` (a kinematic baseline)."""
-
-    def policy(maps: np.ndarray, state: np.ndarray, priors: np.ndarray) -> np.ndarray:
-        return np.asarray(priors[:, k, :])
-
-    return policy
-
-
 def _gated_baselines(
     windows: Windows, states: StateBatch, feature: FeatureConfig
 ) -> dict[str, Any]:
@@ -1058,7 +1051,7 @@ def _gated_baselines(
     rollout as the model, from the same states."""
     names = ("constant_velocity", "dead_reckoning", "stay_put")
     return {
-        name: summarise_errors(gated_horizon_errors_km(_prior_policy(k), windows, states, feature))
+        name: summarise_errors(gated_horizon_errors_km(prior_policy(k), windows, states, feature))
         for k, name in enumerate(names)
     }
 
@@ -1336,6 +1329,9 @@ def run_gated_training(
         log["traffic_map"] = tm.info
 
     # ---- supervised warm start: delta
+    val_groups = window_sources(val, ds.voyages) if sup_config.val_metric == "worst_ratio" else None
+    if val_groups is not None:
+        log["validation_groups"] = {g: int((val_groups == g).sum()) for g in np.unique(val_groups)}
     sup = train_supervised_gated(
         fit,
         fit_s,
@@ -1348,6 +1344,7 @@ def run_gated_training(
         fit_patches=None if tm is None else tm.fit,
         val_patches=None if tm is None else tm.val,
         init=init,
+        val_groups=val_groups,
     )
     delta = sup.delta_km
     _log(
@@ -1379,11 +1376,19 @@ def run_gated_training(
     )
     cfg = dataclasses.replace(preset.ppo, seed=preset.seed)
 
+    # PPO's checkpoints are scored by RMSE (km), unless the warm start's metric is the worst
+    # group's ratio, which then picks them too.
+    ppo_score = ValidationScore(
+        "worst_ratio" if val_groups is not None else "rmse",
+        val,
+        val_s,
+        feature,
+        None if tm is None else tm.val,
+        val_groups,
+    )
+
     def score(actor: Any) -> float:
-        errs = gated_horizon_errors_km(
-            GatedTorchPolicy(actor), val, val_s, feature, map_patches=None if tm is None else tm.val
-        )
-        return rollout_score_km(errs)
+        return ppo_score(GatedTorchPolicy(actor))
 
     ppo = train_ppo(
         agent,  # type: ignore[arg-type]

@@ -111,6 +111,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--member-val-fraction", type=float, default=None)
     parser.add_argument("--min-warm-epochs", type=int, default=None)
     parser.add_argument("--stratify-validation", action="store_true")
+    parser.add_argument(
+        "--worst-group-validation",
+        action="store_true",
+        help="early stopping on the worst source file's validation ratio (val_metric worst_ratio)",
+    )
     parser.add_argument("--init", type=Path, default=None, metavar="MODEL.onnx")
     parser.add_argument(
         "--inputs",
@@ -145,6 +150,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset = dataclasses.replace(preset, reverse_voyages=True)
     if ns.stratify_validation:
         preset = dataclasses.replace(preset, stratify_validation=True)
+    if ns.worst_group_validation:
+        assert preset.gated_supervised is not None
+        warm = dataclasses.replace(preset.gated_supervised, val_metric="worst_ratio")
+        preset = dataclasses.replace(preset, gated_supervised=warm)
     if ns.speed_warp is not None:
         if ns.speed_warp != 0.0 and ns.speed_warp <= 1.0:
             raise SystemExit(

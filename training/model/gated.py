@@ -23,7 +23,7 @@ import copy
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Final, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -33,7 +33,7 @@ from torch import nn
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
 from service.core.features import FeatureConfig, build_features, decode_action, to_frame
 from service.core.geodesy import FloatArray, haversine_km, to_local_km
-from service.core.rollout import MapPatches, rollout_state, step_positions
+from service.core.rollout import MapPatches, StatePolicy, rollout_state, step_positions
 from service.core.state import (
     INPUT_NAMES,
     PRIOR_NAMES,
@@ -229,8 +229,11 @@ class GatedSupervisedConfig:
     """Weight of the mean squared correction (km^2) in the loss: the correction must pay for
     itself (a constant correction learnt in one region is a bias in the next)."""
     val_metric: str = "ratio"
-    """Early-stopping score: ``rmse`` (RMSE averaged over 1-4 h, km) or ``ratio`` (the mean over
-    horizons of RMSE / the best single prior's validation RMSE, the judged metric)."""
+    """Early-stopping score: ``rmse`` (RMSE averaged over 1-4 h, km), ``ratio`` (the mean over
+    horizons of RMSE / the best single prior's validation RMSE, the judged metric) or
+    ``worst_ratio`` (that ratio per group of the validation windows, e.g. per source file, and
+    the worst group's: a checkpoint must do well in every region it has seen; one group when
+    none are given)."""
     # Defaults (best_prior weighting, ratio validation, gate-logit 0.1, correction 0.5, with
     # GatedConfig.correction_speed_kmh 10) chosen by the reduced-budget rotation study of
     # reports/cnn-ppo-cross-region.md (3 seeds x 4 rotations per candidate).
@@ -252,18 +255,78 @@ def prior_rmse_km(
     """``[3, MAX_HORIZON_H]`` RMSE of each prior (always taking it) through the gated rollout."""
     out = np.empty((len(PRIOR_NAMES), MAX_HORIZON_H))
     for k in range(len(PRIOR_NAMES)):
-
-        def policy(
-            maps: npt.NDArray[np.float32],
-            state: npt.NDArray[np.float32],
-            priors: npt.NDArray[np.float32],
-            k: int = k,
-        ) -> npt.NDArray[np.float32]:
-            return np.asarray(priors[:, k, :], np.float32)
-
-        errs = gated_horizon_errors_km(policy, windows, states, config, map_patches=map_patches)
+        errs = gated_horizon_errors_km(
+            prior_policy(k), windows, states, config, map_patches=map_patches
+        )
         out[k] = np.sqrt(np.nanmean(errs**2, axis=0))
     return out
+
+
+#: Early-stopping scores (:attr:`GatedSupervisedConfig.val_metric`).
+VAL_METRICS: Final = ("rmse", "ratio", "worst_ratio")
+
+
+class ValidationScore:
+    """The early-stopping score of a gated policy on validation windows (lower is better):
+    ``rmse`` the RMSE averaged over 1-4 h (km); ``ratio`` the mean over horizons of RMSE / the
+    best single prior's RMSE on the same windows; ``worst_ratio`` that ratio within each group
+    of ``groups`` (``[len(windows)]`` labels; None: one group), the largest."""
+
+    def __init__(
+        self,
+        metric: str,
+        windows: Windows,
+        states: StateBatch,
+        config: FeatureConfig,
+        map_patches: MapPatches | None = None,
+        groups: npt.NDArray[np.str_] | None = None,
+    ) -> None:
+        assert metric in VAL_METRICS, f"unknown validation metric {metric!r}"
+        self.metric = metric
+        self.windows, self.states, self.config = windows, states, config
+        self.map_patches = map_patches
+        labels = np.zeros(len(windows), np.int64) if groups is None else np.asarray(groups)
+        assert labels.shape == (len(windows),), "one group label per validation window"
+        if metric != "worst_ratio":
+            labels = np.zeros(len(windows), np.int64)
+        self.masks = [labels == g for g in np.unique(labels)]
+        self.best_prior: list[npt.NDArray[np.float64]] = []
+        if metric != "rmse":
+            prior_errs = [
+                gated_horizon_errors_km(
+                    prior_policy(k), windows, states, config, map_patches=map_patches
+                )
+                for k in range(len(PRIOR_NAMES))
+            ]
+            self.best_prior = [
+                np.min([np.sqrt(np.nanmean(e[m] ** 2, axis=0)) for e in prior_errs], axis=0)
+                for m in self.masks
+            ]
+
+    def __call__(self, policy: StatePolicy) -> float:
+        errs = gated_horizon_errors_km(
+            policy, self.windows, self.states, self.config, map_patches=self.map_patches
+        )
+        if self.metric == "rmse":
+            return rollout_score_km(errs)
+        ratios = [
+            float(np.nanmean(np.sqrt(np.nanmean(errs[m] ** 2, axis=0)) / np.maximum(b, 1e-6)))
+            for m, b in zip(self.masks, self.best_prior, strict=True)
+        ]
+        return max(ratios)
+
+
+def prior_policy(k: int) -> StatePolicy:
+    """The gated rollout's policy that always takes prior ``k`` (a kinematic baseline)."""
+
+    def policy(
+        maps: npt.NDArray[np.float32],
+        state: npt.NDArray[np.float32],
+        priors: npt.NDArray[np.float32],
+    ) -> npt.NDArray[np.float32]:
+        return np.asarray(priors[:, k, :], np.float32)
+
+    return policy
 
 
 @dataclass
@@ -365,8 +428,11 @@ def train_supervised_gated(
     fit_patches: MapPatches | None = None,
     val_patches: MapPatches | None = None,
     init: GatedActor | None = None,
+    val_groups: npt.NDArray[np.str_] | None = None,
 ) -> GatedSupervisedResult:
     """Fit the gated actor by rounds of roll-out and regression; keep the best on validation.
+    ``val_groups``: ``[len(val)]`` a group label per validation window, for
+    ``config.val_metric == "worst_ratio"`` (:class:`ValidationScore`).
     ``fit_patches`` / ``val_patches``: traffic-map channels of the windows (``--traffic-map``).
     ``init``: fine-tune a copy of this actor (of config ``gated``) instead of a new one; it is
     then a checkpoint like any other (``min_epochs`` does not apply), so the result is never
@@ -382,26 +448,18 @@ def train_supervised_gated(
     loss_fn = nn.HuberLoss(delta=config.huber_km, reduction="none")
     start = time.perf_counter()
     assert config.horizon_weighting in ("none", "best_prior"), config.horizon_weighting
-    assert config.val_metric in ("rmse", "ratio"), config.val_metric
+    assert config.val_metric in VAL_METRICS, config.val_metric
     step_weight = torch.ones(MAX_HORIZON_H)
     if config.horizon_weighting == "best_prior":
         best_mse = prior_rmse_km(fit, fit_states, feature_config, fit_patches).min(axis=0) ** 2
         w = best_mse.mean() / np.maximum(best_mse, 1e-6)
         step_weight = torch.from_numpy((w / w.mean()).astype(np.float32))
-    val_best_prior = (
-        prior_rmse_km(val, val_states, feature_config, val_patches).min(axis=0)
-        if config.val_metric == "ratio"
-        else None
+    scorer = ValidationScore(
+        config.val_metric, val, val_states, feature_config, val_patches, val_groups
     )
 
     def score(a: GatedActor) -> float:
-        errs = gated_horizon_errors_km(
-            GatedTorchPolicy(a), val, val_states, feature_config, map_patches=val_patches
-        )
-        if val_best_prior is None:
-            return rollout_score_km(errs)
-        rmse_h = np.sqrt(np.nanmean(errs**2, axis=0))
-        return float(np.nanmean(rmse_h / np.maximum(val_best_prior, 1e-6)))
+        return scorer(GatedTorchPolicy(a))
 
     best_state = copy.deepcopy(actor.state_dict())
     best = score(actor)
