@@ -1330,6 +1330,8 @@ def run_gated_training(
 
     # ---- supervised warm start: delta
     val_groups = window_sources(val, ds.voyages) if sup_config.val_metric == "worst_ratio" else None
+    if val_groups is not None and np.unique(val_groups).size < 2:
+        val_groups = None  # one file: the warm start's ratio over all, PPO's RMSE as usual
     if val_groups is not None:
         log["validation_groups"] = {g: int((val_groups == g).sum()) for g in np.unique(val_groups)}
     sup = train_supervised_gated(
