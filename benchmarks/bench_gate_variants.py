@@ -17,7 +17,12 @@ test data is used for a choice. Two parts, printed and written to ``OUT.{md,json
      (``kalman``), each with its own back-test (started 1, 2 and 3 h before the origin) as three
      more inputs: a smoothed velocity for craft whose last hour or last 15 minutes mislead;
    - the path length of the last 10 h and 3 h (km/h along the track) as two more inputs
-     (``path``): activity, which straightness (chord / path) cannot tell from rest.
+     (``path``): activity, which straightness (chord / path) cannot tell from rest;
+   - the live traffic around the vessel as one more input (``density``): how many other
+     vessels (MMSIs) sent a raw report within :data:`DENSITY_RADIUS_KM` of the origin in the
+     :data:`DENSITY_WINDOW_S` before it, counted in the raw tracktable file the window comes
+     from (what a service could count in its window store): a harbour is crowded, open water
+     is not.
 
    Score: mean over seeds of the judged RMSE per horizon, and its change against the gate.
 2. **Where the CNN-PPO loses to stay-put.** The judged forecasts split by the last hour's move
@@ -36,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import polars as pl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -48,10 +54,15 @@ from training.baselines.base import local_history_km  # noqa: E402
 from training.baselines.kalman import KalmanCV, kalman_cv_forecast_km  # noqa: E402
 from training.baselines.prior_gate import PriorGate, PriorGateConfig  # noqa: E402
 from training.data.dataset import Windows, load_dataset, make_windows  # noqa: E402
-from training.evaluation.comparison import SampleSet  # noqa: E402
+from training.data.readers import read_file, tracktable_paths  # noqa: E402
+from training.evaluation.comparison import SampleSet, complete_windows  # noqa: E402
 from training.evaluation.cross_region import TRAIN_OFFSETS_MIN, load_judged  # noqa: E402
+from training.evaluation.scoring import ORIGIN, window_sources  # noqa: E402
 
-VARIANTS = ("gate", "mean2", "mean3", "kalman", "path")
+VARIANTS = ("gate", "mean2", "mean3", "kalman", "path", "density")
+#: ``density``: radius (km) and look-back (s) of the count of other vessels reporting nearby.
+DENSITY_RADIUS_KM = 5.0
+DENSITY_WINDOW_S = 600.0
 #: Motion classes of part 2: (name, last-hour move km range, 15-minute fix speed km/h range).
 CLASSES = (
     ("under 1 km in the last hour, fixes under 3 km/h", (0.0, 1.0), (0.0, 3.0)),
@@ -114,13 +125,66 @@ class PathGate(PriorGate):
         return np.concatenate([super().features(samples), extra], axis=1)
 
 
-def make_gate(variant: str, seed: int, kalman_q: float) -> PriorGate:
-    """The named variant (:data:`VARIANTS`) at ``seed``."""
+class DensityGate(PriorGate):
+    """The gate with log1p of the number of other vessels reporting nearby as an input; the
+    counts of each sample set are looked up by its name (:func:`traffic_density`)."""
+
+    n_features = PriorGate.n_features + 1
+
+    def __init__(self, config: PriorGateConfig, density: dict[str, FloatArray]) -> None:
+        super().__init__(config, name="prior gate + density")
+        self.density = density
+
+    def features(self, samples: SampleSet) -> FloatArray:
+        extra = np.log1p(self.density[samples.name])[:, None]
+        return np.concatenate([super().features(samples), extra], axis=1)
+
+
+class RawReports:
+    """A raw tracktable file's reports sorted by time, for :meth:`count_near`."""
+
+    def __init__(self, path: Path) -> None:
+        frame = read_file("tracktable", path).drop_nulls(["t_s", "lat", "lon"]).sort("t_s")
+        self.t_s = frame["t_s"].to_numpy().astype(np.float64)
+        self.lat = frame["lat"].to_numpy()
+        self.lon = frame["lon"].to_numpy()
+        self.mmsi = frame["mmsi"].to_numpy()
+
+    def count_near(self, t_s: float, lat: float, lon: float, mmsi: int) -> int:
+        """Other MMSIs with a report within the radius in the look-back before ``t_s``."""
+        a, b = np.searchsorted(self.t_s, [t_s - DENSITY_WINDOW_S, t_s], side="right")
+        d = haversine_km(lat, lon, self.lat[a:b], self.lon[a:b])
+        near = self.mmsi[a:b][(d < DENSITY_RADIUS_KM) & (self.mmsi[a:b] != mmsi)]
+        return int(np.unique(near).size)
+
+
+def traffic_density(
+    raw: dict[str, RawReports], files: list[str], t_s: FloatArray, lat: FloatArray,
+    lon: FloatArray, mmsi: npt.NDArray[np.int64],
+) -> FloatArray:  # fmt: skip
+    """``[S]`` :meth:`RawReports.count_near` of each origin, in the file it comes from."""
+    return np.array(
+        [
+            raw[f].count_near(t, a, o, m)
+            for f, t, a, o, m in zip(files, t_s, lat, lon, mmsi, strict=True)
+        ],
+        np.float64,
+    )
+
+
+def make_gate(
+    variant: str, seed: int, kalman_q: float, density: dict[str, FloatArray] | None = None
+) -> PriorGate:
+    """The named variant (:data:`VARIANTS`) at ``seed`` (``density``: the counts of each sample
+    set, for ``density``)."""
     config = PriorGateConfig(seed=seed)
     if variant == "gate":
         return PriorGate(config)
     if variant == "path":
         return PathGate(config, name="prior gate + path")
+    if variant == "density":
+        assert density is not None, "the density variant needs the counts"
+        return DensityGate(config, density)
     return ExtraPriorGate(config, variant, kalman_q)
 
 
@@ -140,10 +204,27 @@ def gate_variants(rot_dir: Path, seeds: list[int], variants: list[str]) -> dict[
     kalman = KalmanCV()
     kalman.fit(train)
     out: dict[str, Any] = {"n_samples": len(judged.samples), "kalman_q": kalman.q, "variants": {}}
+    density = None
+    if "density" in variants:
+        raw = {p.stem: RawReports(p) for p in tracktable_paths()}
+        w = train.subset(complete_windows(train, MAX_HORIZON_H))
+        s = judged.samples
+        held_out = rot_dir.name.split("-", 1)[1]
+        density = {
+            train_samples.name: traffic_density(
+                raw, window_sources(w, ds.voyages).tolist(), w.t_s[:, ORIGIN],
+                train_samples.hist_lat[:, -1], train_samples.hist_lon[:, -1], w.mmsi,
+            ),
+            s.name: traffic_density(
+                raw, [held_out] * len(s), judged.origin_t_s, s.hist_lat[:, -1],
+                s.hist_lon[:, -1], np.array([t.mmsi for t in judged.tracks], np.int64),
+            ),
+        }  # fmt: skip
+        out["density_mean"] = {k: float(v.mean()) for k, v in density.items()}
     for variant in variants:
         rows = []
         for seed in seeds:
-            gate = make_gate(variant, seed, kalman.q)
+            gate = make_gate(variant, seed, kalman.q, density)
             gate.fit_samples(train_samples)
             rows.append(
                 rmse_km(*gate.predict_samples(judged.samples, MAX_HORIZON_H), judged.samples)

@@ -91,3 +91,37 @@ def test_a_variant_gate_fits_and_forecasts_like_the_gate() -> None:
     assert haversine_km(lat, lon, s.true_lat, s.true_lon).max() < 20.0
     with pytest.raises(SystemExit, match="--variants"):
         bench.main(["--variants", "mean3"])
+
+
+def test_the_density_counts_other_vessels_reporting_nearby_in_the_look_back() -> None:
+    bench = _bench()
+    raw = object.__new__(bench.RawReports)
+    lat0, lon0 = 40.0, -74.0
+    # Vessel 1 is the one asked about; 2 is 1 km away twice; 3 is 1 km away but too early;
+    # 4 is 20 km away; 5 reported 1 km away after the origin.
+    near_lat, near_lon = from_local_km(lat0, lon0, 1.0, 0.0)
+    far_lat, far_lon = from_local_km(lat0, lon0, 20.0, 0.0)
+    rows = [
+        (1_000.0, lat0, lon0, 1),
+        (1_400.0, near_lat, near_lon, 2),
+        (1_500.0, near_lat, near_lon, 2),
+        (300.0, near_lat, near_lon, 3),
+        (1_500.0, far_lat, far_lon, 4),
+        (2_000.0, near_lat, near_lon, 5),
+    ]
+    rows.sort()
+    raw.t_s = np.array([r[0] for r in rows])
+    raw.lat = np.array([r[1] for r in rows])
+    raw.lon = np.array([r[2] for r in rows])
+    raw.mmsi = np.array([r[3] for r in rows])
+    assert raw.count_near(1_600.0, lat0, lon0, 1) == 1  # vessel 2 only, counted once
+    got = bench.traffic_density({"f": raw}, ["f", "f"], np.array([1_600.0, 2_000.0]),
+                                np.array([lat0, lat0]), np.array([lon0, lon0]),
+                                np.array([1, 2]))  # fmt: skip
+    # Vessel 2 at 2,000 s: 5 counts, and 1's report (at 1,000 s) is too old.
+    assert got.tolist() == [1.0, 1.0]
+    s = _straight(3)
+    gate = bench.make_gate("density", 0, 1.0, {s.name: np.array([0.0, 3.0, 8.0])})
+    feats = gate.features(s)
+    assert feats.shape == (3, PriorGate.n_features + 1)
+    assert feats[:, -1] == pytest.approx(np.log1p([0.0, 3.0, 8.0]))
