@@ -634,14 +634,7 @@ def _load_windows(
 def _balance_sources(windows: Windows, voyages: Any, rng: np.random.Generator) -> Windows:
     """``windows`` with each source file's windows oversampled (with replacement, on top of one
     copy of each) to the count of the largest source."""
-    source_of = dict(
-        zip(
-            voyages.get_column("voyage_idx").to_list(),
-            voyages.get_column("source").to_list(),
-            strict=True,
-        )
-    )
-    src = np.array([source_of[int(v)] for v in windows.voyage_idx])
+    src = window_sources(windows, voyages)
     names, counts = np.unique(src, return_counts=True)
     target = int(counts.max())
     parts = []

@@ -111,6 +111,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--member-val-fraction", type=float, default=None)
     parser.add_argument("--min-warm-epochs", type=int, default=None)
     parser.add_argument("--stratify-validation", action="store_true")
+    parser.add_argument("--balance-sources", action="store_true")
     parser.add_argument(
         "--worst-group-validation",
         action="store_true",
@@ -150,6 +151,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset = dataclasses.replace(preset, reverse_voyages=True)
     if ns.stratify_validation:
         preset = dataclasses.replace(preset, stratify_validation=True)
+    if ns.balance_sources:
+        preset = dataclasses.replace(preset, balance_sources=True)
     if ns.worst_group_validation:
         assert preset.gated_supervised is not None
         warm = dataclasses.replace(preset.gated_supervised, val_metric="worst_ratio")
