@@ -259,10 +259,11 @@ def make_preset(name: str) -> Preset:
             feature=gated_feature if gated else feature,
             gated=ablated(GatedConfig(), UNUSED_INPUTS) if gated else None,
             gated_supervised=GatedSupervisedConfig() if gated else None,
-            # No source balancing: it helped with US coastal held out (test RMSE / best baseline
-            # 1.04 / 0.98 / 0.99 / 0.99 -> 0.85 / 0.90 / 0.92 / 0.94) but wrecked New York held
-            # out (-> 1.43 / 1.77 / 2.04 / 2.23: Virginia Beach's moving ships oversampled), so
-            # `--balance-sources` stays an option (train logs in reports/train-log.json's notes).
+            # No source balancing. With an early design it helped US coastal held out (test
+            # RMSE / best baseline 1.04 -> 0.85 at 1 h) and wrecked New York held out (1.43 /
+            # 1.77 / 2.04 / 2.23: Virginia Beach's moving ships oversampled); with this design
+            # it changes neither beyond the seed spread (+0.35 % over the rotations,
+            # reports/balanced-sources-cross-region.md), so `--balance-sources` stays an option.
             balance_sources=False,
             # Straightness of the last 10 h sets how much of the constant-velocity prior is kept,
             # and the learnt correction is shrunk to 0 after training: both chosen by the worst
