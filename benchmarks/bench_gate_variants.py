@@ -33,6 +33,7 @@ test data is used for a choice. Two parts, printed and written to ``OUT.{md,json
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shlex
 import sys
@@ -158,6 +159,12 @@ class RawReports:
         return int(np.unique(near).size)
 
 
+@functools.cache
+def raw_reports() -> dict[str, RawReports]:
+    """Every tracktable file's :class:`RawReports`, read once for all rotations."""
+    return {p.stem: RawReports(p) for p in tracktable_paths()}
+
+
 def traffic_density(
     raw: dict[str, RawReports], files: list[str], t_s: FloatArray, lat: FloatArray,
     lon: FloatArray, mmsi: npt.NDArray[np.int64],
@@ -206,7 +213,7 @@ def gate_variants(rot_dir: Path, seeds: list[int], variants: list[str]) -> dict[
     out: dict[str, Any] = {"n_samples": len(judged.samples), "kalman_q": kalman.q, "variants": {}}
     density = None
     if "density" in variants:
-        raw = {p.stem: RawReports(p) for p in tracktable_paths()}
+        raw = raw_reports()
         w = train.subset(complete_windows(train, MAX_HORIZON_H))
         s = judged.samples
         held_out = rot_dir.name.split("-", 1)[1]

@@ -574,20 +574,14 @@ def summarise_rotation(
     if gate is not None:
         out["prior_gate"] = gate
     if seed_rows and gate is not None:
-        out["verdict"] = verdict(
-            out["cnn_ppo"]["ratio_mean"],
-            out["cnn_ppo"]["rmse_km_mean"],
-            gate["rmse_km_mean"],
-            rotation.bar,
-            gate["rmse_km_min"],
-        )
-        out["verdict_worst_seed"] = verdict(
-            out["cnn_ppo"]["ratio_worst_seed"],
-            out["cnn_ppo"]["rmse_km_max"],
-            gate["rmse_km_mean"],
-            rotation.bar,
-            gate["rmse_km_min"],
-        )
+        cp = out["cnn_ppo"]
+        for key, ratio_key, rmse_key in (
+            ("verdict", "ratio_mean", "rmse_km_mean"),
+            ("verdict_worst_seed", "ratio_worst_seed", "rmse_km_max"),
+        ):
+            out[key] = verdict(
+                cp[ratio_key], cp[rmse_key], gate["rmse_km_mean"], rotation.bar, gate["rmse_km_min"]
+            )
     out["versus"] = _versus(samples, forecasts, [*seeds.values(), *extra_labels], best_names)
     out["extra_verdicts"] = {
         label: verdict(
