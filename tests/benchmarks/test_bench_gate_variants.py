@@ -70,6 +70,25 @@ def test_the_smoothed_velocity_prior_continues_a_straight_run(kind: str) -> None
     assert np.allclose(feats[:, -3:], 0.0, atol=0.01)
 
 
+@pytest.mark.parametrize("hours", [2, 3])
+def test_the_centroid_prior_holds_the_mean_of_the_last_hours(hours: int) -> None:
+    bench = _bench()
+    s = _straight(2, speed_km_h=20.0)
+    gate = bench.make_gate(f"centroid{hours}", 0, kalman_q=1.0)
+    assert gate.n_priors == 4 and gate.n_features == PriorGate.n_features + 3
+    priors = gate.prior_positions(s, 4)
+    assert priors.shape == (2, 4, 4, 2)
+    # The mean of the last hours + 1 hourly positions of a straight run lies hours / 2 behind the
+    # origin, at every horizon (the prior holds it).
+    behind_km = np.linalg.norm(priors[:, 3], axis=-1)
+    assert np.allclose(behind_km, 20.0 * hours / 2, rtol=0.01)
+    assert np.allclose(priors[:, 3].sum(axis=-1), -20.0 * hours / 2 * np.sqrt(2.0), rtol=0.01)
+    # Its back-test from L hours before the origin misses by L + hours / 2 hours of the run.
+    feats = gate.features(s)
+    want = np.log1p(20.0 * (np.array([1.0, 2.0, 3.0]) + hours / 2))
+    assert np.allclose(feats[:, -3:], want, rtol=0.01)
+
+
 def test_the_path_inputs_are_the_speed_along_the_track() -> None:
     bench = _bench()
     s = _straight(1, speed_km_h=20.0)
