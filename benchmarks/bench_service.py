@@ -842,10 +842,15 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         + ". Figures are medians of "
         f"{result['repeats']} runs of {result['seconds']:.0f} s unless said otherwise.",
         "",
-        "**The machine is shared** with the other engineers' training jobs: 1-minute load average "
-        f"{result['load_average_start']:.1f} at the start and {result['load_average_end']:.1f} "
-        "at the end (2 cores); each run's own load average and the machine's busy share are in "
-        "the JSON. Latencies grow with that contention; CPU-per-request figures much less.",
+        f"**Machine load**: 1-minute load average {result['load_average_start']:.1f} at the "
+        f"start and {result['load_average_end']:.1f} at the end (2 cores, "
+        + (
+            "loaded by other jobs as well"
+            if result["load_average_start"] > 1.0
+            else "nothing else running at the start"
+        )
+        + "); each run's own load average and the machine's busy share are in the JSON. "
+        "Latencies grow with other jobs' contention; CPU-per-request figures much less.",
         "",
     ]
 
@@ -1004,8 +1009,8 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         "answers are the stored JSON of the computed forecast.",
         "- With 8 closed-loop connections a server is busy all the time: latency is the queue "
         "of the other connections' requests plus the ingest slices, so p99 follows server CPU "
-        "per request and whatever else runs on the 2 shared cores (the client, Redis and the "
-        "other engineers' jobs). The floor row is FastAPI and uvicorn alone under the same "
+        "per request and whatever else runs on the 2 shared cores (the client, Redis and any "
+        "other jobs). The floor row is FastAPI and uvicorn alone under the same "
         "client.",
     ]
     floor_p99 = min(s["floor"]["p99_ms"] for s in sums)
@@ -1043,14 +1048,15 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
             "the Redis store: single 4 h forecasts one at a time, uncached and cached, then cold "
             "1,000-vessel batches of the fleet, profiled on the worker thread that computes them "
             "and on the event loop). Headlines (profiler on, so absolute times are inflated; CPU "
-            "is this process's, Redis's own not included; on this shared machine the same "
+            "is this process's, Redis's own not included; on a shared machine the same "
             "functions took up to 1.5-2 x longer from one run to the next, so compare call "
             "structure and the runs made under the same load):",
             "",
         ]
         for name, path, what in found:
             heads = [ln[3:] for ln in path.read_text().splitlines() if ln.startswith("## ")]
-            lines += [f"- `reports/{name}` ({what}): " + "; ".join(heads)]
+            shown = path.resolve().relative_to(ROOT) if path.resolve().is_relative_to(ROOT) else path
+            lines += [f"- `{shown}` ({what}): " + "; ".join(heads)]
     if result.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
     (out_dir / "bench-service.md").write_text("\n".join(lines) + "\n")
