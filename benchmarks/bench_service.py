@@ -1053,9 +1053,10 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
             "structure and the runs made under the same load):",
             "",
         ]
-        for name, path, what in found:
+        for _name, path, what in found:
             heads = [ln[3:] for ln in path.read_text().splitlines() if ln.startswith("## ")]
-            shown = path.resolve().relative_to(ROOT) if path.resolve().is_relative_to(ROOT) else path
+            full = path.resolve()
+            shown = full.relative_to(ROOT) if full.is_relative_to(ROOT) else path
             lines += [f"- `{shown}` ({what}): " + "; ".join(heads)]
     if result.get("notes"):
         lines += ["", "## Notes", ""] + [f"- {n}" for n in result["notes"]]
