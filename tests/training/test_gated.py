@@ -33,6 +33,7 @@ from training.model.gated import (
     GatedSupervisedConfig,
     StateVoyageEnv,
     ValidationScore,
+    gate_logit_penalty,
     gated_horizon_errors_km,
     mirror_batch,
     prior_policy,
@@ -225,6 +226,23 @@ def test_warm_start_options_train_and_score_on_the_judged_ratio(dataset: Dataset
     # the default min_epochs (3) is capped at a one-epoch round: its only epoch is picked
     assert config.min_epochs > config.epochs_per_round
     assert result.val_score_km == result.curve[1]["val_score_km"]
+
+
+def test_the_gate_logit_penalty_centres_on_the_uniform_blend_or_on_the_heads_bias() -> None:
+    bias = torch.tensor([1.0, -1.0, 0.5], requires_grad=True)
+    weight = torch.zeros(3, 2, requires_grad=True)
+    h = torch.randn(5, 2)
+    logits = h @ weight.T + bias  # a gate whose vessel-dependent part is zero
+    # mean: the bias alone is a departure from the uniform blend, and is penalised
+    uniform = gate_logit_penalty(logits, bias, "mean")
+    assert float(uniform) == pytest.approx(float(((bias - bias.mean()) ** 2).mean()))
+    # bias: a gate that only gives the head's own blend costs nothing, and the bias is free
+    own = gate_logit_penalty(logits, bias, "bias")
+    assert float(own) == pytest.approx(0.0, abs=1e-12)
+    (grad,) = torch.autograd.grad(gate_logit_penalty(logits + h[:, :1], bias, "bias"), bias)
+    assert torch.allclose(grad, torch.zeros(3))
+    with pytest.raises(ValueError, match="gate_logit_centre"):
+        GatedSupervisedConfig(gate_logit_centre="median")
 
 
 def test_min_epochs_keeps_the_early_epochs_from_being_picked(dataset: Dataset) -> None:

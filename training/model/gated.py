@@ -244,6 +244,12 @@ class GatedSupervisedConfig:
     # GatedConfig.correction_speed_kmh 10) chosen by the reduced-budget rotation study of
     # reports/cnn-ppo-cross-region.md (3 seeds x 4 rotations per candidate).
 
+    def __post_init__(self) -> None:
+        if self.gate_logit_centre not in ("mean", "bias"):
+            raise ValueError(
+                f"gate_logit_centre must be 'mean' or 'bias', got {self.gate_logit_centre!r}"
+            )
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (without ``mirror_negate_channels`` when empty: no traffic map)."""
         out = asdict(self)
@@ -320,6 +326,16 @@ class ValidationScore:
             for m, b in zip(self.masks, self.best_prior, strict=True)
         ]
         return max(ratios)
+
+
+def gate_logit_penalty(logits: torch.Tensor, bias: torch.Tensor, centre: str) -> torch.Tensor:
+    """The mean squared gate logit ``[B, P]`` after centring
+    (:attr:`GatedSupervisedConfig.gate_logit_centre`): ``mean``, each row minus its mean (zero
+    at the uniform blend); ``bias``, minus the gate head's ``bias`` ``[P]`` first (zero where
+    the gate gives the blend the head's bias alone gives, and no gradient reaches the bias)."""
+    centred = logits - bias if centre == "bias" else logits
+    centred = centred - centred.mean(dim=1, keepdim=True)
+    return centred.pow(2).mean()
 
 
 def prior_policy(k: int) -> StatePolicy:
@@ -455,7 +471,6 @@ def train_supervised_gated(
     start = time.perf_counter()
     assert config.horizon_weighting in ("none", "best_prior"), config.horizon_weighting
     assert config.val_metric in VAL_METRICS, config.val_metric
-    assert config.gate_logit_centre in ("mean", "bias"), config.gate_logit_centre
     step_weight = torch.ones(MAX_HORIZON_H)
     if config.horizon_weighting == "best_prior":
         best_mse = prior_rmse_km(fit, fit_states, feature_config, fit_patches).min(axis=0) ** 2
@@ -507,11 +522,10 @@ def train_supervised_gated(
                 per = loss_fn(move, y).mean(dim=1) * w_all[idx]
                 loss = per.mean()
                 if config.gate_logit_l2 > 0.0:
-                    centred = logits
-                    if config.gate_logit_centre == "bias":
-                        centred = logits - actor.gate_head.bias
-                    centred = centred - centred.mean(dim=1, keepdim=True)
-                    loss = loss + config.gate_logit_l2 * centred.pow(2).mean()
+                    penalty = gate_logit_penalty(
+                        logits, actor.gate_head.bias, config.gate_logit_centre
+                    )
+                    loss = loss + config.gate_logit_l2 * penalty
                 if config.correction_l2 > 0.0:
                     loss = loss + config.correction_l2 * correction.pow(2).mean()
                 optimizer.zero_grad()
