@@ -60,7 +60,7 @@ from training.evaluation.comparison import SampleSet, complete_windows  # noqa: 
 from training.evaluation.cross_region import TRAIN_OFFSETS_MIN, load_judged  # noqa: E402
 from training.evaluation.scoring import ORIGIN, window_sources  # noqa: E402
 
-VARIANTS = ("gate", "mean2", "mean3", "kalman", "path", "density")
+VARIANTS = ("gate", "mean2", "mean3", "kalman", "path", "density", "centroid2", "centroid3")
 #: ``density``: radius (km) and look-back (s) of the count of other vessels reporting nearby.
 DENSITY_RADIUS_KM = 5.0
 DENSITY_WINDOW_S = 600.0
@@ -110,6 +110,44 @@ class ExtraPriorGate(PriorGate):
                 past_lat[:, -1], past_lon[:, -1], move[:, 0], move[:, 1]
             )
             cols.append(np.log1p(haversine_km(end_lat, end_lon, lat[:, -1], lon[:, -1])))
+        extra = np.nan_to_num(np.stack(cols, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
+        return np.concatenate([super().features(samples), extra], axis=1)
+
+
+class CentroidGate(PriorGate):
+    """The gate with a fourth prior, the centroid of the last ``hours`` hourly positions held
+    at every horizon, and its back-test (started 1, 2 and 3 h before the origin) as three more
+    inputs: where a ferry that shuttles or a tug that works one reach is, on average, when its
+    next hours cannot be told from its last."""
+
+    def __init__(self, config: PriorGateConfig, hours: int) -> None:
+        self.hours = hours
+        self.n_priors = PriorGate.n_priors + 1
+        self.n_features = PriorGate.n_features + len(LOOKBACKS_H)
+        super().__init__(config, name=f"prior gate + centroid {hours} h")
+
+    def centroid_en_km(self, lat: FloatArray, lon: FloatArray) -> FloatArray:
+        """``[S, 2]`` (east, north) km of the centroid of the last ``hours + 1`` positions of
+        histories ``[S, T]``, from the newest."""
+        east, north = to_local_km(
+            lat[:, -1:], lon[:, -1:], lat[:, -1 - self.hours :], lon[:, -1 - self.hours :]
+        )
+        return np.stack([east.mean(1), north.mean(1)], axis=-1)
+
+    def prior_positions(self, samples: SampleSet, steps: int) -> FloatArray:
+        base = super().prior_positions(samples, steps)
+        c = self.centroid_en_km(samples.hist_lat, samples.hist_lon)
+        held = np.broadcast_to(c[:, None, None, :], (c.shape[0], 1, steps, 2))
+        return np.concatenate([base, held], axis=1)
+
+    def features(self, samples: SampleSet) -> FloatArray:
+        lat, lon = samples.hist_lat, samples.hist_lon
+        cols = []
+        for back in LOOKBACKS_H:
+            past_lat, past_lon = lat[:, : lat.shape[1] - back], lon[:, : lon.shape[1] - back]
+            c = self.centroid_en_km(past_lat, past_lon)
+            c_lat, c_lon = from_local_km(past_lat[:, -1], past_lon[:, -1], c[:, 0], c[:, 1])
+            cols.append(np.log1p(haversine_km(c_lat, c_lon, lat[:, -1], lon[:, -1])))
         extra = np.nan_to_num(np.stack(cols, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
         return np.concatenate([super().features(samples), extra], axis=1)
 
@@ -192,6 +230,8 @@ def make_gate(
     if variant == "density":
         assert density is not None, "the density variant needs the counts"
         return DensityGate(config, density)
+    if variant.startswith("centroid"):
+        return CentroidGate(config, int(variant.removeprefix("centroid")))
     return ExtraPriorGate(config, variant, kalman_q)
 
 

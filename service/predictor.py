@@ -19,7 +19,7 @@ import onnxruntime as ort
 
 from service.core.features import FeatureConfig
 from service.core.model_card import ModelCard, StateInputSpec, sha256_file, sidecar_path
-from service.core.state import INPUT_NAMES
+from service.core.state import INPUT_NAMES, PRIOR_NAMES
 from service.core.traffic_map import CHANNELS, TrafficMap, TrafficMapError
 from service.errors import ModelError
 
@@ -211,6 +211,12 @@ class OnnxPolicy:
                 "the model's state columns are not the ones this service computes "
                 f"({', '.join(changed) or f'{len(names)} columns against {len(INPUT_NAMES)}'}): "
                 "it was exported by another version; retrain and export it with this one"
+            )
+        if list(spec.priors) != list(PRIOR_NAMES):
+            raise ModelError(
+                f"the model blends the priors {list(spec.priors)}, this service computes "
+                f"{list(PRIOR_NAMES)}: it was exported by another version; retrain and export it "
+                "with this one"
             )
         want = {
             spec.state_name: [len(spec.columns)],

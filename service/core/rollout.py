@@ -101,7 +101,7 @@ def rollout_actor(
     return out_lat, out_lon
 
 
-#: A state-input policy: (rasters ``[B, C, N, N]``, state ``[B, D]``, priors ``[B, 3, 2]`` km in
+#: A state-input policy: (rasters ``[B, C, N, N]``, state ``[B, D]``, priors ``[B, 4, 2]`` km in
 #: the window's frame) float32 -> deterministic actions ``[B, 2]`` (km, window frame).
 StatePolicy = Callable[
     [npt.NDArray[np.float32], npt.NDArray[np.float32], npt.NDArray[np.float32]],
@@ -128,15 +128,17 @@ def rollout_state(
 
     The window slides as in :func:`rollout` (each prediction fed back into the rasters); the
     state vector is the origin's evidence throughout, with the step index appended
-    (:func:`service.core.state.with_step`), and the three priors (constant velocity, dead
-    reckoning, stay-put, fixed at the origin in east/north) are re-expressed in each rolled
-    window's frame. ``map_patches`` (a model retrained with ``--traffic-map``): the traffic-map
+    (:func:`service.core.state.with_step`), and the priors' moves from where the rolled vessel
+    stands (constant velocity and dead reckoning fixed at the origin in east/north, stay-put,
+    and the move to the origin's centroid: :meth:`service.core.state.StateBatch.priors_en_km`)
+    are expressed in each rolled window's frame. ``map_patches`` (a model retrained with ``--traffic-map``): the traffic-map
     channels at each rolled step's origin and heading, appended to the rasters (None: none).
     ``first``: the windows' features, if already built (:func:`rollout_actor`).
     """
 
     step = 0
-    priors_en = state.priors_en_km()
+    origin_lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64))[:, -1]
+    origin_lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64))[:, -1]
 
     def actor(batch: FeatureBatch, _lat: FloatArray, _lon: FloatArray) -> npt.NDArray[np.floating]:
         nonlocal step
@@ -148,6 +150,8 @@ def rollout_state(
         )
         if extra is not None:
             maps = np.concatenate([maps, np.asarray(extra, np.float32)], axis=1)
+        east, north = to_local_km(origin_lat, origin_lon, _lat[:, -1], _lon[:, -1])
+        priors_en = state.priors_en_km(np.stack([east, north], axis=-1))
         priors = to_frame(priors_en, batch.heading).astype(np.float32)
         return policy(maps, state_k, priors)
 

@@ -8,10 +8,12 @@ One representation is shared by training and the service (issue 8, item 1):
 - the **state vector** computed from it (:func:`state_vector`), only quantities that mean the same
   in any waters: the current velocity in the vessel's motion frame, speeds, the turn (the last
   half hour's cross-track speed), 3 h and 10 h straightness, and the window's own back-test
-  evidence (how constant velocity, dead reckoning and stay-put would have done at 1-3 h from
-  earlier origins inside this vessel's window);
-- the three **priors** the actor chooses among (:class:`StateBatch`): constant velocity (the last
-  hour's displacement), dead reckoning from the current velocity, stay-put.
+  evidence (how constant velocity, dead reckoning, stay-put and the centroid would have done at
+  1-3 h from earlier origins inside this vessel's window);
+- the four **priors** the actor chooses among (:class:`StateBatch`): constant velocity (the last
+  hour's displacement), dead reckoning from the current velocity, stay-put, and the centroid
+  (go to the mean position of the last :data:`CENTROID_HOURS` hours and hold it: where a vessel
+  that shuttles, loiters or works one reach is on average).
 
 The primitives (current velocity, straightness, back-test errors) are those of
 :mod:`service.core.priors`, which the prior-gate baseline uses too: the current velocity is the
@@ -56,7 +58,15 @@ FINE_POINTS: Final = FINE_HOURS * FINE_PER_HOUR + 1
 BACKTEST_ORIGINS: Final = 4
 #: A previous half-hour move shorter than this (km) carries no course to turn from.
 MIN_TURN_MOVE_KM: Final = 0.3
+#: Hours of fine track whose mean position is the centroid prior's target: where a vessel that
+#: shuttles, loiters or works one reach is on average, when its next hours cannot be told from
+#: its last (``benchmarks/bench_gate_variants.py``, variant ``centroid3``).
+CENTROID_HOURS: Final = 3
+#: Fine points the centroid averages (the origin's and ``CENTROID_HOURS`` before it).
+CENTROID_POINTS: Final = CENTROID_HOURS * FINE_PER_HOUR + 1
 
+#: The priors' short names in the back-test columns (order of :data:`PRIOR_NAMES`).
+BACKTEST_METHODS: Final = ("cv", "dr", "sp", "ct")
 #: (name, units, scale): column ``i`` of the vector is the quantity in ``units`` divided by scale.
 STATE_COLUMNS: Final[tuple[tuple[str, str, float], ...]] = (
     ("velocity_right", "km/h", MAX_STEP_KM),
@@ -69,7 +79,7 @@ STATE_COLUMNS: Final[tuple[tuple[str, str, float], ...]] = (
     ("straightness_10h", "1", 1.0),
     *(
         (f"backtest_{method}_{h}h", "log1p(km)", 3.0)
-        for method in ("cv", "dr", "sp")
+        for method in BACKTEST_METHODS
         for h in LOOKBACKS_H
     ),
 )
@@ -81,7 +91,7 @@ INPUT_NAMES: Final = STATE_NAMES + STEP_NAMES
 #: Columns whose sign flips when a track is mirrored across its forward axis.
 RIGHT_HANDED: Final = ("velocity_right", "turn_right")
 #: Order of the priors in the actor's ``priors_km`` input.
-PRIOR_NAMES: Final = ("constant_velocity", "dead_reckoning", "stay_put")
+PRIOR_NAMES: Final = ("constant_velocity", "dead_reckoning", "stay_put", "centroid")
 
 
 @dataclass(frozen=True)
@@ -96,21 +106,41 @@ class StateBatch:
     """``[B, 2]`` (east, north) km the current velocity covers in one hour (dead reckoning)."""
     from_sog: npt.NDArray[np.bool_]
     """``[B]`` True where the velocity is the reported SOG/COG, False where it is the fixes'."""
+    centroid_en_km: FloatArray
+    """``[B, 2]`` (east, north) km from the origin of the mean position of the last
+    :data:`CENTROID_HOURS` of the fine track (the centroid prior's target)."""
 
     def __len__(self) -> int:
         return int(self.values.shape[0])
 
-    def priors_en_km(self) -> FloatArray:
-        """``[B, 3, 2]`` (east, north) km of the three priors (:data:`PRIOR_NAMES`)."""
+    def priors_en_km(self, offset_en_km: FloatArray | None = None) -> FloatArray:
+        """``[B, 4, 2]`` (east, north) km of the hourly move of each prior (:data:`PRIOR_NAMES`)
+        from where the rolled vessel stands, ``offset_en_km`` ``[B, 2]`` from the origin (None:
+        at the origin): constant velocity and dead reckoning repeat the origin's move, stay-put
+        does not move, the centroid prior goes to (and then holds) the origin's centroid."""
         zero = np.zeros_like(self.cv_move_en_km)
-        return np.stack([self.cv_move_en_km, self.dr_move_en_km, zero], axis=1)
+        to_centroid = self.centroid_en_km if offset_en_km is None else (
+            self.centroid_en_km - offset_en_km
+        )  # fmt: skip
+        return np.stack([self.cv_move_en_km, self.dr_move_en_km, zero, to_centroid], axis=1)
 
     def subset(self, index: npt.NDArray[np.bool_] | npt.NDArray[np.int64]) -> StateBatch:
         """The rows selected by a mask or index array."""
         return StateBatch(
             self.values[index], self.cv_move_en_km[index], self.dr_move_en_km[index],
-            self.from_sog[index],
+            self.from_sog[index], self.centroid_en_km[index],
         )  # fmt: skip
+
+    @staticmethod
+    def concat(parts: list[StateBatch]) -> StateBatch:
+        """The rows of ``parts`` in order."""
+        return StateBatch(
+            np.concatenate([p.values for p in parts]),
+            np.concatenate([p.cv_move_en_km for p in parts]),
+            np.concatenate([p.dr_move_en_km for p in parts]),
+            np.concatenate([p.from_sog for p in parts]),
+            np.concatenate([p.centroid_en_km for p in parts]),
+        )
 
 
 def fine_times_s(t_origin_s: float) -> FloatArray:
@@ -161,7 +191,9 @@ class _Evidence:
     """What the state vector reads of a fine track, from a few stacked numpy calls."""
 
     backtest_km: FloatArray
-    """``[B, 3, len(LOOKBACKS_H)]`` pooled back-test errors (:func:`window_backtest_km`)."""
+    """``[B, 4, len(LOOKBACKS_H)]`` pooled back-test errors (:func:`window_backtest_km`)."""
+    centroid_en_km: FloatArray
+    """``[B, 2]`` the origin's centroid (:attr:`StateBatch.centroid_en_km`)."""
     fix_kn: FloatArray
     """``[B]`` the fixes' speed over the last 15 minutes (priors.fix_velocity)."""
     fix_course_deg: FloatArray
@@ -214,13 +246,21 @@ def _evidence(lat: FloatArray, lon: FloatArray, *, full: bool) -> _Evidence:
     # Dead reckoning at the fixes' velocity for L hours (service.core.priors.dead_reckon).
     km = knots_to_km_per_h(speed_kn[:, 1:]) * _BT_BACK.astype(np.float64)
     dr_lat, dr_lon = destination(s_lat, s_lon, course[:, 1:], km)
+    # The centroid of the CENTROID_HOURS before each row's start (and before the origin, the
+    # last row), in the frame tangent at that start; the back-test holds it from there.
+    anchor = np.concatenate([start, [last]])
+    c_idx = anchor[:, None] - np.arange(CENTROID_POINTS - 1, -1, -1)[None, :]
+    c_east, c_north = to_local_km(lat[:, anchor, None], lon[:, anchor, None], lat[:, c_idx], lon[:, c_idx])
+    c_east, c_north = c_east.mean(axis=2), c_north.mean(axis=2)
+    ct_lat, ct_lon = from_local_km(s_lat, s_lon, c_east[:, :-1], c_north[:, :-1])
     # Where each prior ended against the origin it is scored at (stay-put: the start itself),
     # then the hourly moves and the two chords of the straightness.
     e_lat, e_lon = lat[:, end], lon[:, end]
-    lat1 = [np.stack([cv_lat, dr_lat, s_lat], axis=-1).reshape(b, -1)]
-    lon1 = [np.stack([cv_lon, dr_lon, s_lon], axis=-1).reshape(b, -1)]
-    lat2 = [np.repeat(e_lat, 3, axis=1)]
-    lon2 = [np.repeat(e_lon, 3, axis=1)]
+    n_pri = len(BACKTEST_METHODS)
+    lat1 = [np.stack([cv_lat, dr_lat, s_lat, ct_lat], axis=-1).reshape(b, -1)]
+    lon1 = [np.stack([cv_lon, dr_lon, s_lon, ct_lon], axis=-1).reshape(b, -1)]
+    lat2 = [np.repeat(e_lat, n_pri, axis=1)]
+    lon2 = [np.repeat(e_lon, n_pri, axis=1)]
     if full:
         h_from = np.concatenate([hourly[:-1], [hourly[-4], hourly[0]]])
         h_to = np.concatenate([hourly[1:], [last, last]])
@@ -234,15 +274,17 @@ def _evidence(lat: FloatArray, lon: FloatArray, *, full: bool) -> _Evidence:
         np.concatenate(lat2, axis=1),
         np.concatenate(lon2, axis=1),
     )
-    n_err = 3 * _BT_ROWS
+    n_err = n_pri * _BT_ROWS
     # [B, origin, lookback, prior] -> [origin, B, prior, lookback]: the layout (and so the
     # order of additions) of the pooled back-test's mean over origins.
-    err = miss[:, :n_err].reshape(b, BACKTEST_ORIGINS, len(LOOKBACKS_H), 3).transpose(1, 0, 3, 2)
+    err = miss[:, :n_err].reshape(b, BACKTEST_ORIGINS, len(LOOKBACKS_H), n_pri)
+    err = err.transpose(1, 0, 3, 2)
     sq = np.ascontiguousarray(err) ** 2
     backtest = np.asarray(np.sqrt(sq.mean(axis=0)), np.float64)
     empty = np.empty((b, 0))
     return _Evidence(
         backtest_km=backtest,
+        centroid_en_km=np.stack([c_east[:, -1], c_north[:, -1]], axis=-1),
         fix_kn=speed_kn[:, 0],
         fix_course_deg=course[:, 0],
         cv_move_en_km=np.stack([east[:, _BT_ROWS], north[:, _BT_ROWS]], axis=-1) if full else empty,
@@ -256,7 +298,7 @@ def _evidence(lat: FloatArray, lon: FloatArray, *, full: bool) -> _Evidence:
 
 
 def window_backtest_km(fine_lat_deg: FloatArray, fine_lon_deg: FloatArray) -> FloatArray:
-    """``[B, 3, len(LOOKBACKS_H)]`` RMS over ``BACKTEST_ORIGINS`` origins (the origin and the
+    """``[B, 4, len(LOOKBACKS_H)]`` RMS over ``BACKTEST_ORIGINS`` origins (the origin and the
     whole hours before it) of :func:`service.core.priors.backtest_errors_km`: how far each prior,
     started 1, 2 and 3 h earlier, ended from where the vessel was; several origins make the
     evidence steadier than one. Every (origin, lookback) pair is one row of stacked calls
@@ -346,8 +388,9 @@ def state_vector(
     )
     values = (raw / _SCALE).astype(np.float32)
     return StateBatch(
-        values=values, cv_move_en_km=cv_move, dr_move_en_km=velocity, from_sog=from_sog
-    )
+        values=values, cv_move_en_km=cv_move, dr_move_en_km=velocity, from_sog=from_sog,
+        centroid_en_km=ev.centroid_en_km,
+    )  # fmt: skip
 
 
 #: Each column's scale (:data:`STATE_COLUMNS`).
@@ -362,9 +405,12 @@ def with_step(values: npt.NDArray[np.float32], step: int) -> npt.NDArray[np.floa
     return np.concatenate([values.astype(np.float32), onehot], axis=1)
 
 
-def priors_in_frame(state: StateBatch, heading_en: npt.ArrayLike) -> npt.NDArray[np.float32]:
-    """``[B, 3, 2]`` (right, forward) km of the three priors in the frames ``heading_en`` [B, 2]."""
-    return to_frame(state.priors_en_km(), heading_en).astype(np.float32)
+def priors_in_frame(
+    state: StateBatch, heading_en: npt.ArrayLike, offset_en_km: FloatArray | None = None
+) -> npt.NDArray[np.float32]:
+    """``[B, 4, 2]`` (right, forward) km of the priors' moves (:meth:`StateBatch.priors_en_km`,
+    from ``offset_en_km``) in the frames ``heading_en`` [B, 2]."""
+    return to_frame(state.priors_en_km(offset_en_km), heading_en).astype(np.float32)
 
 
 def input_spec(state_name: str = "state", priors_name: str = "priors_km") -> StateInputSpec:

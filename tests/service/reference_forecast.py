@@ -19,7 +19,13 @@ import numpy.typing as npt
 
 from service.core.ais import MAX_HORIZON_H
 from service.core.features import FeatureBatch, FeatureConfig
-from service.core.geodesy import FloatArray, from_local_km, knots_to_km_per_h, to_local_km
+from service.core.geodesy import (
+    FloatArray,
+    from_local_km,
+    haversine_km,
+    knots_to_km_per_h,
+    to_local_km,
+)
 from service.core.priors import (
     LEAD_S,
     LOOKBACKS_H,
@@ -31,6 +37,7 @@ from service.core.priors import (
 from service.core.resample import interp_track
 from service.core.state import (
     BACKTEST_ORIGINS,
+    CENTROID_POINTS,
     FINE_HOURS,
     FINE_PER_HOUR,
     FINE_POINTS,
@@ -194,6 +201,16 @@ def window_backtest_km(fine_lat_deg: FloatArray, fine_lon_deg: FloatArray) -> Fl
     lead_lat, lead_lon = lead_positions(lat, lon)
     hourly = slice(None, None, FINE_PER_HOUR)
     err = backtest_errors_km(lat[:, hourly], lon[:, hourly], lead_lat, lead_lon)
+    # The centroid prior (added with it): the centroid of the CENTROID_POINTS fine points up to
+    # L hours before the origin, held from there.
+    ct = []
+    for back in LOOKBACKS_H:
+        start = span - 1 - FINE_PER_HOUR * back
+        pts = slice(start - CENTROID_POINTS + 1, start + 1)
+        e, n = to_local_km(lat[:, start : start + 1], lon[:, start : start + 1], lat[:, pts], lon[:, pts])
+        c_lat, c_lon = from_local_km(lat[:, start], lon[:, start], e.mean(axis=1), n.mean(axis=1))
+        ct.append(haversine_km(c_lat, c_lon, lat[:, -1], lon[:, -1]))
+    err = np.concatenate([err, np.stack(ct, axis=1)[:, None, :]], axis=1)
     sq = (err**2).reshape(BACKTEST_ORIGINS, b, *err.shape[1:])
     return np.asarray(np.sqrt(sq.mean(axis=0)), np.float64)
 
@@ -271,8 +288,11 @@ def state_vector(
     )
     scale = np.array([c[2] for c in STATE_COLUMNS])
     values = (raw / scale).astype(np.float32)
+    c_e, c_n = to_local_km(lat[:, -1:], lon[:, -1:], lat[:, -CENTROID_POINTS:], lon[:, -CENTROID_POINTS:])
+    centroid = np.stack([c_e.mean(axis=1), c_n.mean(axis=1)], axis=-1)
     return StateBatch(
-        values=values, cv_move_en_km=cv_move, dr_move_en_km=velocity, from_sog=from_sog
+        values=values, cv_move_en_km=cv_move, dr_move_en_km=velocity, from_sog=from_sog,
+        centroid_en_km=centroid,
     )
 
 
@@ -282,9 +302,9 @@ def with_step(values: npt.NDArray[np.float32], step: int) -> npt.NDArray[np.floa
     return np.concatenate([values.astype(np.float32), onehot], axis=1)
 
 
-def priors_in_frame(state: StateBatch, heading_en: npt.ArrayLike) -> npt.NDArray[np.float32]:
-    """``[B, 3, 2]`` (right, forward) km of the three priors in the frames ``heading_en`` [B, 2]."""
-    return to_frame(state.priors_en_km(), heading_en).astype(np.float32)
+def priors_in_frame(state: StateBatch, heading_en: npt.ArrayLike, offset_en=None) -> npt.NDArray[np.float32]:
+    """``[B, 4, 2]`` (right, forward) km of the priors in the frames ``heading_en`` [B, 2]."""
+    return to_frame(state.priors_en_km(offset_en), heading_en).astype(np.float32)
 
 
 def step_positions(
@@ -355,6 +375,8 @@ def rollout_state(
     """
 
     step = 0
+    o_lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64))[:, -1]
+    o_lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64))[:, -1]
 
     def actor(batch: FeatureBatch, _lat: FloatArray, _lon: FloatArray) -> npt.NDArray[np.floating]:
         nonlocal step
@@ -366,7 +388,8 @@ def rollout_state(
         )
         if extra is not None:
             maps = np.concatenate([maps, np.asarray(extra, np.float32)], axis=1)
-        return policy(maps, state_k, priors_in_frame(state, batch.heading))
+        e, n = to_local_km(o_lat, o_lon, _lat[:, -1], _lon[:, -1])
+        return policy(maps, state_k, priors_in_frame(state, batch.heading, np.stack([e, n], -1)))
 
     return rollout_actor(lat_hist_deg, lon_hist_deg, actor, config, steps)
 

@@ -1160,13 +1160,7 @@ def with_extra_voyages(
     if replace:
         return more, more_s
     both = concat_windows([fit, more])
-    states = StateBatch(
-        np.concatenate([fit_s.values, more_s.values]),
-        np.concatenate([fit_s.cv_move_en_km, more_s.cv_move_en_km]),
-        np.concatenate([fit_s.dr_move_en_km, more_s.dr_move_en_km]),
-        np.concatenate([fit_s.from_sog, more_s.from_sog]),
-    )
-    return both, states
+    return both, StateBatch.concat([fit_s, more_s])
 
 
 def prepare_gated_data(

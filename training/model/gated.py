@@ -1,7 +1,7 @@
 """Training the gated CNN-PPO actor: window states, scoring, the supervised warm start, the MDP.
 
 The actor (:class:`training.model.networks.GatedActor`) reads the rasters of
-:mod:`service.core.features`, the state vector and the three priors of :mod:`service.core.state`,
+:mod:`service.core.features`, the state vector and the four priors of :mod:`service.core.state`,
 and moves by a learnt blend of the priors plus a bounded learnt correction.
 
 - :func:`window_states`: the state of every window, from the fine track of its voyage's per-minute
@@ -252,7 +252,8 @@ def prior_rmse_km(
     config: FeatureConfig,
     map_patches: MapPatches | None = None,
 ) -> npt.NDArray[np.float64]:
-    """``[3, MAX_HORIZON_H]`` RMSE of each prior (always taking it) through the gated rollout."""
+    """``[len(PRIOR_NAMES), MAX_HORIZON_H]`` RMSE of each prior (always taking it) through the
+    gated rollout."""
     out = np.empty((len(PRIOR_NAMES), MAX_HORIZON_H))
     for k in range(len(PRIOR_NAMES)):
         errs = gated_horizon_errors_km(
@@ -373,7 +374,8 @@ def rollout_samples(
         if extra is not None:
             maps = np.concatenate([maps, np.asarray(extra, np.float32)], axis=1)
         state_k = with_step(states.values, k)
-        priors = priors_in_frame(states, batch.heading)
+        east, north = to_local_km(windows.lat[:, ORIGIN], windows.lon[:, ORIGIN], lat[:, -1], lon[:, -1])
+        priors = priors_in_frame(states, batch.heading, np.stack([east, north], axis=-1))
         east, north = to_local_km(
             lat[:, -1], lon[:, -1], windows.lat[:, h + k], windows.lon[:, h + k]
         )
@@ -574,12 +576,14 @@ class StateVoyageEnv(VoyageEnv):
         """Traffic-map channels of the windows by row (``--traffic-map``), ``map_channels`` wide."""
         self.map_channels = map_channels if map_patches is not None else 0
         self._slot_rows = np.zeros(self.num_envs, np.int64)
+        self._origin = np.zeros((2, self.num_envs))
+        """Each slot's origin (lat, lon): where the centroid prior's target is measured from."""
 
     @property
     def observation_shape(self) -> tuple[int, ...]:  # type: ignore[override]
         """``(obs_dim,)`` of one packed observation."""
         c, n = self.config.channels + self.map_channels, self.config.grid_n
-        return (c * n * n + self.states.values.shape[1] + MAX_HORIZON_H + 6,)
+        return (c * n * n + self.states.values.shape[1] + MAX_HORIZON_H + 2 * len(PRIOR_NAMES),)
 
     def _reset_slots(self, slots: npt.NDArray[np.int64]) -> None:
         if slots.size == 0:
@@ -594,6 +598,7 @@ class StateVoyageEnv(VoyageEnv):
         self._n_steps[slots] = np.minimum(np.asarray(w.n_future, np.int64), self.max_steps)
         self._k[slots] = 0
         self._slot_rows[slots] = pick
+        self._origin[:, slots] = w.lat[:, h - 1], w.lon[:, h - 1]
 
     def _observe(self) -> npt.NDArray[np.float32]:  # type: ignore[override]
         self._batch = build_features(self._win_lat, self._win_lon, self.config)
@@ -601,7 +606,10 @@ class StateVoyageEnv(VoyageEnv):
         state = np.concatenate(
             [st.values, np.eye(MAX_HORIZON_H, dtype=np.float32)[np.minimum(self._k, 3)]], axis=1
         )
-        priors = priors_in_frame(st, self._batch.heading)
+        east, north = to_local_km(
+            self._origin[0], self._origin[1], self._win_lat[:, -1], self._win_lon[:, -1]
+        )
+        priors = priors_in_frame(st, self._batch.heading, np.stack([east, north], axis=-1))
         maps = self._batch.maps
         if self.map_patches is not None:
             extra = self.map_patches.patch_rows(

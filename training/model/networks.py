@@ -33,6 +33,7 @@ from torch import nn
 from torch.distributions import Normal
 
 from service.core.ais import MAX_STEP_KM
+from service.core.state import INPUT_NAMES, PRIOR_NAMES
 
 
 @dataclass(frozen=True)
@@ -287,8 +288,8 @@ class GatedConfig:
     """Sizes of the gated actor: the paper's CNN on the rasters fused with an MLP on the state.
 
     The actor's move for one hour is ``sum_i softmax(gate)_i * prior_i + tanh(c) * correction_km``
-    over the three priors of :mod:`service.core.state` (constant velocity, dead reckoning,
-    stay-put): the gate and the bounded correction are both learnt and both served.
+    over the priors of :mod:`service.core.state` (constant velocity, dead reckoning, stay-put,
+    the centroid): the gate and the bounded correction are both learnt and both served.
     """
 
     in_channels: int = 10
@@ -307,13 +308,13 @@ class GatedConfig:
     """C2 output channels."""
     hidden: int = 64
     """F1 width (the raster features)."""
-    state_dim: int = 21
+    state_dim: int = len(INPUT_NAMES)
     """Columns of the state input (service.core.state.INPUT_NAMES)."""
     state_hidden: int = 64
     """Width of the two-layer state MLP."""
     fuse_hidden: int = 64
     """Width of the layer that fuses raster and state features."""
-    n_priors: int = 3
+    n_priors: int = len(PRIOR_NAMES)
     """Priors the gate blends (service.core.state.PRIOR_NAMES)."""
     correction_km: float = 2.0
     """Bound of the learnt correction per component, km (tanh(.) * correction_km)."""
