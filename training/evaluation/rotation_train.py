@@ -117,6 +117,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         action="store_true",
         help="early stopping on the worst source file's validation ratio (val_metric worst_ratio)",
     )
+    parser.add_argument(
+        "--gate-logit-centre",
+        choices=("mean", "bias"),
+        default=None,
+        help="what the gate-logit penalty pulls towards (GatedSupervisedConfig.gate_logit_centre)",
+    )
     parser.add_argument("--init", type=Path, default=None, metavar="MODEL.onnx")
     parser.add_argument(
         "--inputs",
@@ -153,6 +159,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset = dataclasses.replace(preset, stratify_validation=True)
     if ns.balance_sources:
         preset = dataclasses.replace(preset, balance_sources=True)
+    if ns.gate_logit_centre is not None:
+        assert preset.gated_supervised is not None
+        warm = dataclasses.replace(preset.gated_supervised, gate_logit_centre=ns.gate_logit_centre)
+        preset = dataclasses.replace(preset, gated_supervised=warm)
     if ns.worst_group_validation:
         assert preset.gated_supervised is not None
         warm = dataclasses.replace(preset.gated_supervised, val_metric="worst_ratio")

@@ -225,6 +225,12 @@ class GatedSupervisedConfig:
     """Weight of the mean squared (centred) gate logit in the loss: keeps the softmax out of
     saturation, where a gate stuck on one prior gets no gradient (the seed outliers: every
     vessel stay-put, val ratio 1.00)."""
+    gate_logit_centre: str = "mean"
+    """What :attr:`gate_logit_l2` pulls the gate towards: ``mean``, the uniform blend of the
+    priors (each logit minus their mean); ``bias``, the gate head's own learnt bias (each
+    logit minus that bias, then centred), so only the vessel-dependent part of the gate is
+    penalised and an uncertain vessel gets the blend the fit windows prefer on average, not
+    the uniform one."""
     correction_l2: float = 0.5
     """Weight of the mean squared correction (km^2) in the loss: the correction must pay for
     itself (a constant correction learnt in one region is a bias in the next)."""
@@ -451,6 +457,7 @@ def train_supervised_gated(
     start = time.perf_counter()
     assert config.horizon_weighting in ("none", "best_prior"), config.horizon_weighting
     assert config.val_metric in VAL_METRICS, config.val_metric
+    assert config.gate_logit_centre in ("mean", "bias"), config.gate_logit_centre
     step_weight = torch.ones(MAX_HORIZON_H)
     if config.horizon_weighting == "best_prior":
         best_mse = prior_rmse_km(fit, fit_states, feature_config, fit_patches).min(axis=0) ** 2
@@ -502,7 +509,10 @@ def train_supervised_gated(
                 per = loss_fn(move, y).mean(dim=1) * w_all[idx]
                 loss = per.mean()
                 if config.gate_logit_l2 > 0.0:
-                    centred = logits - logits.mean(dim=1, keepdim=True)
+                    centred = logits
+                    if config.gate_logit_centre == "bias":
+                        centred = logits - actor.gate_head.bias
+                    centred = centred - centred.mean(dim=1, keepdim=True)
                     loss = loss + config.gate_logit_l2 * centred.pow(2).mean()
                 if config.correction_l2 > 0.0:
                     loss = loss + config.correction_l2 * correction.pow(2).mean()
