@@ -13,7 +13,7 @@ from fastapi.testclient import TestClient
 from service.core.features import FeatureConfig, build_features
 from service.core.model_card import sidecar_path
 from service.core.rollout import rollout_state
-from service.core.state import fine_track, state_vector
+from service.core.state import INPUT_NAMES, PRIOR_NAMES, fine_track, state_vector
 from service.errors import ModelError
 from service.forecasting import Method, forecast_tracks
 from service.predictor import OnnxPolicy
@@ -61,10 +61,11 @@ def _reference(path: Path, track: Track) -> tuple[np.ndarray, np.ndarray]:
 
 def test_the_gated_policy_checks_its_inputs(gated_path: Path) -> None:
     policy = OnnxPolicy(gated_path)
-    assert policy.state_input is not None and len(policy.state_input.columns) == 21
+    assert policy.state_input is not None
+    assert len(policy.state_input.columns) == len(INPUT_NAMES)
     maps = np.zeros((2, 10, 16, 16), np.float32)
-    state = np.zeros((2, 21), np.float32)
-    priors = np.ones((2, 3, 2), np.float32)
+    state = np.zeros((2, len(INPUT_NAMES)), np.float32)
+    priors = np.ones((2, len(PRIOR_NAMES), 2), np.float32)
     got = policy.act(maps, state, priors)
     np.testing.assert_allclose(got, gated_reference(gated_path, maps, state, priors), atol=1e-5)
     with pytest.raises(ValueError, match="act"):

@@ -135,7 +135,9 @@ def test_committed_model_loads_and_answers() -> None:
     else:
         state = np.zeros((3, len(policy.state_input.columns)), np.float32)
         state[:, -4] = 1.0  # forecast step 1
-        priors = np.tile(np.array([[0.0, 10.0], [1.0, 9.0], [0.0, 0.0]], np.float32), (3, 1, 1))
+        # constant velocity, dead reckoning, stay-put, the centroid 2 km behind
+        four = [[0.0, 10.0], [1.0, 9.0], [0.0, 0.0], [0.0, -2.0]]
+        priors = np.tile(np.array(four, np.float32), (3, 1, 1))
         out = policy.act(maps, state, priors)
         assert np.all(np.abs(out[:, 1]) <= 12.0)  # a blend of the priors plus at most the bound
     assert out.shape == (3, 2) and np.all(np.isfinite(out))
