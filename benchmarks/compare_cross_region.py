@@ -39,7 +39,9 @@ def load_cross_region(paths: list[Path]) -> dict[str, dict[str, Any]]:
         for rot in json.loads(path.read_text())["rotations"]:
             entry = out.setdefault(rot["rotation"], {"seeds": {}})
             entry["best"] = np.asarray(rot["best_prior_km"], float)
-            gate = rot.get("prior_gate", {}).get("rmse_km_mean", rot["rmse_km"]["prior gate"])
+            gate = rot.get("prior_gate", {}).get("rmse_km_mean")
+            if gate is None:  # a document from before the gate was fitted at several seeds
+                gate = rot["rmse_km"]["prior gate"]
             entry["gate"] = np.asarray(gate, float)
             entry["n"] = int(rot["n_samples"])
             for key, rmse in rot["rmse_km"].items():
