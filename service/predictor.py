@@ -19,7 +19,7 @@ import onnxruntime as ort
 
 from service.core.features import FeatureConfig
 from service.core.model_card import ModelCard, StateInputSpec, sha256_file, sidecar_path
-from service.core.state import INPUT_NAMES, PRIOR_NAMES
+from service.core.state import INPUT_NAMES, PRIOR_NAMES, input_spec
 from service.core.traffic_map import CHANNELS, TrafficMap, TrafficMapError
 from service.errors import ModelError
 
@@ -124,6 +124,11 @@ class OnnxPolicy:
         self.card = card
         self.feature_config = feature_config
         self.state_input = card.state_input
+        self._state_index, self._prior_index = (
+            (None, None) if card.state_input is None else _input_selection(card.state_input)
+        )
+        """Where the sidecar's state columns and priors sit in the service's (None: all, in
+        order): a model exported by an earlier version reads the subset it names."""
         self.version = card.version
         self.model_path = model_path
 
@@ -200,24 +205,7 @@ class OnnxPolicy:
         spec = card.state_input
         if spec is None:
             return
-        names = [c.name for c in spec.columns]
-        if names != list(INPUT_NAMES):
-            changed = [
-                f"{a!r} (model) / {b!r} (service)"
-                for a, b in zip(names, INPUT_NAMES, strict=False)
-                if a != b
-            ]
-            raise ModelError(
-                "the model's state columns are not the ones this service computes "
-                f"({', '.join(changed) or f'{len(names)} columns against {len(INPUT_NAMES)}'}): "
-                "it was exported by another version; retrain and export it with this one"
-            )
-        if list(spec.priors) != list(PRIOR_NAMES):
-            raise ModelError(
-                f"the model blends the priors {list(spec.priors)}, this service computes "
-                f"{list(PRIOR_NAMES)}: it was exported by another version; retrain and export it "
-                "with this one"
-            )
+        _input_selection(spec)  # refuses columns or priors this service does not compute
         want = {
             spec.state_name: [len(spec.columns)],
             spec.priors_name: [len(spec.priors), 2],
@@ -269,6 +257,12 @@ class OnnxPolicy:
             )
         s = np.ascontiguousarray(state, dtype=np.float32)
         p = np.ascontiguousarray(priors_km, dtype=np.float32)
+        # The service computes every state column and prior it knows; a model exported with
+        # fewer (an earlier version's) reads the ones its sidecar names.
+        if self._state_index is not None and s.ndim == 2 and s.shape[1] == len(INPUT_NAMES):
+            s = np.ascontiguousarray(s[:, self._state_index])
+        if self._prior_index is not None and p.ndim == 3 and p.shape[1] == len(PRIOR_NAMES):
+            p = np.ascontiguousarray(p[:, self._prior_index])
         if s.shape != (x.shape[0], len(spec.columns)) or p.shape != (
             x.shape[0],
             len(spec.priors),
@@ -287,6 +281,43 @@ class OnnxPolicy:
 
     def __repr__(self) -> str:
         return f"OnnxPolicy({str(self.model_path)!r}, version={self.version!r})"
+
+
+def _input_selection(
+    spec: StateInputSpec,
+) -> tuple[npt.NDArray[np.int64] | None, npt.NDArray[np.int64] | None]:
+    """Where the sidecar's state columns and priors sit in what this service computes
+    (:data:`service.core.state.INPUT_NAMES`, :data:`~service.core.state.PRIOR_NAMES`), None for
+    each that is exactly the service's. A model exported by an earlier version (three priors,
+    no centroid columns) reads the subset it names; a column or prior this service does not
+    compute, or one with other units or scale, is refused (ModelError)."""
+    known = {c.name: c for c in input_spec().columns}
+    names = [c.name for c in spec.columns]
+    unknown = [n for n in names if n not in known]
+    changed = [
+        c.name
+        for c in spec.columns
+        if c.name in known and (c.units != known[c.name].units or c.scale != known[c.name].scale)
+    ]
+    if unknown or changed or len(set(names)) != len(names):
+        raise ModelError(
+            "the model's state columns are not ones this service computes (unknown "
+            f"{unknown}, other units or scale {changed}): it was exported by another version; "
+            "retrain and export it with this one"
+        )
+    if any(p not in PRIOR_NAMES for p in spec.priors) or len(set(spec.priors)) != len(spec.priors):
+        raise ModelError(
+            f"the model blends the priors {list(spec.priors)}, this service computes "
+            f"{list(PRIOR_NAMES)}: it was exported by another version; retrain and export it "
+            "with this one"
+        )
+    state = None if names == list(INPUT_NAMES) else np.array([INPUT_NAMES.index(n) for n in names])
+    priors = (
+        None
+        if list(spec.priors) == list(PRIOR_NAMES)
+        else np.array([PRIOR_NAMES.index(p) for p in spec.priors])
+    )
+    return state, priors
 
 
 def _session(model_path: Path, threads: int, *, spin: bool = True) -> ort.InferenceSession:

@@ -95,16 +95,24 @@ def build_gated_actor(
     seed: int = 0,
     correction_km: float = 1.0,
     version: str = "test-gated-actor-1",
+    columns: list[str] | None = None,
+    priors: list[str] | None = None,
 ) -> ModelCard:
     """A gated actor with the shipped model's three inputs: ``softmax(state @ Wg + bg)`` blends
-    the priors ``priors_km`` ``[B, 3, 2]`` and ``tanh(flatten(features) @ Wc + bc) *
-    correction_km`` is added; output ``action_km`` ``[B, 2]`` (the move, feature prior none)."""
-    from service.core.state import INPUT_NAMES, PRIOR_NAMES, input_spec
+    the priors ``priors_km`` ``[B, P, 2]`` and ``tanh(flatten(features) @ Wc + bc) *
+    correction_km`` is added; output ``action_km`` ``[B, 2]`` (the move, feature prior none).
+    ``columns`` / ``priors``: the state columns and priors its sidecar names (an earlier
+    version's subset); default every one the service computes."""
+    from service.core.state import PRIOR_NAMES, input_spec
 
     config = config or FeatureConfig(grid_n=16, prior="none")
     assert config.prior == "none", "a gated actor's output is the move itself"
     c, n = config.channels, config.grid_n
-    d, p = len(INPUT_NAMES), len(PRIOR_NAMES)
+    spec = input_spec()
+    if columns is not None or priors is not None:
+        kept = [c for c in spec.columns if columns is None or c.name in columns]
+        spec = spec.model_copy(update={"columns": kept, "priors": list(priors or PRIOR_NAMES)})
+    d, p = len(spec.columns), len(spec.priors)
     rng = np.random.default_rng(seed)
     arrays = {
         "Wc": (rng.standard_normal((c * n * n, 2)) * 0.5).astype(np.float32),
@@ -144,7 +152,7 @@ def build_gated_actor(
         version,
         config,
         ActionSpec(scale_km=config.max_step_km),
-        state_input=input_spec(),
+        state_input=spec,
     )
 
 

@@ -74,6 +74,51 @@ def test_the_gated_policy_checks_its_inputs(gated_path: Path) -> None:
         policy.act(maps, state[:, :5], priors)
 
 
+#: What a model exported before the centroid prior (2026-12-17) names: three priors and no
+#: centroid back-test columns.
+EARLIER_PRIORS = ["constant_velocity", "dead_reckoning", "stay_put"]
+EARLIER_COLUMNS = [n for n in INPUT_NAMES if not n.startswith("backtest_ct_")]
+
+
+def test_a_model_of_an_earlier_version_reads_the_columns_and_priors_it_names(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "cnn_ppo_actor.onnx"
+    build_gated_actor(path, CONFIG, columns=EARLIER_COLUMNS, priors=EARLIER_PRIORS)
+    policy = OnnxPolicy(path)
+    assert policy.state_input is not None
+    assert [c.name for c in policy.state_input.columns] == EARLIER_COLUMNS
+    rng = np.random.default_rng(3)
+    maps = rng.random((3, 10, 16, 16)).astype(np.float32)
+    state = rng.random((3, len(INPUT_NAMES))).astype(np.float32)
+    priors = rng.normal(0.0, 5.0, (3, len(PRIOR_NAMES), 2)).astype(np.float32)
+    # Handed everything the service computes, it reads its own columns and priors only.
+    cols = [INPUT_NAMES.index(n) for n in EARLIER_COLUMNS]
+    want = gated_reference(path, maps, state[:, cols], priors[:, :3])
+    np.testing.assert_allclose(policy.act(maps, state, priors), want, atol=1e-5)
+    np.testing.assert_allclose(policy.act(maps, state[:, cols], priors[:, :3]), want, atol=1e-5)
+    # And the service forecasts with it as with the shipped model.
+    answers = forecast_tracks(tracks=[_track()], policy=policy, horizon_h=4)
+    assert answers[0].method == Method.CNN_PPO and len(answers[0].points) == 4
+
+
+def test_a_sidecar_naming_a_column_or_prior_the_service_does_not_compute_is_refused(
+    gated_path: Path, tmp_path: Path
+) -> None:
+    for field, value in (("columns", "speed_squared"), ("priors", "teleport")):
+        bad = tmp_path / field / "cnn_ppo_actor.onnx"
+        bad.parent.mkdir()
+        bad.write_bytes(gated_path.read_bytes())
+        card = json.loads(sidecar_path(gated_path).read_text())
+        if field == "columns":
+            card["state_input"]["columns"][0]["name"] = value
+        else:
+            card["state_input"]["priors"][-1] = value
+        sidecar_path(bad).write_text(json.dumps(card))
+        with pytest.raises(ModelError, match="another version"):
+            OnnxPolicy(bad)
+
+
 def test_a_sidecar_with_the_wrong_state_width_is_refused(gated_path: Path, tmp_path: Path) -> None:
     bad = tmp_path / "cnn_ppo_actor.onnx"
     bad.write_bytes(gated_path.read_bytes())
