@@ -23,6 +23,7 @@ from service.core.features import (
     to_frame,
 )
 from service.core.geodesy import FloatArray, from_local_km, to_local_km
+from service.core.priors import local_km
 from service.core.state import StateBatch, state_vector, with_step
 
 #: A policy maps states ``[B, C, N, N]`` float32 to deterministic actions ``[B, 2]`` (km, frame).
@@ -151,8 +152,7 @@ def rollout_state(
         )
         if extra is not None:
             maps = np.concatenate([maps, np.asarray(extra, np.float32)], axis=1)
-        east, north = to_local_km(origin_lat, origin_lon, _lat[:, -1], _lon[:, -1])
-        priors_en = state.priors_en_km(np.stack([east, north], axis=-1))
+        priors_en = state.priors_en_km(local_km(origin_lat, origin_lon, _lat[:, -1], _lon[:, -1]))
         priors = to_frame(priors_en, batch.heading).astype(np.float32)
         return policy(maps, state_k, priors)
 

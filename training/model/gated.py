@@ -33,6 +33,7 @@ from torch import nn
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H
 from service.core.features import FeatureConfig, build_features, decode_action, to_frame
 from service.core.geodesy import FloatArray, haversine_km, to_local_km
+from service.core.priors import local_km
 from service.core.rollout import MapPatches, StatePolicy, rollout_state, step_positions
 from service.core.state import (
     INPUT_NAMES,
@@ -399,10 +400,8 @@ def rollout_samples(
         if extra is not None:
             maps = np.concatenate([maps, np.asarray(extra, np.float32)], axis=1)
         state_k = with_step(states.values, k)
-        east, north = to_local_km(
-            windows.lat[:, ORIGIN], windows.lon[:, ORIGIN], lat[:, -1], lon[:, -1]
-        )
-        priors = priors_in_frame(states, batch.heading, np.stack([east, north], axis=-1))
+        offset = local_km(windows.lat[:, ORIGIN], windows.lon[:, ORIGIN], lat[:, -1], lon[:, -1])
+        priors = priors_in_frame(states, batch.heading, offset)
         east, north = to_local_km(
             lat[:, -1], lon[:, -1], windows.lat[:, h + k], windows.lon[:, h + k]
         )
@@ -635,10 +634,10 @@ class StateVoyageEnv(VoyageEnv):
         state = np.concatenate(
             [st.values, np.eye(MAX_HORIZON_H, dtype=np.float32)[np.minimum(self._k, 3)]], axis=1
         )
-        east, north = to_local_km(
+        offset = local_km(
             self._origin[0], self._origin[1], self._win_lat[:, -1], self._win_lon[:, -1]
         )
-        priors = priors_in_frame(st, self._batch.heading, np.stack([east, north], axis=-1))
+        priors = priors_in_frame(st, self._batch.heading, offset)
         maps = self._batch.maps
         if self.map_patches is not None:
             extra = self.map_patches.patch_rows(
