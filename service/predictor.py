@@ -105,7 +105,7 @@ class OnnxPolicy:
                 f"{card.onnx_sha256}: the model and its sidecar do not belong together"
             )
         session = _session(model_path, threads)
-        self._check_io(session, card, feature_config)
+        selection = self._check_io(session, card, feature_config)
         self._batch_session = (
             _session(model_path, batch_threads, spin=False) if batch_threads > threads else session
         )
@@ -124,9 +124,7 @@ class OnnxPolicy:
         self.card = card
         self.feature_config = feature_config
         self.state_input = card.state_input
-        self._state_index, self._prior_index = (
-            (None, None) if card.state_input is None else _input_selection(card.state_input)
-        )
+        self._state_index, self._prior_index = selection
         """Where the sidecar's state columns and priors sit in the service's (None: all, in
         order): a model exported by an earlier version reads the subset it names."""
         self.version = card.version
@@ -180,8 +178,11 @@ class OnnxPolicy:
         return np.ascontiguousarray(patches[:, index])
 
     @staticmethod
-    def _check_io(session: ort.InferenceSession, card: ModelCard, config: FeatureConfig) -> None:
-        """Raise ModelError unless the graph's tensors match the sidecar's names and shapes."""
+    def _check_io(
+        session: ort.InferenceSession, card: ModelCard, config: FeatureConfig
+    ) -> tuple[npt.NDArray[np.int64] | None, npt.NDArray[np.int64] | None]:
+        """Raise ModelError unless the graph's tensors match the sidecar's names and shapes;
+        the sidecar's :func:`_input_selection` ((None, None) for a rasters-only actor)."""
         inputs = {i.name: i for i in session.get_inputs()}
         outputs = {o.name: o for o in session.get_outputs()}
         if card.input_name not in inputs:
@@ -204,8 +205,8 @@ class OnnxPolicy:
             raise ModelError(f"model output shape {shape_out} is not [B, 2]")
         spec = card.state_input
         if spec is None:
-            return
-        _input_selection(spec)  # refuses columns or priors this service does not compute
+            return None, None
+        selection = _input_selection(spec)  # refuses what this service does not compute
         want = {
             spec.state_name: [len(spec.columns)],
             spec.priors_name: [len(spec.priors), 2],
@@ -218,6 +219,7 @@ class OnnxPolicy:
                 _dim_matches(d, w) for d, w in zip(shape[1:], dims, strict=True)
             ):
                 raise ModelError(f"model input {name!r} has shape {shape}, not [B, {dims}]")
+        return selection
 
     @property
     def history_steps(self) -> int:
