@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import subprocess
 import sys
@@ -66,3 +67,19 @@ def test_compares_the_seeds_both_designs_have(tmp_path: Path) -> None:
     assert judged["relative_change"] == pytest.approx([1.0 / 1.1 - 1.0, -0.1, -0.1, -0.1])
     text = out.with_suffix(".md").read_text()
     assert text.startswith("# T\n\nwhy\n") and "holdout-A" in text
+
+
+def test_the_gate_is_its_mean_over_seeds_even_without_a_seed_0_row(tmp_path: Path) -> None:
+    spec = importlib.util.spec_from_file_location(
+        "compare_cross_region", REPO / "benchmarks" / "compare_cross_region.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    doc = json.loads(_cross_region(tmp_path / "d.json", {1: [2.0] * 4}).read_text())
+    rot = doc["rotations"][0]
+    del rot["rmse_km"]["prior gate"]  # fitted at seeds 1, 4, 7: no seed-0 row
+    rot["prior_gate"] = {"rmse_km_mean": [5.0, 6.0, 7.0, 8.0]}
+    (tmp_path / "d.json").write_text(json.dumps(doc))
+    entry = module.load_cross_region([tmp_path / "d.json"])["holdout-A"]
+    assert entry["gate"].tolist() == [5.0, 6.0, 7.0, 8.0]

@@ -1,0 +1,70 @@
+"""bench_forecast_changes: the forecasts a change made worse, found forecast by forecast."""
+
+from __future__ import annotations
+
+import importlib.util
+import pickle
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+from service.core.geodesy import from_local_km
+from training.evaluation.comparison import SampleSet
+from training.evaluation.cross_region import Judged
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location(
+        "bench_forecast_changes", REPO / "benchmarks" / "bench_forecast_changes.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _save(
+    folder: Path, name: str, miss_km: np.ndarray, truth: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """Forecasts ``miss_km`` [S, 4] km north of the truth."""
+    lat, lon = from_local_km(truth[0], truth[1], np.zeros_like(miss_km), miss_km)
+    path = folder / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, lat=lat, lon=lon)
+
+
+def test_the_forecast_made_worse_is_named_with_its_vessel_and_errors(tmp_path: Path) -> None:
+    n = 5
+    true_lat = np.full((n, 4), 45.0)
+    true_lon = np.linspace(-70.0, -69.0, n)[:, None] + np.zeros((1, 4))
+    hist = np.zeros((n, 11))
+    samples = SampleSet(
+        name="replay", hist_lat=hist + 45.0, hist_lon=hist - 70.0, sog_kn=np.full(n, np.nan),
+        cog_deg=np.full(n, np.nan), true_lat=true_lat, true_lon=true_lon, groups=np.arange(n),
+    )  # fmt: skip
+    tracks = [SimpleNamespace(mmsi=100 + i) for i in range(n)]
+    judged = Judged(samples=samples, tracks=tracks, origin_t_s=np.zeros(n), stats={})
+    before, after = tmp_path / "before" / "rot", tmp_path / "after" / "rot"
+    before.mkdir(parents=True)
+    (before / "judged.pkl").write_bytes(pickle.dumps(judged))
+    base = np.ones((n, 4))
+    worse = base.copy()
+    worse[3] = 7.0  # forecast 3 (MMSI 103) goes from 1 to 7 km off
+    worse[1] = 2.0
+    _save(before, "forecasts/cnn-ppo-seed-0.npz", base, (true_lat, true_lon))
+    _save(after, "forecasts/cnn-ppo-seed-0.npz", worse, (true_lat, true_lon))
+    _save(before, "forecasts-stay-put.npz", np.zeros((n, 4)), (true_lat, true_lon))
+    run = _bench().changes(before.parent, after.parent, "rot", 0, horizon_h=3, top=2)
+    assert run["n"] == n
+    assert abs(run["sum_sq_change_km2"] - 51.0) < 1e-3  # (49 - 1) + (4 - 1)
+    first, second = run["top"]
+    assert (first["forecast"], first["mmsi"]) == (3, 103)
+    assert abs(first["before_km"] - 1.0) < 1e-3 and abs(first["after_km"] - 7.0) < 1e-3
+    assert abs(first["stay_put_km"]) < 1e-6
+    assert abs(first["share_of_change"] - 48.0 / 51.0) < 1e-3
+    assert second["mmsi"] == 101
