@@ -16,6 +16,7 @@ forecasts or from a few; this says which.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shlex
 import sys
@@ -29,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from service.core.geodesy import FloatArray, haversine_km  # noqa: E402
 from training.evaluation.comparison import SampleSet  # noqa: E402
-from training.evaluation.cross_region import load_judged  # noqa: E402
+from training.evaluation.cross_region import Judged, load_judged  # noqa: E402
 
 
 def errors_km(path: Path, samples: SampleSet) -> FloatArray:
@@ -38,12 +39,18 @@ def errors_km(path: Path, samples: SampleSet) -> FloatArray:
     return haversine_km(f["lat"], f["lon"], samples.true_lat, samples.true_lon)
 
 
+@functools.cache
+def _judged(path: Path) -> Judged:
+    """A rotation's judged replay, read once for all its seeds."""
+    return load_judged(path)
+
+
 def changes(
     before: Path, after: Path, rotation: str, seed: int, horizon_h: int, top: int
 ) -> dict[str, Any]:
     """One rotation and seed: the change of the squared errors at ``horizon_h`` and the
     forecasts that grew most."""
-    judged = load_judged(before / rotation / "judged.pkl")
+    judged = _judged(before / rotation / "judged.pkl")
     s = judged.samples
     k = horizon_h - 1
     stay = errors_km(before / rotation / "forecasts-stay-put.npz", s)[:, k]
