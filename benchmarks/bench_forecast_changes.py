@@ -9,8 +9,10 @@ rotation's ``judged.pkl`` (from ``--before``; both roots must hold the same repl
 ``forecasts-stay-put.npz`` and ``forecasts/cnn-ppo-seed-S.npz``. For each rotation and seed it
 prints and writes (``OUT.{md,json}``) the change in the sum of squared errors at
 ``--horizon-h`` and the ``--top`` forecasts whose squared error grew most: the vessel (MMSI),
-its error before, after and under stay-put. A mean RMSE hides whether a change comes from many
-forecasts or from a few; this says which.
+its error before, after and under stay-put, and where it was: its distance from the origin
+1-6 h before it, the truth's 1-4 h after, and the after design's forecast's. A mean RMSE hides
+whether a change comes from many forecasts or from a few; this says which, and what those
+vessels were doing.
 """
 
 from __future__ import annotations
@@ -31,6 +33,27 @@ sys.path.insert(0, str(ROOT))
 from service.core.geodesy import FloatArray, haversine_km  # noqa: E402
 from training.evaluation.comparison import SampleSet  # noqa: E402
 from training.evaluation.cross_region import Judged, load_judged  # noqa: E402
+
+#: Hours before the origin at which the report shows where the vessel was.
+BACK_H = (6, 5, 4, 3, 2, 1)
+
+
+def where_km(judged: Judged, index: int, lat: FloatArray, lon: FloatArray) -> list[float]:
+    """Distances (km) from forecast ``index``'s origin of the positions ``lat``/``lon``."""
+    track = judged.tracks[index]
+    o_lat, o_lon = float(track.lat_deg[-1]), float(track.lon_deg[-1])
+    return [float(d) for d in haversine_km(o_lat, o_lon, np.asarray(lat), np.asarray(lon))]
+
+
+def history_km(judged: Judged, index: int) -> list[float]:
+    """How far forecast ``index``'s vessel was from its origin :data:`BACK_H` hours before it
+    (its track linearly interpolated)."""
+    track = judged.tracks[index]
+    t = np.asarray(track.t_s, np.float64)
+    at = t[-1] - 3600.0 * np.asarray(BACK_H, np.float64)
+    lat = np.interp(at, t, np.asarray(track.lat_deg, np.float64))
+    lon = np.interp(at, t, np.asarray(track.lon_deg, np.float64))
+    return where_km(judged, index, lat, lon)
 
 
 def errors_km(path: Path, samples: SampleSet) -> FloatArray:
@@ -57,6 +80,7 @@ def changes(
     name = f"forecasts/cnn-ppo-seed-{seed}.npz"
     e0 = errors_km(before / rotation / name, s)[:, k]
     e1 = errors_km(after / rotation / name, s)[:, k]
+    f0, f1 = np.load(before / rotation / name), np.load(after / rotation / name)
     grew = e1**2 - e0**2
     order = np.argsort(-grew)[:top]
     return {
@@ -75,6 +99,10 @@ def changes(
                 "after_km": float(e1[i]),
                 "stay_put_km": float(stay[i]),
                 "share_of_change": float(grew[i] / grew.sum()) if grew.sum() > 0 else None,
+                "history_km_from_origin": history_km(judged, int(i)),
+                "truth_km_from_origin": where_km(judged, int(i), s.true_lat[i], s.true_lon[i]),
+                "before_km_from_origin": where_km(judged, int(i), f0["lat"][i], f0["lon"][i]),
+                "after_km_from_origin": where_km(judged, int(i), f1["lat"][i], f1["lon"][i]),
             }
             for i in order
         ],
@@ -105,6 +133,35 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
             f"{r['rmse_after_km']:.2f} | {r['sum_sq_change_km2']:+.0f} of "
             f"{r['sum_sq_before_km2']:.0f} km² | {tops} |"
         )
+    lines += [
+        "",
+        "## Where those vessels were and went",
+        "",
+        "Distance (km) from the forecast's origin of the vessel's track "
+        + ", ".join(f"{h} h" for h in BACK_H)
+        + " before the origin, of where it truly was 1 / 2 / 3 / 4 h after, and of the before "
+        "and after designs' forecasts (that seed's ensembles).",
+        "",
+        "| rotation | seed | forecast (MMSI) | track "
+        + " / ".join(f"-{h} h" for h in BACK_H)
+        + " | truth +1 / +2 / +3 / +4 h | before's forecast | after's forecast |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for r in doc["runs"]:
+        for t in r["top"]:
+            if "history_km_from_origin" not in t:
+                continue
+            lines.append(
+                f"| {r['rotation']} | {r['seed']} | {t['forecast']} ({t['mmsi']}) | "
+                + " / ".join(f"{d:.1f}" for d in t["history_km_from_origin"])
+                + " | "
+                + " / ".join(f"{d:.1f}" for d in t["truth_km_from_origin"])
+                + " | "
+                + " / ".join(f"{d:.1f}" for d in t["before_km_from_origin"])
+                + " | "
+                + " / ".join(f"{d:.1f}" for d in t["after_km_from_origin"])
+                + " |"
+            )
     path.write_text("\n".join(lines) + "\n")
 
 

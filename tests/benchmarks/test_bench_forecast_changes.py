@@ -47,7 +47,14 @@ def test_the_forecast_made_worse_is_named_with_its_vessel_and_errors(tmp_path: P
         name="replay", hist_lat=hist + 45.0, hist_lon=hist - 70.0, sog_kn=np.full(n, np.nan),
         cog_deg=np.full(n, np.nan), true_lat=true_lat, true_lon=true_lon, groups=np.arange(n),
     )  # fmt: skip
-    tracks = [SimpleNamespace(mmsi=100 + i) for i in range(n)]
+    # Each vessel steamed north at 5 km/h for the 10 h before its origin, the truth's position.
+    t_s = np.arange(11) * 3600.0
+    tracks = []
+    for i in range(n):
+        lat, lon = from_local_km(
+            true_lat[i, 0], true_lon[i, 0], np.zeros(11), (t_s - t_s[-1]) / 720
+        )
+        tracks.append(SimpleNamespace(mmsi=100 + i, t_s=t_s, lat_deg=lat, lon_deg=lon))
     judged = Judged(samples=samples, tracks=tracks, origin_t_s=np.zeros(n), stats={})
     before, after = tmp_path / "before" / "rot", tmp_path / "after" / "rot"
     before.mkdir(parents=True)
@@ -68,3 +75,17 @@ def test_the_forecast_made_worse_is_named_with_its_vessel_and_errors(tmp_path: P
     assert abs(first["stay_put_km"]) < 1e-6
     assert abs(first["share_of_change"] - 48.0 / 51.0) < 1e-3
     assert second["mmsi"] == 101
+    # Where it was: 5 km per hour back along its track; the truth at its origin; the after
+    # forecast 7 km north of it.
+    assert np.allclose(first["history_km_from_origin"], [30, 25, 20, 15, 10, 5], atol=0.05)
+    assert np.allclose(first["truth_km_from_origin"], 0.0, atol=1e-6)
+    assert np.allclose(first["after_km_from_origin"], 7.0, atol=1e-3)
+    assert np.allclose(first["before_km_from_origin"], 1.0, atol=1e-3)
+    bench = _bench()
+    doc = {"command": "x", "horizon_h": 3, "runs": [run]}
+    bench.write_markdown(doc, tmp_path / "out.md")
+    text = (tmp_path / "out.md").read_text()
+    assert (
+        "| rot | 0 | 3 (103) | 30.0 / 25.0 / 20.0 / 15.0 / 10.0 / 5.0 | 0.0 / 0.0 / 0.0 / 0.0 |"
+        in text
+    )
