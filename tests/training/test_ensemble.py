@@ -30,6 +30,7 @@ from tests.training.cnn_ppo_data import build_dataset
 from training.model.ensemble import (
     COMBINES,
     EnsembleActor,
+    FusedEnsemble,
     combine_key,
     ensemble_spec,
     load_ensemble,
@@ -38,6 +39,7 @@ from training.model.ensemble import (
 from training.model.export import (
     OPSET,
     export_gated_actor,
+    export_gated_onnx,
     gated_onnx_outputs,
     random_valid_inputs,
 )
@@ -544,3 +546,45 @@ def test_unused_inputs_are_named_in_the_sidecar_and_survive_fine_tuning_loads(
             for s in (state, other)
         )
     np.testing.assert_array_equal(a, b)
+
+
+def test_the_exported_ensemble_stacks_its_members_and_loads_back_either_way(
+    tmp_path: Path,
+) -> None:
+    """``vts export`` writes a seed ensemble as one FusedEnsemble graph (2 convolutions for 3
+    members, not 6) with the ensemble's moves; the loader of ``vts train --init`` gives back
+    the same members from it and from a graph of the members side by side (the shipped
+    exports before 2026-12-17)."""
+    members = [_member(s) for s in range(3)]
+    ensemble = EnsembleActor(members, "median").eval()
+    maps, state, priors = random_valid_inputs(CONFIG, 32, seed=5)
+    inputs = [torch.from_numpy(a) for a in (maps, state, priors)]
+    with torch.no_grad():
+        want = ensemble.move(*inputs).numpy()
+        fused = FusedEnsemble(members, "median").eval()
+        np.testing.assert_allclose(fused.move(*inputs).numpy(), want, atol=1e-5)
+    convs = {}
+    network = {"network_config": members[0].config.to_dict()}
+    for fuse in (True, False):
+        path = tmp_path / str(fuse) / "cnn_ppo_actor.onnx"
+        export_gated_actor(
+            ensemble,
+            path,
+            feature_config=CONFIG,
+            delta_km=2.0,
+            dataset_manifest_hash="a" * 64,
+            training={"preset": "test", **network},
+            metrics={},
+        )
+        if not fuse:  # the same sidecar over the graph of an earlier export
+            export_gated_onnx(ensemble, path, fuse=False)
+            card = json.loads(sidecar_path(path).read_text())
+            card["onnx_sha256"] = sha256_file(path)
+            sidecar_path(path).write_text(json.dumps(card))
+        convs[fuse] = sum(n.op_type == "Conv" for n in onnx.load(str(path)).graph.node)
+        np.testing.assert_allclose(gated_onnx_outputs(path, maps, state, priors), want, atol=1e-4)
+        loaded, _ = load_onnx_members(path)
+        with torch.no_grad():
+            for got, member in zip(loaded, members, strict=True):
+                np.testing.assert_allclose(got(*inputs).numpy(), member(*inputs).numpy(), atol=1e-5)
+    assert convs == {True: 2, False: 6}

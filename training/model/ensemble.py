@@ -111,6 +111,141 @@ class EnsembleActor(nn.Module):
         return self.move(maps, state, priors_km)
 
 
+class FusedEnsemble(nn.Module):
+    """The same ensemble as :class:`EnsembleActor`, with its members' layers stacked into one
+    layer each: what the exported graph runs.
+
+    The members' first convolutions become one convolution with ``K`` times the channels (they
+    read the same rasters), the second a grouped convolution (``groups=K``), and every linear
+    layer one batched matrix product over a leading member axis. The arithmetic is each
+    member's, in fewer and larger ONNX nodes: ONNX Runtime spends less per call on a handful of
+    big kernels than on ``K`` copies of small ones (``python benchmarks/bench_fused_ensemble.py``,
+    ``reports/fused-ensemble.md``). Parameter names (``c1.weight``, ``fc_w`` ...) are what
+    :func:`load_onnx_members` reads back (:meth:`members`). Inference only: no dropout."""
+
+    def __init__(self, members: Sequence[GatedActor], combine: str = DEFAULT_COMBINE) -> None:
+        super().__init__()
+        assert members, "an ensemble needs at least one member"
+        assert combine in COMBINES, f"unknown combination {combine!r}"
+        self.combine = combine
+        self.config = members[0].config
+        self.k = len(members)
+        for m in members[1:]:
+            assert m.config == self.config, "fused members must share one configuration"
+        enc = [m.encoder for m in members]
+        first = enc[0]
+        c1, c2 = first.backbone.convs[0], first.backbone.convs[2]
+        assert isinstance(c1, nn.Conv2d) and isinstance(c2, nn.Conv2d)
+        k = self.k
+        self.c1 = nn.Conv2d(
+            c1.in_channels, k * c1.out_channels, c1.kernel_size, c1.stride, c1.padding
+        )  # fmt: skip
+        self.c2 = nn.Conv2d(
+            k * c2.in_channels, k * c2.out_channels, c2.kernel_size, c2.stride, groups=k
+        )  # fmt: skip
+
+        def stack(get: Any) -> nn.Parameter:
+            return nn.Parameter(torch.stack([get(m).detach().clone() for m in members]))
+
+        with torch.no_grad():
+            self.c1.weight.copy_(torch.cat([e.backbone.convs[0].weight for e in enc]))
+            self.c1.bias.copy_(torch.cat([e.backbone.convs[0].bias for e in enc]))  # type: ignore[union-attr]
+            self.c2.weight.copy_(torch.cat([e.backbone.convs[2].weight for e in enc]))
+            self.c2.bias.copy_(torch.cat([e.backbone.convs[2].bias for e in enc]))  # type: ignore[union-attr]
+        # Linear layers as [K, in, out] weights and [K, 1, out] biases (x @ W + b per member).
+        layers = {
+            "fc": lambda m: m.encoder.backbone.fc[0],
+            "s1": lambda m: m.encoder.state_mlp[0],
+            "s2": lambda m: m.encoder.state_mlp[2],
+            "fuse": lambda m: m.encoder.fuse[0],
+            "gate": lambda m: m.gate_head,
+            "corr": lambda m: m.correction_head,
+        }
+        for name, layer in layers.items():
+            setattr(self, f"{name}_w", stack(lambda m, f=layer: f(m).weight.t()))
+            setattr(self, f"{name}_b", stack(lambda m, f=layer: f(m).bias[None, :]))
+        for name in ("state_mask", "raster_mask"):
+            values = [getattr(e, name) for e in enc]
+            assert all(torch.equal(v, values[0]) for v in values), f"members differ in {name}"
+            self.register_buffer(name, values[0].detach().clone())
+        scales = [e.backbone.input_scale for e in enc]
+        assert all(torch.equal(v, scales[0]) for v in scales), "members differ in input_scale"
+        self.register_buffer("input_scale", scales[0].detach().clone())
+        self.register_buffer("correction_km", members[0].correction_km.detach().clone())
+
+    def _linear(self, x: torch.Tensor, name: str) -> torch.Tensor:
+        w: torch.Tensor = getattr(self, f"{name}_w")
+        b: torch.Tensor = getattr(self, f"{name}_b")
+        return torch.matmul(x, w) + b
+
+    def member_moves(
+        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> torch.Tensor:
+        """``[K, B, 2]`` every member's deterministic move (right, forward) km."""
+        b = maps.shape[0]
+        scale: torch.Tensor = self.input_scale  # type: ignore[assignment]
+        rmask: torch.Tensor = self.raster_mask  # type: ignore[assignment]
+        smask: torch.Tensor = self.state_mask  # type: ignore[assignment]
+        h = torch.relu(self.c2(torch.relu(self.c1(maps * rmask * scale))))
+        h = h.reshape(b, self.k, -1).transpose(0, 1)  # [K, B, flat]: member k's channels
+        h_map = torch.relu(self._linear(h, "fc"))
+        h_state = torch.relu(self._linear(torch.relu(self._linear(state * smask, "s1")), "s2"))
+        z = torch.relu(self._linear(torch.cat([h_map, h_state], dim=-1), "fuse"))
+        bound: torch.Tensor = self.correction_km  # type: ignore[assignment]
+        correction = torch.tanh(self._linear(z, "corr")) * bound
+        if self.config.correction_speed_kmh > 0.0:
+            speed = torch.linalg.vector_norm(priors_km, dim=-1).amax(dim=1, keepdim=True)
+            correction = correction * (speed / self.config.correction_speed_kmh).clamp(max=1.0)
+        weights = torch.softmax(self._linear(z, "gate"), dim=-1)
+        return (weights.unsqueeze(-1) * priors_km.unsqueeze(0)).sum(dim=2) + correction
+
+    def forward(
+        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> torch.Tensor:
+        """``[B, 2]`` the median (or mean) of the members' moves, per coordinate."""
+        moves = self.member_moves(maps, state, priors_km)
+        if self.combine == "mean":
+            return moves.mean(dim=0)
+        ordered = sorted_members(list(moves.unbind(0)))
+        k = len(ordered)
+        return 0.5 * (ordered[(k - 1) // 2] + ordered[k // 2])
+
+    def move(
+        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> torch.Tensor:
+        """The deterministic move (what :class:`EnsembleActor.move` gives)."""
+        out: torch.Tensor = self(maps, state, priors_km)
+        return out
+
+    def members(self) -> list[GatedActor]:
+        """The ``K`` gated actors this stacks (the inverse of the constructor; ``log_std``, not
+        part of the deterministic graph, at the configuration's ``init_log_std``)."""
+        out: list[GatedActor] = []
+        c1_out = self.c1.out_channels // self.k
+        c2_out = self.c2.out_channels // self.k
+        for i in range(self.k):
+            actor = GatedActor(self.config)
+            enc = actor.encoder
+            with torch.no_grad():
+                conv1, conv2 = enc.backbone.convs[0], enc.backbone.convs[2]
+                conv1.weight.copy_(self.c1.weight[i * c1_out : (i + 1) * c1_out])
+                conv1.bias.copy_(self.c1.bias[i * c1_out : (i + 1) * c1_out])  # type: ignore[index, union-attr]
+                conv2.weight.copy_(self.c2.weight[i * c2_out : (i + 1) * c2_out])
+                conv2.bias.copy_(self.c2.bias[i * c2_out : (i + 1) * c2_out])  # type: ignore[index, union-attr]
+                for name, layer in (
+                    ("fc", enc.backbone.fc[0]),
+                    ("s1", enc.state_mlp[0]),
+                    ("s2", enc.state_mlp[2]),
+                    ("fuse", enc.fuse[0]),
+                    ("gate", actor.gate_head),
+                    ("corr", actor.correction_head),
+                ):
+                    layer.weight.copy_(getattr(self, f"{name}_w")[i].t())
+                    layer.bias.copy_(getattr(self, f"{name}_b")[i, 0])
+            out.append(actor.eval())
+        return out
+
+
 def sorted_members(values: list[torch.Tensor]) -> list[torch.Tensor]:
     """``values`` sorted elementwise (ascending) by an odd-even transposition network of
     ``torch.minimum`` / ``torch.maximum``: exact, and in ONNX a few Min / Max nodes (a ``TopK``
@@ -240,6 +375,8 @@ def load_onnx_members(path: Path) -> tuple[list[GatedActor], ModelCard]:
     except Exception as err:  # protobuf's DecodeError and friends: not an ONNX file
         raise SystemExit(f"{where}: not an ONNX graph ({err})") from err
     weights = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+    if "actor.c1.weight" in weights:
+        return _fused_members(weights, config, card, where), card
     # an ensemble's members are actor.members.<i>.*, in the graph's order; one actor is actor.*
     indices = {int(n.split(".")[2]) for n in weights if n.startswith("actor.members.")}
     prefixes = [f"actor.members.{i}." for i in sorted(indices)] or ["actor."]
@@ -271,3 +408,39 @@ def load_onnx_members(path: Path) -> tuple[list[GatedActor], ModelCard]:
         actor.load_state_dict(state)
         actors.append(actor.eval())
     return actors, card
+
+
+def _fused_members(
+    weights: dict[str, Any], config: GatedConfig, card: ModelCard, where: str
+) -> list[GatedActor]:
+    """The members of a graph exported from a :class:`FusedEnsemble` (``actor.c1.weight`` ...,
+    the export's names of its parameters): the fused module rebuilt from the graph's weights,
+    then split (:meth:`FusedEnsemble.members`).
+
+    Raises:
+        SystemExit: a weight missing or of the wrong shape.
+    """
+    import numpy as np
+
+    k = int(weights["actor.c1.weight"].shape[0]) // config.c1_channels
+    if k < 1 or (card.ensemble is not None and len(card.ensemble.members) != k):
+        raise SystemExit(f"{where}: the fused graph's {k} members disagree with its sidecar")
+    fused = FusedEnsemble([GatedActor(config) for _ in range(k)])
+    state = fused.state_dict()
+    params = {name for name, _ in fused.named_parameters()}
+    for name, value in state.items():
+        found = weights.get("actor." + name)
+        if found is None:
+            if name in params:
+                raise SystemExit(f"{where}: the graph has no weight actor.{name}")
+            continue  # a buffer the export folded away: the configuration's
+        if found.shape != tuple(value.shape):
+            raise SystemExit(
+                f"{where}: weight actor.{name} has shape {found.shape}, the sidecar's "
+                f"network_config gives {tuple(value.shape)}"
+            )
+        if name not in params and not np.allclose(found, value.numpy()):
+            raise SystemExit(f"{where}: actor.{name} is not the sidecar's network_config's")
+        state[name] = torch.from_numpy(found.copy())
+    fused.load_state_dict(state)
+    return fused.members()

@@ -48,7 +48,7 @@ from training.model.networks import Actor, GatedActor
 from training.provenance import code_revision
 
 if TYPE_CHECKING:
-    from training.model.ensemble import EnsembleActor
+    from training.model.ensemble import EnsembleActor, FusedEnsemble
 
 #: ONNX operator set of the exported graph.
 OPSET = 17
@@ -216,7 +216,7 @@ class DeterministicGatedActor(nn.Module):
     gated actor, or the mean of a seed ensemble's
     (:class:`training.model.ensemble.EnsembleActor`)."""
 
-    def __init__(self, actor: GatedActor | EnsembleActor) -> None:
+    def __init__(self, actor: GatedActor | EnsembleActor | FusedEnsemble) -> None:
         super().__init__()
         self.actor = actor
 
@@ -253,9 +253,21 @@ def random_valid_inputs(
     return batch.maps, state, priors_in_frame(states, batch.heading)
 
 
-def export_gated_onnx(actor: GatedActor | EnsembleActor, path: Path, *, opset: int = OPSET) -> None:
-    """Write the gated actor's (or ensemble's) deterministic policy to ``path``, check the graph."""
-    module = DeterministicGatedActor(actor).eval()
+def export_gated_onnx(
+    actor: GatedActor | EnsembleActor, path: Path, *, opset: int = OPSET, fuse: bool = True
+) -> None:
+    """Write the gated actor's (or ensemble's) deterministic policy to ``path``, check the graph.
+
+    An ensemble is written as its :class:`training.model.ensemble.FusedEnsemble` (the members'
+    layers stacked, the same arithmetic in fewer nodes: ``reports/fused-ensemble.md``);
+    ``fuse=False`` writes the members side by side, the graph of exports before 2026-12-17."""
+    from training.model.ensemble import EnsembleActor, FusedEnsemble
+
+    served: GatedActor | EnsembleActor | FusedEnsemble = actor
+    if fuse and isinstance(actor, EnsembleActor):
+        members = [m for m in actor.members if isinstance(m, GatedActor)]
+        served = FusedEnsemble(members, actor.combine).eval()
+    module = DeterministicGatedActor(served).eval()
     cfg = actor.config
     dummy = (
         torch.zeros(2, cfg.in_channels, cfg.grid_n, cfg.grid_n),
