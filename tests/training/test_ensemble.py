@@ -72,14 +72,19 @@ def _member(seed: int) -> GatedActor:
     return actor.eval()
 
 
-def _export(actor: GatedActor | EnsembleActor, path: Path, **kw: object) -> ModelCard:
+def _export(
+    actor: GatedActor | EnsembleActor,
+    path: Path,
+    training: dict[str, object] | None = None,
+    **kw: object,
+) -> ModelCard:
     return export_gated_actor(
         actor,
         path,
         feature_config=CONFIG,
         delta_km=2.0,
         dataset_manifest_hash="a" * 64,
-        training={"preset": "test"},
+        training={"preset": "test"} if training is None else training,
         metrics={},
         **kw,  # type: ignore[arg-type]
     )
@@ -385,15 +390,7 @@ def test_load_onnx_members_gives_back_the_exported_actors(tmp_path: Path, k: int
     network = {"network_config": members[0].config.to_dict()}
     path = tmp_path / "m" / "cnn_ppo_actor.onnx"
     actor = members[0] if k == 1 else EnsembleActor(members, "median")
-    export_gated_actor(
-        actor,
-        path,
-        feature_config=CONFIG,
-        delta_km=2.0,
-        dataset_manifest_hash="a" * 64,
-        training={"preset": "test", **network},
-        metrics={},
-    )
+    _export(actor, path, training={"preset": "test", **network})
     loaded, card = load_onnx_members(path)
     assert len(loaded) == k and card.training["network_config"] == network["network_config"]
     maps, state, priors = random_valid_inputs(CONFIG, 16, seed=3)
@@ -567,15 +564,7 @@ def test_the_exported_ensemble_stacks_its_members_and_loads_back_either_way(
     network = {"network_config": members[0].config.to_dict()}
     for fuse in (True, False):
         path = tmp_path / str(fuse) / "cnn_ppo_actor.onnx"
-        export_gated_actor(
-            ensemble,
-            path,
-            feature_config=CONFIG,
-            delta_km=2.0,
-            dataset_manifest_hash="a" * 64,
-            training={"preset": "test", **network},
-            metrics={},
-        )
+        _export(ensemble, path, training={"preset": "test", **network})
         if not fuse:  # the same sidecar over the graph of an earlier export
             export_gated_onnx(ensemble, path, fuse=False)
             card = json.loads(sidecar_path(path).read_text())
@@ -588,3 +577,14 @@ def test_the_exported_ensemble_stacks_its_members_and_loads_back_either_way(
             for got, member in zip(loaded, members, strict=True):
                 np.testing.assert_allclose(got(*inputs).numpy(), member(*inputs).numpy(), atol=1e-5)
     assert convs == {True: 2, False: 6}
+    # Members of different sizes (runs combined by `vts export --run A --run B`) do not stack:
+    # the export writes them side by side, and the graph still gives the ensemble's moves.
+    wider = GatedActor(dataclasses.replace(members[0].config, hidden=24)).eval()
+    mixed = EnsembleActor([*members[:2], wider], "median").eval()
+    assert not FusedEnsemble.can_fuse(mixed.members) and FusedEnsemble.can_fuse(members)
+    path = tmp_path / "mixed" / "cnn_ppo_actor.onnx"
+    _export(mixed, path)
+    assert sum(n.op_type == "Conv" for n in onnx.load(str(path)).graph.node) == 6
+    with torch.no_grad():
+        want = mixed.move(*inputs).numpy()
+    np.testing.assert_allclose(gated_onnx_outputs(path, maps, state, priors), want, atol=1e-4)

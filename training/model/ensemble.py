@@ -19,7 +19,7 @@ can be combined (``vts export --run A --run B --run C``).
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -97,18 +97,35 @@ class EnsembleActor(nn.Module):
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
     ) -> torch.Tensor:
         """``[B, 2]`` the median (or mean) of the members' moves, per coordinate."""
-        moves = self.member_moves(maps, state, priors_km)
-        if self.combine == "mean":
-            return moves.mean(dim=0)
-        ordered = sorted_members(list(moves.unbind(0)))
-        k = len(ordered)
-        return 0.5 * (ordered[(k - 1) // 2] + ordered[k // 2])
+        return combine_moves(self.member_moves(maps, state, priors_km), self.combine)
 
     def forward(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
     ) -> torch.Tensor:
         """The deterministic move (what the service runs)."""
         return self.move(maps, state, priors_km)
+
+
+def combine_moves(moves: torch.Tensor, combine: str) -> torch.Tensor:
+    """``[B, 2]`` the :data:`COMBINES` combination of ``[K, B, 2]`` members' moves, per
+    coordinate; the median of an even number is the mean of the middle two."""
+    if combine == "mean":
+        return moves.mean(dim=0)
+    ordered = sorted_members(list(moves.unbind(0)))
+    k = len(ordered)
+    return 0.5 * (ordered[(k - 1) // 2] + ordered[k // 2])
+
+
+#: The linear layers of a gated actor, by the short name :class:`FusedEnsemble` stacks them
+#: under (``<name>_w``, ``<name>_b``).
+LINEAR_LAYERS: dict[str, Callable[[GatedActor], nn.Linear]] = {
+    "fc": lambda m: m.encoder.backbone.fc[0],  # type: ignore[dict-item]
+    "s1": lambda m: m.encoder.state_mlp[0],  # type: ignore[dict-item]
+    "s2": lambda m: m.encoder.state_mlp[2],  # type: ignore[dict-item]
+    "fuse": lambda m: m.encoder.fuse[0],  # type: ignore[dict-item]
+    "gate": lambda m: m.gate_head,
+    "corr": lambda m: m.correction_head,
+}
 
 
 class FusedEnsemble(nn.Module):
@@ -130,8 +147,7 @@ class FusedEnsemble(nn.Module):
         self.combine = combine
         self.config = members[0].config
         self.k = len(members)
-        for m in members[1:]:
-            assert m.config == self.config, "fused members must share one configuration"
+        assert self.can_fuse(members), "fused members must share one configuration"
         enc = [m.encoder for m in members]
         first = enc[0]
         c1, c2 = first.backbone.convs[0], first.backbone.convs[2]
@@ -153,15 +169,7 @@ class FusedEnsemble(nn.Module):
             self.c2.weight.copy_(torch.cat([e.backbone.convs[2].weight for e in enc]))
             self.c2.bias.copy_(torch.cat([e.backbone.convs[2].bias for e in enc]))  # type: ignore[union-attr]
         # Linear layers as [K, in, out] weights and [K, 1, out] biases (x @ W + b per member).
-        layers = {
-            "fc": lambda m: m.encoder.backbone.fc[0],
-            "s1": lambda m: m.encoder.state_mlp[0],
-            "s2": lambda m: m.encoder.state_mlp[2],
-            "fuse": lambda m: m.encoder.fuse[0],
-            "gate": lambda m: m.gate_head,
-            "corr": lambda m: m.correction_head,
-        }
-        for name, layer in layers.items():
+        for name, layer in LINEAR_LAYERS.items():
             setattr(self, f"{name}_w", stack(lambda m, f=layer: f(m).weight.t()))
             setattr(self, f"{name}_b", stack(lambda m, f=layer: f(m).bias[None, :]))
         for name in ("state_mask", "raster_mask"):
@@ -199,23 +207,27 @@ class FusedEnsemble(nn.Module):
         weights = torch.softmax(self._linear(z, "gate"), dim=-1)
         return (weights.unsqueeze(-1) * priors_km.unsqueeze(0)).sum(dim=2) + correction
 
-    def forward(
-        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
-    ) -> torch.Tensor:
-        """``[B, 2]`` the median (or mean) of the members' moves, per coordinate."""
-        moves = self.member_moves(maps, state, priors_km)
-        if self.combine == "mean":
-            return moves.mean(dim=0)
-        ordered = sorted_members(list(moves.unbind(0)))
-        k = len(ordered)
-        return 0.5 * (ordered[(k - 1) // 2] + ordered[k // 2])
-
     def move(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
     ) -> torch.Tensor:
-        """The deterministic move (what :class:`EnsembleActor.move` gives)."""
-        out: torch.Tensor = self(maps, state, priors_km)
-        return out
+        """``[B, 2]`` the median (or mean) of the members' moves, per coordinate (what
+        :meth:`EnsembleActor.move` gives)."""
+        return combine_moves(self.member_moves(maps, state, priors_km), self.combine)
+
+    def forward(
+        self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
+    ) -> torch.Tensor:
+        """The deterministic move (what the service runs)."""
+        return self.move(maps, state, priors_km)
+
+    @staticmethod
+    def can_fuse(members: Sequence[nn.Module]) -> bool:
+        """Whether ``members`` stack: gated actors of one configuration (``vts train
+        --ensemble K``'s; runs of other sizes combined by ``vts export --run A --run B`` are
+        exported side by side)."""
+        return all(isinstance(m, GatedActor) for m in members) and all(
+            m.config == members[0].config for m in members
+        )
 
     def members(self) -> list[GatedActor]:
         """The ``K`` gated actors this stacks (the inverse of the constructor; ``log_std``, not
@@ -232,14 +244,8 @@ class FusedEnsemble(nn.Module):
                 conv1.bias.copy_(self.c1.bias[i * c1_out : (i + 1) * c1_out])  # type: ignore[index, union-attr]
                 conv2.weight.copy_(self.c2.weight[i * c2_out : (i + 1) * c2_out])
                 conv2.bias.copy_(self.c2.bias[i * c2_out : (i + 1) * c2_out])  # type: ignore[index, union-attr]
-                for name, layer in (
-                    ("fc", enc.backbone.fc[0]),
-                    ("s1", enc.state_mlp[0]),
-                    ("s2", enc.state_mlp[2]),
-                    ("fuse", enc.fuse[0]),
-                    ("gate", actor.gate_head),
-                    ("corr", actor.correction_head),
-                ):
+                for name, get in LINEAR_LAYERS.items():
+                    layer = get(actor)
                     layer.weight.copy_(getattr(self, f"{name}_w")[i].t())
                     layer.bias.copy_(getattr(self, f"{name}_b")[i, 0])
             out.append(actor.eval())
@@ -348,7 +354,6 @@ def load_onnx_members(path: Path) -> tuple[list[GatedActor], ModelCard]:
         SystemExit: no sidecar, not a gated model, a traffic-map model, or a weight missing or
             of the wrong shape (a graph this code did not export).
     """
-    import numpy as np
     import onnx
     from onnx import numpy_helper
 
@@ -383,29 +388,7 @@ def load_onnx_members(path: Path) -> tuple[list[GatedActor], ModelCard]:
     actors: list[GatedActor] = []
     for prefix in prefixes:
         actor = GatedActor(config)
-        state = actor.state_dict()
-        params = {name for name, _ in actor.named_parameters()}
-        for name, value in state.items():
-            found = weights.get(prefix + name)
-            if found is None and name != "log_std":
-                # the export keeps one copy of equal tensors (another member's, or one of the
-                # config's buffers): take it where every copy left agrees
-                kept = [v for n, v in weights.items() if n.endswith("." + name)]
-                if kept and all(np.array_equal(v, kept[0]) for v in kept):
-                    found = kept[0]
-                elif name in params or kept:
-                    raise SystemExit(f"{where}: the graph has no weight {prefix + name}")
-            if found is None:
-                continue  # log_std, or a buffer the graph folded away: the config's
-            if found.shape != tuple(value.shape):
-                raise SystemExit(
-                    f"{where}: weight {prefix + name} has shape {found.shape}, the sidecar's "
-                    f"network_config gives {tuple(value.shape)}"
-                )
-            if name not in params and not np.allclose(found, value.numpy()):
-                raise SystemExit(f"{where}: {prefix + name} is not the sidecar's network_config's")
-            state[name] = torch.from_numpy(found.copy())
-        actor.load_state_dict(state)
+        _load_graph_weights(actor, weights, prefix, where, shared_copies=True)
         actors.append(actor.eval())
     return actors, card
 
@@ -420,27 +403,48 @@ def _fused_members(
     Raises:
         SystemExit: a weight missing or of the wrong shape.
     """
-    import numpy as np
-
     k = int(weights["actor.c1.weight"].shape[0]) // config.c1_channels
     if k < 1 or (card.ensemble is not None and len(card.ensemble.members) != k):
         raise SystemExit(f"{where}: the fused graph's {k} members disagree with its sidecar")
     fused = FusedEnsemble([GatedActor(config) for _ in range(k)])
-    state = fused.state_dict()
-    params = {name for name, _ in fused.named_parameters()}
+    _load_graph_weights(fused, weights, "actor.", where, shared_copies=False)
+    return fused.members()
+
+
+def _load_graph_weights(
+    module: nn.Module, weights: dict[str, Any], prefix: str, where: str, *, shared_copies: bool
+) -> None:
+    """Load ``module``'s parameters and buffers from a graph's initializers named
+    ``prefix + name``. A buffer the export folded away keeps the configuration's value; one the
+    graph kept must equal it. ``log_std`` (PPO's exploration) is not in the graph.
+    ``shared_copies``: where the export kept one copy of equal tensors (another member's, or
+    one of the config's buffers), take it where every copy left agrees.
+
+    Raises:
+        SystemExit: a parameter missing or of the wrong shape, or a buffer that differs.
+    """
+    import numpy as np
+
+    state = module.state_dict()
+    params = {name for name, _ in module.named_parameters()}
     for name, value in state.items():
-        found = weights.get("actor." + name)
+        found = weights.get(prefix + name)
+        if found is None and name != "log_std":
+            kept = (
+                [v for n, v in weights.items() if n.endswith("." + name)] if shared_copies else []
+            )
+            if kept and all(np.array_equal(v, kept[0]) for v in kept):
+                found = kept[0]
+            elif name in params or kept:
+                raise SystemExit(f"{where}: the graph has no weight {prefix + name}")
         if found is None:
-            if name in params:
-                raise SystemExit(f"{where}: the graph has no weight actor.{name}")
-            continue  # a buffer the export folded away: the configuration's
+            continue  # log_std, or a buffer the graph folded away: the config's
         if found.shape != tuple(value.shape):
             raise SystemExit(
-                f"{where}: weight actor.{name} has shape {found.shape}, the sidecar's "
+                f"{where}: weight {prefix + name} has shape {found.shape}, the sidecar's "
                 f"network_config gives {tuple(value.shape)}"
             )
         if name not in params and not np.allclose(found, value.numpy()):
-            raise SystemExit(f"{where}: actor.{name} is not the sidecar's network_config's")
+            raise SystemExit(f"{where}: {prefix + name} is not the sidecar's network_config's")
         state[name] = torch.from_numpy(found.copy())
-    fused.load_state_dict(state)
-    return fused.members()
+    module.load_state_dict(state)

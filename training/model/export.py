@@ -260,11 +260,12 @@ def export_gated_onnx(
 
     An ensemble is written as its :class:`training.model.ensemble.FusedEnsemble` (the members'
     layers stacked, the same arithmetic in fewer nodes: ``reports/fused-ensemble.md``);
-    ``fuse=False`` writes the members side by side, the graph of exports before 2026-12-17."""
+    ``fuse=False``, or members of different sizes, write the members side by side (the graph
+    of exports before 2026-12-17)."""
     from training.model.ensemble import EnsembleActor, FusedEnsemble
 
     served: GatedActor | EnsembleActor | FusedEnsemble = actor
-    if fuse and isinstance(actor, EnsembleActor):
+    if fuse and isinstance(actor, EnsembleActor) and FusedEnsemble.can_fuse(actor.members):
         members = [m for m in actor.members if isinstance(m, GatedActor)]
         served = FusedEnsemble(members, actor.combine).eval()
     module = DeterministicGatedActor(served).eval()
