@@ -56,10 +56,9 @@ def history_km(judged: Judged, index: int) -> list[float]:
     return where_km(judged, index, lat, lon)
 
 
-def errors_km(path: Path, samples: SampleSet) -> FloatArray:
-    """``[S, H]`` haversine errors of the forecasts stored at ``path``."""
-    f = np.load(path)
-    return haversine_km(f["lat"], f["lon"], samples.true_lat, samples.true_lon)
+def errors_km(forecasts: Any, samples: SampleSet) -> FloatArray:
+    """``[S, H]`` haversine errors of ``forecasts`` (an ``.npz`` of ``lat``, ``lon`` [S, H])."""
+    return haversine_km(forecasts["lat"], forecasts["lon"], samples.true_lat, samples.true_lon)
 
 
 @functools.cache
@@ -76,11 +75,10 @@ def changes(
     judged = _judged(before / rotation / "judged.pkl")
     s = judged.samples
     k = horizon_h - 1
-    stay = errors_km(before / rotation / "forecasts-stay-put.npz", s)[:, k]
+    stay = errors_km(np.load(before / rotation / "forecasts-stay-put.npz"), s)[:, k]
     name = f"forecasts/cnn-ppo-seed-{seed}.npz"
-    e0 = errors_km(before / rotation / name, s)[:, k]
-    e1 = errors_km(after / rotation / name, s)[:, k]
     f0, f1 = np.load(before / rotation / name), np.load(after / rotation / name)
+    e0, e1 = errors_km(f0, s)[:, k], errors_km(f1, s)[:, k]
     grew = e1**2 - e0**2
     order = np.argsort(-grew)[:top]
     return {

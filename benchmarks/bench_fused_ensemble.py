@@ -31,7 +31,6 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from service.core.model_card import ModelCard, sidecar_path  # noqa: E402
 from service.predictor import _session  # noqa: E402
 from training.model.ensemble import EnsembleActor, load_onnx_members  # noqa: E402
 from training.model.export import (  # noqa: E402
@@ -52,7 +51,7 @@ def measure(model: Path, rounds: int) -> dict[str, Any]:
     actors, card = load_onnx_members(model)
     combine = "median" if card.ensemble is None or "median" in card.ensemble.combine else "mean"
     ensemble = EnsembleActor(actors, combine).eval()
-    features = ModelCard.load(sidecar_path(model)).feature_config
+    features = card.feature_config
     inputs = {b: random_valid_inputs(features, b, seed=b) for b in {c[0] for c in CASES}}
     with tempfile.TemporaryDirectory() as tmp:
         paths = {"separate": Path(tmp) / "separate.onnx", "fused": Path(tmp) / "fused.onnx"}

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import pickle
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 
 from service.core.geodesy import from_local_km
+from tests.benchmarks.loader import load_benchmark
 from training.evaluation.comparison import SampleSet
 from training.evaluation.cross_region import Judged
 
@@ -18,14 +17,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location(
-        "bench_forecast_changes", REPO / "benchmarks" / "bench_forecast_changes.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_forecast_changes")
 
 
 def _save(

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -11,6 +9,7 @@ import pytest
 
 from service.core.geodesy import from_local_km, haversine_km
 from service.core.priors import LEAD_S
+from tests.benchmarks.loader import load_benchmark
 from training.baselines.prior_gate import PriorGate, PriorGateConfig
 from training.evaluation.comparison import SampleSet
 
@@ -18,14 +17,7 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location(
-        "bench_gate_variants", REPO / "benchmarks" / "bench_gate_variants.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_gate_variants")
 
 
 def _straight(n: int, speed_km_h: float = 20.0) -> SampleSet:

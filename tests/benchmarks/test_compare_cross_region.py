@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from tests.benchmarks.loader import load_benchmark
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -70,12 +71,7 @@ def test_compares_the_seeds_both_designs_have(tmp_path: Path) -> None:
 
 
 def test_the_gate_is_its_mean_over_seeds_even_without_a_seed_0_row(tmp_path: Path) -> None:
-    spec = importlib.util.spec_from_file_location(
-        "compare_cross_region", REPO / "benchmarks" / "compare_cross_region.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_benchmark("compare_cross_region")
     doc = json.loads(_cross_region(tmp_path / "d.json", {1: [2.0] * 4}).read_text())
     rot = doc["rotations"][0]
     del rot["rmse_km"]["prior gate"]  # fitted at seeds 1, 4, 7: no seed-0 row
