@@ -51,6 +51,7 @@ sys.path.insert(0, str(ROOT))
 from service.core.ais import MAX_HORIZON_H  # noqa: E402
 from service.core.geodesy import FloatArray, from_local_km, haversine_km, to_local_km  # noqa: E402
 from service.core.priors import LOOKBACKS_H, fix_velocity  # noqa: E402
+from service.core.state import FINE_PER_HOUR  # noqa: E402
 from training.baselines.base import local_history_km  # noqa: E402
 from training.baselines.kalman import KalmanCV, kalman_cv_forecast_km  # noqa: E402
 from training.baselines.prior_gate import PriorGate, PriorGateConfig  # noqa: E402
@@ -60,7 +61,13 @@ from training.evaluation.comparison import SampleSet, complete_windows  # noqa: 
 from training.evaluation.cross_region import TRAIN_OFFSETS_MIN, load_judged  # noqa: E402
 from training.evaluation.scoring import ORIGIN, window_sources  # noqa: E402
 
-VARIANTS = ("gate", "mean2", "mean3", "kalman", "path", "density", "centroid2", "centroid3")
+VARIANTS = (
+    "gate", "mean2", "mean3", "kalman", "path", "density", "centroid2", "centroid3",
+    "shuttle", "centroid3+shuttle",
+)  # fmt: skip
+#: ``shuttle``: lags (5-minute fine steps) the period of a shuttling vessel is searched over.
+SHUTTLE_MIN_LAG = 12
+SHUTTLE_MAX_LAG = 48
 #: ``density``: radius (km) and look-back (s) of the count of other vessels reporting nearby.
 DENSITY_RADIUS_KM = 5.0
 DENSITY_WINDOW_S = 600.0
@@ -152,6 +159,84 @@ class CentroidGate(PriorGate):
         return np.concatenate([super().features(samples), extra], axis=1)
 
 
+def shuttle_prior(
+    fine_lat: FloatArray, fine_lon: FloatArray, steps: int
+) -> tuple[FloatArray, FloatArray]:
+    """The shuttle prior of fine tracks ``[S, N]`` (5-minute points, oldest first, the origin
+    last): ``([S, steps, 2]`` (east, north) km from the origin, ``[S]`` match distance km).
+
+    The period P is the lag of 1 to 4 h (:data:`SHUTTLE_MIN_LAG` to :data:`SHUTTLE_MAX_LAG`
+    fine steps) at which the track's newest ``N - SHUTTLE_MAX_LAG`` points lie closest (RMS) to
+    themselves P earlier; the forecast at k h is where the vessel was a whole number of periods
+    earlier, ``origin + k h - ceil(k h / P) P``: a ferry on a fixed run is where it was one
+    round trip ago. A vessel at rest or on a straight course matches best at the shortest lag,
+    and the prior is stay-put at 1 h (the gate tells it from its back-test)."""
+    east, north = to_local_km(fine_lat[:, -1:], fine_lon[:, -1:], fine_lat, fine_lon)
+    e = np.stack([east, north], axis=-1)
+    n = e.shape[1]
+    m = n - SHUTTLE_MAX_LAG
+    assert m >= SHUTTLE_MIN_LAG, f"fine track too short for the shuttle prior: {n}"
+    lags = np.arange(SHUTTLE_MIN_LAG, SHUTTLE_MAX_LAG + 1)
+    new = e[:, n - m :]
+    d = np.stack(
+        [np.sqrt(np.mean(np.sum((new - e[:, n - m - p : n - p]) ** 2, -1), 1)) for p in lags],
+        axis=1,
+    )
+    best = np.argmin(d, axis=1)
+    period = lags[best]
+    k = np.arange(1, steps + 1) * (FINE_PER_HOUR)
+    back = period[:, None] * np.ceil(k[None, :] / period[:, None]).astype(np.int64)
+    idx = n - 1 + k[None, :] - back
+    rows = np.arange(len(e))[:, None]
+    return e[rows, idx], d[np.arange(len(e)), best]
+
+
+class ShuttleGate(CentroidGate):
+    """The gate with the shuttle prior (:func:`shuttle_prior`) as one more prior, its back-test
+    (started 1, 2 and 3 h before the origin from the fine track known then) and its match
+    distance as four more inputs; ``centroid_hours`` > 0 keeps the centroid prior too (the
+    shipped CNN-PPO's four priors)."""
+
+    def __init__(self, config: PriorGateConfig, centroid_hours: int) -> None:
+        self.centroid_hours = centroid_hours
+        if centroid_hours:
+            super().__init__(config, centroid_hours)
+        else:
+            PriorGate.__init__(self, config)
+        self.n_priors += 1
+        self.n_features += len(LOOKBACKS_H) + 1
+        PriorGate.__init__(self, config, name=f"{self.name} + shuttle")
+
+    def prior_positions(self, samples: SampleSet, steps: int) -> FloatArray:
+        base = (
+            super().prior_positions(samples, steps)
+            if self.centroid_hours
+            else PriorGate.prior_positions(self, samples, steps)
+        )
+        assert samples.fine_lat is not None and samples.fine_lon is not None
+        target, _ = shuttle_prior(samples.fine_lat, samples.fine_lon, steps)
+        return np.concatenate([base, target[:, None]], axis=1)
+
+    def features(self, samples: SampleSet) -> FloatArray:
+        base = (
+            super().features(samples) if self.centroid_hours else PriorGate.features(self, samples)
+        )
+        assert samples.fine_lat is not None and samples.fine_lon is not None
+        flat, flon = samples.fine_lat, samples.fine_lon
+        cols = []
+        for back in LOOKBACKS_H:
+            cut = flat.shape[1] - back * FINE_PER_HOUR
+            target, _ = shuttle_prior(flat[:, :cut], flon[:, :cut], back)
+            t_lat, t_lon = from_local_km(
+                flat[:, cut - 1], flon[:, cut - 1], target[:, -1, 0], target[:, -1, 1]
+            )
+            cols.append(np.log1p(haversine_km(t_lat, t_lon, flat[:, -1], flon[:, -1])))
+        _, match = shuttle_prior(flat, flon, 1)
+        cols.append(np.log1p(match))
+        extra = np.nan_to_num(np.stack(cols, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
+        return np.concatenate([base, extra], axis=1)
+
+
 class PathGate(PriorGate):
     """The gate with the 10 h and 3 h path length (km/h along the hourly track) as inputs."""
 
@@ -230,6 +315,9 @@ def make_gate(
     if variant == "density":
         assert density is not None, "the density variant needs the counts"
         return DensityGate(config, density)
+    if variant.endswith("shuttle"):
+        hours = variant.removesuffix("shuttle").removesuffix("+").removeprefix("centroid")
+        return ShuttleGate(config, int(hours or 0))
     if variant.startswith("centroid"):
         return CentroidGate(config, int(variant.removeprefix("centroid")))
     return ExtraPriorGate(config, variant, kalman_q)
