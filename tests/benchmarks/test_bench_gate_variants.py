@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -136,3 +137,52 @@ def test_the_density_counts_other_vessels_reporting_nearby_in_the_look_back() ->
     feats = gate.features(s)
     assert feats.shape == (3, PriorGate.n_features + 1)
     assert feats[:, -1] == pytest.approx(np.log1p([0.0, 3.0, 8.0]))
+
+
+def _shuttle_fine(period_h: float, run_km: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+    """A ferry's 10 h fine track (5-minute points, the origin last) on a ``run_km`` north-south
+    run with a round trip of ``period_h``: a triangle wave, at the south end at the origin."""
+    t_h = np.arange(-120, 1) / 12.0
+    phase = np.mod(t_h, period_h) / period_h
+    north = run_km * (1.0 - np.abs(2.0 * phase - 1.0))
+    lat, lon = from_local_km(40.7, -74.0, np.zeros_like(north), north)
+    return lat[None, :], lon[None, :]
+
+
+def test_the_shuttle_prior_repeats_the_last_round_trip() -> None:
+    bench = _bench()
+    lat, lon = _shuttle_fine(3.0)
+    target, match = bench.shuttle_prior(lat, lon, 4)
+    assert match[0] == pytest.approx(0.0, abs=1e-6)
+    north = target[0, :, 1]
+    # 1 h after the origin it is where it was 2 h before it (10 km up the run), at 3 h back at
+    # the origin, at 4 h where it was 1 h after the origin.
+    assert north == pytest.approx([10.0, 10.0, 0.0, 10.0], abs=0.05)
+    assert np.abs(target[0, :, 0]).max() < 0.01
+
+
+def test_the_shuttle_prior_is_stay_put_at_one_hour_on_a_straight_run() -> None:
+    bench = _bench()
+    hours = np.arange(-120, 1) / 12.0
+    lat, lon = from_local_km(45.0, -70.0, 0.0 * hours, 20.0 * hours)
+    target, match = bench.shuttle_prior(lat[None, :], lon[None, :], 4)
+    # The shortest lag (1 h) matches best; the prior repeats the last hour's position.
+    assert match[0] == pytest.approx(20.0, rel=0.01)
+    assert np.abs(target[0]).max() < 0.01
+
+
+def test_the_shuttle_gate_adds_one_prior_and_four_inputs() -> None:
+    bench = _bench()
+    lat, lon = _shuttle_fine(3.0)
+    s = dataclasses.replace(
+        _straight(2), fine_lat=np.repeat(lat, 2, axis=0), fine_lon=np.repeat(lon, 2, axis=0)
+    )
+    for variant, priors in (("shuttle", 4), ("centroid3+shuttle", 5)):
+        gate = bench.make_gate(variant, 0, kalman_q=1.0)
+        assert gate.n_priors == priors
+        assert gate.n_features == PriorGate.n_features + 3 * (priors - 3) + 1
+        assert gate.prior_positions(s, 4).shape == (2, priors, 4, 2)
+        feats = gate.features(s)
+        assert feats.shape == (2, gate.n_features)
+        # The shuttle's back-test from 1, 2 and 3 h before lands on the origin; it matched.
+        assert np.allclose(feats[:, -4:], 0.0, atol=0.01)
