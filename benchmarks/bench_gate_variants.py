@@ -63,7 +63,7 @@ from training.evaluation.scoring import ORIGIN, window_sources  # noqa: E402
 
 VARIANTS = (
     "gate", "mean2", "mean3", "kalman", "path", "density", "centroid2", "centroid3",
-    "shuttle", "centroid3+shuttle",
+    "shuttle", "centroid3+shuttle", "home", "centroid3+home",
 )  # fmt: skip
 #: ``shuttle``: lags (5-minute fine steps) the period of a shuttling vessel is searched over.
 SHUTTLE_MIN_LAG = 12
@@ -191,21 +191,60 @@ def shuttle_prior(
     return e[rows, idx], d[np.arange(len(e)), best]
 
 
-class ShuttleGate(CentroidGate):
-    """The gate with the shuttle prior (:func:`shuttle_prior`) as one more prior, its back-test
-    (started 1, 2 and 3 h before the origin from the fine track known then) and its match
-    distance as four more inputs; ``centroid_hours`` > 0 keeps the centroid prior too (the
-    shipped CNN-PPO's four priors)."""
+#: ``home``: radius (km) within which fine points count as the same place.
+HOME_RADIUS_KM = 0.5
+#: ``home``: fine points per chunk of samples (bounds the pairwise distance array).
+HOME_CHUNK = 512
 
-    def __init__(self, config: PriorGateConfig, centroid_hours: int) -> None:
+
+def home_prior(
+    fine_lat: FloatArray, fine_lon: FloatArray, steps: int
+) -> tuple[FloatArray, FloatArray]:
+    """The home prior of fine tracks ``[S, N]`` (5-minute points, the origin last): ``([S,
+    steps, 2]`` (east, north) km from the origin of the vessel's home, held at every horizon,
+    ``[S]`` the share of the track spent there).
+
+    Home is the fine point with the most points of the track within :data:`HOME_RADIUS_KM`
+    (the latest of equals): where the vessel sat longest in its window. A harbour craft out on a
+    run goes back to its berth; a vessel at rest is at home already (stay-put); one on passage
+    has no home (every point alone, the share ``1 / N``) and the prior points at where it is."""
+    east, north = to_local_km(fine_lat[:, -1:], fine_lon[:, -1:], fine_lat, fine_lon)
+    e = np.stack([east, north], axis=-1)
+    n = e.shape[1]
+    home = np.empty((len(e), 2))
+    share = np.empty(len(e))
+    for lo in range(0, len(e), HOME_CHUNK):
+        c = e[lo : lo + HOME_CHUNK]
+        near = np.linalg.norm(c[:, :, None] - c[:, None, :], axis=-1) <= HOME_RADIUS_KM
+        count = near.sum(axis=2)
+        best = n - 1 - np.argmax(count[:, ::-1], axis=1)
+        rows = np.arange(len(c))
+        home[lo : lo + len(c)] = c[rows, best]
+        share[lo : lo + len(c)] = count[rows, best] / n
+    return np.repeat(home[:, None, :], steps, axis=1), share
+
+
+#: The fine-track priors of :class:`FineTrackPriorGate` by variant name.
+FINE_PRIORS = {"shuttle": shuttle_prior, "home": home_prior}
+
+
+class FineTrackPriorGate(CentroidGate):
+    """The gate with one prior of the fine track (:data:`FINE_PRIORS`: the shuttle's round trip
+    or the vessel's home) as one more prior, its back-test (started 1, 2 and 3 h before the
+    origin from the fine track known then) and its own scalar (the shuttle's match distance, the
+    share of the window spent at home) as four more inputs; ``centroid_hours`` > 0 keeps the
+    centroid prior too (the shipped CNN-PPO's four priors)."""
+
+    def __init__(self, config: PriorGateConfig, centroid_hours: int, kind: str) -> None:
         self.centroid_hours = centroid_hours
+        self.prior = FINE_PRIORS[kind]
         if centroid_hours:
             super().__init__(config, centroid_hours)
         else:
             PriorGate.__init__(self, config)
         self.n_priors += 1
         self.n_features += len(LOOKBACKS_H) + 1
-        PriorGate.__init__(self, config, name=f"{self.name} + shuttle")
+        PriorGate.__init__(self, config, name=f"{self.name} + {kind}")
 
     def prior_positions(self, samples: SampleSet, steps: int) -> FloatArray:
         base = (
@@ -214,7 +253,7 @@ class ShuttleGate(CentroidGate):
             else PriorGate.prior_positions(self, samples, steps)
         )
         assert samples.fine_lat is not None and samples.fine_lon is not None
-        target, _ = shuttle_prior(samples.fine_lat, samples.fine_lon, steps)
+        target, _ = self.prior(samples.fine_lat, samples.fine_lon, steps)
         return np.concatenate([base, target[:, None]], axis=1)
 
     def features(self, samples: SampleSet) -> FloatArray:
@@ -226,13 +265,13 @@ class ShuttleGate(CentroidGate):
         cols = []
         for back in LOOKBACKS_H:
             cut = flat.shape[1] - back * FINE_PER_HOUR
-            target, _ = shuttle_prior(flat[:, :cut], flon[:, :cut], back)
+            target, _ = self.prior(flat[:, :cut], flon[:, :cut], back)
             t_lat, t_lon = from_local_km(
                 flat[:, cut - 1], flon[:, cut - 1], target[:, -1, 0], target[:, -1, 1]
             )
             cols.append(np.log1p(haversine_km(t_lat, t_lon, flat[:, -1], flon[:, -1])))
-        _, match = shuttle_prior(flat, flon, 1)
-        cols.append(np.log1p(match))
+        _, own = self.prior(flat, flon, 1)
+        cols.append(np.log1p(own))
         extra = np.nan_to_num(np.stack(cols, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
         return np.concatenate([base, extra], axis=1)
 
@@ -315,9 +354,10 @@ def make_gate(
     if variant == "density":
         assert density is not None, "the density variant needs the counts"
         return DensityGate(config, density)
-    if variant.endswith("shuttle"):
-        hours = variant.removesuffix("shuttle").removesuffix("+").removeprefix("centroid")
-        return ShuttleGate(config, int(hours or 0))
+    for kind in FINE_PRIORS:
+        if variant.endswith(kind):
+            hours = variant.removesuffix(kind).removesuffix("+").removeprefix("centroid")
+            return FineTrackPriorGate(config, int(hours or 0), kind)
     if variant.startswith("centroid"):
         return CentroidGate(config, int(variant.removeprefix("centroid")))
     return ExtraPriorGate(config, variant, kalman_q)

@@ -186,3 +186,22 @@ def test_the_shuttle_gate_adds_one_prior_and_four_inputs() -> None:
         assert feats.shape == (2, gate.n_features)
         # The shuttle's back-test from 1, 2 and 3 h before lands on the origin; it matched.
         assert np.allclose(feats[:, -4:], 0.0, atol=0.01)
+
+
+def test_the_home_prior_goes_back_to_where_the_vessel_sat_longest() -> None:
+    bench = _bench()
+    t_h = np.arange(-120, 1) / 12.0
+    # At its berth 6 km south of the origin for the first 6 h, then 1.5 km/h north for 4 h.
+    north = np.where(t_h <= -4.0, -6.0, -6.0 + 1.5 * (t_h + 4.0))
+    lat, lon = from_local_km(40.7, -74.0, np.zeros_like(north), north)
+    target, share = bench.home_prior(lat[None, :], lon[None, :], 4)
+    assert target.shape == (1, 4, 2)
+    # Home is the berth, to within the radius that counts as one place (the first points of the
+    # run count with the berth's), and the share is at least the berth's 73 points of 121.
+    assert np.allclose(target[0, :, 1], target[0, 0, 1])
+    assert abs(target[0, 0, 1] + 6.0) <= bench.HOME_RADIUS_KM + 1e-6
+    assert 73 / 121 <= share[0] <= 81 / 121
+    # A vessel on passage has no home but where it is now (the latest of equals).
+    straight_lat, straight_lon = from_local_km(45.0, -70.0, 0.0 * t_h, 20.0 * t_h)
+    target, share = bench.home_prior(straight_lat[None, :], straight_lon[None, :], 2)
+    assert np.abs(target).max() < 0.01 and share[0] == pytest.approx(1 / 121)
