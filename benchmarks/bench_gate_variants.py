@@ -63,7 +63,7 @@ from training.evaluation.scoring import ORIGIN, window_sources  # noqa: E402
 
 VARIANTS = (
     "gate", "mean2", "mean3", "kalman", "path", "density", "centroid2", "centroid3",
-    "shuttle", "centroid3+shuttle", "home", "centroid3+home",
+    "shuttle", "centroid3+shuttle", "home", "centroid3+home", "lanes", "centroid3+lanes",
 )  # fmt: skip
 #: ``shuttle``: lags (5-minute fine steps) the period of a shuttling vessel is searched over.
 SHUTTLE_MIN_LAG = 12
@@ -276,6 +276,73 @@ class FineTrackPriorGate(CentroidGate):
         return np.concatenate([base, extra], axis=1)
 
 
+class LanesGate(CentroidGate):
+    """The gate with the traffic map's lane-following prior
+    (:meth:`service.core.traffic_map.TrafficMap.follow_lanes`: the last hour's speed, turned onto
+    the local lane axis where the map has one, constant velocity elsewhere) as one more prior and
+    its back-test (started 1, 2 and 3 h before the origin) as three more inputs; the map is the
+    rotation's training points', out of fold for the training samples (each sample reads the map
+    built without its own voyage, :func:`training.data.traffic.out_of_fold_maps`) and whole for
+    every other sample set. ``centroid_hours`` > 0 keeps the centroid prior too."""
+
+    def __init__(
+        self, config: PriorGateConfig, centroid_hours: int, maps: Any, train_name: str
+    ) -> None:
+        self.centroid_hours = centroid_hours
+        self.maps = maps
+        self.train_name = train_name
+        if centroid_hours:
+            super().__init__(config, centroid_hours)
+        else:
+            PriorGate.__init__(self, config)
+        self.n_priors += 1
+        self.n_features += len(LOOKBACKS_H)
+        PriorGate.__init__(self, config, name=f"{self.name} + lanes")
+
+    def lanes_en_km(
+        self, samples: SampleSet, lat: FloatArray, lon: FloatArray, steps: int
+    ) -> FloatArray:
+        """``[S, steps, 2]`` (east, north) km from each history's last point along the lanes."""
+        east, north = to_local_km(lat[:, -1], lon[:, -1], lat[:, -2], lon[:, -2])
+        vel = -np.stack([east, north], axis=-1)  # the last hour's move, km/h
+        fold = (
+            self.maps.fold_of(samples.groups)
+            if samples.name == self.train_name
+            else np.full(len(samples), -1)
+        )
+        out = np.zeros((len(samples), steps, 2))
+        for k in np.unique(fold):
+            rows = np.flatnonzero(fold == k)
+            tmap = self.maps.full if k < 0 else self.maps.maps[int(k)]
+            out[rows] = tmap.follow_lanes(lat[rows, -1], lon[rows, -1], vel[rows], steps=steps)
+        return out
+
+    def prior_positions(self, samples: SampleSet, steps: int) -> FloatArray:
+        base = (
+            super().prior_positions(samples, steps)
+            if self.centroid_hours
+            else PriorGate.prior_positions(self, samples, steps)
+        )
+        lanes = self.lanes_en_km(samples, samples.hist_lat, samples.hist_lon, steps)
+        return np.concatenate([base, lanes[:, None]], axis=1)
+
+    def features(self, samples: SampleSet) -> FloatArray:
+        base = (
+            super().features(samples) if self.centroid_hours else PriorGate.features(self, samples)
+        )
+        lat, lon = samples.hist_lat, samples.hist_lon
+        cols = []
+        for back in LOOKBACKS_H:
+            past_lat, past_lon = lat[:, : lat.shape[1] - back], lon[:, : lon.shape[1] - back]
+            move = self.lanes_en_km(samples, past_lat, past_lon, back)[:, -1]
+            end_lat, end_lon = from_local_km(
+                past_lat[:, -1], past_lon[:, -1], move[:, 0], move[:, 1]
+            )
+            cols.append(np.log1p(haversine_km(end_lat, end_lon, lat[:, -1], lon[:, -1])))
+        extra = np.nan_to_num(np.stack(cols, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
+        return np.concatenate([base, extra], axis=1)
+
+
 class PathGate(PriorGate):
     """The gate with the 10 h and 3 h path length (km/h along the hourly track) as inputs."""
 
@@ -342,7 +409,12 @@ def traffic_density(
 
 
 def make_gate(
-    variant: str, seed: int, kalman_q: float, density: dict[str, FloatArray] | None = None
+    variant: str,
+    seed: int,
+    kalman_q: float,
+    density: dict[str, FloatArray] | None = None,
+    maps: Any = None,
+    train_name: str = "train",
 ) -> PriorGate:
     """The named variant (:data:`VARIANTS`) at ``seed`` (``density``: the counts of each sample
     set, for ``density``)."""
@@ -354,6 +426,10 @@ def make_gate(
     if variant == "density":
         assert density is not None, "the density variant needs the counts"
         return DensityGate(config, density)
+    if variant.endswith("lanes"):
+        assert maps is not None, "the lanes variant needs the rotation's traffic maps"
+        hours = variant.removesuffix("lanes").removesuffix("+").removeprefix("centroid")
+        return LanesGate(config, int(hours or 0), maps, train_name)
     for kind in FINE_PRIORS:
         if variant.endswith(kind):
             hours = variant.removesuffix(kind).removesuffix("+").removeprefix("centroid")
@@ -396,10 +472,15 @@ def gate_variants(rot_dir: Path, seeds: list[int], variants: list[str]) -> dict[
             ),
         }  # fmt: skip
         out["density_mean"] = {k: float(v.mean()) for k, v in density.items()}
+    maps = None
+    if any(v.endswith("lanes") for v in variants):
+        from training.data.traffic import out_of_fold_maps
+
+        maps = out_of_fold_maps(train_pts, n_folds=5, seed=0)
     for variant in variants:
         rows = []
         for seed in seeds:
-            gate = make_gate(variant, seed, kalman.q, density)
+            gate = make_gate(variant, seed, kalman.q, density, maps, train_samples.name)
             gate.fit_samples(train_samples)
             rows.append(
                 rmse_km(*gate.predict_samples(judged.samples, MAX_HORIZON_H), judged.samples)

@@ -205,3 +205,46 @@ def test_the_home_prior_goes_back_to_where_the_vessel_sat_longest() -> None:
     straight_lat, straight_lon = from_local_km(45.0, -70.0, 0.0 * t_h, 20.0 * t_h)
     target, share = bench.home_prior(straight_lat[None, :], straight_lon[None, :], 2)
     assert np.abs(target).max() < 0.01 and share[0] == pytest.approx(1 / 121)
+
+
+def _lane_maps(lat0: float, lon0: float):
+    """Out-of-fold maps (every fold the same) of an east-west lane through (lat0, lon0): 20 km
+    of points 100 m apart, sailed eastwards at 20 km/h."""
+    from service.core.traffic_map import TrafficMap
+    from training.data.traffic import OutOfFoldMaps
+
+    east = np.arange(-10.0, 10.0, 0.1)
+    lat, lon = from_local_km(lat0, lon0, east, np.zeros_like(east))
+    tmap = TrafficMap.build(
+        np.repeat(lat, 20), np.repeat(lon, 20), np.full(4000, 20.0), np.zeros(4000)
+    )
+    return OutOfFoldMaps(full=tmap, maps=(tmap, tmap), fold_of_voyage={})
+
+
+def test_the_lanes_prior_is_constant_velocity_off_the_map_and_adds_three_inputs() -> None:
+    bench = _bench()
+    s = _straight(2)
+    gate = bench.make_gate("lanes", 0, kalman_q=1.0, maps=_lane_maps(10.0, 0.0))
+    assert gate.n_priors == 4 and gate.n_features == PriorGate.n_features + 3
+    priors = gate.prior_positions(s, 4)
+    # Far from the lane the prior keeps the last hour's move (constant velocity, 1 %).
+    assert np.allclose(priors[:, 3], priors[:, 0], rtol=0.01)
+    feats = gate.features(s)
+    assert feats.shape == (2, gate.n_features)
+    assert np.allclose(feats[:, -3:], 0.0, atol=0.01)
+    both = bench.make_gate("centroid3+lanes", 0, kalman_q=1.0, maps=_lane_maps(10.0, 0.0))
+    assert both.n_priors == 5 and both.prior_positions(s, 4).shape == (2, 5, 4, 2)
+
+
+def test_the_lanes_prior_turns_onto_the_lane() -> None:
+    bench = _bench()
+    # A vessel on the lane heading east-north-east (30 degrees off it) at 20 km/h.
+    hours = np.arange(-10, 5, dtype=float)
+    e, n = 20.0 * np.cos(np.radians(30)) * hours, 20.0 * np.sin(np.radians(30)) * hours
+    lat, lon = from_local_km(45.0, -70.0, e, n)
+    s = dataclasses.replace(_straight(1), hist_lat=lat[None, :11], hist_lon=lon[None, :11])
+    gate = bench.make_gate("lanes", 0, kalman_q=1.0, maps=_lane_maps(45.0, -70.0))
+    lanes = gate.prior_positions(s, 1)[0, 3, 0]
+    # It keeps its speed and ends nearer the lane's axis (north 0) than constant velocity.
+    assert np.hypot(*lanes) == pytest.approx(20.0, rel=0.05)
+    assert abs(lanes[1]) < 0.5 * 20.0 * np.sin(np.radians(30))
