@@ -228,23 +228,30 @@ def home_prior(
 FINE_PRIORS = {"shuttle": shuttle_prior, "home": home_prior}
 
 
-class FineTrackPriorGate(CentroidGate):
-    """The gate with one prior of the fine track (:data:`FINE_PRIORS`: the shuttle's round trip
-    or the vessel's home) as one more prior, its back-test (started 1, 2 and 3 h before the
-    origin from the fine track known then) and its own scalar (the shuttle's match distance, the
-    share of the window spent at home) as four more inputs; ``centroid_hours`` > 0 keeps the
-    centroid prior too (the shipped CNN-PPO's four priors)."""
+class FifthPriorGate(CentroidGate):
+    """The gate with one more prior (:meth:`prior_en_km`) and its inputs (:meth:`extra_columns`:
+    its back-test, started 1, 2 and 3 h before the origin, and any scalar of its own);
+    ``centroid_hours`` > 0 keeps the centroid prior too (the shipped CNN-PPO's four priors)."""
 
-    def __init__(self, config: PriorGateConfig, centroid_hours: int, kind: str) -> None:
+    def __init__(
+        self, config: PriorGateConfig, centroid_hours: int, kind: str, extra_inputs: int
+    ) -> None:
         self.centroid_hours = centroid_hours
-        self.prior = FINE_PRIORS[kind]
         if centroid_hours:
             super().__init__(config, centroid_hours)
         else:
             PriorGate.__init__(self, config)
         self.n_priors += 1
-        self.n_features += len(LOOKBACKS_H) + 1
+        self.n_features += extra_inputs
         PriorGate.__init__(self, config, name=f"{self.name} + {kind}")
+
+    def prior_en_km(self, samples: SampleSet, steps: int) -> FloatArray:
+        """``[S, steps, 2]`` (east, north) km of the extra prior from each origin."""
+        raise NotImplementedError
+
+    def extra_columns(self, samples: SampleSet) -> list[FloatArray]:
+        """The extra prior's inputs, ``[S]`` each (NaN-free after :meth:`features`)."""
+        raise NotImplementedError
 
     def prior_positions(self, samples: SampleSet, steps: int) -> FloatArray:
         base = (
@@ -252,14 +259,32 @@ class FineTrackPriorGate(CentroidGate):
             if self.centroid_hours
             else PriorGate.prior_positions(self, samples, steps)
         )
-        assert samples.fine_lat is not None and samples.fine_lon is not None
-        target, _ = self.prior(samples.fine_lat, samples.fine_lon, steps)
-        return np.concatenate([base, target[:, None]], axis=1)
+        return np.concatenate([base, self.prior_en_km(samples, steps)[:, None]], axis=1)
 
     def features(self, samples: SampleSet) -> FloatArray:
         base = (
             super().features(samples) if self.centroid_hours else PriorGate.features(self, samples)
         )
+        cols = np.stack(self.extra_columns(samples), axis=1)
+        extra = np.nan_to_num(cols, nan=0.0, posinf=0.0, neginf=0.0)
+        return np.concatenate([base, extra], axis=1)
+
+
+class FineTrackPriorGate(FifthPriorGate):
+    """The gate with one prior of the fine track (:data:`FINE_PRIORS`: the shuttle's round trip
+    or the vessel's home), its back-test (started 1, 2 and 3 h before the origin from the fine
+    track known then) and its own scalar (the shuttle's match distance, the share of the window
+    spent at home) as four more inputs."""
+
+    def __init__(self, config: PriorGateConfig, centroid_hours: int, kind: str) -> None:
+        self.prior = FINE_PRIORS[kind]
+        super().__init__(config, centroid_hours, kind, len(LOOKBACKS_H) + 1)
+
+    def prior_en_km(self, samples: SampleSet, steps: int) -> FloatArray:
+        assert samples.fine_lat is not None and samples.fine_lon is not None
+        return self.prior(samples.fine_lat, samples.fine_lon, steps)[0]
+
+    def extra_columns(self, samples: SampleSet) -> list[FloatArray]:
         assert samples.fine_lat is not None and samples.fine_lon is not None
         flat, flon = samples.fine_lat, samples.fine_lon
         cols = []
@@ -271,33 +296,24 @@ class FineTrackPriorGate(CentroidGate):
             )
             cols.append(np.log1p(haversine_km(t_lat, t_lon, flat[:, -1], flon[:, -1])))
         _, own = self.prior(flat, flon, 1)
-        cols.append(np.log1p(own))
-        extra = np.nan_to_num(np.stack(cols, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
-        return np.concatenate([base, extra], axis=1)
+        return [*cols, np.log1p(own)]
 
 
-class LanesGate(CentroidGate):
+class LanesGate(FifthPriorGate):
     """The gate with the traffic map's lane-following prior
     (:meth:`service.core.traffic_map.TrafficMap.follow_lanes`: the last hour's speed, turned onto
-    the local lane axis where the map has one, constant velocity elsewhere) as one more prior and
-    its back-test (started 1, 2 and 3 h before the origin) as three more inputs; the map is the
-    rotation's training points', out of fold for the training samples (each sample reads the map
-    built without its own voyage, :func:`training.data.traffic.out_of_fold_maps`) and whole for
-    every other sample set. ``centroid_hours`` > 0 keeps the centroid prior too."""
+    the local lane axis where the map has one, constant velocity elsewhere) and its back-test
+    (started 1, 2 and 3 h before the origin) as three more inputs; the map is the rotation's
+    training points', out of fold for the training samples (each sample reads the map built
+    without its own voyage, :func:`training.data.traffic.out_of_fold_maps`) and whole for every
+    other sample set."""
 
     def __init__(
         self, config: PriorGateConfig, centroid_hours: int, maps: Any, train_name: str
     ) -> None:
-        self.centroid_hours = centroid_hours
         self.maps = maps
         self.train_name = train_name
-        if centroid_hours:
-            super().__init__(config, centroid_hours)
-        else:
-            PriorGate.__init__(self, config)
-        self.n_priors += 1
-        self.n_features += len(LOOKBACKS_H)
-        PriorGate.__init__(self, config, name=f"{self.name} + lanes")
+        super().__init__(config, centroid_hours, "lanes", len(LOOKBACKS_H))
 
     def lanes_en_km(
         self, samples: SampleSet, lat: FloatArray, lon: FloatArray, steps: int
@@ -317,19 +333,10 @@ class LanesGate(CentroidGate):
             out[rows] = tmap.follow_lanes(lat[rows, -1], lon[rows, -1], vel[rows], steps=steps)
         return out
 
-    def prior_positions(self, samples: SampleSet, steps: int) -> FloatArray:
-        base = (
-            super().prior_positions(samples, steps)
-            if self.centroid_hours
-            else PriorGate.prior_positions(self, samples, steps)
-        )
-        lanes = self.lanes_en_km(samples, samples.hist_lat, samples.hist_lon, steps)
-        return np.concatenate([base, lanes[:, None]], axis=1)
+    def prior_en_km(self, samples: SampleSet, steps: int) -> FloatArray:
+        return self.lanes_en_km(samples, samples.hist_lat, samples.hist_lon, steps)
 
-    def features(self, samples: SampleSet) -> FloatArray:
-        base = (
-            super().features(samples) if self.centroid_hours else PriorGate.features(self, samples)
-        )
+    def extra_columns(self, samples: SampleSet) -> list[FloatArray]:
         lat, lon = samples.hist_lat, samples.hist_lon
         cols = []
         for back in LOOKBACKS_H:
@@ -339,8 +346,7 @@ class LanesGate(CentroidGate):
                 past_lat[:, -1], past_lon[:, -1], move[:, 0], move[:, 1]
             )
             cols.append(np.log1p(haversine_km(end_lat, end_lon, lat[:, -1], lon[:, -1])))
-        extra = np.nan_to_num(np.stack(cols, axis=1), nan=0.0, posinf=0.0, neginf=0.0)
-        return np.concatenate([base, extra], axis=1)
+        return cols
 
 
 class PathGate(PriorGate):
