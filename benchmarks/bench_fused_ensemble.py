@@ -32,7 +32,12 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from service.predictor import _session  # noqa: E402
-from training.model.ensemble import EnsembleActor, load_onnx_members  # noqa: E402
+from training.model.ensemble import (  # noqa: E402
+    DEFAULT_COMBINE,
+    EnsembleActor,
+    combine_key,
+    load_onnx_members,
+)
 from training.model.export import (  # noqa: E402
     INPUT_NAME,
     OUTPUT_NAME,
@@ -49,7 +54,7 @@ CASES = ((1, 1, True, 400), (1000, 1, True, 10), (1000, 2, False, 10))
 def measure(model: Path, rounds: int) -> dict[str, Any]:
     """Both graphs of ``model``'s members, timed alternately; the report's document."""
     actors, card = load_onnx_members(model)
-    combine = "median" if card.ensemble is None or "median" in card.ensemble.combine else "mean"
+    combine = DEFAULT_COMBINE if card.ensemble is None else combine_key(card.ensemble.combine)
     ensemble = EnsembleActor(actors, combine).eval()
     features = card.feature_config
     inputs = {b: random_valid_inputs(features, b, seed=b) for b in {c[0] for c in CASES}}

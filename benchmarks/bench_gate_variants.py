@@ -22,7 +22,15 @@ test data is used for a choice. Two parts, printed and written to ``OUT.{md,json
      vessels (MMSIs) sent a raw report within :data:`DENSITY_RADIUS_KM` of the origin in the
      :data:`DENSITY_WINDOW_S` before it, counted in the raw tracktable file the window comes
      from (what a service could count in its window store): a harbour is crowded, open water
-     is not.
+     is not;
+   - a fourth prior, the centroid of the last 2 or 3 hourly positions held (``centroid2``,
+     ``centroid3``: the shipped CNN-PPO's fourth prior), with its back-test as three inputs;
+   - one more prior beside the three (``shuttle``, ``home``, ``lanes``) or beside them and the
+     centroid (``centroid3+shuttle`` ...), with its back-test as three more inputs
+     (:class:`FifthPriorGate`): where the vessel was a whole number of round trips ago
+     (:func:`shuttle_prior`, plus its match distance), the point it sat longest at in its window
+     (:func:`home_prior`, plus the share of the window spent there), or the traffic map's lane
+     following (:class:`LanesGate`, out-of-fold maps for the training samples).
 
    Score: mean over seeds of the judged RMSE per horizon, and its change against the gate.
 2. **Where the CNN-PPO loses to stay-put.** The judged forecasts split by the last hour's move
