@@ -28,7 +28,13 @@ import torch
 from torch import nn
 
 from service.core.model_card import EnsembleMember, EnsembleSpec, ModelCard, sha256_file
-from training.model.networks import GatedActor, GatedConfig, load_gated_actor
+from training.model.networks import (
+    GatedActor,
+    GatedConfig,
+    blend_priors,
+    bounded_correction,
+    load_gated_actor,
+)
 
 #: Folder name of member ``i`` inside a ``vts train --ensemble K`` run folder.
 MEMBER_DIR = "member-{i}"
@@ -200,12 +206,11 @@ class FusedEnsemble(nn.Module):
         h_state = torch.relu(self._linear(torch.relu(self._linear(state * smask, "s1")), "s2"))
         z = torch.relu(self._linear(torch.cat([h_map, h_state], dim=-1), "fuse"))
         bound: torch.Tensor = self.correction_km  # type: ignore[assignment]
-        correction = torch.tanh(self._linear(z, "corr")) * bound
-        if self.config.correction_speed_kmh > 0.0:
-            speed = torch.linalg.vector_norm(priors_km, dim=-1).amax(dim=1, keepdim=True)
-            correction = correction * (speed / self.config.correction_speed_kmh).clamp(max=1.0)
+        correction = bounded_correction(
+            self._linear(z, "corr"), priors_km, bound, self.config.correction_speed_kmh
+        )
         weights = torch.softmax(self._linear(z, "gate"), dim=-1)
-        return (weights.unsqueeze(-1) * priors_km.unsqueeze(0)).sum(dim=2) + correction
+        return blend_priors(weights, priors_km) + correction
 
     def move(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor

@@ -422,6 +422,26 @@ class StateEncoder(nn.Module):
         return out
 
 
+def bounded_correction(
+    raw: torch.Tensor, priors_km: torch.Tensor, bound_km: torch.Tensor, speed_kmh: float
+) -> torch.Tensor:
+    """``[..., B, 2]`` the gated actor's learnt correction (km) from its head's raw output
+    ``[..., B, 2]``: ``tanh(raw) * bound_km``, shrunk in proportion for vessels whose fastest
+    prior ``[B, P, 2]`` moves under ``speed_kmh`` (0: not shrunk). One definition for
+    :class:`GatedActor` and the stacked ensemble (:class:`training.model.ensemble.FusedEnsemble`,
+    leading member axis)."""
+    correction = torch.tanh(raw) * bound_km
+    if speed_kmh > 0.0:
+        speed = torch.linalg.vector_norm(priors_km, dim=-1).amax(dim=-1, keepdim=True)
+        correction = correction * (speed / speed_kmh).clamp(max=1.0)
+    return correction
+
+
+def blend_priors(weights: torch.Tensor, priors_km: torch.Tensor) -> torch.Tensor:
+    """``[..., B, 2]`` the priors ``[B, P, 2]`` weighted by gate weights ``[..., B, P]``."""
+    return (weights.unsqueeze(-1) * priors_km).sum(dim=-2)
+
+
 class GatedActor(nn.Module):
     """Gaussian policy whose mean is the gated blend of the priors plus a bounded correction."""
 
@@ -444,10 +464,9 @@ class GatedActor(nn.Module):
         """``(gate logits [B, P], correction [B, 2] km)`` (the warm start's penalties use them)."""
         bound: torch.Tensor = self.correction_km  # type: ignore[assignment]
         h = self.encoder(maps, state)
-        correction = torch.tanh(self.correction_head(h)) * bound
-        if self.config.correction_speed_kmh > 0.0:
-            speed = torch.linalg.vector_norm(priors_km, dim=-1).amax(dim=1, keepdim=True)
-            correction = correction * (speed / self.config.correction_speed_kmh).clamp(max=1.0)
+        correction = bounded_correction(
+            self.correction_head(h), priors_km, bound, self.config.correction_speed_kmh
+        )
         return self.gate_head(h), correction
 
     def parts(
@@ -462,7 +481,7 @@ class GatedActor(nn.Module):
     ) -> torch.Tensor:
         """``[B, 2]`` the deterministic hourly move (right, forward) km."""
         weights, correction = self.parts(maps, state, priors_km)
-        return (weights.unsqueeze(-1) * priors_km).sum(dim=1) + correction
+        return blend_priors(weights, priors_km) + correction
 
     def mean(self, obs: torch.Tensor) -> torch.Tensor:
         """The move of packed observations (:func:`pack_obs`)."""
