@@ -52,8 +52,9 @@ VTS = [sys.executable, "-m", "service.cli"]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
-def _member(seed: int) -> GatedActor:
-    """A small gated actor with weights far from the near-zero initialisation."""
+def _member(seed: int, evidence: float = 0.0) -> GatedActor:
+    """A small gated actor with weights far from the near-zero initialisation (``evidence``:
+    its GatedConfig.evidence_gate, the weights then drawn around it)."""
     torch.manual_seed(seed)
     actor = GatedActor(
         GatedConfig(
@@ -63,9 +64,12 @@ def _member(seed: int) -> GatedActor:
             state_hidden=16,
             fuse_hidden=16,
             state_dim=len(INPUT_NAMES),
+            evidence_gate=evidence,
         )
     )
     with torch.no_grad():
+        if evidence > 0.0:
+            actor.evidence_weight.uniform_(0.5 * evidence / 10.0, 1.5 * evidence / 10.0)
         actor.gate_head.weight.normal_(0.0, 1.0)
         actor.correction_head.weight.normal_(0.0, 1.0)
         actor.correction_head.bias.normal_(0.0, 0.5)
@@ -382,11 +386,15 @@ def test_vts_train_ensemble_with_shared_member_validation(
         assert m["dataset"]["n_val_windows"] == dataset["n_val_windows"]
 
 
+@pytest.mark.parametrize("evidence", [0.0, 10.0])
 @pytest.mark.parametrize("k", [1, 3])
-def test_load_onnx_members_gives_back_the_exported_actors(tmp_path: Path, k: int) -> None:
+def test_load_onnx_members_gives_back_the_exported_actors(
+    tmp_path: Path, k: int, evidence: float
+) -> None:
     """``vts train --init``'s loader: the torch actors inside an exported graph, the same moves
-    as the members exported and as the graph, from the graph and its sidecar alone."""
-    members = [_member(s) for s in range(k)]
+    as the members exported and as the graph, from the graph and its sidecar alone (with and
+    without the gate's evidence term)."""
+    members = [_member(s, evidence) for s in range(k)]
     network = {"network_config": members[0].config.to_dict()}
     path = tmp_path / "m" / "cnn_ppo_actor.onnx"
     actor = members[0] if k == 1 else EnsembleActor(members, "median")

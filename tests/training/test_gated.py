@@ -396,3 +396,47 @@ def test_raster_dropout_zeroes_some_samples_rasters_in_training_only() -> None:
     torch.testing.assert_close(dropped, zero)
     always.eval()
     assert not torch.allclose(always.encoder(maps, state), zero)
+
+
+def test_the_evidence_term_weights_the_priors_by_their_back_test_in_the_vessels_window(
+    tmp_path: Path,
+) -> None:
+    """``GatedConfig.evidence_gate``: each prior's logit gets ``-w_k`` times its own back-test
+    column at forecast step ``k`` (the 3 h column from step 3 on); with a silent head the gate
+    is the softmax of that alone, it is in the exported graph, and a configuration saved before
+    the field existed loads without it."""
+    actor = GatedActor(GatedConfig(evidence_gate=10.0))
+    with torch.no_grad():
+        actor.gate_head.weight.zero_()
+        actor.evidence_weight.copy_(torch.tensor([1.0, 0.8, 0.6, 0.4]))  # w_k = 10, 8, 6, 4
+    actor.eval()
+    maps, state, priors = random_valid_inputs(CONFIG, 4, seed=2)
+    bt = np.zeros((4, 4), np.float32)  # [step, prior] back-test values written below
+    for k in range(4):
+        state[k, len(STATE_NAMES) :] = 0.0
+        state[k, len(STATE_NAMES) + k] = 1.0  # row k is forecast step k + 1
+        for p, method in enumerate(("cv", "dr", "sp", "ct")):
+            for h in (1, 2, 3):
+                state[k, INPUT_NAMES.index(f"backtest_{method}_{h}h")] = 0.05 * (p + h)
+            bt[k, p] = state[k, INPUT_NAMES.index(f"backtest_{method}_{min(k + 1, 3)}h")]
+    bt[:, 2] = 0.0  # stay-put would have been right every time
+    for k in range(4):
+        state[k, INPUT_NAMES.index(f"backtest_sp_{min(k + 1, 3)}h")] = 0.0
+    with torch.no_grad():
+        weights, _ = actor.parts(
+            torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors)
+        )
+    w = np.array([10.0, 8.0, 6.0, 4.0], np.float32)[:, None]
+    want = np.exp(-w * bt) / np.exp(-w * bt).sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(weights.numpy(), want, rtol=1e-5)
+    assert (weights.argmax(dim=1) == 2).all()
+    path = tmp_path / "cnn_ppo_actor.onnx"
+    export_gated_actor(actor, path, feature_config=CONFIG, **TEST_CARD)
+    got = gated_onnx_outputs(path, maps, state, priors)
+    with torch.no_grad():
+        move = actor(torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors))
+    torch.testing.assert_close(torch.from_numpy(got), move, atol=1e-5, rtol=0)
+    old = {k: v for k, v in GatedConfig().to_dict().items() if k != "evidence_gate"}
+    before = GatedActor(GatedConfig.from_dict(old))
+    assert before.evidence(torch.from_numpy(state)) is None
+    assert not any("evidence" in name for name in before.state_dict())

@@ -29,10 +29,12 @@ from torch import nn
 
 from service.core.model_card import EnsembleMember, EnsembleSpec, ModelCard, sha256_file
 from training.model.networks import (
+    EVIDENCE_SCALE,
     GatedActor,
     GatedConfig,
     blend_priors,
     bounded_correction,
+    evidence_logits,
     load_gated_actor,
 )
 
@@ -186,6 +188,12 @@ class FusedEnsemble(nn.Module):
         assert all(torch.equal(v, scales[0]) for v in scales), "members differ in input_scale"
         self.register_buffer("input_scale", scales[0].detach().clone())
         self.register_buffer("correction_km", members[0].correction_km.detach().clone())
+        if self.config.evidence_gate > 0.0:
+            # [K, 1, H]: each member's weights as its gate uses them (EVIDENCE_SCALE applied)
+            weights = [m.evidence_weight.detach() * EVIDENCE_SCALE for m in members]
+            self.evidence_w = nn.Parameter(torch.stack(weights)[:, None, :].clone())
+            for name in ("evidence_backtest", "evidence_steps"):
+                self.register_buffer(name, getattr(members[0], name).detach().clone())
 
     def _linear(self, x: torch.Tensor, name: str) -> torch.Tensor:
         w: torch.Tensor = getattr(self, f"{name}_w")
@@ -209,7 +217,15 @@ class FusedEnsemble(nn.Module):
         correction = bounded_correction(
             self._linear(z, "corr"), priors_km, bound, self.config.correction_speed_kmh
         )
-        weights = torch.softmax(self._linear(z, "gate"), dim=-1)
+        logits = self._linear(z, "gate")
+        if self.config.evidence_gate > 0.0:
+            logits = logits + evidence_logits(
+                state * smask,
+                self.evidence_backtest,  # type: ignore[arg-type]
+                self.evidence_steps,  # type: ignore[arg-type]
+                self.evidence_w,
+            )
+        weights = torch.softmax(logits, dim=-1)
         return blend_priors(weights, priors_km) + correction
 
     def move(
@@ -253,6 +269,8 @@ class FusedEnsemble(nn.Module):
                     layer = get(actor)
                     layer.weight.copy_(getattr(self, f"{name}_w")[i].t())
                     layer.bias.copy_(getattr(self, f"{name}_b")[i, 0])
+                if self.config.evidence_gate > 0.0:
+                    actor.evidence_weight.copy_(self.evidence_w[i, 0] / EVIDENCE_SCALE)
             out.append(actor.eval())
         return out
 

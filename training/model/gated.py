@@ -46,7 +46,7 @@ from service.core.state import (
 )
 from training.evaluation.scoring import rollout_score_km
 from training.model.environment import VoyageEnv
-from training.model.networks import GatedActor, GatedConfig, pack_obs
+from training.model.networks import GatedActor, GatedConfig, blend_priors, pack_obs
 
 if TYPE_CHECKING:
     import polars as pl
@@ -523,8 +523,8 @@ def train_supervised_gated(
                     drop = torch.from_numpy(rng.random(idx.shape[0]) < config.raster_dropout)
                     maps = torch.where(drop[:, None, None, None], torch.zeros_like(maps), maps)
                 logits, correction = actor.logits_and_correction(maps, state, priors)
-                weights = torch.softmax(logits, dim=-1)
-                move = (weights.unsqueeze(-1) * priors).sum(dim=1) + correction
+                weights = torch.softmax(actor.gate_logits(logits, state), dim=-1)
+                move = blend_priors(weights, priors) + correction
                 per = loss_fn(move, y).mean(dim=1) * w_all[idx]
                 loss = per.mean()
                 if config.gate_logit_l2 > 0.0:

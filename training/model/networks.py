@@ -32,8 +32,9 @@ import torch
 from torch import nn
 from torch.distributions import Normal
 
-from service.core.ais import MAX_STEP_KM
-from service.core.state import INPUT_NAMES, PRIOR_NAMES
+from service.core.ais import MAX_HORIZON_H, MAX_STEP_KM
+from service.core.priors import LOOKBACKS_H
+from service.core.state import BACKTEST_METHODS, INPUT_NAMES, PRIOR_NAMES, STEP_NAMES
 
 
 @dataclass(frozen=True)
@@ -338,6 +339,13 @@ class GatedConfig:
     """Share of the training samples whose rasters are held at zero (modality dropout: the
     network learns to forecast from the state alone and to use the rasters where they add
     something). Training only; the served graph always reads the rasters."""
+    evidence_gate: float = 0.0
+    """0: the gate's logits are its head's. ``w0 > 0``: each prior's logit also gets
+    ``-w_k * backtest(prior, k)``, the prior's own back-test error in this vessel's window
+    (the state's ``backtest_<prior>_<k>h`` column, the 3 h one from step 3 on) times a learnt
+    weight per forecast step ``k`` that starts at ``w0`` (:func:`evidence_logits`): the priors
+    that would have done best on this vessel's earlier hours get more weight in any waters,
+    and the head learns what to add to that."""
 
     def raster_config(self) -> NetworkConfig:
         """The paper's C1/C2/F1 backbone sizes for the rasters."""
@@ -366,7 +374,9 @@ class GatedConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> GatedConfig:
         """Inverse of :meth:`to_dict`."""
-        return cls(**{**data, "ablate_state": tuple(data.get("ablate_state", ()))})
+        # a configuration saved before a field existed has what that field's absence meant
+        before = {"evidence_gate": 0.0}
+        return cls(**{**before, **data, "ablate_state": tuple(data.get("ablate_state", ()))})
 
 
 def pack_obs(maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor) -> torch.Tensor:
@@ -437,6 +447,36 @@ def bounded_correction(
     return correction
 
 
+#: How much faster than the other weights the evidence weights learn (their parameter is the
+#: weight divided by this): a weight of ~10 takes a change of 1 in the parameter.
+EVIDENCE_SCALE = 10.0
+
+
+def evidence_columns(n_priors: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(backtest [H, P], step [H])`` columns of the state input (:data:`INPUT_NAMES`): for
+    forecast step ``k`` the back-test column of each prior at ``min(k, 3)`` h and the step's
+    one-hot column."""
+    assert n_priors == len(BACKTEST_METHODS), "the evidence needs a back-test of every prior"
+    lookback = [min(k, max(LOOKBACKS_H)) for k in range(1, MAX_HORIZON_H + 1)]
+    backtest = [
+        [INPUT_NAMES.index(f"backtest_{m}_{h}h") for m in BACKTEST_METHODS] for h in lookback
+    ]
+    steps = [INPUT_NAMES.index(name) for name in STEP_NAMES]
+    return torch.tensor(backtest, dtype=torch.long), torch.tensor(steps, dtype=torch.long)
+
+
+def evidence_logits(
+    state: torch.Tensor, backtest: torch.Tensor, steps: torch.Tensor, weight: torch.Tensor
+) -> torch.Tensor:
+    """``[..., B, P]`` the evidence term of the gate logits (:attr:`GatedConfig.evidence_gate`):
+    ``-w_k * backtest(prior, k)`` at each row's forecast step ``k``, from the state ``[B, D]``,
+    the columns of :func:`evidence_columns` and weights ``[H]`` (or ``[K, 1, H]``, a leading
+    member axis). One definition for :class:`GatedActor` and the stacked ensemble."""
+    bt = state[:, backtest]  # [B, H, P]
+    onehot = state[:, steps]  # [B, H]
+    return -((onehot * weight).unsqueeze(-1) * bt).sum(dim=-2)
+
+
 def blend_priors(weights: torch.Tensor, priors_km: torch.Tensor) -> torch.Tensor:
     """``[..., B, 2]`` the priors ``[B, P, 2]`` weighted by gate weights ``[..., B, P]``."""
     return (weights.unsqueeze(-1) * priors_km).sum(dim=-2)
@@ -457,11 +497,40 @@ class GatedActor(nn.Module):
         nn.init.zeros_(self.correction_head.bias)
         self.log_std = nn.Parameter(torch.full((2,), float(config.init_log_std)))
         self.register_buffer("correction_km", torch.tensor(float(config.correction_km)))
+        if config.evidence_gate > 0.0:
+            backtest, steps = evidence_columns(config.n_priors)
+            self.register_buffer("evidence_backtest", backtest)
+            self.register_buffer("evidence_steps", steps)
+            start = config.evidence_gate / EVIDENCE_SCALE
+            self.evidence_weight = nn.Parameter(torch.full((MAX_HORIZON_H,), start))
+
+    def evidence(self, state: torch.Tensor) -> torch.Tensor | None:
+        """``[B, P]`` the evidence term of the gate logits (None without one): what the gate's
+        softmax adds to the head's logits."""
+        if self.config.evidence_gate <= 0.0:
+            return None
+        smask: torch.Tensor = self.encoder.state_mask  # type: ignore[assignment]
+        term = evidence_logits(
+            state * smask,
+            self.evidence_backtest,  # type: ignore[arg-type]
+            self.evidence_steps,  # type: ignore[arg-type]
+            self.evidence_weight,
+        )
+        # scaled after the sum, not the weight first: the export keeps the parameter by name
+        # (``vts train --init`` reads it back) instead of folding it into a new constant
+        return term * EVIDENCE_SCALE
+
+    def gate_logits(self, logits: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """``[B, P]`` the logits the gate's softmax reads: the head's ``logits`` plus the
+        evidence term."""
+        extra = self.evidence(state)
+        return logits if extra is None else logits + extra
 
     def logits_and_correction(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(gate logits [B, P], correction [B, 2] km)`` (the warm start's penalties use them)."""
+        """``(the gate head's logits [B, P], correction [B, 2] km)`` (the warm start's penalties
+        use them; the softmax reads :meth:`gate_logits` of the head's)."""
         bound: torch.Tensor = self.correction_km  # type: ignore[assignment]
         h = self.encoder(maps, state)
         correction = bounded_correction(
@@ -474,7 +543,7 @@ class GatedActor(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """``(gate weights [B, P], correction [B, 2] km)``."""
         logits, correction = self.logits_and_correction(maps, state, priors_km)
-        return torch.softmax(logits, dim=-1), correction
+        return torch.softmax(self.gate_logits(logits, state), dim=-1), correction
 
     def move(
         self, maps: torch.Tensor, state: torch.Tensor, priors_km: torch.Tensor
