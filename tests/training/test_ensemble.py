@@ -43,7 +43,7 @@ from training.model.export import (
     gated_onnx_outputs,
     random_valid_inputs,
 )
-from training.model.networks import GatedActor, GatedConfig
+from training.model.networks import GatedActor, GatedConfig, load_gated_actor
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parents[2]
@@ -596,3 +596,24 @@ def test_the_exported_ensemble_stacks_its_members_and_loads_back_either_way(
     with torch.no_grad():
         want = mixed.move(*inputs).numpy()
     np.testing.assert_allclose(gated_onnx_outputs(path, maps, state, priors), want, atol=1e-4)
+
+
+def test_vts_train_with_the_evidence_gate_trains_exports_and_fine_tunes_it(
+    ensemble_run: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """``vts train --evidence-gate 10`` as a user runs it: the run's network carries the term,
+    ``vts export`` serves it, and ``--init`` of the exported graph reads its weights back."""
+    ds_root, _ = ensemble_run
+    log = _train_smoke(ds_root, tmp_path / "run", "--evidence-gate", "10", "--skip-ablations")
+    assert log["gated_config"]["evidence_gate"] == 10.0
+    policy = _export_cli(tmp_path / "model", tmp_path / "run")
+    assert policy.card.training["network_config"]["evidence_gate"] == 10.0
+    (actor,), _ = load_onnx_members(tmp_path / "model" / "cnn_ppo_actor.onnx")
+    trained, _ = load_gated_actor(tmp_path / "run" / "actor.pt")
+    torch.testing.assert_close(actor.evidence_weight, trained.evidence_weight)
+    maps, state, priors = random_valid_inputs(CONFIG, 8, seed=5)
+    with torch.no_grad():
+        want = trained(*(torch.from_numpy(a) for a in (maps, state, priors))).numpy()
+    np.testing.assert_allclose(
+        gated_onnx_outputs(policy.model_path, maps, state, priors), want, atol=1e-4
+    )

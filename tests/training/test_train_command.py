@@ -90,3 +90,21 @@ def test_override_options_change_only_what_is_given() -> None:
     assert apply_overrides(full, parser.parse_args(["--speed-warp", "0"])).speed_warp == 0.0
     with pytest.raises(SystemExit, match="--speed-warp must be 0"):
         apply_overrides(full, parser.parse_args(["--speed-warp", "0.8"]))
+
+
+def test_evidence_gate_option_sets_the_gated_network_or_says_why_not() -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    full = make_preset("full")
+    assert full.gated is not None and full.gated.evidence_gate == 0.0  # off unless asked
+    on = apply_overrides(full, parser.parse_args(["--evidence-gate", "10"]))
+    assert on.gated is not None and on.gated.evidence_gate == 10.0
+    assert dataclasses.replace(on.gated, evidence_gate=0.0) == full.gated  # nothing else
+    with pytest.raises(SystemExit, match="--evidence-gate must be 0"):
+        apply_overrides(full, parser.parse_args(["--evidence-gate", "-1"]))
+    with pytest.raises(SystemExit, match="--evidence-gate must be 0"):
+        apply_overrides(full, parser.parse_args(["--evidence-gate", "nan"]))
+    with pytest.raises(SystemExit, match="keeps the network"):
+        apply_overrides(full, parser.parse_args(["--evidence-gate", "10", "--init", "m.onnx"]))
+    with pytest.raises(SystemExit, match="needs the gated preset"):
+        apply_overrides(make_preset("rasters-only"), parser.parse_args(["--evidence-gate", "10"]))

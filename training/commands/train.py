@@ -83,6 +83,7 @@ import argparse
 import dataclasses
 import datetime as dt
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -431,6 +432,16 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="F",
         help="train on the fit voyages sailed at speeds 1/F..F (Preset.speed_warp; 0: off)",
     )
+    parser.add_argument(
+        "--evidence-gate",
+        type=float,
+        default=None,
+        metavar="W",
+        help="gated preset: each prior's gate logit also gets -w times its own back-test error in "
+        "the vessel's window, w learnt per step from W (GatedConfig.evidence_gate; 0: off, the "
+        "default). On the rotations W = 10 helped harbour traffic and cost the open coast "
+        "(reports/evidence-gate/README.md): compare the run's validation ratio with and without",
+    )
 
 
 def with_inputs(preset: Preset, inputs: str) -> Preset:
@@ -462,8 +473,22 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> Preset:
     warp = preset.speed_warp if args.speed_warp is None else args.speed_warp
     if warp != 0.0 and warp <= 1.0:
         raise SystemExit(f"vts train: --speed-warp must be 0 (off) or above 1, got {warp}")
+    gated = preset.gated
+    evidence = getattr(args, "evidence_gate", None)
+    if evidence is not None:
+        if gated is None:
+            raise SystemExit("vts train: --evidence-gate needs the gated preset (full or smoke)")
+        if not (math.isfinite(evidence) and evidence >= 0.0):
+            raise SystemExit(f"vts train: --evidence-gate must be 0 (off) or above, got {evidence}")
+        if getattr(args, "init", None) is not None:
+            raise SystemExit(
+                "vts train: --evidence-gate with --init: a fine-tuned model keeps the network of "
+                "the model it starts from"
+            )
+        gated = dataclasses.replace(gated, evidence_gate=float(evidence))
     return dataclasses.replace(
         preset,
+        gated=gated,
         network=network,
         ppo=ppo,
         correction_scale=scale,
