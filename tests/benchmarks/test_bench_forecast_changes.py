@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -10,24 +9,14 @@ import numpy as np
 
 from service.core.geodesy import from_local_km
 from tests.benchmarks.loader import load_benchmark
+from tests.benchmarks.rotation_files import save_forecasts, write_judged
 from training.evaluation.comparison import SampleSet
-from training.evaluation.cross_region import Judged
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def _bench():
     return load_benchmark("bench_forecast_changes")
-
-
-def _save(
-    folder: Path, name: str, miss_km: np.ndarray, truth: tuple[np.ndarray, np.ndarray]
-) -> None:
-    """Forecasts ``miss_km`` [S, 4] km north of the truth."""
-    lat, lon = from_local_km(truth[0], truth[1], np.zeros_like(miss_km), miss_km)
-    path = folder / name
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, lat=lat, lon=lon)
 
 
 def test_the_forecast_made_worse_is_named_with_its_vessel_and_errors(tmp_path: Path) -> None:
@@ -47,17 +36,15 @@ def test_the_forecast_made_worse_is_named_with_its_vessel_and_errors(tmp_path: P
             true_lat[i, 0], true_lon[i, 0], np.zeros(11), (t_s - t_s[-1]) / 720
         )
         tracks.append(SimpleNamespace(mmsi=100 + i, t_s=t_s, lat_deg=lat, lon_deg=lon))
-    judged = Judged(samples=samples, tracks=tracks, origin_t_s=np.zeros(n), stats={})
     before, after = tmp_path / "before" / "rot", tmp_path / "after" / "rot"
-    before.mkdir(parents=True)
-    (before / "judged.pkl").write_bytes(pickle.dumps(judged))
+    write_judged(before, samples, tracks)
     base = np.ones((n, 4))
     worse = base.copy()
     worse[3] = 7.0  # forecast 3 (MMSI 103) goes from 1 to 7 km off
     worse[1] = 2.0
-    _save(before, "forecasts/cnn-ppo-seed-0.npz", base, (true_lat, true_lon))
-    _save(after, "forecasts/cnn-ppo-seed-0.npz", worse, (true_lat, true_lon))
-    _save(before, "forecasts-stay-put.npz", np.zeros((n, 4)), (true_lat, true_lon))
+    save_forecasts(before / "forecasts/cnn-ppo-seed-0.npz", base, (true_lat, true_lon))
+    save_forecasts(after / "forecasts/cnn-ppo-seed-0.npz", worse, (true_lat, true_lon))
+    save_forecasts(before / "forecasts-stay-put.npz", np.zeros((n, 4)), (true_lat, true_lon))
     run = _bench().changes(before.parent, after.parent, "rot", 0, horizon_h=3, top=2)
     assert run["n"] == n
     assert abs(run["sum_sq_change_km2"] - 51.0) < 1e-3  # (49 - 1) + (4 - 1)

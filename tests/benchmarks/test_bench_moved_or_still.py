@@ -2,22 +2,14 @@
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 
 import numpy as np
 
 from service.core.geodesy import from_local_km
 from tests.benchmarks.loader import load_benchmark
+from tests.benchmarks.rotation_files import save_forecasts, write_judged
 from training.evaluation.comparison import SampleSet
-from training.evaluation.cross_region import Judged
-
-
-def _save(path: Path, miss_km: np.ndarray, truth: tuple[np.ndarray, np.ndarray]) -> None:
-    """Forecasts ``miss_km`` [S, 4] km north of the truth."""
-    lat, lon = from_local_km(truth[0], truth[1], np.zeros_like(miss_km), miss_km)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, lat=lat, lon=lon)
 
 
 def test_errors_are_split_into_vessels_that_moved_and_that_sat(tmp_path: Path) -> None:
@@ -36,14 +28,12 @@ def test_errors_are_split_into_vessels_that_moved_and_that_sat(tmp_path: Path) -
         name="replay", hist_lat=hist_lat, hist_lon=hist_lon, sog_kn=np.full(n, np.nan),
         cog_deg=np.full(n, np.nan), true_lat=true_lat, true_lon=true_lon, groups=np.arange(n),
     )  # fmt: skip
-    judged = Judged(samples=samples, tracks=[], origin_t_s=np.zeros(n), stats={})
     rot = tmp_path / "root" / "rot"
-    rot.mkdir(parents=True)
-    (rot / "judged.pkl").write_bytes(pickle.dumps(judged))
+    write_judged(rot, samples, [])
     model = np.array([[3.0] * 4, [3.0] * 4, [1.0] * 4, [1.0] * 4])
     stay = np.array([[4.0] * 4, [4.0] * 4, [0.0] * 4, [0.0] * 4])
-    _save(rot / "forecasts/cnn-ppo-seed-0.npz", model, (true_lat, true_lon))
-    _save(rot / "forecasts-stay-put.npz", stay, (true_lat, true_lon))
+    save_forecasts(rot / "forecasts/cnn-ppo-seed-0.npz", model, (true_lat, true_lon))
+    save_forecasts(rot / "forecasts-stay-put.npz", stay, (true_lat, true_lon))
     out = load_benchmark("bench_moved_or_still").split(tmp_path / "root", "rot", 0)
     moved, still = out["moved"], out["still"]
     assert (moved["n"], still["n"]) == (2, 2)
