@@ -17,6 +17,7 @@ loses to stay-put, this says whether on the vessels that sat or on those under w
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import shlex
 import sys
@@ -35,8 +36,10 @@ from service.core.geodesy import haversine_km  # noqa: E402
 MOVED_KM = 1.0
 
 
+@functools.cache
 def classes(root: Path, rotation: str) -> dict[str, Any]:
-    """The moved / still masks of a rotation's judged forecasts and stay-put's errors."""
+    """The moved / still masks of a rotation's judged forecasts and stay-put's errors (read
+    once per root and rotation, for all its seeds)."""
     judged = _judged(root / rotation / "judged.pkl")
     s = judged.samples
     last = haversine_km(s.hist_lat[:, -2], s.hist_lon[:, -2], s.hist_lat[:, -1], s.hist_lon[:, -1])
