@@ -12,9 +12,11 @@ from service.core.uncertainty import radius90_km, situation_of
 from tests.training.cnn_ppo_data import build_dataset
 from training.data.dataset import make_windows
 from training.evaluation.calibration import (
+    POOLINGS,
     calibrate,
     conformal_quantile,
     kinematic_forecasts,
+    pooled_quantile,
     window_errors_km,
 )
 
@@ -26,6 +28,36 @@ def test_conformal_quantile_is_the_finite_sample_rank() -> None:
     # n = 8: rank 9 > 8, no finite radius at 90 %.
     assert conformal_quantile(np.arange(1.0, 9.0)) is None
     assert conformal_quantile([np.nan, 1.0, 2.0], coverage=0.5) == 2.0
+
+
+def test_pooled_quantile_weights_files_as_asked() -> None:
+    # A large file of small scores and a small file of large ones.
+    big = np.linspace(0.01, 1.0, 900)
+    small = np.linspace(1.01, 5.0, 100)
+    scores = np.concatenate([big, small])
+    groups = np.array(["big"] * 900 + ["small"] * 100)
+    pooled = pooled_quantile(scores, groups, coverage=0.9, pooling="windows", min_n=40)
+    # every window once: the big file's 90 % sets it (rank 901 of 1000: the small file's first)
+    assert pooled == conformal_quantile(scores) == small[0]
+    worst = pooled_quantile(scores, groups, coverage=0.9, pooling="worst", min_n=40)
+    assert worst == conformal_quantile(small)
+    files = pooled_quantile(scores, groups, coverage=0.9, pooling="files", min_n=40)
+    assert files is not None and pooled < files < worst
+    # equal weights: half the mass is the big file (its 900 / 901 < 1), the rest must come from
+    # the small file, so the radius covers the small file at about 80 %
+    cover = np.mean(small <= files)
+    assert 0.79 <= cover <= 0.82
+    # the equal-mixture rule holds: each file's finite-sample share, averaged, reaches 90 %
+    share = np.mean([np.sum(big <= files) / 901, np.sum(small <= files) / 101])
+    assert share >= 0.9
+    # a file under min_n is not a file of its own; with one file left it is the pooled rule
+    lone = pooled_quantile(scores, groups, coverage=0.9, pooling="worst", min_n=200)
+    assert lone == pooled
+    assert pooled_quantile(scores, None, coverage=0.9, pooling="files", min_n=40) == pooled
+    # NaN scores are dropped with their group
+    with_nan = np.concatenate([scores, [np.nan]])
+    g_nan = np.concatenate([groups, ["small"]])
+    assert pooled_quantile(with_nan, g_nan, coverage=0.9, pooling="worst", min_n=40) == worst
 
 
 @pytest.fixture(scope="module")
@@ -118,6 +150,23 @@ def test_calibrate_writes_format_2_on_reach_or_the_sharpest_evidence(windows) ->
     old = calibrate(None, windows, normalised=False)
     assert old.format_version == 1 and old.normalised == {}
     assert old.methods == table.methods
+
+
+def test_calibrate_pools_the_source_files_as_asked(windows) -> None:  # type: ignore[no-untyped-def]
+    # two halves of the windows as two "files"
+    groups = np.where(np.arange(len(windows)) % 2 == 0, "a", "b")
+    fits = {p: calibrate(None, windows, groups=groups, pooling=p) for p in POOLINGS}
+    for p, table in fits.items():
+        assert table.source["pooling"] == p
+    plain = calibrate(None, windows)
+    assert plain.source["pooling"] == "windows"
+    for method, fit in fits["windows"].normalised.items():
+        assert fit.quantile == plain.normalised[method].quantile, method
+        worst = fits["worst"].normalised[method].quantile
+        # the worst file's own quantile is never below the pooled one's
+        assert all(w >= q - 1e-12 for w, q in zip(worst, fit.quantile, strict=True)), method
+    # the cell table does not depend on the pooling
+    assert fits["worst"].methods == plain.methods
 
 
 def test_calibrate_caps_the_windows_it_forecasts(windows) -> None:  # type: ignore[no-untyped-def]

@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable, Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -61,6 +61,54 @@ ORIGIN = HISTORY_STEPS
 MAX_CALIBRATION_WINDOWS = 20_000
 #: Forecasts ``(lat, lon)`` ``[S, H]`` (deg) from the origin of each window.
 Forecaster = Callable[["Windows"], tuple[FloatArray, FloatArray]]
+
+#: How the normalised fit pools the scores of calibration windows from several source files
+#: (``groups``; :func:`pooled_quantile`): ``windows``, every window counts once (the quantile
+#: of the pooled scores: a large file sets the radius of every other); ``files``, every file
+#: counts the same (the quantile of the equal mixture of the files' scores); ``worst``, the
+#: largest of the files' own quantiles (each file covered on its own).
+Pooling = Literal["windows", "files", "worst"]
+POOLINGS: Final[tuple[Pooling, ...]] = ("windows", "files", "worst")
+#: What ``vts export`` and :func:`calibrate` use.
+DEFAULT_POOLING: Final[Pooling] = "windows"
+
+
+def pooled_quantile(
+    scores: FloatArray,
+    groups: npt.NDArray[Any] | None,
+    *,
+    coverage: float,
+    pooling: Pooling,
+    min_n: int,
+) -> float | None:
+    """The conformal quantile of ``scores`` ``[n]`` pooled over their ``groups`` ``[n]`` (source
+    files) as ``pooling`` says (:data:`Pooling`). Only files with ``min_n`` finite scores count
+    as files of their own; with fewer than two such files (or no ``groups``, or ``windows``) it
+    is the pooled :func:`~service.core.uncertainty.conformal_quantile`.
+
+    ``files``: the smallest score ``t`` with ``mean_g #{s_g <= t} / (n_g + 1) >= coverage``, each
+    file's finite-sample rank (the ``n_g + 1``) weighted equally; None if no score reaches it.
+    """
+    s = np.asarray(scores, np.float64)
+    ok = np.isfinite(s)
+    if groups is None or pooling == "windows":
+        return conformal_quantile(s[ok], coverage)
+    g = np.asarray(groups)[ok]
+    s = s[ok]
+    names, counts = np.unique(g, return_counts=True)
+    files = [name for name, c in zip(names, counts, strict=True) if c >= min_n]
+    if len(files) < 2:
+        return conformal_quantile(s, coverage)
+    if pooling == "worst":
+        own = [conformal_quantile(s[g == name], coverage) for name in files]
+        return None if any(q is None for q in own) else float(max(q for q in own if q is not None))
+    keep = np.isin(g, files)
+    s, g = s[keep], g[keep]
+    n_of = {name: int((g == name).sum()) for name in files}
+    weight = np.array([1.0 / (len(files) * (n_of[name] + 1)) for name in g])
+    order = np.argsort(s, kind="stable")
+    reached = np.flatnonzero(np.cumsum(weight[order]) >= coverage - 1e-12)
+    return float(s[order][reached[0]]) if reached.size else None
 
 
 def _radii(errors_km: FloatArray, coverage: float, min_n: int) -> list[float] | None:
@@ -122,11 +170,13 @@ def normalised_fit(
     evidence: tuple[Evidence, ...] = EVIDENCE,
     floor_km: float = SCALE_FLOOR_KM,
     groups: npt.NDArray[Any] | None = None,
+    pooling: Pooling = DEFAULT_POOLING,
 ) -> NormalisedCalibration | None:
     """One method's normalised radius from its errors ``[S, H]`` and the windows' situations.
 
     For every candidate evidence: scores ``error / (floor + evidence_k)`` and their conformal
-    quantile ``q_k`` per horizon (the finite-sample rank, :func:`conformal_quantile`). Which
+    quantile ``q_k`` per horizon (the finite-sample rank, :func:`conformal_quantile`; with
+    ``groups``, pooled over the source files as ``pooling`` says, :func:`pooled_quantile`). Which
     candidate: with ``groups`` (each window's source file) of two or more groups, the one that
     carries its coverage best between them (the smallest worst ``|coverage - nominal|`` over the
     groups and horizons when ``q_k`` is fitted on the other groups, :func:`cross_group_gap`; ties
@@ -146,7 +196,13 @@ def normalised_fit(
         n = 0
         for k in range(h):
             ok = np.isfinite(errors_km[:, k]) & np.isfinite(scale[:, k])
-            q = conformal_quantile(errors_km[ok, k] / scale[ok, k], coverage)
+            q = pooled_quantile(
+                errors_km[ok, k] / scale[ok, k],
+                None if groups is None else np.asarray(groups)[ok],
+                coverage=coverage,
+                pooling=pooling,
+                min_n=min_n,
+            )
             if q is None or int(ok.sum()) < min_n:
                 break
             quantiles.append(q)
@@ -245,6 +301,7 @@ def calibrate(
     evidence: tuple[Evidence, ...] = DEFAULT_EVIDENCE,
     floor_km: float = SCALE_FLOOR_KM,
     groups: npt.NDArray[Any] | None = None,
+    pooling: Pooling = DEFAULT_POOLING,
     max_windows: int | None = MAX_CALIBRATION_WINDOWS,
 ) -> RadiusCalibration:
     """The ``radius90_km`` table of ``forecaster`` (as ``method``) and the kinematic fallbacks.
@@ -266,7 +323,10 @@ def calibrate(
             :data:`service.core.uncertainty.EVIDENCE` lets the fit pick among all).
         floor_km: the floor of the normalised scale.
         groups: ``[S]`` each window's source file (:func:`window_sources`): the evidence is then
-            the one whose coverage carries best between the files; None: the sharpest.
+            the one whose coverage carries best between the files (when there are several
+            candidates), and the quantiles are pooled over the files as ``pooling`` says;
+            None: the sharpest, every window counted once.
+        pooling: how the normalised quantiles pool the files of ``groups`` (:data:`Pooling`).
         max_windows: at most this many windows, drawn at random (seed 0) when there are more,
             so a large user dataset calibrates in bounded time (a random subset is as
             exchangeable with new forecasts as the whole); None: all.
@@ -300,6 +360,7 @@ def calibrate(
                 evidence=evidence,
                 floor_km=floor_km,
                 groups=groups,
+                pooling=pooling,
             )
             if fit is not None:
                 scaled[name] = fit
@@ -322,7 +383,12 @@ def calibrate(
         min_cell_n=min_cell_n,
         horizons_h=steps,
         methods=tables,
-        source={"windows": len(windows), "windows_available": total, **(source or {})},
+        source={
+            "windows": len(windows),
+            "windows_available": total,
+            "pooling": pooling if groups is not None else "windows",
+            **(source or {}),
+        },
         normalised=scaled,
     )
 

@@ -60,6 +60,9 @@ from service.core.uncertainty import (
 from service.forecasting import forecast_tracks, speed_hint_kn
 from service.predictor import OnnxPolicy
 from training.evaluation.calibration import (
+    DEFAULT_POOLING,
+    POOLINGS,
+    Pooling,
     calibrate,
     run_validation_seed,
     run_validation_windows,
@@ -102,9 +105,11 @@ def rotation_report(
     model: Path | None = None,
     evidence: tuple[Evidence, ...] = DEFAULT_EVIDENCE,
     cross_file: bool = False,
+    pooling: Pooling = DEFAULT_POOLING,
 ) -> dict[str, Any]:
     """Coverage of one rotation (hold ``source`` out); see the module docstring. ``model``: the
-    rotation's model (default: ``rotations/holdout-SOURCE/model-s0``, else the shipped one)."""
+    rotation's model (default: ``rotations/holdout-SOURCE/model-s0``, else the shipped one);
+    ``pooling``: how the fit pools the calibration files (``calibrate``)."""
     from training.data.dataset import load_dataset
 
     e_model = model or rotations / f"holdout-{source}" / "model-s0" / "cnn_ppo_actor.onnx"
@@ -130,7 +135,8 @@ def rotation_report(
     table = calibrate(
         service_forecaster(policy, points=cal_ds.points),
         windows,
-        groups=window_sources(cal_data, windows) if cross_file else None,
+        groups=window_sources(cal_data, windows) if cross_file or pooling != "windows" else None,
+        pooling=pooling,
         evidence=evidence,
         source={"holdout": source},
     )
@@ -164,6 +170,18 @@ VARIANTS: tuple[tuple[str, tuple[Evidence, ...], bool], ...] = (
     ("sharpest of four", EVIDENCE, False),
     ("picked across source files", EVIDENCE, True),
 )
+
+
+#: What the report says of each pooling of the calibration files (``--pooling``).
+POOLING_TEXT: dict[str, str] = {
+    "windows": "The q_k pool the calibration windows of every file, each window once (what "
+    "`vts export` does).",
+    "files": "The q_k weight the calibration files equally (`--pooling files`: the quantile of "
+    "the equal mixture of the files' scores, each with its finite-sample rank), so a large file "
+    "does not set the radius of the others.",
+    "worst": "The q_k are the largest of the calibration files' own quantiles (`--pooling "
+    "worst`: each file covered on its own).",
+}
 
 
 def _evidence_of(result: dict[str, Any]) -> str:
@@ -420,7 +438,7 @@ def write_markdown(doc: dict[str, Any], path: Path) -> None:
         "k-hour move, for every method, unless a variant below says otherwise); radius = q_k x "
         "scale (Papadopoulos 2002; Lei et al. 2018 normalised split conformal). No parameter is "
         "fitted besides q_k. Vessels without the evidence (under 5 h of track) get the old "
-        "table.",
+        "table. " + POOLING_TEXT[doc.get("pooling", "windows")],
         "",
         "Test: the judged replay of the test voyages through the service's window store, the "
         "API's forecast (model or fallback, as served) at every hourly origin. Coverage = share "
@@ -702,6 +720,13 @@ def main(argv: list[str] | None = None) -> int:
         "vts export does), or the one that carries best between their source files",
     )
     parser.add_argument(
+        "--pooling",
+        choices=POOLINGS,
+        default=DEFAULT_POOLING,
+        help="how the normalised fit pools the calibration windows' source files (default: "
+        "what vts export does; training.evaluation.calibration.Pooling)",
+    )
+    parser.add_argument(
         "--variants",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -729,6 +754,8 @@ def main(argv: list[str] | None = None) -> int:
         rot_args += f" --evidence {','.join(evidence)}"
     if args.select != "sharpest":
         rot_args += f" --select {args.select}"
+    if args.pooling != DEFAULT_POOLING:
+        rot_args += f" --pooling {args.pooling}"
     if args.seeds:
         rot_args += f" --seeds {args.seeds}"
     doc: dict[str, Any] = {
@@ -738,6 +765,7 @@ def main(argv: list[str] | None = None) -> int:
         "code_revision": code_revision() or "unknown",
         "load": " / ".join(f"{x:.1f}" for x in os.getloadavg()),
         "bar": list(BAR),
+        "pooling": args.pooling,
         "aci_gamma": args.aci_gamma,
         "notes": list(args.note),
         "rotations": {},
@@ -750,6 +778,7 @@ def main(argv: list[str] | None = None) -> int:
         or not shipped.normalised
         or args.select != "sharpest"
         or evidence != DEFAULT_EVIDENCE
+        or shipped.source.get("pooling", "windows") != args.pooling
     ):
         # A format-1 sidecar: fit the current calibration on its run's validation voyages.
         name = str(card.training.get("preset") or args.preset)
@@ -757,7 +786,10 @@ def main(argv: list[str] | None = None) -> int:
         shipped = calibrate(
             service_forecaster(policy, points=load_dataset(args.data).points),
             windows,
-            groups=window_sources(args.data, windows) if args.select == "cross-file" else None,
+            groups=window_sources(args.data, windows)
+            if args.select == "cross-file" or args.pooling != "windows"
+            else None,
+            pooling=args.pooling,
             evidence=evidence,
             source={"split": "validation voyages of vts train", "preset": name},
         )
@@ -784,6 +816,7 @@ def main(argv: list[str] | None = None) -> int:
             model=Path(given) if given else None,
             evidence=evidence,
             cross_file=args.select == "cross-file",
+            pooling=args.pooling,
         )
         cov = doc["rotations"][source]["served"]["coverage"]
         print(f"{source}: coverage as served " + " / ".join(f"{100 * c:.1f} %" for c in cov))
@@ -802,6 +835,7 @@ def main(argv: list[str] | None = None) -> int:
                 model=path,
                 evidence=evidence,
                 cross_file=args.select == "cross-file",
+                pooling=args.pooling,
             )
             doc["seeds"].setdefault(source, {})[str(seed)] = {
                 "model_version": r["model_version"],
