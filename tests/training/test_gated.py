@@ -440,3 +440,32 @@ def test_the_evidence_term_weights_the_priors_by_their_back_test_in_the_vessels_
     before = GatedActor(GatedConfig.from_dict(old))
     assert before.evidence(torch.from_numpy(state)) is None
     assert not any("evidence" in name for name in before.state_dict())
+
+
+def test_the_evidence_term_can_act_on_the_first_steps_only(tmp_path: Path) -> None:
+    """``GatedConfig.evidence_steps``: the evidence term acts on forecast steps
+    ``1..evidence_steps`` and later steps read the head's logits alone; one weight per acting
+    step, in the exported graph; a configuration saved before the field acts on every step."""
+    actor = GatedActor(GatedConfig(evidence_gate=10.0, evidence_steps=1))
+    assert tuple(actor.evidence_weight.shape) == (1,)
+    actor.eval()
+    maps, state, priors = random_valid_inputs(CONFIG, 4, seed=3)
+    for k in range(4):
+        state[k, len(STATE_NAMES) :] = 0.0
+        state[k, len(STATE_NAMES) + k] = 1.0  # row k is forecast step k + 1
+    s = torch.from_numpy(state)
+    term = actor.evidence(s)
+    assert term is not None
+    first = [INPUT_NAMES.index(f"backtest_{m}_1h") for m in ("cv", "dr", "sp", "ct")]
+    want = -10.0 * s[0, first]
+    torch.testing.assert_close(term[0], want, rtol=1e-5, atol=1e-6)
+    assert torch.equal(term[1:], torch.zeros_like(term[1:]))  # steps 2-4: no evidence
+    path = tmp_path / "cnn_ppo_actor.onnx"
+    export_gated_actor(actor, path, feature_config=CONFIG, **TEST_CARD)
+    got = gated_onnx_outputs(path, maps, state, priors)
+    with torch.no_grad():
+        move = actor(torch.from_numpy(maps), s, torch.from_numpy(priors))
+    torch.testing.assert_close(torch.from_numpy(got), move, atol=1e-5, rtol=0)
+    old = {k: v for k, v in GatedConfig(evidence_gate=10.0).to_dict().items()}
+    del old["evidence_steps"]
+    assert GatedConfig.from_dict(old).evidence_steps == 4

@@ -346,6 +346,9 @@ class GatedConfig:
     weight per forecast step ``k`` that starts at ``w0`` (:func:`evidence_logits`): the priors
     that would have done best on this vessel's earlier hours get more weight in any waters,
     and the head learns what to add to that."""
+    evidence_steps: int = MAX_HORIZON_H
+    """Forecast steps ``1..evidence_steps`` the evidence term acts on (later steps: the head's
+    logits alone). Only read with :attr:`evidence_gate` above 0."""
 
     def raster_config(self) -> NetworkConfig:
         """The paper's C1/C2/F1 backbone sizes for the rasters."""
@@ -375,7 +378,7 @@ class GatedConfig:
     def from_dict(cls, data: dict[str, Any]) -> GatedConfig:
         """Inverse of :meth:`to_dict`."""
         # a configuration saved before a field existed has what that field's absence meant
-        before = {"evidence_gate": 0.0}
+        before = {"evidence_gate": 0.0, "evidence_steps": MAX_HORIZON_H}
         return cls(**{**before, **data, "ablate_state": tuple(data.get("ablate_state", ()))})
 
 
@@ -452,16 +455,19 @@ def bounded_correction(
 EVIDENCE_SCALE = 10.0
 
 
-def evidence_columns(n_priors: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(backtest [H, P], step [H])`` columns of the state input (:data:`INPUT_NAMES`): for
-    forecast step ``k`` the back-test column of each prior at ``min(k, 3)`` h and the step's
-    one-hot column."""
+def evidence_columns(
+    n_priors: int, n_steps: int = MAX_HORIZON_H
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(backtest [E, P], step [E])`` columns of the state input (:data:`INPUT_NAMES`) for the
+    first ``n_steps`` forecast steps: for step ``k`` the back-test column of each prior at
+    ``min(k, 3)`` h and the step's one-hot column."""
     assert n_priors == len(BACKTEST_METHODS), "the evidence needs a back-test of every prior"
-    lookback = [min(k, max(LOOKBACKS_H)) for k in range(1, MAX_HORIZON_H + 1)]
+    assert 1 <= n_steps <= MAX_HORIZON_H, f"evidence steps must be 1..{MAX_HORIZON_H}"
+    lookback = [min(k, max(LOOKBACKS_H)) for k in range(1, n_steps + 1)]
     backtest = [
         [INPUT_NAMES.index(f"backtest_{m}_{h}h") for m in BACKTEST_METHODS] for h in lookback
     ]
-    steps = [INPUT_NAMES.index(name) for name in STEP_NAMES]
+    steps = [INPUT_NAMES.index(name) for name in STEP_NAMES[:n_steps]]
     return torch.tensor(backtest, dtype=torch.long), torch.tensor(steps, dtype=torch.long)
 
 
@@ -470,7 +476,7 @@ def evidence_logits(
 ) -> torch.Tensor:
     """``[..., B, P]`` the evidence term of the gate logits (:attr:`GatedConfig.evidence_gate`):
     ``-w_k * backtest(prior, k)`` at each row's forecast step ``k``, from the state ``[B, D]``,
-    the columns of :func:`evidence_columns` and weights ``[H]`` (or ``[K, 1, H]``, a leading
+    the columns of :func:`evidence_columns` and weights ``[E]`` (or ``[K, 1, E]``, a leading
     member axis). One definition for :class:`GatedActor` and the stacked ensemble."""
     bt = state[:, backtest]  # [B, H, P]
     onehot = state[:, steps]  # [B, H]
@@ -498,11 +504,11 @@ class GatedActor(nn.Module):
         self.log_std = nn.Parameter(torch.full((2,), float(config.init_log_std)))
         self.register_buffer("correction_km", torch.tensor(float(config.correction_km)))
         if config.evidence_gate > 0.0:
-            backtest, steps = evidence_columns(config.n_priors)
+            backtest, steps = evidence_columns(config.n_priors, config.evidence_steps)
             self.register_buffer("evidence_backtest", backtest)
             self.register_buffer("evidence_steps", steps)
             start = config.evidence_gate / EVIDENCE_SCALE
-            self.evidence_weight = nn.Parameter(torch.full((MAX_HORIZON_H,), start))
+            self.evidence_weight = nn.Parameter(torch.full((config.evidence_steps,), start))
 
     def evidence(self, state: torch.Tensor) -> torch.Tensor | None:
         """``[B, P]`` the evidence term of the gate logits (None without one): what the gate's
