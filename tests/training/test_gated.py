@@ -469,3 +469,46 @@ def test_the_evidence_term_can_act_on_the_first_steps_only(tmp_path: Path) -> No
     old = {k: v for k, v in GatedConfig(evidence_gate=10.0).to_dict().items()}
     del old["evidence_steps"]
     assert GatedConfig.from_dict(old).evidence_steps == 4
+
+
+@pytest.mark.parametrize("boost_only", [False, True])
+def test_the_evidence_term_can_act_on_the_holding_priors_only(
+    tmp_path: Path, boost_only: bool
+) -> None:
+    """``GatedConfig.evidence_hold_only``: stay-put and the centroid get ``-w_k`` times their
+    back-test minus the better of constant velocity's and dead reckoning's; those two get 0 (the
+    head blends them); ``evidence_boost_only``: that difference only where it is negative (a
+    boost, never a cut); the same in the exported graph."""
+    config = GatedConfig(
+        evidence_gate=10.0, evidence_hold_only=True, evidence_boost_only=boost_only
+    )
+    actor = GatedActor(config)
+    actor.eval()
+    maps, state, priors = random_valid_inputs(CONFIG, 4, seed=4)
+    for k in range(4):
+        state[k, len(STATE_NAMES) :] = 0.0
+        state[k, len(STATE_NAMES) + k] = 1.0  # row k is forecast step k + 1
+    s = torch.from_numpy(state)
+    term = actor.evidence(s)
+    assert term is not None
+    for k in range(4):
+        col = {m: s[k, INPUT_NAMES.index(f"backtest_{m}_{min(k + 1, 3)}h")] for m in BT}
+        best = torch.minimum(col["cv"], col["dr"])
+        sp, ct = col["sp"] - best, col["ct"] - best
+        if boost_only:
+            sp, ct = sp.clamp(max=0.0), ct.clamp(max=0.0)
+        want = torch.stack([0 * best, 0 * best, -10 * sp, -10 * ct])
+        torch.testing.assert_close(term[k], want, rtol=1e-5, atol=1e-6)
+    if boost_only:
+        assert (term >= 0).all()
+        # some rows of the random state have a holding prior behind the moving ones: cut to 0
+        assert (term == 0).sum() > 8
+    path = tmp_path / "cnn_ppo_actor.onnx"
+    export_gated_actor(actor, path, feature_config=CONFIG, **TEST_CARD)
+    got = gated_onnx_outputs(path, maps, state, priors)
+    with torch.no_grad():
+        move = actor(torch.from_numpy(maps), s, torch.from_numpy(priors))
+    torch.testing.assert_close(torch.from_numpy(got), move, atol=1e-5, rtol=0)
+
+
+BT = ("cv", "dr", "sp", "ct")

@@ -76,7 +76,8 @@ def preset_for(budget: str, seed: int, inputs: str = "preset") -> Any:
 
 
 def gated_overrides(config: Any, items: Sequence[str]) -> Any:
-    """``config`` (a GatedConfig) with ``FIELD=VALUE`` items applied (numbers only)."""
+    """``config`` (a GatedConfig) with ``FIELD=VALUE`` items applied (numbers, and 0/1 or
+    true/false for yes/no fields)."""
     fields = {f.name: f for f in dataclasses.fields(config)}
     changes: dict[str, Any] = {}
     for item in items:
@@ -84,8 +85,13 @@ def gated_overrides(config: Any, items: Sequence[str]) -> Any:
         if not sep or name not in fields:
             raise SystemExit(f"rotation_train: --gated {item!r}: not FIELD=VALUE of GatedConfig")
         current = getattr(config, name)
-        if isinstance(current, bool) or not isinstance(current, int | float):
-            raise SystemExit(f"rotation_train: --gated {name} is not a number field")
+        if isinstance(current, bool):
+            if value not in ("0", "1", "true", "false"):
+                raise SystemExit(f"rotation_train: --gated {name} takes 0/1 or true/false")
+            changes[name] = value in ("1", "true")
+            continue
+        if not isinstance(current, int | float):
+            raise SystemExit(f"rotation_train: --gated {name} is not a number or yes/no field")
         changes[name] = type(current)(value)
     return dataclasses.replace(config, **changes)
 

@@ -224,6 +224,8 @@ class FusedEnsemble(nn.Module):
                 self.evidence_backtest,  # type: ignore[arg-type]
                 self.evidence_steps,  # type: ignore[arg-type]
                 self.evidence_w,
+                hold_only=self.config.evidence_hold_only,
+                boost_only=self.config.evidence_boost_only,
             )
         weights = torch.softmax(logits, dim=-1)
         return blend_priors(weights, priors_km) + correction

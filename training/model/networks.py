@@ -349,6 +349,16 @@ class GatedConfig:
     evidence_steps: int = MAX_HORIZON_H
     """Forecast steps ``1..evidence_steps`` the evidence term acts on (later steps: the head's
     logits alone). Only read with :attr:`evidence_gate` above 0."""
+    evidence_hold_only: bool = False
+    """With :attr:`evidence_gate`: the term acts on the priors that hold or bring the vessel back
+    (stay-put, the centroid) only, each by its back-test minus the better of constant velocity's
+    and dead reckoning's, and leaves the blend of those two moving priors to the head
+    (:func:`evidence_logits`)."""
+    evidence_boost_only: bool = False
+    """With :attr:`evidence_hold_only`: a holding prior's term is only ever a boost, where its
+    back-test beat both moving priors' (``min(difference, 0)``); where the moving priors did
+    better the head's blend is left as it is (it hedges a ship under way towards its origin,
+    which pays at 2-4 h on the open coast: reports/evidence-gate/README.md)."""
 
     def raster_config(self) -> NetworkConfig:
         """The paper's C1/C2/F1 backbone sizes for the rasters."""
@@ -378,7 +388,11 @@ class GatedConfig:
     def from_dict(cls, data: dict[str, Any]) -> GatedConfig:
         """Inverse of :meth:`to_dict`."""
         # a configuration saved before a field existed has what that field's absence meant
-        before = {"evidence_gate": 0.0, "evidence_steps": MAX_HORIZON_H}
+        before = {
+            "evidence_gate": 0.0,
+            "evidence_steps": MAX_HORIZON_H,
+            "evidence_hold_only": False,
+        }
         return cls(**{**before, **data, "ablate_state": tuple(data.get("ablate_state", ()))})
 
 
@@ -471,15 +485,40 @@ def evidence_columns(
     return torch.tensor(backtest, dtype=torch.long), torch.tensor(steps, dtype=torch.long)
 
 
+#: Positions of the moving priors (constant velocity, dead reckoning) and of those that hold or
+#: bring the vessel back (stay-put, the centroid) in :data:`BACKTEST_METHODS`.
+_MOVING = [BACKTEST_METHODS.index("cv"), BACKTEST_METHODS.index("dr")]
+_HOLDING = [BACKTEST_METHODS.index("sp"), BACKTEST_METHODS.index("ct")]
+
+
 def evidence_logits(
-    state: torch.Tensor, backtest: torch.Tensor, steps: torch.Tensor, weight: torch.Tensor
+    state: torch.Tensor,
+    backtest: torch.Tensor,
+    steps: torch.Tensor,
+    weight: torch.Tensor,
+    *,
+    hold_only: bool = False,
+    boost_only: bool = False,
 ) -> torch.Tensor:
     """``[..., B, P]`` the evidence term of the gate logits (:attr:`GatedConfig.evidence_gate`):
     ``-w_k * backtest(prior, k)`` at each row's forecast step ``k``, from the state ``[B, D]``,
     the columns of :func:`evidence_columns` and weights ``[E]`` (or ``[K, 1, E]``, a leading
-    member axis). One definition for :class:`GatedActor` and the stacked ensemble."""
+    member axis). ``hold_only`` (:attr:`GatedConfig.evidence_hold_only`): stay-put's and the
+    centroid's ``backtest`` minus the smaller of constant velocity's and dead reckoning's, and
+    0 for those two; with ``boost_only`` (:attr:`GatedConfig.evidence_boost_only`) that
+    difference only where it is negative. One definition for :class:`GatedActor` and the
+    stacked ensemble."""
     bt = state[:, backtest]  # [B, H, P]
     onehot = state[:, steps]  # [B, H]
+    if hold_only:
+        moving = bt[..., _MOVING].amin(dim=-1, keepdim=True)  # [B, H, 1]
+        held = bt[..., _HOLDING] - moving
+        if boost_only:
+            held = held.clamp(max=0.0)
+        zero = torch.zeros_like(bt[..., _MOVING])
+        parts = {i: held[..., j : j + 1] for j, i in enumerate(_HOLDING)}
+        parts.update({i: zero[..., j : j + 1] for j, i in enumerate(_MOVING)})
+        bt = torch.cat([parts[i] for i in range(bt.shape[-1])], dim=-1)
     return -((onehot * weight).unsqueeze(-1) * bt).sum(dim=-2)
 
 
@@ -521,6 +560,8 @@ class GatedActor(nn.Module):
             self.evidence_backtest,  # type: ignore[arg-type]
             self.evidence_steps,  # type: ignore[arg-type]
             self.evidence_weight,
+            hold_only=self.config.evidence_hold_only,
+            boost_only=self.config.evidence_boost_only,
         )
         # scaled after the sum, not the weight first: the export keeps the parameter by name
         # (``vts train --init`` reads it back) instead of folding it into a new constant
