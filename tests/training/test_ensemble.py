@@ -608,7 +608,11 @@ def test_vts_train_with_the_evidence_gate_trains_exports_and_fine_tunes_it(
     assert log["gated_config"]["evidence_gate"] == 10.0
     policy = _export_cli(tmp_path / "model", tmp_path / "run")
     assert policy.card.training["network_config"]["evidence_gate"] == 10.0
+    # the full preset's form: the holding priors only, as a boost
+    assert policy.card.training["network_config"]["evidence_hold_only"] is True
+    assert policy.card.training["network_config"]["evidence_boost_only"] is True
     (actor,), _ = load_onnx_members(tmp_path / "model" / "cnn_ppo_actor.onnx")
+    assert actor.config.evidence_hold_only and actor.config.evidence_boost_only
     trained, _ = load_gated_actor(tmp_path / "run" / "actor.pt")
     torch.testing.assert_close(actor.evidence_weight, trained.evidence_weight)
     maps, state, priors = random_valid_inputs(CONFIG, 8, seed=5)

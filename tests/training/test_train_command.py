@@ -96,10 +96,19 @@ def test_evidence_gate_option_sets_the_gated_network_or_says_why_not() -> None:
     parser = argparse.ArgumentParser()
     add_arguments(parser)
     full = make_preset("full")
-    assert full.gated is not None and full.gated.evidence_gate == 0.0  # off unless asked
-    on = apply_overrides(full, parser.parse_args(["--evidence-gate", "10"]))
-    assert on.gated is not None and on.gated.evidence_gate == 10.0
-    assert dataclasses.replace(on.gated, evidence_gate=0.0) == full.gated  # nothing else
+    # the full preset's gate carries the evidence term on the holding priors, as a boost only
+    assert full.gated is not None and full.gated.evidence_gate == 10.0
+    assert full.gated.evidence_hold_only and full.gated.evidence_boost_only
+    assert full.gated.evidence_steps == 4
+    off = apply_overrides(full, parser.parse_args(["--evidence-gate", "0"]))
+    assert off.gated is not None and off.gated.evidence_gate == 0.0
+    assert dataclasses.replace(off.gated, evidence_gate=10.0) == full.gated  # nothing else
+    smoke = make_preset("smoke")
+    assert smoke.gated is not None and smoke.gated.evidence_gate == 0.0  # off unless asked
+    on = apply_overrides(smoke, parser.parse_args(["--evidence-gate", "5"]))
+    assert on.gated is not None and on.gated.evidence_gate == 5.0
+    # asked for, it is the full preset's form
+    assert on.gated.evidence_hold_only and on.gated.evidence_boost_only
     with pytest.raises(SystemExit, match="--evidence-gate must be 0"):
         apply_overrides(full, parser.parse_args(["--evidence-gate", "-1"]))
     with pytest.raises(SystemExit, match="--evidence-gate must be 0"):

@@ -88,7 +88,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -212,6 +212,15 @@ class Preset:
     many windows as before, so the same time), not on both."""
 
 
+#: The gated network of the full preset: the gate's evidence term on stay-put and the centroid,
+#: a boost where their back-test in the vessel's window beat both moving priors'
+#: (GatedConfig.evidence_gate / evidence_hold_only / evidence_boost_only).
+EVIDENCE_W0: Final = 10.0
+EVIDENCE_RECIPE: Final = GatedConfig(
+    evidence_gate=EVIDENCE_W0, evidence_hold_only=True, evidence_boost_only=True
+)
+
+
 def make_preset(name: str) -> Preset:
     """The ``smoke`` (seconds, CI) or ``full`` (<= 20 min on 2 cores) preset."""
     # Chosen by reports/feature-study.md (validation voyages): N = 16 is as accurate as 32 and
@@ -258,7 +267,10 @@ def make_preset(name: str) -> Preset:
             name=name,
             # The gated actor (issue 8): every start offset at a 15-minute stride.
             feature=gated_feature if gated else feature,
-            gated=ablated(GatedConfig(), UNUSED_INPUTS) if gated else None,
+            # The evidence term on the holding priors, as a boost only (issue 8; adopted on
+            # 2026-12-24 at -2.48 % and -2.21 % mean RMSE over the rotations at seeds 0, 3, 6
+            # and 1, 4, 7: reports/evidence-gate/README.md).
+            gated=ablated(EVIDENCE_RECIPE, UNUSED_INPUTS) if gated else None,
             gated_supervised=GatedSupervisedConfig() if gated else None,
             # No source balancing. With an early design it helped US coastal held out (test
             # RMSE / best baseline 1.04 -> 0.85 at 1 h) and wrecked New York held out (1.43 /
@@ -437,10 +449,11 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         metavar="W",
-        help="gated preset: each prior's gate logit also gets -w times its own back-test error in "
-        "the vessel's window, w learnt per step from W (GatedConfig.evidence_gate; 0: off, the "
-        "default). On the rotations W = 10 helped harbour traffic and cost the open coast "
-        "(reports/evidence-gate/README.md): compare the run's validation ratio with and without",
+        help="gated preset: the gate's evidence term starts at W (GatedConfig.evidence_gate): "
+        "stay-put's and the centroid's logits get w times how much better their back-test in the "
+        "vessel's window was than the better moving prior's, w learnt per step; 0: off (the "
+        "design before 2026-12-24). Default: 10 with the full preset, off with smoke "
+        "(reports/evidence-gate/README.md)",
     )
 
 
@@ -485,7 +498,12 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> Preset:
                 "vts train: --evidence-gate with --init: a fine-tuned model keeps the network of "
                 "the model it starts from"
             )
-        gated = dataclasses.replace(gated, evidence_gate=float(evidence))
+        gated = dataclasses.replace(
+            gated,
+            evidence_gate=float(evidence),
+            evidence_hold_only=True,
+            evidence_boost_only=True,
+        )
     return dataclasses.replace(
         preset,
         gated=gated,
