@@ -496,7 +496,12 @@ def test_the_readme_retraining_recipe_fine_tunes_the_shipped_model(tmp_path: Pat
     assert same_network(log["gated_config"], generic.card.training["network_config"])
     mine = _export_cli(tmp_path / "model", out)
     assert mine.card.ensemble is not None and len(mine.card.ensemble.members) == 3
-    assert mine.version != generic.version
+    if all(log["kept_init"]):
+        # validation kept the shipped weights in every member (never worse than the start):
+        # the same graph, so the same version
+        assert mine.version == generic.version
+    else:
+        assert mine.version != generic.version
     settings = Settings(
         model_path=tmp_path / "model" / "cnn_ppo_actor.onnx",
         redis_url=None,

@@ -76,7 +76,10 @@ def test_rotation_train_overrides_number_fields_of_the_gated_config_only() -> No
     got = rotation_train.gated_overrides(config, ["dropout=0.3", "state_hidden=32"])
     assert (got.dropout, got.state_hidden) == (0.3, 32)
     assert got.ablate_state == config.ablate_state  # the preset's inputs stay
-    for bad in ("dropout", "nonsense=1", "ablate_rasters=1", "ablate_state=1"):
+    # yes/no fields take 0/1 or true/false
+    on = rotation_train.gated_overrides(config, ["evidence_hold_only=1", "ablate_rasters=false"])
+    assert on.evidence_hold_only is True and on.ablate_rasters is False
+    for bad in ("dropout", "nonsense=1", "ablate_rasters=yes", "ablate_state=1"):
         with pytest.raises(SystemExit, match="--gated"):
             rotation_train.gated_overrides(config, [bad])
 
