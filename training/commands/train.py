@@ -501,8 +501,9 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> Preset:
         gated = dataclasses.replace(
             gated,
             evidence_gate=float(evidence),
-            evidence_hold_only=True,
-            evidence_boost_only=True,
+            # asked for with any preset, the term takes the full preset's form
+            evidence_hold_only=EVIDENCE_RECIPE.evidence_hold_only,
+            evidence_boost_only=EVIDENCE_RECIPE.evidence_boost_only,
         )
     return dataclasses.replace(
         preset,
