@@ -12,7 +12,13 @@ import pytest
 import torch
 
 from service.core.features import FeatureConfig, build_features
-from service.core.state import FINE_POINTS, INPUT_NAMES, STATE_NAMES, fine_track
+from service.core.state import (
+    BACKTEST_METHODS,
+    FINE_POINTS,
+    INPUT_NAMES,
+    STATE_NAMES,
+    fine_track,
+)
 from tests.training.cnn_ppo_data import build_dataset
 from tests.training.helpers import TEST_CARD
 from training.commands.train import ablated, make_preset
@@ -398,6 +404,25 @@ def test_raster_dropout_zeroes_some_samples_rasters_in_training_only() -> None:
     assert not torch.allclose(always.encoder(maps, state), zero)
 
 
+def _one_row_per_step(state: np.ndarray) -> None:
+    """Make row ``k`` of ``state`` (4 rows) forecast step ``k + 1`` (its step one-hot)."""
+    for k in range(4):
+        state[k, len(STATE_NAMES) :] = 0.0
+        state[k, len(STATE_NAMES) + k] = 1.0
+
+
+def _assert_export_matches(
+    actor: GatedActor, tmp_path: Path, maps: np.ndarray, state: np.ndarray, priors: np.ndarray
+) -> None:
+    """The exported graph moves as ``actor`` does on these inputs."""
+    path = tmp_path / "cnn_ppo_actor.onnx"
+    export_gated_actor(actor, path, feature_config=CONFIG, **TEST_CARD)
+    got = gated_onnx_outputs(path, maps, state, priors)
+    with torch.no_grad():
+        move = actor(torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors))
+    torch.testing.assert_close(torch.from_numpy(got), move, atol=1e-5, rtol=0)
+
+
 def test_the_evidence_term_weights_the_priors_by_their_back_test_in_the_vessels_window(
     tmp_path: Path,
 ) -> None:
@@ -412,10 +437,9 @@ def test_the_evidence_term_weights_the_priors_by_their_back_test_in_the_vessels_
     actor.eval()
     maps, state, priors = random_valid_inputs(CONFIG, 4, seed=2)
     bt = np.zeros((4, 4), np.float32)  # [step, prior] back-test values written below
+    _one_row_per_step(state)
     for k in range(4):
-        state[k, len(STATE_NAMES) :] = 0.0
-        state[k, len(STATE_NAMES) + k] = 1.0  # row k is forecast step k + 1
-        for p, method in enumerate(("cv", "dr", "sp", "ct")):
+        for p, method in enumerate(BACKTEST_METHODS):
             for h in (1, 2, 3):
                 state[k, INPUT_NAMES.index(f"backtest_{method}_{h}h")] = 0.05 * (p + h)
             bt[k, p] = state[k, INPUT_NAMES.index(f"backtest_{method}_{min(k + 1, 3)}h")]
@@ -430,12 +454,7 @@ def test_the_evidence_term_weights_the_priors_by_their_back_test_in_the_vessels_
     want = np.exp(-w * bt) / np.exp(-w * bt).sum(axis=1, keepdims=True)
     np.testing.assert_allclose(weights.numpy(), want, rtol=1e-5)
     assert (weights.argmax(dim=1) == 2).all()
-    path = tmp_path / "cnn_ppo_actor.onnx"
-    export_gated_actor(actor, path, feature_config=CONFIG, **TEST_CARD)
-    got = gated_onnx_outputs(path, maps, state, priors)
-    with torch.no_grad():
-        move = actor(torch.from_numpy(maps), torch.from_numpy(state), torch.from_numpy(priors))
-    torch.testing.assert_close(torch.from_numpy(got), move, atol=1e-5, rtol=0)
+    _assert_export_matches(actor, tmp_path, maps, state, priors)
     old = {k: v for k, v in GatedConfig().to_dict().items() if k != "evidence_gate"}
     before = GatedActor(GatedConfig.from_dict(old))
     assert before.evidence(torch.from_numpy(state)) is None
@@ -450,22 +469,15 @@ def test_the_evidence_term_can_act_on_the_first_steps_only(tmp_path: Path) -> No
     assert tuple(actor.evidence_weight.shape) == (1,)
     actor.eval()
     maps, state, priors = random_valid_inputs(CONFIG, 4, seed=3)
-    for k in range(4):
-        state[k, len(STATE_NAMES) :] = 0.0
-        state[k, len(STATE_NAMES) + k] = 1.0  # row k is forecast step k + 1
+    _one_row_per_step(state)
     s = torch.from_numpy(state)
     term = actor.evidence(s)
     assert term is not None
-    first = [INPUT_NAMES.index(f"backtest_{m}_1h") for m in ("cv", "dr", "sp", "ct")]
+    first = [INPUT_NAMES.index(f"backtest_{m}_1h") for m in BACKTEST_METHODS]
     want = -10.0 * s[0, first]
     torch.testing.assert_close(term[0], want, rtol=1e-5, atol=1e-6)
     assert torch.equal(term[1:], torch.zeros_like(term[1:]))  # steps 2-4: no evidence
-    path = tmp_path / "cnn_ppo_actor.onnx"
-    export_gated_actor(actor, path, feature_config=CONFIG, **TEST_CARD)
-    got = gated_onnx_outputs(path, maps, state, priors)
-    with torch.no_grad():
-        move = actor(torch.from_numpy(maps), s, torch.from_numpy(priors))
-    torch.testing.assert_close(torch.from_numpy(got), move, atol=1e-5, rtol=0)
+    _assert_export_matches(actor, tmp_path, maps, state, priors)
     old = {k: v for k, v in GatedConfig(evidence_gate=10.0).to_dict().items()}
     del old["evidence_steps"]
     assert GatedConfig.from_dict(old).evidence_steps == 4
@@ -485,14 +497,14 @@ def test_the_evidence_term_can_act_on_the_holding_priors_only(
     actor = GatedActor(config)
     actor.eval()
     maps, state, priors = random_valid_inputs(CONFIG, 4, seed=4)
-    for k in range(4):
-        state[k, len(STATE_NAMES) :] = 0.0
-        state[k, len(STATE_NAMES) + k] = 1.0  # row k is forecast step k + 1
+    _one_row_per_step(state)
     s = torch.from_numpy(state)
     term = actor.evidence(s)
     assert term is not None
     for k in range(4):
-        col = {m: s[k, INPUT_NAMES.index(f"backtest_{m}_{min(k + 1, 3)}h")] for m in BT}
+        col = {
+            m: s[k, INPUT_NAMES.index(f"backtest_{m}_{min(k + 1, 3)}h")] for m in BACKTEST_METHODS
+        }
         best = torch.minimum(col["cv"], col["dr"])
         sp, ct = col["sp"] - best, col["ct"] - best
         if boost_only:
@@ -503,12 +515,4 @@ def test_the_evidence_term_can_act_on_the_holding_priors_only(
         assert (term >= 0).all()
         # some rows of the random state have a holding prior behind the moving ones: cut to 0
         assert (term == 0).sum() > 8
-    path = tmp_path / "cnn_ppo_actor.onnx"
-    export_gated_actor(actor, path, feature_config=CONFIG, **TEST_CARD)
-    got = gated_onnx_outputs(path, maps, state, priors)
-    with torch.no_grad():
-        move = actor(torch.from_numpy(maps), s, torch.from_numpy(priors))
-    torch.testing.assert_close(torch.from_numpy(got), move, atol=1e-5, rtol=0)
-
-
-BT = ("cv", "dr", "sp", "ct")
+    _assert_export_matches(actor, tmp_path, maps, state, priors)
