@@ -485,10 +485,10 @@ def evidence_columns(
     return torch.tensor(backtest, dtype=torch.long), torch.tensor(steps, dtype=torch.long)
 
 
-#: Positions of the moving priors (constant velocity, dead reckoning) in :data:`BACKTEST_METHODS`,
-#: and 1 for the priors that hold or bring the vessel back (stay-put, the centroid), 0 else.
+#: Positions of the moving priors (constant velocity, dead reckoning) and of those that hold or
+#: bring the vessel back (stay-put, the centroid) in :data:`BACKTEST_METHODS`.
 _MOVING = [BACKTEST_METHODS.index("cv"), BACKTEST_METHODS.index("dr")]
-_HOLDING = [0.0 if i in _MOVING else 1.0 for i in range(len(BACKTEST_METHODS))]
+_HOLDING = [BACKTEST_METHODS.index("sp"), BACKTEST_METHODS.index("ct")]
 
 
 def evidence_logits(
@@ -511,10 +511,14 @@ def evidence_logits(
     bt = state[:, backtest]  # [B, H, P]
     onehot = state[:, steps]  # [B, H]
     if hold_only:
-        bt = bt - bt[..., _MOVING].amin(dim=-1, keepdim=True)  # against the better moving prior
+        moving = bt[..., _MOVING].amin(dim=-1, keepdim=True)  # [B, H, 1]
+        held = bt[..., _HOLDING] - moving
         if boost_only:
-            bt = bt.clamp(max=0.0)
-        bt = bt * torch.tensor(_HOLDING, dtype=bt.dtype, device=bt.device)
+            held = held.clamp(max=0.0)
+        zero = torch.zeros_like(bt[..., _MOVING])
+        parts = {i: held[..., j : j + 1] for j, i in enumerate(_HOLDING)}
+        parts.update({i: zero[..., j : j + 1] for j, i in enumerate(_MOVING)})
+        bt = torch.cat([parts[i] for i in range(bt.shape[-1])], dim=-1)
     return -((onehot * weight).unsqueeze(-1) * bt).sum(dim=-2)
 
 
