@@ -511,6 +511,9 @@ def evidence_logits(
     bt = state[:, backtest]  # [B, H, P]
     onehot = state[:, steps]  # [B, H]
     if hold_only:
+        # Written as slices re-concatenated, not as a mask: the traced ONNX graph (and with it the
+        # shipped model's sha256 and version) depends on the form; a mask gives the same numbers
+        # but another graph, so re-exporting the shipped weights would no longer reproduce it.
         moving = bt[..., _MOVING].amin(dim=-1, keepdim=True)  # [B, H, 1]
         held = bt[..., _HOLDING] - moving
         if boost_only:
