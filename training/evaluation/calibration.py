@@ -419,19 +419,22 @@ def window_tracks(
         ]
     cols = ["voyage_idx", "t_s", "lat", "lon", "sog_kn", "cog_deg"]
     frame = points.select([c for c in cols if c in points.columns]).sort(["voyage_idx", "t_s"])
-    voyage = frame.get_column("voyage_idx").to_numpy()
+    voyage = np.ascontiguousarray(frame.get_column("voyage_idx").to_numpy())
     t = frame.get_column("t_s").to_numpy().astype(np.float64)
     lat = frame.get_column("lat").to_numpy()
     lon = frame.get_column("lon").to_numpy()
     nan = np.full(t.size, np.nan)
     sog = frame.get_column("sog_kn").to_numpy() if "sog_kn" in frame.columns else nan
     cog = frame.get_column("cog_deg").to_numpy() if "cog_deg" in frame.columns else nan
+    # Each window's voyage's rows, found once for all windows: one search per window over the
+    # whole points array cost 8 ms a window on a season's 15 M points (bench_retrain_scale).
+    wanted = np.asarray(windows.voyage_idx).astype(voyage.dtype)
+    los = np.searchsorted(voyage, wanted, side="left")
+    his = np.searchsorted(voyage, wanted, side="right")
     tracks = []
     for i in range(len(windows)):
         origin, first = float(windows.t_s[i, ORIGIN]), float(windows.t_s[i, 0])
-        v = int(windows.voyage_idx[i])
-        lo = int(np.searchsorted(voyage, v, side="left"))
-        hi = int(np.searchsorted(voyage, v, side="right"))
+        lo, hi = int(los[i]), int(his[i])
         a = lo + int(np.searchsorted(t[lo:hi], first, side="left"))
         b = lo + int(np.searchsorted(t[lo:hi], origin, side="right"))
         sel = np.arange(a, b)
