@@ -126,6 +126,12 @@ def main() -> int:
     parser.add_argument(
         "--train-args", default="", help="extra `vts train` arguments (default: none, the README's)"
     )
+    parser.add_argument(
+        "--evaluate-args",
+        default="--neural-budget-s 60",
+        help="extra `vts evaluate` arguments (default: the README's 60 s per neural baseline)",
+    )
+    parser.add_argument("--no-evaluate", action="store_true", help="skip `vts evaluate`")
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     load_start = os.getloadavg()
@@ -182,6 +188,24 @@ def main() -> int:
         stages["export"] = run_stage(
             "export", [*VTS, "export", "--run", str(run), "--out", str(model)]
         )
+    if stages.get("export", {}).get("returncode") == 0 and not args.no_evaluate:
+        stages["evaluate"] = run_stage(
+            "evaluate",
+            [
+                *VTS,
+                "evaluate",
+                "--data",
+                str(ds),
+                "--model",
+                str(model / "cnn_ppo_actor.onnx"),
+                "--run",
+                str(run),
+                "--out",
+                str(args.work / "evaluation"),
+                "--no-cache",
+                *shlex.split(args.evaluate_args),
+            ],
+        )
     manifest = (
         json.loads((ds / "manifest.json").read_text()) if (ds / "manifest.json").exists() else {}
     )
@@ -204,6 +228,7 @@ def main() -> int:
         if ds.exists()
         else None,
         "stages": stages,
+        "evaluation": _evaluation_summary(args.work / "evaluation" / "evaluation.json"),
         "train_log": {
             k: log.get(k)
             for k in ("training_time_s", "split", "retraining_vs_shipped_generic", "kept_init")
@@ -214,6 +239,18 @@ def main() -> int:
     args.out.with_suffix(".md").write_text(render(result))
     print(render(result))
     return 0 if all(s["returncode"] == 0 for s in stages.values()) else 1
+
+
+def _evaluation_summary(path: Path) -> dict[str, Any]:
+    """What ``vts evaluate`` fitted the baselines on and how long each fit took."""
+    if not path.exists():
+        return {}
+    doc = json.loads(path.read_text())
+    return {
+        "train_windows": doc["dataset"]["train_windows"],
+        "train_windows_available": doc["dataset"].get("train_windows_available"),
+        "fit_seconds": {k: m["fit_seconds"] for k, m in doc["methods"].items()},
+    }
 
 
 def render(r: dict[str, Any]) -> str:
@@ -249,6 +286,16 @@ def render(r: dict[str, Any]) -> str:
             f"Training log: training_time_s {log['training_time_s']}; split "
             f"{json.dumps(log['split'])}; retraining vs the shipped generic model (test "
             f"windows) {log['retraining_vs_shipped_generic']}; kept_init {log['kept_init']}.",
+            "",
+        ]
+    ev = r.get("evaluation") or {}
+    if ev:
+        fits = ", ".join(
+            f"{k} {v:.0f} s" for k, v in ev["fit_seconds"].items() if v == v and v is not None
+        )
+        lines += [
+            f"`vts evaluate` fitted the baselines on {ev['train_windows']:,} training windows "
+            f"(of {ev['train_windows_available']:,}); fit times: {fits}.",
             "",
         ]
     for name, s in r["stages"].items():

@@ -215,6 +215,12 @@ def test_vts_evaluate_smoke_writes_the_report(tiny_dataset: Path, tmp_path: Path
     assert {c["horizon_h"] for c in doc["comparisons"]["test"]} == {1, 2, 3, 4}
     md = (out / "evaluation.md").read_text()
     assert "## Verdict" in md and doc["model"]["onnx_sha256"] in md
+    # the baselines' fit windows were capped at 300: the report says from how many
+    data = doc["dataset"]
+    assert data["train_windows"] == 300 < data["train_windows_available"]
+    assert f"drawn at random from {data['train_windows_available']:,}" in md
+    rot = doc["cross_region"]["rotations"][0]
+    assert rot["n_train_windows"] == min(300, rot["n_train_windows_available"])
     for fig in ("fig7_horizon_errors", "fig8_training_time_latency", "fig10_trajectories"):
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000
 

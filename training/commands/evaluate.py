@@ -20,6 +20,8 @@ import torch
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vts evaluate``."""
+    from training.evaluation.pipeline import MAX_BASELINE_FIT_WINDOWS
+
     parser.add_argument("--data", type=Path, default=Path("var/dataset"), help="prepared dataset")
     parser.add_argument(
         "--model", type=Path, default=Path("models/cnn_ppo_actor.onnx"), help="ONNX actor"
@@ -50,8 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-train-windows",
         type=int,
-        default=None,
-        help="cap on training windows (smoke runs only)",
+        default=MAX_BASELINE_FIT_WINDOWS,
+        help="fit the baselines on at most this many training windows, drawn at random "
+        f"(default {MAX_BASELINE_FIT_WINDOWS:,}; 0: all)",
     )
     parser.add_argument(
         "--max-epochs", type=int, default=300, help="epoch cap of the neural baselines"
@@ -81,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         cross_region=not args.no_cross_region,
         cross_budget_s=args.cross_budget_s,
         replay=not args.no_replay,
-        max_train_windows=args.max_train_windows,
+        max_train_windows=args.max_train_windows or None,
         max_epochs=args.max_epochs,
         supervised_epochs=args.supervised_epochs,
         command="vts evaluate " + shlex.join(sys.argv[2:] if len(sys.argv) > 2 else []),

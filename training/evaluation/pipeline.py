@@ -57,6 +57,13 @@ from training.model.networks import NetworkConfig, load_actor
 from training.model.supervised import SupervisedConfig
 from training.provenance import code_revision
 
+#: Default cap of the training windows the baselines are fitted on: a centre's season of
+#: reports gives hundreds of thousands (410,270 in reports/bench-retrain-scale.md), on which the
+#: prior gate alone took over 7 minutes and the supervised CNN far longer; the full preset
+#: trains the CNN-PPO on at most 6,000, so the baselines still see more. The bundled set's
+#: 6,543 are all kept.
+MAX_BASELINE_FIT_WINDOWS = 20_000
+
 MODEL_NAME = "CNN-PPO"
 #: The replay's row for what the API itself answers (CNN-PPO or its fallback) under the
 #: deployed window rules.
@@ -96,8 +103,9 @@ class EvaluationConfig:
     """Budget of each neural fit in the cross-region rotation (s)."""
     replay: bool = True
     """Run the judged replay protocol on the raw test-voyage reports."""
-    max_train_windows: int | None = None
-    """Cap on training windows (smoke runs only; None in a real evaluation)."""
+    max_train_windows: int | None = MAX_BASELINE_FIT_WINDOWS
+    """At most this many training windows for the baselines' fits (and the rotation's), drawn
+    at random (seed 0) before any sample is built; None: all of them."""
     max_epochs: int = 300
     """Epoch cap of the neural baselines (smoke runs lower it); early stopping and the budget
     end the fits before it except for slow learners (the GCN was still improving at 100)."""
@@ -123,15 +131,22 @@ def load_train_log(run: Path | None, out: Path) -> tuple[dict[str, Any], Path | 
     return {}, None
 
 
-def training_windows(dataset: Dataset, offsets_min: Sequence[int], cap: int | None) -> Windows:
-    """Train-split windows at each start offset (the run's augmentation), optionally capped."""
+def cap_windows(windows: Windows, cap: int | None) -> Windows:
+    """At most ``cap`` of ``windows``, drawn at random (seed 0) and kept in their order."""
+    if cap is None or len(windows) <= cap:
+        return windows
+    return windows.subset(np.sort(np.random.default_rng(0).choice(len(windows), cap, False)))
+
+
+def training_windows(
+    dataset: Dataset, offsets_min: Sequence[int], cap: int | None
+) -> tuple[Windows, int]:
+    """Train-split windows at each start offset (the run's augmentation), capped
+    (:func:`cap_windows`), and how many there were before the cap."""
     points = dataset.points.filter(pl.col("split") == "train")
     parts = [make_windows(points, offset_min=int(o)) for o in offsets_min if int(o) != 0]
     windows = Windows.concat([dataset.train, *parts])
-    if cap is not None and len(windows) > cap:
-        keep = np.sort(np.random.default_rng(0).choice(len(windows), cap, replace=False))
-        windows = windows.subset(keep)
-    return windows
+    return cap_windows(windows, cap), len(windows)
 
 
 #: Modules every baseline's fit and forecast goes through.
@@ -279,9 +294,8 @@ def cross_region(
         train_pts = dataset.points.filter(pl.col("source") != held_out)
         test_pts = dataset.points.filter(pl.col("source") == held_out)
         train = Windows.concat([make_windows(train_pts, offset_min=int(o)) for o in offsets_min])
-        if cfg.max_train_windows is not None and len(train) > cfg.max_train_windows:
-            keep = np.random.default_rng(0).choice(len(train), cfg.max_train_windows, False)
-            train = train.subset(np.sort(keep))
+        available = len(train)
+        train = cap_windows(train, cfg.max_train_windows)
         samples = SampleSet.from_windows(
             f"cross:{held_out}", make_windows(test_pts), 4, dataset.points
         )
@@ -309,6 +323,7 @@ def cross_region(
             "test_source": held_out,
             "train_sources": [s for s in sources if s != held_out],
             "n_train_windows": len(train),
+            "n_train_windows_available": available,
             "n_test_samples": len(samples),
             "n_test_voyages": len(np.unique(samples.groups)),
             "table": table(runs, samples),
@@ -390,7 +405,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     feature_config = policy.feature_config
     train_log, train_log_path = load_train_log(cfg.run, cfg.out)
     offsets = train_log.get("dataset", {}).get("offsets_min") or [0]
-    train = training_windows(dataset, offsets, cfg.max_train_windows)
+    train, train_available = training_windows(dataset, offsets, cfg.max_train_windows)
     cache = FitCache(cfg.cache)
     _log(
         f"model {cfg.model} ({policy.version}); train windows {len(train)} (offsets {offsets}); "
@@ -485,6 +500,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
             "root": str(cfg.data),
             "manifest_sha256": sha256_file(cfg.data / "manifest.json"),
             "train_windows": len(train),
+            "train_windows_available": train_available,
             "train_offsets_min": offsets,
             "test_windows": len(dataset.test),
             "test_voyages": len(np.unique(dataset.test.voyage_idx)),

@@ -15,6 +15,14 @@ MODEL = "CNN-PPO"
 KINEMATIC = ("stay-put", "constant velocity", "dead reckoning", "dead reckoning (current velocity)")
 
 
+def _capped(dataset: Mapping[str, Any]) -> str:
+    """ ", drawn at random from N (the cap)" where the baselines' fit windows were capped."""
+    available = dataset.get("train_windows_available")
+    if available is None or available <= dataset["train_windows"]:
+        return ""
+    return f"; drawn at random from {available:,}, `--max-train-windows`"
+
+
 def _f(value: Any, digits: int = 2) -> str:
     if value is None:
         return "n/a"
@@ -163,7 +171,9 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         f"`{doc['dataset']['manifest_sha256'][:16]}...`), {doc['dataset']['test_windows']} test "
         f"windows from {doc['dataset']['test_voyages']} test voyages; baselines fitted on "
         f"{doc['dataset']['train_windows']} training windows (train split, start offsets "
-        f"{doc['dataset']['train_offsets_min']} min, the CNN-PPO run's)",
+        f"{doc['dataset']['train_offsets_min']} min, the CNN-PPO run's"
+        + _capped(doc["dataset"])
+        + ")",
         "- The model was trained on this dataset: "
         + {True: "yes", False: "**NO**", None: "unknown"}[doc["dataset"].get("matches_model")]
         + " (the sidecar's dataset manifest hash against this dataset's manifest.json)",
