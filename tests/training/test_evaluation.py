@@ -225,6 +225,48 @@ def test_vts_evaluate_smoke_writes_the_report(tiny_dataset: Path, tmp_path: Path
         assert (out / "figures" / f"{fig}.png").stat().st_size > 1000
 
 
+def test_vts_evaluate_fits_and_scores_on_the_sides_of_the_runs_time_split(
+    tiny_dataset: Path,
+) -> None:
+    """A run trained with ``--split time`` is evaluated on the same split: test windows and
+    judged forecasts from origins after the cut only, the baselines fitted on windows that end
+    before it, the split read from the run's log (no training data on the scored side)."""
+    from training.data.dataset import ORIGIN, load_dataset, split_windows
+    from training.evaluation.pipeline import evaluation_windows, replay_voyages, run_split
+    from training.evaluation.replay import replay_samples
+
+    ds = load_dataset(tiny_dataset)
+    kind, holdout = run_split({"split": {"kind": "time", "cut_s": 1.0}})
+    assert (kind, holdout) == ("time", None)
+    train, test, info = evaluation_windows(ds, [0, 30], 500, kind, holdout)
+    cut = info["cut_s"]
+    assert info["kind"] == "time" and info["train_windows_available"] > len(train) == 500
+    assert (test.t_s[:, ORIGIN] >= cut).all()
+    assert (train.t_s[:, ORIGIN] + 3600 * train.n_future < cut).all()
+    # the very split vts train draws (one definition)
+    _, train_test, train_info = split_windows(ds, (0, 30), "time")
+    assert train_info["cut_s"] == cut and np.array_equal(train_test.t_s, test.t_s)
+    voyages = replay_voyages(ds.voyages, info)
+    assert (voyages.get_column("end_s") >= cut).all()
+    assert set(voyages.get_column("split").to_list()) == {"test"}
+    files = {p.stem: p for p in tracktable_paths()}
+    one = voyages.sort("n_points", descending=True).head(2)
+    replay = replay_samples(one, files).after(cut)
+    assert len(replay.samples) == replay.stats.kept_after_cut > 0
+    assert (replay.origin_t_s >= cut).all()
+    # a held-out file: its every voyage replayed, the others' windows fitted
+    kind, holdout = run_split(
+        {"split": {"kind": "voyage"}, "holdout_source": "US_coastal_2020_06_30"}
+    )
+    train, test, info = evaluation_windows(ds, [0], None, kind, holdout)
+    sources = dict(ds.voyages.select("voyage_idx", "source").iter_rows())
+    assert {sources[int(v)] for v in test.voyage_idx} == {"US_coastal_2020_06_30"}
+    assert "US_coastal_2020_06_30" not in {sources[int(v)] for v in train.voyage_idx}
+    held = replay_voyages(ds.voyages, info)
+    assert set(held.get_column("source").to_list()) == {"US_coastal_2020_06_30"}
+    assert held.height == ds.voyages.filter(pl.col("source") == "US_coastal_2020_06_30").height
+
+
 def test_replay_forecasts_only_where_the_cleaned_track_is_continuous_and_drops_jumps() -> None:
     # A vessel steaming north at 10 km/h, one report every 5 min from t = 0 to 20 h, with one
     # GPS jump at 12 h 02 min and no reports from 16 h to 18 h.

@@ -1021,31 +1021,9 @@ def _gated_windows(
     test = origins in the last 20 % of the time span (1 h stride, as judged), train = windows
     that end before the cut. Validation voyages are carved out of the train windows either way.
     """
-    import polars as pl
+    from training.data.dataset import split_windows
 
-    from training.data.dataset import make_windows, time_split_windows
-    from training.model.augment import offset_windows
-
-    info: dict[str, Any] = {"kind": split}
-    if split == "time":
-        assert holdout_source is None, "--split time and --holdout-source exclude each other"
-        every = offset_windows(ds.points, preset.offsets_min)
-        hourly = make_windows(ds.points)
-        train_mask, _, cut = time_split_windows(every)
-        test_mask = hourly.t_s[:, ORIGIN] >= cut  # the same cut, judged on the 1 h stride
-        train, test = every.subset(train_mask), hourly.subset(test_mask)
-        info["cut_s"] = cut
-    elif holdout_source is not None:
-        sources = set(ds.points.get_column("source").unique().to_list())
-        assert holdout_source in sources, f"unknown source {holdout_source!r}; have {sources}"
-        info["holdout_source"] = holdout_source
-        train = offset_windows(
-            ds.points.filter(pl.col("source") != holdout_source), preset.offsets_min
-        )
-        test = make_windows(ds.points.filter(pl.col("source") == holdout_source))
-    else:
-        train = offset_windows(ds.points.filter(pl.col("split") == "train"), preset.offsets_min)
-        test = ds.test
+    train, test, info = split_windows(ds, preset.offsets_min, split, holdout_source)
     strata = validation_strata(train, ds.voyages, preset)
     if strata is not None:
         info["stratified_validation"] = sorted(set(strata.tolist()))

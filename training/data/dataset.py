@@ -261,3 +261,56 @@ def time_split_windows(
     end = windows.t_s[:, ORIGIN] + STEP_S * windows.n_future
     train = end < cut
     return train, test, cut
+
+
+#: Split kinds of a run (``vts train --split``): the dataset's voyage split, or a time split.
+SPLIT_KINDS: Final = ("voyage", "time")
+
+
+def windows_at_offsets(points: pl.DataFrame, offsets_min: list[int] | tuple[int, ...]) -> Windows:
+    """Windows of ``points`` on hourly grids starting ``offsets_min`` minutes after each voyage
+    (the training stride's augmentation), in the order of the offsets."""
+    return Windows.concat([make_windows(points, offset_min=int(o)) for o in offsets_min])
+
+
+def split_windows(
+    ds: Dataset,
+    offsets_min: list[int] | tuple[int, ...],
+    split: str = "voyage",
+    holdout_source: str | None = None,
+) -> tuple[Windows, Windows, dict[str, Any]]:
+    """``(train, test, description)``: the one definition of a run's split, shared by ``vts
+    train`` and ``vts evaluate`` so the baselines are fitted and everything is scored on the
+    same sides of it.
+
+    ``split="voyage"``: the dataset's split column (or ``holdout_source``'s file as the test
+    set), train windows at every start offset. ``split="time"``: every voyage's windows; test =
+    origins in the last 20 % of the time span (1 h stride, as judged), train = windows that end
+    before the cut (:func:`time_split_windows`); the description carries ``cut_s``.
+    """
+    if split not in SPLIT_KINDS:
+        raise ValueError(f"unknown split {split!r}; expected one of {SPLIT_KINDS}")
+    info: dict[str, Any] = {"kind": split}
+    if split == "time":
+        if holdout_source is not None:
+            raise ValueError("a time split and a held-out source exclude each other")
+        every = windows_at_offsets(ds.points, offsets_min)
+        hourly = make_windows(ds.points)
+        train_mask, _, cut = time_split_windows(every)
+        test_mask = hourly.t_s[:, ORIGIN] >= cut  # the same cut, judged on the 1 h stride
+        info["cut_s"] = cut
+        return every.subset(train_mask), hourly.subset(test_mask), info
+    if holdout_source is not None:
+        sources = set(ds.points.get_column("source").unique().to_list())
+        if holdout_source not in sources:
+            raise ValueError(f"unknown source {holdout_source!r}; the dataset has {sources}")
+        info["holdout_source"] = holdout_source
+        train = windows_at_offsets(
+            ds.points.filter(pl.col("source") != holdout_source), offsets_min
+        )
+        return train, make_windows(ds.points.filter(pl.col("source") == holdout_source)), info
+    return (
+        windows_at_offsets(ds.points.filter(pl.col("split") == "train"), offsets_min),
+        ds.test,
+        info,
+    )

@@ -3,14 +3,18 @@ cross-region rotation, the training log's curves, then the JSON, Markdown and fi
 
 Sample sets (each identical for every method):
 
-- ``test``: test windows with all four future hours (the 1-4 h tables, paper Fig. 7);
+- ``test``: the split's test windows with all four future hours (the 1-4 h tables, paper
+  Fig. 7);
 - ``test_1h``: every test window with its next hour (paper Table 1, 1 h only);
 - ``replay``: the DESIGN's judged protocol on the raw reports of the test voyages
   (:mod:`training.evaluation.replay`);
 - ``cross:<source>``: windows of one tracktable file, every method fitted on the other two.
 
-Baselines are fitted on the training windows the CNN-PPO run used (the train split, at the
-run's start offsets within the hour), never on test windows.
+The split is the run's (its ``train_log.json``; :func:`training.data.dataset.split_windows`, the
+one ``vts train`` draws): the dataset's test voyages, a held-out file, or a time split (test =
+origins after the cut, the replay's forecasts too). Baselines are fitted on that split's training
+windows at the run's start offsets within the hour (at most ``--max-train-windows``, drawn at
+random), never on test windows.
 """
 
 from __future__ import annotations
@@ -37,7 +41,14 @@ from training.baselines import (
 )
 from training.baselines.prior_gate import DeadReckoningFixes, PriorGate, PriorGateConfig
 from training.baselines.supervised_cnn import SupervisedCNN
-from training.data.dataset import Dataset, Windows, load_dataset, make_windows
+from training.data.dataset import (
+    Dataset,
+    Windows,
+    load_dataset,
+    make_windows,
+    split_windows,
+    windows_at_offsets,
+)
 from training.data.readers import tracktable_paths
 from training.evaluation.comparison import (
     PAPER_KM,
@@ -138,15 +149,44 @@ def cap_windows(windows: Windows, cap: int | None) -> Windows:
     return windows.subset(np.sort(np.random.default_rng(0).choice(len(windows), cap, False)))
 
 
-def training_windows(
-    dataset: Dataset, offsets_min: Sequence[int], cap: int | None
-) -> tuple[Windows, int]:
-    """Train-split windows at each start offset (the run's augmentation), capped
-    (:func:`cap_windows`), and how many there were before the cap."""
-    points = dataset.points.filter(pl.col("split") == "train")
-    parts = [make_windows(points, offset_min=int(o)) for o in offsets_min if int(o) != 0]
-    windows = Windows.concat([dataset.train, *parts])
-    return cap_windows(windows, cap), len(windows)
+def run_split(train_log: dict[str, Any]) -> tuple[str, str | None]:
+    """The split kind and held-out source a run was trained with (its ``train_log.json``;
+    ``("voyage", None)`` without one): ``vts evaluate`` fits and scores on the same sides."""
+    split = train_log.get("split")
+    split = split if isinstance(split, dict) else {}
+    holdout = split.get("holdout_source") or train_log.get("holdout_source")
+    return str(split.get("kind") or "voyage"), None if holdout is None else str(holdout)
+
+
+def evaluation_windows(
+    dataset: Dataset,
+    offsets_min: Sequence[int],
+    cap: int | None,
+    split: str = "voyage",
+    holdout_source: str | None = None,
+) -> tuple[Windows, Windows, dict[str, Any]]:
+    """``(train, test, description)`` of the run's split (:func:`split_windows`, the one
+    ``vts train`` used): the baselines' fit windows at each start offset, capped
+    (:func:`cap_windows`; the description's ``train_windows_available`` is the count before),
+    and the test windows."""
+    train, test, info = split_windows(
+        dataset, tuple(int(o) for o in offsets_min), split, holdout_source
+    )
+    info["train_windows_available"] = len(train)
+    return cap_windows(train, cap), test, info
+
+
+def replay_voyages(voyages: pl.DataFrame, info: dict[str, Any]) -> pl.DataFrame:
+    """The voyages the judged replay replays for a split (marked ``split="test"``): the test
+    split's; a held-out source's every voyage; for a time split every voyage that runs past
+    the cut (only the forecasts from origins after it are kept, :meth:`Replay.after`)."""
+    if info.get("holdout_source") is not None:
+        chosen = pl.col("source") == info["holdout_source"]
+    elif info.get("cut_s") is not None:
+        chosen = pl.col("end_s") >= info["cut_s"]
+    else:
+        return voyages
+    return voyages.filter(chosen).with_columns(split=pl.lit("test"))
 
 
 #: Modules every baseline's fit and forecast goes through.
@@ -293,7 +333,7 @@ def cross_region(
     for held_out in sources:
         train_pts = dataset.points.filter(pl.col("source") != held_out)
         test_pts = dataset.points.filter(pl.col("source") == held_out)
-        train = Windows.concat([make_windows(train_pts, offset_min=int(o)) for o in offsets_min])
+        train = windows_at_offsets(train_pts, tuple(int(o) for o in offsets_min))
         available = len(train)
         train = cap_windows(train, cfg.max_train_windows)
         samples = SampleSet.from_windows(
@@ -405,22 +445,29 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     feature_config = policy.feature_config
     train_log, train_log_path = load_train_log(cfg.run, cfg.out)
     offsets = train_log.get("dataset", {}).get("offsets_min") or [0]
-    train, train_available = training_windows(dataset, offsets, cfg.max_train_windows)
+    split, holdout = run_split(train_log)
+    train, test, split_info = evaluation_windows(
+        dataset, offsets, cfg.max_train_windows, split, holdout
+    )
     cache = FitCache(cfg.cache)
     _log(
-        f"model {cfg.model} ({policy.version}); train windows {len(train)} (offsets {offsets}); "
-        f"test windows {len(dataset.test)}"
+        f"model {cfg.model} ({policy.version}); split {split_info}; train windows {len(train)} "
+        f"(offsets {offsets}); test windows {len(test)}"
     )
 
     sets = [
-        SampleSet.from_windows("test", dataset.test, 4, dataset.points),
-        SampleSet.from_windows("test_1h", dataset.test, 1, dataset.points),
+        SampleSet.from_windows("test", test, 4, dataset.points),
+        SampleSet.from_windows("test_1h", test, 1, dataset.points),
     ]
     train_samples = SampleSet.from_windows("train", train, 4, dataset.points)
     replay_stats: dict[str, Any] = {}
     replay = None
     if cfg.replay:
-        replay = replay_samples(dataset.voyages, _source_files(), api_policy=policy)
+        replay = replay_samples(
+            replay_voyages(dataset.voyages, split_info), _source_files(), api_policy=policy
+        )
+        if split_info.get("cut_s") is not None:
+            replay = replay.after(float(split_info["cut_s"]))
         replay_stats = replay.stats.to_dict()
         _log(
             f"replay: {len(replay.samples)} samples from {replay.stats.voyages_with_samples} "
@@ -499,12 +546,13 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
         "dataset": {
             "root": str(cfg.data),
             "manifest_sha256": sha256_file(cfg.data / "manifest.json"),
+            "split": split_info,
             "train_windows": len(train),
-            "train_windows_available": train_available,
+            "train_windows_available": split_info["train_windows_available"],
             "train_offsets_min": offsets,
-            "test_windows": len(dataset.test),
-            "test_voyages": len(np.unique(dataset.test.voyage_idx)),
-            "has_sog_cog": bool(np.isfinite(dataset.test.sog_kn).any()),
+            "test_windows": len(test),
+            "test_voyages": len(np.unique(test.voyage_idx)),
+            "has_sog_cog": bool(np.isfinite(test.sog_kn).any()),
             "matches_model": None
             if policy.card.dataset_manifest_hash is None
             else policy.card.dataset_manifest_hash == sha256_file(cfg.data / "manifest.json"),

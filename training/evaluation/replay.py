@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,6 +62,8 @@ class ReplayStats:
     needs 10)."""
     api_methods: dict[str, int] = field(default_factory=dict)
     """What the API answered with (``cnn-ppo`` or a fallback), by method."""
+    kept_after_cut: int | None = None
+    """A time split's forecasts at or after its cut (:meth:`Replay.after`); None: no cut."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -252,6 +255,25 @@ class Replay:
     tracks: list[Track] | None = None
     """``[R]`` the stored window at each origin (``keep_tracks``), to re-forecast with any
     serving policy through :func:`service.forecasting.forecast_tracks`."""
+
+    def after(self, cut_s: float) -> Replay:
+        """Only the forecasts whose origin is at or after ``cut_s`` (a time split's test part);
+        ``stats.api_methods`` counts those, ``stats.kept_after_cut`` says how many."""
+        idx = np.flatnonzero(self.origin_t_s >= cut_s)
+        methods = None if self.api_methods is None else [self.api_methods[i] for i in idx]
+        stats = ReplayStats(**self.stats.to_dict())
+        if methods is not None:
+            stats.api_methods = dict(Counter(methods))
+        stats.kept_after_cut = len(idx)
+        return Replay(
+            samples=self.samples.subset(idx),
+            stats=stats,
+            origin_t_s=self.origin_t_s[idx],
+            api_lat=None if self.api_lat is None else self.api_lat[idx],
+            api_lon=None if self.api_lon is None else self.api_lon[idx],
+            api_methods=methods,
+            tracks=None if self.tracks is None else [self.tracks[i] for i in idx],
+        )
 
 
 def voyage_reports(

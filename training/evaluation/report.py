@@ -7,12 +7,27 @@ which is a minimum over rows the JSON holds.
 
 from __future__ import annotations
 
+import datetime as dt
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 MODEL = "CNN-PPO"
 KINEMATIC = ("stay-put", "constant velocity", "dead reckoning", "dead reckoning (current velocity)")
+
+
+def _split_words(dataset: Mapping[str, Any]) -> str:
+    """The run's split in words (``vts train --split``, as ``vts evaluate`` applied it)."""
+    split = dataset.get("split") or {}
+    if split.get("kind") == "time":
+        cut = dt.datetime.fromtimestamp(float(split["cut_s"]), dt.UTC)
+        return (
+            f"the run's time split: origins from {cut:%Y-%m-%d %H:%M} UTC on, the baselines "
+            "fitted on windows that end before it"
+        )
+    if split.get("holdout_source"):
+        return f"the run's held-out file {split['holdout_source']}"
+    return "the dataset's test voyages"
 
 
 def _capped(dataset: Mapping[str, Any]) -> str:
@@ -169,7 +184,8 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         f"`{model['feature_config']}`",
         f"- Dataset: `{doc['dataset']['root']}` (manifest sha256 "
         f"`{doc['dataset']['manifest_sha256'][:16]}...`), {doc['dataset']['test_windows']} test "
-        f"windows from {doc['dataset']['test_voyages']} test voyages; baselines fitted on "
+        f"windows from {doc['dataset']['test_voyages']} voyages ({_split_words(doc['dataset'])}); "
+        "baselines fitted on "
         f"{doc['dataset']['train_windows']} training windows (train split, start offsets "
         f"{doc['dataset']['train_offsets_min']} min, the CNN-PPO run's"
         + _capped(doc["dataset"])

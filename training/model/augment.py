@@ -127,10 +127,9 @@ def random_augment(
 
 def offset_windows(points: pl.DataFrame, offsets_min: Sequence[int]) -> Windows:
     """Windows of ``points`` on hourly grids starting ``offsets_min`` minutes after each voyage."""
-    from training.data.dataset import make_windows
+    from training.data.dataset import windows_at_offsets
 
-    parts = [make_windows(points, offset_min=int(o)) for o in offsets_min]
-    return concat_windows(parts)
+    return windows_at_offsets(points, tuple(offsets_min))
 
 
 def concat_windows(parts: Sequence[Windows]) -> Windows:
