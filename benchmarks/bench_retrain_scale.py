@@ -10,6 +10,10 @@ the MarineCadastre column layout without SOG/COG (tracktable has none). The defa
 6 fleets of the week's 140 vessels at 3-minute reports, give about 840 vessels over four months,
 the order of the coast set of issue 8 (about 800 vessels, four months, 3-minute reports).
 
+It measures time and memory, not accuracy: the weeks are copies of one another, so the test
+weeks repeat the training weeks and a network that memorises tracks scores far better than it
+could on a real season.
+
 Every command runs in a fresh process through a wrapper that reports its peak resident memory
 (``ru_maxrss`` of the children it waited for: the largest single process, not a sum) and wall
 time; the training log's own stage times and window counts are quoted beside them. Prints and
@@ -288,6 +292,14 @@ def render(r: dict[str, Any]) -> str:
             f"windows) {log['retraining_vs_shipped_generic']}; kept_init {log['kept_init']}.",
             "",
         ]
+    lines += [
+        "**Time and memory only, not accuracy.** The season is one real week repeated, so its "
+        "test weeks are copies of its training weeks: a network that memorises tracks (the "
+        "evaluation's BP) scores far better here than it would on a real season, and the "
+        "accuracy tables of this run's `vts evaluate` say nothing about any method. Accuracy "
+        "of retraining is measured on real splits (README, Results).",
+        "",
+    ]
     ev = r.get("evaluation") or {}
     if ev:
         fits = ", ".join(

@@ -186,8 +186,8 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         f"`{doc['dataset']['manifest_sha256'][:16]}...`), {doc['dataset']['test_windows']} test "
         f"windows from {doc['dataset']['test_voyages']} voyages ({_split_words(doc['dataset'])}); "
         "baselines fitted on "
-        f"{doc['dataset']['train_windows']} training windows (train split, start offsets "
-        f"{doc['dataset']['train_offsets_min']} min, the CNN-PPO run's"
+        f"{doc['dataset']['train_windows']} training windows (the split's training side, "
+        f"start offsets {doc['dataset']['train_offsets_min']} min, the CNN-PPO run's"
         + _capped(doc["dataset"])
         + ")",
         "- The model was trained on this dataset: "
