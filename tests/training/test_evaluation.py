@@ -267,6 +267,74 @@ def test_vts_evaluate_fits_and_scores_on_the_sides_of_the_runs_time_split(
     assert held.height == ds.voyages.filter(pl.col("source") == "US_coastal_2020_06_30").height
 
 
+def test_vts_evaluate_replays_a_csv_datasets_own_raw_files(tmp_path: Path) -> None:
+    """A centre's own CSV (here the Virginia Beach tracktable file written as CSV, real
+    positions): ``vts evaluate --raw`` replays its raw reports through the API's forecasting, read
+    and cleaned as ``vts prepare`` did; a file the dataset was not made from is refused."""
+    from training.data.readers import read_traj
+
+    (vb,) = [p for p in tracktable_paths() if p.name.startswith("VirginiaBeach")]
+    csv = tmp_path / "vb.csv"
+    read_traj(vb).select(
+        pl.col("mmsi").alias("MMSI"),
+        pl.from_epoch("t_s", time_unit="s").dt.strftime("%Y-%m-%dT%H:%M:%S").alias("time"),
+        pl.col("lat").alias("LAT"),
+        pl.col("lon").alias("LON"),
+    ).write_csv(csv)
+    ds = tmp_path / "ds"
+    columns = "mmsi=MMSI,timestamp=time,lat=LAT,lon=LON"
+    vts = [sys.executable, "-c", "from service.cli import main; raise SystemExit(main())"]
+    prep = [*vts, "prepare", "--source", "csv", "--input", str(csv), "--out", str(ds)]
+    proc = subprocess.run(
+        [*prep, "--columns", columns, "--quiet"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    model = tmp_path / "actor.onnx"
+    build_actor(model, FeatureConfig(grid_n=8), scale_km=2.0)
+    out = tmp_path / "reports"
+    cmd = [
+        *vts,
+        "evaluate",
+        "--data",
+        str(ds),
+        "--model",
+        str(model),
+        "--run",
+        str(tmp_path / "x"),
+        "--out",
+        str(out),
+        "--no-cache",
+        "--threads",
+        "1",
+        "--max-train-windows",
+        "200",
+        "--max-epochs",
+        "1",
+        "--supervised-epochs",
+        "1",
+        "--neural-budget-s",
+        "1",
+        "--no-cross-region",
+    ]
+    proc = subprocess.run(
+        [*cmd, "--raw", str(csv)], cwd=REPO, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:] + proc.stdout[-3000:]
+    doc = json.loads((out / "evaluation.json").read_text())
+    assert doc["sample_sets"]["replay"]["n"] > 0
+    assert doc["replay_stats"]["raw_reports"] > 0
+    other = tmp_path / "other.csv"
+    other.write_text(csv.read_text()[:-200])
+    proc = subprocess.run(
+        [*cmd, "--raw", str(other)], cwd=REPO, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 2 and "not one of the files" in proc.stderr
+
+
 def test_replay_forecasts_only_where_the_cleaned_track_is_continuous_and_drops_jumps() -> None:
     # A vessel steaming north at 10 km/h, one report every 5 min from t = 0 to 20 h, with one
     # GPS jump at 12 h 02 min and no reports from 16 h to 18 h.

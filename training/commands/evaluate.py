@@ -50,6 +50,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-cross-region", action="store_true", help="skip the rotation")
     parser.add_argument("--no-replay", action="store_true", help="skip the judged replay")
     parser.add_argument(
+        "--raw",
+        type=Path,
+        nargs="+",
+        default=(),
+        metavar="PATH",
+        help="the raw files the dataset was prepared from, for the judged replay of a dataset "
+        "not made from the bundled tracktable files (checked by sha256 against its manifest)",
+    )
+    parser.add_argument(
         "--max-train-windows",
         type=int,
         default=MAX_BASELINE_FIT_WINDOWS,
@@ -84,6 +93,7 @@ def run(args: argparse.Namespace) -> int:
         cross_region=not args.no_cross_region,
         cross_budget_s=args.cross_budget_s,
         replay=not args.no_replay,
+        raw=tuple(args.raw),
         max_train_windows=args.max_train_windows or None,
         max_epochs=args.max_epochs,
         supervised_epochs=args.supervised_epochs,

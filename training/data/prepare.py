@@ -32,7 +32,7 @@ import polars as pl
 
 from service.core.ais import HISTORY_STEPS, MAX_HORIZON_H, STEP_S, VOYAGE_GAP_S
 from service.core.model_card import sha256_file
-from training.data.cleaning import DROP_REASONS, CleaningConfig, Fixes, clean
+from training.data.cleaning import DROP_REASONS, BBox, CleaningConfig, Fixes, clean
 from training.data.dataset import (
     MANIFEST,
     POINTS,
@@ -122,6 +122,32 @@ class FileStats:
     points: int
     read_s: float
     process_s: float
+
+
+def source_name(path: Path) -> str:
+    """The source a dataset names an input file by: its name up to the first dot."""
+    return Path(path).name.split(".")[0]
+
+
+def manifest_reading(
+    manifest: dict[str, Any],
+) -> tuple[Callable[[Path], pl.DataFrame], CleaningConfig]:
+    """How ``vts prepare`` read and cleaned a dataset's inputs, from its manifest: a reader of
+    one raw file and the cleaning rules, so the raw reports can be replayed as they were read."""
+    conf = manifest.get("configuration") or {}
+    kind = conf.get("source") or "tracktable"
+    columns = conf.get("column_map")
+    column_map = None if columns is None else ColumnMap(**columns)
+    rules = dict(conf.get("cleaning") or {})
+    if rules.get("vessel_types") is not None:
+        rules["vessel_types"] = tuple(rules["vessel_types"])
+    if rules.get("bbox") is not None:
+        rules["bbox"] = BBox(*rules["bbox"])
+
+    def read(path: Path) -> pl.DataFrame:
+        return read_file(kind, path, column_map)
+
+    return read, CleaningConfig(**rules)
 
 
 def t_file_end_s(raw: pl.DataFrame) -> int:
@@ -220,7 +246,7 @@ def _build(
     rows_total = 0
     n_points = 0
     digest = hashlib.sha256()
-    sources = [Path(p).name.split(".")[0] for p in config.inputs]
+    sources = [source_name(p) for p in config.inputs]
     carry: pl.DataFrame | None = None
     carry_source = np.zeros(0, np.int32)
     for i, path in enumerate(config.inputs, start=1):

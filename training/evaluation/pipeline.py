@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -32,6 +32,7 @@ import polars as pl
 from service.core.features import FeatureConfig
 from service.core.geodesy import haversine_km
 from service.core.model_card import sha256_file
+from service.errors import DataFormatError
 from service.predictor import OnnxPolicy
 from training.baselines import (
     NeuralForecaster,
@@ -41,6 +42,7 @@ from training.baselines import (
 )
 from training.baselines.prior_gate import DeadReckoningFixes, PriorGate, PriorGateConfig
 from training.baselines.supervised_cnn import SupervisedCNN
+from training.data.cleaning import CleaningConfig
 from training.data.dataset import (
     Dataset,
     Windows,
@@ -49,7 +51,8 @@ from training.data.dataset import (
     split_windows,
     windows_at_offsets,
 )
-from training.data.readers import tracktable_paths
+from training.data.prepare import manifest_reading
+from training.data.readers import read_traj, tracktable_paths
 from training.evaluation.comparison import (
     PAPER_KM,
     PUBLISHED_DEAD_RECKONING_KM_1H,
@@ -114,6 +117,8 @@ class EvaluationConfig:
     """Budget of each neural fit in the cross-region rotation (s)."""
     replay: bool = True
     """Run the judged replay protocol on the raw test-voyage reports."""
+    raw: tuple[Path, ...] = ()
+    """The dataset's raw input files for the replay (the bundled tracktable files when empty)."""
     max_train_windows: int | None = MAX_BASELINE_FIT_WINDOWS
     """At most this many training windows for the baselines' fits (and the rotation's), drawn
     at random (seed 0) before any sample is built; None: all of them."""
@@ -311,8 +316,29 @@ def _specs(
     return specs
 
 
-def _source_files() -> dict[str, Path]:
-    return {p.stem: p for p in tracktable_paths()}
+def replay_sources(
+    dataset: Dataset, raw: Sequence[Path] = ()
+) -> tuple[dict[str, Path], Callable[[Path], pl.DataFrame], CleaningConfig | None]:
+    """``(files, read, cleaning)`` of the judged replay: the bundled tracktable files by default;
+    with ``raw`` (``vts evaluate --raw``) the dataset's own input files, each found among the
+    manifest's inputs by its sha256 (DataFormatError for a file the dataset was not prepared
+    from), read and cleaned as ``vts prepare`` did."""
+    if not raw:
+        return {p.stem: p for p in tracktable_paths()}, read_traj, None
+    by_digest = {i["sha256"]: i["source"] for i in dataset.manifest.get("inputs", [])}
+    files: dict[str, Path] = {}
+    for path in raw:
+        if not Path(path).is_file():
+            raise DataFormatError(f"--raw {path}: no such file")
+        source = by_digest.get(sha256_file(Path(path)))
+        if source is None:
+            raise DataFormatError(
+                f"--raw {path}: not one of the files {dataset.root} was prepared from (its "
+                "sha256 is not among the manifest's inputs)"
+            )
+        files[source] = Path(path)
+    read, cleaning = manifest_reading(dataset.manifest)
+    return files, read, cleaning
 
 
 def cross_region(
@@ -463,8 +489,13 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     replay_stats: dict[str, Any] = {}
     replay = None
     if cfg.replay:
+        files, read, cleaning = replay_sources(dataset, cfg.raw)
         replay = replay_samples(
-            replay_voyages(dataset.voyages, split_info), _source_files(), api_policy=policy
+            replay_voyages(dataset.voyages, split_info),
+            files,
+            api_policy=policy,
+            read=read,
+            cleaning=cleaning,
         )
         if split_info.get("cut_s") is not None:
             replay = replay.after(float(split_info["cut_s"]))

@@ -18,7 +18,7 @@ from __future__ import annotations
 import asyncio
 import time
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +34,7 @@ from service.forecasting import ServingPolicy, forecast_tracks
 from service.report_validation import Fix
 from service.resources import window_policy
 from service.window_store import InProcessWindowStore, Track, WindowPolicy
-from training.data.cleaning import clean
+from training.data.cleaning import CleaningConfig, clean
 from training.data.readers import read_traj
 from training.evaluation.comparison import SampleSet
 
@@ -277,21 +277,27 @@ class Replay:
 
 
 def voyage_reports(
-    voyages: pl.DataFrame, files: dict[str, Path], *, split: str
+    voyages: pl.DataFrame,
+    files: dict[str, Path],
+    *,
+    split: str,
+    read: Callable[[Path], pl.DataFrame] = read_traj,
+    cleaning: CleaningConfig | None = None,
 ) -> Iterator[tuple[dict[str, Any], pl.DataFrame, np.ndarray, np.ndarray, np.ndarray]]:
     """Per voyage of ``split`` (by voyage index; sources without a file skipped): its row of
     ``voyages``, its raw reports as the file holds them (a minute either side of the voyage's
     span; rows without a position or time dropped) and its cleaned fixes (t_s, lat, lon), the
-    judged replay's truth."""
+    judged replay's truth. ``read`` reads one file (tracktable by default; a dataset's own
+    reader, :func:`training.data.prepare.manifest_reading`) and ``cleaning`` its rules."""
     chosen = voyages.filter(pl.col("split") == split).sort("voyage_idx")
     for source in chosen.get_column("source").unique().sort().to_list():
         if source not in files:
             continue
-        raw_all = read_traj(files[source])
+        raw_all = read(files[source])
         raw_all = raw_all.filter(
             pl.col("lat").is_not_null() & pl.col("lon").is_not_null() & pl.col("t_s").is_not_null()
         ).sort(["mmsi", "t_s"])
-        fixes = clean(raw_all).fixes
+        fixes = clean(raw_all, cleaning).fixes
         for voy in chosen.filter(pl.col("source") == source).iter_rows(named=True):
             mmsi, lo, hi = int(voy["mmsi"]), int(voy["start_s"]), int(voy["end_s"])
             raw = raw_all.filter(
@@ -311,11 +317,14 @@ def replay_samples(
     keep_tracks: bool = False,
     report_interval_s: int = 0,
     emulate_sog: bool = False,
+    read: Callable[[Path], pl.DataFrame] = read_traj,
+    cleaning: CleaningConfig | None = None,
 ) -> Replay:
     """The judged protocol's samples for the voyages of ``split``.
 
     ``voyages`` is the dataset's ``voyages.parquet`` (source, mmsi, start_s, end_s, split);
-    ``files`` maps a source (file stem) to its tracktable file; with ``api_policy`` every sample
+    ``files`` maps a source (file stem) to its raw file, read with ``read`` and cleaned with
+    ``cleaning`` (tracktable and the default rules unless given); with ``api_policy`` every sample
     also carries the answer of the API's forecasting under the deployed window rules (or under
     ``window``, to measure what another window setting costs). ``report_interval_s > 0`` replays
     only the first raw report of every such interval of a voyage (a transponder or a feed that
@@ -327,7 +336,9 @@ def replay_samples(
     stats = ReplayStats()
     rows: list[ReplaySample] = []
     groups: list[int] = []
-    for voy, raw, clean_t, clean_lat, clean_lon in voyage_reports(voyages, files, split=split):
+    for voy, raw, clean_t, clean_lat, clean_lon in voyage_reports(
+        voyages, files, split=split, read=read, cleaning=cleaning
+    ):
         stats.voyages += 1
         if report_interval_s > 0:
             raw = thin_reports(raw, report_interval_s)
