@@ -82,8 +82,13 @@ def main() -> None:
     )
     parser.add_argument(
         "--emulate-sog",
-        action="store_true",
-        help="give every replayed report the SOG/COG of its chord from the previous one",
+        nargs="?",
+        const="chord",
+        default=None,
+        choices=("chord", "track"),
+        help="give every replayed report a SOG/COG: its chord from the previous one (chord, "
+        "the default of the flag) or the cleaned track's central difference over 2 minutes "
+        "(track, closer to a GPS's)",
     )
     args = parser.parse_args()
     policy = OnnxPolicy(args.model, threads=1)
@@ -95,7 +100,7 @@ def main() -> None:
         split=args.split,
         keep_tracks=True,
         report_interval_s=args.report_interval_s,
-        emulate_sog=args.emulate_sog,
+        emulate_sog=args.emulate_sog or False,
     )
     tracks = rep.tracks or []
     s = rep.samples
@@ -149,7 +154,12 @@ def main() -> None:
         )
         + f"({rep.stats.raw_reports})"
         + (
-            "; SOG/COG emulated from the chord to the previous report." if args.emulate_sog else "."
+            {
+                None: ".",
+                "chord": "; SOG/COG emulated from the chord to the previous report.",
+                "track": "; SOG/COG emulated from the cleaned track's central difference over "
+                "2 minutes.",
+            }[args.emulate_sog]
         ),
         "",
         "| method | 1 h | 2 h | 3 h | 4 h |",

@@ -219,6 +219,37 @@ def thin_reports(raw: pl.DataFrame, interval_s: int) -> pl.DataFrame:
     )
 
 
+#: Half the span of :func:`track_velocity`'s central difference (s).
+TRACK_VELOCITY_HALF_S = 60.0
+
+
+def track_velocity(
+    raw: pl.DataFrame,
+    clean_t: np.ndarray,
+    clean_lat: np.ndarray,
+    clean_lon: np.ndarray,
+    half_s: float = TRACK_VELOCITY_HALF_S,
+) -> pl.DataFrame:
+    """``raw`` (one vessel) with ``sog_kn`` / ``cog_deg`` of the cleaned track's central
+    difference over ``t +- half_s``: an instantaneous velocity, as a GPS's Doppler SOG/COG is,
+    not the lagging chord from the previous report (:func:`chord_velocity`). It reads the
+    track ``half_s`` after the report, a minute against the 1-4 h forecast. NaN where that span
+    leaves the cleaned track or implies more than the 30 kn the service accepts."""
+    from service.core.geodesy import bearing_deg, implied_speed_kn
+
+    t = raw.get_column("t_s").to_numpy().astype(np.float64)
+    if t.size == 0 or clean_t.size < 2:
+        return chord_velocity(raw)
+    lat0, lon0 = interp_track(clean_t, clean_lat, clean_lon, t - half_s)
+    lat1, lon1 = interp_track(clean_t, clean_lat, clean_lon, t + half_s)
+    speed = implied_speed_kn(t - half_s, lat0, lon0, t + half_s, lat1, lon1)
+    inside = (t - half_s >= clean_t[0]) & (t + half_s <= clean_t[-1])
+    ok = inside & (speed <= MAX_SOG_KN)
+    sog = np.where(ok, speed, np.nan)
+    cog = np.where(ok, bearing_deg(lat0, lon0, lat1, lon1) % 360.0, np.nan)
+    return raw.with_columns(pl.Series("sog_kn", sog), pl.Series("cog_deg", cog))
+
+
 def chord_velocity(raw: pl.DataFrame) -> pl.DataFrame:
     """``raw`` (one vessel, sorted by time) with ``sog_kn`` / ``cog_deg`` of the chord from the
     previous report (NaN for the first one, a repeated second and a chord over the 30 kn the
@@ -316,7 +347,7 @@ def replay_samples(
     window: WindowPolicy | None = None,
     keep_tracks: bool = False,
     report_interval_s: int = 0,
-    emulate_sog: bool = False,
+    emulate_sog: bool | str = False,
     read: Callable[[Path], pl.DataFrame] = read_traj,
     cleaning: CleaningConfig | None = None,
 ) -> Replay:
@@ -330,8 +361,10 @@ def replay_samples(
     only the first raw report of every such interval of a voyage (a transponder or a feed that
     reports less often, e.g. 720 s for 12-minute positions); continuity and truth still come from
     the full cleaned track. ``emulate_sog`` gives every replayed report a SOG/COG (tracktable
-    has none): the chord from the vessel's previous replayed report, as a class A transponder's
-    reported velocity stands in for the fixes' in the service (a proxy: a GPS's SOG is smoother).
+    has none), as a class A transponder's reported velocity stands in for the fixes' in the
+    service: True (or ``"chord"``) the chord from the vessel's previous replayed report, a noisy
+    and lagging proxy; ``"track"`` the cleaned track's central difference over two minutes
+    (:func:`track_velocity`), closer to a GPS's SOG/COG.
     """
     stats = ReplayStats()
     rows: list[ReplaySample] = []
@@ -342,7 +375,9 @@ def replay_samples(
         stats.voyages += 1
         if report_interval_s > 0:
             raw = thin_reports(raw, report_interval_s)
-        if emulate_sog:
+        if emulate_sog == "track":
+            raw = track_velocity(raw, clean_t, clean_lat, clean_lon)
+        elif emulate_sog:
             raw = chord_velocity(raw)
         stats.raw_reports += raw.height
         got = asyncio.run(
