@@ -73,8 +73,14 @@ COVERAGE: Final = 0.9
 #: ``normalised`` (a version-1 sidecar still loads and is served as before).
 FORMAT_VERSION: Final = 2
 #: The vessel evidence a normalised scale can be read from (:func:`evidence_km`).
-Evidence = Literal["reach", "reach_1h_x_k", "move_rms", "cv_backtest_rms"]
-EVIDENCE: Final[tuple[Evidence, ...]] = ("reach", "reach_1h_x_k", "move_rms", "cv_backtest_rms")
+Evidence = Literal["reach", "reach_1h_x_k", "move_rms", "cv_backtest_rms", "reach_straight"]
+EVIDENCE: Final[tuple[Evidence, ...]] = (
+    "reach",
+    "reach_1h_x_k",
+    "move_rms",
+    "cv_backtest_rms",
+    "reach_straight",
+)
 #: The evidence the fit uses by default: ``reach`` alone, for every method (no selection; of the
 #: candidates it had the best worst-case coverage across regions, reports/calibration.md).
 DEFAULT_EVIDENCE: Final[tuple[Evidence, ...]] = ("reach",)
@@ -282,10 +288,16 @@ def evidence_km(
     - ``reach_1h_x_k``: ``k`` times the largest 1-hour displacement;
     - ``move_rms``: the RMS of the ``k``-hour displacements;
     - ``cv_backtest_rms``: the RMS over the window's earlier origins of how far constant velocity
-      (from the hour before each) ended ``k`` hours later from where the vessel was.
+      (from the hour before each) ended ``k`` hours later from where the vessel was;
+    - ``reach_straight``: ``reach`` times one plus the window's straightness (net displacement
+      over path length, 0 for a vessel that moved under 1 km): a vessel on passage errs in
+      proportion to how far it goes, one that shuttles or works a reach less than its reach.
     """
     lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64))
     lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64))
+    if name == "reach_straight":
+        reach = evidence_km(lat, lon, history_h, "reach", horizons_h)
+        return np.asarray(reach * (1.0 + window_straightness(lat, lon, history_h))[:, None])
     t = lat.shape[1]
     first = (t - 1) - np.minimum(np.asarray(history_h, np.float64), t - 1)  # first valid index
     lead = 1 if name == "cv_backtest_rms" else 0  # CV needs the hour before its origin
@@ -313,6 +325,25 @@ def evidence_km(
         else:
             v = np.sqrt(np.sum(np.where(valid, d**2, 0.0), axis=2) / np.maximum(valid.sum(2), 1))
     return np.asarray(np.where(valid.any(axis=2), v, np.nan), np.float64)
+
+
+def window_straightness(
+    lat_hist_deg: FloatArray, lon_hist_deg: FloatArray, history_h: FloatArray
+) -> FloatArray:
+    """``[B]`` net displacement over path length of the hourly points of each continuous
+    history (the last ``history_h`` hours), 0 where the path is under 1 km."""
+    lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64))
+    lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64))
+    t = lat.shape[1]
+    first = ((t - 1) - np.minimum(np.asarray(history_h, np.float64), t - 1)).astype(np.int64)
+    steps = haversine_km(lat[:, :-1], lon[:, :-1], lat[:, 1:], lon[:, 1:])  # [B, t - 1]
+    valid = np.arange(t - 1)[None, :] >= first[:, None]
+    path = np.sum(np.where(valid & np.isfinite(steps), steps, 0.0), axis=1)
+    rows = np.arange(lat.shape[0])
+    net = haversine_km(lat[rows, first], lon[rows, first], lat[:, -1], lon[:, -1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(path >= 1.0, net / path, 0.0)
+    return np.asarray(np.clip(np.nan_to_num(out), 0.0, 1.0), np.float64)
 
 
 def _moves(

@@ -17,6 +17,7 @@ from service.core.uncertainty import (
     bin_index,
     radius90_km,
     situation_of,
+    window_straightness,
 )
 
 
@@ -112,6 +113,22 @@ def test_evidence_known_answers() -> None:
         assert s.evidence_for("cv_backtest_rms")[0, h - 1] == pytest.approx(
             want, rel=1e-3, abs=1e-6
         )
+
+
+def test_reach_straight_doubles_the_reach_on_passage_and_keeps_it_for_a_shuttle() -> None:
+    # Straight east at 5 km/h: straightness 1, the scale twice the reach.
+    lat, lon = _track([5.0] * 10)
+    s = situation_of(lat, lon, [10])
+    np.testing.assert_allclose(
+        s.evidence_for("reach_straight")[0], 2.0 * s.evidence_for("reach")[0], rtol=1e-6
+    )
+    # Out and back (5 h east, 5 h west): back where it started, straightness 0.
+    lat, lon = _track([5.0] * 5 + [-5.0] * 5)
+    s = situation_of(lat, lon, [10])
+    assert window_straightness(s.hist_lat_deg, s.hist_lon_deg, [10])[0] == pytest.approx(
+        0.0, abs=1e-6
+    )
+    np.testing.assert_allclose(s.evidence_for("reach_straight")[0], s.evidence_for("reach")[0])
 
 
 def test_evidence_reads_only_the_continuous_history() -> None:
