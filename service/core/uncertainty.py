@@ -26,20 +26,20 @@ the *conservative bound*:
 be from the point after ``k`` hours (coverage 100 % for such vessels, but wide). The training side
 (``training/evaluation/calibration.py``) builds the table; the service only reads it.
 
-**Normalised radii (sidecar format version 2).** The table above transfers badly between waters:
-a forecast in the same cell errs more on a US coastal route than in New York harbour. Version 2
-adds, per method, a *locally adaptive* (normalised) split-conformal radius (Papadopoulos et al.
-2002; Lei et al. 2018, section 5.2): the conformity score is ``error / scale(x)`` with
-``scale(x) = floor_km + evidence_k(x)``, the vessel's own evidence at horizon ``k`` read from the
-hourly history behind the origin (:func:`evidence_km`; by default ``reach``: the farthest it moved
-in any ``k`` hours of its window), and the radius is ``scale(x) * q_k`` with ``q_k`` the
-finite-sample conformal quantile of the calibration scores at horizon ``k``. The scale has no
-fitted parameter (the fit can also pick among :data:`EVIDENCE`), so it cannot overfit, and
+**Normalised radii (sidecar format version 2).** The table above transfers badly between waters: a
+forecast in the same cell errs more on a US coastal route than in New York harbour. Version 2 adds,
+per method, a *locally adaptive* (normalised) split-conformal radius (Papadopoulos et al. 2002; Lei
+et al. 2018, section 5.2): the conformity score is ``error / scale(x)`` with ``scale(x) = floor_km +
+evidence_k(x)``, the vessel's own evidence at horizon ``k`` read from the hourly history behind the
+origin (:func:`evidence_km`; by default ``reach_straight``: the farthest it moved in any ``k`` hours
+of its window, times one plus the window's straightness), and the radius is ``scale(x) * q_k`` with
+``q_k`` the finite-sample conformal quantile of the calibration scores at horizon ``k``. The scale
+has no fitted parameter (the fit can also pick among :data:`EVIDENCE`), so it cannot overfit, and
 because it grows with how far this vessel has been moving, it carries from one region to another
-better than a table of absolute radii. Where the evidence is missing (under ``min_history_h``
-hours of track: a single fix, a fallback vessel) the table applies, and the conservative bound
-where nothing does; the normalised radius is never wider than that bound. A version-1 sidecar
-(no ``normalised``) is served exactly as before. Every row of radii is made non-decreasing in the
+better than a table of absolute radii. Where the evidence is missing (under ``min_history_h`` hours
+of track: a single fix, a fallback vessel) the table applies, and the conservative bound where
+nothing does; the normalised radius is never wider than that bound. A version-1 sidecar (no
+``normalised``) is served exactly as before. Every row of radii is made non-decreasing in the
 horizon.
 """
 
@@ -81,9 +81,11 @@ EVIDENCE: Final[tuple[Evidence, ...]] = (
     "cv_backtest_rms",
     "reach_straight",
 )
-#: The evidence the fit uses by default: ``reach`` alone, for every method (no selection; of the
-#: candidates it had the best worst-case coverage across regions, reports/calibration.md).
-DEFAULT_EVIDENCE: Final[tuple[Evidence, ...]] = ("reach",)
+#: The evidence the fit uses by default, for every method (no selection): ``reach_straight``
+#: since 2026-12-24 (34 of the 36 rotation x seed horizons within the 85-95 % bar with the
+#: sidecar radius, 35 with the live recalibration, against 31 and 33 for ``reach`` on the same
+#: rotation models; reports/calibration-straightness/README.md). ``reach`` before it.
+DEFAULT_EVIDENCE: Final[tuple[Evidence, ...]] = ("reach_straight",)
 #: Floor of the normalised scale (km): the order of an hourly interpolated position's noise, so a
 #: vessel that has not moved at all gets a radius of ``q_k * floor`` rather than zero.
 SCALE_FLOOR_KM: Final = 0.5
