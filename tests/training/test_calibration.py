@@ -134,12 +134,13 @@ def test_the_committed_model_carries_its_radius_table() -> None:
     assert {"cnn-ppo", "constant-velocity", "stay-put"} <= set(table.normalised)
 
 
-def test_calibrate_writes_format_2_on_reach_or_the_sharpest_evidence(windows) -> None:  # type: ignore[no-untyped-def]
-    from service.core.uncertainty import EVIDENCE
+def test_calibrate_writes_format_2_on_the_default_or_the_sharpest_evidence(windows) -> None:  # type: ignore[no-untyped-def]
+    from service.core.uncertainty import DEFAULT_EVIDENCE, EVIDENCE
 
     default = calibrate(None, windows)
     assert default.format_version == 2
-    assert {f.evidence for f in default.normalised.values()} == {"reach"}  # the default
+    assert DEFAULT_EVIDENCE == ("reach_straight",)
+    assert {f.evidence for f in default.normalised.values()} == {"reach_straight"}
     table = calibrate(None, windows, evidence=EVIDENCE)
     for method, fit in table.normalised.items():
         assert set(fit.candidates_mean_radius_km) == set(EVIDENCE), method

@@ -496,12 +496,15 @@ def test_the_readme_retraining_recipe_fine_tunes_the_shipped_model(tmp_path: Pat
     assert same_network(log["gated_config"], generic.card.training["network_config"])
     mine = _export_cli(tmp_path / "model", out)
     assert mine.card.ensemble is not None and len(mine.card.ensemble.members) == 3
+    # The version is "cnn-ppo-<export date>-<sha256 prefix>": the date is the day of the export,
+    # so the graph's identity is its sha256.
     if all(log["kept_init"]):
         # validation kept the shipped weights in every member (never worse than the start):
-        # the same graph, so the same version
-        assert mine.version == generic.version
+        # the same graph, so the same bytes and the same version hash
+        assert mine.card.onnx_sha256 == generic.card.onnx_sha256
+        assert mine.version.rsplit("-", 1)[1] == generic.version.rsplit("-", 1)[1]
     else:
-        assert mine.version != generic.version
+        assert mine.card.onnx_sha256 != generic.card.onnx_sha256
     settings = Settings(
         model_path=tmp_path / "model" / "cnn_ppo_actor.onnx",
         redis_url=None,
