@@ -1,7 +1,8 @@
-"""The DESIGN's "How forecasts are judged" protocol, run offline on the raw tracktable reports.
+"""The DESIGN's "How forecasts are judged" protocol, run offline on the raw reports.
 
-For every test voyage of a prepared dataset, its raw reports (straight from the tracktable file,
-not the resampled points) are replayed in time order into the service's own
+For every test voyage of a prepared dataset, its raw reports (straight from its raw file, a
+bundled tracktable file or the dataset's own input read as ``vts prepare`` read it; not the
+resampled points) are replayed in time order into the service's own
 :class:`service.window_store.InProcessWindowStore` with the deployed window rules
 (:func:`service.resources.window_policy` of the default settings: 10 h window, position jumps over
 30 kn and course flips rejected, one fix kept per 300 s slot). On the hourly UTC grid, each

@@ -290,7 +290,8 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
             "## How the shipped model will be judged: raw reports replayed (DESIGN protocol)",
             "",
             f"The raw reports of the {st.get('voyages')} test voyages, straight from the "
-            "tracktable files (not the resampled points), replayed in time order into the "
+            "dataset's raw files (the bundled tracktable files, or `--raw`; not the resampled "
+            "points), replayed in time order into the "
             "service's own in-process window store with the deployed rules (10 h window, "
             f"jumps rejected; {st.get('raw_reports')} reports, {st.get('stored')} accepted, "
             f"rejected by reason {st.get('rejected')}); on the hourly UTC grid, a forecast for "
