@@ -136,6 +136,11 @@ def main() -> int:
         help="extra `vts evaluate` arguments (default: the README's 60 s per neural baseline)",
     )
     parser.add_argument("--no-evaluate", action="store_true", help="skip `vts evaluate`")
+    parser.add_argument(
+        "--no-init",
+        action="store_true",
+        help="train from scratch instead of fine-tuning the shipped model (`--init`)",
+    )
     args = parser.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
     load_start = os.getloadavg()
@@ -183,8 +188,7 @@ def main() -> int:
                 str(run),
                 "--split",
                 "time",
-                "--init",
-                str(REPO / "models" / "cnn_ppo_actor.onnx"),
+                *([] if args.no_init else ["--init", str(REPO / "models" / "cnn_ppo_actor.onnx")]),
                 *shlex.split(args.train_args),
             ],
         )
@@ -222,7 +226,12 @@ def main() -> int:
         "load_average_start": [round(x, 2) for x in load_start],
         "load_average_end": [round(x, 2) for x in os.getloadavg()],
         "command": shlex.join([sys.executable, *sys.argv]),
-        "config": {"weeks": args.weeks, "fleets": args.fleets, "interval_s": args.interval_s},
+        "config": {
+            "weeks": args.weeks,
+            "fleets": args.fleets,
+            "interval_s": args.interval_s,
+            "init": not args.no_init,
+        },
         "input": made,
         "dataset": {
             k: manifest.get(k)
