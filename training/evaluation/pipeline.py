@@ -465,6 +465,8 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
 
     cfg.out.mkdir(parents=True, exist_ok=True)
     dataset = load_dataset(cfg.data)
+    # The replay's files first: a --raw file the dataset was not made from fails before any fit.
+    files, read, cleaning = replay_sources(dataset, cfg.raw)
     # OnnxPolicy checks the file's sha256 against its sidecar when it loads: the digest recorded
     # below is that of the bytes actually scored, even if the file is replaced meanwhile.
     policy = OnnxPolicy(cfg.model, threads=1)
@@ -489,7 +491,6 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     replay_stats: dict[str, Any] = {}
     replay = None
     if cfg.replay:
-        files, read, cleaning = replay_sources(dataset, cfg.raw)
         replay = replay_samples(
             replay_voyages(dataset.voyages, split_info),
             files,
