@@ -62,6 +62,7 @@ from service.core.geodesy import (
     to_local_km,
 )
 from service.core.kinematics import constant_velocity
+from service.core.priors import straightness
 
 #: Default speed bin edges (km/h of the last hour's move): stopped, slow, under way.
 SPEED_EDGES_KM_H: Final = (1.0, 8.0)
@@ -291,15 +292,15 @@ def evidence_km(
     - ``move_rms``: the RMS of the ``k``-hour displacements;
     - ``cv_backtest_rms``: the RMS over the window's earlier origins of how far constant velocity
       (from the hour before each) ended ``k`` hours later from where the vessel was;
-    - ``reach_straight``: ``reach`` times one plus the window's straightness (net displacement
-      over path length, 0 for a vessel that moved under 1 km): a vessel on passage errs in
+    - ``reach_straight``: ``reach`` times one plus the window's straightness (chord over path,
+      :func:`service.core.priors.straightness`, ~0 at rest): a vessel on passage errs in
       proportion to how far it goes, one that shuttles or works a reach less than its reach.
     """
     lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64))
     lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64))
     if name == "reach_straight":
         reach = evidence_km(lat, lon, history_h, "reach", horizons_h)
-        return np.asarray(reach * (1.0 + window_straightness(lat, lon, history_h))[:, None])
+        return np.asarray(reach * (1.0 + history_straightness(lat, lon, history_h))[:, None])
     t = lat.shape[1]
     first = (t - 1) - np.minimum(np.asarray(history_h, np.float64), t - 1)  # first valid index
     lead = 1 if name == "cv_backtest_rms" else 0  # CV needs the hour before its origin
@@ -329,23 +330,18 @@ def evidence_km(
     return np.asarray(np.where(valid.any(axis=2), v, np.nan), np.float64)
 
 
-def window_straightness(
-    lat_hist_deg: FloatArray, lon_hist_deg: FloatArray, history_h: FloatArray
+def history_straightness(
+    lat_hist_deg: FloatArray, lon_hist_deg: FloatArray, history_h: npt.ArrayLike
 ) -> FloatArray:
-    """``[B]`` net displacement over path length of the hourly points of each continuous
-    history (the last ``history_h`` hours), 0 where the path is under 1 km."""
-    lat = np.atleast_2d(np.asarray(lat_hist_deg, np.float64))
-    lon = np.atleast_2d(np.asarray(lon_hist_deg, np.float64))
-    t = lat.shape[1]
-    first = ((t - 1) - np.minimum(np.asarray(history_h, np.float64), t - 1)).astype(np.int64)
-    steps = haversine_km(lat[:, :-1], lon[:, :-1], lat[:, 1:], lon[:, 1:])  # [B, t - 1]
-    valid = np.arange(t - 1)[None, :] >= first[:, None]
-    path = np.sum(np.where(valid & np.isfinite(steps), steps, 0.0), axis=1)
-    rows = np.arange(lat.shape[0])
-    net = haversine_km(lat[rows, first], lon[rows, first], lat[:, -1], lon[:, -1])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.where(path >= 1.0, net / path, 0.0)
-    return np.asarray(np.clip(np.nan_to_num(out), 0.0, 1.0), np.float64)
+    """``[B]`` :func:`service.core.priors.straightness` of each row over its own continuous
+    history (the last ``history_h`` whole hours, at most the rows' length)."""
+    hours = np.minimum(np.asarray(history_h, np.float64), lat_hist_deg.shape[1] - 1)
+    hours = np.nan_to_num(hours).astype(np.int64)
+    out = np.zeros(lat_hist_deg.shape[0])
+    for h in np.unique(hours):
+        rows = hours == h
+        out[rows] = straightness(lat_hist_deg[rows], lon_hist_deg[rows], int(h))
+    return out
 
 
 def _moves(

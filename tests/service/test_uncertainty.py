@@ -7,6 +7,7 @@ import pytest
 
 from service.core.ais import MAX_STEP_KM
 from service.core.geodesy import from_local_km, haversine_km
+from service.core.priors import STRAIGHTNESS_SLACK_KM
 from service.core.uncertainty import (
     EVIDENCE,
     SCALE_FLOOR_KM,
@@ -15,9 +16,9 @@ from service.core.uncertainty import (
     RadiusCalibration,
     Situation,
     bin_index,
+    history_straightness,
     radius90_km,
     situation_of,
-    window_straightness,
 )
 
 
@@ -115,20 +116,29 @@ def test_evidence_known_answers() -> None:
         )
 
 
-def test_reach_straight_doubles_the_reach_on_passage_and_keeps_it_for_a_shuttle() -> None:
-    # Straight east at 5 km/h: straightness 1, the scale twice the reach.
+def test_reach_straight_nearly_doubles_the_reach_on_passage_and_keeps_it_for_a_shuttle() -> None:
+    # Straight east at 5 km/h: chord 50 km over a 50 km path (+ the 0.5 km slack).
     lat, lon = _track([5.0] * 10)
     s = situation_of(lat, lon, [10])
     np.testing.assert_allclose(
-        s.evidence_for("reach_straight")[0], 2.0 * s.evidence_for("reach")[0], rtol=1e-6
+        s.evidence_for("reach_straight")[0],
+        (1.0 + 50.0 / (50.0 + STRAIGHTNESS_SLACK_KM)) * s.evidence_for("reach")[0],
+        rtol=1e-3,
     )
     # Out and back (5 h east, 5 h west): back where it started, straightness 0.
     lat, lon = _track([5.0] * 5 + [-5.0] * 5)
     s = situation_of(lat, lon, [10])
-    assert window_straightness(s.hist_lat_deg, s.hist_lon_deg, [10])[0] == pytest.approx(
-        0.0, abs=1e-6
-    )
+    straight = history_straightness(s.hist_lat_deg, s.hist_lon_deg, np.array([10.0]))
+    assert straight[0] == pytest.approx(0.0, abs=1e-6)
     np.testing.assert_allclose(s.evidence_for("reach_straight")[0], s.evidence_for("reach")[0])
+    # Only the continuous history counts: back and forth for 6 h, then 4 h straight east.
+    lat, lon = _track([5.0, -5.0] * 3 + [5.0] * 4)
+    got = history_straightness(np.repeat(lat, 2, 0), np.repeat(lon, 2, 0), np.array([4.0, 10.0]))
+    np.testing.assert_allclose(
+        got,
+        [20.0 / (20.0 + STRAIGHTNESS_SLACK_KM), 20.0 / (50.0 + STRAIGHTNESS_SLACK_KM)],
+        rtol=1e-3,
+    )
 
 
 def test_evidence_reads_only_the_continuous_history() -> None:
