@@ -150,35 +150,27 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+#: ``vts`` as a fresh process, and the flags of a seconds-long ``vts evaluate`` (smoke fits).
+VTS = [sys.executable, "-c", "from service.cli import main; raise SystemExit(main())"]
+
+
+def _smoke_evaluate(data: Path, model: Path, tmp_path: Path, out: Path, windows: int) -> list[str]:
+    return [
+        *VTS, "evaluate", "--data", str(data), "--model", str(model),
+        "--run", str(tmp_path / "no-run"), "--out", str(out), "--threads", "1",
+        "--max-train-windows", str(windows), "--max-epochs", "1", "--supervised-epochs", "1",
+        "--neural-budget-s", "1",
+    ]  # fmt: skip
+
+
 def test_vts_evaluate_smoke_writes_the_report(tiny_dataset: Path, tmp_path: Path) -> None:
     model = tmp_path / "models" / "actor.onnx"
     build_actor(model, FeatureConfig(grid_n=8), scale_km=2.0)
     out = tmp_path / "reports"
     cmd = [
-        sys.executable,
-        "-c",
-        "from service.cli import main; raise SystemExit(main())",
-        "evaluate",
-        "--data",
-        str(tiny_dataset),
-        "--model",
-        str(model),
-        "--run",
-        str(tmp_path / "no-run"),
-        "--out",
-        str(out),
+        *_smoke_evaluate(tiny_dataset, model, tmp_path, out, 300),
         "--cache",
         str(tmp_path / "cache"),
-        "--threads",
-        "1",
-        "--max-train-windows",
-        "300",
-        "--max-epochs",
-        "1",
-        "--supervised-epochs",
-        "1",
-        "--neural-budget-s",
-        "1",
         "--cross-budget-s",
         "1",
     ]
@@ -283,8 +275,7 @@ def test_vts_evaluate_replays_a_csv_datasets_own_raw_files(tmp_path: Path) -> No
     ).write_csv(csv)
     ds = tmp_path / "ds"
     columns = "mmsi=MMSI,timestamp=time,lat=LAT,lon=LON"
-    vts = [sys.executable, "-c", "from service.cli import main; raise SystemExit(main())"]
-    prep = [*vts, "prepare", "--source", "csv", "--input", str(csv), "--out", str(ds)]
+    prep = [*VTS, "prepare", "--source", "csv", "--input", str(csv), "--out", str(ds)]
     proc = subprocess.run(
         [*prep, "--columns", columns, "--quiet"],
         cwd=REPO,
@@ -296,30 +287,7 @@ def test_vts_evaluate_replays_a_csv_datasets_own_raw_files(tmp_path: Path) -> No
     model = tmp_path / "actor.onnx"
     build_actor(model, FeatureConfig(grid_n=8), scale_km=2.0)
     out = tmp_path / "reports"
-    cmd = [
-        *vts,
-        "evaluate",
-        "--data",
-        str(ds),
-        "--model",
-        str(model),
-        "--run",
-        str(tmp_path / "x"),
-        "--out",
-        str(out),
-        "--no-cache",
-        "--threads",
-        "1",
-        "--max-train-windows",
-        "200",
-        "--max-epochs",
-        "1",
-        "--supervised-epochs",
-        "1",
-        "--neural-budget-s",
-        "1",
-        "--no-cross-region",
-    ]
+    cmd = [*_smoke_evaluate(ds, model, tmp_path, out, 200), "--no-cache", "--no-cross-region"]
     proc = subprocess.run(
         [*cmd, "--raw", str(csv)], cwd=REPO, capture_output=True, text=True, timeout=300
     )

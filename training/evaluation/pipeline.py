@@ -47,9 +47,7 @@ from training.data.dataset import (
     Dataset,
     Windows,
     load_dataset,
-    make_windows,
     split_windows,
-    windows_at_offsets,
 )
 from training.data.prepare import manifest_reading
 from training.data.readers import read_traj, tracktable_paths
@@ -358,13 +356,11 @@ def cross_region(
         return out
     for held_out in sources:
         train_pts = dataset.points.filter(pl.col("source") != held_out)
-        test_pts = dataset.points.filter(pl.col("source") == held_out)
-        train = windows_at_offsets(train_pts, tuple(int(o) for o in offsets_min))
-        available = len(train)
-        train = cap_windows(train, cfg.max_train_windows)
-        samples = SampleSet.from_windows(
-            f"cross:{held_out}", make_windows(test_pts), 4, dataset.points
+        train, test, info = evaluation_windows(
+            dataset, offsets_min, cfg.max_train_windows, holdout_source=held_out
         )
+        available = info["train_windows_available"]
+        samples = SampleSet.from_windows(f"cross:{held_out}", test, 4, dataset.points)
         train_samples = SampleSet.from_windows("train", train, 4, train_pts)
         _log(f"cross-region: test {held_out} ({len(samples)} samples), train {len(train)} windows")
         if len(samples) == 0 or len(train) == 0:
@@ -466,7 +462,7 @@ def evaluate(cfg: EvaluationConfig) -> dict[str, Any]:
     cfg.out.mkdir(parents=True, exist_ok=True)
     dataset = load_dataset(cfg.data)
     # The replay's files first: a --raw file the dataset was not made from fails before any fit.
-    files, read, cleaning = replay_sources(dataset, cfg.raw)
+    files, read, cleaning = replay_sources(dataset, cfg.raw if cfg.replay else ())
     # OnnxPolicy checks the file's sha256 against its sidecar when it loads: the digest recorded
     # below is that of the bytes actually scored, even if the file is replaced meanwhile.
     policy = OnnxPolicy(cfg.model, threads=1)

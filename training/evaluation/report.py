@@ -21,10 +21,7 @@ def _split_words(dataset: Mapping[str, Any]) -> str:
     split = dataset.get("split") or {}
     if split.get("kind") == "time":
         cut = dt.datetime.fromtimestamp(float(split["cut_s"]), dt.UTC)
-        return (
-            f"the run's time split: origins from {cut:%Y-%m-%d %H:%M} UTC on, the baselines "
-            "fitted on windows that end before it"
-        )
+        return f"the run's time split: origins from {cut:%Y-%m-%d %H:%M} UTC on"
     if split.get("holdout_source"):
         return f"the run's held-out file {split['holdout_source']}"
     return "the dataset's test voyages"
@@ -187,6 +184,7 @@ def write_markdown(doc: Mapping[str, Any], path: Path) -> None:
         f"windows from {doc['dataset']['test_voyages']} voyages ({_split_words(doc['dataset'])}); "
         "baselines fitted on "
         f"{doc['dataset']['train_windows']} training windows (the split's training side, "
+        "ending before any test origin of a time split, "
         f"start offsets {doc['dataset']['train_offsets_min']} min, the CNN-PPO run's"
         + _capped(doc["dataset"])
         + ")",
