@@ -84,7 +84,7 @@ EVIDENCE: Final[tuple[Evidence, ...]] = (
 )
 #: The evidence the fit uses by default, for every method (no selection): ``reach_straight``
 #: since 2026-12-24 (34 of the 36 rotation x seed horizons within the 85-95 % bar with the
-#: sidecar radius, 35 with the live recalibration, against 31 and 33 for ``reach`` on the same
+#: sidecar radius, 34 with the live recalibration, against 31 and 33 for ``reach`` on the same
 #: rotation models; reports/calibration-straightness/README.md). ``reach`` before it.
 DEFAULT_EVIDENCE: Final[tuple[Evidence, ...]] = ("reach_straight",)
 #: Floor of the normalised scale (km): the order of an hourly interpolated position's noise, so a
