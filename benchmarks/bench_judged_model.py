@@ -33,7 +33,7 @@ from service.core.state import fine_track, state_vector  # noqa: E402
 from service.forecasting import forecast_tracks  # noqa: E402
 from service.predictor import OnnxPolicy  # noqa: E402
 from service.window_store import Track  # noqa: E402
-from training.data.readers import tracktable_paths  # noqa: E402
+from training.data.readers import tracktable_sources  # noqa: E402
 from training.evaluation.replay import replay_samples  # noqa: E402
 from training.provenance import code_revision  # noqa: E402
 
@@ -93,7 +93,7 @@ def main() -> None:
     args = parser.parse_args()
     policy = OnnxPolicy(args.model, threads=1)
     voyages = pl.read_parquet(args.data / "voyages.parquet")
-    files = {p.stem: p for p in tracktable_paths()}
+    files = tracktable_sources()
     rep = replay_samples(
         voyages,
         files,

@@ -47,7 +47,7 @@ from service.core.geodesy import haversine_km  # noqa: E402
 from service.core.model_card import ModelCard, sidecar_path  # noqa: E402
 from service.core.uncertainty import RECALIBRATION_WINDOW  # noqa: E402
 from service.report_validation import format_timestamp  # noqa: E402
-from training.data.readers import tracktable_paths  # noqa: E402
+from training.data.readers import tracktable_sources  # noqa: E402
 from training.evaluation.calibration_report import BAR, live_scale  # noqa: E402
 from training.evaluation.replay import replay_samples, voyage_reports  # noqa: E402
 from training.provenance import code_revision  # noqa: E402
@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     voyages = pl.read_parquet(args.data / "voyages.parquet")
-    files = {p.stem: p for p in tracktable_paths()}
+    files = tracktable_sources()
     rep = replay_samples(voyages, files, split=args.split, keep_tracks=True)
     assert rep.tracks is not None
     mmsi = np.array([tr.mmsi for tr in rep.tracks], np.int64)

@@ -23,7 +23,7 @@ from service.core.geodesy import haversine_km
 from service.predictor import OnnxPolicy
 from service.resources import window_policy
 from training.data.dataset import load_dataset
-from training.data.readers import tracktable_paths
+from training.data.readers import tracktable_sources
 from training.evaluation.replay import replay_samples
 
 RESOLUTIONS_S = (1, 60, 300, 600)
@@ -38,7 +38,7 @@ def main() -> int:
 
     dataset = load_dataset(args.data)
     policy = OnnxPolicy(args.model)
-    files = {p.stem: p for p in tracktable_paths()}
+    files = tracktable_sources()
     rows = []
     for resolution_s in RESOLUTIONS_S:
         t0 = time.perf_counter()

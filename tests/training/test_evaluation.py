@@ -21,7 +21,7 @@ from training.baselines import KalmanCV
 from training.data.cleaning import clean
 from training.data.dataset import WINDOW_POINTS, Windows
 from training.data.prepare import PrepareConfig, prepare
-from training.data.readers import tracktable_paths
+from training.data.readers import tracktable_paths, tracktable_sources
 from training.evaluation.comparison import (
     FitCache,
     MethodSpec,
@@ -241,7 +241,7 @@ def test_vts_evaluate_fits_and_scores_on_the_sides_of_the_runs_time_split(
     voyages = replay_voyages(ds.voyages, info)
     assert (voyages.get_column("end_s") >= cut).all()
     assert set(voyages.get_column("split").to_list()) == {"test"}
-    files = {p.stem: p for p in tracktable_paths()}
+    files = tracktable_sources()
     one = voyages.sort("n_points", descending=True).head(2)
     replay = replay_samples(one, files).after(cut)
     assert len(replay.samples) == replay.stats.kept_after_cut > 0

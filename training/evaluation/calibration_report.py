@@ -310,10 +310,10 @@ def judged_coverage(
     """Coverage of ``table``'s radii on the judged replay of the ``test`` voyages: as served, by
     served method, and the fallbacks' tables on every sample; the same for ``table`` without its
     normalised radii (``table_only``: what a format-1 sidecar serves, the previous method)."""
-    from training.data.readers import tracktable_paths
+    from training.data.readers import tracktable_sources
     from training.evaluation.replay import replay_samples
 
-    files = {p.stem: p for p in tracktable_paths()}
+    files = tracktable_sources()
     rep = replay_samples(voyages, files, split="test", keep_tracks=True)
     out = _score(rep, policy, table, aci_gamma=aci_gamma)
     out["table_only"] = _score(rep, policy, table.table_only(), aci_gamma=aci_gamma)

@@ -271,10 +271,10 @@ def judged_samples(path: Path, split: RotationSplit, report_interval_s: int = 0)
     the forecasts whose origin is at or after the cut."""
     if path.is_file():
         return load_judged(path)
-    from training.data.readers import tracktable_paths
+    from training.data.readers import tracktable_sources
     from training.evaluation.replay import replay_samples
 
-    files = {p.stem: p for p in tracktable_paths()}
+    files = tracktable_sources()
     rep = replay_samples(
         split.replay_voyages, files, keep_tracks=True, report_interval_s=report_interval_s
     )

@@ -50,7 +50,7 @@ from training.data.dataset import (
     split_windows,
 )
 from training.data.prepare import manifest_reading
-from training.data.readers import read_traj, tracktable_paths
+from training.data.readers import read_traj, tracktable_sources
 from training.evaluation.comparison import (
     PAPER_KM,
     PUBLISHED_DEAD_RECKONING_KM_1H,
@@ -322,7 +322,7 @@ def replay_sources(
     manifest's inputs by its sha256 (DataFormatError for a file the dataset was not prepared
     from), read and cleaned as ``vts prepare`` did."""
     if not raw:
-        return {p.stem: p for p in tracktable_paths()}, read_traj, None
+        return tracktable_sources(), read_traj, None
     by_digest = {i["sha256"]: i["source"] for i in dataset.manifest.get("inputs", [])}
     files: dict[str, Path] = {}
     for path in raw:

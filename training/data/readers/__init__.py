@@ -65,6 +65,12 @@ def tracktable_paths() -> list[Path]:
     return [Path(str(base / name)) for name in TRACKTABLE_FILES]
 
 
+def tracktable_sources() -> dict[str, Path]:
+    """The bundled tracktable files by the source name a prepared dataset gives each (its stem),
+    the ``files`` of the judged replay (:func:`training.evaluation.replay.replay_samples`)."""
+    return {p.stem: p for p in tracktable_paths()}
+
+
 def read_file(kind: SourceKind, path: Path, column_map: ColumnMap | None = None) -> pl.DataFrame:
     """Read one file of a source kind into the raw-report layout described in this module."""
     if kind == "tracktable":
@@ -102,4 +108,5 @@ __all__ = [
     "read_noaa",
     "read_traj",
     "tracktable_paths",
+    "tracktable_sources",
 ]
