@@ -100,6 +100,7 @@ from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
 from service.core.model_card import sha256_file
 from service.core.state import INPUT_NAMES, STATE_NAMES, STEP_NAMES, StateBatch
+from training.data.dataset import MAX_FIT_WINDOWS
 from training.evaluation.scoring import (
     TorchPolicy,
     horizon_errors_km,
@@ -303,9 +304,8 @@ def make_preset(name: str) -> Preset:
             offsets_min=(0, 15, 30, 45) if gated else (0, 20, 40),
             val_fraction=0.2,
             max_val_windows=3000,
-            # Bounded for retraining on large sets (a 4-month, 800-vessel coast gives millions of
-            # windows at a 15-minute stride): the bundled set has 5,313 fit windows, under the cap.
-            max_fit_windows=6000 if gated else None,
+            # Bounded for retraining on a season (training.data.dataset.MAX_FIT_WINDOWS).
+            max_fit_windows=MAX_FIT_WINDOWS if gated else None,
             max_test_windows=5000 if gated else None,
             kernels=((2, 2), (3, 2), (3, 3), (5, 3)),
             kernel_supervised=SupervisedConfig(epochs=6, patience=2, batch_size=256),
@@ -356,8 +356,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         metavar="N",
-        help="cap on training windows (random over all fit voyages; full preset 6000): the warm "
-        "start's time grows with it",
+        help="cap on training windows (random over all fit voyages; full preset "
+        f"{MAX_FIT_WINDOWS}): the warm start's time grows with it",
     )
     parser.add_argument(
         "--max-test-windows",

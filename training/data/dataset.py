@@ -266,6 +266,16 @@ def time_split_windows(
 #: Split kinds of a run (``vts train --split``): the dataset's voyage split, or a time split.
 SPLIT_KINDS: Final = ("voyage", "time")
 
+#: The most fit windows ``vts train``'s full preset trains on (drawn at random over the fit
+#: voyages) and ``vts evaluate`` fits the baselines on, so both see as many. A 4-month,
+#: 800-vessel season gives ~330,000 at the 15-minute stride; the bundled set's 5,313 stay under
+#: it. More windows still pay at the bundled set's size (test RMSE -9 % at 1 h from 1,061 to
+#: 4,198 fit windows per member, reports/learning-curve.md), so the cap is what the 20-minute
+#: budget allows: 40,000 took 414 s (peak 5.8 GiB) for the 3-member ensemble on the season of
+#: reports/bench-retrain-scale-40k.md on 2 idle cores, and the warm start's time is linear in the
+#: windows (fixed rounds x epochs). It was 6,000 (baselines 20,000) until 2026-12-25.
+MAX_FIT_WINDOWS: Final = 40_000
+
 
 def windows_at_offsets(points: pl.DataFrame, offsets_min: list[int] | tuple[int, ...]) -> Windows:
     """Windows of ``points`` on hourly grids starting ``offsets_min`` minutes after each voyage

@@ -44,6 +44,7 @@ from training.baselines.prior_gate import DeadReckoningFixes, PriorGate, PriorGa
 from training.baselines.supervised_cnn import SupervisedCNN
 from training.data.cleaning import CleaningConfig
 from training.data.dataset import (
+    MAX_FIT_WINDOWS,
     Dataset,
     Windows,
     load_dataset,
@@ -71,10 +72,9 @@ from training.provenance import code_revision
 
 #: Default cap of the training windows the baselines are fitted on: a centre's season of
 #: reports gives hundreds of thousands (410,270 in reports/bench-retrain-scale.md), on which the
-#: prior gate alone took over 7 minutes and the supervised CNN far longer; the full preset
-#: trains the CNN-PPO on at most 6,000, so the baselines still see more. The bundled set's
-#: 6,543 are all kept.
-MAX_BASELINE_FIT_WINDOWS = 20_000
+#: prior gate alone took over 7 minutes and the supervised CNN far longer. As many as the full
+#: preset trains the CNN-PPO on, so neither side sees more; the bundled set's 6,543 are all kept.
+MAX_BASELINE_FIT_WINDOWS = MAX_FIT_WINDOWS
 
 MODEL_NAME = "CNN-PPO"
 #: The replay's row for what the API itself answers (CNN-PPO or its fallback) under the
