@@ -90,6 +90,15 @@ def test_override_options_change_only_what_is_given() -> None:
     assert apply_overrides(full, parser.parse_args(["--speed-warp", "0"])).speed_warp == 0.0
     with pytest.raises(SystemExit, match="--speed-warp must be 0"):
         apply_overrides(full, parser.parse_args(["--speed-warp", "0.8"]))
+    longer = apply_overrides(full, parser.parse_args(["--warm-start-epochs", "24"]))
+    assert longer.gated_supervised is not None and full.gated_supervised is not None
+    assert longer.gated_supervised.epochs_per_round == 24
+    assert dataclasses.replace(longer.gated_supervised, epochs_per_round=6) == full.gated_supervised
+    with pytest.raises(SystemExit, match="must be 1 or more"):
+        apply_overrides(full, parser.parse_args(["--warm-start-epochs", "0"]))
+    rasters = make_preset("rasters-only")
+    with pytest.raises(SystemExit, match="needs the gated preset"):
+        apply_overrides(rasters, parser.parse_args(["--warm-start-epochs", "2"]))
 
 
 def test_evidence_gate_option_sets_the_gated_network_or_says_why_not() -> None:

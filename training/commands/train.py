@@ -445,6 +445,15 @@ def add_override_arguments(parser: argparse.ArgumentParser) -> None:
         help="train on the fit voyages sailed at speeds 1/F..F (Preset.speed_warp; 0: off)",
     )
     parser.add_argument(
+        "--warm-start-epochs",
+        type=int,
+        default=None,
+        metavar="N",
+        help="gated preset: passes over each warm-start round's samples "
+        "(GatedSupervisedConfig.epochs_per_round; full preset 6), each round still stopping "
+        "after its patience without a better validation score",
+    )
+    parser.add_argument(
         "--evidence-gate",
         type=float,
         default=None,
@@ -505,9 +514,18 @@ def apply_overrides(preset: Preset, args: argparse.Namespace) -> Preset:
             evidence_hold_only=EVIDENCE_RECIPE.evidence_hold_only,
             evidence_boost_only=EVIDENCE_RECIPE.evidence_boost_only,
         )
+    warm = preset.gated_supervised
+    epochs = getattr(args, "warm_start_epochs", None)
+    if epochs is not None:
+        if warm is None:
+            raise SystemExit("vts train: --warm-start-epochs needs the gated preset")
+        if epochs < 1:
+            raise SystemExit(f"vts train: --warm-start-epochs must be 1 or more, got {epochs}")
+        warm = dataclasses.replace(warm, epochs_per_round=epochs)
     return dataclasses.replace(
         preset,
         gated=gated,
+        gated_supervised=warm,
         network=network,
         ppo=ppo,
         correction_scale=scale,
