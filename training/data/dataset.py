@@ -271,9 +271,9 @@ SPLIT_KINDS: Final = ("voyage", "time")
 #: 800-vessel season gives ~330,000 at the 15-minute stride; the bundled set's 5,313 stay under
 #: it. More windows still pay at the bundled set's size (test RMSE -9 % at 1 h from 1,061 to
 #: 4,198 fit windows per member, reports/learning-curve.md), so the cap is what the 20-minute
-#: budget allows: 40,000 took 414 s (peak 5.8 GiB) for the 3-member ensemble on the season of
-#: reports/bench-retrain-scale-40k.md on 2 idle cores, and the warm start's time is linear in the
-#: windows (fixed rounds x epochs). It was 6,000 (baselines 20,000) until 2026-12-25.
+#: budget allows: 40,000 took 337 s (peak 5.8 GiB) for the 3-member ensemble fine-tuned on the
+#: season of reports/bench-retrain-scale.md on 2 idle cores, and the warm start's time is linear
+#: in the windows (fixed rounds x epochs). It was 6,000 (baselines 20,000) until 2026-12-25.
 MAX_FIT_WINDOWS: Final = 40_000
 
 

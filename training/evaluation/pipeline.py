@@ -71,7 +71,7 @@ from training.model.supervised import SupervisedConfig
 from training.provenance import code_revision
 
 #: Default cap of the training windows the baselines are fitted on: a centre's season of
-#: reports gives hundreds of thousands (410,270 in reports/bench-retrain-scale.md), on which the
+#: reports gives hundreds of thousands (413,970 in reports/bench-retrain-scale.md), on which the
 #: prior gate alone took over 7 minutes and the supervised CNN far longer. As many as the full
 #: preset trains the CNN-PPO on, so neither side sees more; the bundled set's 6,543 are all kept.
 MAX_BASELINE_FIT_WINDOWS = MAX_FIT_WINDOWS
