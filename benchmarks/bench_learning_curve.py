@@ -1,24 +1,28 @@
-"""Does the model learn more from more windows? Test RMSE of `vts train` against the number of fit
-windows it trains on (``--max-fit-windows``), over seeds.
+"""Does the model learn more from more data? Test RMSE of `vts train` against the number of fit
+windows (``--max-fit-windows``) or fit voyages (``--max-fit-voyages``) it trains on, over seeds.
 
-``vts train``'s full preset caps its fit windows at 6,000 (drawn at random over the fit voyages),
-which the bundled set (5,313) stays under but a centre's season (hundreds of thousands of windows
-at the 15-minute stride) does not. This benchmark draws the curve a cap is chosen from: for each
+``vts train``'s full preset caps its fit windows (``training.data.dataset.MAX_FIT_WINDOWS``, drawn
+at random over the fit voyages), which the bundled set (5,313) stays under but a centre's season
+(hundreds of thousands of windows at the 15-minute stride) does not. This benchmark draws the curve a cap is chosen from: for each
 size in ``--sizes`` and each seed in ``--seeds`` it runs ``vts train --data D --out RUN
---max-fit-windows N --seed S`` (plus ``--train-args``, e.g. ``--split time --init
-models/cnn_ppo_actor.onnx`` for the README's retraining recipe) in a fresh process and reads the
-run's own ``train_log.json``: the test windows' RMSE of the exported ensemble, that RMSE over the
-best of constant velocity, dead reckoning and stay-put on the same windows, the fit windows
-actually used and the training time. A size of 0 means no cap (every fit window).
+--max-fit-windows N --seed S`` (``--by voyages``: ``--max-fit-voyages N``, the windows of N
+voyages drawn at random: less data, not a thinner sample of the same), plus ``--train-args``
+(e.g. ``--split time --init models/cnn_ppo_actor.onnx`` for the README's retraining recipe), in
+a fresh process, and reads the run's own ``train_log.json``: the test windows' RMSE of the
+exported ensemble, that RMSE over the best of constant velocity, dead reckoning and stay-put on
+the same windows, the fit voyages and windows actually used and the training time. A size of 0
+means no cap.
 
-The windows are thinned at random, and at a 15-minute stride neighbouring windows overlap by 9 of
-their 10 hours, so a thinned set keeps most of the situations of the whole one: the curve
-understates what more voyages (a longer season) would buy, it does not overstate it.
+With ``--by windows`` the windows are thinned at random, and at a 15-minute stride neighbouring
+windows overlap by 9 of their 10 hours, so a thinned set keeps most of the situations of the
+whole one: that curve understates what more voyages (a longer season) would buy. ``--by
+voyages`` measures that directly.
 
 Prints and writes ``<out>.json`` and ``<out>.md``.
 
-Usage: ``.venv/bin/python benchmarks/bench_learning_curve.py [--data var/dataset] [--sizes
-1300,2600,0] [--seeds 1,4,7] [--train-args '...'] [--work DIR] [--out reports/learning-curve]``.
+Usage: ``.venv/bin/python benchmarks/bench_learning_curve.py [--data var/dataset] [--by
+windows|voyages] [--sizes 1300,2600,0] [--seeds 1,4,7] [--train-args '...'] [--work DIR] [--out
+reports/learning-curve]``.
 """
 
 from __future__ import annotations
@@ -42,13 +46,18 @@ sys.path.insert(0, str(REPO))
 from training.provenance import code_revision  # noqa: E402
 
 VTS = [str(REPO / ".venv" / "bin" / "vts")]
-#: ``--max-fit-windows`` for "no cap": larger than any prepared set.
+#: ``--max-fit-windows`` / ``--max-fit-voyages`` for "no cap": larger than any prepared set.
 NO_CAP = 10**9
+#: What ``--by`` caps: the ``vts train`` option.
+CAP_OPTION = {"windows": "--max-fit-windows", "voyages": "--max-fit-voyages"}
 HORIZONS_H = (1, 2, 3, 4)
 
 
-def train_once(data: Path, run: Path, size: int, seed: int, extra: list[str]) -> dict[str, Any]:
-    """One ``vts train``; the figures of its log (or the failure's tail)."""
+def train_once(
+    data: Path, run: Path, size: int, seed: int, extra: list[str], by: str = "windows"
+) -> dict[str, Any]:
+    """One ``vts train`` with ``size`` fit windows or voyages (``by``; 0: all); the figures of its
+    log (or the failure's tail)."""
     cmd = [
         *VTS,
         "train",
@@ -58,7 +67,7 @@ def train_once(data: Path, run: Path, size: int, seed: int, extra: list[str]) ->
         str(run),
         "--seed",
         str(seed),
-        "--max-fit-windows",
+        CAP_OPTION[by],
         str(size or NO_CAP),
         *extra,
     ]
@@ -80,6 +89,7 @@ def train_once(data: Path, run: Path, size: int, seed: int, extra: list[str]) ->
         "training_time_s": round(float(log["training_time_s"]["total"]), 1),
         "fit_windows": [m["n_fit_windows"] for m in log["dataset"].get("members", [])]
         or [log["dataset"]["n_fit_windows"]],
+        "fit_voyages": log["split"]["caps"]["fit_voyages"]["after"],
         "test_windows": log["dataset"]["n_test_windows"],
         "rmse_km": [round(float(x), 4) for x in test["cnn_ppo"]["rmse_km"]],
         "ratio": [round(float(x), 4) for x in test["cnn_ppo_over_best_baseline"]],
@@ -108,6 +118,7 @@ def summarise(runs: list[dict[str, Any]], sizes: list[int]) -> list[dict[str, An
                 "size": size,
                 "seeds": len(ok),
                 "fit_windows_mean": round(float(np.mean([np.mean(r["fit_windows"]) for r in ok]))),
+                "fit_voyages_mean": round(float(np.mean([r.get("fit_voyages", 0) for r in ok]))),
                 "rmse_km_mean": np.round(rmse.mean(axis=0), 3).tolist(),
                 "rmse_km_sd": np.round(
                     rmse.std(axis=0, ddof=1) if len(ok) > 1 else 0 * rmse[0], 3
@@ -124,7 +135,7 @@ def summarise(runs: list[dict[str, Any]], sizes: list[int]) -> list[dict[str, An
 def render(r: dict[str, Any]) -> str:
     """The report's markdown."""
     lines = [
-        "# Learning curve: test RMSE against the number of fit windows",
+        f"# Learning curve: test RMSE against the number of fit {r['by']}",
         "",
         f"`{r['command']}`",
         "",
@@ -138,13 +149,13 @@ def render(r: dict[str, Any]) -> str:
         "ensemble's RMSE over the best of constant velocity, dead reckoning and stay-put on the "
         "same test windows, per horizon.",
         "",
-        "| `--max-fit-windows` | fit windows per member | RMSE km 1 / 2 / 3 / 4 h "
-        "| ratio 1 / 2 / 3 / 4 h | training s |",
-        "| --- | --- | --- | --- | --- |",
+        f"| `{CAP_OPTION[r['by']]}` | fit voyages | fit windows per member "
+        "| RMSE km 1 / 2 / 3 / 4 h | ratio 1 / 2 / 3 / 4 h | training s |",
+        "| --- | --- | --- | --- | --- | --- |",
     ]
     for row in r["summary"]:
         if not row["seeds"]:
-            lines.append(f"| {row['size'] or 'all'} | failed | | | |")
+            lines.append(f"| {row['size'] or 'all'} | failed | | | | |")
             continue
         rmse = " / ".join(
             f"{m:.2f} ({s:.2f})"
@@ -152,14 +163,19 @@ def render(r: dict[str, Any]) -> str:
         )
         ratio = " / ".join(f"{x:.3f}" for x in row["ratio_mean"])
         lines.append(
-            f"| {row['size'] or 'all'} | {row['fit_windows_mean']:,} | {rmse} | {ratio} | "
+            f"| {row['size'] or 'all'} | {row['fit_voyages_mean']} | {row['fit_windows_mean']:,} "
+            f"| {rmse} | {ratio} | "
             f"{row['training_time_s_mean']} |"
         )
     lines += [
         "",
         "The windows are thinned at random; neighbouring windows at the 15-minute stride share 9 "
         "of their 10 hours, so a thinned set keeps most situations of the whole one and the curve "
-        "understates what more voyages would buy.",
+        "understates what more voyages would buy."
+        if r["by"] == "windows"
+        else "Each run trains on the windows of that many fit voyages, drawn at random (less "
+        "data, not a thinner sample of the same); the members' own early-stopping voyages come "
+        "out of them.",
         "",
     ]
     return "\n".join(lines)
@@ -168,7 +184,10 @@ def render(r: dict[str, Any]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=REPO / "var" / "dataset")
-    parser.add_argument("--sizes", default="1300,2600,0", help="fit-window caps; 0 = no cap")
+    parser.add_argument(
+        "--by", choices=sorted(CAP_OPTION), default="windows", help="what --sizes caps"
+    )
+    parser.add_argument("--sizes", default="1300,2600,0", help="the caps; 0 = no cap")
     parser.add_argument("--seeds", default="1,4,7", help="`vts train --seed` of each run")
     parser.add_argument("--train-args", default="", help="extra `vts train` arguments")
     parser.add_argument("--work", type=Path, default=Path("/tmp/vts-learning-curve"))
@@ -179,7 +198,7 @@ def main() -> int:
     extra = shlex.split(args.train_args)
     load_start = os.getloadavg()
     runs = [
-        train_once(args.data, args.work / f"n{size}-s{seed}", size, seed, extra)
+        train_once(args.data, args.work / f"n{size}-s{seed}", size, seed, extra, args.by)
         for size in sizes
         for seed in seeds
     ]
@@ -191,6 +210,7 @@ def main() -> int:
         "load_average_start": [round(x, 2) for x in load_start],
         "load_average_end": [round(x, 2) for x in os.getloadavg()],
         "data": str(args.data),
+        "by": args.by,
         "train_args": args.train_args,
         "seeds": seeds,
         "test_windows": next((r["test_windows"] for r in runs if r["returncode"] == 0), None),

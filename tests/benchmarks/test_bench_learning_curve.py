@@ -36,7 +36,25 @@ def test_the_curve_trains_at_each_cap_and_reports_what_each_run_used(tmp_path: P
             round(float(x), 4) for x in log["test"]["cnn_ppo_over_best_baseline"]
         ]
     assert [row["seeds"] for row in doc["summary"]] == [1, 1]
-    assert "| 40 | 40 |" in out.with_suffix(".md").read_text()
+    assert f"| 40 | {capped['fit_voyages']} | 40 |" in out.with_suffix(".md").read_text()
+
+
+def test_the_curve_by_voyages_trains_on_that_many_voyages(tmp_path: Path) -> None:
+    ds = build_dataset(tmp_path)
+    out = tmp_path / "report"
+    proc = subprocess.run(
+        [
+            sys.executable, str(REPO / "benchmarks" / "bench_learning_curve.py"), "--data",
+            str(ds.root), "--by", "voyages", "--sizes", "6", "--seeds", "2", "--work",
+            str(tmp_path / "work"), "--out", str(out), "--train-args",
+            "--preset smoke --ensemble 1 --threads 1",
+        ],
+        cwd=REPO, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (run,) = json.loads(out.with_suffix(".json").read_text())["runs"]
+    assert run["fit_voyages"] == 6 and "--max-fit-voyages 6" in proc.stderr
+    assert "`--max-fit-voyages`" in out.with_suffix(".md").read_text()
 
 
 def test_the_summary_averages_seeds_and_keeps_failed_sizes_visible() -> None:

@@ -211,6 +211,10 @@ class Preset:
     speed_warp_replace: bool = False
     """With ``speed_warp``: train on the warped copies instead of the recorded fit voyages (as
     many windows as before, so the same time), not on both."""
+    max_fit_voyages: int | None = None
+    """Gated preset: train on the windows of at most this many fit voyages, drawn at random
+    after the validation voyages are carved out and before :attr:`max_fit_windows` (None: every
+    fit voyage). Less data rather than fewer windows of the same data: a learning curve."""
 
 
 #: The gated network of the full preset: the gate's evidence term on stay-put and the centroid,
@@ -358,6 +362,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="cap on training windows (random over all fit voyages; full preset "
         f"{MAX_FIT_WINDOWS}): the warm start's time grows with it",
+    )
+    parser.add_argument(
+        "--max-fit-voyages",
+        type=int,
+        default=None,
+        metavar="N",
+        help="gated presets: train on the windows of at most N fit voyages drawn at random "
+        "(default: all; a learning curve's less data, benchmarks/bench_learning_curve.py)",
     )
     parser.add_argument(
         "--max-test-windows",
@@ -1053,11 +1065,20 @@ def _gated_windows(
     before = {"fit": len(fit), "val": len(val), "test": len(test)}
     if len(val) > preset.max_val_windows:
         val = val.subset(np.sort(rng.choice(len(val), preset.max_val_windows, replace=False)))
+    fit_voyages = np.unique(fit.voyage_idx)
+    if preset.max_fit_voyages is not None and fit_voyages.size > preset.max_fit_voyages:
+        kept = rng.choice(fit_voyages, preset.max_fit_voyages, replace=False)
+        fit = fit.subset(np.isin(fit.voyage_idx, kept))
     if preset.max_fit_windows is not None and len(fit) > preset.max_fit_windows:
         fit = fit.subset(np.sort(rng.choice(len(fit), preset.max_fit_windows, replace=False)))
     if preset.max_test_windows is not None and len(test) > preset.max_test_windows:
         test = test.subset(np.sort(rng.choice(len(test), preset.max_test_windows, replace=False)))
     info["caps"] = {
+        "max_fit_voyages": preset.max_fit_voyages,
+        "fit_voyages": {
+            "before": int(fit_voyages.size),
+            "after": int(np.unique(fit.voyage_idx).size),
+        },
         "max_fit_windows": preset.max_fit_windows,
         "max_val_windows": preset.max_val_windows,
         "max_test_windows": preset.max_test_windows,
@@ -1804,12 +1825,14 @@ def run(args: argparse.Namespace) -> int:
     preset = with_inputs(apply_overrides(make_preset(args.preset), args), inputs)
     if args.seed is not None:
         preset = dataclasses.replace(preset, seed=args.seed)
-    for name in ("max_fit_windows", "max_test_windows"):
+    for name in ("max_fit_windows", "max_test_windows", "max_fit_voyages"):
         value = getattr(args, name, None)
         if value is not None:
             if value < 1:
                 raise SystemExit(f"vts train: --{name.replace('_', '-')} must be at least 1")
             preset = dataclasses.replace(preset, **{name: value})
+    if preset.max_fit_voyages is not None and preset.gated is None:
+        raise SystemExit("vts train: --max-fit-voyages needs the gated preset (full or smoke)")
     k = preset.ensemble if args.ensemble is None else args.ensemble
     if k < 1:
         raise SystemExit(f"vts train: --ensemble must be at least 1, got {k}")
