@@ -269,7 +269,8 @@ SPLIT_KINDS: Final = ("voyage", "time")
 #: The most fit windows ``vts train``'s full preset trains on (drawn at random over the fit
 #: voyages) and ``vts evaluate`` fits the baselines on, so both see as many. A 4-month,
 #: 800-vessel season gives ~330,000 at the 15-minute stride; the bundled set's 5,313 stay under
-#: it. More windows still pay at the bundled set's size (test RMSE -9 % at 1 h from 1,061 to
+#: it. More data still pays at the bundled set's size (test RMSE -7 / -6 / -5 / -4 % at 1-4 h
+#: from 74 to 147 fit voyages, reports/learning-curve-voyages.md; -9 % at 1 h from 1,061 to
 #: 4,198 fit windows per member, reports/learning-curve.md), so the cap is what the 20-minute
 #: budget allows: 40,000 took 337 s (peak 5.8 GiB) for the 3-member ensemble fine-tuned on the
 #: season of reports/bench-retrain-scale.md on 2 idle cores, and the warm start's time is linear
