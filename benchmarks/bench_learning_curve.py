@@ -3,15 +3,15 @@ windows (``--max-fit-windows``) or fit voyages (``--max-fit-voyages``) it trains
 
 ``vts train``'s full preset caps its fit windows (``training.data.dataset.MAX_FIT_WINDOWS``, drawn
 at random over the fit voyages), which the bundled set (5,313) stays under but a centre's season
-(hundreds of thousands of windows at the 15-minute stride) does not. This benchmark draws the curve a cap is chosen from: for each
-size in ``--sizes`` and each seed in ``--seeds`` it runs ``vts train --data D --out RUN
---max-fit-windows N --seed S`` (``--by voyages``: ``--max-fit-voyages N``, the windows of N
-voyages drawn at random: less data, not a thinner sample of the same), plus ``--train-args``
-(e.g. ``--split time --init models/cnn_ppo_actor.onnx`` for the README's retraining recipe), in
-a fresh process, and reads the run's own ``train_log.json``: the test windows' RMSE of the
-exported ensemble, that RMSE over the best of constant velocity, dead reckoning and stay-put on
-the same windows, the fit voyages and windows actually used and the training time. A size of 0
-means no cap.
+(hundreds of thousands of windows at the 15-minute stride) does not. This benchmark draws the curve
+a cap is chosen from: for each size in ``--sizes`` and each seed in ``--seeds`` it runs ``vts train
+--data D --out RUN --max-fit-windows N --seed S`` (``--by voyages``: ``--max-fit-voyages N``, the
+windows of N voyages drawn at random: less data, not a thinner sample of the same), plus
+``--train-args`` (e.g. ``--split time --init models/cnn_ppo_actor.onnx`` for the README's
+retraining recipe), in a fresh process, and reads the run's own ``train_log.json``: the test
+windows' RMSE of the exported ensemble, that RMSE over the best of constant velocity, dead
+reckoning and stay-put on the same windows, the fit voyages and windows actually used and the
+training time. A size of 0 means no cap.
 
 With ``--by windows`` the windows are thinned at random, and at a 15-minute stride neighbouring
 windows overlap by 9 of their 10 hours, so a thinned set keeps most of the situations of the
