@@ -30,9 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from training.commands.train import make_preset  # noqa: E402
-from training.data.dataset import load_dataset  # noqa: E402
+from training.data.dataset import load_dataset, windows_at_offsets  # noqa: E402
 from training.evaluation.scoring import split_validation, window_sources  # noqa: E402
-from training.model.augment import offset_windows  # noqa: E402
 
 
 def shares(labels: np.ndarray, files: list[str]) -> dict[str, float]:
@@ -44,7 +43,7 @@ def composition(rot_dir: Path, seeds: list[int], members: int) -> dict[str, Any]
     """The rotation's training windows by file and every draw's shares (plain and stratified)."""
     preset = make_preset("full")
     ds = load_dataset(rot_dir / "dataset")
-    train = offset_windows(ds.points.filter(pl.col("split") == "train"), preset.offsets_min)
+    train = windows_at_offsets(ds.points.filter(pl.col("split") == "train"), preset.offsets_min)
     src = window_sources(train, ds.voyages)
     files = sorted(set(src.tolist()))
     out: dict[str, Any] = {"n_windows": len(train), "train": shares(src, files), "draws": {}}

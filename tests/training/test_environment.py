@@ -9,8 +9,8 @@ import pytest
 from service.core.ais import HISTORY_STEPS
 from service.core.features import FeatureConfig, build_features, displacements_km, encode_target
 from tests.training.cnn_ppo_data import build_dataset
-from training.data.dataset import Dataset, Windows
-from training.model.augment import offset_windows, reflect_windows, rotate_windows
+from training.data.dataset import Dataset, Windows, windows_at_offsets
+from training.model.augment import reflect_windows, rotate_windows
 from training.model.environment import VoyageEnv, reward_from_error
 
 CFG = FeatureConfig(grid_n=32, encoding="bilinear", frame="motion", prior="constant_velocity")
@@ -147,8 +147,8 @@ def test_start_offsets_add_windows_of_the_same_voyages(dataset: Dataset) -> None
     import polars as pl
 
     pts = dataset.points.filter(pl.col("split") == "train")
-    one = offset_windows(pts, [0])
-    three = offset_windows(pts, [0, 20, 40])
+    one = windows_at_offsets(pts, [0])
+    three = windows_at_offsets(pts, [0, 20, 40])
     assert len(one) == len(dataset.train)
     assert len(three) > 2 * len(one)
     assert set(np.unique(three.voyage_idx)) == set(np.unique(one.voyage_idx))

@@ -669,8 +669,7 @@ def _load_windows(
     """
     import polars as pl
 
-    from training.data.dataset import make_windows
-    from training.model.augment import offset_windows
+    from training.data.dataset import make_windows, windows_at_offsets
 
     if holdout_source is None:
         train_points = ds.points.filter(pl.col("split") == "train")
@@ -682,7 +681,7 @@ def _load_windows(
         plain = make_windows(train_points)
         test = make_windows(ds.points.filter(pl.col("source") == holdout_source))
     offsets = preset.offsets_min if preset.augment else (0,)
-    train = offset_windows(train_points, offsets) if len(offsets) > 1 else plain
+    train = windows_at_offsets(train_points, offsets) if len(offsets) > 1 else plain
     fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed)
     fit = train.subset(fit_mask)
     # Validation: every window (all start offsets) of the held-out voyages.
@@ -1206,10 +1205,10 @@ def with_extra_voyages(
     the per-minute ``extra_points`` (augmented copies of fit voyages); ``replace``: the copies'
     windows instead of ``fit``, at most as many as ``fit`` holds (drawn with the seed), so the
     training costs what it did."""
-    from training.model.augment import concat_windows, offset_windows
+    from training.data.dataset import Windows, windows_at_offsets
     from training.model.gated import window_states
 
-    more = offset_windows(extra_points, preset.offsets_min)
+    more = windows_at_offsets(extra_points, preset.offsets_min)
     if keep is not None and len(more):
         more = more.subset(keep(more))
     if len(more) == 0:
@@ -1220,7 +1219,7 @@ def with_extra_voyages(
     more_s = window_states(extra_points, more, preset.feature)
     if replace:
         return more, more_s
-    both = concat_windows([fit, more])
+    both = Windows.concat([fit, more])
     return both, StateBatch.concat([fit_s, more_s])
 
 

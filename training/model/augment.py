@@ -12,14 +12,13 @@ invariant, so where the window starts does not matter), and the future points mo
   It is valid in either frame.
 - :func:`rotate_windows` turns a whole window about its origin; it only changes the state in the
   north-up frame (in the motion frame the features are rotation invariant by construction).
-- :func:`offset_windows` samples the hourly grid at several start minutes within the hour
-  (``training.data.dataset.make_windows(offset_min=...)``): new windows of the same voyages.
+- start offsets within the hour (new windows of the same voyages) are
+  :func:`training.data.dataset.windows_at_offsets`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -123,20 +122,6 @@ def random_augment(
         angles = rng.uniform(-np.pi, np.pi, len(out))
         out = rotate_windows(out, angles, np.ones(len(out), bool))
     return out
-
-
-def offset_windows(points: pl.DataFrame, offsets_min: Sequence[int]) -> Windows:
-    """Windows of ``points`` on hourly grids starting ``offsets_min`` minutes after each voyage."""
-    from training.data.dataset import windows_at_offsets
-
-    return windows_at_offsets(points, tuple(offsets_min))
-
-
-def concat_windows(parts: Sequence[Windows]) -> Windows:
-    """One :class:`Windows` holding the windows of ``parts`` in order."""
-    from training.data.dataset import Windows
-
-    return Windows.concat(list(parts))
 
 
 #: Added to a voyage's index for its time-reversed copy (:func:`reversed_points`).
