@@ -20,7 +20,7 @@ import torch
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``vts evaluate``."""
-    from training.evaluation.pipeline import MAX_BASELINE_FIT_WINDOWS
+    from training.data.dataset import MAX_FIT_WINDOWS
 
     parser.add_argument("--data", type=Path, default=Path("var/dataset"), help="prepared dataset")
     parser.add_argument(
@@ -61,9 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-train-windows",
         type=int,
-        default=MAX_BASELINE_FIT_WINDOWS,
+        default=MAX_FIT_WINDOWS,
         help="fit the baselines on at most this many training windows, drawn at random "
-        f"(default {MAX_BASELINE_FIT_WINDOWS:,}; 0: all)",
+        f"(default {MAX_FIT_WINDOWS:,}, as many as vts train's; 0: all)",
     )
     parser.add_argument(
         "--max-epochs", type=int, default=300, help="epoch cap of the neural baselines"

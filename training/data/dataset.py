@@ -278,6 +278,14 @@ SPLIT_KINDS: Final = ("voyage", "time")
 MAX_FIT_WINDOWS: Final = 40_000
 
 
+def random_subset(n: int, cap: int | None, seed: int = 0) -> npt.NDArray[np.int64] | None:
+    """Sorted indices of ``cap`` of ``n`` items drawn at random without replacement (``seed``),
+    or None when nothing is to be dropped (``cap`` None or at least ``n``)."""
+    if cap is None or n <= cap:
+        return None
+    return np.sort(np.random.default_rng(seed).choice(n, cap, replace=False))
+
+
 def windows_at_offsets(points: pl.DataFrame, offsets_min: list[int] | tuple[int, ...]) -> Windows:
     """Windows of ``points`` on hourly grids starting ``offsets_min`` minutes after each voyage
     (the training stride's augmentation), in the order of the offsets."""

@@ -331,9 +331,11 @@ def calibrate(
             so a large user dataset calibrates in bounded time (a random subset is as
             exchangeable with new forecasts as the whole); None: all.
     """
+    from training.data.dataset import random_subset
+
     total = len(windows)
-    if max_windows is not None and total > max_windows:
-        keep = np.sort(np.random.default_rng(0).choice(total, max_windows, replace=False))
+    keep = random_subset(total, max_windows)
+    if keep is not None:
         windows = windows.subset(keep)
         groups = None if groups is None else np.asarray(groups)[keep]
     forecasts: dict[str, tuple[FloatArray, FloatArray]] = {}

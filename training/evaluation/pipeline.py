@@ -48,6 +48,7 @@ from training.data.dataset import (
     Dataset,
     Windows,
     load_dataset,
+    random_subset,
     split_windows,
 )
 from training.data.prepare import manifest_reading
@@ -69,12 +70,6 @@ from training.evaluation.scoring import TorchPolicy
 from training.model.networks import NetworkConfig, load_actor
 from training.model.supervised import SupervisedConfig
 from training.provenance import code_revision
-
-#: Default cap of the training windows the baselines are fitted on: a centre's season of
-#: reports gives hundreds of thousands (413,970 in reports/bench-retrain-scale.md), on which the
-#: prior gate alone took over 7 minutes and the supervised CNN far longer. As many as the full
-#: preset trains the CNN-PPO on, so neither side sees more; the bundled set's 6,543 are all kept.
-MAX_BASELINE_FIT_WINDOWS = MAX_FIT_WINDOWS
 
 MODEL_NAME = "CNN-PPO"
 #: The replay's row for what the API itself answers (CNN-PPO or its fallback) under the
@@ -117,9 +112,12 @@ class EvaluationConfig:
     """Run the judged replay protocol on the raw test-voyage reports."""
     raw: tuple[Path, ...] = ()
     """The dataset's raw input files for the replay (the bundled tracktable files when empty)."""
-    max_train_windows: int | None = MAX_BASELINE_FIT_WINDOWS
+    max_train_windows: int | None = MAX_FIT_WINDOWS
     """At most this many training windows for the baselines' fits (and the rotation's), drawn
-    at random (seed 0) before any sample is built; None: all of them."""
+    at random (seed 0) before any sample is built; None: all of them. By default as many as the
+    full preset trains the CNN-PPO on, so neither side sees more: a centre's season gives
+    hundreds of thousands (413,970 in reports/bench-retrain-scale.md), on which the prior gate
+    alone took over 7 minutes; the bundled set's 6,543 are all kept."""
     max_epochs: int = 300
     """Epoch cap of the neural baselines (smoke runs lower it); early stopping and the budget
     end the fits before it except for slow learners (the GCN was still improving at 100)."""
@@ -147,9 +145,8 @@ def load_train_log(run: Path | None, out: Path) -> tuple[dict[str, Any], Path | 
 
 def cap_windows(windows: Windows, cap: int | None) -> Windows:
     """At most ``cap`` of ``windows``, drawn at random (seed 0) and kept in their order."""
-    if cap is None or len(windows) <= cap:
-        return windows
-    return windows.subset(np.sort(np.random.default_rng(0).choice(len(windows), cap, False)))
+    keep = random_subset(len(windows), cap)
+    return windows if keep is None else windows.subset(keep)
 
 
 def run_split(train_log: dict[str, Any]) -> tuple[str, str | None]:
