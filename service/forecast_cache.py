@@ -55,6 +55,7 @@ from service.report_validation import format_timestamp
 from service.window_store import (
     RECORD_DTYPE,
     RECORD_SIZE,
+    SCRIPT_VESSELS,
     InProcessWindowStore,
     RedisWindowStore,
     Track,
@@ -66,9 +67,6 @@ NO_MODEL: Final = "no-model"
 #: Misses above this many vessels are computed on a worker thread (the event loop keeps serving).
 THREAD_MIN_VESSELS: Final = 32
 
-#: Vessels per script call: a batch lookup or write-back is one pipeline of calls of up to this
-#: many vessels each (one reply per call instead of one per vessel).
-SCRIPT_VESSELS: Final = 128
 
 #: KEYS: (window, forecast hash) of each vessel. ARGV[1] model version, then one field
 #: (h<horizon>) per vessel. Returns three items per vessel: 1, "<method>\n<json>", "" on a hit,

@@ -444,12 +444,21 @@ def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
     )
 
 
-#: The window rules of InProcessWindowStore._apply, run inside Redis for one vessel.
-#: KEYS[1] window sorted set, KEYS[2] the vessel's forecast-cache hash (its field ``g``, the
-#: window generation, is incremented when a fix is stored). ARGV: window_s, resolution_s, ttl_s,
-#: max_speed_kn, reset_after_gap_s, max_course_change_deg, course_flip_window_s, the fixes'
-#: packed records concatenated. Returns one string of 13-byte results per fix (RESULT_DTYPE):
-#: the result code, floor(10 x implied speed kn or course change deg), the neighbour's t_s.
+#: Vessels per script call of the Redis store's multi-vessel scripts (the window update here, the
+#: forecast cache's lookup and write-back): a batch is one pipeline of calls of up to this many
+#: vessels each, one reply per call instead of one per vessel, and no call holds Redis long.
+SCRIPT_VESSELS: Final = 128
+
+#: The window rules of InProcessWindowStore._apply, run inside Redis for up to SCRIPT_VESSELS
+#: vessels per call. KEYS: per vessel its window sorted set and its forecast-cache hash (whose
+#: field ``g``, the window generation, is incremented when a fix is stored). ARGV: window_s,
+#: resolution_s, ttl_s, max_speed_kn, reset_after_gap_s, max_course_change_deg,
+#: course_flip_window_s, then per vessel its fixes' packed records concatenated. Returns per
+#: vessel one string of 13-byte results per fix (RESULT_DTYPE): the result code, floor(10 x
+#: implied speed kn or course change deg), the neighbour's t_s. One call per up to
+#: SCRIPT_VESSELS vessels, not one per vessel: the client's cost of packing a call and parsing
+#: its reply (about 30 us) was most of an ingest of one report each of many vessels.
+#: Like the forecast cache's scripts, a call spans hash slots (a plain Redis, not a Cluster).
 #: A call with more than two fixes reads the window once (one ZRANGE), applies every fix to it
 #: in Lua arrays (binary search; the same rules in the same order as the in-process store) and
 #: writes back only the difference (one ZREM, one ZADD): a few commands per vessel and call
@@ -457,7 +466,6 @@ def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
 #: day in 10,000-report batches). One or two fixes take targeted commands per fix, which is
 #: cheaper than reading the whole window.
 WINDOW_SCRIPT: Final = """
-local key = KEYS[1]
 local window_s = tonumber(ARGV[1])
 local res = tonumber(ARGV[2])
 local ttl = tonumber(ARGV[3])
@@ -505,9 +513,10 @@ local function neighbour(nm, m, t, la, lo)
   end
   return 0, 0, 0
 end
+-- Apply one vessel's packed fixes to its window (key) and generation (fkey); its results.
+local function apply(key, fkey, batch)
 local out = {}
 local stored = false
-local batch = ARGV[8]
 local latest = nil
 if #batch <= 21 * SMALL then
   -- Few fixes: targeted commands per fix (no full read of the window).
@@ -645,12 +654,18 @@ else
     end
   end
 end
-if stored then redis.call('HINCRBY', KEYS[2], 'g', 1) end
+if stored then redis.call('HINCRBY', fkey, 'g', 1) end
 if latest then
   redis.call('EXPIRE', key, ttl)
-  redis.call('EXPIRE', KEYS[2], ttl)
+  redis.call('EXPIRE', fkey, ttl)
 end
 return table.concat(out)
+end
+local replies = {}
+for i = 1, #KEYS / 2 do
+  replies[i] = apply(KEYS[2 * i - 1], KEYS[2 * i], ARGV[7 + i])
+end
+return replies
 """
 
 #: One vessel's window as a single string: its packed members, oldest first, concatenated.
@@ -730,7 +745,8 @@ class RedisWindowStore:
         return self._read_sha
 
     async def ingest(self, fixes: Sequence[Fix], *, now_s: float) -> list[IngestOutcome]:
-        """Apply fixes in order: one pipeline, one script call per vessel, one round trip."""
+        """Apply fixes in order: one pipeline of script calls of up to SCRIPT_VESSELS vessels each,
+        one round trip."""
         if not fixes:
             return []
         by_vessel: dict[int, list[int]] = {}
@@ -748,12 +764,19 @@ class RedisWindowStore:
         )
         try:
             sha = self._sha or await self._load_script()
+            vessels = list(by_vessel.items())
+            calls: list[list[Any]] = []
+            for lo in range(0, len(vessels), SCRIPT_VESSELS):
+                keys: list[Any] = []
+                blobs: list[Any] = []
+                for mmsi, idx in vessels[lo : lo + SCRIPT_VESSELS]:
+                    keys += (self.window_key(mmsi), self.forecast_key(mmsi))
+                    blobs.append(b"".join([encode_fix(fixes[i]) for i in idx]))
+                calls.append([len(keys), *keys, *head, *blobs])
             for attempt in range(2):
                 pipe = self.client.pipeline(transaction=False)
-                for mmsi, idx in by_vessel.items():
-                    batch = b"".join([encode_fix(fixes[i]) for i in idx])
-                    keys = (self.window_key(mmsi), self.forecast_key(mmsi))
-                    pipe.evalsha(sha, 2, *keys, *head, batch)
+                for call in calls:
+                    pipe.evalsha(sha, *call)
                 mapping: dict[str, float] = {str(m): now_s for m in by_vessel}
                 pipe.zadd(self._index_key, mapping)
                 replies = await pipe.execute(raise_on_error=False)
@@ -769,7 +792,8 @@ class RedisWindowStore:
             if isinstance(reply, BaseException):
                 raise StoreUnavailableError(f"Redis rejected the window update: {reply}")
         out: list[IngestOutcome] = [_STORED] * len(fixes)
-        for (_mmsi, idx), reply in zip(by_vessel.items(), replies, strict=False):
+        per_vessel = [r for reply in replies[: len(calls)] for r in reply]
+        for (_mmsi, idx), reply in zip(vessels, per_vessel, strict=True):
             results = np.frombuffer(reply, dtype=RESULT_DTYPE)
             assert len(results) == len(idx), "window script answered for the wrong fixes"
             for k in np.flatnonzero(results["code"]).tolist():

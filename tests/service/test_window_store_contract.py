@@ -14,6 +14,7 @@ import pytest
 from service.core.geodesy import destination
 from service.report_validation import Fix
 from service.window_store import (
+    SCRIPT_VESSELS,
     IngestResult,
     InProcessWindowStore,
     RedisWindowStore,
@@ -183,6 +184,24 @@ async def test_several_vessels_in_one_batch_and_counting(store: WindowStore) -> 
     assert sorted(wins) == [MMSI, MMSI + 4]
     assert all(w.t_s[-1] == T0 + 19 * 60 for w in wins.values())
     assert await store.vessel_count(now_s=now()) == 5
+
+
+async def test_a_batch_of_more_vessels_than_one_script_call_takes(store: WindowStore) -> None:
+    """Vessels past SCRIPT_VESSELS go to further calls of the Redis script; each report's
+    outcome is still its own (a jump and a duplicate among them) and in batch order."""
+    n = SCRIPT_VESSELS * 2 + 7
+    batch = [f for k in range(n) for f in track(3, dt_s=400, mmsi=MMSI + k)]
+    random.Random(1).shuffle(batch)
+    jump = replace(batch[5], t_s=batch[5].t_s + 30, lat_deg=batch[5].lat_deg + 0.5)
+    batch += [batch[0], jump]
+    out = await store.ingest(batch, now_s=now())
+    reference = await InProcessWindowStore(POLICY).ingest(batch, now_s=now())
+    assert out == reference
+    assert [o.result for o in out[-2:]] == [IngestResult.DUPLICATE, IngestResult.JUMP]
+    assert sum(o.result is IngestResult.STORED for o in out) == 3 * n
+    wins = await store.windows([MMSI, MMSI + n - 1])
+    assert sorted(len(w) for w in wins.values()) == [3, 3]
+    assert await store.vessel_count(now_s=now()) == n
 
 
 async def test_silent_vessels_expire() -> None:
