@@ -2,11 +2,19 @@
 
 Many consoles asking for one vessel each at the same moment would otherwise cost one store round
 trip and, for every forecast not cached, one rollout (four feature builds and four ONNX calls)
-per request. Requests that arrive while the event loop is busy are gathered: the next loop
-iteration looks all of them up in one round trip (:meth:`ForecastCache.forecasts`), which
-answers the cached ones and rolls the rest out together. Requests arriving meanwhile form the
-next batch, so the batch grows with the load and a lone request on an idle service waits for
-nobody.
+per request. Requests that arrive while the event loop is busy are gathered: a batch opened by
+a request starts on a later loop iteration, once an iteration has passed in which no request
+joined it (at most :data:`MAX_GATHER_HOPS` iterations), and then looks all of them up in one
+round trip (:meth:`ForecastCache.forecasts`), which answers the cached ones and rolls the rest
+out together. Requests arriving after it started form the next batch, so the batch grows with
+the load, and a lone request on an idle service waits for one empty loop iteration (a few
+microseconds), never for a timer.
+
+Why wait for a quiet iteration, not only the next one: under load the requests of several
+connections reach the batcher over a few consecutive iterations (each passes the middleware
+and its dependencies first), so starting on the very next iteration split eight concurrent
+requests into batches of three or four on average; and a rollout of eight vessels costs about
+what one of one does (``reports/bench-forecast-path.md``: 2.5 against 1.6-2.5 ms CPU).
 """
 
 from __future__ import annotations
@@ -14,9 +22,13 @@ from __future__ import annotations
 import asyncio
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Final
 
 from service.forecast_cache import ForecastCache, Served, Sink
 from service.forecasting import ServingPolicy, validate_horizon
+
+#: Most loop iterations a batch waits for more requests before it starts.
+MAX_GATHER_HOPS: Final = 8
 
 
 @dataclass
@@ -71,7 +83,13 @@ class ForecastBatcher:
         batch.items.append(_Pending(mmsi, horizon_h, future))
         return await future
 
-    def _start(self, batch: _Batch) -> None:
+    def _start(self, batch: _Batch, seen: int = 0, hops: int = 0) -> None:
+        """Start ``batch`` unless a request joined it since the last look (``seen`` of them
+        then) and it has waited fewer than MAX_GATHER_HOPS iterations: then look again on the
+        next iteration."""
+        if self._open is batch and len(batch.items) > seen and hops < MAX_GATHER_HOPS:
+            asyncio.get_running_loop().call_soon(self._start, batch, len(batch.items), hops + 1)
+            return
         if self._open is batch:
             self._open = None
         for lo in range(0, len(batch.items), self.max_batch):

@@ -13,7 +13,7 @@ import pytest
 
 from service.api.schemas import forecast_body
 from service.errors import StoreUnavailableError
-from service.forecast_batcher import ForecastBatcher
+from service.forecast_batcher import MAX_GATHER_HOPS, ForecastBatcher
 from service.forecast_cache import ForecastCache, PassThroughBackend
 from service.forecasting import forecast_tracks
 from service.predictor import OnnxPolicy
@@ -97,3 +97,28 @@ async def test_errors_reach_every_waiting_request() -> None:
         await batcher.forecast(367_000_001, cache=cache, policy=None, horizon_h=9)
     ok = await batcher.forecast(367_000_001, cache=cache, policy=None, horizon_h=1)
     assert ok is not None and ok.method == "constant-velocity"
+
+
+async def test_requests_arriving_over_consecutive_iterations_share_a_batch() -> None:
+    """Requests reaching the batcher a loop iteration apart (as concurrent HTTP requests do,
+    each after its middleware) are gathered into one batch; a batch waits at most
+    MAX_GATHER_HOPS iterations for more."""
+    sizes: list[int] = []
+    batcher = ForecastBatcher(observe_batch_size=sizes.append)
+    tracks = [track(367_000_000 + i, 2, 0.0) for i in range(40)]
+    store = CountingStore(tracks)
+    cache = ForecastCache(PassThroughBackend(store))
+
+    async def ask_after(iterations: int, mmsi: int) -> Any:
+        for _ in range(iterations):
+            await asyncio.sleep(0)
+        return await batcher.forecast(mmsi, cache=cache, policy=None, horizon_h=1)
+
+    got = await asyncio.gather(*(ask_after(i, t.mmsi) for i, t in enumerate(tracks[:5])))
+    assert sizes == [5] and len(store.reads) == 1
+    assert all(g is not None and g.method == "constant-velocity" for g in got)
+    sizes.clear()
+    # One new request every iteration for 40 iterations: not one endless batch.
+    await asyncio.gather(*(ask_after(i, t.mmsi) for i, t in enumerate(tracks)))
+    assert sum(sizes) == 40
+    assert len(sizes) > 1 and max(sizes) <= MAX_GATHER_HOPS + 2
