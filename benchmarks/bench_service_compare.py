@@ -123,7 +123,7 @@ def section(
     loads_a = [(r["load_average_start"], r["load_average_end"]) for r in after]
     lines = [
         "",
-        "## Before and after (issue 9, the uncached path)",
+        "## Before and after",
         "",
         f"Before: {labels[0]}; after: {labels[1]}. {len(before)} full benchmark runs of each, "
         "alternating on the same machine in the same session (the same benchmark script in both "
