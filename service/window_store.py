@@ -26,13 +26,16 @@ Both stores behave the same (one contract test suite runs against both):
 The Redis store keeps one sorted set per vessel (score = report second, member = the packed
 21-byte record, so members are unique per report) under a key hash-tagged with the MMSI
 (``{prefix}:{<mmsi>}:w``), which puts all of a vessel's keys in one Redis Cluster slot. An ingest
-batch is one pipeline (one round trip): one ``EVALSHA`` of the registered window script per vessel
-plus one ``ZADD`` to the vessel index. Beside the window, a small hash ``{prefix}:{<mmsi>}:f``
-holds the window's generation (field ``g``, incremented by the script whenever it stores a fix,
-in the same atomic step) and the forecasts cached for it (:mod:`service.forecast_cache`); it
-expires with the window. With the default 300 s slots a 10 h window holds at most 122
-members, below Redis's ``zset-max-listpack-entries`` (128), so it stays in the compact listpack
-encoding (a few KiB per vessel).
+batch is one pipeline (one round trip): one ``EVALSHA`` of the registered window script per up to
+SCRIPT_VESSELS vessels plus one ``ZADD`` to the vessel index. Such a call spans hash slots, like
+the forecast cache's: on Redis Cluster its vessels would have to be grouped by slot, which at one
+vessel per slot is one call per vessel again (the service's client is a plain Redis client).
+Beside the window, a small hash ``{prefix}:{<mmsi>}:f`` holds the window's generation (field
+``g``, incremented by the script whenever it stores a fix, in the same atomic step) and the
+forecasts cached for it (:mod:`service.forecast_cache`); it expires with the window. With the
+default 300 s slots a 10 h window holds at most 122 members, below Redis's
+``zset-max-listpack-entries`` (128), so it stays in the compact listpack encoding (a few KiB per
+vessel).
 """
 
 from __future__ import annotations
