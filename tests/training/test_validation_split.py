@@ -10,7 +10,13 @@ import pytest
 
 from training.commands.train import make_preset, validation_strata
 from training.data.dataset import WINDOW_POINTS, Windows
-from training.evaluation.scoring import UNLISTED_SOURCE, split_validation, window_sources
+from training.evaluation.scoring import (
+    ORIGIN,
+    RECENT_POOL,
+    UNLISTED_SOURCE,
+    split_validation,
+    window_sources,
+)
 
 
 def _windows(voyage_idx: np.ndarray) -> Windows:
@@ -80,3 +86,31 @@ def test_window_sources_and_the_preset_switch() -> None:
     assert validation_strata(w, voyages, on).tolist() == window_sources(w, voyages).tolist()
     one_file = voyages.with_columns(pl.lit("A").alias("source"))
     assert validation_strata(w, one_file, on) is None  # one file: the plain draw
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_recent_validation_draws_from_the_latest_voyages(seed: int) -> None:
+    """50 voyages of 4 windows, voyage v ending at hour v: the validation voyages (a fifth of
+    the windows) come from the latest RECENT_POOL fifths, different ones for different seeds."""
+    vid = np.repeat(np.arange(50), 4)
+    w = _windows(vid)
+    w.t_s[:, ORIGIN] = 3600.0 * vid + np.tile(np.arange(4), 50)  # voyage v ends at hour v
+    fit, val = split_validation(w, 0.2, seed, recent=True)
+    assert np.all(fit ^ val)
+    held = np.unique(w.voyage_idx[val])
+    assert held.size == 10  # 40 of 200 windows in voyages of 4
+    pool = int(RECENT_POOL * 0.2 * 50)
+    assert held.min() >= 50 - pool - 1  # only the latest voyages
+    for v in held:
+        assert val[w.voyage_idx == v].all()
+    draws = {tuple(np.unique(vid[split_validation(w, 0.2, s, recent=True)[1]])) for s in range(6)}
+    assert len(draws) > 1
+
+
+def test_recent_validation_keeps_a_voyage_to_fit_on() -> None:
+    w = _windows(np.repeat(np.arange(3), 5))
+    fit, val = split_validation(w, 0.9, seed=0, recent=True)
+    assert fit.any() and val.any()
+    one = _windows(np.zeros(5, np.int64))
+    fit, val = split_validation(one, 0.2, seed=0, recent=True)
+    assert fit.all() and not val.any()

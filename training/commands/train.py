@@ -196,6 +196,10 @@ class Preset:
     """Draw the validation voyages (the common ones and each member's) per source file, each
     file's share of its own windows (:func:`training.evaluation.scoring.split_validation`'s
     ``strata``), instead of a share of all voyages. No change on a dataset of one file."""
+    recent_validation: bool = False
+    """Draw the validation voyages (the common ones and each member's) from the most recent
+    training voyages (``split_validation``'s ``recent``): forward validation, meant for a split
+    in time. Exclusive with ``stratify_validation``."""
     thin_reports: float = 0.0
     """Share of the fit windows whose fine track is thinned to 10- or 15-minute reports before
     the state is computed (:func:`training.model.gated.thin_fine_tracks`; 0: none)."""
@@ -1056,7 +1060,11 @@ def _gated_windows(
     strata = validation_strata(train, ds.voyages, preset)
     if strata is not None:
         info["stratified_validation"] = sorted(set(strata.tolist()))
-    fit_mask, val_mask = split_validation(train, preset.val_fraction, preset.seed, strata)
+    if preset.recent_validation:
+        info["recent_validation"] = True
+    fit_mask, val_mask = split_validation(
+        train, preset.val_fraction, preset.seed, strata, recent=preset.recent_validation
+    )
     fit, val = train.subset(fit_mask), train.subset(val_mask)
     rng = np.random.default_rng(preset.seed)
     if preset.balance_sources:
@@ -1548,7 +1556,9 @@ def member_data(prepared: GatedData, preset: Preset, seed: int) -> GatedData:
     split) stays unseen."""
     fraction = preset.member_val_fraction or preset.val_fraction
     strata = validation_strata(prepared.fit, prepared.ds.voyages, preset)
-    fit_mask, val_mask = split_validation(prepared.fit, fraction, seed, strata)
+    fit_mask, val_mask = split_validation(
+        prepared.fit, fraction, seed, strata, recent=preset.recent_validation
+    )
     fit_idx, val_idx = np.flatnonzero(fit_mask), np.flatnonzero(val_mask)
     if val_idx.size > preset.max_val_windows:
         rng = np.random.default_rng(seed)

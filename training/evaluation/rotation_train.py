@@ -117,6 +117,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--member-val-fraction", type=float, default=None)
     parser.add_argument("--min-warm-epochs", type=int, default=None)
     parser.add_argument("--stratify-validation", action="store_true")
+    parser.add_argument(
+        "--recent-validation",
+        action="store_true",
+        help="validation voyages from the most recent training voyages (Preset.recent_validation)",
+    )
     parser.add_argument("--balance-sources", action="store_true")
     parser.add_argument(
         "--worst-group-validation",
@@ -163,6 +168,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         preset = dataclasses.replace(preset, reverse_voyages=True)
     if ns.stratify_validation:
         preset = dataclasses.replace(preset, stratify_validation=True)
+    if ns.recent_validation:
+        if ns.stratify_validation:
+            raise SystemExit(
+                "rotation_train: --recent-validation and --stratify-validation exclude each other"
+            )
+        preset = dataclasses.replace(preset, recent_validation=True)
     if ns.balance_sources:
         preset = dataclasses.replace(preset, balance_sources=True)
     if ns.gate_logit_centre is not None:

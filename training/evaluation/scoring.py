@@ -7,7 +7,7 @@ runs, so a validation score here means what a forecast from the service means.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 import numpy.typing as npt
@@ -87,13 +87,25 @@ def rollout_score_km(errors_km: FloatArray) -> float:
     return float(np.nanmean(rmse))
 
 
+#: With ``recent`` validation, voyages are drawn from the most recent ones worth this many times
+#: the validation share of the windows (so seeds still draw different voyages).
+RECENT_POOL: Final = 2.0
+
+
 def split_validation(
     windows: Windows,
     fraction: float,
     seed: int,
     strata: npt.NDArray[np.str_] | None = None,
+    recent: bool = False,
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
     """Boolean masks ``(fit, validation)`` holding out ``fraction`` of the voyages (not windows).
+
+    ``recent``: the held-out voyages are drawn only from the most recent ones (by their last
+    window's origin), those holding the latest ``RECENT_POOL * fraction`` of the windows, up to
+    the one whose windows bring the count nearest ``fraction`` of all; never every voyage. On a
+    split in time, validation then looks like the test's future rather than the whole training
+    period (forward validation). Exclusive with ``strata``.
 
     ``strata``: ``[S]`` a label per window (its source file, say; a voyage has one). Then each
     stratum holds out whole voyages worth ``fraction`` of *its own windows*: its voyages in a
@@ -104,6 +116,9 @@ def split_validation(
     ``benchmarks/bench_validation_composition.py``).
     """
     rng = np.random.default_rng(seed)
+    if recent:
+        assert strata is None, "recent validation does not stratify"
+        return _recent_validation(windows, fraction, rng)
     if strata is None:
         voyages = np.unique(windows.voyage_idx)
         n_val = max(1, round(fraction * voyages.size)) if voyages.size > 1 else 0
@@ -124,6 +139,29 @@ def split_validation(
         k = int(np.argmin(np.abs(cum - target))) + 1
         held_parts.append(voyages[order[: min(k, voyages.size - 1)]])
     held = np.concatenate(held_parts) if held_parts else np.array([], np.int64)
+    val = np.isin(windows.voyage_idx, held)
+    return ~val, val
+
+
+def _recent_validation(
+    windows: Windows, fraction: float, rng: np.random.Generator
+) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
+    """:func:`split_validation` with ``recent``."""
+    voyages, inverse, counts = np.unique(
+        windows.voyage_idx, return_inverse=True, return_counts=True
+    )
+    if voyages.size < 2:
+        none = np.zeros(len(windows), bool)
+        return ~none, none
+    last = np.full(voyages.size, -np.inf)
+    np.maximum.at(last, inverse, windows.t_s[:, ORIGIN])
+    newest = np.argsort(-last, kind="stable")
+    cum = np.cumsum(counts[newest])
+    pool = newest[: int(np.searchsorted(cum, RECENT_POOL * fraction * len(windows))) + 1]
+    order = pool[rng.permutation(pool.size)]
+    cum = np.cumsum(counts[order])
+    k = int(np.argmin(np.abs(cum - fraction * len(windows)))) + 1
+    held = voyages[order[: min(k, voyages.size - 1)]]
     val = np.isin(windows.voyage_idx, held)
     return ~val, val
 
