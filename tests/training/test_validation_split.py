@@ -91,16 +91,16 @@ def test_window_sources_and_the_preset_switch() -> None:
 @pytest.mark.parametrize("seed", range(6))
 def test_recent_validation_draws_from_the_latest_voyages(seed: int) -> None:
     """50 voyages of 4 windows, voyage v ending at hour v: the validation voyages (a fifth of
-    the windows) come from the latest RECENT_POOL fifths, different ones for different seeds."""
+    them, as the plain draw) come from the RECENT_POOL times as many latest ones, different
+    ones for different seeds."""
     vid = np.repeat(np.arange(50), 4)
     w = _windows(vid)
     w.t_s[:, ORIGIN] = 3600.0 * vid + np.tile(np.arange(4), 50)  # voyage v ends at hour v
     fit, val = split_validation(w, 0.2, seed, recent=True)
     assert np.all(fit ^ val)
     held = np.unique(w.voyage_idx[val])
-    assert held.size == 10  # 40 of 200 windows in voyages of 4
-    pool = int(RECENT_POOL * 0.2 * 50)
-    assert held.min() >= 50 - pool - 1  # only the latest voyages
+    assert held.size == 10  # a fifth of 50, as the plain draw
+    assert held.min() >= 50 - int(RECENT_POOL * 10)  # only the 20 latest voyages
     for v in held:
         assert val[w.voyage_idx == v].all()
     draws = {tuple(np.unique(vid[split_validation(w, 0.2, s, recent=True)[1]])) for s in range(6)}

@@ -87,8 +87,8 @@ def rollout_score_km(errors_km: FloatArray) -> float:
     return float(np.nanmean(rmse))
 
 
-#: With ``recent`` validation, voyages are drawn from the most recent ones worth this many times
-#: the validation share of the windows (so seeds still draw different voyages).
+#: With ``recent`` validation, the voyages are drawn from this many times as many of the most
+#: recent ones (so seeds still draw different voyages).
 RECENT_POOL: Final = 2.0
 
 
@@ -101,11 +101,10 @@ def split_validation(
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
     """Boolean masks ``(fit, validation)`` holding out ``fraction`` of the voyages (not windows).
 
-    ``recent``: the held-out voyages are drawn only from the most recent ones (by their last
-    window's origin), those holding the latest ``RECENT_POOL * fraction`` of the windows, up to
-    the one whose windows bring the count nearest ``fraction`` of all; never every voyage. On a
-    split in time, validation then looks like the test's future rather than the whole training
-    period (forward validation). Exclusive with ``strata``.
+    ``recent``: the same number of voyages as the plain draw, drawn only from the
+    ``RECENT_POOL`` times as many most recent ones (by their last window's origin); never every
+    voyage. On a split in time, validation then looks like the test's future rather than the
+    whole training period (forward validation). Exclusive with ``strata``.
 
     ``strata``: ``[S]`` a label per window (its source file, say; a voyage has one). Then each
     stratum holds out whole voyages worth ``fraction`` of *its own windows*: its voyages in a
@@ -147,21 +146,16 @@ def _recent_validation(
     windows: Windows, fraction: float, rng: np.random.Generator
 ) -> tuple[npt.NDArray[np.bool_], npt.NDArray[np.bool_]]:
     """:func:`split_validation` with ``recent``."""
-    voyages, inverse, counts = np.unique(
-        windows.voyage_idx, return_inverse=True, return_counts=True
-    )
+    voyages, inverse = np.unique(windows.voyage_idx, return_inverse=True)
     if voyages.size < 2:
         none = np.zeros(len(windows), bool)
         return ~none, none
     last = np.full(voyages.size, -np.inf)
     np.maximum.at(last, inverse, windows.t_s[:, ORIGIN])
+    n_val = min(max(1, round(fraction * voyages.size)), voyages.size - 1)
     newest = np.argsort(-last, kind="stable")
-    cum = np.cumsum(counts[newest])
-    pool = newest[: int(np.searchsorted(cum, RECENT_POOL * fraction * len(windows))) + 1]
-    order = pool[rng.permutation(pool.size)]
-    cum = np.cumsum(counts[order])
-    k = int(np.argmin(np.abs(cum - fraction * len(windows)))) + 1
-    held = voyages[order[: min(k, voyages.size - 1)]]
+    pool = newest[: max(n_val, round(RECENT_POOL * n_val))]
+    held = voyages[rng.choice(pool, size=n_val, replace=False)]
     val = np.isin(windows.voyage_idx, held)
     return ~val, val
 
