@@ -570,12 +570,34 @@ def scrape(port: int) -> dict[str, float]:
         "vts_forecast_cache_misses_total",
         "vts_forecast_batch_size_sum",
         "vts_forecast_batch_size_count",
+        "vts_event_loop_lag_seconds_sum",
+        "vts_event_loop_lag_seconds_count",
+        *(f'vts_event_loop_lag_seconds_bucket{{le="{le}"}}' for le in LAG_EDGES),
     )
     out = dict.fromkeys(names, 0.0)
     for line in text.splitlines():
         for name in names:
             if line.startswith(name + " "):
                 out[name] = float(line.split()[1])
+    return out
+
+
+#: Bucket edges (s, as the metric prints them) of the event-loop lag read from each load run.
+LAG_EDGES = ("0.005", "0.01", "0.025")
+
+
+def loop_lag(runs: list[dict[str, Any]]) -> dict[str, float] | None:
+    """The event-loop lag probes of the load runs together (``vts_event_loop_lag_seconds``: a
+    timer due every 50 ms, how late it ran): mean ms and the share later than each edge; None
+    when the server has no probe."""
+    count = sum(r["cache"].get("vts_event_loop_lag_seconds_count", 0.0) for r in runs)
+    if count <= 0:
+        return None
+    out = {"probes": count}
+    out["mean_ms"] = 1e3 * sum(r["cache"]["vts_event_loop_lag_seconds_sum"] for r in runs) / count
+    for le in LAG_EDGES:
+        within = sum(r["cache"][f'vts_event_loop_lag_seconds_bucket{{le="{le}"}}'] for r in runs)
+        out[f"late_over_{float(le) * 1e3:g}ms"] = 1.0 - within / count
     return out
 
 
@@ -821,6 +843,7 @@ def summarise(res: dict[str, Any]) -> dict[str, Any]:
             out[load]["server_cpu_ms_per_request"] = statistics.median(
                 1e3 * r["server_cpu_s"] / r["requests"] for r in runs
             )
+            out[load]["loop_lag"] = loop_lag(runs)
     return out
 
 
@@ -907,6 +930,21 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
             for s in sums
         ],
         "10 / 3 ms",
+    )
+
+    def lag(s: dict[str, Any]) -> str:
+        got = s["issue_load"].get("loop_lag")
+        if not got:
+            return "n/a (no probe)"
+        return (
+            f"mean {got['mean_ms']:.1f} ms; {100 * got['late_over_10ms']:.1f} % of probes "
+            f"over 10 ms, {100 * got['late_over_25ms']:.1f} % over 25 ms"
+        )
+
+    row(
+        "issue load: event-loop lag (a timer due every 50 ms, how late it ran; all workers)",
+        [lag(s) for s in sums],
+        "",
     )
     row(
         "console load: p99 (p50), 20,000 vessels every 10 s, 200 watched",

@@ -85,6 +85,14 @@ class Metrics:
             buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
             registry=r,
         )
+        self.event_loop_lag = Histogram(
+            "vts_event_loop_lag_seconds",
+            "How late the event loop ran a timer due every 50 ms: how long other work (batched "
+            "rollouts, ingest validation, garbage collection) held it when the timer fell due, "
+            "so roughly what a request arriving then waits before its turn.",
+            buckets=MS_BUCKETS_S,
+            registry=r,
+        )
         self.forecasts = Counter(
             "vts_forecasts", "Vessel forecasts served, by method.", ["method"], registry=r
         )

@@ -2,10 +2,11 @@
 
 :func:`open_resources` is the one place resources come to life: the window store (Redis when
 ``VTS_REDIS_URL`` is set, else in-process), the ONNX policy (or the reason it is not loaded), the
-metrics registry and a background task that keeps the tracked-vessel gauge fresh. Everything that
-needs closing is registered on ``resources.stack`` (an :class:`contextlib.AsyncExitStack`), so an
-extension adds its own resource with ``await resources.stack.enter_async_context(...)`` and it is
-closed in reverse order on shutdown.
+metrics registry, a background task that keeps the tracked-vessel gauge fresh and one that
+probes the event loop's lag (``vts_event_loop_lag_seconds``, :func:`probe_loop_lag`).
+Everything that needs closing is registered on ``resources.stack`` (an
+:class:`contextlib.AsyncExitStack`), so an extension adds its own resource with ``await
+resources.stack.enter_async_context(...)`` and it is closed in reverse order on shutdown.
 
 Hooks for extensions (persistence, API keys):
 
@@ -51,6 +52,8 @@ log = logging.getLogger("vts.resources")
 ReadinessCheck = Callable[[], Awaitable[tuple[str, bool]]]
 #: Seconds between refreshes of the ``vts_vessels_tracked`` gauge.
 GAUGE_REFRESH_S = 5.0
+#: Seconds between the event-loop lag probe's timers (``vts_event_loop_lag_seconds``).
+LAG_PROBE_S = 0.05
 
 
 class ForecastSink(Protocol):
@@ -156,6 +159,19 @@ async def _gauge_loop(resources: Resources, stopping: asyncio.Event) -> None:
         await asyncio.sleep(GAUGE_REFRESH_S)
 
 
+async def probe_loop_lag(
+    metrics: Metrics, stopping: asyncio.Event, interval_s: float = LAG_PROBE_S
+) -> None:
+    """Until ``stopping``: sleep ``interval_s``, then observe how much later than due the loop
+    woke (``vts_event_loop_lag_seconds``). A timer falls due at a moment unrelated to the work,
+    so the lateness samples what a request arriving at a random moment waits for the loop."""
+    loop = asyncio.get_running_loop()
+    while not stopping.is_set():
+        due = loop.time() + interval_s
+        await asyncio.sleep(interval_s)
+        metrics.event_loop_lag.observe(max(0.0, loop.time() - due))
+
+
 @asynccontextmanager
 async def open_resources(settings: Settings) -> AsyncIterator[Resources]:
     """Build every resource; close them all (in reverse order) when the block ends."""
@@ -191,10 +207,12 @@ async def open_resources(settings: Settings) -> AsyncIterator[Resources]:
         resources.readiness_checks.extend([store_ready, model_ready])
         stopping = asyncio.Event()
         task = asyncio.create_task(_gauge_loop(resources, stopping), name="vts-vessel-gauge")
+        lag = asyncio.create_task(probe_loop_lag(metrics, stopping), name="vts-loop-lag")
 
         async def stop_task() -> None:
             stopping.set()
             await stop_background(task)
+            await stop_background(lag)
 
         stack.push_async_callback(stop_task)
         yield resources

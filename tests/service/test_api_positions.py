@@ -200,6 +200,7 @@ def test_ingest_counts_by_result(client: TestClient) -> None:
     assert 'vts_reports_ingested_total{result="duplicate"} 1.0' in text
     assert 'vts_reports_ingested_total{result="invalid"} 1.0' in text
     assert "vts_vessels_tracked 1.0" in text
+    assert "vts_event_loop_lag_seconds_count" in text
     assert str(MMSI) not in text
 
 
