@@ -840,11 +840,19 @@ def summarise(res: dict[str, Any]) -> dict[str, Any]:
             # counters are a true count.
             ok = res["workers"] == 1 and hits + misses > 0
             out[load]["hit_ratio"] = hits / (hits + misses) if ok else None
+            # Requests answered together (the batcher), as seen by the worker scraped.
+            size = sum(r["cache"]["vts_forecast_batch_size_sum"] for r in runs)
+            batches = sum(r["cache"]["vts_forecast_batch_size_count"] for r in runs)
+            out[load]["mean_batch"] = size / batches if batches else None
             out[load]["server_cpu_ms_per_request"] = statistics.median(
                 1e3 * r["server_cpu_s"] / r["requests"] for r in runs
             )
             out[load]["loop_lag"] = loop_lag(runs)
     return out
+
+
+def _batch(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f} requests per batch"
 
 
 def _ratio(value: float | None) -> str:
@@ -910,11 +918,13 @@ def write_report(result: dict[str, Any], out_dir: Path) -> None:
         "10 / 3 ms",
     )
     row(
-        "issue load: requests/s, cache hit ratio, server CPU per request",
+        "issue load: requests/s, cache hit ratio, server CPU per request, mean batch (one "
+        "worker's)",
         [
             f"{s['issue_load']['requests_per_s']:,.0f}/s, "
             f"{_ratio(s['issue_load']['hit_ratio'])} hits, "
-            f"{s['issue_load']['server_cpu_ms_per_request']:.2f} ms"
+            f"{s['issue_load']['server_cpu_ms_per_request']:.2f} ms, "
+            f"{_batch(s['issue_load'].get('mean_batch'))}"
             for s in sums
         ],
         "",

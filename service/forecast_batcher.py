@@ -13,10 +13,10 @@ microseconds), never for a timer.
 Why wait for a quiet iteration, not only the next one: under load the requests of several
 connections reach the batcher over a few consecutive iterations (each passes the middleware
 and its dependencies first), so starting on the very next iteration split eight concurrent
-requests into batches of three or four on average; and a rollout of eight vessels costs 1.2-1.7
-times what one of one does (``reports/bench-forecast-path-ce613ed8/``: 2.8-4.6 against 2.3-2.7
-ms CPU), so the bigger batches cut the CPU per request by about a third
-(``reports/bench-service-gather/``).
+requests into batches of 3.2 on average, against 7.7 now (one worker,
+``reports/bench-service-gather/``); and a rollout of eight vessels costs 1.2-1.7 times what one
+of one does (``reports/bench-forecast-path-ce613ed8/``: 2.8-4.6 against 2.3-2.7 ms CPU), so
+the bigger batches cut the CPU per request by about a third.
 """
 
 from __future__ import annotations
