@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import sys
 import time
 from datetime import UTC, datetime
@@ -105,19 +104,20 @@ def main() -> int:
         model = args.model.resolve() if args.model else None
         print(json.dumps(worker(args.worker.resolve(), args.single, model)))
         return 0
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.alternate import alternate
+
     trees = [t.resolve() for t in args.trees]
-    runs: list[list[dict[str, Any]]] = [[], []]
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    for _ in range(args.rounds):
-        for i, tree in enumerate(trees):
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", str(tree)]
-            cmd += ["--single", str(args.single)]
-            cmd += ["--model", str(args.model.resolve())] if args.model else []
-            done = subprocess.run(cmd, env=env, cwd=tree, capture_output=True, text=True)
-            if done.returncode != 0:
-                raise SystemExit(done.stderr[-3000:])
-            runs[i].append(json.loads(done.stdout.strip().splitlines()[-1]))
-            print(args.labels[i], runs[i][-1], flush=True)
+    worker_args = ["--single", str(args.single)]
+    worker_args += ["--model", str(args.model.resolve())] if args.model else []
+    runs = alternate(
+        Path(__file__).resolve(),
+        trees,
+        args.rounds,
+        worker_args,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        on_run=lambda i, r: print(args.labels[i], r, flush=True),
+    )
     med = [
         {b: statistics.median(r[f"cpu_ms_{b}"] for r in tree_runs) for b in BATCHES}
         for tree_runs in runs

@@ -24,7 +24,6 @@ import json
 import os
 import shlex
 import statistics
-import subprocess
 import sys
 import time
 import uuid
@@ -80,7 +79,8 @@ def worker(tree: Path, repeats: int) -> dict[str, Any]:
             await store.aclose()
         return out
 
-    return {"tree": str(tree), "us_per_report": asyncio.run(run())}
+    load = os.getloadavg()[0]
+    return {"tree": str(tree), "load_average_1m": load, "us_per_report": asyncio.run(run())}
 
 
 def main() -> int:
@@ -98,14 +98,19 @@ def main() -> int:
     labels = args.labels or [str(t) for t in args.trees]
     if len(labels) != len(args.trees):
         parser.error("one label per tree")
-    runs: dict[str, list[dict[str, float]]] = {label: [] for label in labels}
-    loads = []
-    for _ in range(args.rounds):
-        for tree, label in zip(args.trees, labels, strict=True):
-            loads.append(os.getloadavg()[0])
-            cmd = [sys.executable, __file__, "--worker", str(tree), "--repeats", str(args.repeats)]
-            done = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=tree)
-            runs[label].append(json.loads(done.stdout.strip().splitlines()[-1])["us_per_report"])
+    sys.path.insert(0, str(ROOT))
+    from benchmarks.alternate import alternate
+
+    results = alternate(
+        Path(__file__).resolve(), args.trees, args.rounds, ["--repeats", str(args.repeats)]
+    )
+    runs = {
+        label: [r["us_per_report"] for r in rs] for label, rs in zip(labels, results, strict=True)
+    }
+    # In run order (the trees alternating), as the report lists them.
+    loads = [
+        results[i][k]["load_average_1m"] for k in range(args.rounds) for i in range(len(labels))
+    ]
     shapes = [f"{v}x{e}" for v, e in SHAPES]
     median = {
         label: {s: statistics.median(r[s] for r in rs) for s in shapes}
