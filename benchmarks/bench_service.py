@@ -666,7 +666,12 @@ async def redis_memory(redis_port: int, mmsis: list[int]) -> dict[str, float]:
     for m in mmsis:
         w.append(int(await client.memory_usage(f"vts:{{{m}}}:w", samples=0) or 0))
         f.append(int(await client.memory_usage(f"vts:{{{m}}}:f", samples=0) or 0))
-        members.append(int(await client.zcard(f"vts:{{{m}}}:w")))
+        key = f"vts:{{{m}}}:w"
+        # The window is a string of 21-byte records (a sorted set of them before 2026-12-25).
+        if await client.type(key) == b"zset":
+            members.append(int(await client.zcard(key)))
+        else:
+            members.append(int(await client.strlen(key)) // 21)
     index = int(await client.memory_usage("vts:vessels", samples=0) or 0)
     vessels = int(await client.zcard("vts:vessels"))
     await client.aclose()

@@ -53,6 +53,7 @@ from service.forecasting import ForecastArrays, Method, ServingPolicy, forecast_
 from service.metrics import Metrics
 from service.report_validation import format_timestamp
 from service.window_store import (
+    READ_WINDOW_LUA,
     RECORD_DTYPE,
     RECORD_SIZE,
     SCRIPT_VESSELS,
@@ -70,8 +71,11 @@ THREAD_MIN_VESSELS: Final = 32
 
 #: KEYS: (window, forecast hash) of each vessel. ARGV[1] model version, then one field
 #: (h<horizon>) per vessel. Returns three items per vessel: 1, "<method>\n<json>", "" on a hit,
-#: else 0, the generation, the window's packed members ("" when there is no window).
-LOOKUP_SCRIPT: Final = """
+#: else 0, the generation, the window's packed members ("" when there is no window; read as
+#: :data:`service.window_store.READ_SCRIPT` reads it).
+LOOKUP_SCRIPT: Final = (
+    READ_WINDOW_LUA
+    + """
 local out = {}
 for i = 1, #KEYS / 2 do
   local w, f = KEYS[2 * i - 1], KEYS[2 * i]
@@ -90,11 +94,12 @@ for i = 1, #KEYS / 2 do
   if not hit then
     out[#out + 1] = 0
     out[#out + 1] = g
-    out[#out + 1] = table.concat(redis.call('ZRANGE', w, 0, -1))
+    out[#out + 1] = read_window(w)
   end
 end
 return out
 """
+)
 
 #: KEYS: (window, forecast hash) of each vessel. ARGV: field, generation computed from and
 #: "<model>\n<method>\n<json>" per vessel. Each is stored only while its generation is current

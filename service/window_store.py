@@ -23,8 +23,8 @@ Both stores behave the same (one contract test suite runs against both):
   fix of the same slot is already kept), else ``stored``.
 - A vessel not heard for ``ttl_s`` seconds of server time is forgotten.
 
-The Redis store keeps one sorted set per vessel (score = report second, member = the packed
-21-byte record, so members are unique per report) under a key hash-tagged with the MMSI
+The Redis store keeps one string per vessel, its window's packed 21-byte records in time order
+(one per stored fix, so reading a window is one ``GET``), under a key hash-tagged with the MMSI
 (``{prefix}:{<mmsi>}:w``), which puts all of a vessel's keys in one Redis Cluster slot. An ingest
 batch is one pipeline (one round trip): one ``EVALSHA`` of the registered window script per up to
 SCRIPT_VESSELS vessels plus one ``ZADD`` to the vessel index. Such a call spans hash slots, like
@@ -33,9 +33,13 @@ vessel per slot is one call per vessel again (the service's client is a plain Re
 Beside the window, a small hash ``{prefix}:{<mmsi>}:f`` holds the window's generation (field
 ``g``, incremented by the script whenever it stores a fix, in the same atomic step) and the
 forecasts cached for it (:mod:`service.forecast_cache`); it expires with the window. With the
-default 300 s slots a 10 h window holds at most 122 members, below Redis's
-``zset-max-listpack-entries`` (128), so it stays in the compact listpack encoding (a few KiB per
-vessel).
+default 300 s slots a 10 h window holds at most 122 records (2.5 KiB). Until 2026-12-25 the
+window was a sorted set of the same records (score = report second); such a window is still read
+as it is, and the vessel's next ingest call rewrites it as the string, so an upgrade loses no
+history. The string took a window's read from about 44 to 11 us of Redis CPU and an ingest of
+one report per vessel from about 25 to a few us (``benchmarks/bench_window_reads.py``): the
+sorted set's ``ZRANGE`` turned 121 members into Lua strings, and its targeted updates took about
+nine commands per report.
 """
 
 from __future__ import annotations
@@ -453,7 +457,7 @@ def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
 SCRIPT_VESSELS: Final = 128
 
 #: The window rules of InProcessWindowStore._apply, run inside Redis for up to SCRIPT_VESSELS
-#: vessels per call. KEYS: per vessel its window sorted set and its forecast-cache hash (whose
+#: vessels per call. KEYS: per vessel its window string and its forecast-cache hash (whose
 #: field ``g``, the window generation, is incremented when a fix is stored). ARGV: window_s,
 #: resolution_s, ttl_s, max_speed_kn, reset_after_gap_s, max_course_change_deg,
 #: course_flip_window_s, then per vessel its fixes' packed records concatenated. Returns per
@@ -462,12 +466,13 @@ SCRIPT_VESSELS: Final = 128
 #: SCRIPT_VESSELS vessels, not one per vessel: the client's cost of packing a call and parsing
 #: its reply (about 30 us) was most of an ingest of one report each of many vessels.
 #: Like the forecast cache's scripts, a call spans hash slots (a plain Redis, not a Cluster).
-#: A call with more than two fixes reads the window once (one ZRANGE), applies every fix to it
-#: in Lua arrays (binary search; the same rules in the same order as the in-process store) and
-#: writes back only the difference (one ZREM, one ZADD): a few commands per vessel and call
-#: instead of about seven per fix (7.6 against 18-21 us of Redis CPU per report for the real
-#: day in 10,000-report batches). One or two fixes take targeted commands per fix, which is
-#: cheaper than reading the whole window.
+#: Per vessel the script reads the window string once (``GET``), applies the fixes in order and
+#: writes it back once (``SET ... EX``) when one was stored: four commands per vessel and call.
+#: A fix newer than the window's latest (the usual case) is applied to the string itself: the
+#: latest record is its only neighbour and its slot's records are the last ones, so it checks
+#: one record, cuts the tail of its slot and the head before the window, and appends. Any other
+#: fix (out of order, too old, a duplicate) turns the window into Lua arrays (binary search; the
+#: same rules in the same order as the in-process store) for the rest of the call.
 WINDOW_SCRIPT: Final = """
 local window_s = tonumber(ARGV[1])
 local res = tonumber(ARGV[2])
@@ -477,7 +482,6 @@ local gap = tonumber(ARGV[5])
 local maxturn = tonumber(ARGV[6])
 local flip_s = tonumber(ARGV[7])
 local R = 6371.004
-local SMALL = 2
 local function pos(m)
   local t, la, lo = struct.unpack('<I4i4i4', m)
   return t, la / 1e7, lo / 1e7
@@ -516,92 +520,72 @@ local function neighbour(nm, m, t, la, lo)
   end
   return 0, 0, 0
 end
+-- Time of the k-th packed record (1-based) of a window string.
+local function t_at(w, k)
+  return (struct.unpack('<I4', w, 21 * (k - 1) + 1))
+end
 -- Apply one vessel's packed fixes to its window (key) and generation (fkey); its results.
 local function apply(key, fkey, batch)
 local out = {}
 local stored = false
+local rewrite = false
+local w = redis.pcall('GET', key)
+if type(w) == 'table' then
+  -- A window of an earlier version, a sorted set of the same members: rewritten as a string.
+  w = table.concat(redis.call('ZRANGE', key, 0, -1))
+  redis.call('DEL', key)
+  rewrite = true
+elseif not w then
+  w = ''
+end
 local latest = nil
-if #batch <= 21 * SMALL then
-  -- Few fixes: targeted commands per fix (no full read of the window).
-  local top = redis.call('ZREVRANGE', key, 0, 0)[1]
-  if top then latest = pos(top) end
-  for off = 1, #batch, 21 do
-    local m = string.sub(batch, off, off + 20)
-    local t, la, lo = pos(m)
-    local code, info, nt = 0, 0, 0
-    if latest and t < latest - window_s and
-       redis.call('ZRANGEBYSCORE', key, t, latest - window_s, 'LIMIT', 0, 1)[1] then
-      code, nt = 3, latest
-    else
-      -- A fix newer than the latest (the usual case) has no fix at its second, none after
-      -- it, and the latest one (top) before it.
-      local newest = latest and t > latest
-      local same = nil
-      if not newest then same = redis.call('ZRANGEBYSCORE', key, t, t)[1] end
-      if same then
-        if string.sub(same, 5, 12) == string.sub(m, 5, 12) then code = 1 else code = 4 end
-      else
-        local nb
-        if newest then
-          nb = {top}
-        else
-          nb = {
-            redis.call('ZREVRANGEBYSCORE', key, '(' .. t, '-inf', 'LIMIT', 0, 1)[1],
-            redis.call('ZRANGEBYSCORE', key, '(' .. t, '+inf', 'LIMIT', 0, 1)[1],
-          }
-        end
-        for j = 1, 2 do
-          if code == 0 and nb[j] then code, info, nt = neighbour(nb[j], m, t, la, lo) end
-        end
-        if code == 0 then
-          local s0 = math.floor(t / res) * res
-          local inslot = redis.call('ZRANGEBYSCORE', key, s0, '(' .. (s0 + res))
-          for _, e in ipairs(inslot) do
-            if pos(e) > t then code = 2 end
-          end
-          if code == 0 then
-            if #inslot > 0 then redis.call('ZREM', key, unpack(inslot)) end
-            redis.call('ZADD', key, t, m)
-            stored = true
-            if (not latest) or t > latest then latest, top = t, m end
-            local first = redis.call('ZREVRANGEBYSCORE', key, latest - window_s, '-inf',
-                                     'LIMIT', 0, 1, 'WITHSCORES')[2]
-            if first then redis.call('ZREMRANGEBYSCORE', key, '-inf', '(' .. first) end
-          end
-        end
+if #w > 0 then latest = t_at(w, #w / 21) end
+-- The window as parallel arrays T (times, ascending) and M (members), once a fix needs them.
+local T, M = nil, nil
+-- First index whose time is >= x (#T + 1 when none).
+local function lower(x)
+  local lo, hi = 1, #T + 1
+  while lo < hi do
+    local mid = math.floor((lo + hi) / 2)
+    if T[mid] < x then lo = mid + 1 else hi = mid end
+  end
+  return lo
+end
+local function drop(first, last)
+  for _ = first, last do
+    table.remove(T, first)
+    table.remove(M, first)
+  end
+end
+for off = 1, #batch, 21 do
+  local m = string.sub(batch, off, off + 20)
+  local t, la, lo = pos(m)
+  local code, info, nt = 0, 0, 0
+  if not T and (not latest or t > latest) then
+    -- The usual case, a fix newer than the latest, on the string itself: no fix at its second
+    -- and none after it; the latest (the last member) is its only neighbour, and its slot's
+    -- members are the window's last.
+    if latest then code, info, nt = neighbour(string.sub(w, -21), m, t, la, lo) end
+    if code == 0 then
+      local s0 = math.floor(t / res) * res
+      local keep = #w / 21
+      while keep > 0 and t_at(w, keep) >= s0 do keep = keep - 1 end
+      -- Keep every fix from latest - window_s on, and the last one before.
+      latest = t
+      local j = 0
+      while j < keep and t_at(w, j + 1) <= latest - window_s do j = j + 1 end
+      local cut = j > 1 and j - 1 or 0
+      w = string.sub(w, 21 * cut + 1, 21 * keep) .. m
+      stored = true
+    end
+  else
+    if not T then
+      T, M = {}, {}
+      for k = 1, #w / 21 do
+        M[k] = string.sub(w, 21 * k - 20, 21 * k)
+        T[k] = t_at(w, k)
       end
     end
-    out[#out + 1] = struct.pack('<BdI4', code, info, nt)
-  end
-else
-  -- The window as parallel arrays T (times, ascending) and M (members).
-  local M = redis.call('ZRANGE', key, 0, -1)
-  local T = {}
-  local orig = {}
-  for k = 1, #M do
-    T[k] = struct.unpack('<I4', M[k])
-    orig[M[k]] = true
-  end
-  -- First index whose time is >= x (#T + 1 when none).
-  local function lower(x)
-    local lo, hi = 1, #T + 1
-    while lo < hi do
-      local mid = math.floor((lo + hi) / 2)
-      if T[mid] < x then lo = mid + 1 else hi = mid end
-    end
-    return lo
-  end
-  local function drop(first, last)
-    for _ = first, last do
-      table.remove(T, first)
-      table.remove(M, first)
-    end
-  end
-  latest = T[#T]
-  for off = 1, #batch, 21 do
-    local m = string.sub(batch, off, off + 20)
-    local t, la, lo = pos(m)
-    local code, info, nt = 0, 0, 0
     local k = lower(t)
     if latest and t < latest - window_s and k <= #T and T[k] <= latest - window_s then
       code, nt = 3, latest
@@ -633,35 +617,17 @@ else
         end
       end
     end
-    out[#out + 1] = struct.pack('<BdI4', code, info, nt)
   end
-  if stored then
-    local keep = {}
-    for k = 1, #M do keep[M[k]] = true end
-    local gone = {}
-    for member in pairs(orig) do
-      if not keep[member] then gone[#gone + 1] = member end
-    end
-    for lo = 1, #gone, 1000 do
-      redis.call('ZREM', key, unpack(gone, lo, math.min(lo + 999, #gone)))
-    end
-    local add = {}
-    for k = 1, #M do
-      if not orig[M[k]] then
-        add[#add + 1] = T[k]
-        add[#add + 1] = M[k]
-      end
-    end
-    for lo = 1, #add, 1000 do
-      redis.call('ZADD', key, unpack(add, lo, math.min(lo + 999, #add)))
-    end
-  end
+  out[#out + 1] = struct.pack('<BdI4', code, info, nt)
+end
+if T and stored then w = table.concat(M) end
+if stored or rewrite then
+  redis.call('SET', key, w, 'EX', ttl)
+elseif latest then
+  redis.call('EXPIRE', key, ttl)
 end
 if stored then redis.call('HINCRBY', fkey, 'g', 1) end
-if latest then
-  redis.call('EXPIRE', key, ttl)
-  redis.call('EXPIRE', fkey, ttl)
-end
+if latest then redis.call('EXPIRE', fkey, ttl) end
 return table.concat(out)
 end
 local replies = {}
@@ -671,8 +637,19 @@ end
 return replies
 """
 
-#: One vessel's window as a single string: its packed members, oldest first, concatenated.
-READ_SCRIPT: Final = "return table.concat(redis.call('ZRANGE', KEYS[1], 0, -1))"
+#: Lua ``read_window(key)``: the window at ``key`` as one string of packed records, oldest first
+#: ("" when there is none), also from a window an earlier version kept as a sorted set of the
+#: same members (until the vessel's next report rewrites it).
+READ_WINDOW_LUA: Final = """
+local function read_window(key)
+  local w = redis.pcall('GET', key)
+  if type(w) == 'table' then return table.concat(redis.call('ZRANGE', key, 0, -1)) end
+  return w or ''
+end
+"""
+
+#: KEYS[1]: a vessel's window. Its window as one string (:data:`READ_WINDOW_LUA`).
+READ_SCRIPT: Final = READ_WINDOW_LUA + "return read_window(KEYS[1])"
 
 #: Layout of one fix's result in the window script's reply.
 RESULT_DTYPE: Final = np.dtype([("code", "u1"), ("info", "<f8"), ("t_s", "<u4")])

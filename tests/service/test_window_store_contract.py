@@ -14,6 +14,7 @@ import pytest
 from service.core.geodesy import destination
 from service.report_validation import Fix
 from service.window_store import (
+    RECORD_SIZE,
     SCRIPT_VESSELS,
     IngestResult,
     InProcessWindowStore,
@@ -217,11 +218,13 @@ async def test_redis_keys_are_hash_tagged_and_expire() -> None:
     policy = replace(POLICY, ttl_s=1)
     async for s in redis_store(policy):
         assert isinstance(s, RedisWindowStore)
-        await s.ingest(track(3), now_s=now())
+        await s.ingest(track(3, dt_s=400), now_s=now())
         key = s.window_key(MMSI)
         assert key == f"{s.prefix}:{{{MMSI}}}:w"
         assert 0 < await s.client.ttl(key) <= 1
-        assert await s.client.object("encoding", key) == b"listpack"
+        assert await s.client.type(key) == b"string"  # the packed records, oldest first
+        assert await s.client.strlen(key) == 3 * RECORD_SIZE
+        assert 0 < await s.client.ttl(s.forecast_key(MMSI)) <= 1
         await asyncio.sleep(1.2)
         assert await s.window(MMSI) is None
         assert await s.vessel_count(now_s=now()) == 0
@@ -263,3 +266,32 @@ async def test_neighbours_beyond_an_hour_are_not_compared(store: WindowStore) ->
     far = replace(a, t_s=a.t_s + 7200, lat_deg=a.lat_deg + 1.5)
     out = await store.ingest([a, far], now_s=now())
     assert [o.result for o in out] == [IngestResult.STORED, IngestResult.STORED]
+
+
+@pytest.mark.redis
+@pytest.mark.parametrize("later", [1, 5], ids=["one-fix", "many-fixes"])
+async def test_redis_reads_and_rewrites_a_window_kept_as_a_sorted_set(later: int) -> None:
+    """A window an earlier version kept as a sorted set (score = report second, member = the
+    packed record) is read as it is, and the vessel's next ingest call, in either path of the
+    script, rewrites it as the string with the new fixes applied."""
+    async for s in redis_store(POLICY):
+        assert isinstance(s, RedisWindowStore)
+        fixes = track(6 + later, dt_s=400)
+        await s.ingest(fixes[:6], now_s=now())
+        key = s.window_key(MMSI)
+        packed = await s.client.get(key)
+        assert packed is not None
+        members = [packed[k : k + RECORD_SIZE] for k in range(0, len(packed), RECORD_SIZE)]
+        await s.client.delete(key)
+        await s.client.zadd(key, {m: f.t_s for m, f in zip(members, fixes, strict=False)})
+        await s.client.expire(key, POLICY.ttl_s)
+        old = await s.window(MMSI)
+        assert old is not None and list(old.t_s) == [f.t_s for f in fixes[:6]]
+        out = await s.ingest(fixes[6:], now_s=now())
+        assert [o.result for o in out] == [IngestResult.STORED] * later
+        assert await s.client.type(key) == b"string"
+        expected = InProcessWindowStore(POLICY)
+        await expected.ingest(fixes, now_s=now())
+        win, want = await s.window(MMSI), await expected.window(MMSI)
+        assert win is not None and want is not None
+        assert list(win.t_s) == list(want.t_s) and len(win.t_s) > 6
