@@ -15,7 +15,8 @@ alternating for ``--rounds`` rounds (:func:`benchmarks.alternate.alternate`):
   time for the 1,000;
 - **ingest**: Redis's CPU per report for the issue load's pattern, one report per vessel per
   500-report batch, 10 s after the vessel's latest (the same 300 s slot: the usual live case)
-  and 300 s after it (a new slot: the oldest fix drops out);
+  and 300 s after it (a new slot: the oldest fix drops out); and 10,000-report batches of 50
+  reports each of 200 vessels, 10 s apart (a real day's batch: many reports per vessel per call);
 - **cold batch**: ``ForecastCache.forecasts`` of the 1,000 vessels at 4 h with the tree's shipped
   model (lookup, one batched rollout, write-back; the cache emptied before each), wall ms;
 - **memory**: ``MEMORY USAGE`` of each vessel's keys, mean bytes.
@@ -52,6 +53,7 @@ FIGURES = (
     ("windows_wall_ms", "`windows()` of 1,000 windows, wall", "ms"),
     ("ingest_same_slot_redis_us", "ingest 10 s after the latest fix, Redis CPU per report", "us"),
     ("ingest_new_slot_redis_us", "ingest 300 s after the latest fix, Redis CPU per report", "us"),
+    ("ingest_many_redis_us", "ingest 50 reports per vessel per call, Redis CPU per report", "us"),
     ("cold_batch_ms", "cold 1,000-vessel batch (`ForecastCache.forecasts`, 4 h), wall", "ms"),
     ("bytes_per_vessel", "Redis memory per vessel (window keys, no forecast cached)", "B"),
 )
@@ -112,6 +114,17 @@ def worker(tree: Path, repeats: int) -> dict[str, Any]:
                     await ingest_round(dt)
                     spent.append((await evalsha_us(client) - before) / VESSELS)
                 out[key] = statistics.median(spent)
+            spent = []
+            for _ in range(repeats):
+                fixes = []
+                for v in range(200):
+                    fixes += [fix(v, last[v] + 10 * (j + 1)) for j in range(50)]
+                    last[v] += 500
+                before = await evalsha_us(client)
+                outcomes = await store.ingest(fixes, now_s=now)
+                spent.append((await evalsha_us(client) - before) / len(fixes))
+                assert all(o.result.value == "stored" for o in outcomes), outcomes[:3]
+            out["ingest_many_redis_us"] = statistics.median(spent)
             backend = fc.RedisCacheBackend(store)
             wanted = [(m, 4) for m in mmsis]
             for key, read in (

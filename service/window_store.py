@@ -469,11 +469,14 @@ SCRIPT_VESSELS: Final = 128
 #: Like the forecast cache's scripts, a call spans hash slots (a plain Redis, not a Cluster).
 #: Per vessel the script reads the window string once (``GET``), applies the fixes in order and
 #: writes it back once (``SET ... EX``) when one was stored: four commands per vessel and call.
-#: A fix newer than the window's latest (the usual case) is applied to the string itself: the
-#: latest record is its only neighbour and its slot's records are the last ones, so it checks
-#: one record, cuts the tail of its slot and the head before the window, and appends. Any other
-#: fix (out of order, too old, a duplicate) turns the window into Lua arrays (binary search; the
-#: same rules in the same order as the in-process store) for the rest of the call.
+#: A call of one fix newer than the latest and in the latest's slot (a vessel reporting every
+#: few seconds) overwrites the latest record in place, reading only the records it checks.
+#: In a call of one or two fixes, a fix newer than the window's latest (the usual live case) is
+#: applied to the string itself: the latest record is its only neighbour and its slot's records
+#: are the last ones, so it checks one record, cuts the tail of its slot and the head before the
+#: window, and appends. A call of more fixes, and any other fix (out of order, too old, a
+#: duplicate), works on the window as Lua arrays (binary search; the same rules in the same
+#: order as the in-process store), joined into the string once at the end.
 WINDOW_SCRIPT: Final = """
 local window_s = tonumber(ARGV[1])
 local res = tonumber(ARGV[2])
@@ -525,8 +528,39 @@ end
 local function t_at(w, k)
   return (struct.unpack('<I4', w, 21 * (k - 1) + 1))
 end
+-- One fix m newer than the window's latest and in the latest's slot, with no fix to cut at the
+-- head (a vessel reporting every few seconds: most reports), applied in place: the latest
+-- record is overwritten (SETRANGE) without reading the whole window. Its result, or nil when
+-- the fix is not that case (nothing was changed).
+local function in_slot(key, fkey, m)
+  local tail = redis.pcall('GETRANGE', key, -42, -1)
+  if type(tail) ~= 'string' or #tail < 21 then return nil end
+  local t, la, lo = pos(m)
+  local top = string.sub(tail, -21)
+  local latest = pos(top)
+  local s0 = math.floor(t / res) * res
+  if t <= latest or latest < s0 or (#tail == 42 and t_at(tail, 1) >= s0) then return nil end
+  local code, info, nt = neighbour(top, m, t, la, lo)
+  if code == 0 then
+    local n = redis.call('STRLEN', key) / 21
+    -- Kept: every fix from t - window_s on and the last one before, so the head is cut when
+    -- the second record is at or before t - window_s.
+    if n >= 3 and t_at(redis.call('GETRANGE', key, 21, 24), 1) <= t - window_s then
+      return nil
+    end
+    redis.call('SETRANGE', key, 21 * (n - 1), m)
+    redis.call('HINCRBY', fkey, 'g', 1)
+  end
+  redis.call('EXPIRE', key, ttl)
+  redis.call('EXPIRE', fkey, ttl)
+  return struct.pack('<BdI4', code, info, nt)
+end
 -- Apply one vessel's packed fixes to its window (key) and generation (fkey); its results.
 local function apply(key, fkey, batch)
+if #batch == 21 then
+  local done = in_slot(key, fkey, batch)
+  if done then return done end
+end
 local out = {}
 local stored = false
 local rewrite = false
@@ -558,6 +592,15 @@ local function drop(first, last)
     table.remove(M, first)
   end
 end
+local function to_arrays()
+  T, M = {}, {}
+  for k = 1, #w / 21 do
+    M[k] = string.sub(w, 21 * k - 20, 21 * k)
+    T[k] = t_at(w, k)
+  end
+end
+-- More than two fixes: arrays from the start (a new string per fix would cost more).
+if #batch > 21 * 2 then to_arrays() end
 for off = 1, #batch, 21 do
   local m = string.sub(batch, off, off + 20)
   local t, la, lo = pos(m)
@@ -580,13 +623,7 @@ for off = 1, #batch, 21 do
       stored = true
     end
   else
-    if not T then
-      T, M = {}, {}
-      for k = 1, #w / 21 do
-        M[k] = string.sub(w, 21 * k - 20, 21 * k)
-        T[k] = t_at(w, k)
-      end
-    end
+    if not T then to_arrays() end
     local k = lower(t)
     if latest and t < latest - window_s and k <= #T and T[k] <= latest - window_s then
       code, nt = 3, latest

@@ -102,3 +102,28 @@ def test_redis_script_matches_the_in_process_store(
     seed: int, n: int, cuts: list[int], one_by_one: bool
 ) -> None:
     asyncio.run(apply_both(stream(seed, n), cuts, one_by_one))
+
+
+def live_stream(seed: int, n: int) -> list[Fix]:
+    """A live feed: three vessels reporting every 5-40 s in time order (so most reports fall in
+    the latest fix's slot and the window's head is cut as it slides), with jumps and course
+    flips now and then."""
+    rng = np.random.default_rng(seed)
+    out: list[Fix] = []
+    t = [T0, T0, T0]
+    for _ in range(n):
+        v = int(rng.integers(3))
+        t[v] += int(rng.integers(5, 40))
+        lat = 40.0 + v + (t[v] - T0) * 1e-5
+        kind = rng.random()
+        cog = float(rng.choice([0.0, 180.0])) if kind < 0.1 else None
+        if 0.1 <= kind < 0.15:
+            lat += 0.5
+        out.append(Fix(367_000_000 + v, t[v], round(lat, 7), -73.0, cog_deg=cog))
+    return out
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(100, 700))
+def test_redis_script_matches_the_in_process_store_on_a_live_feed(seed: int, n: int) -> None:
+    asyncio.run(apply_both(live_stream(seed, n), [], True))
