@@ -36,11 +36,11 @@ forecasts cached for it (:mod:`service.forecast_cache`); it expires with the win
 default 300 s slots a 10 h window holds at most 122 records (2.5 KiB). Until 2026-12-25 the
 window was a sorted set of the same records (score = report second); such a window is still read
 as it is, and the vessel's next ingest call rewrites it as the string, so an upgrade loses no
-history. The string took the Redis CPU of a window's read from about 45 to 11 us and of an
-ingest of one report per vessel from 33-39 to 29 us, and its memory from 3.8 to 2.8 KB
-(``benchmarks/bench_window_reads.py``, ``reports/bench-window-reads/``): the sorted set's
-``ZRANGE`` turned 121 members into Lua strings, and its targeted updates took about nine
-commands per report against four per vessel now.
+history. The string took the Redis CPU of a window's read from about 44 to 8-11 us, of a
+report in the latest fix's slot from 38 to 16 us and of one in a new slot from 34 to 30 us, and
+the memory from 3.8 to 2.6-3.2 KB (``benchmarks/bench_window_reads.py``,
+``reports/bench-window-reads/``): the sorted set's ``ZRANGE`` turned 121 members into Lua
+strings, and its targeted updates took about nine commands per report.
 """
 
 from __future__ import annotations
