@@ -8,6 +8,7 @@ round, the trees alternating, in the tree's folder, and read the JSON the worker
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -40,3 +41,49 @@ def alternate(
             if on_run is not None:
                 on_run(i, runs[i][-1])
     return runs
+
+
+def tree_benchmark(
+    script: str,
+    description: str,
+    worker: Callable[[Path, int], dict[str, Any]],
+    *,
+    default_out: Path,
+    default_repeats: int,
+) -> tuple[argparse.Namespace, list[str], list[list[dict[str, Any]]], list[float]] | None:
+    """The command line of a micro-benchmark that compares trees (``--trees``, ``--labels``,
+    ``--rounds``, ``--repeats``, ``--out``): in a worker process (the hidden ``--worker TREE``)
+    it prints ``worker(TREE, repeats)``'s JSON and returns None; else it runs :func:`alternate`
+    over the trees and returns the arguments, the labels, each tree's results and the load
+    averages the workers recorded (``load_average_1m``) in run order, the trees alternating.
+    ``--trees`` defaults to the checkout ``script`` lies in."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument(
+        "--trees", type=Path, nargs="+", default=[Path(script).resolve().parents[1]]
+    )
+    parser.add_argument("--labels", nargs="+")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=default_repeats)
+    parser.add_argument("--out", type=Path, default=default_out)
+    parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker is not None:
+        print(json.dumps(worker(args.worker.resolve(), args.repeats)))
+        return None
+    labels = args.labels or [str(t) for t in args.trees]
+    if len(labels) != len(args.trees):
+        parser.error("one label per tree")
+    results = alternate(
+        Path(script).resolve(), args.trees, args.rounds, ["--repeats", str(args.repeats)]
+    )
+    loads = [
+        results[i][k]["load_average_1m"] for k in range(args.rounds) for i in range(len(labels))
+    ]
+    return args, labels, results, loads
+
+
+async def delete_keys(client: Any, prefix: str) -> None:
+    """Delete every Redis key under ``prefix`` (a worker's private keys), 1,000 per call."""
+    keys = [k async for k in client.scan_iter(match=f"{prefix}:*", count=1000)]
+    for lo in range(0, len(keys), 1000):
+        await client.delete(*keys[lo : lo + 1000])

@@ -18,7 +18,6 @@ the median over the rounds.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import os
@@ -32,6 +31,10 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.alternate import delete_keys, tree_benchmark  # noqa: E402
+
 REDIS_URL = "redis://127.0.0.1:6379/0"
 #: (vessels, reports each) of the 500-report batches measured.
 SHAPES = ((500, 1), (50, 10), (5, 100))
@@ -73,9 +76,7 @@ def worker(tree: Path, repeats: int) -> dict[str, Any]:
                         per_report.append(1e6 * spent / len(fixes))
                 out[f"{vessels}x{each}"] = statistics.median(per_report)
         finally:
-            keys = [k async for k in store.client.scan_iter(match=f"{prefix}:*")]
-            for lo in range(0, len(keys), 1000):
-                await store.client.delete(*keys[lo : lo + 1000])
+            await delete_keys(store.client, prefix)
             await store.aclose()
         return out
 
@@ -84,33 +85,19 @@ def worker(tree: Path, repeats: int) -> dict[str, Any]:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--trees", type=Path, nargs="+", default=[ROOT])
-    parser.add_argument("--labels", nargs="+")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--out", type=Path, default=ROOT / "reports" / "bench-ingest-vessels")
-    parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.worker is not None:
-        print(json.dumps(worker(args.worker.resolve(), args.repeats)))
-        return 0
-    labels = args.labels or [str(t) for t in args.trees]
-    if len(labels) != len(args.trees):
-        parser.error("one label per tree")
-    sys.path.insert(0, str(ROOT))
-    from benchmarks.alternate import alternate
-
-    results = alternate(
-        Path(__file__).resolve(), args.trees, args.rounds, ["--repeats", str(args.repeats)]
+    parsed = tree_benchmark(
+        __file__,
+        __doc__.split("\n\n")[0],
+        worker,
+        default_out=ROOT / "reports" / "bench-ingest-vessels",
+        default_repeats=20,
     )
+    if parsed is None:
+        return 0
+    args, labels, results, loads = parsed
     runs = {
         label: [r["us_per_report"] for r in rs] for label, rs in zip(labels, results, strict=True)
     }
-    # In run order (the trees alternating), as the report lists them.
-    loads = [
-        results[i][k]["load_average_1m"] for k in range(args.rounds) for i in range(len(labels))
-    ]
     shapes = [f"{v}x{e}" for v, e in SHAPES]
     median = {
         label: {s: statistics.median(r[s] for r in rs) for s in shapes}

@@ -29,7 +29,6 @@ Real Redis on 127.0.0.1:6379, a private key prefix removed afterwards.
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import os
@@ -43,6 +42,10 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.alternate import delete_keys, tree_benchmark  # noqa: E402
+
 REDIS_URL = "redis://127.0.0.1:6379/0"
 VESSELS = 1000
 #: (figure key, what it is, unit) in the order the report lists them.
@@ -161,9 +164,7 @@ def worker(tree: Path, repeats: int) -> dict[str, Any]:
                 assert all(a is not None and a.method == "cnn-ppo" for a in answers)
             out["cold_batch_ms"] = statistics.median(cold)
         finally:
-            keys = [k async for k in client.scan_iter(match=f"{prefix}:*", count=1000)]
-            for lo in range(0, len(keys), 1000):
-                await client.delete(*keys[lo : lo + 1000])
+            await delete_keys(client, prefix)
             await store.aclose()
         return out
 
@@ -172,30 +173,17 @@ def worker(tree: Path, repeats: int) -> dict[str, Any]:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--trees", type=Path, nargs="+", default=[ROOT])
-    parser.add_argument("--labels", nargs="+")
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--repeats", type=int, default=7)
-    parser.add_argument("--out", type=Path, default=ROOT / "reports" / "bench-window-reads")
-    parser.add_argument("--worker", type=Path, help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.worker is not None:
-        print(json.dumps(worker(args.worker.resolve(), args.repeats)))
-        return 0
-    labels = args.labels or [str(t) for t in args.trees]
-    if len(labels) != len(args.trees):
-        parser.error("one label per tree")
-    sys.path.insert(0, str(ROOT))
-    from benchmarks.alternate import alternate
-
-    results = alternate(
-        Path(__file__).resolve(), args.trees, args.rounds, ["--repeats", str(args.repeats)]
+    parsed = tree_benchmark(
+        __file__,
+        __doc__.split("\n\n")[0],
+        worker,
+        default_out=ROOT / "reports" / "bench-window-reads",
+        default_repeats=7,
     )
+    if parsed is None:
+        return 0
+    args, labels, results, loads = parsed
     runs = {label: [r["figures"] for r in rs] for label, rs in zip(labels, results, strict=True)}
-    loads = [
-        results[i][k]["load_average_1m"] for k in range(args.rounds) for i in range(len(labels))
-    ]
     median = {
         label: {key: statistics.median(r[key] for r in rs) for key, _, _ in FIGURES}
         for label, rs in runs.items()
