@@ -113,6 +113,22 @@ def test_prepare_refuses_missing_inputs(tmp_path: Path) -> None:
     assert not (tmp_path / "x").exists()
 
 
+def test_prepare_refuses_a_test_fraction_outside_0_to_1(tmp_path: Path) -> None:
+    for bad in ("1.0", "-0.1", "half"):
+        proc = vts(
+            "prepare",
+            "--source",
+            "tracktable",
+            "--out",
+            str(tmp_path / "x"),
+            "--test-fraction",
+            bad,
+        )
+        assert proc.returncode == 2 and "--test-fraction" in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
 def test_prepare_generic_csv_and_nmea_sources(ais_data: Path, tmp_path: Path) -> None:
     src = ais_data / "marinecadastre_2024-12-31_excerpt.csv"
     out = tmp_path / "csv"

@@ -40,6 +40,19 @@ def parse_vessel_types(spec: str) -> tuple[int, ...] | None:
     return tuple(sorted(codes))
 
 
+def test_fraction(text: str) -> float:
+    """A share of voyages for the test split, in [0, 1) (1 would leave nothing to train on)."""
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(
+            f"must be at least 0 and below 1 (1 would leave no voyage to train on), got {text}"
+        )
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``vts prepare``."""
     parser.add_argument(
@@ -93,7 +106,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--test-fraction",
-        type=float,
+        type=test_fraction,
         default=0.2,
         help="share of voyages in the test split (default 0.2)",
     )
