@@ -113,20 +113,34 @@ def test_prepare_refuses_missing_inputs(tmp_path: Path) -> None:
     assert not (tmp_path / "x").exists()
 
 
-def test_prepare_refuses_a_test_fraction_outside_0_to_1(tmp_path: Path) -> None:
-    for bad in ("1.0", "-0.1", "half"):
-        proc = vts(
-            "prepare",
-            "--source",
-            "tracktable",
-            "--out",
-            str(tmp_path / "x"),
-            "--test-fraction",
-            bad,
-        )
-        assert proc.returncode == 2 and "--test-fraction" in proc.stderr, proc.stderr
+def test_prepare_refuses_out_of_range_numbers(tmp_path: Path) -> None:
+    """A test fraction outside [0, 1), a negative minimum voyage, a gap, speed or group size
+    of 0 or less, or a NaN: a usage error naming the option, nothing written."""
+    cases = [
+        ("--test-fraction", "1.0"),
+        ("--test-fraction", "-0.1"),
+        ("--test-fraction", "half"),
+        ("--min-voyage-h", "-3"),
+        ("--max-gap-s", "0"),
+        ("--max-sog-kn", "nan"),
+        ("--group-rows", "0"),
+    ]
+    for option, bad in cases:
+        proc = vts("prepare", "--source", "tracktable", "--out", str(tmp_path / "x"), option, bad)
+        assert proc.returncode == 2 and option in proc.stderr, (option, bad, proc.stderr)
         assert "Traceback" not in proc.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_train_and_export_refuse_missing_folders(tmp_path: Path) -> None:
+    """`vts train` on a folder that is not a prepared dataset and `vts export` of a folder
+    that is not a `vts train` output: exit 2 with one line saying so, no traceback."""
+    proc = vts("train", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "run"))
+    assert proc.returncode == 2 and "not a prepared dataset" in proc.stderr, proc.stderr
+    for run in (tmp_path / "nope", tmp_path):
+        proc = vts("export", "--run", str(run), "--out", str(tmp_path / "model"))
+        assert proc.returncode == 2 and "vts export: run folder" in proc.stderr, proc.stderr
+        assert "Traceback" not in proc.stderr
 
 
 def test_prepare_generic_csv_and_nmea_sources(ais_data: Path, tmp_path: Path) -> None:

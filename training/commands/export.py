@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -130,8 +131,17 @@ def add_calibration(onnx_path: Path, log: dict[str, Any], data: Path | None) -> 
 
 
 def run(args: argparse.Namespace) -> int:
-    """Entry point of ``vts export``."""
+    """Entry point of ``vts export``: 0 on success, 2 (with a one-line message) when a run folder
+    is not a ``vts train`` output."""
     runs: list[Path] = args.run or [Path("var/run")]
+    for run in runs:
+        if not (run / "train_log.json").is_file():
+            what = "not found" if not run.exists() else "holds no train_log.json"
+            print(
+                f"vts export: run folder {run} {what}: give the --out folder of `vts train`",
+                file=sys.stderr,
+            )
+            return 2
     if len(runs) > 1 or member_runs(runs[0]):
         card = export_ensemble(
             runs, args.out, checkpoint=args.checkpoint, data=args.data, combine=args.combine

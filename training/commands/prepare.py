@@ -13,6 +13,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -40,12 +41,46 @@ def parse_vessel_types(spec: str) -> tuple[int, ...] | None:
     return tuple(sorted(codes))
 
 
-def test_fraction(text: str) -> float:
-    """A share of voyages for the test split, in [0, 1) (1 would leave nothing to train on)."""
+def _number(text: str) -> float:
     try:
         value = float(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text}")
+    return value
+
+
+def non_negative(text: str) -> float:
+    """A number >= 0."""
+    value = _number(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be at least 0, got {text}")
+    return value
+
+
+def positive(text: str) -> float:
+    """A number > 0."""
+    value = _number(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be above 0, got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """A whole number > 0."""
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from exc
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"must be above 0, got {text}")
+    return value
+
+
+def test_fraction(text: str) -> float:
+    """A share of voyages for the test split, in [0, 1) (1 would leave nothing to train on)."""
+    value = _number(text)
     if not 0.0 <= value < 1.0:
         raise argparse.ArgumentTypeError(
             f"must be at least 0 and below 1 (1 would leave no voyage to train on), got {text}"
@@ -88,19 +123,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--min-voyage-h",
-        type=float,
+        type=non_negative,
         default=12.0,
         help="drop voyages shorter than this many hours (default 12)",
     )
     parser.add_argument(
         "--max-gap-s",
-        type=float,
+        type=positive,
         default=VOYAGE_GAP_S,
         help="split voyages at report gaps longer than this (default 3600)",
     )
     parser.add_argument(
         "--max-sog-kn",
-        type=float,
+        type=positive,
         default=MAX_SOG_KN,
         help="drop reports with SOG above this, and fixes implying more (30)",
     )
@@ -131,7 +166,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--group-rows",
-        type=int,
+        type=positive_int,
         default=2_000_000,
         help="process files with more raw rows in groups of vessels of about this many rows "
         "(bounds memory; same result)",

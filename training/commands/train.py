@@ -84,6 +84,7 @@ import dataclasses
 import datetime as dt
 import json
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -1829,7 +1830,18 @@ def check_init(path: Path, preset: Preset, args: argparse.Namespace) -> list[Gat
 
 
 def run(args: argparse.Namespace) -> int:
-    """Entry point of ``vts train``."""
+    """Entry point of ``vts train``: 0 on success, 2 (with a one-line message) when the data or
+    the starting model is not usable."""
+    from service.errors import VtsError
+
+    try:
+        return _run(args)
+    except VtsError as exc:
+        print(f"vts train: {exc}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     inputs = getattr(args, "inputs", "preset")
     preset = with_inputs(apply_overrides(make_preset(args.preset), args), inputs)
     if args.seed is not None:
