@@ -293,9 +293,13 @@ class ForecastVerifier:
         if not tracks:
             return 0
         now = self.clock()
+        # Only forecasts with a point the newest of these tracks makes scorable (score_entry
+        # decides per vessel): the others wait for their next point.
+        newest_s = max(float(t.t_s[-1]) for t in tracks.values()) - self.settle_s
+        due_by = datetime.fromtimestamp(newest_s, UTC)
         with self.database.session() as session:
             results = {}
-            for entry in pending_forecasts(session, mmsis=list(tracks)):
+            for entry in pending_forecasts(session, mmsis=list(tracks), due_by=due_by):
                 result = score_entry(entry, tracks[entry.mmsi], now=now, settle_s=self.settle_s)
                 if result.through_h > entry.scored_h:
                     results[entry.id] = (entry.scored_h, result)

@@ -19,6 +19,7 @@ from sqlalchemy import (
     String,
     TypeDecorator,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -103,6 +104,15 @@ class ForecastLogEntry(Base):
     __table_args__ = (
         Index("ix_forecast_log_mmsi_origin_time", "mmsi", "origin_time"),
         Index("ix_forecast_log_issued_at", "issued_at"),
+        # The forecasts still being verified (migration 0004): what the verifier reads.
+        Index(
+            "ix_forecast_log_pending",
+            "mmsi",
+            "scored_h",
+            "origin_time",
+            sqlite_where=text("scored_h < horizon_h"),
+            postgresql_where=text("scored_h < horizon_h"),
+        ),
     )
 
     id: Mapped[int] = mapped_column(BigId, primary_key=True, autoincrement=True)

@@ -8,13 +8,14 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 from sqlalchemy import case, delete, func, insert, select, update
 from sqlalchemy.orm import Session
 
+from service.core.ais import MAX_HORIZON_H, STEP_S
 from service.core.model_card import ModelCard, sha256_file
 from service.db.models import (
     SCOPES,
@@ -169,10 +170,16 @@ def delete_forecasts_before(session: Session, *, cutoff: datetime) -> int:
 
 
 def pending_forecasts(
-    session: Session, *, mmsis: Sequence[int], limit: int = 50_000
+    session: Session,
+    *,
+    mmsis: Sequence[int],
+    due_by: datetime | None = None,
+    limit: int = 50_000,
 ) -> list[ForecastLogEntry]:
-    """Logged forecasts of ``mmsis`` with points not yet verified, oldest first (the (mmsi,
-    origin_time) index)."""
+    """Logged forecasts of ``mmsis`` with points not yet verified, oldest first (the partial
+    index of the pending forecasts); ``due_by``: only those whose next point (point ``k`` is
+    ``k`` hours after the origin) is at or before it, so the verifier reads the forecasts it can
+    score, not the hours of them still waiting for their next point."""
     if not mmsis:
         return []
     query = (
@@ -184,7 +191,20 @@ def pending_forecasts(
         .order_by(ForecastLogEntry.origin_time, ForecastLogEntry.id)
         .limit(limit)
     )
-    return list(session.scalars(query))
+    if due_by is None:
+        return list(session.scalars(query))
+    # One query per points-verified count k (next point k + 1 hours after the origin), each a
+    # range of the partial index (mmsi, scored_h, origin_time); an OR of the four would let
+    # the database read the vessels' whole log through the (mmsi, origin_time) index.
+    out: list[ForecastLogEntry] = []
+    for k in range(MAX_HORIZON_H):
+        due_origin = due_by - timedelta(seconds=STEP_S * (k + 1))
+        part = query.where(
+            ForecastLogEntry.scored_h == k, ForecastLogEntry.origin_time <= due_origin
+        )
+        out += session.scalars(part)
+    out.sort(key=lambda e: (e.origin_time, e.id))
+    return out[:limit]
 
 
 def next_due_by_vessel(session: Session, *, mmsis: Sequence[int]) -> dict[int, float]:
@@ -193,11 +213,19 @@ def next_due_by_vessel(session: Session, *, mmsis: Sequence[int]) -> dict[int, f
     hours after its origin)."""
     if not mmsis:
         return {}
-    query = select(
-        ForecastLogEntry.mmsi, ForecastLogEntry.origin_time, ForecastLogEntry.scored_h
-    ).where(
-        ForecastLogEntry.mmsi.in_(list(mmsis)),
-        ForecastLogEntry.scored_h < ForecastLogEntry.horizon_h,
+    # The earliest origin per (vessel, points verified): at most horizon_h rows per vessel
+    # instead of one per pending forecast (a vessel asked about often has hours of them).
+    query = (
+        select(
+            ForecastLogEntry.mmsi,
+            func.min(ForecastLogEntry.origin_time),
+            ForecastLogEntry.scored_h,
+        )
+        .where(
+            ForecastLogEntry.mmsi.in_(list(mmsis)),
+            ForecastLogEntry.scored_h < ForecastLogEntry.horizon_h,
+        )
+        .group_by(ForecastLogEntry.mmsi, ForecastLogEntry.scored_h)
     )
     out: dict[int, float] = {}
     for mmsi, origin, scored_h in session.execute(query):

@@ -101,6 +101,43 @@ def test_forecast_log_query_by_vessel_and_time(db: Database) -> None:
         assert repo.forecasts_for_vessel(s, mmsi=333, since=T0) == []
 
 
+def test_pending_forecasts_due_by_and_next_due(db: Database) -> None:
+    """``pending_forecasts(due_by=...)`` returns exactly the pending forecasts whose next point
+    is at or before ``due_by`` (what the unfiltered read gives, filtered by hand), oldest
+    first; ``next_due_by_vessel`` the earliest next point per vessel."""
+    issued = datetime(2026, 1, 1, tzinfo=UTC)
+    records = [
+        _record(mmsi, T0 + timedelta(minutes=20 * i), issued=issued)
+        for i in range(15)
+        for mmsi in (111, 222)
+    ]
+    with db.session() as s:
+        repo.insert_forecasts(s, records=records)
+        entries = repo.pending_forecasts(s, mmsis=[111, 222])
+        # Points already verified: 0..4 in turn, so every claim count occurs.
+        claims = [(e.id, 0, i % 5) for i, e in enumerate(entries) if i % 5]
+        repo.claim_many(s, claims=claims)
+    due_by = T0 + timedelta(hours=3, minutes=10)
+    with db.session() as s:
+        pending = repo.pending_forecasts(s, mmsis=[111, 222])
+        assert all(e.scored_h < e.horizon_h for e in pending) and len(pending) < len(records)
+        expected = [
+            e.id for e in pending if e.origin_time + timedelta(hours=e.scored_h + 1) <= due_by
+        ]
+        got = repo.pending_forecasts(s, mmsis=[111, 222], due_by=due_by)
+        assert [e.id for e in got] == expected and 0 < len(got) < len(pending)
+        assert [(e.origin_time, e.id) for e in got] == sorted((e.origin_time, e.id) for e in got)
+        due = repo.next_due_by_vessel(s, mmsis=[111, 222, 333])
+        for mmsi in (111, 222):
+            want = min(
+                (e.origin_time + timedelta(hours=e.scored_h + 1)).timestamp()
+                for e in pending
+                if e.mmsi == mmsi
+            )
+            assert due[mmsi] == want
+        assert 333 not in due
+
+
 def test_retention_deletes_only_old_entries(db: Database) -> None:
     now = datetime(2026, 1, 8, tzinfo=UTC)
     old = [_record(1, T0, issued=now - timedelta(days=8)) for _ in range(3)]
