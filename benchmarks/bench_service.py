@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import importlib.resources
 import json
 import os
@@ -367,16 +368,25 @@ class Http:
         self.writer: asyncio.StreamWriter | None = None
 
     async def request(self, method: str, path: str, body: bytes = b"") -> tuple[int, bytes]:
-        """Send one request and return (status, body)."""
-        if self.writer is None:
-            self.reader, self.writer = await asyncio.open_connection("127.0.0.1", self.port)
-        assert self.reader is not None
+        """Send one request and return (status, body); a connection the server closed while
+        idle (its keep-alive timeout) is opened again once."""
         head = f"{method} {path} HTTP/1.1\r\nHost: 127.0.0.1\r\n"
         if body:
             head += f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n"
-        self.writer.write(head.encode() + b"\r\n" + body)
-        await self.writer.drain()
-        status_line = await self.reader.readline()
+        status_line = b""
+        for _attempt in range(2):
+            if self.writer is None:
+                self.reader, self.writer = await asyncio.open_connection("127.0.0.1", self.port)
+            assert self.reader is not None
+            self.writer.write(head.encode() + b"\r\n" + body)
+            try:
+                await self.writer.drain()
+                status_line = await self.reader.readline()
+            except ConnectionError:
+                status_line = b""
+            if status_line:
+                break
+            await self.close()
         status = int(status_line.split()[1])
         length = 0
         while True:
@@ -390,10 +400,12 @@ class Http:
         return status, data
 
     async def close(self) -> None:
-        """Close the connection."""
+        """Close the connection (the next request opens a new one)."""
         if self.writer is not None:
             self.writer.close()
-            await self.writer.wait_closed()
+            with contextlib.suppress(ConnectionError):
+                await self.writer.wait_closed()
+        self.reader = self.writer = None
 
 
 def _children(pid: int) -> list[int]:
@@ -491,6 +503,104 @@ async def ingest(port: int, streams: list[list[bytes]], n_reports: int) -> dict[
     }
 
 
+async def feed_reports(
+    port: int, feed: list[bytes] | None, *, seconds: float, feed_batch: int, feed_rate: float
+) -> int:
+    """Post ``feed``'s bodies (``feed_batch`` reports each) at ``feed_rate`` reports/s for
+    ``seconds`` (stops early when the feed runs out; only sleeps without one); reports posted."""
+    if not feed:
+        await asyncio.sleep(seconds)
+        return 0
+    fed = 0
+    http = Http(port)
+    interval = feed_batch / feed_rate
+    t0 = time.perf_counter()
+    for j, body in enumerate(feed):
+        if time.perf_counter() - t0 >= seconds:
+            break
+        delay = t0 + j * interval - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        status, data = await http.request("POST", "/v1/positions/batch", body)
+        assert status == 200, data[:300]
+        fed += feed_batch
+    await http.close()
+    return fed
+
+
+def latency_figures(lat_ms: list[float]) -> dict[str, float]:
+    """p50 / p90 / p99 / max of latencies in ms."""
+    return {
+        "p50_ms": pct(lat_ms, 50),
+        "p90_ms": pct(lat_ms, 90),
+        "p99_ms": pct(lat_ms, 99),
+        "max_ms": max(lat_ms),
+    }
+
+
+async def open_loop(
+    port: int,
+    paths: list[str],
+    *,
+    rate: float,
+    seconds: float,
+    feed: list[bytes] | None = None,
+    feed_batch: int = 500,
+    feed_rate: float = 2000.0,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Requests for random ``paths`` arriving at ``rate`` per second (Poisson) for ``seconds``,
+    whatever the answers' pace (each on an idle keep-alive connection, a new one when none is
+    idle), while ``feed`` streams as in :func:`closed_loop`. A latency runs from the request's
+    scheduled arrival, so a stalled server is charged for the requests that queue behind it
+    (no coordinated omission)."""
+    rng = random.Random(seed)
+    idle: list[Http] = []
+    lat_ms: list[float] = []
+    errors = 0
+    tasks: list[asyncio.Task[None]] = []
+
+    async def one(path: str, due: float) -> None:
+        nonlocal errors
+        http = idle.pop() if idle else Http(port)
+        status, _ = await http.request("GET", path)
+        lat_ms.append((time.perf_counter() - due) * 1000)
+        errors += status != 200
+        idle.append(http)
+
+    async def arrivals() -> None:
+        t0 = time.perf_counter()
+        due = t0
+        while True:
+            due += rng.expovariate(rate)
+            if due - t0 >= seconds:
+                return
+            delay = due - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            tasks.append(asyncio.create_task(one(paths[rng.randrange(len(paths))], due)))
+
+    t0 = time.perf_counter()
+    fed, _ = await asyncio.gather(
+        feed_reports(port, feed, seconds=seconds, feed_batch=feed_batch, feed_rate=feed_rate),
+        arrivals(),
+    )
+    await asyncio.gather(*tasks)
+    elapsed = time.perf_counter() - t0
+    for http in idle:
+        await http.close()
+    return {
+        "rate": rate,
+        "requests": len(lat_ms),
+        "connections": len(idle),
+        "errors": errors,
+        "seconds": elapsed,
+        "requests_per_s": len(lat_ms) / elapsed,
+        "ingest_reports_per_s": fed / elapsed,
+        **latency_figures(lat_ms),
+    }
+
+
 async def closed_loop(
     port: int,
     paths: list[str],
@@ -508,7 +618,6 @@ async def closed_loop(
     stop = asyncio.Event()
     lat_ms: list[float] = []
     errors = 0
-    fed = 0
 
     async def client() -> None:
         nonlocal errors
@@ -521,28 +630,11 @@ async def closed_loop(
             errors += status != 200
         await http.close()
 
-    async def feeder() -> None:
-        nonlocal fed
-        if not feed:
-            await asyncio.sleep(seconds)
-            return
-        http = Http(port)
-        interval = feed_batch / feed_rate
-        t0 = time.perf_counter()
-        for j, body in enumerate(feed):
-            if time.perf_counter() - t0 >= seconds:
-                break
-            delay = t0 + j * interval - time.perf_counter()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            status, data = await http.request("POST", "/v1/positions/batch", body)
-            assert status == 200, data[:300]
-            fed += feed_batch
-        await http.close()
-
     t0 = time.perf_counter()
     tasks = [asyncio.create_task(client()) for _ in range(connections)]
-    await feeder()
+    fed = await feed_reports(
+        port, feed, seconds=seconds, feed_batch=feed_batch, feed_rate=feed_rate
+    )
     elapsed = time.perf_counter() - t0
     stop.set()
     await asyncio.gather(*tasks)
@@ -553,10 +645,7 @@ async def closed_loop(
         "seconds": elapsed,
         "requests_per_s": len(lat_ms) / elapsed,
         "ingest_reports_per_s": fed / elapsed,
-        "p50_ms": pct(lat_ms, 50),
-        "p90_ms": pct(lat_ms, 90),
-        "p99_ms": pct(lat_ms, 99),
-        "max_ms": max(lat_ms),
+        **latency_figures(lat_ms),
     }
 
 
