@@ -87,3 +87,32 @@ async def delete_keys(client: Any, prefix: str) -> None:
     keys = [k async for k in client.scan_iter(match=f"{prefix}:*", count=1000)]
     for lo in range(0, len(keys), 1000):
         await client.delete(*keys[lo : lo + 1000])
+
+
+def save_comparison(
+    args: argparse.Namespace,
+    script: str,
+    runs: dict[str, list[dict[str, float]]],
+    loads: list[float],
+) -> tuple[dict[str, Any], dict[str, dict[str, float]]]:
+    """Per label the median over the rounds of every figure of its runs, and the report's JSON
+    (``{args.out}/{script with dashes}.json``: when and how ``benchmarks/{script}.py`` measured,
+    the loads, every run and the medians), written; returns the JSON object and the medians."""
+    import shlex
+    import statistics
+    from datetime import UTC, datetime
+
+    keys = list(next(iter(runs.values()))[0])
+    median = {
+        label: {k: statistics.median(r[k] for r in rs) for k in keys} for label, rs in runs.items()
+    }
+    result = {
+        "measured_at": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": f"python benchmarks/{script}.py " + shlex.join(sys.argv[1:]),
+        "load_average_1m": loads,
+        "runs": runs,
+        "median": median,
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / f"{script.replace('_', '-')}.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result, median

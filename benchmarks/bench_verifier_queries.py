@@ -18,9 +18,7 @@ verifier makes them, due by now (the rows or objects they return included; a tre
 from __future__ import annotations
 
 import inspect
-import json
 import os
-import shlex
 import statistics
 import sys
 import tempfile
@@ -32,7 +30,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.alternate import tree_benchmark  # noqa: E402
+from benchmarks.alternate import save_comparison, tree_benchmark  # noqa: E402
 
 VESSELS = 1000
 #: Forecasts per vessel measured (one every 10 minutes: 144 a day).
@@ -124,20 +122,8 @@ def main() -> int:
         return 0
     args, labels, results, loads = parsed
     runs = {label: [r["figures"] for r in rs] for label, rs in zip(labels, results, strict=True)}
-    keys = list(next(iter(runs.values()))[0])
-    median = {
-        label: {k: statistics.median(r[k] for r in rs) for k in keys} for label, rs in runs.items()
-    }
-    command = "python benchmarks/bench_verifier_queries.py " + shlex.join(sys.argv[1:])
-    result = {
-        "measured_at": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "command": command,
-        "load_average_1m": loads,
-        "runs": runs,
-        "median": median,
-    }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench-verifier-queries.json").write_text(json.dumps(result, indent=2) + "\n")
+    result, median = save_comparison(args, "bench_verifier_queries", runs, loads)
+    command = result["command"]
     lines = [
         "# The live verifier's reads by forecast-log size (SQLite)",
         "",

@@ -30,21 +30,18 @@ Real Redis on 127.0.0.1:6379, a private key prefix removed afterwards.
 from __future__ import annotations
 
 import asyncio
-import json
 import os
-import shlex
 import statistics
 import sys
 import time
 import uuid
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.alternate import delete_keys, tree_benchmark  # noqa: E402
+from benchmarks.alternate import delete_keys, save_comparison, tree_benchmark  # noqa: E402
 
 REDIS_URL = "redis://127.0.0.1:6379/0"
 VESSELS = 1000
@@ -184,20 +181,8 @@ def main() -> int:
         return 0
     args, labels, results, loads = parsed
     runs = {label: [r["figures"] for r in rs] for label, rs in zip(labels, results, strict=True)}
-    median = {
-        label: {key: statistics.median(r[key] for r in rs) for key, _, _ in FIGURES}
-        for label, rs in runs.items()
-    }
-    command = "python benchmarks/bench_window_reads.py " + shlex.join(sys.argv[1:])
-    result = {
-        "measured_at": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "command": command,
-        "load_average_1m": loads,
-        "runs": runs,
-        "median": median,
-    }
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "bench-window-reads.json").write_text(json.dumps(result, indent=2) + "\n")
+    result, median = save_comparison(args, "bench_window_reads", runs, loads)
+    command = result["command"]
     lines = [
         "# Redis CPU of window reads and ingest; the cold 1,000-vessel batch",
         "",
