@@ -117,7 +117,7 @@ def worker(tree: Path, repeats: int) -> dict[str, Any]:
             spent = []
             for _ in range(repeats):
                 fixes = []
-                for v in range(200):
+                for v in range(min(200, VESSELS)):
                     fixes += [fix(v, last[v] + 10 * (j + 1)) for j in range(50)]
                     last[v] += 500
                 before = await evalsha_us(client)
