@@ -42,6 +42,10 @@ FIGURES: list[tuple[str, str | None, bool, Getter]] = [
     ("issue load: requests/s", None, True, lambda r, s: s["issue_load"]["requests_per_s"]),
     ("issue load: server CPU per request (ms)", None, False,
      lambda r, s: s["issue_load"]["server_cpu_ms_per_request"]),
+    ("issue load: Redis CPU per request (ms)", None, False,
+     lambda r, s: statistics.median(
+         1e3 * x["redis_cpu_s"] / x["requests"] for x in r["issue_load"]
+     )),
     ("issue load: requests per batch (one worker's)", None, True,
      lambda r, s: s["issue_load"]["mean_batch"]),
     ("every vessel equally often (uncached path): p99 (ms)", "single_p99_ms", False,

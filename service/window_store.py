@@ -38,7 +38,7 @@ window was a sorted set of the same records (score = report second); such a wind
 as it is, and the vessel's next ingest call rewrites it as the string, so an upgrade loses no
 history. The string took the Redis CPU of a window's read from about 44 to 8-11 us, of a
 report in the latest fix's slot from 38 to 16 us and of one in a new slot from 34 to 30 us, and
-the memory from 3.8 to 2.6-3.2 KB (``benchmarks/bench_window_reads.py``,
+the memory from 3.8 to 3.3 KB (``benchmarks/bench_window_reads.py``,
 ``reports/bench-window-reads/``): the sorted set's ``ZRANGE`` turned 121 members into Lua
 strings, and its targeted updates took about nine commands per report.
 """
