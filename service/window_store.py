@@ -457,6 +457,17 @@ def _too_old_message(t_s: int, latest_s: int, *, window_s: int) -> str:
 #: vessels each, one reply per call instead of one per vessel, and no call holds Redis long.
 SCRIPT_VESSELS: Final = 128
 
+#: Lua ``read_window(key)``: the window at ``key`` as one string of packed records, oldest first
+#: ("" when there is none), also from a window an earlier version kept as a sorted set of the
+#: same members (until the vessel's next report rewrites it); second value: whether it was one.
+READ_WINDOW_LUA: Final = """
+local function read_window(key)
+  local w = redis.pcall('GET', key)
+  if type(w) == 'table' then return table.concat(redis.call('ZRANGE', key, 0, -1)), true end
+  return w or '', false
+end
+"""
+
 #: The window rules of InProcessWindowStore._apply, run inside Redis for up to SCRIPT_VESSELS
 #: vessels per call. KEYS: per vessel its window string and its forecast-cache hash (whose
 #: field ``g``, the window generation, is incremented when a fix is stored). ARGV: window_s,
@@ -477,7 +488,9 @@ SCRIPT_VESSELS: Final = 128
 #: window, and appends. A call of more fixes, and any other fix (out of order, too old, a
 #: duplicate), works on the window as Lua arrays (binary search; the same rules in the same
 #: order as the in-process store), joined into the string once at the end.
-WINDOW_SCRIPT: Final = """
+WINDOW_SCRIPT: Final = (
+    READ_WINDOW_LUA
+    + """
 local window_s = tonumber(ARGV[1])
 local res = tonumber(ARGV[2])
 local ttl = tonumber(ARGV[3])
@@ -563,16 +576,8 @@ if #batch == 21 then
 end
 local out = {}
 local stored = false
-local rewrite = false
-local w = redis.pcall('GET', key)
-if type(w) == 'table' then
-  -- A window of an earlier version, a sorted set of the same members: rewritten as a string.
-  w = table.concat(redis.call('ZRANGE', key, 0, -1))
-  redis.call('DEL', key)
-  rewrite = true
-elseif not w then
-  w = ''
-end
+-- A window an earlier version kept as a sorted set is rewritten as a string (SET replaces it).
+local w, rewrite = read_window(key)
 local latest = nil
 if #w > 0 then latest = t_at(w, #w / 21) end
 -- The window as parallel arrays T (times, ascending) and M (members), once a fix needs them.
@@ -674,20 +679,10 @@ for i = 1, #KEYS / 2 do
 end
 return replies
 """
-
-#: Lua ``read_window(key)``: the window at ``key`` as one string of packed records, oldest first
-#: ("" when there is none), also from a window an earlier version kept as a sorted set of the
-#: same members (until the vessel's next report rewrites it).
-READ_WINDOW_LUA: Final = """
-local function read_window(key)
-  local w = redis.pcall('GET', key)
-  if type(w) == 'table' then return table.concat(redis.call('ZRANGE', key, 0, -1)) end
-  return w or ''
-end
-"""
+)
 
 #: KEYS[1]: a vessel's window. Its window as one string (:data:`READ_WINDOW_LUA`).
-READ_SCRIPT: Final = READ_WINDOW_LUA + "return read_window(KEYS[1])"
+READ_SCRIPT: Final = READ_WINDOW_LUA + "return (read_window(KEYS[1]))"
 
 #: Layout of one fix's result in the window script's reply.
 RESULT_DTYPE: Final = np.dtype([("code", "u1"), ("info", "<f8"), ("t_s", "<u4")])

@@ -230,7 +230,7 @@ def next_due_by_vessel(session: Session, *, mmsis: Sequence[int]) -> dict[int, f
     out: dict[int, float] = {}
     for mmsi, origin, scored_h in session.execute(query):
         aware = origin if origin.tzinfo is not None else origin.replace(tzinfo=UTC)
-        due = aware.timestamp() + 3600.0 * (int(scored_h) + 1)
+        due = aware.timestamp() + STEP_S * (int(scored_h) + 1)
         m = int(mmsi)
         out[m] = min(due, out.get(m, due))
     return out
