@@ -22,6 +22,7 @@ import io
 import json
 import os
 import pstats
+import statistics
 import sys
 import tempfile
 import time
@@ -163,11 +164,72 @@ async def run(args: argparse.Namespace, workdir: Path) -> str:
     return "\n".join(out)
 
 
+class Phases:
+    """Wall time of the cold batch's phases, profiler off: the cache lookup (one Redis round trip
+    and the windows' decoding), the computation (``_compute``, on the worker thread), the
+    write-back (one round trip); the rest of the wall time is the request around them (routing,
+    validation, the response body). Installed around ``backend`` and ``fc._compute`` while
+    entered (each cold batch of one horizon calls each once)."""
+
+    def __init__(self, backend: Any, fc: Any) -> None:
+        self.backend, self.fc = backend, fc
+        self.times: dict[str, list[float]] = {"lookup": [], "compute": [], "write-back": []}
+
+    def __enter__(self) -> Phases:
+        backend, times = self.backend, self.times
+        self._saved = (backend.lookup, backend.put, self.fc._compute)
+        lookup, put, compute = self._saved
+
+        async def timed_lookup(*a: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return await lookup(*a)
+            finally:
+                times["lookup"].append(time.perf_counter() - start)
+
+        async def timed_put(*a: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return await put(*a)
+            finally:
+                times["write-back"].append(time.perf_counter() - start)
+
+        def timed_compute(*a: Any) -> Any:
+            start = time.perf_counter()
+            try:
+                return compute(*a)
+            finally:
+                times["compute"].append(time.perf_counter() - start)
+
+        backend.lookup, backend.put, self.fc._compute = timed_lookup, timed_put, timed_compute
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.backend.lookup, self.backend.put, self.fc._compute = self._saved
+
+    def table(self, walls_s: list[float]) -> str:
+        """A markdown table of each phase's median (ms) over the batches (``walls_s``: their
+        wall times, in order), and of the rest of each batch's wall time."""
+        rows = ["| phase (profiler off) | median ms |", "| --- | --- |"]
+        rest = list(walls_s)
+        for name, values in self.times.items():
+            assert len(values) == len(walls_s), (name, len(values), len(walls_s))
+            rest = [r - v for r, v in zip(rest, values, strict=True)]
+            rows.append(f"| {name} | {1e3 * statistics.median(values):.1f} |")
+        rows.append(
+            f"| the rest of the request (routing, body, response) | "
+            f"{1e3 * statistics.median(rest):.1f} |"
+        )
+        return "\n".join(rows) + "\n"
+
+
 async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Namespace) -> list[str]:
     """Cold 1,000-vessel batch forecasts (``POST /v1/forecasts``, the benchmark's fleet: real
     tracks, 10 h of history at 300 s, every vessel on the model path), the cache emptied before
-    each. The batch is computed on a worker thread, so the profile is taken there (around the
-    cache's ``_compute``) and, separately, on the event loop (lookup, write-back, JSON)."""
+    each: first back to back, then each alone (the forecast log's writer idle), with the wall
+    time of its phases (:class:`Phases`). The batch is computed on a worker thread, so the
+    profile is taken there (around the cache's ``_compute``) and, separately, on the event loop
+    (lookup, write-back, JSON)."""
     import service.forecast_cache as fc
 
     segments = long_segments(load_reports(), 12.0)
@@ -191,11 +253,17 @@ async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Names
             profile.disable()
             thread_profiles.append(profile)
 
-    async def cold(profile: cProfile.Profile | None = None) -> tuple[float, float]:
+    async def cold(
+        profile: cProfile.Profile | None = None, *, alone: bool = True
+    ) -> tuple[float, float]:
         pipe = client.pipeline(transaction=False)
         for m in mmsis:
             pipe.hdel(f"{prefix}:{{{m}}}:f", "h4")
         await pipe.execute()
+        if alone:
+            # The previous batch's forecasts go to the forecast log on the writer's thread; let
+            # it finish first, so that the batch is measured alone.
+            await asyncio.to_thread(app.state.operations.writer.flush, timeout_s=30.0)
         start, cpu0 = time.perf_counter(), time.process_time()
         if profile is not None:
             profile.enable()
@@ -206,7 +274,13 @@ async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Names
         return time.perf_counter() - start, time.process_time() - cpu0
 
     await cold()  # warm-up
-    plain = sorted([await cold() for _ in range(args.batches)])
+    # Back to back, as a client asking again at once meets them: the log writer's thread still
+    # inserts the previous batch's forecasts while the next one is computed.
+    in_a_row = sorted(1e3 * (await cold(alone=False))[0] for _ in range(args.batches))
+    phases = Phases(app.state.resources.forecast_cache.backend, fc)
+    with phases:
+        runs = [await cold() for _ in range(args.batches)]
+    plain = sorted(runs)
     loop_profile = cProfile.Profile()
     fc._compute = profiled  # type: ignore[assignment]
     try:
@@ -225,8 +299,10 @@ async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Names
     stats.sort_stats("tottime").print_stats(args.top)
     return [
         f"## cold 1,000-vessel batch: {args.batches} batches, median {wall_ms:.1f} ms wall, "
-        f"{cpu_ms:.1f} ms CPU of this process (profiler off for these); load average "
-        f"{os.getloadavg()[0]:.1f}\n",
+        f"{cpu_ms:.1f} ms CPU of this process (profiler off for these; each batch alone, the "
+        f"forecast log written before it); back to back {statistics.median(in_a_row):.1f} ms "
+        f"wall; load average {os.getloadavg()[0]:.1f}\n",
+        phases.table([w for w, _ in runs]),
         "### the worker thread (the rollout and the JSON bodies), profiler on\n",
         buf.getvalue(),
         "### the event loop (lookup, write-back, response), profiler on\n",

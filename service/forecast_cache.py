@@ -101,18 +101,21 @@ return out
 """
 )
 
-#: KEYS: (window, forecast hash) of each vessel. ARGV: field, generation computed from and
-#: "<model>\n<method>\n<json>" per vessel. Each is stored only while its generation is current
-#: and its window exists; the hash then expires with the window. Returns how many were stored.
+#: KEYS: (window, forecast hash) of each vessel. ARGV: per vessel its field and the value to
+#: store, "<generation computed from>\n<model>\n<method>\n<json>" (two arguments, not three:
+#: the client's cost of packing a call is per argument). Each is stored only while its
+#: generation is current and its window exists; the hash then expires with the window. Returns
+#: how many were stored.
 STORE_SCRIPT: Final = """
 local stored = 0
 for i = 1, #KEYS / 2 do
   local w, f = KEYS[2 * i - 1], KEYS[2 * i]
-  local field, gen, value = ARGV[3 * i - 2], ARGV[3 * i - 1], ARGV[3 * i]
+  local field, value = ARGV[2 * i - 1], ARGV[2 * i]
+  local gen = string.sub(value, 1, string.find(value, '\\n', 1, true) - 1)
   if (redis.call('HGET', f, 'g') or '0') == gen then
     local ttl = redis.call('PTTL', w)
     if ttl > 0 then
-      redis.call('HSET', f, field, gen .. '\\n' .. value)
+      redis.call('HSET', f, field, value)
       redis.call('PEXPIRE', f, ttl)
       stored = stored + 1
     end
@@ -243,12 +246,18 @@ class RedisCacheBackend:
         if not entries:
             return 0
         calls = []
+        model_b = model.encode()
         for lo in range(0, len(entries), SCRIPT_VESSELS):
             chunk = entries[lo : lo + SCRIPT_VESSELS]
             args: list[Any] = []
             for e in chunk:
-                value = b"%s\n%s\n%s" % (model.encode(), e.served.method.encode(), e.served.body)
-                args += (_field(e.horizon_h), str(e.generation), value)
+                value = b"%d\n%s\n%s\n%s" % (
+                    e.generation,
+                    model_b,
+                    e.served.method.encode(),
+                    e.served.body,
+                )
+                args += (_field(e.horizon_h), value)
             calls.append((self._keys([e.mmsi for e in chunk]), args))
         replies = await self._run(STORE_SCRIPT, calls)
         return sum(int(r) for r in replies)

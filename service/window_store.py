@@ -183,9 +183,23 @@ class Track:
             out[values == missing] = np.nan
             return out
 
-        def last(values: npt.NDArray[Any], missing: int) -> int | None:
-            present = values[values != missing]
-            return int(present[-1]) if present.size else None
+        sizes = np.asarray(counts, np.int64)
+        starts = np.cumsum(sizes) - sizes
+        nonempty = sizes > 0
+
+        def last(values: npt.NDArray[Any], missing: int) -> list[int | None]:
+            """Per vessel the latest value that is not ``missing`` (None: none), in one pass."""
+            out: list[int | None] = [None] * len(sizes)
+            if not values.size:
+                return out
+            at = np.where(values != missing, np.arange(values.size), -1)
+            # Non-empty vessels' starts are increasing, so each reduces exactly its records.
+            which = np.flatnonzero(nonempty)
+            latest = np.maximum.reduceat(at, starts[which])
+            found = latest >= starts[which]
+            for i, v in zip(which[found].tolist(), values[latest[found]].tolist(), strict=True):
+                out[i] = int(v)
+            return out
 
         t_s = records["t_s"].astype(np.float64)
         lat = records["lat_e7"].astype(np.float64) / DEG_SCALE
@@ -193,11 +207,11 @@ class Track:
         sog = na(records["sog_d"], _NA16, TENTHS)
         cog = na(records["cog_d"], _NA16, TENTHS)
         heading = na(records["heading"], _NA16, 1.0)
-        vessel_type = records["vessel_type"]
-        nav_status = records["nav_status"]
+        vessel_types = last(records["vessel_type"], _NA16)
+        nav_statuses = last(records["nav_status"], _NA8)
         out: list[Track] = []
         lo = 0
-        for mmsi, n in zip(mmsis, counts, strict=True):
+        for k, (mmsi, n) in enumerate(zip(mmsis, counts, strict=True)):
             sl = slice(lo, lo + n)
             lo += n
             out.append(
@@ -209,8 +223,8 @@ class Track:
                     sog_kn=sog[sl],
                     cog_deg=cog[sl],
                     heading_deg=heading[sl],
-                    vessel_type=last(vessel_type[sl], _NA16),
-                    nav_status=last(nav_status[sl], _NA8),
+                    vessel_type=vessel_types[k],
+                    nav_status=nav_statuses[k],
                 )
             )
         return out

@@ -23,10 +23,21 @@ EARTH_RADIUS_KM: Final = 6371.004
 KM_PER_DEG: Final = float(np.pi * EARTH_RADIUS_KM / 180.0)
 
 
+#: From this many elements on, :func:`wrap_lon_deg` checks whether anything needs folding.
+_FOLD_CHECK_MIN: Final = 512
+
+
 def wrap_lon_deg(lon_deg: ArrayLike) -> FloatArray:
     """Longitude folded into [-180, 180)."""
-    lon = np.asarray(lon_deg, dtype=np.float64)
-    return np.asarray((lon + 180.0) % 360.0 - 180.0, dtype=np.float64)
+    shifted = np.asarray(lon_deg, dtype=np.float64) + 180.0
+    # Nothing to fold (almost always): on a large array skip the modulo, which costs a float64
+    # array about 30x an addition (hot in the service's batch path); on a small one the two
+    # reductions cost more than it. The result is bit for bit the folded one, since x % 360 is
+    # x itself for 0 <= x < 360 (NaN falls through to the modulo).
+    if shifted.size >= _FOLD_CHECK_MIN and shifted.min() >= 0.0 and shifted.max() < 360.0:
+        shifted -= 180.0
+        return shifted
+    return np.asarray(shifted % 360.0 - 180.0, dtype=np.float64)
 
 
 def delta_lon_deg(lon_from_deg: ArrayLike, lon_to_deg: ArrayLike) -> FloatArray:

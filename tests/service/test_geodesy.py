@@ -49,3 +49,24 @@ def test_destination_distance_and_bearing(lat: float, lon: float, brg: float, di
     if dist > 1.0:
         got = geodesy.bearing_deg(lat, lon, lat2, lon2)
         assert np.isclose((got - brg + 180) % 360 - 180, 0.0, atol=1e-6)
+
+
+def test_wrap_lon_is_the_modulo_fold_bit_for_bit_on_small_and_large_arrays() -> None:
+    """The fast path for large arrays (nothing to fold: skip the modulo) gives the same bits as
+    the fold itself, including -180, values just under 180, NaN and values to fold."""
+    rng = np.random.default_rng(7)
+    edge = np.array([-180.0, -179.99999999, 0.0, -0.0, 179.99999999, np.nan, 180.0, 540.0, -181.0])
+    for values in (
+        edge,
+        rng.uniform(-179.999, 179.999, 5_000),
+        np.concatenate([rng.uniform(-179.999, 179.999, 5_000), [190.0]]),
+        np.concatenate([rng.uniform(-179.999, 179.999, 5_000), [np.nan]]),
+        rng.uniform(-720.0, 720.0, (40, 50)),
+        np.empty(0),
+    ):
+        expected = (np.asarray(values, np.float64) + 180.0) % 360.0 - 180.0
+        got = geodesy.wrap_lon_deg(values)
+        assert got.shape == expected.shape and got.dtype == np.float64
+        assert np.array_equal(got, expected, equal_nan=True)
+        assert np.array_equal(np.signbit(got), np.signbit(expected))
+        assert got is not values  # a new array, never the caller's

@@ -295,3 +295,46 @@ async def test_redis_reads_and_rewrites_a_window_kept_as_a_sorted_set(later: int
         win, want = await s.window(MMSI), await expected.window(MMSI)
         assert win is not None and want is not None
         assert list(win.t_s) == list(want.t_s) and len(win.t_s) > 6
+
+
+def test_many_from_records_decodes_each_vessel_as_one_at_a_time() -> None:
+    """Several vessels' records decoded at once (the forecast cache's lookup) give each vessel
+    what decoding its own records gives: the arrays, and the latest reported vessel type and
+    navigational status, with vessels that never reported one, and vessels with no records,
+    among them (any order)."""
+    from service.window_store import RECORD_DTYPE, Track, encode_fix
+
+    rng = random.Random(11)
+    for _trial in range(200):
+        n_vessels = rng.randint(0, 6)
+        blobs: list[bytes] = []
+        counts: list[int] = []
+        for v in range(n_vessels):
+            n = rng.choice([0, 0, 1, 2, 5])
+            fixes = [
+                Fix(
+                    mmsi=100_000_000 + v,
+                    t_s=1_700_000_000 + 60 * k,
+                    lat_deg=40.0 + 0.01 * k,
+                    lon_deg=-74.0,
+                    sog_kn=rng.choice([None, 5.5]),
+                    vessel_type=rng.choice([None, None, 30, 70]),
+                    nav_status=rng.choice([None, None, 0, 5]),
+                )
+                for k in range(n)
+            ]
+            blobs.append(b"".join(encode_fix(f) for f in fixes))
+            counts.append(n)
+        records = np.frombuffer(b"".join(blobs), dtype=RECORD_DTYPE)
+        mmsis = [100_000_000 + v for v in range(n_vessels)]
+        together = Track.many_from_records(mmsis, records, counts)
+        for mmsi, blob, track in zip(mmsis, blobs, together, strict=True):
+            alone = Track.from_records(mmsi, np.frombuffer(blob, dtype=RECORD_DTYPE))
+            decoded = list(np.frombuffer(blob, dtype=RECORD_DTYPE))
+            types = [int(r["vessel_type"]) for r in decoded if r["vessel_type"] != 0xFFFF]
+            status = [int(r["nav_status"]) for r in decoded if r["nav_status"] != 0xFF]
+            assert track.vessel_type == (types[-1] if types else None)
+            assert track.nav_status == (status[-1] if status else None)
+            assert (track.vessel_type, track.nav_status) == (alone.vessel_type, alone.nav_status)
+            for name in ("t_s", "lat_deg", "lon_deg", "sog_kn", "cog_deg", "heading_deg"):
+                assert np.array_equal(getattr(track, name), getattr(alone, name), equal_nan=True)
