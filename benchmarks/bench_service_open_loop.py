@@ -34,6 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_service import (  # noqa: E402
     FLEET_MMSI0,
+    SERVER_ENV,
     Meter,
     encode_batches,
     ingest,
@@ -151,7 +152,19 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--out", type=Path, default=ROOT / "reports" / "bench-service-open-loop")
+    parser.add_argument(
+        "--server-env",
+        action="append",
+        default=[],
+        metavar="VTS_NAME=VALUE",
+        help="a setting of the measured server (the benchmark's own VTS_* are not passed)",
+    )
     args = parser.parse_args()
+    for item in args.server_env:
+        name, sep, value = item.partition("=")
+        if not sep or not name.startswith("VTS_"):
+            parser.error(f"--server-env wants VTS_NAME=VALUE, got {item!r}")
+        SERVER_ENV[name] = value
     start, load0 = time.perf_counter(), os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="vts-open-loop-") as tmp:
         workdir = Path(tmp)

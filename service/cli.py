@@ -1,8 +1,9 @@
 """The ``vts`` command line.
 
-``serve``, ``keys`` and ``feed`` belong to the service and need no PyTorch. ``prepare``, ``train``,
-``evaluate`` and ``export`` are the offline half: they are handed to ``training.cli`` (imported
-only when one of them is asked for, so the service runtime never loads training code).
+``serve``, ``keys``, ``feed`` and ``verify`` belong to the service and need no PyTorch.
+``prepare``, ``train``, ``evaluate`` and ``export`` are the offline half: they are handed to
+``training.cli`` (imported only when one of them is asked for, so the service runtime never
+loads training code).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from service import feed, keys_cli
+from service import feed, keys_cli, verify_worker
 
 TRAINING_COMMANDS = ("prepare", "train", "evaluate", "export")
 
@@ -108,6 +109,14 @@ def build_parser() -> argparse.ArgumentParser:
             "feed",
             help="post AIS from an NMEA stream (tcp://, udp://) or log to the API",
             description=(feed.__doc__ or "").split("\n\n")[0],
+        )
+    )
+    verify_worker.add_arguments(
+        sub.add_parser(
+            "verify",
+            help="live verification in a process of its own (beside API replicas run with "
+            "VTS_VERIFICATION_INTERVAL_S=0)",
+            description=(verify_worker.__doc__ or "").split("\n\n")[0],
         )
     )
     for name in TRAINING_COMMANDS:

@@ -152,28 +152,9 @@ class Operations:
         return card
 
     def _record_model(self, model_path: Path, card: ModelCard) -> int:
-        """Registry id of the loaded model. Two replicas starting together may both insert
-        the same new file: the loser's unique-key error is retried once as an update."""
+        """Registry id of the loaded model (:func:`record_model`)."""
         assert self.database is not None
-        for attempt in range(2):
-            try:
-                with self.database.session() as session:
-                    record = record_model_load(
-                        session, onnx_path=model_path, card=card, now=datetime.now(UTC)
-                    )
-                    log.info(
-                        "model registry: %s %s sha256=%s (id %d, load %d)",
-                        record.name,
-                        record.version,
-                        record.onnx_sha256[:12],
-                        record.id,
-                        record.load_count,
-                    )
-                    return record.id
-            except IntegrityError:
-                if attempt == 1:
-                    raise
-        raise AssertionError("unreachable")
+        return record_model(self.database, model_path, card)
 
     async def stop(self) -> None:
         """Stop verifying, flush the log (bounded wait), unregister its metrics, close the
@@ -214,6 +195,30 @@ class Operations:
         if self.database is None:
             raise DatabaseUnavailableError("the database is not open yet")
         return load_snapshot(self.database)
+
+
+def record_model(database: Database, model_path: Path, card: ModelCard) -> int:
+    """Record a load of the model in the registry; its id. Two replicas starting together may
+    both insert the same new file: the loser's unique-key error is retried once as an update."""
+    for attempt in range(2):
+        try:
+            with database.session() as session:
+                record = record_model_load(
+                    session, onnx_path=model_path, card=card, now=datetime.now(UTC)
+                )
+                log.info(
+                    "model registry: %s %s sha256=%s (id %d, load %d)",
+                    record.name,
+                    record.version,
+                    record.onnx_sha256[:12],
+                    record.id,
+                    record.load_count,
+                )
+                return record.id
+        except IntegrityError:
+            if attempt == 1:
+                raise
+    raise AssertionError("unreachable")
 
 
 def _document_api_keys(app: FastAPI) -> None:

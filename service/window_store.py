@@ -698,6 +698,26 @@ return replies
 #: KEYS[1]: a vessel's window. Its window as one string (:data:`READ_WINDOW_LUA`).
 READ_SCRIPT: Final = READ_WINDOW_LUA + "return (read_window(KEYS[1]))"
 
+#: KEYS: windows. Returns per window the first 4 bytes (``t_s``, little-endian u32) of its
+#: latest record, "" for no window: what a verifier in a process of its own needs to know of
+#: each vessel that reported (``vts verify``), without reading the whole window. A window an
+#: earlier release kept as a sorted set is read there.
+LATEST_TIMES_SCRIPT: Final = f"""
+local out = {{}}
+for i = 1, #KEYS do
+  local n = redis.pcall('STRLEN', KEYS[i])
+  if type(n) == 'table' then
+    local last = redis.call('ZRANGE', KEYS[i], -1, -1)[1]
+    out[i] = last and string.sub(last, 1, 4) or ''
+  elseif n >= {RECORD_SIZE} then
+    out[i] = redis.call('GETRANGE', KEYS[i], n - {RECORD_SIZE}, n - {RECORD_SIZE} + 3)
+  else
+    out[i] = ''
+  end
+end
+return out
+"""
+
 #: Layout of one fix's result in the window script's reply.
 RESULT_DTYPE: Final = np.dtype([("code", "u1"), ("info", "<f8"), ("t_s", "<u4")])
 _STORED: Final = IngestOutcome(IngestResult.STORED)
@@ -731,6 +751,7 @@ class RedisWindowStore:
         self.policy = policy or WindowPolicy()
         self._sha: str | None = None
         self._read_sha: str | None = None
+        self._latest_script: Any = None
         self._index_key = f"{prefix}:vessels"
 
     @classmethod
@@ -886,6 +907,42 @@ class RedisWindowStore:
             [m for m, _ in known], records, [len(b) // RECORD_SIZE for _, b in known]
         )
         return {t.mmsi: t for t in tracks}
+
+    async def heard_since(self, since_s: float) -> dict[int, float]:
+        """``{mmsi: server time}`` of the vessels whose reports an ingest took after
+        ``since_s`` (epoch s, exclusive), from the vessel index every replica writes."""
+        low = "-inf" if since_s == -math.inf else f"({since_s!r}"
+        try:
+            rows: list[Any] = await self.client.zrangebyscore(
+                self._index_key, low, "+inf", withscores=True
+            )
+        except (*_UNAVAILABLE, RedisError) as exc:
+            raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
+        return {int(row[0]): float(row[1]) for row in rows}
+
+    async def latest_fix_times(self, mmsis: Sequence[int]) -> dict[int, float]:
+        """``{mmsi: t_s}`` of each known vessel's latest stored fix (one round trip; unknown
+        vessels are left out), reading 4 bytes of each window rather than the window."""
+        wanted = list(dict.fromkeys(mmsis))
+        if not wanted:
+            return {}
+        script = self._latest_script or self.client.register_script(LATEST_TIMES_SCRIPT)
+        self._latest_script = script
+        try:
+            pipe = self.client.pipeline(transaction=False)
+            step = SCRIPT_VESSELS
+            chunks = [wanted[lo : lo + step] for lo in range(0, len(wanted), step)]
+            for chunk in chunks:
+                await script(keys=[self.window_key(m) for m in chunk], client=pipe)
+            replies = await pipe.execute()
+        except (*_UNAVAILABLE, RedisError) as exc:
+            raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
+        out: dict[int, float] = {}
+        for chunk, reply in zip(chunks, replies, strict=True):
+            for mmsi, head in zip(chunk, reply, strict=True):
+                if len(head) == 4:
+                    out[mmsi] = float(struct.unpack("<I", head)[0])
+        return out
 
     async def vessel_count(self, *, now_s: float) -> int:
         """Vessels heard within the expiry time (the index is pruned as a side effect)."""

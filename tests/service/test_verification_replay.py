@@ -13,6 +13,7 @@ keep every report, so the service's truth (the stored track) is the offline trut
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import importlib.resources
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime, timedelta
@@ -21,14 +22,21 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import pytest
+from anyio.from_thread import BlockingPortal, start_blocking_portal
 from fastapi.testclient import TestClient
 
+from service.config import Settings
 from service.core.geodesy import haversine_km
 from service.core.kinematics import constant_velocity
+from service.db.engine import Database
+from service.db.migrate import open_database
+from service.metrics import Metrics
 from service.predictor import OnnxPolicy
 from service.report_validation import format_timestamp
-from service.verification import REFERENCE_METHOD
-from service.window_store import WindowPolicy
+from service.resources import window_policy
+from service.verification import REFERENCE_METHOD, ForecastVerifier
+from service.verify_worker import VerifyWorker, recalibration_for
+from service.window_store import RedisWindowStore, WindowPolicy
 from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
 from training.data.cleaning import clean
 from training.data.readers.tracktable import read_traj
@@ -62,7 +70,50 @@ def _vessels() -> list[tuple[int, pl.DataFrame, np.ndarray, np.ndarray, np.ndarr
     return out
 
 
-def drain(client: TestClient) -> None:
+class WorkerHarness:
+    """``vts verify``'s worker (:class:`service.verify_worker.VerifyWorker`) on a loop of its
+    own (a blocking portal's thread), with its own Redis client and database engine, beside
+    an app that does not verify (``verification_interval_s=0``)."""
+
+    def __init__(self, settings: dict[str, object], portal: BlockingPortal) -> None:
+        self.portal = portal
+        self.worker, self.database = portal.call(self._build, settings)
+
+    async def _build(self, settings: dict[str, object]) -> tuple[VerifyWorker, Database]:
+        config = Settings(**settings)  # type: ignore[arg-type]
+        assert config.redis_url
+        database = open_database(config.database_url)
+        store = RedisWindowStore.from_url(
+            config.redis_url, prefix=config.redis_key_prefix, policy=window_policy(config)
+        )
+        metrics = Metrics()
+        verifier = ForecastVerifier(
+            database,
+            store,
+            metrics,
+            settle_s=2.0 * config.window_resolution_s,
+            recalibration=recalibration_for(config, database, metrics),
+        )
+        return VerifyWorker(verifier, store), database
+
+    def drain(self, client: TestClient) -> None:
+        """Score what is due: the app's forecast log written, then the worker's cycles."""
+        client.app.state.operations.writer.flush(timeout_s=10.0)  # type: ignore[attr-defined]
+        self.portal.call(self._drain)
+
+    async def _drain(self) -> None:
+        await self.worker.poll()
+        await self.worker.verifier.drain()
+
+    def close(self) -> None:
+        self.portal.call(self.worker.store.aclose)
+        self.database.dispose()
+
+
+def drain(client: TestClient, worker: WorkerHarness | None = None) -> None:
+    if worker is not None:
+        worker.drain(client)
+        return
     verifier = client.app.state.operations.verifier  # type: ignore[attr-defined]
     client.portal.call(verifier.drain)  # type: ignore[union-attr]
 
@@ -71,18 +122,42 @@ def _rmse(errors: list[float]) -> float:
     return float(np.sqrt(np.mean(np.square(errors))))
 
 
+@pytest.mark.parametrize("verifier", ["in the api", "vts verify"])
 def test_live_verification_equals_the_offline_replay(
-    make_client: Callable[..., TestClient], serving_model_path: Path, tmp_path: Path, prefix: str
+    make_client: Callable[..., TestClient],
+    serving_model_path: Path,
+    tmp_path: Path,
+    prefix: str,
+    verifier: str,
 ) -> None:
+    """The same whether the API verifies or a ``vts verify`` worker does it beside an API that
+    does not (the worker learns of the reports from the Redis vessel index alone)."""
     window = WindowPolicy(resolution_s=1)
     policy = OnnxPolicy(serving_model_path)
-    settings = {
+    settings: dict[str, object] = {
         "model_path": serving_model_path,
         "redis_url": REDIS_URL,
         "redis_key_prefix": prefix,
         "window_resolution_s": 1,
         "database_url": f"sqlite:///{tmp_path / 'replay.sqlite3'}",
     }
+    with contextlib.ExitStack() as stack:
+        worker = None
+        if verifier == "vts verify":
+            settings["verification_interval_s"] = 0
+            portal = stack.enter_context(start_blocking_portal())
+            worker = WorkerHarness(settings, portal)
+            stack.callback(worker.close)
+        _replay_and_compare(make_client, settings, policy, window, worker)
+
+
+def _replay_and_compare(
+    make_client: Callable[..., TestClient],
+    settings: dict[str, object],
+    policy: OnnxPolicy,
+    window: WindowPolicy,
+    worker: WorkerHarness | None,
+) -> None:
     # Offline: the judged protocol's samples, with the API's own answer for each.
     plan: list[tuple[int, pl.DataFrame, list[ReplaySample]]] = []
     for mmsi, frame, ct, clat, clon in _vessels():
@@ -124,7 +199,7 @@ def test_live_verification_equals_the_offline_replay(
             if batch:
                 r = client.post("/v1/positions/batch", json={"reports": batch})
                 assert r.status_code == 200 and not r.json()["rejected"], r.text
-                drain(client)  # the verifier keeps up, as with a live feed
+                drain(client, worker)  # the verifier keeps up, as with a live feed
             latest = float(t[upto - 1]) if upto else None
             sample = origins.pop(latest, None) if latest is not None else None
             if sample is None:
@@ -168,7 +243,7 @@ def test_live_verification_equals_the_offline_replay(
         )
         assert r is None or r.status_code == 200
         assert not origins, "every offline sample got its API forecast"
-        drain(client)
+        drain(client, worker)
 
     client.__exit__(None, None, None)
     client = make_client(**settings)  # and once more: the answer comes from SQL

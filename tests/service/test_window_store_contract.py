@@ -338,3 +338,33 @@ def test_many_from_records_decodes_each_vessel_as_one_at_a_time() -> None:
             assert (track.vessel_type, track.nav_status) == (alone.vessel_type, alone.nav_status)
             for name in ("t_s", "lat_deg", "lon_deg", "sog_kn", "cog_deg", "heading_deg"):
                 assert np.array_equal(getattr(track, name), getattr(alone, name), equal_nan=True)
+
+
+@pytest.mark.redis
+async def test_redis_tells_who_reported_since_and_their_latest_fix_times() -> None:
+    """What ``vts verify`` reads instead of the whole windows: the vessels an ingest took
+    reports of after a server time (the vessel index), and each one's latest stored fix time,
+    also from a window an earlier release kept as a sorted set; unknown vessels left out."""
+    async for s in redis_store(POLICY):
+        assert isinstance(s, RedisWindowStore)
+        many = SCRIPT_VESSELS + 3  # more vessels than one script call takes
+        first = [f for m in range(many) for f in track(3, dt_s=400, mmsi=MMSI + m)]
+        await s.ingest(first, now_s=1_000.0)
+        late = track(5, dt_s=400, mmsi=MMSI + many)
+        await s.ingest(late, now_s=2_000.0)
+        heard = await s.heard_since(-float("inf"))
+        assert heard == {**{MMSI + m: 1_000.0 for m in range(many)}, MMSI + many: 2_000.0}
+        assert await s.heard_since(1_000.0) == {MMSI + many: 2_000.0}
+        assert await s.heard_since(2_000.0) == {}
+        times = await s.latest_fix_times([*heard, 999_999_999])
+        assert times == {
+            **{MMSI + m: float(T0 + 800) for m in range(many)},
+            MMSI + many: float(T0 + 1_600),
+        }
+        key = s.window_key(MMSI)
+        packed = await s.client.get(key)
+        members = [packed[k : k + RECORD_SIZE] for k in range(0, len(packed), RECORD_SIZE)]
+        await s.client.delete(key)
+        await s.client.zadd(key, {m: T0 + 400 * k for k, m in enumerate(members)})
+        assert (await s.latest_fix_times([MMSI]))[MMSI] == float(T0 + 800)
+        assert await s.latest_fix_times([]) == {}

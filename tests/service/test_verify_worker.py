@@ -1,0 +1,169 @@
+"""``vts verify`` run as operators run it (a subprocess) beside an API that does not verify.
+
+Real reports (the busiest Virginia Beach vessel of the tracktable file) go through an app started
+with ``VTS_VERIFICATION_INTERVAL_S=0`` on real Redis and a SQLite file: a forecast is asked,
+then the later reports make its points due. Nothing is scored until ``vts verify`` runs on the
+same Redis prefix and database; then ``GET /v1/verification`` reports the points it scored and
+its ``--metrics-port`` counts them. The worker's scoring equals the offline replay's
+(``test_verification_replay.py``, the ``vts verify`` case); here the command itself: its
+wiring, its refusals and its clean stop on SIGTERM.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.config import PROJECT_ROOT
+from service.report_validation import format_timestamp
+from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
+from tests.service.test_cli_serve import _free_port
+from tests.service.test_verification_replay import _vessels
+
+
+@pytest.fixture()
+def prefix() -> Iterator[str]:
+    name = test_prefix()
+    yield name
+    asyncio.run(delete_prefix(REDIS_URL, name))
+
+
+def _env(**settings: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("VTS_")}
+    env.update(settings)
+    return env
+
+
+def _verify(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "service.cli", "verify", *args],
+        env=env,
+        cwd=PROJECT_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+
+
+def test_verify_without_redis_is_refused(tmp_path: Path) -> None:
+    done = _verify([], _env(VTS_DATABASE_URL=f"sqlite:///{tmp_path / 'vts.sqlite3'}"))
+    assert done.returncode == 2
+    assert "VTS_REDIS_URL is not set" in done.stderr and "Traceback" not in done.stderr
+    assert not (tmp_path / "vts.sqlite3").exists()  # refused before touching anything
+
+
+@pytest.mark.parametrize("interval", ["0", "-1", "nan"])
+def test_verify_refuses_an_interval_that_is_not_positive(tmp_path: Path, interval: str) -> None:
+    env = _env(VTS_REDIS_URL=REDIS_URL, VTS_DATABASE_URL=f"sqlite:///{tmp_path / 'v.sqlite3'}")
+    done = _verify(["--interval-s", interval], env)
+    assert done.returncode == 2
+    assert "--interval-s must be > 0" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_verify_with_a_database_it_cannot_reach_says_so(tmp_path: Path) -> None:
+    env = _env(
+        VTS_REDIS_URL=REDIS_URL,
+        VTS_DATABASE_URL="postgresql+psycopg://nobody@127.0.0.1:1/none",
+    )
+    done = _verify(["--interval-s", "0.2"], env)
+    assert done.returncode == 2
+    assert done.stderr.startswith("vts verify: cannot reach the database"), done.stderr
+    assert "Traceback" not in done.stderr
+
+
+@pytest.mark.redis
+def test_vts_verify_scores_what_an_api_that_does_not_verify_logged(
+    make_client: Callable[..., TestClient], serving_model_path: Path, tmp_path: Path, prefix: str
+) -> None:
+    database = f"sqlite:///{tmp_path / 'vts.sqlite3'}"
+    client = make_client(
+        model_path=serving_model_path,
+        redis_url=REDIS_URL,
+        redis_key_prefix=prefix,
+        database_url=database,
+        verification_interval_s=0,
+    )
+    mmsi, frame, *_ = _vessels()[0]
+    rows = list(frame.iter_rows(named=True))
+    cut = rows[0]["t_s"] + 11 * 3600  # 11 h of history, then 5 h that make the points due
+
+    def post(part: list[dict[str, object]]) -> None:
+        body = {
+            "reports": [
+                {
+                    "mmsi": mmsi,
+                    "timestamp": format_timestamp(r["t_s"]),
+                    "lat": r["lat"],
+                    "lon": r["lon"],
+                }
+                for r in part
+            ]
+        }
+        r = client.post("/v1/positions/batch", json=body)
+        assert r.status_code == 200, r.text
+
+    post([r for r in rows if r["t_s"] <= cut])
+    since = (datetime.now(UTC) - timedelta(seconds=5)).isoformat()
+    forecast = client.post("/v1/forecasts", json={"mmsis": [mmsi], "horizon_h": 4})
+    assert forecast.status_code == 200 and forecast.json()["forecasts"], forecast.text
+    post([r for r in rows if cut < r["t_s"] <= cut + 5 * 3600])
+    client.app.state.operations.writer.flush(timeout_s=10.0)  # type: ignore[attr-defined]
+
+    def scored() -> int:
+        answer = client.get("/v1/verification", params={"since": since})
+        assert answer.status_code == 200, answer.text
+        return sum(h["n"] for m in answer.json()["by_method"].values() for h in m.values())
+
+    time.sleep(1.5)
+    assert scored() == 0  # the API does not verify
+
+    port = _free_port()
+    env = _env(
+        VTS_REDIS_URL=REDIS_URL,
+        VTS_REDIS_KEY_PREFIX=prefix,
+        VTS_DATABASE_URL=database,
+        VTS_MODEL_PATH=str(serving_model_path),
+    )
+    command = [sys.executable, "-m", "service.cli", "verify", "--interval-s", "0.2"]
+    worker = subprocess.Popen(
+        [*command, "--metrics-port", str(port)],
+        env=env,
+        cwd=PROJECT_ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while scored() < 8 and time.monotonic() < deadline and worker.poll() is None:
+            time.sleep(0.3)
+        # 4 served points and their 4 constant-velocity references
+        assert scored() == 8, worker.stderr.read() if worker.poll() is not None else ""
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
+            text = r.read().decode()
+        totals = [
+            float(line.rsplit(" ", 1)[1])
+            for line in text.splitlines()
+            if line.startswith("vts_forecast_scored_total{")
+        ]
+        assert sum(totals) == 4  # the served points (the references have no radius)
+    finally:
+        worker.send_signal(signal.SIGTERM)
+        try:
+            _, err = worker.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            worker.kill()
+            raise
+    assert worker.returncode == 0, err
+    assert "Traceback" not in err
