@@ -286,6 +286,9 @@ def _wait_ready(port: int, proc: subprocess.Popen[bytes], log: Path, path: str) 
 
 #: Extra ``VTS_*`` settings of the measured server (``--server-env``).
 SERVER_ENV: dict[str, str] = {}
+#: Verify in a ``vts verify`` process beside the server (``--verify-process``) instead of in
+#: the server's own processes (the default, as ``vts serve`` alone does).
+VERIFY_PROCESS: list[bool] = [False]
 
 
 @contextmanager
@@ -304,9 +307,11 @@ def service(redis_port: int, model: Path, workdir: Path, workers: int) -> Iterat
     log_path = workdir / f"server-{workers}.log"
     log = log_path.open("wb")
     argv = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1"]
+    verifier: subprocess.Popen[bytes] | None = None
+    server_env = {**env, "VTS_VERIFICATION_INTERVAL_S": "0"} if VERIFY_PROCESS[0] else env
     proc = subprocess.Popen(
         [*argv, "--port", str(port), "--workers", str(workers)],
-        env=env,
+        env=server_env,
         stdout=log,
         stderr=subprocess.STDOUT,
         cwd=ROOT,
@@ -315,10 +320,21 @@ def service(redis_port: int, model: Path, workdir: Path, workers: int) -> Iterat
         _wait_ready(port, proc, log_path, "/readyz")
         # Every worker must have started (each answers /readyz once its lifespan ran).
         time.sleep(1.0 if workers > 1 else 0.0)
+        if VERIFY_PROCESS[0]:  # after the server migrated the database
+            verifier = subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "verify", "--interval-s", "1"],
+                env=env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                cwd=ROOT,
+            )
         yield port, proc.pid
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+        if verifier is not None:
+            verifier.terminate()
+            verifier.wait(timeout=30)
         log.close()
 
 
@@ -1317,6 +1333,12 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=6.0, help="length of one load run")
     parser.add_argument("--batch-cold", type=int, default=5)
     parser.add_argument(
+        "--verify-process",
+        action="store_true",
+        help="verify in a `vts verify` process beside the server (the server with "
+        "VTS_VERIFICATION_INTERVAL_S=0; its CPU is not in the server's)",
+    )
+    parser.add_argument(
         "--server-env",
         action="append",
         default=[],
@@ -1341,6 +1363,7 @@ def main() -> int:
         write_report(result, args.out)
         return 0
     args.workers = [int(w) for w in str(args.workers).split(",")]
+    VERIFY_PROCESS[0] = args.verify_process
     for item in args.server_env:
         name, sep, value = item.partition("=")
         if not sep or not name.startswith("VTS_"):

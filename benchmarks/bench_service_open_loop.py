@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.bench_service import (  # noqa: E402
     FLEET_MMSI0,
     SERVER_ENV,
+    VERIFY_PROCESS,
     Meter,
     encode_batches,
     ingest,
@@ -153,6 +154,12 @@ def main() -> int:
     parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--out", type=Path, default=ROOT / "reports" / "bench-service-open-loop")
     parser.add_argument(
+        "--verify-process",
+        action="store_true",
+        help="verify in a `vts verify` process beside the server (the server with "
+        "VTS_VERIFICATION_INTERVAL_S=0; its CPU is not in the server's)",
+    )
+    parser.add_argument(
         "--server-env",
         action="append",
         default=[],
@@ -160,6 +167,7 @@ def main() -> int:
         help="a setting of the measured server (the benchmark's own VTS_* are not passed)",
     )
     args = parser.parse_args()
+    VERIFY_PROCESS[0] = args.verify_process
     for item in args.server_env:
         name, sep, value = item.partition("=")
         if not sep or not name.startswith("VTS_"):
