@@ -1,4 +1,5 @@
-# The production-shaped stack: API + Redis (append-only) + PostgreSQL + Prometheus + Grafana.
+# The production-shaped stack: API + verifier + Redis (append-only) + PostgreSQL + Prometheus +
+# Grafana.
 #   export POSTGRES_PASSWORD=... REDIS_PASSWORD=... GRAFANA_ADMIN_PASSWORD=...  # required
 #   docker compose up --build -d
 # See docs/operations.md. Ports are published on loopback only; put a TLS proxy in front.
@@ -16,6 +17,8 @@ services:
       VTS_METRICS_REQUIRE_KEY: "${VTS_METRICS_REQUIRE_KEY:-false}"
       VTS_FORECAST_LOG_RETENTION_S: "${VTS_FORECAST_LOG_RETENTION_S:-604800}"
       VTS_LOG_LEVEL: "${VTS_LOG_LEVEL:-INFO}"
+      # The verifier service below scores the logged forecasts; the API only serves them.
+      VTS_VERIFICATION_INTERVAL_S: "0"
     ports:
       - "127.0.0.1:8000:8000"
     depends_on:
@@ -29,6 +32,44 @@ services:
         - python
         - -c
         - "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status != 200)"
+      interval: 15s
+      timeout: 3s
+      retries: 3
+      start_period: 30s
+    restart: unless-stopped
+    read_only: true
+    tmpfs:
+      - /tmp
+    security_opt:
+      - no-new-privileges:true
+
+  # Live verification in a process of its own (`vts verify`, the same image; README "Live
+  # verification"): scores the API's logged forecasts as their vessels' reports arrive, moves
+  # the live recalibration of radius90_km, and serves its series to Prometheus on 9109.
+  verifier:
+    image: vts-forecast:latest
+    command:
+      - python
+      - -m
+      - service.cli
+      - verify
+      - --metrics-port
+      - "9109"
+      - --metrics-host
+      - 0.0.0.0
+    environment:
+      VTS_REDIS_URL: "redis://:${REDIS_PASSWORD:?set REDIS_PASSWORD}@redis:6379/0"
+      VTS_DATABASE_URL: "postgresql+psycopg://vts:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD}@postgres:5432/vts"
+      VTS_LOG_LEVEL: "${VTS_LOG_LEVEL:-INFO}"
+    depends_on:
+      api:
+        condition: service_healthy
+    healthcheck:
+      test:
+        - CMD
+        - python
+        - -c
+        - "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:9109/metrics', timeout=2).status != 200)"
       interval: 15s
       timeout: 3s
       retries: 3

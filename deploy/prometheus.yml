@@ -1,4 +1,4 @@
-# Prometheus for docker-compose.yml: scrapes every API replica's /metrics.
+# Prometheus for docker-compose.yml: scrapes every API replica's /metrics and the verifier's.
 global:
   scrape_interval: 15s
   evaluation_interval: 15s
@@ -15,6 +15,15 @@ scrape_configs:
       - targets: ["api:8000"]
         labels:
           service: vts-forecast
+  # The live verification (docker-compose.yml's verifier service, `vts verify`).
+  - job_name: vts-verifier
+    metrics_path: /metrics
+    scrape_interval: 10s
+    scrape_timeout: 5s
+    static_configs:
+      - targets: ["verifier:9109"]
+        labels:
+          service: vts-verifier
   # The vts feed (docker-compose.yml's commented feed service): uncomment with it.
   # - job_name: vts-feed
   #   static_configs:

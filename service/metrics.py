@@ -14,6 +14,7 @@ worker answers for the whole service. :func:`worker_exited` marks a worker's gau
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable
 from typing import Final
 
 from prometheus_client import (
@@ -168,6 +169,16 @@ class Metrics:
             registry=r,
             multiprocess_mode="livemax",  # every worker reads the same database rows
         )
+
+    def keep_only(self, names: Iterable[str]) -> Metrics:
+        """Unregister every series but the attributes ``names`` (a process that counts only
+        some of them, ``vts verify``, does not serve the others as zeros: an alert on
+        ``vts_model_loaded == 0`` would fire on it); returns self."""
+        keep = set(names)
+        for name, value in vars(self).items():
+            if name not in keep and isinstance(value, Counter | Gauge | Histogram):
+                self.registry.unregister(value)
+        return self
 
     def render(self) -> bytes:
         """The exposition text of every metric on this registry, or of every worker's where

@@ -52,6 +52,9 @@ from service.window_store import RedisWindowStore
 
 log = logging.getLogger("vts.verify")
 
+#: The series a worker counts and serves (:meth:`service.metrics.Metrics.keep_only`).
+SERIES: Final = ("forecast_error", "forecast_scored", "forecast_within_radius", "radius_multiplier")
+
 #: Seconds each read of the vessel index reaches back before the newest ingest time it saw:
 #: replicas' clocks differ, and an ingest stamps its vessels before its write lands.
 OVERLAP_S: Final = 5.0
@@ -199,7 +202,7 @@ def main(args: argparse.Namespace) -> int:
     if not (args.interval_s > 0 and math.isfinite(args.interval_s)):
         print(f"vts verify: --interval-s must be > 0, got {args.interval_s}", file=sys.stderr)
         return 2
-    metrics = Metrics()
+    metrics = Metrics().keep_only(SERIES)
     if args.metrics_port is not None:
         from prometheus_client import start_http_server
 

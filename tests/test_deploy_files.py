@@ -156,6 +156,30 @@ def test_compose_services_and_start_order(compose: dict[str, Any]) -> None:
         assert str(port).startswith("127.0.0.1:"), "publish on loopback only"
 
 
+def test_the_verifier_verifies_and_the_api_does_not(compose: dict[str, Any]) -> None:
+    """`vts verify` beside the API on the same Redis and database, started once the API (which
+    migrates the database) is healthy; the API itself does not verify; Prometheus scrapes the
+    verifier's port."""
+    services = compose["services"]
+    api, verifier = services["api"], services["verifier"]
+    assert verifier["image"] == api["image"]
+    assert verifier["command"][:4] == ["python", "-m", "service.cli", "verify"]
+    port = verifier["command"][verifier["command"].index("--metrics-port") + 1]
+    assert "0.0.0.0" in verifier["command"]
+    for name in ("VTS_REDIS_URL", "VTS_DATABASE_URL"):
+        assert verifier["environment"][name] == api["environment"][name]
+    assert api["environment"]["VTS_VERIFICATION_INTERVAL_S"] == "0"
+    assert "VTS_VERIFICATION_INTERVAL_S" not in verifier["environment"]
+    assert verifier["depends_on"] == {"api": {"condition": "service_healthy"}}
+    assert f"127.0.0.1:{port}/metrics" in " ".join(verifier["healthcheck"]["test"])
+    assert "ports" not in verifier, "nothing published: Prometheus scrapes it on the network"
+    config = yaml.safe_load((ROOT / "deploy" / "prometheus.yml").read_text())
+    targets = [
+        t for job in config["scrape_configs"] for sc in job["static_configs"] for t in sc["targets"]
+    ]
+    assert f"verifier:{port}" in targets
+
+
 def test_redis_is_append_only_with_a_volume(compose: dict[str, Any]) -> None:
     redis = compose["services"]["redis"]
     command = " ".join(redis["command"])

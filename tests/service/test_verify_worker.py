@@ -158,6 +158,10 @@ def test_vts_verify_scores_what_an_api_that_does_not_verify_logged(
             if line.startswith("vts_forecast_scored_total{")
         ]
         assert sum(totals) == 4  # the served points (the references have no radius)
+        served = {
+            line.split("{")[0].split(" ")[0] for line in text.splitlines() if line[:4] == "vts_"
+        }
+        assert "vts_model_loaded" not in served and "vts_reports_ingested_total" not in served
     finally:
         worker.send_signal(signal.SIGTERM)
         try:
