@@ -276,7 +276,7 @@ async def profile_batch(app: Any, client: Any, prefix: str, args: argparse.Names
     await cold()  # warm-up
     # Back to back, as a client asking again at once meets them: the log writer's thread still
     # inserts the previous batch's forecasts while the next one is computed.
-    in_a_row = sorted(1e3 * (await cold(alone=False))[0] for _ in range(args.batches))
+    in_a_row = sorted([1e3 * (await cold(alone=False))[0] for _ in range(args.batches)])
     phases = Phases(app.state.resources.forecast_cache.backend, fc)
     with phases:
         runs = [await cold() for _ in range(args.batches)]
