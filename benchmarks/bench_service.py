@@ -1325,13 +1325,9 @@ async def run(args: argparse.Namespace, workdir: Path) -> dict[str, Any]:
     return result
 
 
-def main() -> int:
-    """Run the benchmark and write the reports."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--workers", default="1,2", help="worker counts to measure")
-    parser.add_argument("--repeats", type=int, default=3, help="runs of each load")
-    parser.add_argument("--seconds", type=float, default=6.0, help="length of one load run")
-    parser.add_argument("--batch-cold", type=int, default=5)
+def add_server_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--verify-process`` and ``--server-env``: how the measured server runs (shared by the
+    service benchmarks; :func:`apply_server_arguments` sets them)."""
     parser.add_argument(
         "--verify-process",
         action="store_true",
@@ -1345,6 +1341,26 @@ def main() -> int:
         metavar="VTS_NAME=VALUE",
         help="a setting of the measured server (the benchmark's own VTS_* are not passed)",
     )
+
+
+def apply_server_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Set :data:`VERIFY_PROCESS` and :data:`SERVER_ENV` from the parsed arguments."""
+    VERIFY_PROCESS[0] = args.verify_process
+    for item in args.server_env:
+        name, sep, value = item.partition("=")
+        if not sep or not name.startswith("VTS_"):
+            parser.error(f"--server-env wants VTS_NAME=VALUE, got {item!r}")
+        SERVER_ENV[name] = value
+
+
+def main() -> int:
+    """Run the benchmark and write the reports."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workers", default="1,2", help="worker counts to measure")
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each load")
+    parser.add_argument("--seconds", type=float, default=6.0, help="length of one load run")
+    parser.add_argument("--batch-cold", type=int, default=5)
+    add_server_arguments(parser)
     parser.add_argument("--batch-warm", type=int, default=10)
     parser.add_argument("--out", type=Path, default=ROOT / "reports")
     parser.add_argument(
@@ -1363,12 +1379,7 @@ def main() -> int:
         write_report(result, args.out)
         return 0
     args.workers = [int(w) for w in str(args.workers).split(",")]
-    VERIFY_PROCESS[0] = args.verify_process
-    for item in args.server_env:
-        name, sep, value = item.partition("=")
-        if not sep or not name.startswith("VTS_"):
-            parser.error(f"--server-env wants VTS_NAME=VALUE, got {item!r}")
-        SERVER_ENV[name] = value
+    apply_server_arguments(parser, args)
     try:
         import uvloop
 

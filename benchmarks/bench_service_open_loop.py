@@ -34,9 +34,9 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks.bench_service import (  # noqa: E402
     FLEET_MMSI0,
-    SERVER_ENV,
-    VERIFY_PROCESS,
     Meter,
+    add_server_arguments,
+    apply_server_arguments,
     encode_batches,
     ingest,
     issue_fleet,
@@ -153,26 +153,9 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=10.0)
     parser.add_argument("--model", type=Path, default=None)
     parser.add_argument("--out", type=Path, default=ROOT / "reports" / "bench-service-open-loop")
-    parser.add_argument(
-        "--verify-process",
-        action="store_true",
-        help="verify in a `vts verify` process beside the server (the server with "
-        "VTS_VERIFICATION_INTERVAL_S=0; its CPU is not in the server's)",
-    )
-    parser.add_argument(
-        "--server-env",
-        action="append",
-        default=[],
-        metavar="VTS_NAME=VALUE",
-        help="a setting of the measured server (the benchmark's own VTS_* are not passed)",
-    )
+    add_server_arguments(parser)
     args = parser.parse_args()
-    VERIFY_PROCESS[0] = args.verify_process
-    for item in args.server_env:
-        name, sep, value = item.partition("=")
-        if not sep or not name.startswith("VTS_"):
-            parser.error(f"--server-env wants VTS_NAME=VALUE, got {item!r}")
-        SERVER_ENV[name] = value
+    apply_server_arguments(parser, args)
     start, load0 = time.perf_counter(), os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="vts-open-loop-") as tmp:
         workdir = Path(tmp)
