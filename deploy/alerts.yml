@@ -8,6 +8,12 @@ groups:
         labels: {severity: page}
         annotations:
           summary: "vts-forecast replica {{ $labels.instance }} is not answering /metrics"
+      - alert: VtsVerifierDown
+        expr: up{job="vts-verifier"} == 0
+        for: 5m
+        labels: {severity: ticket}
+        annotations:
+          summary: "vts verify ({{ $labels.instance }}) is not answering: logged forecasts are not being verified and radius90_km is not recalibrated"
       - alert: VtsWindowStoreUnavailable
         expr: increase(vts_store_unavailable_total[5m]) > 0
         labels: {severity: page}

@@ -26,7 +26,8 @@ points that fell due while no verifier ran are scored at the first cycles. It ne
 in-process store lives inside one API process) and migrates the database like a replica does.
 The verification series (``vts_forecast_error_km``, ``vts_forecast_scored_total``,
 ``vts_forecast_within_radius_total``, ``vts_radius_multiplier``) are served on
-``--metrics-port``. SIGTERM or SIGINT stops it after the cycle in flight.
+``--metrics-port``, and a log line every minute says how many score rows it wrote. SIGTERM or
+SIGINT stops it after the cycle in flight.
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ log = logging.getLogger("vts.verify")
 #: The series a worker counts and serves (:meth:`service.metrics.Metrics.keep_only`).
 SERIES: Final = ("forecast_error", "forecast_scored", "forecast_within_radius", "radius_multiplier")
 
+#: Seconds between the worker's progress lines in its log.
+PROGRESS_S: Final = 60.0
 #: Seconds each read of the vessel index reaches back before the newest ingest time it saw:
 #: replicas' clocks differ, and an ingest stamps its vessels before its write lands.
 OVERLAP_S: Final = 5.0
@@ -105,10 +108,21 @@ class VerifyWorker:
         await self.verifier.refresh_recalibration()
         return written
 
-    async def run(self, stop: asyncio.Event) -> None:
-        """Cycles every ``verifier.interval_s`` until ``stop`` is set."""
+    async def run(self, stop: asyncio.Event, *, progress_s: float = PROGRESS_S) -> None:
+        """Cycles every ``verifier.interval_s`` until ``stop`` is set; a log line every
+        ``progress_s`` with the score rows written since the last one and the vessels queued."""
+        loop = asyncio.get_running_loop()
+        next_line, written = loop.time() + progress_s, 0
         while not stop.is_set():
-            await self.cycle()
+            written += await self.cycle()
+            if loop.time() >= next_line:
+                log.info(
+                    "verify: %d score rows written in the last %.0f s, %d vessels queued",
+                    written,
+                    progress_s,
+                    self.verifier.queued,
+                )
+                next_line, written = loop.time() + progress_s, 0
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), timeout=self.verifier.interval_s)
 

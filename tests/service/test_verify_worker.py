@@ -171,3 +171,68 @@ def test_vts_verify_scores_what_an_api_that_does_not_verify_logged(
             raise
     assert worker.returncode == 0, err
     assert "Traceback" not in err
+
+
+def test_the_worker_says_what_it_scored_every_progress_interval(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The loop's own behaviour, on stand-ins for the verifier and the store: each cycle polls
+    the index and runs the verifier; a progress line sums the score rows since the last one;
+    a store failure is logged once and the same interval is read again; stop ends the loop."""
+    from service.errors import StoreUnavailableError
+    from service.verify_worker import VerifyWorker
+
+    class Verifier:
+        interval_s = 0.01
+        queued = 3
+
+        def __init__(self) -> None:
+            self.cycles = 0
+            self.notified: list[dict[int, float]] = []
+
+        def notify(self, latest: dict[int, float]) -> None:
+            self.notified.append(latest)
+
+        async def run_once(self) -> int:
+            self.cycles += 1
+            return 5
+
+        async def refresh_recalibration(self) -> None:
+            return None
+
+    class Store:
+        def __init__(self) -> None:
+            self.since: list[float] = []
+            self.fail = True
+
+        async def heard_since(self, since_s: float) -> dict[int, float]:
+            self.since.append(since_s)
+            if self.fail:
+                self.fail = False
+                raise StoreUnavailableError("Redis is unavailable: test")
+            return {111: 100.0, 222: 120.0}
+
+        async def latest_fix_times(self, mmsis: list[int]) -> dict[int, float]:
+            return {m: 50.0 for m in mmsis}
+
+    verifier, store = Verifier(), Store()
+    worker = VerifyWorker(verifier, store, overlap_s=5.0)  # type: ignore[arg-type]
+
+    async def run() -> None:
+        stop = asyncio.Event()
+        task = asyncio.create_task(worker.run(stop, progress_s=0.05))
+        while verifier.cycles < 12:
+            await asyncio.sleep(0.01)
+        stop.set()
+        await asyncio.wait_for(task, timeout=5)
+
+    with caplog.at_level("INFO", logger="vts.verify"):
+        asyncio.run(run())
+    assert store.since[:3] == [-float("inf"), -float("inf"), 115.0]  # failed read retried
+    assert verifier.notified[0] == {111: 50.0, 222: 50.0}
+    warnings = [r for r in caplog.records if r.levelname == "WARNING"]
+    assert len(warnings) == 1 and "vessel index" in warnings[0].getMessage()
+    lines = [r.getMessage() for r in caplog.records if "score rows written" in r.getMessage()]
+    assert lines and all("vessels queued" in line for line in lines)
+    counts = [int(line.split()[1]) for line in lines]
+    assert all(c > 0 and c % 5 == 0 for c in counts) and sum(counts) <= 5 * verifier.cycles
