@@ -12,8 +12,8 @@ What the worker does, every ``--interval-s``:
 
 1. Reads the vessels an ingest stored reports of since its last cycle from the Redis vessel
    index every replica writes (``{prefix}:vessels``, each vessel with the server time of its
-   latest ingest), with an overlap of :data:`OVERLAP_S` for the replicas' clocks and ingests in
-   flight (a vessel read twice is queued once).
+   latest ingest). Each read reaches :data:`OVERLAP_S` back, for the replicas' clocks and
+   ingests in flight, and queues only the vessels whose time changed since the last read.
 2. Reads the time of each one's latest stored fix: 4 bytes of its window, not the window
    (:meth:`service.window_store.RedisWindowStore.latest_fix_times`).
 3. Queues them on a :class:`service.verification.ForecastVerifier` and runs its cycle: the same
@@ -59,8 +59,10 @@ SERIES: Final = ("forecast_error", "forecast_scored", "forecast_within_radius", 
 #: Seconds between the worker's progress lines in its log.
 PROGRESS_S: Final = 60.0
 #: Seconds each read of the vessel index reaches back before the newest ingest time it saw:
-#: replicas' clocks differ, and an ingest stamps its vessels before its write lands.
-OVERLAP_S: Final = 5.0
+#: replicas' clocks differ, and an ingest stamps its vessels before its write lands. Of what it
+#: reads, only the vessels whose time changed since the last read are queued, so a replica
+#: whose clock is up to this much behind the others is still heard.
+OVERLAP_S: Final = 60.0
 
 
 class VerifyWorker:
@@ -78,13 +80,16 @@ class VerifyWorker:
         self.overlap_s = overlap_s
         self._since = -math.inf
         """Read the index from here on (epoch s, exclusive): at first, every vessel in it."""
+        self._seen: dict[int, float] = {}
+        """The index's time of each vessel read since ``_since`` (what is new is what changed)."""
         self._failing = False
 
     async def poll(self) -> int:
         """Queue the vessels heard since the last poll on the verifier; how many. A store
         failure queues nothing and reads the same interval again next time."""
         try:
-            heard = await self.store.heard_since(self._since)
+            read = await self.store.heard_since(self._since)
+            heard = {m: t for m, t in read.items() if self._seen.get(m) != t}
             latest = await self.store.latest_fix_times(list(heard)) if heard else {}
         except StoreUnavailableError as exc:
             if not self._failing:
@@ -94,8 +99,10 @@ class VerifyWorker:
         if self._failing:
             log.info("verify: reading the vessel index again")
         self._failing = False
-        if heard:
-            self._since = max(self._since, max(heard.values()) - self.overlap_s)
+        self._seen.update(heard)
+        if read:
+            self._since = max(self._since, max(read.values()) - self.overlap_s)
+            self._seen = {m: t for m, t in self._seen.items() if t > self._since}
         if latest:
             self.verifier.notify(latest)
         return len(latest)

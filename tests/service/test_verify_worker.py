@@ -210,7 +210,7 @@ def test_the_worker_says_what_it_scored_every_progress_interval(
             if self.fail:
                 self.fail = False
                 raise StoreUnavailableError("Redis is unavailable: test")
-            return {111: 100.0, 222: 120.0}
+            return {m: t for m, t in {111: 100.0, 222: 120.0}.items() if t > since_s}
 
         async def latest_fix_times(self, mmsis: list[int]) -> dict[int, float]:
             return {m: 50.0 for m in mmsis}
@@ -229,10 +229,51 @@ def test_the_worker_says_what_it_scored_every_progress_interval(
     with caplog.at_level("INFO", logger="vts.verify"):
         asyncio.run(run())
     assert store.since[:3] == [-float("inf"), -float("inf"), 115.0]  # failed read retried
-    assert verifier.notified[0] == {111: 50.0, 222: 50.0}
+    assert verifier.notified == [{111: 50.0, 222: 50.0}]  # the same times: queued once
     warnings = [r for r in caplog.records if r.levelname == "WARNING"]
     assert len(warnings) == 1 and "vessel index" in warnings[0].getMessage()
     lines = [r.getMessage() for r in caplog.records if "score rows written" in r.getMessage()]
     assert lines and all("vessels queued" in line for line in lines)
     counts = [int(line.split()[1]) for line in lines]
     assert all(c > 0 and c % 5 == 0 for c in counts) and sum(counts) <= 5 * verifier.cycles
+
+
+def test_the_worker_hears_a_replica_whose_clock_is_behind() -> None:
+    """Two replicas stamp the vessel index with their own clocks; one is 30 s behind. Every
+    vessel whose time changed is queued once per change, the lagging replica's too, on real
+    Redis through the store's own index."""
+    from service.verify_worker import VerifyWorker
+    from service.window_store import RedisWindowStore, WindowPolicy
+
+    class Verifier:
+        interval_s = 1.0
+        queued = 0
+
+        def __init__(self) -> None:
+            self.notified: list[set[int]] = []
+
+        def notify(self, latest: dict[int, float]) -> None:
+            self.notified.append(set(latest))
+
+    async def run() -> list[set[int]]:
+        prefix = test_prefix()
+        store = RedisWindowStore.from_url(REDIS_URL, prefix=prefix, policy=WindowPolicy())
+        verifier = Verifier()
+        worker = VerifyWorker(verifier, store)  # type: ignore[arg-type]
+        index = f"{prefix}:vessels"
+        try:
+            for m in (1, 2):  # windows, so that each vessel has a latest fix time
+                await store.client.set(store.window_key(m), b"\x10\x00\x00\x00" + b"\x00" * 17)
+            await store.client.zadd(index, {"1": 1_000.0})  # the replica on time
+            await worker.poll()
+            await store.client.zadd(index, {"2": 970.0})  # the one 30 s behind
+            await worker.poll()
+            await worker.poll()  # nothing changed
+            await store.client.zadd(index, {"1": 1_001.0, "2": 971.0})
+            await worker.poll()
+        finally:
+            await store.aclose()
+            await delete_prefix(REDIS_URL, prefix)
+        return verifier.notified
+
+    assert asyncio.run(run()) == [{1}, {2}, {1, 2}]
