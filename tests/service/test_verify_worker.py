@@ -27,6 +27,7 @@ from fastapi.testclient import TestClient
 
 from service.config import PROJECT_ROOT
 from service.report_validation import format_timestamp
+from tests.service.db.conftest import pg_url  # noqa: F401  (the fixture)
 from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
 from tests.service.test_cli_serve import _free_port
 from tests.service.test_verification_replay import _vessels
@@ -83,10 +84,23 @@ def test_verify_with_a_database_it_cannot_reach_says_so(tmp_path: Path) -> None:
 
 
 @pytest.mark.redis
+@pytest.mark.parametrize(
+    "backend", ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]
+)
 def test_vts_verify_scores_what_an_api_that_does_not_verify_logged(
-    make_client: Callable[..., TestClient], serving_model_path: Path, tmp_path: Path, prefix: str
+    make_client: Callable[..., TestClient],
+    serving_model_path: Path,
+    tmp_path: Path,
+    prefix: str,
+    backend: str,
+    request: pytest.FixtureRequest,
 ) -> None:
-    database = f"sqlite:///{tmp_path / 'vts.sqlite3'}"
+    """On SQLite, and on PostgreSQL as ``docker-compose.yml`` runs it."""
+    database = (
+        f"sqlite:///{tmp_path / 'vts.sqlite3'}"
+        if backend == "sqlite"
+        else str(request.getfixturevalue("pg_url"))
+    )
     client = make_client(
         model_path=serving_model_path,
         redis_url=REDIS_URL,
