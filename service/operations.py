@@ -32,11 +32,11 @@ from service.core.model_card import ModelCard, sidecar_path
 from service.db.engine import Database
 from service.db.forecast_log import ForecastLogCollector, ForecastLogWriter
 from service.db.migrate import open_database
-from service.db.repository import record_model_load, verify_model_file
+from service.db.repository import model_with_digest, record_model_load, verify_model_file
 from service.errors import DatabaseUnavailableError, ModelError
 from service.recalibration import LiveRecalibration
 from service.resources import Resources
-from service.verification import ForecastVerifier
+from service.verification import ForecastVerifier, settle_s
 
 log = logging.getLogger("vts.operations")
 
@@ -119,7 +119,7 @@ class Operations:
             resources.store,
             resources.metrics,
             interval_s=self.settings.verification_interval_s or 1.0,
-            settle_s=2.0 * self.settings.window_resolution_s,
+            settle_s=settle_s(self.settings.window_resolution_s),
             before_cycle=lambda: writer.flush(timeout_s=1.0),
             recalibration=self.recalibration,
         )
@@ -195,6 +195,17 @@ class Operations:
         if self.database is None:
             raise DatabaseUnavailableError("the database is not open yet")
         return load_snapshot(self.database)
+
+
+def registry_id(database: Database, model_path: Path, card: ModelCard) -> int:
+    """The registry id of the model file (checked against its sidecar) without counting a load
+    of it; recorded as one if no replica has recorded it yet (``vts verify``)."""
+    digest = verify_model_file(onnx_path=model_path, card=card)
+    with database.session() as session:
+        record = model_with_digest(session, digest)
+        if record is not None:
+            return int(record.id)
+    return record_model(database, model_path, card)
 
 
 def record_model(database: Database, model_path: Path, card: ModelCard) -> int:

@@ -57,6 +57,17 @@ from service.window_store import Track, WindowStore
 
 log = logging.getLogger("vts.verification")
 
+#: Window slots a vessel's latest report must be past a point before it is scored: by then a
+#: later report in the same slot can no longer replace the stored fixes around the point.
+SETTLE_SLOTS: Final = 2
+
+
+def settle_s(window_resolution_s: float) -> float:
+    """How far the latest report must be past a point before it is scored (:data:`SETTLE_SLOTS`
+    window slots); every verifier, in the API or ``vts verify``, uses this."""
+    return SETTLE_SLOTS * float(window_resolution_s)
+
+
 #: The method label of the constant-velocity forecast from the same origin as a served one.
 REFERENCE_METHOD: Final = "constant-velocity-reference"
 #: Most vessels verified per cycle (the rest wait for the next).

@@ -48,7 +48,7 @@ from service.db.engine import Database
 from service.errors import DatabaseUnavailableError, ModelError, SchemaError, StoreUnavailableError
 from service.metrics import Metrics
 from service.recalibration import LiveRecalibration
-from service.verification import ForecastVerifier
+from service.verification import ForecastVerifier, settle_s
 from service.window_store import RedisWindowStore
 
 log = logging.getLogger("vts.verify")
@@ -137,10 +137,10 @@ class VerifyWorker:
 def recalibration_for(
     settings: Settings, database: Database, metrics: Metrics
 ) -> LiveRecalibration | None:
-    """The live recalibration of the served model (``VTS_MODEL_PATH``), recorded in the model
-    registry like an API replica records it; None without a model file and its sidecar."""
-    from service.db.repository import verify_model_file
-    from service.operations import record_model
+    """The live recalibration of the served model (``VTS_MODEL_PATH``), keyed by its model
+    registry id (:func:`service.operations.registry_id`: the replicas' record of the file,
+    which the worker does not count as a load); None without a model file and its sidecar."""
+    from service.operations import registry_id
 
     model_path = Path(settings.model_path)
     card_path = sidecar_path(model_path)
@@ -151,8 +151,7 @@ def recalibration_for(
         card = ModelCard.load(card_path)
     except ValueError as exc:
         raise ModelError(f"model sidecar {card_path} is unreadable: {exc}") from exc
-    verify_model_file(onnx_path=model_path, card=card)
-    model_id = record_model(database, model_path, card)
+    model_id = registry_id(database, model_path, card)
     calibration = card.calibration
     return LiveRecalibration(
         database,
@@ -161,6 +160,27 @@ def recalibration_for(
         window=settings.radius_recalibration_window,
         metrics=metrics,
     )
+
+
+def worker_for(
+    settings: Settings,
+    database: Database,
+    store: RedisWindowStore,
+    metrics: Metrics,
+    *,
+    interval_s: float = 1.0,
+) -> VerifyWorker:
+    """The worker ``vts verify`` runs: a verifier with the API's settle rule and the served
+    model's live recalibration (blocking: it reads the database)."""
+    verifier = ForecastVerifier(
+        database,
+        store,
+        metrics,
+        interval_s=interval_s,
+        settle_s=settle_s(settings.window_resolution_s),
+        recalibration=recalibration_for(settings, database, metrics),
+    )
+    return VerifyWorker(verifier, store)
 
 
 async def serve(
@@ -177,16 +197,9 @@ async def serve(
         settings.redis_url, prefix=settings.redis_key_prefix, policy=window_policy(settings)
     )
     try:
-        recalibration = await asyncio.to_thread(recalibration_for, settings, database, metrics)
-        verifier = ForecastVerifier(
-            database,
-            store,
-            metrics,
-            interval_s=interval_s,
-            settle_s=2.0 * settings.window_resolution_s,
-            recalibration=recalibration,
+        worker = await asyncio.to_thread(
+            worker_for, settings, database, store, metrics, interval_s=interval_s
         )
-        worker = VerifyWorker(verifier, store)
         log.info("verify: every %.3g s, Redis prefix %r", interval_s, settings.redis_key_prefix)
         await worker.run(stop)
     finally:

@@ -44,6 +44,11 @@ def verify_model_file(*, onnx_path: Path, card: ModelCard) -> str:
     return digest
 
 
+def model_with_digest(session: Session, digest: str) -> ModelRecord | None:
+    """The registry row of the ONNX file with this sha256, if one was recorded."""
+    return session.scalars(select(ModelRecord).where(ModelRecord.onnx_sha256 == digest)).first()
+
+
 def record_model_load(
     session: Session, *, onnx_path: Path, card: ModelCard, now: datetime
 ) -> ModelRecord:
@@ -52,7 +57,7 @@ def record_model_load(
     The same file loaded again (same sha256) updates ``last_loaded_at`` and ``load_count``.
     """
     digest = verify_model_file(onnx_path=onnx_path, card=card)
-    record = session.scalars(select(ModelRecord).where(ModelRecord.onnx_sha256 == digest)).first()
+    record = model_with_digest(session, digest)
     card_json: dict[str, Any] = card.model_dump(mode="json")
     if record is None:
         record = ModelRecord(

@@ -34,8 +34,8 @@ from service.metrics import Metrics
 from service.predictor import OnnxPolicy
 from service.report_validation import format_timestamp
 from service.resources import window_policy
-from service.verification import REFERENCE_METHOD, ForecastVerifier
-from service.verify_worker import VerifyWorker, recalibration_for
+from service.verification import REFERENCE_METHOD
+from service.verify_worker import VerifyWorker, worker_for
 from service.window_store import RedisWindowStore, WindowPolicy
 from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
 from training.data.cleaning import clean
@@ -86,15 +86,7 @@ class WorkerHarness:
         store = RedisWindowStore.from_url(
             config.redis_url, prefix=config.redis_key_prefix, policy=window_policy(config)
         )
-        metrics = Metrics()
-        verifier = ForecastVerifier(
-            database,
-            store,
-            metrics,
-            settle_s=2.0 * config.window_resolution_s,
-            recalibration=recalibration_for(config, database, metrics),
-        )
-        return VerifyWorker(verifier, store), database
+        return worker_for(config, database, store, Metrics()), database
 
     def drain(self, client: TestClient) -> None:
         """Score what is due: the app's forecast log written, then the worker's cycles."""

@@ -26,6 +26,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.config import PROJECT_ROOT
+from service.db.migrate import open_database
+from service.db.repository import list_models
 from service.report_validation import format_timestamp
 from tests.service.db.conftest import pg_url  # noqa: F401  (the fixture)
 from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
@@ -172,6 +174,13 @@ def test_vts_verify_scores_what_an_api_that_does_not_verify_logged(
             if line.startswith("vts_forecast_scored_total{")
         ]
         assert sum(totals) == 4  # the served points (the references have no radius)
+        registry = open_database(database)
+        try:
+            with registry.session() as session:
+                (model,) = list_models(session)
+                assert model.load_count == 1  # the API's load: the worker only looked it up
+        finally:
+            registry.dispose()
         served = {
             line.split("{")[0].split(" ")[0] for line in text.splitlines() if line[:4] == "vts_"
         }
