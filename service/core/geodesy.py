@@ -31,7 +31,7 @@ def wrap_lon_deg(lon_deg: ArrayLike) -> FloatArray:
     """Longitude folded into [-180, 180)."""
     shifted = np.asarray(lon_deg, dtype=np.float64) + 180.0
     # Nothing to fold (almost always): on a large array skip the modulo, which costs a float64
-    # array about 30x an addition (hot in the service's batch path); on a small one the two
+    # array far more than an addition (hot in the service's batch path); on a small one the two
     # reductions cost more than it. The result is bit for bit the folded one, since x % 360 is
     # x itself for 0 <= x < 360 (NaN falls through to the modulo).
     if shifted.size >= _FOLD_CHECK_MIN and shifted.min() >= 0.0 and shifted.max() < 360.0:
