@@ -8,11 +8,13 @@ that is down fails fast instead of hanging a worker.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import orjson
 from sqlalchemy import Engine, create_engine, event, make_url
 from sqlalchemy.engine import URL
 from sqlalchemy.orm import Session, sessionmaker
@@ -31,6 +33,28 @@ def normalise_url(url: str | URL) -> URL:
     return parsed
 
 
+#: orjson writes these types itself where json.dumps refuses them; passed through, they fail
+#: orjson and go to json.dumps (which refuses them, as before).
+_ORJSON_OPTIONS = orjson.OPT_PASSTHROUGH_DATETIME | orjson.OPT_PASSTHROUGH_DATACLASS
+
+
+def dumps_json(value: Any) -> str:
+    """The text of a JSON column: what ``json.dumps`` means, written by orjson where that is the
+    same (several times faster; the forecast log's points were its writer's largest cost).
+
+    orjson writes NaN and infinities as ``null`` where ``json.dumps`` writes ``NaN`` /
+    ``Infinity``, and refuses what ``json.dumps`` may take (non-string keys, integers beyond 64
+    bits): a value it refuses, or whose text holds ``null`` at all, is written by ``json.dumps``
+    as before. Only the spacing differs (compact); every value reads back the same."""
+    try:
+        text = orjson.dumps(value, option=_ORJSON_OPTIONS)
+    except TypeError:
+        return json.dumps(value)
+    if b"null" in text:
+        return json.dumps(value)
+    return text.decode()
+
+
 def sqlite_file(url: URL) -> Path | None:
     """The database file of a SQLite URL (None for in-memory or another backend)."""
     if url.get_backend_name() != "sqlite" or url.database in (None, "", ":memory:"):
@@ -41,7 +65,7 @@ def sqlite_file(url: URL) -> Path | None:
 def make_engine(url: str | URL) -> Engine:
     """Build the engine for ``url``; for a SQLite file, create its folder first."""
     parsed = normalise_url(url)
-    kwargs: dict[str, Any] = {"future": True}
+    kwargs: dict[str, Any] = {"future": True, "json_serializer": dumps_json}
     if parsed.get_backend_name() == "sqlite":
         path = sqlite_file(parsed)
         if path is not None:

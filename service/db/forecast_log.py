@@ -17,7 +17,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from datetime import UTC, datetime, timedelta
-from typing import Any
+from typing import Any, Final
 
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
@@ -52,7 +52,22 @@ def _as_dict(forecast: Any) -> dict[str, Any]:
     raise TypeError(f"cannot log a forecast of type {type(forecast).__name__}")
 
 
+#: Length of the log's timestamps, ``YYYY-MM-DDTHH:MM:SSZ``.
+_RFC3339_LEN: Final = 20
+
+
 def _rfc3339(value: Any) -> str:
+    """RFC 3339 UTC to the second with a ``Z``. A string already in that form (what the service
+    serves: ``service.report_validation.format_timestamp`` of whole seconds) is kept as it is,
+    without parsing it back (the writer's largest cost per point before)."""
+    if (
+        type(value) is str
+        and len(value) == _RFC3339_LEN
+        and value[10] == "T"
+        and value[-1] == "Z"
+        and value[:4].isdigit()
+    ):
+        return value
     return parse_time(value).astimezone(UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
 
 

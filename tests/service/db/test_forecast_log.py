@@ -192,6 +192,38 @@ def test_stop_while_down_counts_the_unwritten(
     assert writer.written_total == 0 and writer.dropped_total == 40 and writer.pending == 0
 
 
+@pytest.mark.parametrize(
+    ("served", "logged"),
+    [
+        ("2020-06-30T03:10:55Z", "2020-06-30T03:10:55Z"),  # what the service serves: kept
+        ("2020-06-30T03:10:55.750Z", "2020-06-30T03:10:55Z"),  # fractions: cut to the second
+        ("2020-06-30T05:10:55+02:00", "2020-06-30T03:10:55Z"),  # an offset: to UTC
+        ("2020-06-30T03:10:55", "2020-06-30T03:10:55Z"),  # naive: UTC
+        (datetime(2020, 6, 30, 3, 10, 55, tzinfo=UTC), "2020-06-30T03:10:55Z"),
+    ],
+)
+def test_point_timestamps_are_logged_in_one_form(served: Any, logged: str) -> None:
+    body = forecast(7)
+    body["points"][0]["timestamp"] = served
+    rec = record_from_forecast(body, issued_at=T0, model_id=None)
+    assert rec.points[0]["timestamp"] == logged
+
+
+def test_a_point_timestamp_that_is_not_a_time_is_refused() -> None:
+    """A malformed timestamp of the served shape is not waved through by the kept-as-is path."""
+    with pytest.raises(ValueError):
+        record_from_forecast(
+            {**forecast(7), "points": [{**forecast(7)["points"][0], "timestamp": "tomorrow"}]},
+            issued_at=T0,
+            model_id=None,
+        )
+    body = forecast(7)
+    body["points"][0]["timestamp"] = "2020-06-30 03:10:55Z"  # 20 characters, no "T"
+    assert record_from_forecast(body, issued_at=T0, model_id=None).points[0]["timestamp"] == (
+        "2020-06-30T03:10:55Z"
+    )
+
+
 def test_record_from_the_internal_forecast() -> None:
     from service.forecasting import Forecast, ForecastPoint, Method
 

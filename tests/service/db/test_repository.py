@@ -182,3 +182,78 @@ def test_scopes_are_validated() -> None:
 def test_naive_datetimes_are_refused(db: Database) -> None:
     with pytest.raises(Exception, match="naive datetime"), db.session() as s:
         repo.insert_forecasts(s, records=[_record(1, T0.replace(tzinfo=None), issued=T0)])
+
+
+@pytest.mark.parametrize(
+    "value",
+    [
+        [{"horizon_h": 1, "timestamp": "2020-06-30T03:00:00Z", "lat": 47.123456789, "lon": -0.0}],
+        {"a": [1, 2.5, True, "é"], "b": {"c": 1e-7, "d": 12345678901234.5}},
+        {"nan": float("nan"), "inf": float("-inf")},  # json.dumps' NaN / -Infinity, as before
+        {"none": None, "text": "null"},
+        {1: "an int key"},  # orjson refuses it; json.dumps makes it "1"
+        {"big": 2**70},
+    ],
+)
+def test_json_columns_mean_what_json_dumps_meant(value: object) -> None:
+    import json
+    import math
+
+    from service.db.engine import dumps_json
+
+    def same(a: object, b: object) -> bool:
+        if isinstance(a, float) and isinstance(b, float) and math.isnan(a):
+            return math.isnan(b)
+        if isinstance(a, dict) and isinstance(b, dict):
+            return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+        if isinstance(a, list) and isinstance(b, list):
+            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
+        return a == b and type(a) is type(b)
+
+    assert same(json.loads(dumps_json(value)), json.loads(json.dumps(value)))
+
+
+def test_json_columns_refuse_what_json_dumps_refused() -> None:
+    from dataclasses import dataclass
+
+    from service.db.engine import dumps_json
+
+    @dataclass
+    class Point:
+        lat: float
+
+    for value in ({"when": datetime(2020, 6, 30, tzinfo=UTC)}, [Point(1.0)], {"s": {1, 2}}):
+        with pytest.raises(TypeError):
+            dumps_json(value)
+
+
+def test_logged_points_read_back_exactly(db: Database) -> None:
+    """The forecast log's JSON (written by orjson) reads back bit for bit on either database."""
+    points = tuple(
+        {
+            "horizon_h": k,
+            "timestamp": f"2020-06-30T0{2 + k}:00:00Z",
+            "lat": 47.0 + 0.1 / 3 * k,
+            "lon": -122.0 - 1e-9 * k,
+            "radius90_km": 2.0 / 3.0 * k,
+        }
+        for k in range(1, 5)
+    )
+    record = repo.ForecastRecord(
+        mmsi=1,
+        origin_time=T0,
+        origin_lat=47.0,
+        origin_lon=-122.0,
+        points=points,
+        method="cnn-ppo",
+        model_version="v1",
+        history_h=10.0,
+        issued_at=T0,
+        radius_multiplier=(1.0, 1.0 / 3.0, 2.5, 1e300),
+    )
+    with db.session() as s:
+        repo.insert_forecasts(s, records=[record])
+    with db.session() as s:
+        (got,) = repo.forecasts_for_vessel(s, mmsi=1, since=T0)
+        assert got.points == list(points)
+        assert got.radius_multiplier == [1.0, 1.0 / 3.0, 2.5, 1e300]
