@@ -25,6 +25,9 @@ class Settings(BaseSettings):
     """Redis URL for the shared window store; unset -> an in-process store (one process only)."""
     redis_key_prefix: str = "vts"
     """Prefix of every Redis key, so several deployments or tests can share one server."""
+    redis_cluster: bool = False
+    """``redis_url`` names a node of a Redis Cluster (the client discovers the others, and each
+    multi-vessel script call keeps to one hash slot)."""
     database_url: str = DEFAULT_DATABASE_URL
     """SQLAlchemy URL: SQLite file by default, PostgreSQL in production."""
     model_path: Path = DEFAULT_MODEL_PATH

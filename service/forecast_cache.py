@@ -19,8 +19,8 @@ the store:
   was read at). A computed forecast is written back by a second script only if the generation is
   still the one it was computed from, so a forecast racing an ingest is never cached. A batch
   is one pipeline of script calls of up to SCRIPT_VESSELS vessels each (one reply per call, not
-  per vessel). Such a call spans hash slots: on Redis Cluster the chunks would have to be
-  grouped by slot (the service's client is a plain Redis client today).
+  per vessel); on Redis Cluster each call takes the vessels of one hash slot
+  (:meth:`service.window_store.RedisWindowStore.script_groups`).
 - In-process (:class:`InProcessCacheBackend`): a bounded dict checked against the in-process
   store's generation (one process only, like that store).
 - Any other store (tests' stand-ins): :class:`PassThroughBackend`, nothing cached.
@@ -56,7 +56,6 @@ from service.window_store import (
     READ_WINDOW_LUA,
     RECORD_DTYPE,
     RECORD_SIZE,
-    SCRIPT_VESSELS,
     InProcessWindowStore,
     RedisWindowStore,
     Track,
@@ -212,7 +211,8 @@ class RedisCacheBackend:
         """Hits, or windows with their generation, of every ``(mmsi, horizon_h)``."""
         if not wanted:
             return []
-        chunks = [wanted[lo : lo + SCRIPT_VESSELS] for lo in range(0, len(wanted), SCRIPT_VESSELS)]
+        groups = self.store.script_groups([m for m, _ in wanted])
+        chunks = [[wanted[k] for k in group] for group in groups]
         replies = await self._run(
             LOOKUP_SCRIPT,
             [
@@ -221,16 +221,15 @@ class RedisCacheBackend:
             ],
         )
         flat = [x for reply in replies for x in reply]
-        out: list[Lookup | None] = []
+        order = [k for group in groups for k in group]  # position in ``wanted`` of each reply
+        out: list[Lookup | None] = [None] * len(wanted)
         misses: list[tuple[int, int, bytes, int]] = []
-        for k, (mmsi, _h) in enumerate(wanted):
-            code, a, b = flat[3 * k : 3 * k + 3]
+        for j, k in enumerate(order):
+            code, a, b = flat[3 * j : 3 * j + 3]
             if int(code) == 1:
-                out.append(Lookup(hit=_split(a)))
-                continue
-            out.append(None)
-            if b:
-                misses.append((k, mmsi, b, int(a)))
+                out[k] = Lookup(hit=_split(a))
+            elif b:
+                misses.append((k, wanted[k][0], b, int(a)))
         if misses:
             blobs = [b for _, _, b, _ in misses]
             records = np.frombuffer(b"".join(blobs), dtype=RECORD_DTYPE)
@@ -247,8 +246,8 @@ class RedisCacheBackend:
             return 0
         calls = []
         model_b = model.encode()
-        for lo in range(0, len(entries), SCRIPT_VESSELS):
-            chunk = entries[lo : lo + SCRIPT_VESSELS]
+        for group in self.store.script_groups([e.mmsi for e in entries]):
+            chunk = [entries[k] for k in group]
             args: list[Any] = []
             for e in chunk:
                 value = b"%d\n%s\n%s\n%s" % (

@@ -115,7 +115,10 @@ def build_store(settings: Settings) -> WindowStore:
     policy = window_policy(settings)
     if settings.redis_url:
         return RedisWindowStore.from_url(
-            settings.redis_url, prefix=settings.redis_key_prefix, policy=policy
+            settings.redis_url,
+            prefix=settings.redis_key_prefix,
+            policy=policy,
+            cluster=settings.redis_cluster,
         )
     return InProcessWindowStore(policy)
 

@@ -189,13 +189,12 @@ async def serve(
     """Open the database and Redis, then verify until ``stop`` (the ``vts verify`` loop),
     counting into ``metrics``."""
     from service.db.migrate import open_database
-    from service.resources import window_policy
+    from service.resources import build_store
 
     assert settings.redis_url, "vts verify needs VTS_REDIS_URL"
     database = await asyncio.to_thread(open_database, settings.database_url)
-    store = RedisWindowStore.from_url(
-        settings.redis_url, prefix=settings.redis_key_prefix, policy=window_policy(settings)
-    )
+    store = build_store(settings)
+    assert isinstance(store, RedisWindowStore)
     try:
         worker = await asyncio.to_thread(
             worker_for, settings, database, store, metrics, interval_s=interval_s

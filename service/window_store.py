@@ -27,9 +27,12 @@ The Redis store keeps one string per vessel, its window's packed 21-byte records
 (one per stored fix, so reading a window is one ``GET``), under a key hash-tagged with the MMSI
 (``{prefix}:{<mmsi>}:w``), which puts all of a vessel's keys in one Redis Cluster slot. An ingest
 batch is one pipeline (one round trip): one ``EVALSHA`` of the registered window script per up to
-SCRIPT_VESSELS vessels plus one ``ZADD`` to the vessel index. Such a call spans hash slots, like
-the forecast cache's: on Redis Cluster its vessels would have to be grouped by slot, which at one
-vessel per slot is one call per vessel again (the service's client is a plain Redis client).
+SCRIPT_VESSELS vessels plus one ``ZADD`` to the vessel index. On **Redis Cluster**
+(``VTS_REDIS_CLUSTER``, a ``RedisCluster`` client) the keys of one script call must share a hash
+slot, so the multi-vessel calls of ingest and the forecast cache take the vessels of one slot each
+(:meth:`RedisWindowStore.script_groups`: one vessel per call, nearly always, at 16,384 slots), and
+the cluster client sends each node its calls in one round trip; the vessel index is a key of its
+own, written by its own command, as on a plain Redis.
 Beside the window, a small hash ``{prefix}:{<mmsi>}:f`` holds the window's generation (field
 ``g``, incremented by the script whenever it stores a fix, in the same atomic step) and the
 forecasts cached for it (:mod:`service.forecast_cache`); it expires with the window. With the
@@ -58,8 +61,10 @@ from typing import Any, Final, Protocol, runtime_checkable
 import numpy as np
 import numpy.typing as npt
 import redis.asyncio as aioredis
+from redis.asyncio.cluster import RedisCluster
 from redis.asyncio.retry import Retry
 from redis.backoff import NoBackoff
+from redis.crc import key_slot
 from redis.exceptions import ConnectionError as RedisConnectionError
 from redis.exceptions import NoScriptError, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
@@ -740,18 +745,20 @@ class RedisWindowStore:
 
     def __init__(
         self,
-        client: aioredis.Redis,
+        client: aioredis.Redis | RedisCluster,
         *,
         prefix: str = "vts",
         policy: WindowPolicy | None = None,
     ) -> None:
-        """Use ``client`` (owned by the caller's lifespan); every key starts with ``prefix``."""
+        """Use ``client`` (owned by the caller's lifespan); every key starts with ``prefix``. A
+        ``RedisCluster`` client makes every multi-vessel script call stay in one hash slot."""
         self.client = client
         self.prefix = prefix
         self.policy = policy or WindowPolicy()
+        self.cluster = isinstance(client, RedisCluster)
         self._sha: str | None = None
         self._read_sha: str | None = None
-        self._latest_script: Any = None
+        self._latest_sha: str | None = None
         self._index_key = f"{prefix}:vessels"
 
     @classmethod
@@ -762,17 +769,42 @@ class RedisWindowStore:
         prefix: str = "vts",
         policy: WindowPolicy | None = None,
         timeout_s: float = 2.0,
+        cluster: bool = False,
     ) -> RedisWindowStore:
-        """A store with its own client: hiredis parser, short timeouts, one quick retry."""
-        client = aioredis.Redis.from_url(
-            url,
-            socket_timeout=timeout_s,
-            socket_connect_timeout=timeout_s,
-            retry=Retry(NoBackoff(), 1),
-            retry_on_error=[RedisConnectionError, RedisTimeoutError],
-            health_check_interval=30,
+        """A store with its own client: hiredis parser, short timeouts, one quick retry;
+        ``cluster``: ``url`` names a node of a Redis Cluster (the others are discovered)."""
+        options: dict[str, Any] = {
+            "socket_timeout": timeout_s,
+            "socket_connect_timeout": timeout_s,
+            "retry": Retry(NoBackoff(), 1),
+            "retry_on_error": [RedisConnectionError, RedisTimeoutError],
+            "health_check_interval": 30,
+        }
+        client = (
+            RedisCluster.from_url(url, **options)
+            if cluster
+            else aioredis.Redis.from_url(url, **options)
         )
         return cls(client, prefix=prefix, policy=policy)
+
+    def script_groups(self, mmsis: Sequence[int]) -> list[list[int]]:
+        """Positions in ``mmsis`` of the vessels each multi-vessel script call takes, so that one
+        pipeline of such calls covers them all: runs of up to SCRIPT_VESSELS in order on a plain
+        Redis; on Redis Cluster, where the keys of one call must share a hash slot, the vessels
+        of one slot (up to SCRIPT_VESSELS; one per call nearly always)."""
+        n = len(mmsis)
+        if not self.cluster:
+            return [
+                list(range(lo, min(lo + SCRIPT_VESSELS, n))) for lo in range(0, n, SCRIPT_VESSELS)
+            ]
+        by_slot: dict[int, list[int]] = {}
+        for i, mmsi in enumerate(mmsis):
+            by_slot.setdefault(key_slot(self.window_key(mmsi).encode()), []).append(i)
+        return [
+            group[lo : lo + SCRIPT_VESSELS]
+            for group in by_slot.values()
+            for lo in range(0, len(group), SCRIPT_VESSELS)
+        ]
 
     def window_key(self, mmsi: int) -> str:
         """The key of a vessel's window, hash-tagged with its MMSI for Redis Cluster."""
@@ -791,6 +823,11 @@ class RedisWindowStore:
         sha = await self.client.script_load(READ_SCRIPT)
         self._read_sha = str(sha)
         return self._read_sha
+
+    async def _load_latest_script(self) -> str:
+        sha = await self.client.script_load(LATEST_TIMES_SCRIPT)
+        self._latest_sha = str(sha)
+        return self._latest_sha
 
     async def ingest(self, fixes: Sequence[Fix], *, now_s: float) -> list[IngestOutcome]:
         """Apply fixes in order: one pipeline of script calls of up to SCRIPT_VESSELS vessels each,
@@ -812,12 +849,14 @@ class RedisWindowStore:
         )
         try:
             sha = self._sha or await self._load_script()
-            vessels = list(by_vessel.items())
+            listed = list(by_vessel.items())
+            groups = self.script_groups([mmsi for mmsi, _ in listed])
+            vessels = [listed[k] for group in groups for k in group]  # in the calls' order
             calls: list[list[Any]] = []
-            for lo in range(0, len(vessels), SCRIPT_VESSELS):
+            for group in groups:
                 keys: list[Any] = []
                 blobs: list[Any] = []
-                for mmsi, idx in vessels[lo : lo + SCRIPT_VESSELS]:
+                for mmsi, idx in (listed[k] for k in group):
                     keys += (self.window_key(mmsi), self.forecast_key(mmsi))
                     blobs.append(b"".join([encode_fix(fixes[i]) for i in idx]))
                 calls.append([len(keys), *keys, *head, *blobs])
@@ -926,17 +965,23 @@ class RedisWindowStore:
         wanted = list(dict.fromkeys(mmsis))
         if not wanted:
             return {}
-        script = self._latest_script or self.client.register_script(LATEST_TIMES_SCRIPT)
-        self._latest_script = script
+        chunks = [[wanted[k] for k in group] for group in self.script_groups(wanted)]
         try:
-            pipe = self.client.pipeline(transaction=False)
-            step = SCRIPT_VESSELS
-            chunks = [wanted[lo : lo + step] for lo in range(0, len(wanted), step)]
-            for chunk in chunks:
-                await script(keys=[self.window_key(m) for m in chunk], client=pipe)
-            replies = await pipe.execute()
+            sha = self._latest_sha or await self._load_latest_script()
+            for attempt in range(2):
+                pipe = self.client.pipeline(transaction=False)
+                for chunk in chunks:
+                    pipe.evalsha(sha, len(chunk), *(self.window_key(m) for m in chunk))
+                replies = await pipe.execute(raise_on_error=False)
+                if attempt == 0 and any(isinstance(r, NoScriptError) for r in replies):
+                    sha = await self._load_latest_script()
+                    continue
+                break
         except (*_UNAVAILABLE, RedisError) as exc:
             raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
+        for reply in replies:
+            if isinstance(reply, BaseException):
+                raise StoreUnavailableError(f"Redis failed to read the latest fixes: {reply}")
         out: dict[int, float] = {}
         for chunk, reply in zip(chunks, replies, strict=True):
             for mmsi, head in zip(chunk, reply, strict=True):

@@ -14,7 +14,13 @@ from service.app import create_app
 from service.config import DEFAULT_MODEL_PATH, Settings
 from service.core.features import FeatureConfig
 from tests.service.actor_factory import build_actor
-from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
+from tests.service.stores import (
+    REDIS_URL,
+    delete_cluster_prefix,
+    delete_prefix,
+    redis_cluster,
+    test_prefix,
+)
 
 #: The small test actor: the exported model's I/O on a 16 x 16 raster.
 TEST_FEATURES = FeatureConfig(grid_n=16)
@@ -68,13 +74,25 @@ def client(make_client: Callable[..., TestClient]) -> TestClient:
     return make_client()
 
 
-@pytest.fixture(params=["in-process", "redis"])
+@pytest.fixture(params=["in-process", "redis", "redis-cluster"])
 def store_kind(request: pytest.FixtureRequest) -> Iterator[dict[str, Any]]:
-    """``make_client`` overrides for each window store; the Redis one under a private prefix,
-    deleted afterwards."""
+    """``make_client`` overrides for each window store; the Redis ones (a plain server and a
+    private Redis Cluster) under a private prefix, deleted afterwards."""
     if request.param == "in-process":
         yield {}
         return
     prefix = test_prefix()
+    if request.param == "redis-cluster":
+        url = request.getfixturevalue("redis_cluster_url")
+        yield {"redis_url": url, "redis_key_prefix": prefix, "redis_cluster": True}
+        asyncio.run(delete_cluster_prefix(url, prefix))
+        return
     yield {"redis_url": REDIS_URL, "redis_key_prefix": prefix}
     asyncio.run(delete_prefix(REDIS_URL, prefix))
+
+
+@pytest.fixture(scope="session")
+def redis_cluster_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A private three-node Redis Cluster for the session (its first node's URL)."""
+    with redis_cluster(tmp_path_factory.mktemp("redis-cluster")) as url:
+        yield url

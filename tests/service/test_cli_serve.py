@@ -17,7 +17,7 @@ from typing import Any
 import pytest
 
 from service.config import PROJECT_ROOT
-from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
+from tests.service.stores import REDIS_URL, delete_cluster_prefix, delete_prefix, test_prefix
 from tests.service.test_api_forecasts import MMSI, reports
 
 
@@ -68,10 +68,18 @@ def _request(port: int, path: str, body: Any = None) -> tuple[int, Any]:
 
 
 @pytest.mark.redis
-def test_two_workers_share_one_redis(tmp_path: Path) -> None:
+@pytest.mark.parametrize("kind", ["redis", "redis-cluster"])
+def test_two_workers_share_one_redis(
+    tmp_path: Path, kind: str, request: pytest.FixtureRequest
+) -> None:
+    """Also on a Redis Cluster (``VTS_REDIS_CLUSTER``): the same answers, never stale."""
     prefix = test_prefix()
     port = _free_port()
-    env = _env(tmp_path, VTS_REDIS_URL=REDIS_URL, VTS_REDIS_KEY_PREFIX=prefix, VTS_WORKERS="2")
+    cluster = kind == "redis-cluster"
+    url = request.getfixturevalue("redis_cluster_url") if cluster else REDIS_URL
+    env = _env(tmp_path, VTS_REDIS_URL=url, VTS_REDIS_KEY_PREFIX=prefix, VTS_WORKERS="2")
+    if cluster:
+        env["VTS_REDIS_CLUSTER"] = "true"
     log = (tmp_path / "serve.log").open("w")
     proc = subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--port", str(port)],
@@ -125,4 +133,4 @@ def test_two_workers_share_one_redis(tmp_path: Path) -> None:
         proc.terminate()
         proc.wait(timeout=30)
         log.close()
-        asyncio.run(delete_prefix(REDIS_URL, prefix))
+        asyncio.run((delete_cluster_prefix if cluster else delete_prefix)(url, prefix))

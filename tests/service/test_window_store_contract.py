@@ -10,6 +10,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import redis.asyncio as aioredis
 
 from service.core.geodesy import destination
 from service.report_validation import Fix
@@ -22,7 +23,10 @@ from service.window_store import (
     WindowPolicy,
     WindowStore,
 )
-from tests.service.stores import REDIS_URL, delete_prefix, redis_store, test_prefix
+from tests.service.stores import (
+    redis_cluster_store,
+    redis_store,
+)
 
 pytestmark = pytest.mark.anyio
 T0 = 1_593_475_200  # 2020-06-30T00:00:00Z: recorded data, far behind the server clock
@@ -35,10 +39,20 @@ def anyio_backend() -> str:
     return "asyncio"
 
 
-@pytest.fixture(params=["inprocess", pytest.param("redis", marks=pytest.mark.redis)])
+@pytest.fixture(
+    params=[
+        "inprocess",
+        pytest.param("redis", marks=pytest.mark.redis),
+        pytest.param("redis-cluster", marks=pytest.mark.redis),
+    ]
+)
 async def store(request: pytest.FixtureRequest) -> AsyncIterator[WindowStore]:
     if request.param == "inprocess":
         yield InProcessWindowStore(POLICY)
+        return
+    if request.param == "redis-cluster":
+        async for s in redis_cluster_store(request.getfixturevalue("redis_cluster_url"), POLICY):
+            yield s
         return
     async for s in redis_store(POLICY):
         yield s
@@ -230,21 +244,56 @@ async def test_redis_keys_are_hash_tagged_and_expire() -> None:
         assert await s.vessel_count(now_s=now()) == 0
 
 
+@pytest.fixture(params=["redis", "redis-cluster"])
+async def redis_kind(request: pytest.FixtureRequest) -> AsyncIterator[RedisWindowStore]:
+    """A Redis store on the plain server and one on the private Redis Cluster."""
+    if request.param == "redis-cluster":
+        url = request.getfixturevalue("redis_cluster_url")
+        async for s in redis_cluster_store(url, POLICY):
+            yield s
+        return
+    async for s in redis_store(POLICY):
+        assert isinstance(s, RedisWindowStore)
+        yield s
+
+
 @pytest.mark.redis
-async def test_redis_recovers_its_script_after_a_flush() -> None:
-    prefix = test_prefix()
-    s = RedisWindowStore.from_url(REDIS_URL, prefix=prefix, policy=POLICY)
-    try:
-        fixes = track(4, dt_s=400)
-        await s.ingest(fixes[:2], now_s=now())
-        await s.client.script_flush()
-        out = await s.ingest(fixes[2:], now_s=now())
-        assert [o.result for o in out] == [IngestResult.STORED] * 2
-        win = await s.window(MMSI)
-        assert win is not None and len(win) == 4
-    finally:
-        await s.aclose()
-        await delete_prefix(REDIS_URL, prefix)
+async def test_redis_recovers_its_scripts_after_a_flush(redis_kind: RedisWindowStore) -> None:
+    """Redis restarted (or failed over, on a Cluster) and lost its script cache."""
+    s = redis_kind
+    fixes = track(4, dt_s=400)
+    await s.ingest(fixes[:2], now_s=now())
+    assert await s.latest_fix_times([MMSI]) == {MMSI: float(T0 + 400)}
+    await s.client.script_flush()
+    out = await s.ingest(fixes[2:], now_s=now())
+    assert [o.result for o in out] == [IngestResult.STORED] * 2
+    win = await s.window(MMSI)
+    assert win is not None and len(win) == 4
+    await s.client.script_flush()
+    assert await s.latest_fix_times([MMSI]) == {MMSI: float(T0 + 1_200)}
+    assert (await s.windows([MMSI]))[MMSI].t_s[-1] == T0 + 1_200
+
+
+def test_script_calls_keep_to_one_hash_slot_on_a_cluster() -> None:
+    """On a plain Redis the vessels go in runs of SCRIPT_VESSELS, in order; on a Cluster each
+    call's vessels share a slot, and every vessel is in exactly one call."""
+    from redis.crc import key_slot
+
+    mmsis = [MMSI + k for k in range(3 * SCRIPT_VESSELS)] + [MMSI]  # a vessel twice
+    plain = RedisWindowStore(aioredis.Redis(), prefix="p")
+    assert plain.script_groups(mmsis) == [
+        list(range(lo, min(lo + SCRIPT_VESSELS, len(mmsis))))
+        for lo in range(0, len(mmsis), SCRIPT_VESSELS)
+    ]
+    store = RedisWindowStore(plain.client, prefix="p")
+    store.cluster = True
+    groups = store.script_groups(mmsis)
+    assert sorted(k for g in groups for k in g) == list(range(len(mmsis)))
+    for group in groups:
+        assert 1 <= len(group) <= SCRIPT_VESSELS
+        assert len({key_slot(store.window_key(mmsis[k]).encode()) for k in group}) == 1
+        assert len({key_slot(store.forecast_key(mmsis[k]).encode()) for k in group}) == 1
+    assert [0, len(mmsis) - 1] in groups  # the same vessel twice: one slot, one call
 
 
 async def test_course_flips_within_seconds_are_rejected(store: WindowStore) -> None:
@@ -341,12 +390,13 @@ def test_many_from_records_decodes_each_vessel_as_one_at_a_time() -> None:
 
 
 @pytest.mark.redis
-async def test_redis_tells_who_reported_since_and_their_latest_fix_times() -> None:
+async def test_redis_tells_who_reported_since_and_their_latest_fix_times(
+    redis_kind: RedisWindowStore,
+) -> None:
     """What ``vts verify`` reads instead of the whole windows: the vessels an ingest took
     reports of after a server time (the vessel index), and each one's latest stored fix time,
     also from a window an earlier release kept as a sorted set; unknown vessels left out."""
-    async for s in redis_store(POLICY):
-        assert isinstance(s, RedisWindowStore)
+    for s in (redis_kind,):
         many = SCRIPT_VESSELS + 3  # more vessels than one script call takes
         first = [f for m in range(many) for f in track(3, dt_s=400, mmsi=MMSI + m)]
         await s.ingest(first, now_s=1_000.0)
