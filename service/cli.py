@@ -28,6 +28,12 @@ def _serve(args: argparse.Namespace) -> int:
     if workers < 1:
         print(f"vts serve: --workers must be at least 1, got {workers}", file=sys.stderr)
         return 2
+    from service.resources import redis_url_problem
+
+    problem = redis_url_problem(settings)
+    if problem is not None:
+        print(f"vts serve: {problem}", file=sys.stderr)
+        return 2
     if workers > 1 and not settings.redis_url:
         print(
             f"vts serve: {workers} workers need a shared window store, but VTS_REDIS_URL is not "

@@ -44,7 +44,7 @@ from typing import Any, Final, Protocol
 
 import numpy as np
 import orjson
-from redis.exceptions import NoScriptError, RedisError
+from redis.exceptions import NoScriptError, RedisClusterException, RedisError
 
 from service.core.ais import STEP_S
 from service.core.geodesy import FloatArray
@@ -194,7 +194,7 @@ class RedisCacheBackend:
                     sha = self._shas[script] = str(await client.script_load(script))
                     continue
                 break
-        except (OSError, RedisError) as exc:
+        except (OSError, RedisError, RedisClusterException) as exc:
             raise StoreUnavailableError(f"Redis is unavailable: {exc}") from exc
         for reply in replies:
             if isinstance(reply, BaseException):

@@ -32,6 +32,8 @@ from contextlib import AsyncExitStack, asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from redis.exceptions import RedisClusterException, RedisError
+
 from service.background import stop_background
 from service.config import Settings
 from service.errors import ModelError, StoreUnavailableError
@@ -108,6 +110,20 @@ def window_policy(settings: Settings) -> WindowPolicy:
         resolution_s=settings.window_resolution_s,
         ttl_s=settings.vessel_ttl_s,
     )
+
+
+def redis_url_problem(settings: Settings) -> str | None:
+    """Why ``VTS_REDIS_URL`` (with ``VTS_REDIS_CLUSTER``) cannot make a Redis client, in one
+    line for the commands to refuse with (the URL itself is not repeated: it may hold a
+    password); None when it can, or when no Redis is set. Nothing is connected."""
+    if not settings.redis_url:
+        return None
+    try:
+        build_store(settings)
+    except (ValueError, RedisError, RedisClusterException) as exc:
+        kind = "a Redis Cluster node" if settings.redis_cluster else "a Redis server"
+        return f"VTS_REDIS_URL cannot name {kind}: {exc}"
+    return None
 
 
 def build_store(settings: Settings) -> WindowStore:

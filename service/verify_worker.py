@@ -232,6 +232,12 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 2
+    from service.resources import redis_url_problem
+
+    problem = redis_url_problem(settings)
+    if problem is not None:
+        print(f"vts verify: {problem}", file=sys.stderr)
+        return 2
     if not (args.interval_s > 0 and math.isfinite(args.interval_s)):
         print(f"vts verify: --interval-s must be > 0, got {args.interval_s}", file=sys.stderr)
         return 2

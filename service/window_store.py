@@ -66,7 +66,7 @@ from redis.asyncio.retry import Retry
 from redis.backoff import NoBackoff
 from redis.crc import key_slot
 from redis.exceptions import ConnectionError as RedisConnectionError
-from redis.exceptions import NoScriptError, RedisError
+from redis.exceptions import NoScriptError, RedisClusterException, RedisError
 from redis.exceptions import TimeoutError as RedisTimeoutError
 
 from service.core.ais import (
@@ -736,8 +736,10 @@ _CODES: Final = (
     IngestResult.JUMP,
     IngestResult.COURSE_FLIP,
 )
-#: Failures of the connection itself: the store is down, the request may be retried.
-_UNAVAILABLE: Final = (RedisConnectionError, RedisTimeoutError, OSError)
+#: Failures of the connection itself: the store is down, the request may be retried. A Redis
+#: Cluster client raises RedisClusterException (not a RedisError) when it reaches no usable
+#: cluster, e.g. ``VTS_REDIS_CLUSTER`` set for a plain Redis.
+_UNAVAILABLE: Final = (RedisConnectionError, RedisTimeoutError, OSError, RedisClusterException)
 
 
 class RedisWindowStore:
