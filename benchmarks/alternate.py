@@ -116,3 +116,30 @@ def save_comparison(
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / f"{script.replace('_', '-')}.json").write_text(json.dumps(result, indent=2) + "\n")
     return result, median
+
+
+def figures_table(
+    labels: Sequence[str],
+    median: Mapping[str, Mapping[str, float]],
+    runs: Mapping[str, Sequence[Mapping[str, float]]],
+    figures: Sequence[tuple[str, str, str]],
+) -> list[str]:
+    """The report lines of a tree comparison whose figures are ``(key, what, unit)``: a table of
+    each label's median (and the last tree's over the first's when there are two or more), then
+    every run's figures per label."""
+    several = len(labels) > 1
+    lines = [
+        "| figure | " + " | ".join(labels) + (" | last / first |" if several else " |"),
+        "| --- | " + " | ".join("---" for _ in labels) + (" | --- |" if several else " |"),
+    ]
+    for key, what, unit in figures:
+        cells = [f"{median[label][key]:,.1f} {unit}" for label in labels]
+        ratio = f" | {median[labels[-1]][key] / median[labels[0]][key]:.2f} |" if several else " |"
+        lines.append(f"| {what} | " + " | ".join(cells) + ratio)
+    lines += ["", "Per run (" + ", ".join(key for key, _, _ in figures) + "):", ""]
+    for label, rs in runs.items():
+        lines.append(
+            f"- {label}: "
+            + "; ".join(", ".join(f"{r[key]:.1f}" for key, _, _ in figures) for r in rs)
+        )
+    return lines

@@ -44,7 +44,12 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.alternate import delete_keys, save_comparison, tree_benchmark  # noqa: E402
+from benchmarks.alternate import (  # noqa: E402
+    delete_keys,
+    figures_table,
+    save_comparison,
+    tree_benchmark,
+)
 from benchmarks.bench_service import (  # noqa: E402
     FLEET_MMSI0,
     Http,
@@ -249,23 +254,8 @@ def main() -> int:
         "1-minute load average at each run's start: "
         f"{', '.join(f'{x:.1f}' for x in loads)} (2 cores). Bar (issue 9): 100 ms cold.",
         "",
-        "| figure | " + " | ".join(labels) + (" | last / first |" if len(labels) > 1 else " |"),
-        "| --- | " + " | ".join("---" for _ in labels) + (" | --- |" if len(labels) > 1 else " |"),
     ]
-    for key, what, unit in FIGURES:
-        cells = [f"{median[label][key]:,.1f} {unit}" for label in labels]
-        ratio = (
-            f" | {median[labels[-1]][key] / median[labels[0]][key]:.2f} |"
-            if len(labels) > 1
-            else " |"
-        )
-        lines.append(f"| {what} | " + " | ".join(cells) + ratio)
-    lines += ["", "Per run (" + ", ".join(key for key, _, _ in FIGURES) + "):", ""]
-    for label, rs in runs.items():
-        lines.append(
-            f"- {label}: "
-            + "; ".join(", ".join(f"{r[key]:.1f}" for key, _, _ in FIGURES) for r in rs)
-        )
+    lines += figures_table(labels, median, runs, FIGURES)
     (args.out / "bench-cold-batch.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -41,7 +41,12 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.alternate import delete_keys, save_comparison, tree_benchmark  # noqa: E402
+from benchmarks.alternate import (  # noqa: E402
+    delete_keys,
+    figures_table,
+    save_comparison,
+    tree_benchmark,
+)
 
 REDIS_URL = "redis://127.0.0.1:6379/0"
 VESSELS = 1000
@@ -192,23 +197,8 @@ def main() -> int:
         "the server's own time in `EVALSHA` calls (`INFO commandstats`). 1-minute load average at "
         f"each run's start: {', '.join(f'{x:.1f}' for x in loads)} (2 cores).",
         "",
-        "| figure | " + " | ".join(labels) + (" | last / first |" if len(labels) > 1 else " |"),
-        "| --- | " + " | ".join("---" for _ in labels) + (" | --- |" if len(labels) > 1 else " |"),
     ]
-    for key, what, unit in FIGURES:
-        cells = [f"{median[label][key]:,.1f} {unit}" for label in labels]
-        ratio = (
-            f" | {median[labels[-1]][key] / median[labels[0]][key]:.2f} |"
-            if len(labels) > 1
-            else " |"
-        )
-        lines.append(f"| {what} | " + " | ".join(cells) + ratio)
-    lines += ["", "Per run (" + ", ".join(key for key, _, _ in FIGURES) + "):", ""]
-    for label, rs in runs.items():
-        lines.append(
-            f"- {label}: "
-            + "; ".join(", ".join(f"{r[key]:.1f}" for key, _, _ in FIGURES) for r in rs)
-        )
+    lines += figures_table(labels, median, runs, FIGURES)
     (args.out / "bench-window-reads.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
