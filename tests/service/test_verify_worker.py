@@ -30,7 +30,7 @@ from service.db.migrate import open_database
 from service.db.repository import list_models
 from service.report_validation import format_timestamp
 from tests.service.db.conftest import pg_url  # noqa: F401  (the fixture)
-from tests.service.stores import REDIS_URL, delete_prefix, test_prefix
+from tests.service.stores import REDIS_URL, delete_cluster_prefix, delete_prefix, test_prefix
 from tests.service.test_cli_serve import _free_port
 from tests.service.test_verification_replay import _vessels
 
@@ -87,7 +87,8 @@ def test_verify_with_a_database_it_cannot_reach_says_so(tmp_path: Path) -> None:
 
 @pytest.mark.redis
 @pytest.mark.parametrize(
-    "backend", ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres)]
+    "backend",
+    ["sqlite", pytest.param("postgresql", marks=pytest.mark.postgres), "sqlite, Redis Cluster"],
 )
 def test_vts_verify_scores_what_an_api_that_does_not_verify_logged(
     make_client: Callable[..., TestClient],
@@ -97,15 +98,20 @@ def test_vts_verify_scores_what_an_api_that_does_not_verify_logged(
     backend: str,
     request: pytest.FixtureRequest,
 ) -> None:
-    """On SQLite, and on PostgreSQL as ``docker-compose.yml`` runs it."""
+    """On SQLite, on PostgreSQL as ``docker-compose.yml`` runs it, and on a Redis Cluster."""
     database = (
-        f"sqlite:///{tmp_path / 'vts.sqlite3'}"
-        if backend == "sqlite"
-        else str(request.getfixturevalue("pg_url"))
+        str(request.getfixturevalue("pg_url"))
+        if backend == "postgresql"
+        else f"sqlite:///{tmp_path / 'vts.sqlite3'}"
     )
+    cluster = "Cluster" in backend
+    redis_url = request.getfixturevalue("redis_cluster_url") if cluster else REDIS_URL
+    if cluster:
+        request.addfinalizer(lambda: asyncio.run(delete_cluster_prefix(redis_url, prefix)))
     client = make_client(
         model_path=serving_model_path,
-        redis_url=REDIS_URL,
+        redis_url=redis_url,
+        redis_cluster=cluster,
         redis_key_prefix=prefix,
         database_url=database,
         verification_interval_s=0,
@@ -146,7 +152,8 @@ def test_vts_verify_scores_what_an_api_that_does_not_verify_logged(
 
     port = _free_port()
     env = _env(
-        VTS_REDIS_URL=REDIS_URL,
+        VTS_REDIS_URL=redis_url,
+        VTS_REDIS_CLUSTER=str(cluster).lower(),
         VTS_REDIS_KEY_PREFIX=prefix,
         VTS_DATABASE_URL=database,
         VTS_MODEL_PATH=str(serving_model_path),
