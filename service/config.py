@@ -44,9 +44,11 @@ class Settings(BaseSettings):
     """Most reports accepted in one batch request (413 above)."""
     max_body_bytes: int = 8 * 1024 * 1024
     """Largest request body accepted (413 above)."""
-    ingest_slice_reports: int = Field(default=500, ge=1)
+    ingest_slice_reports: int = Field(default=200, ge=1)
     """A batch is validated and stored this many reports at a time (one store round trip each),
-    so a 10,000-report batch never holds the event loop for long: forecasts run in between."""
+    so a 10,000-report batch never holds the event loop for long: forecasts run in between.
+    200 rather than 500: the p99 of single forecasts under ingest 0.76 x with one worker, ingest
+    as fast (``reports/bench-ingest-slices/README.md``)."""
     workers: int = Field(default=1, ge=1)
     """Worker processes of ``vts serve`` (they share Redis; the in-process store allows 1)."""
     onnx_threads: int = 1
