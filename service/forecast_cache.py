@@ -17,7 +17,9 @@ the store:
   expiring with the window. One registered script answers a lookup in one round trip: the cached
   JSON when generation and model match, else the window to compute from (with the generation it
   was read at). A computed forecast is written back by a second script only if the generation is
-  still the one it was computed from, so a forecast racing an ingest is never cached. A batch
+  still the one it was computed from, so a forecast racing an ingest is never cached. The
+  answer does not wait for that write (:meth:`ForecastCache._write_back`): until it lands, this
+  process serves the computed forecast to a request for the same window itself. A batch
   is one pipeline of script calls of up to SCRIPT_VESSELS vessels each (one reply per call, not
   per vessel); on Redis Cluster each call takes the vessels of one hash slot
   (:meth:`service.window_store.RedisWindowStore.script_groups`).
@@ -35,8 +37,8 @@ again from the cache issues nothing new.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import hashlib
+import logging
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -61,6 +63,8 @@ from service.window_store import (
     Track,
     WindowStore,
 )
+
+log = logging.getLogger("vts.forecast_cache")
 
 #: Model key of forecasts served without a model (fallbacks only).
 NO_MODEL: Final = "no-model"
@@ -347,6 +351,10 @@ class ForecastCache:
     """The live recalibration's per-horizon factor of ``radius90_km`` for forecasts computed
     now (:meth:`service.recalibration.LiveRecalibration.multiplier`); None: as calibrated."""
     _model_keys: dict[int, tuple[object, str]] = field(default_factory=dict)
+    _in_flight: dict[tuple[int, int, int, str], Served] = field(default_factory=dict)
+    """Computed forecasts whose write-back has not landed yet, by (mmsi, horizon, generation,
+    model key): this process serves them to a request for the same window meanwhile."""
+    _writes: set[asyncio.Task[None]] = field(default_factory=set)
 
     def model_key(self, policy: ServingPolicy | None) -> str:
         """The model part of the cache key: its version and a digest of its sidecar, so that a
@@ -374,8 +382,9 @@ class ForecastCache:
         """The forecast of every ``(mmsi, horizon_h)`` in order; None for an unknown vessel.
 
         One lookup round trip; the misses of each horizon are rolled out together (on a worker
-        thread when ``in_thread`` and there are more than THREAD_MIN_VESSELS); one write-back
-        round trip. Computed forecasts go to ``sink``. Store errors are raised.
+        thread when ``in_thread`` and there are more than THREAD_MIN_VESSELS); their write-back
+        is one round trip started once they are computed, which the answer does not wait for
+        (:meth:`_write_back`). Computed forecasts go to ``sink``. Store errors are raised.
         """
         keys = list(dict.fromkeys(wanted))
         model = self.model_key(policy)
@@ -385,6 +394,12 @@ class ForecastCache:
         for key, lookup in zip(keys, found, strict=True):
             if lookup is None or lookup.hit is not None:
                 answers[key] = None if lookup is None else lookup.hit
+                continue
+            pending = None
+            if lookup.generation is not None and self._in_flight:
+                pending = self._in_flight.get((*key, lookup.generation, model))
+            if pending is not None:
+                answers[key] = pending
             else:
                 todo.setdefault(key[1], []).append((key[0], lookup))
         hits = sum(1 for a in answers.values() if a is not None)
@@ -405,9 +420,7 @@ class ForecastCache:
                 if lookup.generation is not None:
                     entries.append(Entry(mmsi, horizon_h, lookup.generation, served))
         if entries:
-            # The answers are right either way; a failed write-back only costs a recomputation.
-            with contextlib.suppress(StoreUnavailableError):
-                await self.backend.put(entries, model)
+            self._write_back(entries, model)
         if self.metrics is not None:
             m = self.metrics
             m.forecast_cache_hits.inc(hits)
@@ -421,6 +434,41 @@ class ForecastCache:
         if computed and sink is not None:
             sink.submit(computed)
         return [answers[key] for key in wanted]
+
+    def _write_back(self, entries: list[Entry], model: str) -> None:
+        """Cache ``entries`` on a task of the event loop, so the answers go out without waiting
+        for the store's reply (a 1,000-vessel batch's write-back is ~15 ms; every single
+        forecast's one more round trip). Until the write lands they are in :attr:`_in_flight`:
+        this process asking again for the same window gets them, not a second rollout, and
+        they stay correct, being keyed by the generation they were computed from (the store
+        refuses the write itself if a report arrived meanwhile). Another replica asking in
+        that gap recomputes, as it would have had it asked a moment earlier."""
+        keys = [(e.mmsi, e.horizon_h, e.generation, model) for e in entries]
+        for key, e in zip(keys, entries, strict=True):
+            self._in_flight[key] = e.served
+        task = asyncio.get_running_loop().create_task(self._put(entries, model, keys))
+        self._writes.add(task)
+        task.add_done_callback(self._writes.discard)
+
+    async def _put(
+        self, entries: list[Entry], model: str, keys: list[tuple[int, int, int, str]]
+    ) -> None:
+        try:
+            # The answers were right either way; a failed write-back only costs a recomputation.
+            await self.backend.put(entries, model)
+        except StoreUnavailableError:
+            pass
+        except Exception:  # a task's error would otherwise go unseen until it is collected
+            log.exception("forecast cache write-back failed")
+        finally:
+            for key, e in zip(keys, entries, strict=True):
+                if self._in_flight.get(key) is e.served:
+                    del self._in_flight[key]
+
+    async def drain(self) -> None:
+        """Wait for every write-back started so far (shutdown, before the store closes)."""
+        while self._writes:
+            await asyncio.gather(*self._writes, return_exceptions=True)
 
 
 def _compute(

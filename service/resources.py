@@ -200,6 +200,9 @@ async def open_resources(settings: Settings) -> AsyncIterator[Resources]:
         policy, model_error = load_policy(settings)
         metrics = Metrics()
         metrics.model_loaded.set(1 if policy is not None else 0)
+        cache = ForecastCache(backend_for(store), metrics=metrics)
+        # Closed before the store: the cache's write-backs still in flight land first.
+        stack.push_async_callback(cache.drain)
         resources = Resources(
             settings=settings,
             store=store,
@@ -210,7 +213,7 @@ async def open_resources(settings: Settings) -> AsyncIterator[Resources]:
             forecast_batcher=ForecastBatcher(
                 observe_batch_size=metrics.forecast_batch_size.observe
             ),
-            forecast_cache=ForecastCache(backend_for(store), metrics=metrics),
+            forecast_cache=cache,
         )
 
         async def store_ready() -> tuple[str, bool]:

@@ -134,6 +134,7 @@ async def test_a_forecast_computed_while_a_report_arrives_is_not_cached(
         assert outcome.result.value == "stored"
         (served,) = await cache.forecasts([(MMSI, 4)], policy=policy)
         assert served is not None
+        await cache.drain()  # the write-back does not hold up the answer
         # ... so the forecast from the older window is refused by the cache.
         assert lookup.generation is not None
         stale = Entry(MMSI, 4, lookup.generation, served)
@@ -188,3 +189,80 @@ def test_a_recalibrated_sidecar_is_a_new_model_key() -> None:
     assert len(keys) == 2 and all(k.startswith("v1:") for k in keys)
     assert cache.model_key(old) == cache.model_key(old)  # type: ignore[arg-type]
     assert cache.model_key(None) == NO_MODEL
+
+
+class _HeldWrites:
+    """A cache backend whose write-backs wait until :attr:`release` is set (or fail with
+    ``fail``), over a real backend."""
+
+    def __init__(self, inner: Any, fail: Exception | None = None) -> None:
+        self.inner = inner
+        self.release = asyncio.Event()
+        self.fail = fail
+        self.stored: list[int] = []
+
+    async def lookup(self, wanted: Any, model: str) -> Any:
+        return await self.inner.lookup(wanted, model)
+
+    async def put(self, entries: Any, model: str) -> int:
+        await self.release.wait()
+        if self.fail is not None:
+            raise self.fail
+        n = int(await self.inner.put(entries, model))
+        self.stored.append(n)
+        return n
+
+
+@pytest.mark.anyio
+@pytest.mark.parametrize("kind", ["in-process", "redis"])
+async def test_the_answer_does_not_wait_for_its_write_back_and_is_never_stale_meanwhile(
+    kind: str, actor_path: Path
+) -> None:
+    policy = OnnxPolicy(actor_path)
+    async for store in _stores(kind):
+        backend = _HeldWrites(backend_for(store))
+        cache = ForecastCache(backend)  # type: ignore[arg-type]
+        calls: list[float] = []
+        await store.ingest([_fix(m) for m in range(0, 11 * 60, 6)], now_s=time.time())
+        # Answered while its write-back is still held back.
+        (first,) = await asyncio.wait_for(
+            cache.forecasts([(MMSI, 4)], policy=policy, observe_inference_s=calls.append), 30
+        )
+        assert first is not None and len(calls) == 4 and backend.stored == []
+        # Asked again before the write lands: the same answer, no second rollout.
+        (again,) = await cache.forecasts(
+            [(MMSI, 4)], policy=policy, observe_inference_s=calls.append
+        )
+        assert again == first and len(calls) == 4
+        # A report arrives: the answer starts from it, not from the forecast in flight.
+        (outcome,) = await store.ingest([_fix(11 * 60)], now_s=time.time())
+        assert outcome.result.value == "stored"
+        (new,) = await cache.forecasts([(MMSI, 4)], policy=policy, observe_inference_s=calls.append)
+        assert new is not None and len(calls) == 8
+        assert orjson.loads(new.body)["origin"]["timestamp"] == format_timestamp(T0 + 60 * 11 * 60)
+        # Released: the store refuses the stale write and keeps the current one.
+        backend.release.set()
+        await cache.drain()
+        assert sorted(backend.stored) == [0, 1]
+        (hit,) = await backend.inner.lookup([(MMSI, 4)], cache.model_key(policy))
+        assert hit is not None and hit.hit == new
+        assert not cache._in_flight
+
+
+@pytest.mark.anyio
+async def test_a_failed_write_back_costs_only_a_recomputation(actor_path: Path) -> None:
+    from service.errors import StoreUnavailableError
+
+    policy = OnnxPolicy(actor_path)
+    store = InProcessWindowStore(WindowPolicy())
+    backend = _HeldWrites(backend_for(store), fail=StoreUnavailableError("Redis went away"))
+    cache = ForecastCache(backend)  # type: ignore[arg-type]
+    await store.ingest([_fix(m) for m in range(0, 11 * 60, 6)], now_s=time.time())
+    (first,) = await cache.forecasts([(MMSI, 4)], policy=policy)
+    backend.release.set()
+    await cache.drain()  # the failure is absorbed, nothing is left in flight
+    assert not cache._in_flight and not cache._writes
+    calls: list[float] = []
+    (again,) = await cache.forecasts([(MMSI, 4)], policy=policy, observe_inference_s=calls.append)
+    assert again == first and len(calls) == 4  # recomputed, the same answer
+    await cache.drain()
