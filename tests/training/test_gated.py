@@ -37,6 +37,7 @@ from training.model.export import (
 )
 from training.model.gated import (
     GatedSupervisedConfig,
+    GatedSupervisedResult,
     StateVoyageEnv,
     ValidationScore,
     gate_logit_penalty,
@@ -516,3 +517,47 @@ def test_the_evidence_term_can_act_on_the_holding_priors_only(
         # some rows of the random state have a holding prior behind the moving ones: cut to 0
         assert (term == 0).sum() > 8
     _assert_export_matches(actor, tmp_path, maps, state, priors)
+
+
+def test_weight_averaging_returns_the_mean_of_the_epochs_past_min_epochs(
+    dataset: Dataset,
+) -> None:
+    """``weight_average``: the warm start's actor is the mean of the weights after each epoch
+    past ``min_epochs`` (one such epoch: that epoch's weights, bit for bit), scored on
+    validation as the curve's last entry."""
+    w = dataset.train.subset(np.arange(0, len(dataset.train), 7))
+    fit, val = w.subset(np.arange(len(w)) % 4 != 0), w.subset(np.arange(len(w)) % 4 == 0)
+    fit_s, val_s = (window_states(dataset.points, x, CONFIG) for x in (fit, val))
+    small = GatedConfig(c1_channels=4, c2_channels=8, hidden=8, state_hidden=8, fuse_hidden=8)
+
+    def run(epochs: int, average: bool) -> GatedSupervisedResult:
+        config = GatedSupervisedConfig(
+            rounds=1,
+            epochs_per_round=epochs,
+            batch_size=32,
+            max_steps_per_epoch=2,
+            min_epochs=epochs,
+            weight_average=average,
+        )
+        return train_supervised_gated(
+            fit, fit_s, config, gated=small, feature_config=CONFIG, val=val, val_states=val_s
+        )
+
+    one, one_avg = run(1, False), run(1, True)
+    for a, b in zip(one.actor.parameters(), one_avg.actor.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert one_avg.val_score_km == one.val_score_km == one_avg.curve[-1]["val_score_km"]
+    # min_epochs = 3 of 3: only the last epoch is past it, so again that epoch's weights; with
+    # min_epochs 1 the mean of all three differs from each
+    three = run(3, True)
+    assert three.val_score_km == three.curve[-1]["val_score_km"]
+    config = GatedSupervisedConfig(
+        rounds=1, epochs_per_round=3, batch_size=32, max_steps_per_epoch=2, min_epochs=1,
+        weight_average=True,
+    )  # fmt: skip
+    mean = train_supervised_gated(
+        fit, fit_s, config, gated=small, feature_config=CONFIG, val=val, val_states=val_s
+    )
+    assert len(mean.curve) == 5  # the untrained blend, three epochs, the average
+    assert mean.val_score_km == mean.curve[-1]["val_score_km"]
+    assert mean.val_score_km not in [c["val_score_km"] for c in mean.curve[:-1]]

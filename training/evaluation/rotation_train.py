@@ -124,6 +124,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--balance-sources", action="store_true")
     parser.add_argument(
+        "--weight-average",
+        action="store_true",
+        help="the warm start also scores the running mean of its epochs' weights "
+        "(GatedSupervisedConfig.weight_average)",
+    )
+    parser.add_argument(
         "--worst-group-validation",
         action="store_true",
         help="early stopping on the worst source file's validation ratio (val_metric worst_ratio)",
@@ -179,6 +185,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if ns.gate_logit_centre is not None:
         assert preset.gated_supervised is not None
         warm = dataclasses.replace(preset.gated_supervised, gate_logit_centre=ns.gate_logit_centre)
+        preset = dataclasses.replace(preset, gated_supervised=warm)
+    if ns.weight_average:
+        assert preset.gated_supervised is not None
+        warm = dataclasses.replace(preset.gated_supervised, weight_average=True)
         preset = dataclasses.replace(preset, gated_supervised=warm)
     if ns.worst_group_validation:
         assert preset.gated_supervised is not None

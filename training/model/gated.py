@@ -244,6 +244,12 @@ class GatedSupervisedConfig:
     ``worst_ratio`` (that ratio per group of the validation windows, e.g. per source file, and
     the worst group's: a checkpoint must do well in every region it has seen; one group when
     none are given)."""
+    weight_average: bool = False
+    """The warm start's result is the mean of the weights after every epoch past ``min_epochs``
+    (stochastic weight averaging, Izmailov et al. 2018, arXiv:1803.05407, taken densely as SWAD
+    does for domain generalisation, Cha et al. 2021, arXiv:2102.08604) instead of the epoch that
+    scored best on validation; validation still stops each round and picks what the next round
+    rolls out."""
     # Defaults (best_prior weighting, ratio validation, gate-logit 0.1, correction 0.5, with
     # GatedConfig.correction_speed_kmh 10) chosen by the reduced-budget rotation study of
     # reports/cnn-ppo-cross-region.md (3 seeds x 4 rotations per candidate).
@@ -495,6 +501,8 @@ def train_supervised_gated(
     min_epochs = 0 if init is not None else min(config.min_epochs, config.epochs_per_round)
     if min_epochs > 0:
         best = float("inf")
+    averaged: dict[str, torch.Tensor] = {}  # config.weight_average: the running mean
+    n_averaged = 0
     for rnd in range(1, config.rounds + 1):
         samples = rollout_samples(actor, fit, fit_states, feature_config, fit_patches)
         x_maps = torch.from_numpy(samples["maps"])
@@ -555,6 +563,14 @@ def train_supervised_gated(
                 best_state = copy.deepcopy(actor.state_dict())
             elif not early:
                 stale += 1
+            if config.weight_average and not early:
+                n_averaged += 1
+                with torch.no_grad():
+                    for name, p in actor.named_parameters():
+                        if name in averaged:
+                            averaged[name] += (p.detach() - averaged[name]) / n_averaged
+                        else:
+                            averaged[name] = p.detach().clone()
             if log is not None:
                 log(
                     f"gated warm start round {rnd} epoch {epoch}: {n:,} samples, loss "
@@ -563,6 +579,10 @@ def train_supervised_gated(
             if stale >= config.patience:
                 break
         actor.load_state_dict(best_state)  # the next round rolls out the best so far
+    if averaged:
+        actor.load_state_dict({**actor.state_dict(), **averaged})
+        best = score(actor)
+        curve.append({"round": float(config.rounds), "epoch": 0.0, "val_score_km": best})
     actor.eval()
     errs = gated_horizon_errors_km(
         GatedTorchPolicy(actor), fit, fit_states, feature_config, 1, fit_patches
