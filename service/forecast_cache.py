@@ -437,7 +437,7 @@ class ForecastCache:
 
     def _write_back(self, entries: list[Entry], model: str) -> None:
         """Cache ``entries`` on a task of the event loop, so the answers go out without waiting
-        for the store's reply (a 1,000-vessel batch's write-back is ~15 ms; every single
+        for the store's reply (a 1,000-vessel batch's write-back is ~15-20 ms; every single
         forecast's one more round trip). Until the write lands they are in :attr:`_in_flight`:
         this process asking again for the same window gets them, not a second rollout, and
         they stay correct, being keyed by the generation they were computed from (the store

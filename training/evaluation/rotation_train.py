@@ -126,7 +126,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument(
         "--weight-average",
         action="store_true",
-        help="the warm start also scores the running mean of its epochs' weights "
+        help="the warm start returns the mean of its epochs' weights past min_epochs "
         "(GatedSupervisedConfig.weight_average)",
     )
     parser.add_argument(
