@@ -54,6 +54,7 @@ from benchmarks.bench_service import (  # noqa: E402
     FLEET_MMSI0,
     Http,
     _wait_ready,
+    cache_written,
     encode_batches,
     free_port,
     issue_fleet,
@@ -61,7 +62,8 @@ from benchmarks.bench_service import (  # noqa: E402
     long_segments,
 )
 
-REDIS_URL = "redis://127.0.0.1:6379/0"
+REDIS_PORT = 6379
+REDIS_URL = f"redis://127.0.0.1:{REDIS_PORT}/0"
 VESSELS = 1000
 #: Run in a process of the tree's own code: the CPU of its forecast-log writer per forecast.
 WRITER_SNIPPET = """
@@ -181,10 +183,13 @@ async def _measure(
     mmsis = [FLEET_MMSI0 + k for k in range(VESSELS)]
     body = json.dumps({"mmsis": mmsis, "horizon_h": 4}).encode()
 
-    async def pending() -> float:
+    async def counter(name: str) -> float:
         status, data = await http.request("GET", "/metrics")
         assert status == 200, data[:300]
-        return _metric(data.decode(), "vts_forecast_log_pending")
+        return _metric(data.decode(), name)
+
+    async def pending() -> float:
+        return await counter("vts_forecast_log_pending")
 
     async def writer_idle() -> None:
         deadline = time.monotonic() + 60
@@ -199,14 +204,20 @@ async def _measure(
             for m in mmsis:
                 pipe.hdel(f"{prefix}:{{{m}}}:f", "h4")
             await pipe.execute()
+        misses = await counter("vts_forecast_cache_misses_total")
         start = time.perf_counter()
         status, data = await http.request("POST", "/v1/forecasts", body)
         wall = (time.perf_counter() - start) * 1000
         assert status == 200, data[:300]
         forecasts = json.loads(data)["forecasts"]
         assert {f["method"] for f in forecasts} == {"cnn-ppo"}
+        computed = await counter("vts_forecast_cache_misses_total") - misses
+        assert computed == (len(mmsis) if cold else 0), f"cold={cold}: {computed} computed"
         if cold:
             answered[:] = forecasts
+        # The server answers before its write-back lands: the next cold batch empties the
+        # cache only after it has (else that write could refill it).
+        await cache_written(REDIS_PORT, mmsis, 4, prefix=prefix)
         return wall
 
     await batch(cold=True)  # the first call loads what is loaded lazily

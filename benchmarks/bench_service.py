@@ -718,10 +718,34 @@ async def empty_cache(redis_port: int, mmsis: list[int]) -> None:
     await client.aclose()
 
 
+async def cache_written(
+    redis_port: int, mmsis: list[int], horizon_h: int, *, prefix: str = "vts", timeout_s: float = 10
+) -> None:
+    """Wait until every vessel's forecast at ``horizon_h`` is in the cache: the server answers
+    before its write-back lands (``service.forecast_cache``), so a benchmark that empties the
+    cache right after an answer could be overtaken by that write-back, and its "cold" batch be
+    served from the cache."""
+    import redis.asyncio as aioredis
+
+    client = aioredis.Redis(port=redis_port)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while True:
+            pipe = client.pipeline(transaction=False)
+            for m in mmsis:
+                pipe.hexists(f"{prefix}:{{{m}}}:f", f"h{horizon_h}")
+            if all(await pipe.execute()) or time.monotonic() > deadline:
+                return
+            await asyncio.sleep(0.005)
+    finally:
+        await client.aclose()
+
+
 async def batch_forecasts(
     port: int, redis_port: int, mmsis: list[int], *, cold: int, warm: int
 ) -> dict[str, Any]:
-    """POST /v1/forecasts for ``mmsis``: ``cold`` times after emptying the cache, then warm."""
+    """POST /v1/forecasts for ``mmsis``: ``cold`` times after emptying the cache (once the
+    previous answer's write-back has landed: :func:`cache_written`), then warm."""
     http = Http(port)
     body = json.dumps({"mmsis": mmsis, "horizon_h": 4}).encode()
     out: dict[str, Any] = {"vessels": len(mmsis)}
@@ -734,6 +758,8 @@ async def batch_forecasts(
             status, data = await http.request("POST", "/v1/forecasts", body)
             times.append((time.perf_counter() - start) * 1000)
             assert status == 200, data[:300]
+            answered = [f["mmsi"] for f in json.loads(data)["forecasts"]]
+            await cache_written(redis_port, answered, 4)
         out[label] = {
             "repeats": repeats,
             "p50_ms": pct(times, 50),
