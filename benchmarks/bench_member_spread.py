@@ -124,8 +124,8 @@ def fit_and_score(
     monotone_q: bool = False,
 ) -> dict[str, list[float]]:
     """Fit ``q_k`` of error / scale on the calibration rows ``[S, H]`` and score ``q_k x scale``
-    on the test rows (non-decreasing in the horizon, at most ``test_bound``): coverage, mean
-    radius and the ``q_k``."""
+    on the test rows (at most ``test_bound``, then non-decreasing in the horizon, as served):
+    coverage, mean radius and the ``q_k``."""
     h = cal_err.shape[1]
     q = []
     for k in range(h):
@@ -135,7 +135,8 @@ def fit_and_score(
     qs = np.asarray(q)
     if monotone_q:
         qs = np.maximum.accumulate(qs)
-    radius = np.minimum(np.maximum.accumulate(qs[None, :] * test_scale, axis=1), test_bound)
+    # As service.core.uncertainty.radius90_km serves it: capped, then non-decreasing.
+    radius = np.maximum.accumulate(np.minimum(qs[None, :] * test_scale, test_bound), axis=1)
     covered = test_err <= radius
     return {
         "coverage": [float(np.mean(covered[:, k])) for k in range(h)],
@@ -158,7 +159,6 @@ def variants(weights: list[float]) -> list[tuple[str, Callable[..., Any], bool]]
 
 def run_rotation(data: Path, rotations: Path, source: str, seed: int) -> dict[str, Any] | None:
     """Calibration and test errors, evidence and spreads of one rotation model (None: absent)."""
-    import polars as pl
     import torch
 
     from service.core.geodesy import haversine_km
@@ -172,6 +172,7 @@ def run_rotation(data: Path, rotations: Path, source: str, seed: int) -> dict[st
         window_errors_km,
         window_tracks,
     )
+    from training.evaluation.cross_region import held_out_split
     from training.evaluation.replay import replay_samples
     from training.model.ensemble import EnsembleActor, load_onnx_members
 
@@ -221,12 +222,7 @@ def run_rotation(data: Path, rotations: Path, source: str, seed: int) -> dict[st
     cal_ev = cal_sit.evidence_for("reach_straight")
 
     ds = load_dataset(data)
-    voyages = ds.voyages.with_columns(
-        pl.when(pl.col("source") == source)
-        .then(pl.lit("test"))
-        .otherwise(pl.lit("train"))
-        .alias("split")
-    )
+    voyages = ds.voyages.with_columns(held_out_split(source))
     rep = replay_samples(voyages, tracktable_sources(), split="test", keep_tracks=True)
     answers, model, test_spread = forecast(rep.tracks or [])
     s = rep.samples

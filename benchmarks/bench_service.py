@@ -734,8 +734,10 @@ async def cache_written(
             pipe = client.pipeline(transaction=False)
             for m in mmsis:
                 pipe.hexists(f"{prefix}:{{{m}}}:f", f"h{horizon_h}")
-            if all(await pipe.execute()) or time.monotonic() > deadline:
+            if all(await pipe.execute()):
                 return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the server's write-back did not land in {timeout_s} s")
             await asyncio.sleep(0.005)
     finally:
         await client.aclose()

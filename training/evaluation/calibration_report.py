@@ -140,13 +140,9 @@ def rotation_report(
         evidence=evidence,
         source={"holdout": source},
     )
-    voyages = ds.voyages.with_columns(
-        pl.when(pl.col("source") == source)
-        .then(pl.lit("test"))
-        .otherwise(pl.lit("train"))
-        .alias("split")
-    )
-    judged = judged_coverage(voyages, policy, table)
+    from training.evaluation.cross_region import held_out_split
+
+    judged = judged_coverage(ds.voyages.with_columns(held_out_split(source)), policy, table)
     return {
         "model": str(model_path),
         "model_version": policy.version,

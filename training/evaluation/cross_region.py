@@ -122,6 +122,17 @@ class RotationSplit:
     """Time split: judged samples need an origin at or after this time."""
 
 
+def held_out_split(source: str) -> pl.Expr:
+    """The ``split`` column of a leave-one-region-out rotation: ``test`` for the rows of the
+    held-out ``source`` file, ``train`` for every other."""
+    return (
+        pl.when(pl.col("source") == source)
+        .then(pl.lit("test"))
+        .otherwise(pl.lit("train"))
+        .alias("split")
+    )
+
+
 def split_rotation(
     points: pl.DataFrame,
     voyages: pl.DataFrame,
@@ -130,8 +141,7 @@ def split_rotation(
 ) -> RotationSplit:
     """The train/test division of ``rotation`` over a prepared dataset's points and voyages."""
     if rotation.kind == "holdout":
-        held = pl.when(pl.col("source") == rotation.source).then(pl.lit("test"))
-        split = held.otherwise(pl.lit("train")).alias("split")
+        split = held_out_split(rotation.source)
         pts = points.with_columns(split)
         voy = voyages.with_columns(split)
         replay = voy.filter(pl.col("split") == "test")
